@@ -1,0 +1,239 @@
+"""Estimator benchmark: solve latency beside the paper's table, online update latency, hand-guiding replica.
+
+Run from the repo root:  .venv/bin/python -m bench.estimator [--quick]
+Progress goes to stderr; stdout ends with one JSON line of headline figures. A plot and a Markdown table are
+written to bench/results/.
+
+Hand-guiding replica (paper section "Hand Guiding Experiments"): synthetic revolute joints (grasp 0.2-0.6 m from
+a hinge of any orientation) and prismatic joints of any direction, a kinematic measurement every 0.1 deg or 1 mm
+with noise 0.3 mm and 0.1 deg per axis, the estimator solved online after every measurement. The tangent
+similarity of an estimate is the paper's integral, taken over the whole true range of motion (0-90 deg, 0-0.3 m)
+at the true grasp-point positions -- how well an estimate made after a little motion predicts all the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+from bench import synthetic
+from pipeline import screw
+from pipeline.estimator import ArticulationEstimator
+
+RESULTS = Path(__file__).parent / "results"
+PAPER_SOLVE_S = {200: (0.03, 0.35), 500: (0.11, 0.82), 1000: (0.22, 1.55)}  # average, worst (paper's table)
+REVOLUTE_CHECKPOINTS_DEG = [0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0]
+PRISMATIC_CHECKPOINTS_MM = [1, 2, 3, 5, 10, 20, 50, 100]
+REVOLUTE_RANGE = np.deg2rad(90.0)  # [rad] range the similarity is integrated over
+PRISMATIC_RANGE = 0.3  # [m]
+
+
+@dataclass
+class Args:
+    quick: bool = False
+    """Reduced run (a minute or two)."""
+    seed: int = 0
+    """Seed of every random draw."""
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def vision_case(joint: synthetic.SyntheticJoint, n: int, rng: np.random.Generator):
+    pts = synthetic.panel_points(joint.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.35, n, rng)
+    flow = joint.flow(pts) + rng.normal(0, 0.003, (n, 3))
+    return pts, flow, np.full((n, 3), 0.01)
+
+
+def bench_solve(n_points: int, repeats: int, rng) -> dict:
+    """Latency of the first solve after a point cloud of n_points arrives."""
+    joints = synthetic.cabinet_joints()
+    times = []
+    for i in tqdm(range(repeats), desc=f"solve N={n_points}", file=sys.stderr, leave=False):
+        joint = joints[i % len(joints)]
+        est = ArticulationEstimator(joint.T_world_base)
+        est.add_affordance(*vision_case(joint, n_points, rng))
+        t0 = time.perf_counter()
+        est.solve()
+        times.append(time.perf_counter() - t0)
+    ms = np.array(times) * 1e3
+    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
+
+
+def bench_update(k_max: int, rng) -> dict:
+    """add_kinematic + solve latency as K grows, with a 500-point vision prior in the graph."""
+    joint = synthetic.random_revolute(rng)
+    est = ArticulationEstimator(joint.T_world_base)
+    est.add_affordance(*vision_case(joint, 500, rng))
+    est.solve()
+    times = []
+    measurements = joint.measurements(np.deg2rad(0.1) * np.arange(k_max), rng)
+    for T in tqdm(measurements, desc="online updates", file=sys.stderr, leave=False):
+        t0 = time.perf_counter()
+        est.add_kinematic(T)
+        est.solve()
+        times.append(time.perf_counter() - t0)
+    ms = np.array(times) * 1e3
+    bins = {}
+    for lo in range(0, k_max, 50):
+        chunk = ms[lo : lo + 50]
+        bins[f"K{lo + 1}-{lo + len(chunk)}"] = {"median": float(np.median(chunk)), "max": float(chunk.max())}
+    return bins
+
+
+def similarity(joint: synthetic.SyntheticJoint, estimate) -> float:
+    span = REVOLUTE_RANGE if joint.joint_type == "revolute" else PRISMATIC_RANGE
+    contacts = joint.contact_points_B(np.linspace(0, span, 91))
+    return screw.tangent_similarity(joint.twist_B, estimate.twist, contacts)  # both in frame B
+
+
+def hand_guide(joint: synthetic.SyntheticJoint, step: float, checkpoints: list[float], rng) -> dict:
+    """Online estimation along a noisy trajectory; returns per-checkpoint (similarity, joint type)."""
+    est = ArticulationEstimator(joint.T_world_base)
+    n_steps = int(round(checkpoints[-1] / step))
+    thetas = step * np.arange(n_steps + 1)
+    wanted = {int(round(c / step)): c for c in checkpoints}
+    out = {}
+    for k, T in enumerate(joint.measurements(thetas, rng)):
+        est.add_kinematic(T)
+        estimate = est.solve()
+        if k in wanted:
+            out[wanted[k]] = (similarity(joint, estimate), estimate.joint_type)
+    return out
+
+
+def three_measurements(joint: synthetic.SyntheticJoint, rng) -> tuple[float, str]:
+    span = REVOLUTE_RANGE if joint.joint_type == "revolute" else PRISMATIC_RANGE
+    est = ArticulationEstimator(joint.T_world_base)
+    for T in joint.measurements(np.linspace(0, span, 3), rng):
+        est.add_kinematic(T)
+    estimate = est.solve()
+    return similarity(joint, estimate), estimate.joint_type
+
+
+def bench_hand_guiding(n_trials: int, rng) -> dict:
+    rev = {c: [] for c in REVOLUTE_CHECKPOINTS_DEG}
+    pri = {c: [] for c in PRISMATIC_CHECKPOINTS_MM}
+    three_rev, three_pri, misclassified, revolute_as_prismatic = [], [], 0, {}
+    for _ in tqdm(range(n_trials), desc="hand guiding", file=sys.stderr, leave=False):
+        joint = synthetic.random_revolute(rng)
+        res = hand_guide(joint, np.deg2rad(0.1), list(np.deg2rad(REVOLUTE_CHECKPOINTS_DEG)), rng)
+        for c, (sim, jtype) in zip(REVOLUTE_CHECKPOINTS_DEG, res.values()):
+            rev[c].append(sim)
+            revolute_as_prismatic[c] = revolute_as_prismatic.get(c, 0) + (jtype != "revolute")
+        three_rev.append(three_measurements(joint, rng)[0])
+        joint = synthetic.random_prismatic(rng)
+        res = hand_guide(joint, 1e-3, [c * 1e-3 for c in PRISMATIC_CHECKPOINTS_MM], rng)
+        for c, (sim, jtype) in zip(PRISMATIC_CHECKPOINTS_MM, res.values()):
+            pri[c].append(sim)
+            misclassified += jtype != "prismatic"
+        sim, jtype = three_measurements(joint, rng)
+        three_pri.append(sim)
+        misclassified += jtype != "prismatic"
+    return {"revolute": rev, "prismatic": pri, "three_rev": three_rev, "three_pri": three_pri,
+            "misclassified": misclassified, "revolute_as_prismatic": revolute_as_prismatic}
+
+
+def plot(hg: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, key, xs, unit in ((axes[0], "revolute", REVOLUTE_CHECKPOINTS_DEG, "deg"),
+                              (axes[1], "prismatic", PRISMATIC_CHECKPOINTS_MM, "mm")):
+        m = np.array([np.mean(hg[key][x]) for x in xs])
+        s = np.array([np.std(hg[key][x]) for x in xs])
+        ax.plot(xs, m, "o-", label="ours (mean)")
+        ax.fill_between(xs, m - s, np.minimum(m + s, 1), alpha=0.25, label="±1 std")
+        if key == "revolute":
+            ax.plot([0.5, 1.0], [0.90, 0.97], "k*", ms=10, label="paper (mean)")
+        ax.set_xscale("log")
+        ax.set_xlabel(f"motion before the estimate [{unit}]")
+        ax.set_ylabel("tangent similarity over the whole range")
+        ax.set_title(f"{key} joints, measurement every 0.1 deg / 1 mm")
+        ax.set_ylim(min(0.5, float((m - s).min())), 1.01)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(args: Args) -> None:
+    rng = np.random.default_rng(args.seed)
+    repeats, k_max, trials = (30, 200, 8) if args.quick else (60, 200, 40)
+    solve = {}
+    for n in (200, 500, 1000):
+        solve[n] = bench_solve(n, repeats, rng)
+        log(f"solve N={n}: {solve[n]}  (paper: average {PAPER_SOLVE_S[n][0]} s, worst {PAPER_SOLVE_S[n][1]} s)")
+    update = bench_update(k_max, rng)
+    log(f"online update: {update}")
+    hg = bench_hand_guiding(trials, rng)
+    rev_mean = {c: float(np.mean(v)) for c, v in hg["revolute"].items()}
+    pri_mean = {c: float(np.mean(v)) for c, v in hg["prismatic"].items()}
+    log(f"revolute similarity by motion [deg]: {rev_mean}")
+    log(f"revolute reported prismatic, by motion [deg] (of {trials}): {hg['revolute_as_prismatic']}")
+    log(f"prismatic similarity by motion [mm]: {pri_mean}")
+    log(f"3 measurements: revolute {np.mean(hg['three_rev']):.4f}, prismatic {np.mean(hg['three_pri']):.4f}")
+    RESULTS.mkdir(exist_ok=True)
+    plot(hg, RESULTS / "estimator_hand_guiding.png")
+    last_bin = list(update.values())[-1]
+    summary = {
+        "solve_ms_median_n200": solve[200]["median"],
+        "solve_ms_median_n500": solve[500]["median"],
+        "solve_ms_median_n1000": solve[1000]["median"],
+        "solve_ms_p95_n1000": solve[1000]["p95"],
+        "solve_ms_max_n1000": solve[1000]["max"],
+        "update_ms_median_k200": last_bin["median"],
+        "update_ms_max_k200": last_bin["max"],
+        "tangent_sim_0p5deg": rev_mean[0.5],
+        "tangent_sim_1deg": rev_mean[1.0],
+        "tangent_sim_3meas_revolute": float(np.mean(hg["three_rev"])),
+        "tangent_sim_3meas_prismatic": float(np.mean(hg["three_pri"])),
+        "prismatic_misclassified": int(hg["misclassified"]),
+        "prismatic_classifications": trials * (len(PRISMATIC_CHECKPOINTS_MM) + 1),
+        "trials": trials,
+        "quick": args.quick,
+    }
+    write_table(solve, update, rev_mean, pri_mean, hg, summary, RESULTS / "estimator.md")
+    print(json.dumps(summary))
+
+
+def write_table(solve, update, rev_mean, pri_mean, hg, summary, path: Path) -> None:
+    lines = ["# Estimator benchmark", "", "`python -m bench.estimator" + (" --quick`" if summary["quick"] else "`"), "",
+             "## solve() latency, first solve after a point cloud of N points (this 2-core CPU)", "",
+             "| N | median ms | p95 ms | max ms | paper average s | paper worst s |", "|---|---|---|---|---|---|"]
+    for n, s in solve.items():
+        lines.append(f"| {n} | {s['median']:.2f} | {s['p95']:.2f} | {s['max']:.2f} | {PAPER_SOLVE_S[n][0]} | "
+                     f"{PAPER_SOLVE_S[n][1]} |")
+    lines += ["", "## Online update (add_kinematic + solve), 500-point vision prior in the graph", "",
+              "| measurements | median ms | max ms |", "|---|---|---|"]
+    lines += [f"| {k} | {v['median']:.2f} | {v['max']:.2f} |" for k, v in update.items()]
+    lines += ["", f"## Hand-guiding replica ({summary['trials']} revolute + {summary['trials']} prismatic trials)", "",
+              "| revolute motion [deg] | " + " | ".join(str(c) for c in rev_mean) + " |",
+              "|---" * (len(rev_mean) + 1) + "|",
+              "| tangent similarity | " + " | ".join(f"{v:.3f}" for v in rev_mean.values()) + " |",
+              "| reported prismatic | " + " | ".join(str(v) for v in hg["revolute_as_prismatic"].values()) + " |",
+              "", "| prismatic motion [mm] | " + " | ".join(str(c) for c in pri_mean) + " |",
+              "|---" * (len(pri_mean) + 1) + "|",
+              "| tangent similarity | " + " | ".join(f"{v:.4f}" for v in pri_mean.values()) + " |", "",
+              f"Paper: 0.90 after 0.5 deg, 0.97 after 1.0 deg. Three measurements over the range: revolute "
+              f"{summary['tangent_sim_3meas_revolute']:.4f}, prismatic {summary['tangent_sim_3meas_prismatic']:.4f}. "
+              f"Prismatic reported revolute: {summary['prismatic_misclassified']} of "
+              f"{summary['prismatic_classifications']} estimates.", "",
+              "![similarity vs motion](estimator_hand_guiding.png)", ""]
+    path.write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

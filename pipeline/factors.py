@@ -1,0 +1,350 @@
+"""The paper's four factors (section "Method") as GTSAM factors with analytic Jacobians.
+
+The screw ``xi`` (GTSAM order ``[omega; v]``, frame B) is not a free Vector6 here: each joint-type hypothesis
+parametrises it on its own manifold, so the hypothesis' constraints hold exactly and fix the scale gauge
+(``(xi s, theta / s)`` give the same motion):
+
+- revolute: ``omega`` a Unit3 (key ``W(0)``) and ``q`` a Point3 on the axis (key ``P(0)``), ``v = q x omega``
+  (zero pitch, ``|omega| = 1``);
+- prismatic: ``v`` a Unit3 (key ``V(0)``), ``omega = 0``.
+
+Stiff penalty factors for ``|omega| = 1`` and ``omega . v = 0`` on a Vector6 made Levenberg-Marquardt crawl along
+the curved constraint (measured: 29 iterations against 3 for the same door). A :class:`ScrewModel` maps its
+variables to ``xi`` with the Jacobian ``d xi / d variable``; every factor chains it onto ``d r / d xi``.
+
+Other variables: ``Q(k)`` the configuration ``theta_k`` (Vector1, [rad or m]); ``A(k)``, ``B(k)`` Pose3 of the
+grasped part A and of the base grasp frame B at kinematic measurement k.
+
+Each residual is a plain numpy function ``residual(...) -> (r, J)`` tested against finite differences.
+Jacobians of Pose3 arguments are for a right perturbation ``T exp(delta)``, ``delta = [omega; v]``; of Unit3
+arguments for GTSAM's retraction ``p + basis(p) delta`` to first order.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import P, V, W
+
+AFFORDANCE_THETA = 0.05
+"""The articulation step of the flow labels (DESIGN.md): f = exp(hat(xi) 0.05) p - p with unit xi."""
+
+
+MAX_AXIS_DISTANCE = 2.0
+"""[m] std of a weak zero-mean prior on the revolute axis point (relative to the grasp point)."""
+
+
+# ------------------------------------------------------------------------------------------------ screw models
+class ScrewModel(abc.ABC):
+    """A joint-type hypothesis: the variables that parametrise ``xi`` and the map from them to ``xi``."""
+
+    joint_type: str
+    keys: tuple[int, ...]
+
+    @abc.abstractmethod
+    def twist(self, values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
+        """``xi`` (6,) GTSAM order and ``d xi / d variable`` (6, dim) for each key in :attr:`keys`."""
+
+    @abc.abstractmethod
+    def insert(self, values: gtsam.Values, xi: np.ndarray) -> bool:
+        """Insert the variables of the model nearest to ``xi`` (GTSAM order); False if ``xi`` has no such part."""
+
+    @abc.abstractmethod
+    def prior_factors(self, direction_sigma: float) -> list:
+        """Gauge and prior factors of the model; weak priors on directions (std [rad]) keep marginals defined
+        before the data constrain every variable."""
+
+
+class RevoluteModel(ScrewModel):
+    """Zero-pitch revolute joint: unit axis ``omega`` (Unit3) through the point ``q`` (Point3), ``v = q x omega``."""
+
+    joint_type = "revolute"
+    keys = (W(0), P(0))
+
+    def twist(self, values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
+        axis = values.atUnit3(W(0))
+        w, basis = axis.point3(), axis.basis()
+        q = values.atPoint3(P(0))
+        hat_q = _hat(q)
+        J_w = np.empty((6, 2))  # d[omega; v]/d(axis tangent), with v = q x omega
+        J_w[:3], J_w[3:] = basis, hat_q @ basis
+        J_q = np.zeros((6, 3))
+        J_q[3:] = -_hat(w)  # dv/dq = -hat(omega)
+        return np.concatenate([w, hat_q @ w]), [J_w, J_q]
+
+    def insert(self, values: gtsam.Values, xi: np.ndarray) -> bool:
+        n = np.linalg.norm(xi[:3])
+        if n < 1e-9:
+            return False
+        w, v = xi[:3] / n, xi[3:] / n
+        values.insert(W(0), gtsam.Unit3(w))
+        values.insert(P(0), np.cross(w, v))  # the point of the axis closest to the grasp point
+        return True
+
+    def __init__(self, min_axis_distance: float = 0.05) -> None:
+        self.min_axis_distance = min_axis_distance  # [m]
+
+    def prior_factors(self, direction_sigma: float) -> list:
+        noise = gtsam.noiseModel.Isotropic.Sigma(2, direction_sigma)
+        # An axis tens of metres away is a slide; without a bound a revolute fit to a slide runs off to infinity
+        # and its information matrix becomes too ill-conditioned to factorise.
+        far = gtsam.noiseModel.Isotropic.Sigma(3, MAX_AXIS_DISTANCE)
+        return [
+            axis_point_gauge_factor(),
+            axis_distance_factor(self, self.min_axis_distance),
+            gtsam.PriorFactorPoint3(P(0), np.zeros(3), far),
+            gtsam.PriorFactorUnit3(W(0), gtsam.Unit3(np.array([0.0, 0, 1])), noise),
+        ]
+
+
+class PrismaticModel(ScrewModel):
+    """Prismatic joint: unit direction ``v`` (Unit3), ``omega = 0``."""
+
+    joint_type = "prismatic"
+    keys = (V(0),)
+
+    def twist(self, values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
+        direction = values.atUnit3(V(0))
+        J = np.zeros((6, 2))
+        J[3:] = direction.basis()
+        return np.concatenate([np.zeros(3), direction.point3()]), [J]
+
+    def insert(self, values: gtsam.Values, xi: np.ndarray) -> bool:
+        n = np.linalg.norm(xi[3:])
+        if n < 1e-9:
+            return False
+        values.insert(V(0), gtsam.Unit3(xi[3:] / n))
+        return True
+
+    def prior_factors(self, direction_sigma: float) -> list:
+        noise = gtsam.noiseModel.Isotropic.Sigma(2, direction_sigma)
+        return [gtsam.PriorFactorUnit3(V(0), gtsam.Unit3(np.array([1.0, 0, 0])), noise)]
+
+
+def axis_point_gauge_factor(sigma: float = 1e-3) -> gtsam.CustomFactor:
+    """``q . omega = 0`` [m]: of the points on the axis, q is the one nearest the grasp point (B's origin).
+
+    Sliding q along the axis changes no twist; this fixes that gauge exactly instead of with a weak prior, which
+    made the information matrix too ill-conditioned to invert next to a nearly hard force factor.
+    """
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list | None) -> np.ndarray:
+        axis = values.atUnit3(W(0))
+        w, q = axis.point3(), values.atPoint3(P(0))
+        if jacobians is not None:
+            jacobians[0] = (q @ axis.basis())[None]
+            jacobians[1] = w[None]
+        return np.array([q @ w])
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma), [W(0), P(0)], error)
+
+
+def axis_distance_factor(model: RevoluteModel, min_distance: float, sigma: float = 1e-3) -> gtsam.CustomFactor:
+    """``max(0, d_min - |v|)`` [m]: the grasp point is not on the hinge (the paper's force-factor assumption).
+
+    With ``|omega| = 1`` and zero pitch, ``|v|`` is the distance from the grasp point to the axis. Without this, a
+    hinge through the handle explains any blocked pull (its contact velocity vanishes) and any small flow.
+    """
+
+    def residual(xi, values, want_jacobian):
+        v = xi[3:]
+        d = float(np.linalg.norm(v))
+        if d >= min_distance:
+            return np.zeros(1), np.zeros((1, 6)), []
+        J = np.zeros((1, 6))
+        J[0, 3:] = -v / max(d, 1e-12)
+        return np.array([min_distance - d]), J, []
+
+    return _screw_factor(model, gtsam.noiseModel.Isotropic.Sigma(1, sigma), residual)
+
+
+def _hat(p: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
+
+
+def _screw_factor(model: ScrewModel, noise, residual, extra_keys: tuple[int, ...] = ()) -> gtsam.CustomFactor:
+    """A CustomFactor on the model's variables (+ extra keys); ``residual(xi, values) -> (r, J_xi, [J_extra])``."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list | None) -> np.ndarray:
+        xi, J_model = model.twist(values)
+        r, J_xi, J_extra = residual(xi, values, jacobians is not None)
+        if jacobians is not None:
+            for i, J in enumerate(J_model):
+                jacobians[i] = J_xi @ J
+            for i, J in enumerate(J_extra):
+                jacobians[len(J_model) + i] = J
+        return r
+
+    return gtsam.CustomFactor(noise, list(model.keys) + list(extra_keys), error)
+
+
+# ------------------------------------------------------------------------------------------------ affordance
+@dataclass(frozen=True)
+class AffordanceData:
+    """One point cloud's flow prediction, prepared for the stacked affordance residual.
+
+    The residual of point i is ``R_world_B (exp(hat(xi) theta) p_i - p_i) - f_i``: the paper's
+    ``T_BA(xi, 0.05) p_i - p_i - f_i`` rotated into the world frame, where the predicted std is given per axis.
+    Rows are whitened by ``1 / std``, so the sum of squares is the sum of per-point Mahalanobis distances.
+    """
+
+    points_B: np.ndarray
+    """(N, 3) [m] points on the moving part, in frame B."""
+    flow_world: np.ndarray
+    """(N, 3) [m] predicted displacement of each point for theta = 0.05, world axes."""
+    inv_std_world: np.ndarray
+    """(N, 3) [1/m] reciprocal of the predicted std of each flow component, world axes."""
+    R_world_B: np.ndarray
+    """(3, 3) rotation of frame B in the world."""
+    theta: float = AFFORDANCE_THETA
+
+    @staticmethod
+    def from_world(
+        T_world_B: np.ndarray, points_world: np.ndarray, flow_world: np.ndarray, std_world: np.ndarray
+    ) -> AffordanceData:
+        """Prepare world-frame inputs (N, 3) each; ``T_world_B`` (4, 4)."""
+        R = T_world_B[:3, :3]
+        points_B = (np.asarray(points_world) - T_world_B[:3, 3]) @ R
+        return AffordanceData(points_B, np.asarray(flow_world, float), 1.0 / np.asarray(std_world, float), R)
+
+    def residual(
+        self, xi_gtsam: np.ndarray, scale: float = 1.0, want_jacobian: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Whitened residual (3N,) for the motion ``exp(hat(xi) theta scale)``, and its Jacobians (3N, 6) with
+        respect to ``xi_gtsam`` (6,) and (3N, 1) with respect to the flow scale ``scale``."""
+        step = self.theta * scale
+        H_exp = np.zeros((6, 6), order="F")
+        E = gtsam.Pose3.Expmap(step * xi_gtsam, H_exp)
+        R_E, t_E = E.rotation().matrix(), E.translation()
+        G = self.R_world_B @ R_E
+        r = self.points_B @ (G - self.R_world_B).T + self.R_world_B @ t_E - self.flow_world
+        r = (r * self.inv_std_world).reshape(-1)
+        if not want_jacobian:
+            return r, None, None
+        # d(E p)/d(delta) for a right perturbation of E is [-R_E hat(p), R_E]; rotated into the world that is
+        # [-G hat(p), G] with G = R_world_B R_E, and -G hat(p) = -hat(G p) G: column j is (G p) x G[:, j] negated.
+        q = self.points_B @ G.T
+        n = len(q)
+        J = np.empty((n, 3, 6))
+        for j in range(3):
+            J[:, :, j] = q @ _hat(G[:, j]).T  # = cross(G[:, j], q), without np.cross's per-call overhead
+        J[:, :, 3:] = G
+        J = J * self.inv_std_world[:, :, None]
+        J_x = J.reshape(3 * n, 6) @ H_exp  # with respect to x = step * xi
+        return r, J_x * step, (J_x @ xi_gtsam * self.theta)[:, None]
+
+
+def _hat_batch(p: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) skew matrices."""
+    W = np.zeros((len(p), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+    return W - W.transpose(0, 2, 1)
+
+
+def affordance_factor(model: ScrewModel, key_log_scale: int, data: AffordanceData) -> gtsam.CustomFactor:
+    """One stacked factor for all N points: a 3N residual on the screw and the log flow scale (Vector1 at
+    ``key_log_scale``); DESIGN.md measured one stacked factor ~35x faster than N separate ones.
+
+    The flow scale ``s = exp(l) > 0`` lets the predicted flow magnitudes be off by a common factor, as the
+    paper's free 6-D twist lets them be: the residual uses the motion ``exp(hat(xi) 0.05 s)``. Without it a
+    closed sliding door whose flow is mostly a (blocked) pull, with a small lateral part, cannot be a unit-speed
+    slide and is explained as a hinge next to the handle. A prior on l keeps s near 1, so the magnitudes the
+    network learned still count. Positive s keeps the flow's direction the opening direction.
+    (Handing GTSAM a square-root-compressed (d + 1)-row version instead of the 3N rows was measured slower:
+    the eigendecomposition in Python costs more than GTSAM's handling of the tall Jacobian.)
+    """
+
+    def residual(xi, values, want_jacobian):
+        scale = math.exp(values.atVector(key_log_scale)[0])
+        r, J, J_scale = data.residual(xi, scale, want_jacobian)
+        return r, J, [None if J_scale is None else J_scale * scale]
+
+    return _screw_factor(model, gtsam.noiseModel.Unit.Create(3 * len(data.points_B)), residual, (key_log_scale,))
+
+
+# ------------------------------------------------------------------------------------------------ force
+def force_residual(
+    xi_gtsam: np.ndarray, force_dir_B: np.ndarray, contact_B: np.ndarray, one_sided: bool = False
+) -> tuple[float, np.ndarray]:
+    """Scale-free force residual and its Jacobian (1, 6) with respect to ``xi_gtsam``.
+
+    A reaction force F measured while the part does not move means the part cannot move along -F at the contact
+    point c. Two-sided (the paper's plane constraint): the opening velocity u = v + omega x c lies on the plane
+    with normal F_hat, residual ``F_hat . u / |u|`` (the sine of u's elevation above that plane). This replaces
+    the paper's 90-degree-rotation construction, which leaves the in-plane direction undetermined; here only the
+    out-of-plane component is penalised and the other factors choose the direction within the plane.
+
+    One-sided: the part was pushed along one direction only, which says just "not along -F_hat"
+    (DESIGN.md, the sliding door): residual ``min(0, F_hat . u / |u|)``, zero for any u with u . F_hat >= 0.
+    """
+    w, v = xi_gtsam[:3], xi_gtsam[3:]
+    hat_c = _hat(contact_B)
+    u = v - hat_c @ w
+    norm = max(float(np.linalg.norm(u)), 1e-12)
+    u_hat = u / norm
+    s = float(force_dir_B @ u_hat)
+    if one_sided and s >= 0:
+        return 0.0, np.zeros((1, 6))
+    ds_du = (force_dir_B - s * u_hat) / norm
+    # u = v - hat(c) omega  ->  du/domega = -hat(c), du/dv = I
+    J = np.concatenate([-ds_du @ hat_c, ds_du])[None]
+    return s, J
+
+
+def force_factor(
+    model: ScrewModel, force_dir_B: np.ndarray, contact_B: np.ndarray, sigma: float, one_sided: bool = False
+) -> gtsam.CustomFactor:
+    """Force factor on the screw; ``sigma`` [unitless, sine of an angle] is nearly hard (paper: 1e-3)."""
+
+    def residual(xi, values, want_jacobian):
+        s, J = force_residual(xi, force_dir_B, contact_B, one_sided)
+        return np.array([s]), J, []
+
+    return _screw_factor(model, gtsam.noiseModel.Isotropic.Sigma(1, sigma), residual)
+
+
+# ------------------------------------------------------------------------------------------------ kinematic
+def kinematic_factor(key_pose: int, T_world_measured: np.ndarray, sigma_rot: float, sigma_trans: float):
+    """The paper's kinematic factor: GTSAM's SE(3) prior, sigmas [rad] and [m]."""
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rot] * 3 + [sigma_trans] * 3))
+    return gtsam.PriorFactorPose3(key_pose, gtsam.Pose3(T_world_measured), noise)
+
+
+# ------------------------------------------------------------------------------------------------ articulation
+def articulation_residual(
+    xi_gtsam: np.ndarray, theta: float, T_world_A: gtsam.Pose3, T_world_B: gtsam.Pose3
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """``r = Log(exp(hat(xi) theta)^-1 T_B^-1 T_A)`` (6,) and Jacobians [d xi (6,6), d theta (6,1), dA, dB].
+
+    With ``D = T_B^-1 T_A`` and ``Z = exp(hat(xi) theta)^-1 D = Exp(r)``:
+    dr/dA = Jr^-1(r), dr/dB = -Jr^-1(r) Ad(D^-1), dr/d(xi theta) = -Jr^-1(r) Ad(Z^-1) Jr(xi theta).
+    """
+    x = xi_gtsam * theta
+    H_exp = np.zeros((6, 6), order="F")
+    E = gtsam.Pose3.Expmap(x, H_exp)
+    D = T_world_B.between(T_world_A)
+    Z = E.between(D)
+    r = gtsam.Pose3.Logmap(Z)
+    Jr_inv = gtsam.Pose3.LogmapDerivative(Z)
+    H_x = -Jr_inv @ Z.inverse().AdjointMap() @ H_exp
+    H_A = Jr_inv
+    H_B = -Jr_inv @ D.inverse().AdjointMap()
+    return r, [H_x * theta, (H_x @ xi_gtsam)[:, None], H_A, H_B]
+
+
+def articulation_factor(
+    model: ScrewModel, key_theta: int, key_A: int, key_B: int, sigma_rot: float, sigma_trans: float
+) -> gtsam.CustomFactor:
+    """The paper's articulation factor connecting xi, theta_k, T_A,k and T_B,k; sigmas [rad] and [m]."""
+
+    def residual(xi, values, want_jacobian):
+        r, H = articulation_residual(xi, values.atVector(key_theta)[0], values.atPose3(key_A), values.atPose3(key_B))
+        return r, H[0], H[1:]
+
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rot] * 3 + [sigma_trans] * 3))
+    return _screw_factor(model, noise, residual, (key_theta, key_A, key_B))

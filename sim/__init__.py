@@ -1,0 +1,1 @@
+"""The SAPIEN world: robot, procedural articulated objects, camera, force sensing (issue: simulated world)."""

@@ -1,0 +1,211 @@
+"""Behaviour of the articulation estimator: convergence, force, joint type, marginals, bad input."""
+
+import numpy as np
+import pytest
+
+from bench import synthetic
+from pipeline import screw
+from pipeline.estimator import ArticulationEstimator
+
+JOINTS = {j.name: j for j in synthetic.cabinet_joints()}
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    c = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
+
+
+def assert_matches(estimate, joint: synthetic.SyntheticJoint, max_angle_deg=2.0, max_point_err=0.01):
+    assert estimate.joint_type == joint.joint_type
+    assert angle_deg(estimate.axis_direction_world, joint.axis_direction_world) < max_angle_deg
+    if joint.joint_type == "revolute":
+        # the estimate's axis point is the one nearest the grasp; compare distances between the two lines
+        d = joint.axis_direction_world
+        offset = estimate.axis_point_world - joint.axis_point_world
+        assert np.linalg.norm(offset - (offset @ d) * d) < max_point_err
+
+
+def wrong_affordance(joint: synthetic.SyntheticJoint, rng, n=300):
+    """A confidently wrong vision prior: the flow of a different joint (a drawer for doors, a hinge otherwise)."""
+    liar = JOINTS["drawer"] if joint.joint_type == "revolute" else JOINTS["left-hinged door"]
+    pts = synthetic.panel_points(joint.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.3, n, rng)
+    return pts, liar.flow(pts) + rng.normal(0, 0.002, (n, 3)), np.full((n, 3), 0.02)
+
+
+@pytest.mark.parametrize("name", list(JOINTS))
+def test_kinematics_correct_a_wrong_vision_prior_online(name):
+    """Vision says the wrong joint; noisy kinematics (0.3 mm, 0.1 deg) arriving one by one fix it."""
+    joint = JOINTS[name]
+    rng = np.random.default_rng(7)
+    est = ArticulationEstimator(joint.T_world_base)
+    est.add_affordance(*wrong_affordance(joint, rng))
+    first = est.solve()
+    assert first.joint_type != joint.joint_type or angle_deg(first.axis_direction_world, joint.axis_direction_world) > 30
+    span = np.deg2rad(20) if joint.joint_type == "revolute" else 0.1
+    for T in joint.measurements(np.linspace(0, span, 41), rng):
+        est.add_kinematic(T)
+        estimate = est.solve()
+    assert_matches(estimate, joint)
+    assert estimate.theta.shape == (41,)
+    assert estimate.theta[-1] == pytest.approx(span, rel=0.05)
+
+
+@pytest.mark.parametrize("name", list(JOINTS))
+def test_converges_from_a_poor_initial_twist(name):
+    """A perpendicular initial guess and kinematics alone; also checks the first-found sign of the motion."""
+    joint = JOINTS[name]
+    rng = np.random.default_rng(3)
+    poor = np.roll(joint.twist_B, 1) + 0.3  # some other, unrelated twist
+    est = ArticulationEstimator(joint.T_world_base, initial_twist=poor)
+    span = np.deg2rad(15) if joint.joint_type == "revolute" else 0.08
+    for T in joint.measurements(np.linspace(0, span, 16), rng):
+        est.add_kinematic(T)
+    estimate = est.solve()
+    assert_matches(estimate, joint)
+    v = estimate.velocity_world(joint.T_world_base[:3, 3][None])[0]
+    v_true = joint.T_world_base[:3, :3] @ screw.point_velocity(joint.twist_B, np.zeros((1, 3)))[0]
+    assert angle_deg(v, v_true) < 2.0
+
+
+@pytest.mark.parametrize("name", list(JOINTS))
+def test_true_vision_alone_gives_the_joint(name):
+    joint = JOINTS[name]
+    rng = np.random.default_rng(11)
+    pts = synthetic.panel_points(joint.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.3, 500, rng)
+    est = ArticulationEstimator(joint.T_world_base)
+    est.add_affordance(pts, joint.flow(pts) + rng.normal(0, 0.001, pts.shape), np.full(pts.shape, 0.005))
+    assert_matches(est.solve(), joint)
+
+
+def test_incremental_updates_agree_with_a_fresh_batch_solve():
+    joint = JOINTS["right-hinged door"]
+    rng = np.random.default_rng(5)
+    measurements = joint.measurements(np.deg2rad(np.linspace(0, 12, 23)), rng)
+    online = ArticulationEstimator(joint.T_world_base)
+    for T in measurements:
+        online.add_kinematic(T)
+        e_online = online.solve()
+    batch = ArticulationEstimator(joint.T_world_base)
+    for T in measurements:
+        batch.add_kinematic(T)
+    e_batch = batch.solve()
+    assert angle_deg(e_online.axis_direction_world, e_batch.axis_direction_world) < 0.2
+    np.testing.assert_allclose(e_online.theta, e_batch.theta, atol=2e-3)
+
+
+def sliding_door_vision(rng, lateral: float, n=400):
+    """Flow that looks like a drawer pull (-x), tilted a little laterally (+y for lateral > 0), with the largest
+    std along the pull axis, as a network unsure of a closed sliding door would predict."""
+    joint = JOINTS["sliding door"]
+    pts = synthetic.panel_points(joint.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.3, n, rng)
+    direction = np.array([-1.0, lateral, 0.0])
+    flow = np.tile(0.05 * direction / np.linalg.norm(direction), (n, 1)) + rng.normal(0, 0.002, (n, 3))
+    std = np.tile([0.05, 0.02, 0.005], (n, 1))
+    return joint, pts, flow, std
+
+
+def test_force_turns_a_pull_guess_into_the_sliding_door():
+    """The paper's force scenario: pulling is blocked (reaction +x), one force factor makes it a lateral slide."""
+    joint, pts, flow, std = sliding_door_vision(np.random.default_rng(0), lateral=0.15)
+    est = ArticulationEstimator(joint.T_world_base)
+    est.add_affordance(pts, flow, std)
+    before = est.solve()
+    assert before.joint_type == "prismatic" and angle_deg(before.axis_direction_world, [-1, 0, 0]) < 15
+    est.add_force(np.array([25.0, 0.0, 0.0]))  # the door pushes back on the hand as it is pulled toward -x
+    after = est.solve()
+    assert after.joint_type == "prismatic"
+    assert angle_deg(after.axis_direction_world, joint.axis_direction_world) < 10
+
+
+def test_one_sided_force_flips_a_wrong_lateral_guess():
+    """DESIGN.md's hard case: the first lateral guess (-y) is blocked by the closed end of the door. A one-sided
+    force factor says only "not toward -y" and the estimate flips to +y; a plane constraint would remove y."""
+    joint, pts, flow, std = sliding_door_vision(np.random.default_rng(1), lateral=-0.15)
+    est = ArticulationEstimator(joint.T_world_base)
+    est.add_affordance(pts, flow, std)
+    est.add_force(np.array([25.0, 0.0, 0.0]))  # pull and push along x both blocked: a plane
+    wrong = est.solve()
+    assert angle_deg(wrong.axis_direction_world, [0, -1, 0]) < 10
+    est.add_force(np.array([0.0, 20.0, 0.0]), one_sided=True)  # tried -y: the door pushes back toward +y
+    flipped = est.solve()
+    assert flipped.joint_type == "prismatic"
+    assert angle_deg(flipped.axis_direction_world, joint.axis_direction_world) < 10
+
+
+def test_prismatic_motion_is_not_called_revolute_even_at_small_motion():
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        joint = synthetic.random_prismatic(rng)
+        est = ArticulationEstimator(joint.T_world_base)
+        for T in joint.measurements(np.arange(0, 0.0305, 0.001), rng):
+            est.add_kinematic(T)
+            assert est.solve().joint_type == "prismatic"
+
+
+def test_marginals_exist_in_every_state():
+    joint = JOINTS["left-hinged door"]
+    rng = np.random.default_rng(4)
+    est = ArticulationEstimator(joint.T_world_base)
+    est.add_kinematic(joint.T_world_base)  # grasped, nothing moved: the twist is not observable yet
+    for e in [est.solve()]:
+        assert np.all(np.isfinite(e.twist_std))
+    pts, flow, std = wrong_affordance(joint, rng, 50)
+    est.add_affordance(pts, flow, std)
+    e = est.solve()
+    assert np.all(np.isfinite(e.twist_std)) and e.twist_covariance.shape == (6, 6)
+    for T in joint.measurements(np.deg2rad(np.linspace(0.5, 10, 20)), rng):
+        est.add_kinematic(T)
+        e = est.solve()
+        assert np.all(np.isfinite(e.twist_std))
+    assert e.joint_type == "revolute"
+    assert e.twist_std[3:].max() < np.deg2rad(2)  # the axis is pinned down by 10 degrees of motion
+
+
+def test_uncertainty_shrinks_as_the_part_moves():
+    joint = JOINTS["right-hinged door"]
+    rng = np.random.default_rng(6)
+    est = ArticulationEstimator(joint.T_world_base)
+    stds = []
+    for i, T in enumerate(joint.measurements(np.deg2rad(np.linspace(0, 20, 41)), rng)):
+        est.add_kinematic(T)
+        if i in (10, 40):
+            stds.append(est.solve().twist_std)
+    assert np.all(stds[1][3:] < stds[0][3:])
+
+
+BAD_CALLS = {
+    "add_kinematic NaN": lambda est: est.add_kinematic(np.full((4, 4), np.nan)),
+    "add_kinematic not rigid": lambda est: est.add_kinematic(np.diag([2.0, 1, 1, 1])),
+    "add_kinematic shape": lambda est: est.add_kinematic(np.eye(3)),
+    "add_affordance zero std": lambda est: est.add_affordance(np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3))),
+    "add_affordance shape": lambda est: est.add_affordance(np.zeros((3, 2)), np.zeros((3, 2)), np.ones((3, 2))),
+    "add_affordance mismatch": lambda est: est.add_affordance(np.zeros((3, 3)), np.zeros((4, 3)), np.ones((3, 3))),
+    "add_affordance inf": lambda est: est.add_affordance(np.full((3, 3), np.inf), np.zeros((3, 3)), np.ones((3, 3))),
+    "add_force NaN": lambda est: est.add_force(np.array([np.nan, 0.0, 0.0])),
+    "add_force zero": lambda est: est.add_force(np.zeros(3)),
+    "add_force shape": lambda est: est.add_force(np.zeros(2)),
+}
+
+
+@pytest.mark.parametrize("call", list(BAD_CALLS))
+def test_bad_input_is_rejected_and_loses_nothing(call):
+    joint = JOINTS["drawer"]
+    rng = np.random.default_rng(8)
+    est = ArticulationEstimator(joint.T_world_base)
+    for T in joint.measurements(np.linspace(0, 0.05, 11), rng):
+        est.add_kinematic(T)
+    before = est.solve()
+    with pytest.raises(ValueError):
+        BAD_CALLS[call](est)
+    after = est.solve()
+    assert est.num_kinematic == 11
+    np.testing.assert_allclose(after.twist, before.twist, atol=1e-9)
+
+
+def test_bad_constructor_arguments():
+    with pytest.raises(ValueError, match="T_world_base"):
+        ArticulationEstimator(np.eye(3))
+    with pytest.raises(ValueError, match="initial_twist"):
+        ArticulationEstimator(np.eye(4), initial_twist=np.zeros(6))
+    with pytest.raises(RuntimeError, match="add_affordance or add_kinematic"):
+        ArticulationEstimator(np.eye(4)).solve()
