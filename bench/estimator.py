@@ -126,20 +126,26 @@ def bench_hand_guiding(n_trials: int, rng) -> dict:
     for _ in tqdm(range(n_trials), desc="hand guiding", file=sys.stderr, leave=False):
         joint = synthetic.random_revolute(rng)
         res = hand_guide(joint, np.deg2rad(0.1), list(np.deg2rad(REVOLUTE_CHECKPOINTS_DEG)), rng)
-        for c, (sim, jtype) in zip(REVOLUTE_CHECKPOINTS_DEG, res.values()):
+        for c, (sim, jtype) in zip(REVOLUTE_CHECKPOINTS_DEG, res.values(), strict=True):
             rev[c].append(sim)
             revolute_as_prismatic[c] = revolute_as_prismatic.get(c, 0) + (jtype != "revolute")
         three_rev.append(three_measurements(joint, rng)[0])
         joint = synthetic.random_prismatic(rng)
         res = hand_guide(joint, 1e-3, [c * 1e-3 for c in PRISMATIC_CHECKPOINTS_MM], rng)
-        for c, (sim, jtype) in zip(PRISMATIC_CHECKPOINTS_MM, res.values()):
+        for c, (sim, jtype) in zip(PRISMATIC_CHECKPOINTS_MM, res.values(), strict=True):
             pri[c].append(sim)
             misclassified += jtype != "prismatic"
         sim, jtype = three_measurements(joint, rng)
         three_pri.append(sim)
         misclassified += jtype != "prismatic"
-    return {"revolute": rev, "prismatic": pri, "three_rev": three_rev, "three_pri": three_pri,
-            "misclassified": misclassified, "revolute_as_prismatic": revolute_as_prismatic}
+    return {
+        "revolute": rev,
+        "prismatic": pri,
+        "three_rev": three_rev,
+        "three_pri": three_pri,
+        "misclassified": misclassified,
+        "revolute_as_prismatic": revolute_as_prismatic,
+    }
 
 
 def plot(hg: dict, path: Path) -> None:
@@ -149,8 +155,10 @@ def plot(hg: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for ax, key, xs, unit in ((axes[0], "revolute", REVOLUTE_CHECKPOINTS_DEG, "deg"),
-                              (axes[1], "prismatic", PRISMATIC_CHECKPOINTS_MM, "mm")):
+    for ax, key, xs, unit in (
+        (axes[0], "revolute", REVOLUTE_CHECKPOINTS_DEG, "deg"),
+        (axes[1], "prismatic", PRISMATIC_CHECKPOINTS_MM, "mm"),
+    ):
         m = np.array([np.mean(hg[key][x]) for x in xs])
         s = np.array([np.std(hg[key][x]) for x in xs])
         ax.plot(xs, m, "o-", label="ours (mean)")
@@ -210,28 +218,50 @@ def main(args: Args) -> None:
 
 
 def write_table(solve, update, rev_mean, pri_mean, hg, summary, path: Path) -> None:
-    lines = ["# Estimator benchmark", "", "`python -m bench.estimator" + (" --quick`" if summary["quick"] else "`"), "",
-             "## solve() latency, first solve after a point cloud of N points (this 2-core CPU)", "",
-             "| N | median ms | p95 ms | max ms | paper average s | paper worst s |", "|---|---|---|---|---|---|"]
+    lines = [
+        "# Estimator benchmark",
+        "",
+        "`python -m bench.estimator" + (" --quick`" if summary["quick"] else "`"),
+        "",
+        "## solve() latency, first solve after a point cloud of N points (this 2-core CPU)",
+        "",
+        "| N | median ms | p95 ms | max ms | paper average s | paper worst s |",
+        "|---|---|---|---|---|---|",
+    ]
     for n, s in solve.items():
-        lines.append(f"| {n} | {s['median']:.2f} | {s['p95']:.2f} | {s['max']:.2f} | {PAPER_SOLVE_S[n][0]} | "
-                     f"{PAPER_SOLVE_S[n][1]} |")
-    lines += ["", "## Online update (add_kinematic + solve), 500-point vision prior in the graph", "",
-              "| measurements | median ms | max ms |", "|---|---|---|"]
+        lines.append(
+            f"| {n} | {s['median']:.2f} | {s['p95']:.2f} | {s['max']:.2f} | {PAPER_SOLVE_S[n][0]} | "
+            f"{PAPER_SOLVE_S[n][1]} |"
+        )
+    lines += [
+        "",
+        "## Online update (add_kinematic + solve), 500-point vision prior in the graph",
+        "",
+        "| measurements | median ms | max ms |",
+        "|---|---|---|",
+    ]
     lines += [f"| {k} | {v['median']:.2f} | {v['max']:.2f} |" for k, v in update.items()]
-    lines += ["", f"## Hand-guiding replica ({summary['trials']} revolute + {summary['trials']} prismatic trials)", "",
-              "| revolute motion [deg] | " + " | ".join(str(c) for c in rev_mean) + " |",
-              "|---" * (len(rev_mean) + 1) + "|",
-              "| tangent similarity | " + " | ".join(f"{v:.3f}" for v in rev_mean.values()) + " |",
-              "| reported prismatic | " + " | ".join(str(v) for v in hg["revolute_as_prismatic"].values()) + " |",
-              "", "| prismatic motion [mm] | " + " | ".join(str(c) for c in pri_mean) + " |",
-              "|---" * (len(pri_mean) + 1) + "|",
-              "| tangent similarity | " + " | ".join(f"{v:.4f}" for v in pri_mean.values()) + " |", "",
-              f"Paper: 0.90 after 0.5 deg, 0.97 after 1.0 deg. Three measurements over the range: revolute "
-              f"{summary['tangent_sim_3meas_revolute']:.4f}, prismatic {summary['tangent_sim_3meas_prismatic']:.4f}. "
-              f"Prismatic reported revolute: {summary['prismatic_misclassified']} of "
-              f"{summary['prismatic_classifications']} estimates.", "",
-              "![similarity vs motion](estimator_hand_guiding.png)", ""]
+    lines += [
+        "",
+        f"## Hand-guiding replica ({summary['trials']} revolute + {summary['trials']} prismatic trials)",
+        "",
+        "| revolute motion [deg] | " + " | ".join(str(c) for c in rev_mean) + " |",
+        "|---" * (len(rev_mean) + 1) + "|",
+        "| tangent similarity | " + " | ".join(f"{v:.3f}" for v in rev_mean.values()) + " |",
+        "| reported prismatic | " + " | ".join(str(v) for v in hg["revolute_as_prismatic"].values()) + " |",
+        "",
+        "| prismatic motion [mm] | " + " | ".join(str(c) for c in pri_mean) + " |",
+        "|---" * (len(pri_mean) + 1) + "|",
+        "| tangent similarity | " + " | ".join(f"{v:.4f}" for v in pri_mean.values()) + " |",
+        "",
+        f"Paper: 0.90 after 0.5 deg, 0.97 after 1.0 deg. Three measurements over the range: revolute "
+        f"{summary['tangent_sim_3meas_revolute']:.4f}, prismatic {summary['tangent_sim_3meas_prismatic']:.4f}. "
+        f"Prismatic reported revolute: {summary['prismatic_misclassified']} of "
+        f"{summary['prismatic_classifications']} estimates.",
+        "",
+        "![similarity vs motion](estimator_hand_guiding.png)",
+        "",
+    ]
     path.write_text("\n".join(lines))
 
 

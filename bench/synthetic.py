@@ -49,7 +49,11 @@ class SyntheticJoint:
         return screw.exp_batch(np.outer(thetas, self.twist_B))[:, :3, 3]
 
     def measurements(
-        self, thetas: np.ndarray, rng: np.random.Generator, sigma_trans: float = 3e-4, sigma_rot: float = np.deg2rad(0.1)
+        self,
+        thetas: np.ndarray,
+        rng: np.random.Generator,
+        sigma_trans: float = 3e-4,
+        sigma_rot: float = np.deg2rad(0.1),
     ) -> list[np.ndarray]:
         """Noisy end-effector poses (4, 4) at each theta: T exp(noise), noise per axis sigma [m] and [rad]."""
         out = []
@@ -66,8 +70,10 @@ class SyntheticJoint:
         return (p_B @ E[:3, :3].T + E[:3, 3] - p_B) @ R.T
 
 
-def grasp_frame(position: np.ndarray, approach_world: np.ndarray = np.array([1.0, 0, 0])) -> np.ndarray:
-    """(4, 4) grasp frame at ``position`` whose z axis is the approach direction (gripper pointing at the part)."""
+def grasp_frame(position: np.ndarray, approach_world: np.ndarray | None = None) -> np.ndarray:
+    """(4, 4) grasp frame at ``position`` whose z axis is the approach direction (default +x, the gripper
+    pointing from the robot at the part)."""
+    approach_world = np.array([1.0, 0, 0]) if approach_world is None else np.asarray(approach_world, float)
     z = approach_world / np.linalg.norm(approach_world)
     x = np.cross([0.0, 0, 1], z) if abs(z[2]) < 0.9 else np.array([1.0, 0, 0])
     x /= np.linalg.norm(x)

@@ -23,18 +23,14 @@ a wrong first guess cannot trap the incremental solver in the wrong basin.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import A, B, C, Q
-from scipy.stats import f as f_distribution
 
 from pipeline import factors, screw
-
-
 
 _FLOW_SCALE = C(0)  # log of the common scale of the predicted flow magnitudes, Vector1
 
@@ -67,7 +63,7 @@ class EstimatorConfig:
     """[1] std of the zero-mean prior on the log of the common scale of the flow magnitudes (see factors)."""
     affordance_theta: float = factors.AFFORDANCE_THETA
     """[rad or m] articulation step of the flow labels."""
-    revolute_significance: float = 0.01
+    revolute_significance: float = 1e-4
     """F-test level: revolute must beat prismatic at this significance to be chosen."""
     revolute_min_relative_gain: float = 0.3
     """Revolute must also lower the prismatic cost by at least this fraction."""
@@ -77,6 +73,8 @@ class EstimatorConfig:
     """The paper's check on the unit-norm twist: |omega| below this is prismatic."""
     relinearize_threshold: float = 0.01
     """iSAM2 relinearisation threshold on the tangent-space change of a variable."""
+    screw_relinearize_threshold: float = 0.02
+    """iSAM2 relinearisation threshold of the screw variables [rad or m] (see _relinearize_thresholds)."""
     reject_cost_ratio: float = 100.0
     """A hypothesis whose cost is this many times the other's pauses its incremental updates until a batch."""
     max_iterations: int = 100
@@ -162,10 +160,12 @@ class _Hypothesis:
             self.graph.add(fac)
         self.pending_graph = gtsam.NonlinearFactorGraph()
         self.pending_values = gtsam.Values()
-        self.isam: gtsam.ISAM2 | None = None  # built lazily from `values` after a batch solve
-        self.values = gtsam.Values()  # the current solution
+        self.isam: gtsam.ISAM2 | None = None  # built lazily from the batch solution
+        self._solution = gtsam.Values()  # all variables; after iSAM2 updates only read on demand (solution())
+        self._solution_stale = False
+        self.screw_values = gtsam.Values()  # the screw variables and the flow scale at the current solution
         self.xi: np.ndarray | None = None  # (6,) GTSAM order
-        self.theta = np.zeros(0)
+        self.kinematic_cost_cache: tuple[np.ndarray, int, float] | None = None  # (xi, K, cost), see _profile_cost
 
     def project(self, xi: np.ndarray) -> np.ndarray | None:
         """Nearest twist (GTSAM order) this hypothesis can represent, or None if it has no such part."""
@@ -200,20 +200,20 @@ class _Hypothesis:
             result = optimizer.optimize()
             if optimizer.error() < best_error:
                 best_error, best = optimizer.error(), result
-        self.values = best
         self.isam = None
         self.pending_graph = gtsam.NonlinearFactorGraph()
         self.pending_values = gtsam.Values()
-        self._read_estimate(best)
+        self._solution, self._solution_stale = best, False
+        self._set_screw(lambda key: _value_of(best, key))
 
     def incremental_update(self) -> None:
-        """Push pending factors to iSAM2; iterate a little more while xi still moves."""
+        """Push pending factors to iSAM2; one more Gauss-Newton step if the screw still moved."""
         if self.isam is None:  # first update after a batch: seed iSAM2 with the whole graph
             isam_params = gtsam.ISAM2Params()
-            isam_params.setRelinearizeThreshold(self.config.relinearize_threshold)
+            isam_params.setRelinearizeThreshold(_relinearize_thresholds(self.config))
             isam_params.relinearizeSkip = 1
             self.isam = gtsam.ISAM2(isam_params)
-            values = gtsam.Values(self.values)
+            values = gtsam.Values(self._solution)
             values.insert(self.pending_values)
             self.isam.update(self.graph, values)
         else:
@@ -221,22 +221,45 @@ class _Hypothesis:
         self.pending_graph = gtsam.NonlinearFactorGraph()
         self.pending_values = gtsam.Values()
         previous = self.xi
-        self._read_estimate(self.isam.calculateEstimate())
-        for _ in range(2):
-            if previous is not None and np.linalg.norm(self.xi - previous) < 1e-3:
-                break
-            previous = self.xi
+        self._read_screw_from_isam()
+        if previous is not None and np.linalg.norm(self.xi - previous) > 1e-3:
             self.isam.update()
-            self._read_estimate(self.isam.calculateEstimate())
+            self._read_screw_from_isam()
+        self._solution_stale = True
 
-    def _read_estimate(self, values: gtsam.Values) -> None:
-        self.values = values
-        self.xi = self.model.twist(values)[0]
-        self.theta = np.asarray(gtsam.utilities.extractVectors(values, "q")).reshape(-1)
+    def _read_screw_from_isam(self) -> None:
+        """Current estimate of the screw variables only: linearisation point + delta, no full back-substitution
+        (calculateEstimate() of all 4K variables costs more than the rest of an update)."""
+        lin, delta = self.isam.getLinearizationPoint(), self.isam.getDelta()
+        self._set_screw(lambda key: _retract(lin, delta, key))
+
+    def _set_screw(self, value_of) -> None:
+        self.screw_values = gtsam.Values()
+        keys = list(self.model.keys) + ([_FLOW_SCALE] if self._has_flow_scale() else [])
+        for key in keys:
+            self.screw_values.insert(key, value_of(key))
+        self.xi = self.model.twist(self.screw_values)[0]
+
+    def _has_flow_scale(self) -> bool:
+        return (
+            self._solution.exists(_FLOW_SCALE)
+            or self.pending_values.exists(_FLOW_SCALE)
+            or (self.isam is not None and self.isam.valueExists(_FLOW_SCALE))
+        )
+
+    def solution(self) -> gtsam.Values:
+        """All variables at the current solution."""
+        if self._solution_stale:
+            self._solution, self._solution_stale = self.isam.calculateEstimate(), False
+        return self._solution
+
+    def theta(self) -> np.ndarray:
+        """(K,) configurations theta_k at the current solution."""
+        return np.asarray(gtsam.utilities.extractVectors(self.solution(), "q")).reshape(-1)
 
     def flow_scale(self) -> float:
         """The fitted common scale of the flow magnitudes (1 = as predicted)."""
-        return math.exp(self.values.atVector(_FLOW_SCALE)[0])
+        return math.exp(self.screw_values.atVector(_FLOW_SCALE)[0])
 
     def covariance(self) -> np.ndarray:
         """(6, 6) marginal covariance of xi in GTSAM order at the current solution: the joint marginal of the
@@ -247,18 +270,44 @@ class _Hypothesis:
         an undetermined direction then reports a std of ~1 [rad or m], which reads as "unknown" all the same.
         """
         keys = gtsam.KeyVector(list(self.model.keys))
+        J = np.hstack(self.model.twist(self.screw_values)[1])
         try:
             if self.isam is not None:
                 cov = self.isam.jointMarginalCovariance(keys).fullMatrix()
             else:
-                cov = gtsam.Marginals(self.graph, self.values).jointMarginalCovariance(keys).fullMatrix()
+                cov = gtsam.Marginals(self.graph, self.solution()).jointMarginalCovariance(keys).fullMatrix()
         except RuntimeError:
             graph = gtsam.NonlinearFactorGraph(self.graph)
-            for key, J in zip(self.model.keys, self.model.twist(self.values)[1]):
-                graph.add(_unit_prior(key, self.values, J.shape[1]))
-            cov = gtsam.Marginals(graph, self.values).jointMarginalCovariance(keys).fullMatrix()
-        J = np.hstack(self.model.twist(self.values)[1])
+            for key, Jk in zip(self.model.keys, self.model.twist(self.screw_values)[1], strict=True):
+                graph.add(_unit_prior(key, self.screw_values, Jk.shape[1]))
+            cov = gtsam.Marginals(graph, self.solution()).jointMarginalCovariance(keys).fullMatrix()
         return J @ np.asarray(cov) @ J.T
+
+
+def _relinearize_thresholds(config: EstimatorConfig) -> gtsam.ISAM2ThresholdMap:
+    """Per-variable-type relinearisation thresholds. Every articulation factor touches the screw, so each time
+    the screw is relinearised all K of them are; a looser threshold there keeps an update near O(1)."""
+    thresholds = gtsam.ISAM2ThresholdMap()
+    for char, dim in (("a", 6), ("b", 6), ("q", 1)):
+        thresholds.insert((char, np.full(dim, config.relinearize_threshold)))
+    for char, dim in (("w", 2), ("v", 2), ("p", 3), ("c", 1)):
+        thresholds.insert((char, np.full(dim, config.screw_relinearize_threshold)))
+    return thresholds
+
+
+def _value_of(values: gtsam.Values, key: int):
+    """The value at ``key`` as the type its symbol character stands for (w, v: Unit3; p: Point3; else vector)."""
+    char = chr(gtsam.Symbol(key).chr())
+    if char in "wv":
+        return values.atUnit3(key)
+    return values.atPoint3(key) if char == "p" else values.atVector(key)
+
+
+def _retract(lin: gtsam.Values, delta: gtsam.VectorValues, key: int):
+    """iSAM2's current estimate of one variable: its linearisation point retracted by its delta."""
+    value = _value_of(lin, key)
+    step = delta.at(key)
+    return value.retract(step) if isinstance(value, gtsam.Unit3) else value + step
 
 
 def _unit_prior(key: int, values: gtsam.Values, dim: int):
@@ -301,8 +350,8 @@ class ArticulationEstimator:
         self._T_world_ee: list[np.ndarray] = []
         self._log_B_A = np.zeros((0, 6))  # (K, 6) Log(T_B^-1 T_A,k), GTSAM order
         self._T_base_ee = np.zeros((0, 4, 4))  # T_B^-1 T_A,k, first K rows in use
-        self._needs_batch = True
-        self._batched_at_k = 0
+        self._needs_batch = True  # vision or force arrived: re-solve both hypotheses from several guesses
+        self._check_basin = False  # K reached a power of two: re-solve a hypothesis the kinematics' guess beats
         self._estimate: ArticulationEstimate | None = None
 
     # ------------------------------------------------------------------------------------------- measurements
@@ -321,8 +370,9 @@ class ArticulationEstimator:
         if np.any(std <= 0):
             raise ValueError(f"flow_std_world must be > 0 everywhere; its minimum is {std.min()}")
         data = factors.AffordanceData.from_world(self.T_world_base, points_world, flow_world, std)
-        data = factors.AffordanceData(data.points_B, data.flow_world, data.inv_std_world, data.R_world_B,
-                                      self.config.affordance_theta)
+        data = factors.AffordanceData(
+            data.points_B, data.flow_world, data.inv_std_world, data.R_world_B, self.config.affordance_theta
+        )
         for hyp in self._hypotheses.values():
             new = [factors.affordance_factor(hyp.model, _FLOW_SCALE, data)]
             values = None
@@ -357,7 +407,9 @@ class ArticulationEstimator:
         force = _Force(R_BW @ (force_world / norm), R_BW @ contact_world + t_BW, bool(one_sided))
         self._forces.append(force)
         for hyp in self._hypotheses.values():
-            hyp.add([factors.force_factor(hyp.model, force.direction_B, force.contact_B, self._force_sigma(), one_sided)])
+            hyp.add(
+                [factors.force_factor(hyp.model, force.direction_B, force.contact_B, self._force_sigma(), one_sided)]
+            )
         self._needs_batch = True
 
     def add_kinematic(self, T_world_ee: np.ndarray) -> None:
@@ -366,7 +418,7 @@ class ArticulationEstimator:
         k = len(self._T_world_ee)
         c = self.config
         T_base_ee = self._T_base_world @ T_world_ee
-        log_B_A = screw.to_gtsam_order(screw.log(T_base_ee))
+        log_B_A = gtsam.Pose3.Logmap(gtsam.Pose3(T_base_ee))  # GTSAM order
         priors = [
             factors.kinematic_factor(A(k), T_world_ee, c.kinematic_sigma_rot, c.kinematic_sigma_trans),
             factors.kinematic_factor(B(k), self.T_world_base, c.grasp_sigma_rot, c.grasp_sigma_trans),
@@ -385,8 +437,8 @@ class ArticulationEstimator:
         if k == len(self._T_base_ee):  # grow the (K, 4, 4) buffer of T_B^-1 T_A,k geometrically
             self._T_base_ee = np.concatenate([self._T_base_ee, np.zeros((max(k, 8), 4, 4))])
         self._T_base_ee[k] = T_base_ee
-        if k + 1 >= 2 and (k + 1) & k == 0:  # K reached a power of two: re-check the basin
-            self._needs_batch = True
+        if k + 1 >= 2 and (k + 1) & k == 0:  # K reached a power of two: check the basin at the next solve
+            self._check_basin = True
 
     def _force_sigma(self) -> float:
         return self.config.force_sigma
@@ -397,6 +449,9 @@ class ArticulationEstimator:
         if not self._affordances and not self._T_world_ee:
             raise RuntimeError("nothing to estimate from: call add_affordance or add_kinematic before solve")
         batch = list(self._hypotheses) if self._needs_batch else []
+        if self._check_basin and not batch:
+            batch = [name for name, hyp in self._hypotheses.items() if self._kinematic_guess_is_better(hyp)]
+        self._check_basin = False
         for name, hyp in self._hypotheses.items():
             if name in batch or hyp.pending_graph.size() == 0 or self._is_rejected(name):
                 continue
@@ -412,6 +467,17 @@ class ArticulationEstimator:
         self._needs_batch = False
         self._estimate = self._select()
         return self._estimate
+
+    def _kinematic_guess_is_better(self, hyp: _Hypothesis) -> bool:
+        """True if the rank-1 fit to the kinematics, projected onto the hypothesis, already has a lower cost than
+        the hypothesis' current solution: a sign that iSAM2 sits in the wrong basin (say, of a wrong vision
+        prior) and a batch solve should restart from that guess."""
+        if hyp.xi is None or not len(self._log_B_A) or np.abs(self._log_B_A).max() < 1e-9:
+            return False
+        guess = hyp.project(_kinematic_guess(self._log_B_A))
+        if guess is None:
+            return False
+        return self._profile_cost_at(guess, hyp) < self._profile_cost(hyp)
 
     def _is_rejected(self, name: str) -> bool:
         """True if the last solve found this hypothesis' cost overwhelmingly worse than the other's.
@@ -464,28 +530,49 @@ class ArticulationEstimator:
         return out
 
     def _profile_cost(self, hyp: _Hypothesis) -> float:
-        """Chi-square cost of the hypothesis' solution: data residuals only, T_A and T_B set to the measurements."""
-        c = self.config
-        xi = hyp.xi
+        """Chi-square cost of the hypothesis' screw against the data, with T_A, T_B at the measurements and theta_k
+        fitted to them in closed form (not read from the solver: that needs a full back-substitution).
+
+        The kinematic sum over all K measurements is the costly part; it is cached per hypothesis, and while the
+        screw stays within 1e-4 of the cached one (a rejected hypothesis pauses; a converged one barely moves)
+        only the newest measurements are added. The cost moves by well under a percent within that tolerance.
+        """
+        cached = hyp.kinematic_cost_cache
+        if cached is not None and np.abs(cached[0] - hyp.xi).max() < 1e-4:
+            xi_ref, start, kinematic = cached
+        else:
+            xi_ref, start, kinematic = hyp.xi.copy(), 0, 0.0
+        kinematic += self._kinematic_cost(hyp.xi, start)
+        hyp.kinematic_cost_cache = (xi_ref, self.num_kinematic, kinematic)
+        return kinematic + self._vision_force_cost(hyp.xi, hyp)
+
+    def _profile_cost_at(self, xi: np.ndarray, hyp: _Hypothesis) -> float:
+        """Chi-square cost of any twist xi (GTSAM order) against the data, as in _profile_cost."""
+        return self._kinematic_cost(xi) + self._vision_force_cost(xi, hyp)
+
+    def _vision_force_cost(self, xi: np.ndarray, hyp: _Hypothesis) -> float:
         cost = 0.0
         if self._affordances:
             scale = hyp.flow_scale()
-            cost += (math.log(scale) / c.flow_log_scale_sigma) ** 2
+            cost += (math.log(scale) / self.config.flow_log_scale_sigma) ** 2
             cost += sum(float(np.sum(d.residual(xi, scale)[0] ** 2)) for d in self._affordances)
         for f in self._forces:
             s, _ = factors.force_residual(xi, f.direction_B, f.contact_B, f.one_sided)
             cost += (s / self._force_sigma()) ** 2
-        if len(self._T_world_ee):
-            D = self._T_base_ee[: len(self._T_world_ee)]
-            theta = hyp.theta
-            if len(theta) < len(D):  # measurements not yet pushed to a rejected hypothesis' solver
-                theta = np.concatenate([theta, self._thetas_for(xi)[len(theta):]])
-            E_inv = screw.exp_batch(-screw.from_gtsam_order(np.outer(theta, xi)))
-            r = screw.log_batch(E_inv @ D)  # (v, omega)
-            sig_rot = math.sqrt(c.kinematic_sigma_rot**2 + c.grasp_sigma_rot**2 + c.articulation_sigma_rot**2)
-            sig_trans = math.sqrt(c.kinematic_sigma_trans**2 + c.grasp_sigma_trans**2 + c.articulation_sigma_trans**2)
-            cost += float(np.sum((r[:, :3] / sig_trans) ** 2) + np.sum((r[:, 3:] / sig_rot) ** 2))
         return cost
+
+    def _kinematic_cost(self, xi: np.ndarray, start: int = 0) -> float:
+        """Whitened squared articulation residuals of measurements start..K-1 at the measured poses."""
+        if start >= self.num_kinematic:
+            return 0.0
+        c = self.config
+        D = self._T_base_ee[start : self.num_kinematic]
+        theta = self._log_B_A[start:] @ xi / max(float(xi @ xi), 1e-12)
+        E_inv = screw.exp_batch(-screw.from_gtsam_order(np.outer(theta, xi)))
+        r = screw.log_batch(E_inv @ D)  # (v, omega)
+        sig_rot = math.sqrt(c.kinematic_sigma_rot**2 + c.grasp_sigma_rot**2 + c.articulation_sigma_rot**2)
+        sig_trans = math.sqrt(c.kinematic_sigma_trans**2 + c.grasp_sigma_trans**2 + c.articulation_sigma_trans**2)
+        return float(np.sum((r[:, :3] / sig_trans) ** 2) + np.sum((r[:, 3:] / sig_rot) ** 2))
 
     def _prefer_revolute(self, cost_rev: float, cost_pri: float) -> bool:
         c = self.config
@@ -521,7 +608,7 @@ class ArticulationEstimator:
         else:
             scale = float(np.linalg.norm(xi[3:]))
         xi_n = xi / scale  # the constraints hold to ~1e-4; make the label convention exact
-        theta = hyp.theta * scale
+        theta = hyp.theta() * scale
         cov = cov / scale**2
         # Vision (the flow points the opening way) and one-sided forces fix the sign of the twist; kinematics
         # alone leave it free, and positive theta is then the observed motion.
@@ -547,10 +634,10 @@ class ArticulationEstimator:
         )
 
 
-@functools.lru_cache(maxsize=4096)
 def _f_critical(significance: float, dof: int) -> float:
-    """Critical value of F(2, dof) at the given significance (scipy's ppf costs ~0.1 ms, so cache it)."""
-    return float(f_distribution.ppf(1 - significance, 2, dof))
+    """Critical value of F(2, dof) at the given significance, in closed form: the survival function of F(2, d)
+    is (1 + 2x/d)^(-d/2), so x = (d/2) (significance^(-2/d) - 1). (scipy's ppf costs ~0.2 ms a call.)"""
+    return 0.5 * dof * (significance ** (-2.0 / dof) - 1.0)
 
 
 # ------------------------------------------------------------------------------------------- initial guesses

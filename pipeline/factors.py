@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import abc
 import math
-
 from dataclasses import dataclass
 
 import gtsam

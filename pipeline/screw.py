@@ -76,28 +76,36 @@ def _rotation_series(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     t2 = theta * theta
     small = theta < 1e-4
     safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1 - t2 / 6, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - t2 / 24, (1 - np.cos(safe)) / safe**2)
-    c = np.where(small, 1 / 6 - t2 / 120, (safe - np.sin(safe)) / safe**3)
+    sin, cos = np.sin(safe), np.cos(safe)
+    a = np.where(small, 1 - t2 / 6, sin / safe)
+    b = np.where(small, 0.5 - t2 / 24, (1 - cos) / (safe * safe))
+    c = np.where(small, 1 / 6 - t2 / 120, (safe - sin) / (safe * safe * safe))
     return a, b, c
+
+
+def _hat_batch(w: np.ndarray) -> np.ndarray:
+    """(K, 3) -> (K, 3, 3) skew matrices."""
+    W = np.zeros((len(w), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return W
 
 
 def exp_batch(xi_theta: np.ndarray) -> np.ndarray:
     """``exp(hat(x))`` for a batch of twists already multiplied by theta: (K, 6) ``(v, omega)`` -> (K, 4, 4)."""
     x = np.asarray(xi_theta, dtype=np.float64)
     v, w = x[:, :3], x[:, 3:]
-    t = np.linalg.norm(w, axis=1)
-    a, b, c = _rotation_series(t)
-    W = np.zeros((len(x), 3, 3))
-    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    W = W - W.transpose(0, 2, 1)
+    a, b, c = _rotation_series(np.sqrt(np.einsum("ki,ki->k", w, w)))
+    W = _hat_batch(w)
     W2 = W @ W
-    eye = np.eye(3)[None]
-    R = eye + a[:, None, None] * W + b[:, None, None] * W2
-    V = eye + b[:, None, None] * W + c[:, None, None] * W2
-    T = np.tile(np.eye(4), (len(x), 1, 1))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = np.einsum("kij,kj->ki", V, v)
+    T = np.zeros((len(x), 4, 4))
+    T[:, :3, :3] = a[:, None, None] * W + b[:, None, None] * W2
+    T[:, 0, 0] += 1.0
+    T[:, 1, 1] += 1.0
+    T[:, 2, 2] += 1.0
+    V = b[:, None, None] * W + c[:, None, None] * W2  # V - I
+    T[:, :3, 3] = v + (V @ v[:, :, None])[:, :, 0]
+    T[:, 3, 3] = 1.0
     return T
 
 
@@ -115,17 +123,17 @@ def log_batch(T: np.ndarray) -> np.ndarray:
     """Logarithm of a batch of rigid transforms: (K, 4, 4) -> (K, 6) ``(v, omega)`` with ``|omega| <= pi``."""
     T = np.asarray(T, dtype=np.float64)
     R, p = T[:, :3, :3], T[:, :3, 3]
-    cos_t = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    cos_t = np.clip((R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1) / 2, -1.0, 1.0)
     t = np.arccos(cos_t)
-    axial = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    axial = np.empty((len(T), 3))
+    axial[:, 0] = R[:, 2, 1] - R[:, 1, 2]
+    axial[:, 1] = R[:, 0, 2] - R[:, 2, 0]
+    axial[:, 2] = R[:, 1, 0] - R[:, 0, 1]
     sin_t = np.sin(t)
-    w = np.empty((len(T), 3))
     regular = sin_t > 1e-6
-    w[regular] = axial[regular] * (t[regular] / (2 * sin_t[regular]))[:, None]
-    small = ~regular & (t < 1.0)
-    w[small] = axial[small] * 0.5  # first order: R - R^T = 2 hat(w)
-    near_pi = ~regular & ~small
-    for k in np.flatnonzero(near_pi):  # rotation by ~pi: axis from the symmetric part
+    # t / (2 sin t), and its first-order limit 1/2 for tiny rotations (R - R^T = 2 hat(w))
+    w = axial * np.where(regular, t / (2 * np.where(regular, sin_t, 1.0)), 0.5)[:, None]
+    for k in np.flatnonzero(~regular & (t > 1.0)):  # rotation by ~pi: axis from the symmetric part
         B = (R[k] + np.eye(3)) / 2
         i = int(np.argmax(np.diag(B)))
         axis = B[:, i] / np.sqrt(max(B[i, i], 1e-12))
@@ -134,14 +142,15 @@ def log_batch(T: np.ndarray) -> np.ndarray:
         w[k] = axis * t[k]
     a, b, _ = _rotation_series(t)
     # V^-1 = I - W/2 + (1/t^2)(1 - a / (2b)) W^2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d = np.where(t < 1e-4, 1 / 12 + t * t / 720, (1 - a / (2 * b)) / np.where(t < 1e-4, 1.0, t * t))
-    W = np.zeros((len(T), 3, 3))
-    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    W = W - W.transpose(0, 2, 1)
-    V_inv = np.eye(3)[None] - 0.5 * W + d[:, None, None] * (W @ W)
-    v = np.einsum("kij,kj->ki", V_inv, p)
-    return np.concatenate([v, w], axis=1)
+    small = t < 1e-4
+    t_safe = np.where(small, 1.0, t)
+    d = np.where(small, 1 / 12 + t * t / 720, (1 - a / (2 * b)) / (t_safe * t_safe))
+    W = _hat_batch(w)
+    Wp = (W @ p[:, :, None])[:, :, 0]
+    v = p - 0.5 * Wp + d[:, None] * (W @ Wp[:, :, None])[:, :, 0]
+    out = np.empty((len(T), 6))
+    out[:, :3], out[:, 3:] = v, w
+    return out
 
 
 def log(T: np.ndarray) -> np.ndarray:
@@ -171,9 +180,9 @@ def check_rigid_transform(T: np.ndarray, name: str, tol: float = 1e-6) -> np.nda
     if not np.all(np.isfinite(T)):
         raise ValueError(f"{name} contains NaN or inf: {T.tolist()}")
     R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=tol) or abs(np.linalg.det(R) - 1) > tol:
+    if np.abs(R.T @ R - np.eye(3)).max() > tol or abs(np.linalg.det(R) - 1) > tol:
         raise ValueError(f"{name} has a rotation block that is not orthonormal with det +1: {R.tolist()}")
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=tol):
+    if np.abs(T[3] - [0, 0, 0, 1]).max() > tol:
         raise ValueError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}")
     return T
 

@@ -40,7 +40,9 @@ def test_kinematics_correct_a_wrong_vision_prior_online(name):
     est = ArticulationEstimator(joint.T_world_base)
     est.add_affordance(*wrong_affordance(joint, rng))
     first = est.solve()
-    assert first.joint_type != joint.joint_type or angle_deg(first.axis_direction_world, joint.axis_direction_world) > 30
+    assert (
+        first.joint_type != joint.joint_type or angle_deg(first.axis_direction_world, joint.axis_direction_world) > 30
+    )
     span = np.deg2rad(20) if joint.joint_type == "revolute" else 0.1
     for T in joint.measurements(np.linspace(0, span, 41), rng):
         est.add_kinematic(T)
@@ -209,3 +211,13 @@ def test_bad_constructor_arguments():
         ArticulationEstimator(np.eye(4), initial_twist=np.zeros(6))
     with pytest.raises(RuntimeError, match="add_affordance or add_kinematic"):
         ArticulationEstimator(np.eye(4)).solve()
+
+
+def test_closed_form_f_critical_matches_scipy():
+    from scipy.stats import f
+
+    from pipeline.estimator import _f_critical
+
+    for dof in (1, 3, 10, 100, 5000):
+        for alpha in (0.05, 0.01, 1e-4):
+            assert _f_critical(alpha, dof) == pytest.approx(f.ppf(1 - alpha, 2, dof), rel=1e-9)

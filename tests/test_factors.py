@@ -46,7 +46,9 @@ def test_affordance_residual_is_zero_for_the_label_flow():
     pts_B = RNG.normal(size=(20, 3))
     pts_B_moved = (screw.exp(xi, 0.05)[:3, :3] @ pts_B.T).T + screw.exp(xi, 0.05)[:3, 3]
     R, t = T_world_B[:3, :3], T_world_B[:3, 3]
-    data = factors.AffordanceData.from_world(T_world_B, pts_B @ R.T + t, (pts_B_moved - pts_B) @ R.T, np.full((20, 3), 0.01))
+    data = factors.AffordanceData.from_world(
+        T_world_B, pts_B @ R.T + t, (pts_B_moved - pts_B) @ R.T, np.full((20, 3), 0.01)
+    )
     r, _, _ = data.residual(screw.to_gtsam_order(xi))
     assert np.abs(r).max() < 1e-10
 
@@ -88,11 +90,17 @@ def test_articulation_jacobians_match_finite_differences():
     xi, theta = RNG.normal(size=6), 0.7
     T_A, T_B = random_pose(), random_pose()
     _, H = factors.articulation_residual(xi, theta, T_A, T_B)
-    np.testing.assert_allclose(H[0], numeric_jacobian(lambda x: factors.articulation_residual(x, theta, T_A, T_B)[0], xi), atol=1e-5)
+    np.testing.assert_allclose(
+        H[0], numeric_jacobian(lambda x: factors.articulation_residual(x, theta, T_A, T_B)[0], xi), atol=1e-5
+    )
     H_theta = numeric_jacobian(lambda t: factors.articulation_residual(xi, t[0], T_A, T_B)[0], np.array([theta]))
     np.testing.assert_allclose(H[1], H_theta, atol=1e-5)
-    np.testing.assert_allclose(H[2], numeric_pose_jacobian(lambda T: factors.articulation_residual(xi, theta, T, T_B)[0], T_A), atol=1e-5)
-    np.testing.assert_allclose(H[3], numeric_pose_jacobian(lambda T: factors.articulation_residual(xi, theta, T_A, T)[0], T_B), atol=1e-5)
+    np.testing.assert_allclose(
+        H[2], numeric_pose_jacobian(lambda T: factors.articulation_residual(xi, theta, T, T_B)[0], T_A), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        H[3], numeric_pose_jacobian(lambda T: factors.articulation_residual(xi, theta, T_A, T)[0], T_B), atol=1e-5
+    )
 
 
 def test_articulation_residual_vanishes_on_the_model():
@@ -108,7 +116,7 @@ def test_screw_model_jacobians_match_finite_differences(model):
     values = gtsam.Values()
     assert model.insert(values, RNG.normal(size=6))
     xi, J = model.twist(values)
-    for key, J_key in zip(model.keys, J):
+    for key, J_key in zip(model.keys, J, strict=True):
         dim = J_key.shape[1]
 
         def twist_at(delta, key=key, dim=dim):

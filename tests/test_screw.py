@@ -64,8 +64,11 @@ def test_gtsam_order_conversion_is_the_only_reordering():
 
 @pytest.mark.parametrize(
     "joint_type,axis,point,pitch",
-    [("revolute", [0, 0, 1.0], [0.3, -0.2, 0.0], 0.0), ("revolute", [1.0, 1, 0], [0, 0, 0.5], 0.02),
-     ("prismatic", [0.2, 1.0, 0], None, 0.0)],
+    [
+        ("revolute", [0, 0, 1.0], [0.3, -0.2, 0.0], 0.0),
+        ("revolute", [1.0, 1, 0], [0, 0, 0.5], 0.02),
+        ("prismatic", [0.2, 1.0, 0], None, 0.0),
+    ],
 )
 def test_joint_parameters_roundtrip(joint_type, axis, point, pitch):
     xi = screw.twist_from_joint(joint_type, axis, point, pitch)
