@@ -122,7 +122,8 @@ def three_measurements(joint: synthetic.SyntheticJoint, rng) -> tuple[float, str
 def bench_hand_guiding(n_trials: int, rng) -> dict:
     rev = {c: [] for c in REVOLUTE_CHECKPOINTS_DEG}
     pri = {c: [] for c in PRISMATIC_CHECKPOINTS_MM}
-    three_rev, three_pri, misclassified, revolute_as_prismatic = [], [], 0, {}
+    three_rev, three_pri, revolute_as_prismatic = [], [], {}
+    prismatic_as_revolute = {c: 0 for c in [*PRISMATIC_CHECKPOINTS_MM, "3 measurements"]}
     for _ in tqdm(range(n_trials), desc="hand guiding", file=sys.stderr, leave=False):
         joint = synthetic.random_revolute(rng)
         res = hand_guide(joint, np.deg2rad(0.1), list(np.deg2rad(REVOLUTE_CHECKPOINTS_DEG)), rng)
@@ -134,16 +135,17 @@ def bench_hand_guiding(n_trials: int, rng) -> dict:
         res = hand_guide(joint, 1e-3, [c * 1e-3 for c in PRISMATIC_CHECKPOINTS_MM], rng)
         for c, (sim, jtype) in zip(PRISMATIC_CHECKPOINTS_MM, res.values(), strict=True):
             pri[c].append(sim)
-            misclassified += jtype != "prismatic"
+            prismatic_as_revolute[c] += jtype != "prismatic"
         sim, jtype = three_measurements(joint, rng)
         three_pri.append(sim)
-        misclassified += jtype != "prismatic"
+        prismatic_as_revolute["3 measurements"] += jtype != "prismatic"
     return {
         "revolute": rev,
         "prismatic": pri,
         "three_rev": three_rev,
         "three_pri": three_pri,
-        "misclassified": misclassified,
+        "misclassified": sum(prismatic_as_revolute.values()),
+        "prismatic_as_revolute": prismatic_as_revolute,
         "revolute_as_prismatic": revolute_as_prismatic,
     }
 
@@ -192,6 +194,7 @@ def main(args: Args) -> None:
     log(f"revolute similarity by motion [deg]: {rev_mean}")
     log(f"revolute reported prismatic, by motion [deg] (of {trials}): {hg['revolute_as_prismatic']}")
     log(f"prismatic similarity by motion [mm]: {pri_mean}")
+    log(f"prismatic reported revolute, by motion [mm] (of {trials}): {hg['prismatic_as_revolute']}")
     log(f"3 measurements: revolute {np.mean(hg['three_rev']):.4f}, prismatic {np.mean(hg['three_pri']):.4f}")
     RESULTS.mkdir(exist_ok=True)
     plot(hg, RESULTS / "estimator_hand_guiding.png")

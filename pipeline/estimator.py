@@ -67,7 +67,7 @@ class EstimatorConfig:
     """F-test level: revolute must beat prismatic at this significance to be chosen."""
     revolute_min_relative_gain: float = 0.3
     """Revolute must also lower the prismatic cost by at least this fraction."""
-    revolute_min_cost_gain: float = 9.0
+    revolute_min_cost_gain: float = 25.0
     """[chi^2 units] ... and by at least this much in absolute terms (guards noise-free data)."""
     prismatic_omega_threshold: float = screw.PRISMATIC_OMEGA_THRESHOLD
     """The paper's check on the unit-norm twist: |omega| below this is prismatic."""
@@ -179,8 +179,8 @@ class _Hypothesis:
         if new_values is not None:
             self.pending_values.insert(new_values)
 
-    def batch_solve(self, candidates: list[np.ndarray], base_values: gtsam.Values, thetas_for) -> None:
-        """LM from each candidate xi (GTSAM order) on the whole graph; keep the lowest cost.
+    def batch_solve(self, candidates: list[tuple[np.ndarray, float]], base_values: gtsam.Values, thetas_for) -> None:
+        """LM from each candidate (xi in GTSAM order, log flow scale) on the whole graph; keep the lowest cost.
 
         iSAM2 is (re)built from this solution at the next incremental update, so a batch that no kinematic
         measurement follows (vision and force only) costs no iSAM2 work.
@@ -189,11 +189,14 @@ class _Hypothesis:
         params.setMaxIterations(self.config.max_iterations)
         params.setlambdaUpperBound(1e10)
         params.setRelativeErrorTol(1e-3)
+        params.setAbsoluteErrorTol(0.5)  # GTSAM error = chi^2 / 2: stop once a step gains < 1 unit of chi^2
         params.setDiagonalDamping(True)
         best_error, best = math.inf, None
-        for xi0 in candidates:
+        for xi0, log_scale in candidates:
             values = gtsam.Values(base_values)
             self.model.insert(values, xi0)
+            if values.exists(_FLOW_SCALE):
+                values.update(_FLOW_SCALE, np.array([log_scale]))
             for k, th in enumerate(thetas_for(xi0)):
                 values.insert(Q(k), np.array([th]))
             optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
@@ -258,7 +261,9 @@ class _Hypothesis:
         return np.asarray(gtsam.utilities.extractVectors(self.solution(), "q")).reshape(-1)
 
     def flow_scale(self) -> float:
-        """The fitted common scale of the flow magnitudes (1 = as predicted)."""
+        """The fitted common scale of the flow magnitudes (1 = as predicted, and before any vision is solved)."""
+        if not self.screw_values.exists(_FLOW_SCALE):
+            return 1.0
         return math.exp(self.screw_values.atVector(_FLOW_SCALE)[0])
 
     def covariance(self) -> np.ndarray:
@@ -346,6 +351,7 @@ class ArticulationEstimator:
             for m in (factors.RevoluteModel(self.config.min_axis_distance), factors.PrismaticModel())
         }
         self._affordances: list[factors.AffordanceData] = []
+        self._affordance_guesses: list[np.ndarray] = []  # initial twists fitted to the flow, GTSAM order
         self._forces: list[_Force] = []
         self._T_world_ee: list[np.ndarray] = []
         self._log_B_A = np.zeros((0, 6))  # (K, 6) Log(T_B^-1 T_A,k), GTSAM order
@@ -383,6 +389,7 @@ class ArticulationEstimator:
                 values.insert(_FLOW_SCALE, np.zeros(1))
             hyp.add(new, values)
         self._affordances.append(data)
+        self._affordance_guesses = _affordance_guesses(self._affordances)
         self._needs_batch = True
 
     def add_force(
@@ -509,24 +516,34 @@ class ArticulationEstimator:
         """Initial twists (GTSAM order) from the measurements, for both hypotheses."""
         raw = [] if self._initial_twist is None else [self._initial_twist]
         if self._affordances:
-            raw.extend(_affordance_guesses(self._affordances))
+            raw.extend(self._affordance_guesses)
         if len(self._log_B_A) and np.abs(self._log_B_A).max() > 1e-9:
             raw.append(_kinematic_guess(self._log_B_A))
         return raw
 
-    def _candidates(self, hyp: _Hypothesis, shared: list[np.ndarray]) -> list[np.ndarray]:
-        """Starting points of a batch solve: the current solution and the shared guesses, each also projected
-        onto every force plane, then onto the hypothesis' constraints; near-duplicates removed."""
-        raw = ([] if hyp.xi is None else [hyp.xi]) + shared
+    def _candidates(self, hyp: _Hypothesis, shared: list[np.ndarray]) -> list[tuple[np.ndarray, float]]:
+        """Starting points ``(xi, log flow scale)`` of a batch solve: the current solution and the shared guesses,
+        each also projected onto every force plane, then onto the hypothesis; near-duplicates removed.
+
+        The guesses keep their magnitude until projected: with vision in the graph, the ratio of the grasp point's
+        speed before and after projection is the flow scale the guess implies, and starting there saves
+        iterations.
+        """
+        raw = [] if hyp.xi is None else [hyp.xi * hyp.flow_scale()]
+        raw += shared
         for f in self._forces:
             raw.extend([guess for xi in list(raw) for guess in _force_guesses(xi, f)])
-        out: list[np.ndarray] = []
+        out: list[tuple[np.ndarray, float]] = []
         for xi in raw:
-            p = hyp.project(xi) if xi is not None else None
-            if p is not None and all(np.linalg.norm(p - q) > 1e-3 for q in out):
-                out.append(p)
+            p = hyp.project(xi)
+            if p is None or any(np.linalg.norm(p - q) < 1e-3 for q, _ in out):
+                continue
+            grasp_speed = np.linalg.norm(p[3:])  # speed of the grasp point under the projected twist
+            magnitude = np.linalg.norm(xi[3:]) / grasp_speed if grasp_speed > 1e-6 else np.linalg.norm(xi[:3])
+            log_scale = float(np.clip(np.log(max(magnitude, 1e-12)), -3, 3)) if self._affordances else 0.0
+            out.append((p, log_scale))
         if not out:  # nothing informative yet: any unit twist will do, the weak prior keeps marginals defined
-            out.append(hyp.project(np.array([0.0, 0, 1, 1, 0, 0])))
+            out.append((hyp.project(np.array([0.0, 0, 1, 1, 0, 0])), 0.0))
         return out
 
     def _profile_cost(self, hyp: _Hypothesis) -> float:

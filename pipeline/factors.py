@@ -81,8 +81,12 @@ class RevoluteModel(ScrewModel):
         if n < 1e-9:
             return False
         w, v = xi[:3] / n, xi[3:] / n
+        q = np.cross(w, v)  # the point of the axis closest to the grasp point
+        far = np.linalg.norm(q) / MAX_AXIS_DISTANCE
         values.insert(W(0), gtsam.Unit3(w))
-        values.insert(P(0), np.cross(w, v))  # the point of the axis closest to the grasp point
+        # A nearly flat flow field fits omega ~ 0, i.e. an axis hundreds of metres away; the weak prior on q
+        # would then drag it in over dozens of iterations. Start such axes at the prior's scale instead.
+        values.insert(P(0), q / far if far > 1 else q)
         return True
 
     def __init__(self, min_axis_distance: float = 0.05) -> None:
@@ -215,7 +219,8 @@ class AffordanceData:
         self, xi_gtsam: np.ndarray, scale: float = 1.0, want_jacobian: bool = False
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Whitened residual (3N,) for the motion ``exp(hat(xi) theta scale)``, and its Jacobians (3N, 6) with
-        respect to ``xi_gtsam`` (6,) and (3N, 1) with respect to the flow scale ``scale``."""
+        respect to ``xi_gtsam`` (6,) and (3N, 1) with respect to the flow scale ``scale``. The (3N, 6) Jacobian
+        is a view of a buffer that the next call overwrites: copy it to keep it."""
         step = self.theta * scale
         H_exp = np.zeros((6, 6), order="F")
         E = gtsam.Pose3.Expmap(step * xi_gtsam, H_exp)
@@ -225,17 +230,32 @@ class AffordanceData:
         r = (r * self.inv_std_world).reshape(-1)
         if not want_jacobian:
             return r, None, None
-        # d(E p)/d(delta) for a right perturbation of E is [-R_E hat(p), R_E]; rotated into the world that is
-        # [-G hat(p), G] with G = R_world_B R_E, and -G hat(p) = -hat(G p) G: column j is (G p) x G[:, j] negated.
+        # d(E p)/d(delta) for a right perturbation of E is [-R_E hat(p), R_E]; in the world that is
+        # [-G hat(p), G] with G = R_world_B R_E, and -G hat(p) = -hat(q) G with q = G p. Chained with
+        # H = d delta / d x: J_i = -hat(q_i) (G H[:3]) + G H[3:], and -hat(q) m = m x q for each column m.
         q = self.points_B @ G.T
         n = len(q)
-        J = np.empty((n, 3, 6))
-        for j in range(3):
-            J[:, :, j] = q @ _hat(G[:, j]).T  # = cross(G[:, j], q), without np.cross's per-call overhead
-        J[:, :, 3:] = G
-        J = J * self.inv_std_world[:, :, None]
-        J_x = J.reshape(3 * n, 6) @ H_exp  # with respect to x = step * xi
-        return r, J_x * step, (J_x @ xi_gtsam * self.theta)[:, None]
+        M, C = G @ H_exp[:3], G @ H_exp[3:]
+        # cross[b, a, j] = hat(M[:, j])[a, b], so (q @ cross)[i, a, j] = (M[:, j] x q_i)[a], laid out (n, 3, 6)
+        cross = np.empty((3, 3, 6))
+        cross[0, 1], cross[0, 2], cross[1, 2] = M[2], -M[1], M[0]
+        cross[1, 0], cross[2, 0], cross[2, 1] = -M[2], M[1], -M[0]
+        cross[0, 0] = cross[1, 1] = cross[2, 2] = 0.0
+        J = self._jacobian_buffer()
+        np.matmul(q, cross.reshape(3, 18), out=J.reshape(n, 18))
+        J += C
+        J *= self.inv_std_world[:, :, None] * step  # whitened, with respect to xi = x / step
+        J_xi = J.reshape(3 * n, 6)
+        return r, J_xi, (J_xi @ xi_gtsam / scale)[:, None]  # d r / d scale = (d r / d x) (xi theta)
+
+    def _jacobian_buffer(self) -> np.ndarray:
+        """A reused (N, 3, 6) buffer: at N = 1000 a fresh Jacobian is larger than glibc's mmap threshold, and
+        allocating it anew for every linearisation page-faults it in each time (measured: 3x slower)."""
+        buffer = self.__dict__.get("_J")
+        if buffer is None:
+            buffer = np.empty((len(self.points_B), 3, 6))
+            object.__setattr__(self, "_J", buffer)
+        return buffer
 
 
 def _hat_batch(p: np.ndarray) -> np.ndarray:

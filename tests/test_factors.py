@@ -34,6 +34,7 @@ def test_affordance_jacobian_matches_finite_differences():
     data = factors.AffordanceData.from_world(T_world_B, pts, RNG.normal(size=(7, 3)), RNG.uniform(0.01, 0.1, (7, 3)))
     xi, scale = RNG.normal(size=6), 0.7
     _, J, J_scale = data.residual(xi, scale, want_jacobian=True)
+    J = J.copy()
     np.testing.assert_allclose(J, numeric_jacobian(lambda x: data.residual(x, scale)[0], xi), rtol=1e-5, atol=1e-5)
     J_num = numeric_jacobian(lambda s: data.residual(xi, s[0])[0], np.array([scale]))
     np.testing.assert_allclose(J_scale, J_num, rtol=1e-5, atol=1e-5)
