@@ -8,17 +8,21 @@ Usage (frames: W = world, B = grasp frame at theta = 0, A = grasped part = end e
     est.add_kinematic(T_world_ee)                                          # every few mm / tenths of a degree
     estimate = est.solve()
 
-How the joint type is decided. The graph is solved under two hypotheses side by side, each with its own
-constraint factor on xi that also fixes the scale gauge: revolute (|omega| = 1, omega . v = 0) and prismatic
-(omega = 0, |v| = 1). The revolute model has two more parameters, so it is chosen only if it lowers the cost
-significantly (an F-test) and by a minimum relative amount; a revolute winner whose axis is absurdly far away
-still fails the paper's ``|omega| < 0.01`` check (on the unit-norm twist) and is reported prismatic.
+How the joint type is decided. The graph is solved under two hypotheses side by side, each parametrising the
+screw on its own manifold (pipeline.factors): revolute (unit axis through a point, zero pitch) and prismatic
+(unit direction). Revolute has two more parameters, so it is chosen only if it lowers the chi-square cost
+significantly (an F-test), by a minimum fraction and by a minimum absolute amount; a revolute winner whose axis
+is absurdly far away still fails the paper's ``|omega| < 0.01`` check (on the unit-norm twist) and is reported
+prismatic. The costs compared are "profile" costs: the data residuals at the measured poses with theta_k
+fitted in closed form, evaluated in numpy.
 
 How it stays fast. Each hypothesis keeps an iSAM2 instance; a kinematic measurement adds three factors and an
-update costs about a millisecond. A batch Levenberg-Marquardt solve from several initial guesses (the current
-estimate, a linear fit to the flow, a rank-1 fit to the kinematics, projections onto the force planes) re-seeds
-iSAM2 when vision or force arrives and whenever the number of kinematic measurements reaches a power of two, so
-a wrong first guess cannot trap the incremental solver in the wrong basin.
+update costs about a millisecond. A batch Levenberg-Marquardt solve from several starts (the current solution,
+linear fits to the flow, a rank-1 fit to the kinematics, each also moved onto the force planes) runs when
+vision or force arrives, when iSAM2 reports an ill-conditioned system, and when the number of kinematic
+measurements reaches a power of two and the kinematic fit beats the current solution -- so a wrong vision prior
+cannot trap the incremental solver in the wrong basin. A hypothesis whose cost is 100 times the other's pauses
+its incremental updates until the next batch.
 """
 
 from __future__ import annotations
