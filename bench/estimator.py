@@ -68,24 +68,28 @@ def bench_solve(n_points: int, repeats: int, rng) -> dict:
     return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
 
 
-def bench_update(k_max: int, rng) -> dict:
-    """add_kinematic + solve latency as K grows, with a 500-point vision prior in the graph."""
-    joint = synthetic.random_revolute(rng)
-    est = ArticulationEstimator(joint.T_world_base)
-    est.add_affordance(*vision_case(joint, 500, rng))
-    est.solve()
-    times = []
-    measurements = joint.measurements(np.deg2rad(0.1) * np.arange(k_max), rng)
-    for T in tqdm(measurements, desc="online updates", file=sys.stderr, leave=False):
-        t0 = time.perf_counter()
-        est.add_kinematic(T)
+def bench_update(k_max: int, n_joints: int, rng) -> dict:
+    """add_kinematic + solve latency as K grows, with a 500-point vision prior in the graph, pooled over
+    n_joints random joints (two hinges for every slide); measurements every 0.1 deg or 1 mm with noise."""
+    times = np.zeros((n_joints, k_max))
+    for j in range(n_joints):
+        revolute = j % 3 != 2
+        joint = synthetic.random_revolute(rng) if revolute else synthetic.random_prismatic(rng)
+        est = ArticulationEstimator(joint.T_world_base)
+        est.add_affordance(*vision_case(joint, 500, rng))
         est.solve()
-        times.append(time.perf_counter() - t0)
-    ms = np.array(times) * 1e3
+        step = np.deg2rad(0.1) if revolute else 1e-3
+        measurements = joint.measurements(step * np.arange(k_max), rng)
+        for k, T in enumerate(tqdm(measurements, desc=f"online updates, joint {j + 1}", file=sys.stderr, leave=False)):
+            t0 = time.perf_counter()
+            est.add_kinematic(T)
+            est.solve()
+            times[j, k] = time.perf_counter() - t0
+    ms = times * 1e3
     bins = {}
     for lo in range(0, k_max, 50):
-        chunk = ms[lo : lo + 50]
-        bins[f"K{lo + 1}-{lo + len(chunk)}"] = {"median": float(np.median(chunk)), "max": float(chunk.max())}
+        chunk = ms[:, lo : lo + 50]
+        bins[f"K{lo + 1}-{lo + chunk.shape[1]}"] = {"median": float(np.median(chunk)), "max": float(chunk.max())}
     return bins
 
 
@@ -181,12 +185,12 @@ def plot(hg: dict, path: Path) -> None:
 
 def main(args: Args) -> None:
     rng = np.random.default_rng(args.seed)
-    repeats, k_max, trials = (30, 200, 8) if args.quick else (60, 200, 40)
+    repeats, k_max, update_joints, trials = (30, 200, 1, 8) if args.quick else (60, 200, 6, 40)
     solve = {}
     for n in (200, 500, 1000):
         solve[n] = bench_solve(n, repeats, rng)
         log(f"solve N={n}: {solve[n]}  (paper: average {PAPER_SOLVE_S[n][0]} s, worst {PAPER_SOLVE_S[n][1]} s)")
-    update = bench_update(k_max, rng)
+    update = bench_update(k_max, update_joints, rng)
     log(f"online update: {update}")
     hg = bench_hand_guiding(trials, rng)
     rev_mean = {c: float(np.mean(v)) for c, v in hg["revolute"].items()}
@@ -238,7 +242,7 @@ def write_table(solve, update, rev_mean, pri_mean, hg, summary, path: Path) -> N
         )
     lines += [
         "",
-        "## Online update (add_kinematic + solve), 500-point vision prior in the graph",
+        "## Online update (add_kinematic + solve), 500-point vision prior in the graph, pooled over joints",
         "",
         "| measurements | median ms | max ms |",
         "|---|---|---|",

@@ -555,11 +555,15 @@ class ArticulationEstimator:
         fitted to them in closed form (not read from the solver: that needs a full back-substitution).
 
         The kinematic sum over all K measurements is the costly part; it is cached per hypothesis, and while the
-        screw stays within 1e-4 of the cached one (a rejected hypothesis pauses; a converged one barely moves)
-        only the newest measurements are added. The cost moves by well under a percent within that tolerance.
+        screw stays within a tolerance of the cached one only the newest measurements are added: 1e-4 (the cost
+        moves by well under a percent) while the decision is open, 1e-2 once the last solve found one hypothesis
+        100 times worse than the other, when the costs only need to stay far apart.
         """
+        last = self._estimate.hypothesis_costs if self._estimate is not None else None
+        decided = last is not None and max(last.values()) > self.config.reject_cost_ratio * max(min(last.values()), 1.0)
+        tolerance = 1e-2 if decided else 1e-4
         cached = hyp.kinematic_cost_cache
-        if cached is not None and np.abs(cached[0] - hyp.xi).max() < 1e-4:
+        if cached is not None and np.abs(cached[0] - hyp.xi).max() < tolerance:
             xi_ref, start, kinematic = cached
         else:
             xi_ref, start, kinematic = hyp.xi.copy(), 0, 0.0
@@ -587,10 +591,18 @@ class ArticulationEstimator:
         if start >= self.num_kinematic:
             return 0.0
         c = self.config
-        D = self._T_base_ee[start : self.num_kinematic]
         theta = self._log_B_A[start:] @ xi / max(float(xi @ xi), 1e-12)
-        E_inv = screw.exp_batch(-screw.from_gtsam_order(np.outer(theta, xi)))
-        r = screw.log_batch(E_inv @ D)  # (v, omega)
+        if self.num_kinematic - start <= 4:  # the usual online case: GTSAM's scalar maps beat numpy's batch setup
+            r_gtsam = np.array(
+                [
+                    gtsam.Pose3.Logmap(gtsam.Pose3.Expmap(-th * xi).compose(gtsam.Pose3(self._T_base_ee[start + i])))
+                    for i, th in enumerate(theta)
+                ]
+            )
+            r = screw.from_gtsam_order(r_gtsam)
+        else:
+            D = self._T_base_ee[start : self.num_kinematic]
+            r = screw.log_batch(screw.exp_batch(-screw.from_gtsam_order(np.outer(theta, xi))) @ D)  # (v, omega)
         sig_rot = math.sqrt(c.kinematic_sigma_rot**2 + c.grasp_sigma_rot**2 + c.articulation_sigma_rot**2)
         sig_trans = math.sqrt(c.kinematic_sigma_trans**2 + c.grasp_sigma_trans**2 + c.articulation_sigma_trans**2)
         return float(np.sum((r[:, :3] / sig_trans) ** 2) + np.sum((r[:, 3:] / sig_rot) ** 2))
