@@ -21,8 +21,8 @@ update costs about a millisecond. A batch Levenberg-Marquardt solve from several
 linear fits to the flow, a rank-1 fit to the kinematics, each also moved onto the force planes) runs when
 vision or force arrives, when iSAM2 reports an ill-conditioned system, and when the number of kinematic
 measurements reaches a power of two and the kinematic fit beats the current solution -- so a wrong vision prior
-cannot trap the incremental solver in the wrong basin. A hypothesis whose cost is 100 times the other's pauses
-its incremental updates until the next batch.
+cannot trap the incremental solver in the wrong basin. A clearly losing hypothesis pauses its incremental
+updates and catches up every few solves (see ArticulationEstimator._is_paused).
 """
 
 from __future__ import annotations
@@ -79,10 +79,15 @@ class EstimatorConfig:
     """iSAM2 relinearisation threshold on the tangent-space change of a variable."""
     screw_relinearize_threshold: float = 0.02
     """iSAM2 relinearisation threshold of the screw variables [rad or m] (see _relinearize_thresholds)."""
+    relinearize_skip: int = 5
+    """iSAM2 checks for variables to relinearise every this many updates (measured: 1.4 ms against 2.0 ms per
+    update at K = 200 for 5 against 1, the same axis error)."""
     reject_cost_ratio: float = 100.0
-    """A hypothesis whose cost is this many times the other's pauses its incremental updates until a batch."""
-    max_iterations: int = 100
-    """Levenberg-Marquardt iterations per batch solve."""
+    """A hypothesis whose cost is this many times the other's pauses its incremental updates (see _is_paused)."""
+    paused_catch_up_every: int = 5
+    """A paused hypothesis still runs its incremental update at every this many solves."""
+    max_iterations: int = 30
+    """Levenberg-Marquardt iterations per batch solve and start (from the starts given, 1-5 are typical)."""
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -173,8 +178,7 @@ class _Hypothesis:
 
     def project(self, xi: np.ndarray) -> np.ndarray | None:
         """Nearest twist (GTSAM order) this hypothesis can represent, or None if it has no such part."""
-        values = gtsam.Values()
-        return self.model.twist(values)[0] if self.model.insert(values, xi) else None
+        return self.model.project(xi)
 
     def add(self, factor_list: list, new_values: gtsam.Values | None = None) -> None:
         for fac in factor_list:
@@ -183,17 +187,19 @@ class _Hypothesis:
         if new_values is not None:
             self.pending_values.insert(new_values)
 
-    def batch_solve(self, candidates: list[tuple[np.ndarray, float]], base_values: gtsam.Values, thetas_for) -> None:
-        """LM from each candidate (xi in GTSAM order, log flow scale) on the whole graph; keep the lowest cost.
+    def batch_solve(
+        self, candidates: list[tuple[np.ndarray, float]], base_values: gtsam.Values, thetas_for, rival_error=None
+    ) -> float:
+        """LM from each candidate (xi in GTSAM order, log flow scale) on the whole graph; keep the lowest error
+        and return it (GTSAM error, chi^2 / 2).
 
-        iSAM2 is (re)built from this solution at the next incremental update, so a batch that no kinematic
-        measurement follows (vision and force only) costs no iSAM2 work.
+        ``rival_error`` is the simpler hypothesis' batch error: a start still above it after three iterations
+        is stopped, since it can no longer win by the margin model selection asks (a hinge fitted to a slide
+        otherwise crawls toward an infinitely far axis for dozens of iterations). iSAM2 is (re)built from the
+        solution at the next incremental update, so a batch no kinematic measurement follows costs no iSAM2 work.
         """
         params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.config.max_iterations)
         params.setlambdaUpperBound(1e10)
-        params.setRelativeErrorTol(1e-3)
-        params.setAbsoluteErrorTol(0.5)  # GTSAM error = chi^2 / 2: stop once a step gains < 1 unit of chi^2
         params.setDiagonalDamping(True)
         best_error, best = math.inf, None
         for xi0, log_scale in candidates:
@@ -204,21 +210,30 @@ class _Hypothesis:
             for k, th in enumerate(thetas_for(xi0)):
                 values.insert(Q(k), np.array([th]))
             optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
-            result = optimizer.optimize()
-            if optimizer.error() < best_error:
-                best_error, best = optimizer.error(), result
+            error = optimizer.error()
+            for iteration in range(self.config.max_iterations):
+                optimizer.iterate()
+                gain, error = error - optimizer.error(), optimizer.error()
+                # converged: a step gains less than 1 unit of chi^2 or 0.1 %
+                if gain < max(0.5, 1e-3 * error) or (
+                    rival_error is not None and iteration >= 2 and error > rival_error
+                ):
+                    break
+            if error < best_error:
+                best_error, best = error, optimizer.values()
         self.isam = None
         self.pending_graph = gtsam.NonlinearFactorGraph()
         self.pending_values = gtsam.Values()
         self._solution, self._solution_stale = best, False
         self._set_screw(lambda key: _value_of(best, key))
+        return best_error
 
     def incremental_update(self) -> None:
         """Push pending factors to iSAM2; one more Gauss-Newton step if the screw still moved."""
         if self.isam is None:  # first update after a batch: seed iSAM2 with the whole graph
             isam_params = gtsam.ISAM2Params()
             isam_params.setRelinearizeThreshold(_relinearize_thresholds(self.config))
-            isam_params.relinearizeSkip = 1
+            isam_params.relinearizeSkip = self.config.relinearize_skip
             self.isam = gtsam.ISAM2(isam_params)
             values = gtsam.Values(self._solution)
             values.insert(self.pending_values)
@@ -363,6 +378,7 @@ class ArticulationEstimator:
         self._needs_batch = True  # vision or force arrived: re-solve both hypotheses from several guesses
         self._check_basin = False  # K reached a power of two: re-solve a hypothesis the kinematics' guess beats
         self._estimate: ArticulationEstimate | None = None
+        self._skipped_updates: dict[str, int] = {}  # per hypothesis: solves since its last update while paused
 
     # ------------------------------------------------------------------------------------------- measurements
     @property
@@ -464,7 +480,7 @@ class ArticulationEstimator:
             batch = [name for name, hyp in self._hypotheses.items() if self._kinematic_guess_is_better(hyp)]
         self._check_basin = False
         for name, hyp in self._hypotheses.items():
-            if name in batch or hyp.pending_graph.size() == 0 or self._is_rejected(name):
+            if name in batch or hyp.pending_graph.size() == 0 or self._is_paused(name):
                 continue
             try:
                 hyp.incremental_update()
@@ -472,9 +488,11 @@ class ArticulationEstimator:
                 batch.append(name)
         if batch:
             base, shared = self._base_values(), self._shared_guesses()
-            for name in batch:
+            rival = None
+            for name in sorted(batch, key=lambda n: n != "prismatic"):  # the simpler model first
                 hyp = self._hypotheses[name]
-                hyp.batch_solve(self._candidates(hyp, shared), base, self._thetas_for)
+                error = hyp.batch_solve(self._candidates(hyp, shared), base, self._thetas_for, rival)
+                rival = error if name == "prismatic" else None
         self._needs_batch = False
         self._estimate = self._select()
         return self._estimate
@@ -490,18 +508,28 @@ class ArticulationEstimator:
             return False
         return self._profile_cost_at(guess, hyp) < self._profile_cost(hyp)
 
-    def _is_rejected(self, name: str) -> bool:
-        """True if the last solve found this hypothesis' cost overwhelmingly worse than the other's.
+    def _is_paused(self, name: str) -> bool:
+        """True if this hypothesis may skip its incremental update at this solve.
 
-        More data from the same joint only widens such a gap, so a rejected hypothesis skips incremental updates
-        (each of which may relinearise all K articulation factors as its ill-fitting xi drifts) until the next
-        batch re-solve; its cost is still evaluated every solve, with theta projected for the newest measurements.
+        A hypothesis pauses while the last solve found it clearly losing: its cost 100 times the other's, or, for
+        the revolute model (which can mimic any slide with a far axis), a cost above the prismatic one -- it
+        does not even fit as well as the simpler model, as when vision says "slide". An ill-fitting screw drifts
+        with every measurement, and each drift relinearises all K articulation factors; pausing keeps an update
+        at one hypothesis' cost. A paused hypothesis still catches up every few solves (and at every batch), so
+        a hinge that only shows itself after some motion is picked up within a few measurements.
         """
         if self._estimate is None:
             return False
         costs = self._estimate.hypothesis_costs
         other = costs["prismatic" if name == "revolute" else "revolute"]
-        return costs[name] > self.config.reject_cost_ratio * max(other, 1.0)
+        losing = costs[name] > self.config.reject_cost_ratio * max(other, 1.0)
+        losing |= name == "revolute" and costs["revolute"] > costs["prismatic"]
+        skipped = self._skipped_updates.get(name, 0)
+        if not losing or skipped + 1 >= self.config.paused_catch_up_every:
+            self._skipped_updates[name] = 0
+            return False
+        self._skipped_updates[name] = skipped + 1
+        return True
 
     def _base_values(self) -> gtsam.Values:
         values = gtsam.Values()

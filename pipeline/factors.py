@@ -50,8 +50,12 @@ class ScrewModel(abc.ABC):
         """``xi`` (6,) GTSAM order and ``d xi / d variable`` (6, dim) for each key in :attr:`keys`."""
 
     @abc.abstractmethod
+    def project(self, xi: np.ndarray) -> np.ndarray | None:
+        """The twist (GTSAM order, unit scale) of this model nearest to ``xi``; None if ``xi`` has no such part."""
+
+    @abc.abstractmethod
     def insert(self, values: gtsam.Values, xi: np.ndarray) -> bool:
-        """Insert the variables of the model nearest to ``xi`` (GTSAM order); False if ``xi`` has no such part."""
+        """Insert the variables of ``project(xi)``; False (and nothing inserted) if that is None."""
 
     @abc.abstractmethod
     def prior_factors(self, direction_sigma: float) -> list:
@@ -76,17 +80,25 @@ class RevoluteModel(ScrewModel):
         J_q[3:] = -_hat(w)  # dv/dq = -hat(omega)
         return np.concatenate([w, hat_q @ w]), [J_w, J_q]
 
-    def insert(self, values: gtsam.Values, xi: np.ndarray) -> bool:
+    def project(self, xi: np.ndarray) -> np.ndarray | None:
         n = np.linalg.norm(xi[:3])
         if n < 1e-9:
-            return False
+            return None
         w, v = xi[:3] / n, xi[3:] / n
-        q = np.cross(w, v)  # the point of the axis closest to the grasp point
-        far = np.linalg.norm(q) / MAX_AXIS_DISTANCE
-        values.insert(W(0), gtsam.Unit3(w))
+        q = _hat(w) @ v  # the point of the axis closest to the grasp point
         # A nearly flat flow field fits omega ~ 0, i.e. an axis hundreds of metres away; the weak prior on q
-        # would then drag it in over dozens of iterations. Start such axes at the prior's scale instead.
-        values.insert(P(0), q / far if far > 1 else q)
+        # would then drag it in over dozens of iterations. Such axes start at the prior's scale instead.
+        far = np.linalg.norm(q) / MAX_AXIS_DISTANCE
+        if far > 1:
+            q = q / far
+        return np.concatenate([w, _hat(q) @ w])
+
+    def insert(self, values: gtsam.Values, xi: np.ndarray) -> bool:
+        p = self.project(xi)
+        if p is None:
+            return False
+        values.insert(W(0), gtsam.Unit3(p[:3]))
+        values.insert(P(0), _hat(p[:3]) @ p[3:])  # q = omega x v for v = q x omega, q perpendicular to omega
         return True
 
     def __init__(self, min_axis_distance: float = 0.05) -> None:
@@ -117,11 +129,15 @@ class PrismaticModel(ScrewModel):
         J[3:] = direction.basis()
         return np.concatenate([np.zeros(3), direction.point3()]), [J]
 
-    def insert(self, values: gtsam.Values, xi: np.ndarray) -> bool:
+    def project(self, xi: np.ndarray) -> np.ndarray | None:
         n = np.linalg.norm(xi[3:])
-        if n < 1e-9:
+        return None if n < 1e-9 else np.concatenate([np.zeros(3), xi[3:] / n])
+
+    def insert(self, values: gtsam.Values, xi: np.ndarray) -> bool:
+        p = self.project(xi)
+        if p is None:
             return False
-        values.insert(V(0), gtsam.Unit3(xi[3:] / n))
+        values.insert(V(0), gtsam.Unit3(p[3:]))
         return True
 
     def prior_factors(self, direction_sigma: float) -> list:

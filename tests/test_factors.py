@@ -160,3 +160,13 @@ def test_screw_factor_chains_the_model_jacobian():
     Ab = fac.linearize(values).jacobian()[0]
     expected = np.hstack([H[0] @ J_model[0], H[0] @ J_model[1], H[1], H[2], H[3]]) / sigmas[:, None]
     np.testing.assert_allclose(Ab, expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("model", [factors.RevoluteModel(), factors.PrismaticModel()], ids=lambda m: m.joint_type)
+def test_screw_model_project_matches_its_variables(model):
+    """project() in numpy and the variables insert() creates describe the same twist."""
+    for _ in range(5):
+        xi = RNG.normal(size=6)
+        values = gtsam.Values()
+        assert model.insert(values, xi)
+        np.testing.assert_allclose(model.twist(values)[0], model.project(xi), atol=1e-12)
