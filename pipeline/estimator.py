@@ -395,9 +395,8 @@ class ArticulationEstimator:
         std = _check_points(flow_std_world, "flow_std_world", len(points_world))
         if np.any(std <= 0):
             raise ValueError(f"flow_std_world must be > 0 everywhere; its minimum is {std.min()}")
-        data = factors.AffordanceData.from_world(self.T_world_base, points_world, flow_world, std)
-        data = factors.AffordanceData(
-            data.points_B, data.flow_world, data.inv_std_world, data.R_world_B, self.config.affordance_theta
+        data = factors.AffordanceData.from_world(
+            self.T_world_base, points_world, flow_world, std, self.config.affordance_theta
         )
         for hyp in self._hypotheses.values():
             new = [factors.affordance_factor(hyp.model, _FLOW_SCALE, data)]
@@ -435,7 +434,11 @@ class ArticulationEstimator:
         self._forces.append(force)
         for hyp in self._hypotheses.values():
             hyp.add(
-                [factors.force_factor(hyp.model, force.direction_B, force.contact_B, self._force_sigma(), one_sided)]
+                [
+                    factors.force_factor(
+                        hyp.model, force.direction_B, force.contact_B, self.config.force_sigma, one_sided
+                    )
+                ]
             )
         self._needs_batch = True
 
@@ -466,9 +469,6 @@ class ArticulationEstimator:
         self._T_base_ee[k] = T_base_ee
         if k + 1 >= 2 and (k + 1) & k == 0:  # K reached a power of two: check the basin at the next solve
             self._check_basin = True
-
-    def _force_sigma(self) -> float:
-        return self.config.force_sigma
 
     # ------------------------------------------------------------------------------------------- solving
     def solve(self) -> ArticulationEstimate:
@@ -611,7 +611,7 @@ class ArticulationEstimator:
             cost += sum(float(np.sum(d.residual(xi, scale)[0] ** 2)) for d in self._affordances)
         for f in self._forces:
             s, _ = factors.force_residual(xi, f.direction_B, f.contact_B, f.one_sided)
-            cost += (s / self._force_sigma()) ** 2
+            cost += (s / self.config.force_sigma) ** 2
         return cost
 
     def _kinematic_cost(self, xi: np.ndarray, start: int = 0) -> float:

@@ -224,12 +224,17 @@ class AffordanceData:
 
     @staticmethod
     def from_world(
-        T_world_B: np.ndarray, points_world: np.ndarray, flow_world: np.ndarray, std_world: np.ndarray
+        T_world_B: np.ndarray,
+        points_world: np.ndarray,
+        flow_world: np.ndarray,
+        std_world: np.ndarray,
+        theta: float = AFFORDANCE_THETA,
     ) -> AffordanceData:
-        """Prepare world-frame inputs (N, 3) each; ``T_world_B`` (4, 4)."""
+        """Prepare world-frame inputs (N, 3) each; ``T_world_B`` (4, 4); ``theta`` the labels' step."""
         R = T_world_B[:3, :3]
         points_B = (np.asarray(points_world) - T_world_B[:3, 3]) @ R
-        return AffordanceData(points_B, np.asarray(flow_world, float), 1.0 / np.asarray(std_world, float), R)
+        inv_std = 1.0 / np.asarray(std_world, float)
+        return AffordanceData(points_B, np.asarray(flow_world, float), inv_std, R, theta)
 
     def residual(
         self, xi_gtsam: np.ndarray, scale: float = 1.0, want_jacobian: bool = False

@@ -240,3 +240,20 @@ def test_profile_cost_paths_agree():
         est5.add_kinematic(T)
     assert est5._kinematic_cost(xi) == pytest.approx(first_five, rel=1e-9)
     assert est5._kinematic_cost(xi, 1) == pytest.approx(est._kinematic_cost(xi, 1) - last_four, rel=1e-9)
+
+
+def test_online_updates_reuse_the_solver():
+    """After the first kinematic updates, a new measurement goes into the same iSAM2 instance (no batch re-solve)
+    unless K reaches a power of two and the kinematic fit beats the current solution."""
+    joint = JOINTS["left-hinged door"]
+    est = ArticulationEstimator(joint.T_world_base)
+    measurements = joint.measurements(np.deg2rad(np.linspace(0, 10, 12)), np.random.default_rng(12))
+    for T in measurements[:5]:
+        est.add_kinematic(T)
+        est.solve()
+    solvers = {name: hyp.isam for name, hyp in est._hypotheses.items()}
+    assert solvers["revolute"] is not None
+    for T in measurements[5:7]:  # K = 6, 7: no power of two
+        est.add_kinematic(T)
+        est.solve()
+    assert est._hypotheses["revolute"].isam is solvers["revolute"]
