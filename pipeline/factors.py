@@ -239,44 +239,55 @@ class AffordanceData:
     def residual(
         self, xi_gtsam: np.ndarray, scale: float = 1.0, want_jacobian: bool = False
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """Whitened residual (3N,) for the motion ``exp(hat(xi) theta scale)``, and its Jacobians (3N, 6) with
-        respect to ``xi_gtsam`` (6,) and (3N, 1) with respect to the flow scale ``scale``. The (3N, 6) Jacobian
-        is a view of a buffer that the next call overwrites: copy it to keep it."""
+        """Whitened residual (3N,) for the motion ``exp(hat(xi) theta scale)`` and, if asked, its Jacobians
+        (3N, 6) with respect to ``xi_gtsam`` (6,) and (3N, 1) with respect to ``scale`` (copies)."""
+        if not want_jacobian:
+            return self._residual(xi_gtsam, scale)[0], None, None
+        r, J = self.residual_and_jacobian(xi_gtsam, scale, np.eye(6))
+        return r, J[:, :-1].copy(), J[:, -1:].copy()
+
+    def _residual(self, xi_gtsam: np.ndarray, scale: float, H_exp: np.ndarray | None = None):
+        """(whitened residual (3N,), G = R_world_B R_E); fills H_exp with d Exp / d x if given."""
+        x = self.theta * scale * xi_gtsam
+        E = gtsam.Pose3.Expmap(x) if H_exp is None else gtsam.Pose3.Expmap(x, H_exp)
+        G = self.R_world_B @ E.rotation().matrix()
+        r = self.points_B @ (G - self.R_world_B).T + self.R_world_B @ E.translation() - self.flow_world
+        return (r * self.inv_std_world).reshape(-1), G
+
+    def residual_and_jacobian(
+        self, xi_gtsam: np.ndarray, scale: float, xi_jacobian: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened residual (3N,) and Jacobian (3N, m + 1) with respect to the m variables of ``xi_jacobian``
+        = d xi / d variables (6, m) and, last column, to ``scale``. The Jacobian is a reused buffer that the
+        next call overwrites."""
         step = self.theta * scale
         H_exp = np.zeros((6, 6), order="F")
-        E = gtsam.Pose3.Expmap(step * xi_gtsam, H_exp)
-        R_E, t_E = E.rotation().matrix(), E.translation()
-        G = self.R_world_B @ R_E
-        r = self.points_B @ (G - self.R_world_B).T + self.R_world_B @ t_E - self.flow_world
-        r = (r * self.inv_std_world).reshape(-1)
-        if not want_jacobian:
-            return r, None, None
+        r, G = self._residual(xi_gtsam, scale, H_exp)
         # d(E p)/d(delta) for a right perturbation of E is [-R_E hat(p), R_E]; in the world that is
         # [-G hat(p), G] with G = R_world_B R_E, and -G hat(p) = -hat(q) G with q = G p. Chained with
-        # H = d delta / d x: J_i = -hat(q_i) (G H[:3]) + G H[3:], and -hat(q) m = m x q for each column m.
-        q = self.points_B @ G.T
-        n = len(q)
-        M, C = G @ H_exp[:3], G @ H_exp[3:]
-        # cross[b, a, j] = hat(M[:, j])[a, b], so (q @ cross)[i, a, j] = (M[:, j] x q_i)[a], laid out (n, 3, 6)
-        cross = np.empty((3, 3, 6))
+        # Hc = d delta / d (variables, scale): J_i = -hat(q_i) (G Hc[:3]) + G Hc[3:], and -hat(q) m = m x q.
+        Hc = H_exp @ np.column_stack([step * xi_jacobian, xi_gtsam * self.theta])  # x = step xi
+        width = Hc.shape[1]
+        M, C = G @ Hc[:3], G @ Hc[3:]
+        # cross[b, a, j] = hat(M[:, j])[a, b], so (q @ cross)[i, a, j] = (M[:, j] x q_i)[a], laid out (n, 3, width)
+        cross = np.zeros((3, 3, width))
         cross[0, 1], cross[0, 2], cross[1, 2] = M[2], -M[1], M[0]
         cross[1, 0], cross[2, 0], cross[2, 1] = -M[2], M[1], -M[0]
-        cross[0, 0] = cross[1, 1] = cross[2, 2] = 0.0
-        J = self._jacobian_buffer()
-        np.matmul(q, cross.reshape(3, 18), out=J.reshape(n, 18))
+        q = self.points_B @ G.T
+        n = len(q)
+        J = self._jacobian_buffer(width)
+        np.matmul(q, cross.reshape(3, 3 * width), out=J.reshape(n, 3 * width))
         J += C
-        J *= self.inv_std_world[:, :, None] * step  # whitened, with respect to xi = x / step
-        J_xi = J.reshape(3 * n, 6)
-        return r, J_xi, (J_xi @ xi_gtsam / scale)[:, None]  # d r / d scale = (d r / d x) (xi theta)
+        J *= self.inv_std_world[:, :, None]
+        return r, J.reshape(3 * n, width)
 
-    def _jacobian_buffer(self) -> np.ndarray:
-        """A reused (N, 3, 6) buffer: at N = 1000 a fresh Jacobian is larger than glibc's mmap threshold, and
-        allocating it anew for every linearisation page-faults it in each time (measured: 3x slower)."""
-        buffer = self.__dict__.get("_J")
-        if buffer is None:
-            buffer = np.empty((len(self.points_B), 3, 6))
-            object.__setattr__(self, "_J", buffer)
-        return buffer
+    def _jacobian_buffer(self, width: int) -> np.ndarray:
+        """A reused (N, 3, width) buffer: at N = 1000 a fresh Jacobian is larger than glibc's mmap threshold,
+        and allocating it anew for every linearisation page-faults it in each time (measured: 3x slower)."""
+        buffers = self.__dict__.setdefault("_buffers", {})
+        if width not in buffers:
+            buffers[width] = np.empty((len(self.points_B), 3, width))
+        return buffers[width]
 
 
 def _hat_batch(p: np.ndarray) -> np.ndarray:
@@ -287,7 +298,7 @@ def _hat_batch(p: np.ndarray) -> np.ndarray:
 
 
 def affordance_factor(model: ScrewModel, key_log_scale: int, data: AffordanceData) -> gtsam.CustomFactor:
-    """One stacked factor for all N points: a 3N residual on the screw and the log flow scale (Vector1 at
+    """One stacked factor for all N points on the screw variables and the log flow scale (Vector1 at
     ``key_log_scale``); DESIGN.md measured one stacked factor ~35x faster than N separate ones.
 
     The flow scale ``s = exp(l) > 0`` lets the predicted flow magnitudes be off by a common factor, as the
@@ -295,16 +306,53 @@ def affordance_factor(model: ScrewModel, key_log_scale: int, data: AffordanceDat
     closed sliding door whose flow is mostly a (blocked) pull, with a small lateral part, cannot be a unit-speed
     slide and is explained as a hinge next to the handle. A prior on l keeps s near 1, so the magnitudes the
     network learned still count. Positive s keeps the flow's direction the opening direction.
-    (Handing GTSAM a square-root-compressed (d + 1)-row version instead of the 3N rows was measured slower:
-    the eigendecomposition in Python costs more than GTSAM's handling of the tall Jacobian.)
+
+    Square-root compression: GTSAM spends ~200 us just taking in a 3000-row Jacobian, so the whitened residual
+    r (3N,) with Jacobian J (3N, m) is handed over as the m + 1 rows ``[L^-1 J^T r + L^T delta; c]`` with
+    ``L L^T = J^T J`` and ``c^2 = |r|^2 - |L^-1 J^T r|^2``. Its squared norm is ``|r + J delta|^2`` for every
+    delta: the same error, the same linearisation, the same marginals. Error-only calls return ``[|r|, 0, ..]``.
     """
+    dims = [2 if chr(gtsam.Symbol(k).chr()) in "wv" else 3 for k in model.keys] + [1]  # Unit3, Point3, scale
+    m = sum(dims)
 
-    def residual(xi, values, want_jacobian):
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list | None) -> np.ndarray:
+        xi, J_model = model.twist(values)
         scale = math.exp(values.atVector(key_log_scale)[0])
-        r, J, J_scale = data.residual(xi, scale, want_jacobian)
-        return r, J, [None if J_scale is None else J_scale * scale]
+        out = np.zeros(m + 1)
+        if jacobians is None:
+            out[0] = np.linalg.norm(data.residual(xi, scale)[0])
+            return out
+        r, J = data.residual_and_jacobian(xi, scale, np.hstack(J_model))
+        J[:, -1] *= scale  # d scale / d log scale
+        R, out[:-1], out[-1] = _square_root(J, r)
+        col = 0
+        for i, width in enumerate(dims):
+            block = np.zeros((m + 1, width))
+            block[:-1] = R[:, col : col + width]
+            jacobians[i] = block
+            col += width
+        return out
 
-    return _screw_factor(model, gtsam.noiseModel.Unit.Create(3 * len(data.points_B)), residual, (key_log_scale,))
+    keys = list(model.keys) + [key_log_scale]
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m + 1), keys, error)
+
+
+def _square_root(J: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(R, rhs, c)`` with ``R^T R = J^T J``, ``R^T rhs = J^T r`` and ``c^2 + |rhs|^2 = |r|^2``.
+
+    Cholesky when J has full column rank; otherwise an eigendecomposition, whose directions without information
+    get zero rows (R = Lambda^1/2 V^T)."""
+    H, g = J.T @ J, J.T @ r
+    try:
+        L = np.linalg.cholesky(H)
+        R, rhs = L.T, np.linalg.solve(L, g)
+    except np.linalg.LinAlgError:
+        lam, V = np.linalg.eigh(H)
+        keep = lam > 1e-12 * max(float(lam[-1]), 1e-300)
+        sqrt_lam = np.sqrt(np.where(keep, lam, 0.0))
+        R = sqrt_lam[:, None] * V.T
+        rhs = np.where(keep, (V.T @ g) / np.where(keep, sqrt_lam, 1.0), 0.0)
+    return R, rhs, math.sqrt(max(float(r @ r - rhs @ rhs), 0.0))
 
 
 # ------------------------------------------------------------------------------------------------ force

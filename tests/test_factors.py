@@ -170,3 +170,28 @@ def test_screw_model_project_matches_its_variables(model):
         values = gtsam.Values()
         assert model.insert(values, xi)
         np.testing.assert_allclose(model.twist(values)[0], model.project(xi), atol=1e-12)
+
+
+@pytest.mark.parametrize("model", [factors.RevoluteModel(), factors.PrismaticModel()], ids=lambda m: m.joint_type)
+def test_compressed_affordance_factor_has_the_full_factors_error_and_normal_equations(model):
+    """The (m + 1)-row factor handed to GTSAM carries exactly |r|^2, J^T J and J^T r of the 3N-row residual."""
+    T_world_B = random_pose().matrix()
+    n = 50
+    data = factors.AffordanceData.from_world(
+        T_world_B, RNG.normal(size=(n, 3)), 0.05 * RNG.normal(size=(n, 3)), RNG.uniform(0.01, 0.1, (n, 3))
+    )
+    key_scale = gtsam.symbol("c", 0)
+    values = gtsam.Values()
+    model.insert(values, RNG.normal(size=6))
+    values.insert(key_scale, np.array([0.2]))
+    fac = factors.affordance_factor(model, key_scale, data)
+    xi, J_model = model.twist(values)
+    scale = np.exp(0.2)
+    r, J_xi, J_scale = data.residual(xi, scale, want_jacobian=True)
+    J = np.hstack([J_xi @ Jm for Jm in J_model] + [J_scale * scale])  # columns: variables, log scale
+    assert fac.error(values) == pytest.approx(0.5 * r @ r, rel=1e-10)
+    Ab = fac.linearize(values).jacobian()  # (A, b) with the linear model |A delta - b|^2
+    A, b = Ab[0], Ab[1]
+    np.testing.assert_allclose(A.T @ A, J.T @ J, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(A.T @ b, -J.T @ r, rtol=1e-8, atol=1e-8)
+    assert b @ b == pytest.approx(r @ r, rel=1e-8)
