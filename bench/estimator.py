@@ -14,17 +14,19 @@ at the true grasp-point positions -- how well an estimate made after a little mo
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import tyro
 from tqdm import tqdm
 
 from bench import synthetic
-from pipeline import screw
+from pipeline import factors, screw
 from pipeline.estimator import ArticulationEstimator
 
 RESULTS = Path(__file__).parent / "results"
@@ -66,6 +68,56 @@ def bench_solve(n_points: int, repeats: int, rng) -> dict:
         times.append(time.perf_counter() - t0)
     ms = np.array(times) * 1e3
     return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
+
+
+def _per_point_factor(model, key_log_scale: int, point: factors.AffordanceData) -> gtsam.CustomFactor:
+    """The paper's per-point affordance factor: one 3-row factor per point (the baseline the stacked one beats)."""
+
+    def error(this, values, jacobians):
+        xi, J_model = model.twist(values)
+        scale = math.exp(values.atVector(key_log_scale)[0])
+        if jacobians is None:
+            return point.residual(xi, scale)[0]
+        r, J = point.residual_and_jacobian(xi, scale, np.hstack(J_model))
+        col = 0
+        for i, Jm in enumerate(J_model):
+            jacobians[i] = J[:, col : col + Jm.shape[1]].copy()
+            col += Jm.shape[1]
+        jacobians[len(J_model)] = J[:, -1:] * scale
+        return r
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3), [*model.keys, key_log_scale], error)
+
+
+def bench_stacked_vs_per_point(n_points: int, repeats: int, rng) -> dict:
+    """Same-run baseline: LM on the revolute hypothesis' vision graph with the stacked affordance factor against
+    the same graph built from n_points separate per-point factors, from the same start."""
+    joint = synthetic.cabinet_joints()[0]
+    key_c = gtsam.symbol("c", 0)
+    out = {"stacked": [], "per_point": []}
+    for _ in tqdm(range(repeats), desc=f"stacked vs per-point N={n_points}", file=sys.stderr, leave=False):
+        pts, flow, std = vision_case(joint, n_points, rng)
+        data = factors.AffordanceData.from_world(joint.T_world_base, pts, flow, std)
+        model = factors.RevoluteModel()
+        graphs = {"stacked": gtsam.NonlinearFactorGraph(), "per_point": gtsam.NonlinearFactorGraph()}
+        for graph in graphs.values():
+            for fac in model.prior_factors(10.0):
+                graph.add(fac)
+            graph.add(gtsam.PriorFactorVector(key_c, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, 0.25)))
+        graphs["stacked"].add(factors.affordance_factor(model, key_c, data))
+        for i in range(n_points):
+            one = factors.AffordanceData(
+                data.points_B[i : i + 1], data.flow_world[i : i + 1], data.inv_std_world[i : i + 1], data.R_world_B
+            )
+            graphs["per_point"].add(_per_point_factor(model, key_c, one))
+        start = gtsam.Values()
+        model.insert(start, screw.to_gtsam_order(joint.twist_B) + rng.normal(0, 0.1, 6))
+        start.insert(key_c, np.zeros(1))
+        for name, graph in graphs.items():
+            t0 = time.perf_counter()
+            gtsam.LevenbergMarquardtOptimizer(graph, start, gtsam.LevenbergMarquardtParams()).optimize()
+            out[name].append((time.perf_counter() - t0) * 1e3)
+    return {name: float(np.median(v)) for name, v in out.items()}
 
 
 def bench_update(k_max: int, n_joints: int, rng) -> dict:
@@ -190,6 +242,8 @@ def main(args: Args) -> None:
     for n in (200, 500, 1000):
         solve[n] = bench_solve(n, repeats, rng)
         log(f"solve N={n}: {solve[n]}  (paper: average {PAPER_SOLVE_S[n][0]} s, worst {PAPER_SOLVE_S[n][1]} s)")
+    baseline = bench_stacked_vs_per_point(1000, 3 if args.quick else 5, rng)
+    log(f"LM on the vision graph, N=1000, stacked vs per-point factors [ms]: {baseline}")
     update = bench_update(k_max, update_joints, rng)
     log(f"online update: {update}")
     hg = bench_hand_guiding(trials, rng)
@@ -209,6 +263,8 @@ def main(args: Args) -> None:
         "solve_ms_median_n1000": solve[1000]["median"],
         "solve_ms_p95_n1000": solve[1000]["p95"],
         "solve_ms_max_n1000": solve[1000]["max"],
+        "lm_ms_stacked_n1000": baseline["stacked"],
+        "lm_ms_per_point_n1000": baseline["per_point"],
         "update_ms_median_k200": last_bin["median"],
         "update_ms_max_k200": last_bin["max"],
         "tangent_sim_0p5deg": rev_mean[0.5],
@@ -241,6 +297,10 @@ def write_table(solve, update, rev_mean, pri_mean, hg, summary, path: Path) -> N
             f"{PAPER_SOLVE_S[n][1]} |"
         )
     lines += [
+        "",
+        f"Baseline in the same run: Levenberg-Marquardt on the revolute hypothesis' vision graph at N = 1000 takes "
+        f"{summary['lm_ms_stacked_n1000']:.1f} ms with the stacked affordance factor and "
+        f"{summary['lm_ms_per_point_n1000']:.0f} ms with 1000 per-point factors (medians).",
         "",
         "## Online update (add_kinematic + solve), 500-point vision prior in the graph, pooled over joints",
         "",
