@@ -172,6 +172,16 @@ def inverse_transform(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a rigid transform (4, 4) for twists (v, omega): a twist in frame b, expressed in a, is
+    ``adjoint(T_a_b) @ xi_b`` (v_a = R v_b + p x R omega_b, omega_a = R omega_b)."""
+    R, p = T[:3, :3], T[:3, 3]
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3], Ad[3:, 3:] = R, R
+    Ad[:3, 3:] = hat3(p) @ R
+    return Ad
+
+
 def check_rigid_transform(T: np.ndarray, name: str, tol: float = 1e-6) -> np.ndarray:
     """Return ``T`` as float64 (4, 4), or raise ``ValueError`` naming ``name`` if it is not a rigid transform."""
     T = np.asarray(T, dtype=np.float64)

@@ -1,0 +1,316 @@
+"""Motion generation (paper section "Motion Generation"): arm kinematics in CasADi and differential IK as a QP.
+
+- :class:`ArmKinematics` builds the forward kinematics ``T_world_ee(q)`` and the geometric Jacobian of a serial
+  revolute chain from a URDF (the KUKA LBR iiwa 14 that the ``pybullet`` package ships, by default), as CasADi
+  functions.
+- :class:`DifferentialIK` solves, per control step, the paper's QP over ``x = (q_dot, s)``: minimise
+  ``1/2 (w_q |q_dot|^2 + w_s |s|^2)`` subject to ``J q_dot + s = v_task`` and joint position and velocity bounds,
+  with proxsuite. The slack s keeps the QP feasible when the task is not; its size is the evidence when a target
+  is unreachable (:class:`UnreachableTargetError`).
+- :func:`track_screw` follows ``T_world_A(theta_t) = T_world_B exp(hat(xi) theta_t)`` with
+  ``theta_{t+1} = theta_t + g_v dt`` (the opening motion for a given twist).
+
+Frames: world = robot base (URDF root link), ee = the tool frame (link 7 composed with ``tool_offset``).
+Twists, where they appear, are (v, omega) as in :mod:`pipeline.screw`.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import proxsuite
+
+from pipeline import screw
+
+# KUKA LBR iiwa 14 R820 joint speed limits [rad/s] (datasheet: 85, 85, 100, 75, 130, 135, 135 deg/s); the URDF's
+# own velocity="10" is not a real limit.
+IIWA14_VELOCITY_LIMITS = np.deg2rad([85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0])
+
+
+def default_iiwa_urdf() -> Path:
+    """Path of the KUKA LBR iiwa URDF in the installed ``pybullet`` package (loaded at run time, never copied)."""
+    try:
+        import pybullet_data
+    except ImportError as err:
+        raise FileNotFoundError("the iiwa URDF comes with the pybullet package: pip install pybullet") from err
+    path = Path(pybullet_data.getDataPath()) / "kuka_iiwa" / "model.urdf"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing from the installed pybullet package; reinstall pybullet")
+    return path
+
+
+class MotionError(RuntimeError):
+    """Base class of motion-generation failures; each carries its evidence."""
+
+
+class IKInfeasibleError(MotionError):
+    """The QP solver did not reach a solution. ``status`` is proxsuite's status; ``q`` the configuration."""
+
+    def __init__(self, status: str, q: np.ndarray) -> None:
+        super().__init__(f"the IK QP was not solved (proxsuite status {status}) at q = {np.round(q, 4).tolist()}")
+        self.status, self.q = status, q
+
+
+class UnreachableTargetError(MotionError):
+    """The target pose stays out of reach: the pose error after convergence exceeds the tolerance.
+
+    ``position_error`` [m] and ``rotation_error`` [rad] are what remained; ``q`` is where the arm ended; ``limited``
+    lists the joints at a position limit, the usual reason."""
+
+    def __init__(self, position_error: float, rotation_error: float, q: np.ndarray, limited: list[int]) -> None:
+        super().__init__(
+            f"target out of reach: {position_error * 1e3:.1f} mm and {np.degrees(rotation_error):.2f} deg remain "
+            f"after convergence; joints at a limit: {limited or 'none'}"
+        )
+        self.position_error, self.rotation_error, self.q, self.limited = position_error, rotation_error, q, limited
+
+
+@dataclass(frozen=True)
+class _Joint:
+    origin: np.ndarray  # (4, 4) parent link -> joint frame at q = 0
+    axis: np.ndarray  # (3,) unit, in the joint frame
+    lower: float  # [rad]
+    upper: float  # [rad]
+
+
+def _rpy_xyz(element: ET.Element | None) -> np.ndarray:
+    T = np.eye(4)
+    if element is None:
+        return T
+    roll, pitch, yaw = (float(v) for v in element.get("rpy", "0 0 0").split())
+    T[:3, 3] = [float(v) for v in element.get("xyz", "0 0 0").split()]
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    T[:3, :3] = Rz @ Ry @ Rx  # URDF: fixed-axis roll, then pitch, then yaw
+    return T
+
+
+def _chain_from_urdf(path: Path, tip_link: str) -> list[_Joint]:
+    root = ET.parse(path).getroot()
+    by_child = {j.find("child").get("link"): j for j in root.findall("joint")}
+    chain, link = [], tip_link
+    while link in by_child:
+        joint = by_child[link]
+        if joint.get("type") == "revolute":
+            limit = joint.find("limit")
+            axis = np.array([float(v) for v in joint.find("axis").get("xyz").split()])
+            chain.append(
+                _Joint(
+                    _rpy_xyz(joint.find("origin")),
+                    axis / np.linalg.norm(axis),
+                    float(limit.get("lower")),
+                    float(limit.get("upper")),
+                )
+            )
+        elif joint.get("type") == "fixed":
+            chain.append(_Joint(_rpy_xyz(joint.find("origin")), np.zeros(3), 0.0, 0.0))
+        else:
+            raise ValueError(
+                f"{path}: joint {joint.get('name')} has type {joint.get('type')}; only revolute and "
+                "fixed joints are supported"
+            )
+        link = joint.find("parent").get("link")
+    if not chain:
+        raise ValueError(f"{path}: no joint leads to link {tip_link!r}")
+    return chain[::-1]
+
+
+def _rotation_about(axis: np.ndarray, angle) -> ca.SX:
+    """CasADi rotation matrix about a fixed unit axis (Rodrigues)."""
+    K = ca.SX(screw.hat3(axis))
+    return ca.SX.eye(3) + ca.sin(angle) * K + (1 - ca.cos(angle)) * (K @ K)
+
+
+class ArmKinematics:
+    """Forward kinematics and geometric Jacobian of a revolute chain, from its URDF, as CasADi functions."""
+
+    def __init__(
+        self, urdf_path: Path | None = None, tip_link: str = "lbr_iiwa_link_7", tool_offset: np.ndarray | None = None
+    ) -> None:
+        """``tool_offset`` (4, 4) is the tool frame in the tip link's frame (default: identity)."""
+        self.urdf_path = Path(urdf_path) if urdf_path is not None else default_iiwa_urdf()
+        chain = _chain_from_urdf(self.urdf_path, tip_link)
+        moving = [j for j in chain if j.axis.any()]
+        self.dof = len(moving)
+        self.lower = np.array([j.lower for j in moving])  # [rad]
+        self.upper = np.array([j.upper for j in moving])  # [rad]
+        T_tool = np.eye(4) if tool_offset is None else screw.check_rigid_transform(tool_offset, "tool_offset")
+        q = ca.SX.sym("q", self.dof)
+        R, p = ca.SX.eye(3), ca.SX.zeros(3)
+        axes_world, origins_world, i = [], [], 0
+        for joint in chain:
+            p = p + R @ ca.SX(joint.origin[:3, 3])
+            R = R @ ca.SX(joint.origin[:3, :3])
+            if joint.axis.any():
+                axes_world.append(R @ ca.SX(joint.axis))
+                origins_world.append(p)
+                R = R @ _rotation_about(joint.axis, q[i])
+                i += 1
+        p_ee = p + R @ ca.SX(T_tool[:3, 3])
+        R_ee = R @ ca.SX(T_tool[:3, :3])
+        J = ca.vertcat(
+            ca.horzcat(*[ca.cross(a, p_ee - o) for a, o in zip(axes_world, origins_world, strict=True)]),
+            ca.horzcat(*axes_world),
+        )  # rows: linear velocity, angular velocity, both in the world frame
+        T = ca.vertcat(ca.horzcat(R_ee, p_ee), ca.DM([[0, 0, 0, 1]]))
+        self._fk = ca.Function("T_world_ee", [q], [T])
+        self._jac = ca.Function("J_world", [q], [J])
+
+    def _check_q(self, q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.dof,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q must be a finite ({self.dof},) joint vector [rad], got {q!r}")
+        return q
+
+    def T_world_ee(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4) tool pose in the world (robot base) frame for joint angles q (dof,) [rad]."""
+        return np.asarray(self._fk(self._check_q(q)))
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        """(6, dof) geometric Jacobian: rows (v, omega) of the tool frame's origin, world frame."""
+        return np.asarray(self._jac(self._check_q(q)))
+
+
+def pose_error(T_world_ee: np.ndarray, T_world_target: np.ndarray) -> np.ndarray:
+    """(6,) (position error [m], rotation error [rad] as a rotation vector), both in the world frame."""
+    e_p = T_world_target[:3, 3] - T_world_ee[:3, 3]
+    R_err = T_world_target[:3, :3] @ T_world_ee[:3, :3].T
+    T = np.eye(4)
+    T[:3, :3] = R_err
+    return np.concatenate([e_p, screw.log(T)[3:]])
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """Differential-IK QP settings."""
+
+    dt: float = 1 / 240
+    """[s] control period: the velocity command is integrated over this."""
+    task_gain: float = 20.0
+    """[1/s] desired task velocity = task_gain * pose error."""
+    velocity_limits: np.ndarray = field(default_factory=lambda: IIWA14_VELOCITY_LIMITS.copy())
+    """(dof,) [rad/s] joint speed limits."""
+    limit_margin: float = 0.02
+    """[rad] kept from each joint position limit."""
+    joint_velocity_weight: float = 1e-3
+    """[1] weight of |q_dot|^2 (damping; keeps the QP strictly convex near singularities)."""
+    slack_weight: float = 1e4
+    """[1] weight of |s|^2: the task is met whenever the bounds allow."""
+    rotation_weight: float = 0.3
+    """[m/rad] scales the rotation rows of the task against the position rows."""
+    posture_weight: float = 1e-2
+    """[1] weight of the secondary task q_dot = posture_gain (q_rest - q): keeps the redundant 7th degree of
+    freedom away from the joint limits it otherwise drifts into."""
+    posture_gain: float = 2.0
+    """[1/s] gain of the posture task."""
+    q_rest: np.ndarray | None = None
+    """(dof,) [rad] posture the null space is pulled to; default the middle of the joint ranges."""
+
+
+class DifferentialIK:
+    """One QP per control step over (q_dot, slack), solved with proxsuite; build once, solve many times."""
+
+    def __init__(self, kinematics: ArmKinematics, config: IKConfig | None = None) -> None:
+        self.kin = kinematics
+        self.config = config if config is not None else IKConfig()
+        n = kinematics.dof
+        self._qp = proxsuite.proxqp.dense.QP(n + 6, 6, n)
+        self._initialised = False
+        c = self.config
+        self._H = np.diag(np.r_[np.full(n, c.joint_velocity_weight + c.posture_weight), np.full(6, c.slack_weight)])
+        self._q_rest = (kinematics.lower + kinematics.upper) / 2 if c.q_rest is None else np.asarray(c.q_rest, float)
+        self._C = np.hstack([np.eye(n), np.zeros((n, 6))])
+        self._row_scale = np.r_[np.ones(3), np.full(3, c.rotation_weight)]
+
+    def step(
+        self, q: np.ndarray, T_world_target: np.ndarray, target_velocity: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Joint velocity (dof,) [rad/s] toward the target (4, 4) and the slack (6,) the task needed.
+
+        ``target_velocity`` (6,) is the target's own motion (velocity of its origin [m/s], angular velocity
+        [rad/s], world frame), fed forward so a moving target is tracked without lag."""
+        c, n = self.config, self.kin.dof
+        q = self.kin._check_q(q)
+        error = pose_error(self.kin.T_world_ee(q), T_world_target)
+        feedforward = np.zeros(6) if target_velocity is None else np.asarray(target_velocity, float)
+        A = np.hstack([self.kin.jacobian(q) * self._row_scale[:, None], np.eye(6)])
+        b = (c.task_gain * error + feedforward) * self._row_scale
+        g = np.zeros(n + 6)
+        g[:n] = -c.posture_weight * c.posture_gain * (self._q_rest - q)
+        lower = np.maximum(-c.velocity_limits, (self.kin.lower + c.limit_margin - q) / c.dt)
+        upper = np.minimum(c.velocity_limits, (self.kin.upper - c.limit_margin - q) / c.dt)
+        lower = np.minimum(lower, upper)  # a joint already past its margin may only move back
+        if not self._initialised:
+            self._qp.init(self._H, g, A, b, self._C, lower, upper)
+            self._initialised = True
+        else:
+            self._qp.update(g=g, A=A, b=b, l=lower, u=upper)
+        self._qp.solve()
+        status = self._qp.results.info.status
+        if status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+            raise IKInfeasibleError(str(status), q)
+        x = self._qp.results.x
+        return x[:n].copy(), x[n:].copy()
+
+    def solve(
+        self,
+        q0: np.ndarray,
+        T_world_target: np.ndarray,
+        max_steps: int = 2000,
+        position_tol: float = 1e-4,
+        rotation_tol: float = 1e-3,
+    ) -> np.ndarray:
+        """Iterate :meth:`step` from q0 until the pose error is within tolerance ([m], [rad]); returns q.
+
+        Raises :class:`UnreachableTargetError` when the iterations stop making progress short of the tolerance."""
+        q = self.kin._check_q(q0).copy()
+        best = np.inf
+        for _ in range(max_steps):
+            e = pose_error(self.kin.T_world_ee(q), T_world_target)
+            e_p, e_r = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+            if e_p < position_tol and e_r < rotation_tol:
+                return q
+            q_dot, _ = self.step(q, T_world_target)
+            q = q + q_dot * self.config.dt
+            total = e_p + self.config.rotation_weight * e_r
+            if np.linalg.norm(q_dot) < 1e-6 and total >= best - 1e-9:
+                break
+            best = min(best, total)
+        e = pose_error(self.kin.T_world_ee(q), T_world_target)
+        limited = [
+            int(i)
+            for i in np.flatnonzero(
+                (q <= self.kin.lower + self.config.limit_margin + 1e-6)
+                | (q >= self.kin.upper - self.config.limit_margin - 1e-6)
+            )
+        ]
+        raise UnreachableTargetError(float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:])), q, limited)
+
+
+def track_screw(
+    ik: DifferentialIK, q0: np.ndarray, T_world_base: np.ndarray, twist: np.ndarray, theta_end: float, speed: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Follow ``T_world_A(theta) = T_world_base exp(hat(twist) theta)`` from theta = 0 to ``theta_end`` with
+    ``theta_{t+1} = theta_t + speed dt`` ([rad/s] or [m/s]); one QP step per control period.
+
+    Returns (q trajectory (T, dof), theta (T,), tool pose error (T, 6) against the target)."""
+    q = ik.kin._check_q(q0).copy()
+    dt = ik.config.dt
+    n_steps = int(np.ceil(abs(theta_end) / (speed * dt)))
+    thetas = np.linspace(0.0, theta_end, n_steps + 1)
+    qs, errors = [q.copy()], [pose_error(ik.kin.T_world_ee(q), T_world_base)]
+    twist_world = screw.adjoint(T_world_base) @ np.asarray(twist, float) * np.sign(theta_end) * speed  # (v, w)
+    for theta in thetas[1:]:
+        target = T_world_base @ screw.exp(twist, theta)
+        v_origin = twist_world[:3] + np.cross(twist_world[3:], target[:3, 3])  # velocity of the target's origin
+        q_dot, _ = ik.step(q, target, np.concatenate([v_origin, twist_world[3:]]))
+        q = q + q_dot * dt
+        qs.append(q.copy())
+        errors.append(pose_error(ik.kin.T_world_ee(q), target))
+    return np.array(qs), thetas, np.array(errors)
