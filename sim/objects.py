@@ -1,0 +1,173 @@
+"""Procedural articulated objects with ground truth, built in SAPIEN (PartNet-Mobility cannot be downloaded here).
+
+An object is described by an :class:`ObjectSpec` in its own frame O: origin on the floor below the middle of
+its front face, +x out of the front (toward whoever opens it), +z up, +y to the opener's right. Each moving part
+(:class:`PartSpec`) carries its joint's ground truth -- type, axis, a point on it, limits -- from which
+:meth:`PartSpec.twist_world` gives the paper's screw in any frame. :func:`build` turns a spec into a SAPIEN
+articulation and returns the handles the world needs (link of each part, its joint index).
+
+So far: the paper's ambiguous cabinet (:func:`ambiguous_cabinet`). The randomised families of the simulated-world
+issue (doors hinged left/right/top/bottom, drawers, sliding doors, fridges, microwaves) are still to come.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from pipeline import screw
+
+Box = tuple[tuple[float, float, float], tuple[float, float, float]]  # (centre, half size) [m] in frame O
+
+
+@dataclass(frozen=True)
+class PartSpec:
+    """One moving part: a panel with a handle on a one-degree-of-freedom joint to the object's base."""
+
+    name: str
+    joint_type: Literal["revolute", "prismatic"]
+    axis_O: tuple[float, float, float]
+    """Unit joint axis in O, signed so that positive motion opens the part."""
+    point_O: tuple[float, float, float]
+    """[m] a point on a revolute axis (ignored for prismatic joints)."""
+    limits: tuple[float, float]
+    """[rad or m] joint range; 0 is closed."""
+    panel: Box
+    handle: Box
+    friction: float = 0.0
+    """[N m or N] joint friction."""
+    damping: float = 1.0
+    """[N m s/rad or N s/m] joint damping."""
+
+    @property
+    def handle_center_O(self) -> np.ndarray:
+        return np.array(self.handle[0], dtype=np.float64)
+
+    def twist_O(self) -> np.ndarray:
+        """(6,) normalised twist (v, omega) in frame O at the closed configuration."""
+        point = None if self.joint_type == "prismatic" else np.array(self.point_O, dtype=np.float64)
+        return screw.twist_from_joint(self.joint_type, np.array(self.axis_O, dtype=np.float64), point)
+
+    def twist_in(self, T_frame_O: np.ndarray) -> np.ndarray:
+        """(6,) the part's twist expressed in another frame (say the grasp frame B): adjoint(T_frame_O) xi_O."""
+        return screw.adjoint(T_frame_O) @ self.twist_O()
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """A base made of boxes plus moving parts, in frame O."""
+
+    name: str
+    base: list[Box]
+    parts: list[PartSpec]
+    color: tuple[float, float, float] = (0.55, 0.4, 0.3)
+    handle_color: tuple[float, float, float] = (0.15, 0.15, 0.15)
+    part_colors: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+def ambiguous_cabinet(width: float = 0.8, height: float = 0.8, depth: float = 0.45, gap: float = 0.004) -> ObjectSpec:
+    """The paper's first figure: four closed doors that look alike, with identical centred handles.
+
+    Index 0 top left, hinged on its left edge; 1 top right, hinged on its right edge; 2 bottom left, a drawer;
+    3 bottom right, a door sliding sideways (toward the middle, in front of the left half's frame).
+    "Left" is the opener's left (-y). Sizes [m].
+    """
+    wall = 0.02
+    door_w, door_h, door_t = width / 2 - gap, height / 2 - gap, 0.018
+    half = (door_t / 2, door_w / 2, door_h / 2)
+    handle_half = (0.015, 0.06, 0.012)  # a horizontal bar, the same on every door
+    base = [
+        ((-depth / 2, 0.0, wall / 2), (depth / 2, width / 2, wall / 2)),  # floor
+        ((-depth / 2, 0.0, height - wall / 2), (depth / 2, width / 2, wall / 2)),  # top
+        ((-depth / 2, -width / 2 + wall / 2, height / 2), (depth / 2, wall / 2, height / 2)),  # left side
+        ((-depth / 2, width / 2 - wall / 2, height / 2), (depth / 2, wall / 2, height / 2)),  # right side
+        ((-depth + wall / 2, 0.0, height / 2), (wall / 2, width / 2, height / 2)),  # back
+        ((-depth / 2, 0.0, height / 2), (depth / 2, wall / 2, wall / 2)),  # middle cross
+    ]
+    parts = []
+    for index, (name, joint, axis, point, limits) in enumerate(
+        [
+            # the free edge swings out toward +x: about -z for a left hinge, +z for a right one
+            ("top left, hinged left", "revolute", (0, 0, -1.0), (0.0, -width / 2, 0.0), (0.0, np.pi / 2)),
+            ("top right, hinged right", "revolute", (0, 0, 1.0), (0.0, width / 2, 0.0), (0.0, np.pi / 2)),
+            ("bottom left, drawer", "prismatic", (1.0, 0, 0), (0.0, 0.0, 0.0), (0.0, 0.3)),
+            ("bottom right, sliding", "prismatic", (0, -1.0, 0), (0.0, 0.0, 0.0), (0.0, 0.3)),
+        ]
+    ):
+        left, top = index in (0, 2), index < 2
+        y = -width / 4 if left else width / 4
+        z = 3 * height / 4 if top else height / 4
+        x = door_t / 2 + (door_t + 0.002 if index == 3 else 0.0)  # the sliding door runs on an outer track
+        panel = ((x, y, z), half)
+        handle = ((x + door_t / 2 + handle_half[0], y, z), handle_half)
+        if joint == "revolute":  # hinge on the door's outer vertical edge, in the door's plane
+            edge = -1 if index == 0 else 1
+            point = (x, y + edge * door_w / 2, z)
+        parts.append(PartSpec(name, joint, axis, point, limits, panel, handle))
+    return ObjectSpec("ambiguous cabinet", base, parts)
+
+
+def build(scene, spec: ObjectSpec, T_world_O: np.ndarray):
+    """Build ``spec`` as a fixed-base SAPIEN articulation at pose ``T_world_O`` (4, 4).
+
+    Returns ``(articulation, part_links)``: the SAPIEN articulation and, per part, its link (same order as
+    ``spec.parts``; its active joint has the same index)."""
+    import sapien
+
+    T_world_O = screw.check_rigid_transform(T_world_O, "T_world_O")
+    builder = scene.create_articulation_builder()
+    base = builder.create_link_builder()
+    base.set_name(f"{spec.name}: base")
+    for centre, half in spec.base:
+        base.add_box_collision(sapien.Pose(centre), half)
+        base.add_box_visual(sapien.Pose(centre), half, material=spec.color)
+    for i, part in enumerate(spec.parts):
+        link = builder.create_link_builder(base)
+        link.set_name(f"{spec.name}: {part.name}")
+        axis = np.array(part.axis_O, dtype=np.float64)
+        origin = np.array(part.point_O if part.joint_type == "revolute" else part.panel[0], dtype=np.float64)
+        joint_pose = sapien.Pose(origin, _quat_x_to(axis))  # SAPIEN joints move along/about their frame's x
+        link.set_joint_name(f"joint {i}: {part.name}")
+        # the part's link frame is the joint frame at the closed configuration
+        link.set_joint_properties(
+            part.joint_type, [list(part.limits)], joint_pose, sapien.Pose(), part.friction, part.damping
+        )
+        T_joint = np.eye(4)
+        T_joint[:3, :3], T_joint[:3, 3] = _rotation_x_to(axis), origin
+        T_link_O = screw.inverse_transform(T_joint)
+        color = spec.part_colors[i] if i < len(spec.part_colors) else spec.color
+        for (centre, half), material in ((part.panel, color), (part.handle, spec.handle_color)):
+            pose = sapien.Pose(T_link_O[:3, :3] @ np.array(centre) + T_link_O[:3, 3], _quat_of(T_link_O[:3, :3]))
+            link.add_box_collision(pose, half)
+            link.add_box_visual(pose, half, material=material)
+    articulation = builder.build(fix_root_link=True)
+    articulation.set_root_pose(sapien.Pose(T_world_O[:3, 3], _quat_of(T_world_O[:3, :3])))
+    links = {link.get_name(): link for link in articulation.get_links()}
+    return articulation, [links[f"{spec.name}: {p.name}"] for p in spec.parts]
+
+
+def _rotation_x_to(axis: np.ndarray) -> np.ndarray:
+    """A rotation whose x axis is ``axis``."""
+    x = axis / np.linalg.norm(axis)
+    helper = np.array([0.0, 0, 1]) if abs(x[2]) < 0.9 else np.array([0.0, 1, 0])
+    y = np.cross(helper, x)
+    y /= np.linalg.norm(y)
+    return np.column_stack([x, y, np.cross(x, y)])
+
+
+def _quat_x_to(axis: np.ndarray) -> np.ndarray:
+    return _quat_of(_rotation_x_to(axis))
+
+
+def _quat_of(R: np.ndarray) -> np.ndarray:
+    """wxyz quaternion of a rotation matrix (SAPIEN's order)."""
+    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
+    y = np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
+    z = np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
+    x = np.copysign(x, R[2, 1] - R[1, 2])
+    y = np.copysign(y, R[0, 2] - R[2, 0])
+    z = np.copysign(z, R[1, 0] - R[0, 1])
+    return np.array([w, x, y, z])
