@@ -12,6 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline import screw
+from pipeline.motion import grasp_frame
 
 FLOW_THETA = 0.05  # [rad or m] the flow label step (DESIGN.md)
 
@@ -68,19 +69,6 @@ class SyntheticJoint:
         p_B = (points_world - t) @ R
         E = screw.exp(self.twist_B, FLOW_THETA)
         return (p_B @ E[:3, :3].T + E[:3, 3] - p_B) @ R.T
-
-
-def grasp_frame(position: np.ndarray, approach_world: np.ndarray | None = None) -> np.ndarray:
-    """(4, 4) grasp frame at ``position`` whose z axis is the approach direction (default +x, the gripper
-    pointing from the robot at the part)."""
-    approach_world = np.array([1.0, 0, 0]) if approach_world is None else np.asarray(approach_world, float)
-    z = approach_world / np.linalg.norm(approach_world)
-    x = np.cross([0.0, 0, 1], z) if abs(z[2]) < 0.9 else np.array([1.0, 0, 0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
-    T[:3, 3] = position
-    return T
 
 
 def joint_in_world(T_world_base: np.ndarray, joint_type: str, axis_world, point_world=None, name="") -> SyntheticJoint:

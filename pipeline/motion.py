@@ -177,6 +177,19 @@ class ArmKinematics:
         return np.asarray(self._jac(self._check_q(q)))
 
 
+def grasp_frame(position: np.ndarray, approach_world: np.ndarray | None = None) -> np.ndarray:
+    """(4, 4) grasp frame B at ``position``: the paper's predetermined grasp orientation, the tool's z axis along
+    the approach direction (default +x, from the robot toward the part), x horizontal."""
+    approach_world = np.array([1.0, 0, 0]) if approach_world is None else np.asarray(approach_world, float)
+    z = approach_world / np.linalg.norm(approach_world)
+    x = np.cross([0.0, 0, 1], z) if abs(z[2]) < 0.9 else np.array([1.0, 0, 0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = position
+    return T
+
+
 def pose_error(T_world_ee: np.ndarray, T_world_target: np.ndarray) -> np.ndarray:
     """(6,) (position error [m], rotation error [rad] as a rotation vector), both in the world frame."""
     e_p = T_world_target[:3, 3] - T_world_ee[:3, 3]
@@ -210,7 +223,9 @@ class IKConfig:
     posture_gain: float = 2.0
     """[1/s] gain of the posture task."""
     q_rest: np.ndarray | None = None
-    """(dof,) [rad] posture the null space is pulled to; default the middle of the joint ranges."""
+    """(dof,) [rad] posture the null space is pulled to; default: where the current motion started (the q0 of
+    :meth:`DifferentialIK.solve` or :func:`track_screw`). The middle of the joint ranges would be the
+    stretched, singular candle pose of the iiwa."""
 
 
 class DifferentialIK:
@@ -224,9 +239,14 @@ class DifferentialIK:
         self._initialised = False
         c = self.config
         self._H = np.diag(np.r_[np.full(n, c.joint_velocity_weight + c.posture_weight), np.full(6, c.slack_weight)])
-        self._q_rest = (kinematics.lower + kinematics.upper) / 2 if c.q_rest is None else np.asarray(c.q_rest, float)
+        self._q_rest = None if c.q_rest is None else np.asarray(c.q_rest, float)
         self._C = np.hstack([np.eye(n), np.zeros((n, 6))])
         self._row_scale = np.r_[np.ones(3), np.full(3, c.rotation_weight)]
+
+    def start_motion(self, q0: np.ndarray) -> None:
+        """Begin a new motion at q0: unless a fixed q_rest is configured, q0 becomes the posture target."""
+        if self.config.q_rest is None:
+            self._q_rest = self.kin._check_q(q0).copy()
 
     def step(
         self, q: np.ndarray, T_world_target: np.ndarray, target_velocity: np.ndarray | None = None
@@ -242,6 +262,8 @@ class DifferentialIK:
         A = np.hstack([self.kin.jacobian(q) * self._row_scale[:, None], np.eye(6)])
         b = (c.task_gain * error + feedforward) * self._row_scale
         g = np.zeros(n + 6)
+        if self._q_rest is None:
+            self.start_motion(q)
         g[:n] = -c.posture_weight * c.posture_gain * (self._q_rest - q)
         lower = np.maximum(-c.velocity_limits, (self.kin.lower + c.limit_margin - q) / c.dt)
         upper = np.minimum(c.velocity_limits, (self.kin.upper - c.limit_margin - q) / c.dt)
@@ -270,6 +292,7 @@ class DifferentialIK:
 
         Raises :class:`UnreachableTargetError` when the iterations stop making progress short of the tolerance."""
         q = self.kin._check_q(q0).copy()
+        self.start_motion(q)
         best = np.inf
         for _ in range(max_steps):
             e = pose_error(self.kin.T_world_ee(q), T_world_target)
@@ -301,6 +324,7 @@ def track_screw(
 
     Returns (q trajectory (T, dof), theta (T,), tool pose error (T, 6) against the target)."""
     q = ik.kin._check_q(q0).copy()
+    ik.start_motion(q)
     dt = ik.config.dt
     n_steps = int(np.ceil(abs(theta_end) / (speed * dt)))
     thetas = np.linspace(0.0, theta_end, n_steps + 1)

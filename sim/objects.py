@@ -36,8 +36,8 @@ class PartSpec:
     """[rad or m] joint range; 0 is closed."""
     panel: Box
     handle: Box
-    friction: float = 0.0
-    """[N m or N] joint friction."""
+    friction: float = 0.05
+    """[1] PhysX joint friction coefficient (stiction that scales with the joint's constraint force)."""
     damping: float = 1.0
     """[N m s/rad or N s/m] joint damping."""
 
@@ -126,26 +126,41 @@ def build(scene, spec: ObjectSpec, T_world_O: np.ndarray):
     for i, part in enumerate(spec.parts):
         link = builder.create_link_builder(base)
         link.set_name(f"{spec.name}: {part.name}")
-        axis = np.array(part.axis_O, dtype=np.float64)
-        origin = np.array(part.point_O if part.joint_type == "revolute" else part.panel[0], dtype=np.float64)
-        joint_pose = sapien.Pose(origin, _quat_x_to(axis))  # SAPIEN joints move along/about their frame's x
+        T_joint = part_link_in_O(part)  # SAPIEN joints move along/about their frame's x axis
         link.set_joint_name(f"joint {i}: {part.name}")
         # the part's link frame is the joint frame at the closed configuration
         link.set_joint_properties(
-            part.joint_type, [list(part.limits)], joint_pose, sapien.Pose(), part.friction, part.damping
+            part.joint_type, [list(part.limits)], _sapien_pose(T_joint), sapien.Pose(), part.friction, part.damping
         )
-        T_joint = np.eye(4)
-        T_joint[:3, :3], T_joint[:3, 3] = _rotation_x_to(axis), origin
         T_link_O = screw.inverse_transform(T_joint)
         color = spec.part_colors[i] if i < len(spec.part_colors) else spec.color
         for (centre, half), material in ((part.panel, color), (part.handle, spec.handle_color)):
-            pose = sapien.Pose(T_link_O[:3, :3] @ np.array(centre) + T_link_O[:3, 3], _quat_of(T_link_O[:3, :3]))
+            T_shape = T_link_O.copy()
+            T_shape[:3, 3] = T_link_O[:3, :3] @ np.array(centre) + T_link_O[:3, 3]
+            pose = _sapien_pose(T_shape)
             link.add_box_collision(pose, half)
             link.add_box_visual(pose, half, material=material)
     articulation = builder.build(fix_root_link=True)
-    articulation.set_root_pose(sapien.Pose(T_world_O[:3, 3], _quat_of(T_world_O[:3, :3])))
+    for joint, part in zip(articulation.get_active_joints(), spec.parts, strict=True):
+        joint.set_friction(part.friction)  # the builder's friction argument does not reach the joint
+    articulation.set_root_pose(_sapien_pose(T_world_O))
     links = {link.get_name(): link for link in articulation.get_links()}
     return articulation, [links[f"{spec.name}: {p.name}"] for p in spec.parts]
+
+
+def part_link_in_O(part: PartSpec) -> np.ndarray:
+    """(4, 4) frame of a part's link (= its joint frame at the closed configuration) in O: x along the joint
+    axis, origin on the hinge line (revolute) or at the panel centre (prismatic)."""
+    T = np.eye(4)
+    T[:3, :3] = _rotation_x_to(np.array(part.axis_O, dtype=np.float64))
+    T[:3, 3] = part.point_O if part.joint_type == "revolute" else part.panel[0]
+    return T
+
+
+def _sapien_pose(T: np.ndarray):
+    import sapien
+
+    return sapien.Pose(T[:3, 3], _quat_of(T[:3, :3]))
 
 
 def _rotation_x_to(axis: np.ndarray) -> np.ndarray:
@@ -155,10 +170,6 @@ def _rotation_x_to(axis: np.ndarray) -> np.ndarray:
     y = np.cross(helper, x)
     y /= np.linalg.norm(y)
     return np.column_stack([x, y, np.cross(x, y)])
-
-
-def _quat_x_to(axis: np.ndarray) -> np.ndarray:
-    return _quat_of(_rotation_x_to(axis))
 
 
 def _quat_of(R: np.ndarray) -> np.ndarray:

@@ -1,0 +1,84 @@
+"""The small interface through which a controller sees the world -- implemented by ``sim.World``, and by a real
+robot driver the same way: command joint positions, advance one control period, read encoders, wrist wrench
+and the RGB-D camera, close or open the gripper.
+
+Frames: world = robot base. ``T_world_ee`` is the tool frame; wrenches are world-frame (force [N], torque [N m]
+about the tool origin) and are the reaction the grasped part exerts on the hand.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RGBDFrame:
+    """One camera frame."""
+
+    rgb: np.ndarray
+    """(H, W, 3) uint8 colour."""
+    depth: np.ndarray
+    """(H, W) float32 [m] distance along the optical axis; 0 where nothing was hit."""
+    intrinsics: np.ndarray
+    """(3, 3) pinhole K: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] [px]."""
+    T_world_camera: np.ndarray
+    """(4, 4) optical frame in the world: x right, y down, z forward (OpenCV convention)."""
+    segmentation: np.ndarray | None = None
+    """(H, W) int32 ground-truth ids (simulation only; None on a real camera)."""
+
+
+def backproject(frame: RGBDFrame, mask: np.ndarray | None = None) -> np.ndarray:
+    """World points (M, 3) [m] of the pixels with depth > 0 (and inside ``mask`` (H, W) bool, if given),
+    in row-major pixel order."""
+    depth = np.asarray(frame.depth, dtype=np.float64)
+    valid = depth > 0
+    if mask is not None:
+        if mask.shape != depth.shape:
+            raise ValueError(f"mask has shape {mask.shape}, the depth image {depth.shape}")
+        valid &= mask
+    v, u = np.nonzero(valid)
+    z = depth[v, u]
+    K = frame.intrinsics
+    points_camera = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    R, t = frame.T_world_camera[:3, :3], frame.T_world_camera[:3, 3]
+    return points_camera @ R.T + t
+
+
+class RobotInterface(abc.ABC):
+    """What a controller may do with a robot: the same calls drive the simulation and a real arm."""
+
+    @property
+    @abc.abstractmethod
+    def dt(self) -> float:
+        """[s] control period: one :meth:`step`."""
+
+    @abc.abstractmethod
+    def command_joints(self, q_target: np.ndarray) -> None:
+        """Set the joint-impedance target (dof,) [rad] applied from the next step on."""
+
+    @abc.abstractmethod
+    def step(self) -> None:
+        """Advance one control period."""
+
+    @abc.abstractmethod
+    def read_joints(self) -> np.ndarray:
+        """(dof,) [rad] measured joint positions (encoders)."""
+
+    @abc.abstractmethod
+    def read_wrench(self) -> np.ndarray:
+        """(6,) wrist wrench (force [N], torque [N m]), world frame: what the environment exerts on the hand."""
+
+    @abc.abstractmethod
+    def read_camera(self) -> RGBDFrame:
+        """The latest RGB-D frame of the fixed camera."""
+
+    @abc.abstractmethod
+    def close_gripper(self) -> bool:
+        """Grasp what is between the fingers; True if something is held."""
+
+    @abc.abstractmethod
+    def open_gripper(self) -> None:
+        """Release the grasp."""

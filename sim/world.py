@@ -1,0 +1,281 @@
+"""The SAPIEN world: a compliant KUKA LBR iiwa 14, an articulated object in reach, a fixed RGB-D camera.
+
+``World`` implements :class:`pipeline.robot_interface.RobotInterface`. Physics steps at ``1 / dt`` (240 Hz by
+default); the arm is joint-impedance controlled (drive stiffness and damping) with gravity compensation
+refreshed every step; encoders and the wrist wrench may carry Gaussian noise from a seeded generator. The
+grasp is a stiff 6-D drive between the tool frame and the handle it closes on (a finite drive strength is how
+slip can be simulated). Robot and object do not collide with each other: the grasp is their only contact,
+which keeps the arm from snagging door edges (the paper's simulated trials applied forces for the same reason).
+
+Frames: world = robot base; the floor is ``pedestal`` below it. Rendering needs a Vulkan device; on a machine
+without a GPU that is Mesa's lavapipe (scripts/setup.sh installs it), found through ``VK_ICD_FILENAMES``.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline import screw
+from pipeline.motion import ArmKinematics, default_iiwa_urdf
+from pipeline.robot_interface import RGBDFrame, RobotInterface
+from sim import objects
+
+TOOL_OFFSET = np.eye(4)
+TOOL_OFFSET[2, 3] = 0.126  # [m] the grasp point beyond link 7's frame: flange + a simple two-finger gripper
+Q_READY = np.array([0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0])  # [rad] elbow up, hand in front of the robot
+
+
+def _default_T_world_object() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.diag([-1.0, -1.0, 1.0])  # the object's front (+x of O) faces the robot
+    T[:3, 3] = [0.8, 0.0, -0.1]  # [m] on the floor, 10 cm below the robot's base (the robot is on a pedestal)
+    return T
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """A RealSense-D435-like colour + depth camera, fixed in the world."""
+
+    width: int = 640
+    height: int = 480
+    fx: float = 615.0  # [px]
+    fy: float = 615.0  # [px]
+    cx: float = 320.0  # [px]
+    cy: float = 240.0  # [px]
+    near: float = 0.1  # [m]
+    far: float = 4.0  # [m]
+    position: tuple[float, float, float] = (-0.1, 1.1, 1.05)  # [m] beside and above the robot, to its left
+    look_at: tuple[float, float, float] = (0.75, 0.0, 0.15)  # [m]
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Physics, control and sensing settings."""
+
+    dt: float = 1 / 240
+    """[s] physics and control period."""
+    stiffness: tuple[float, ...] = (1000.0, 1000.0, 800.0, 800.0, 400.0, 300.0, 200.0)
+    """[N m/rad] joint impedance stiffness."""
+    damping: tuple[float, ...] = (80.0, 80.0, 60.0, 60.0, 30.0, 20.0, 15.0)
+    """[N m s/rad] joint impedance damping."""
+    encoder_noise: float = 0.0
+    """[rad] std of the measured joint positions."""
+    wrench_noise: float = 0.0
+    """[N] std of each measured force component (torques: the same number in N m)."""
+    grasp_stiffness: float = 2e4
+    """[N/m] translational stiffness of the grasp drive."""
+    grasp_damping: float = 400.0
+    """[N s/m] translational damping of the grasp drive."""
+    grasp_rot_stiffness: float = 500.0
+    """[N m/rad] rotational stiffness of the grasp drive."""
+    grasp_rot_damping: float = 20.0
+    """[N m s/rad] rotational damping of the grasp drive."""
+    grasp_reach: float = 0.02
+    """[m] close_gripper holds a handle whose centre is this close to the tool point."""
+    pedestal: float = 0.1
+    """[m] height of the robot's base above the floor."""
+    T_world_object: np.ndarray = field(default_factory=_default_T_world_object)
+    """(4, 4) pose of the object's frame O (sim.objects) in the world."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    seed: int = 0
+    """Seed of the sensor noise."""
+
+
+def _use_lavapipe_if_no_icd_chosen() -> None:
+    if "VK_ICD_FILENAMES" not in os.environ:
+        found = sorted(glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"))
+        if found:
+            os.environ["VK_ICD_FILENAMES"] = found[0]
+
+
+def _matrix(pose) -> np.ndarray:
+    return np.asarray(pose.to_transformation_matrix(), dtype=np.float64)
+
+
+class World(RobotInterface):
+    """The simulated robot, object and camera."""
+
+    def __init__(self, spec: objects.ObjectSpec | None = None, config: WorldConfig | None = None) -> None:
+        _use_lavapipe_if_no_icd_chosen()
+        import sapien
+
+        self.config = config if config is not None else WorldConfig()
+        self.spec = spec if spec is not None else objects.ambiguous_cabinet(width=0.6, height=0.6)
+        c = self.config
+        try:
+            self.scene = sapien.Scene()
+        except RuntimeError as err:
+            raise RuntimeError(
+                f"SAPIEN found no Vulkan device ({err}). On a machine without a GPU install Mesa's lavapipe >= 24.3 "
+                "(bash scripts/setup.sh does: mesa-vulkan-drivers, from bookworm-backports on Debian 12) and set "
+                "VK_ICD_FILENAMES=/usr/share/vulkan/icd.d/lvp_icd.json"
+            ) from err
+        self.scene.set_timestep(c.dt)
+        self.scene.add_ground(-c.pedestal)
+        self.scene.set_ambient_light([0.5, 0.5, 0.5])
+        self.scene.add_directional_light([0.3, 0.2, -1.0], [0.8, 0.8, 0.8])
+        self.rng = np.random.default_rng(c.seed)
+        self.kinematics = ArmKinematics(tool_offset=TOOL_OFFSET)
+
+        loader = self.scene.create_urdf_loader()
+        loader.fix_root_link = True
+        self.robot = loader.load(str(default_iiwa_urdf()))
+        self._joints = self.robot.get_active_joints()
+        for joint, k, d in zip(self._joints, c.stiffness, c.damping, strict=True):
+            joint.set_drive_property(k, d, 1e4, "force")
+            joint.set_friction(0.0)  # the URDF's 0.05 is stiction we do not want
+        self._ee_link = self.robot.get_links()[-1]
+
+        self.object, self.part_links = objects.build(self.scene, self.spec, c.T_world_object)
+        for link in [*self.robot.get_links(), *self.object.get_links()]:
+            for shape in link.get_collision_shapes():
+                groups = shape.get_collision_groups()
+                groups[2] |= 2  # shapes sharing a bit in group 2 ignore each other: robot vs object, both ways
+                shape.set_collision_groups(groups)
+
+        self._camera = self.scene.add_camera("rgbd", c.camera.width, c.camera.height, 1.0, c.camera.near, c.camera.far)
+        self._camera.set_focal_lengths(c.camera.fx, c.camera.fy)
+        self._camera.set_principal_point(c.camera.cx, c.camera.cy)
+        self._camera.set_entity_pose(objects._sapien_pose(self._camera_entity_pose()))
+
+        self._grasp = None  # (drive, part index, pose of the tool frame in the part link)
+        self._q_target = Q_READY.copy()
+        self.time = 0.0  # [s]
+        self.robot.set_qpos(Q_READY)
+        self.command_joints(Q_READY)
+
+    # ---------------------------------------------------------------------------------------- RobotInterface
+    @property
+    def dt(self) -> float:
+        return self.config.dt
+
+    def command_joints(self, q_target: np.ndarray) -> None:
+        q_target = np.asarray(q_target, dtype=np.float64)
+        if q_target.shape != (7,) or not np.all(np.isfinite(q_target)):
+            raise ValueError(f"q_target must be a finite (7,) joint vector [rad], got {q_target!r}")
+        self._q_target = np.clip(q_target, self.kinematics.lower, self.kinematics.upper)
+        for joint, q in zip(self._joints, self._q_target, strict=True):
+            joint.set_drive_target(float(q))
+
+    def step(self) -> None:
+        # set_qf persists across steps: refresh the gravity (and Coriolis) compensation every step
+        self.robot.set_qf(self.robot.compute_passive_force(gravity=True, coriolis_and_centrifugal=True))
+        self.scene.step()
+        self.time += self.config.dt
+
+    def read_joints(self) -> np.ndarray:
+        q = np.asarray(self.robot.get_qpos(), dtype=np.float64)
+        if self.config.encoder_noise > 0:
+            q = q + self.rng.normal(0.0, self.config.encoder_noise, q.shape)
+        return q
+
+    def read_wrench(self) -> np.ndarray:
+        """The grasp drive's pull on the hand (zero when nothing is held), world frame, with noise."""
+        wrench = np.zeros(6)
+        if self._grasp is not None:
+            drive, index, T_part_tool = self._grasp
+            T_tool = self.T_world_ee_true()
+            T_anchor = _matrix(self.part_links[index].get_entity_pose()) @ T_part_tool
+            c = self.config
+            # the drive is a spring-damper between the anchor on the handle and the tool frame; its force on
+            # the hand is what a wrist sensor between the flange and the gripper would read (gripper mass aside)
+            wrench[:3] = c.grasp_stiffness * (T_anchor[:3, 3] - T_tool[:3, 3])
+            R_err = np.eye(4)
+            R_err[:3, :3] = T_anchor[:3, :3] @ T_tool[:3, :3].T
+            wrench[3:] = c.grasp_rot_stiffness * screw.log(R_err)[3:]
+        if self.config.wrench_noise > 0:
+            wrench = wrench + self.rng.normal(0.0, self.config.wrench_noise, 6)
+        return wrench
+
+    def read_camera(self) -> RGBDFrame:
+        self.scene.update_render()
+        self._camera.take_picture()
+        rgba = np.asarray(self._camera.get_picture("Color"))
+        position = np.asarray(self._camera.get_picture("Position"))  # OpenGL camera space: z points backward
+        segmentation = np.asarray(self._camera.get_picture("Segmentation"))
+        depth = np.where(position[..., 3] < 1, -position[..., 2], 0.0).astype(np.float32)
+        c = self.config.camera
+        K = np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1.0]])
+        T_entity = _matrix(self._camera.get_entity_pose())
+        opencv_in_entity = np.eye(4)
+        opencv_in_entity[:3, :3] = [[0, 0, 1.0], [-1.0, 0, 0], [0, -1.0, 0]]  # SAPIEN camera: x fwd, y left, z up
+        return RGBDFrame(
+            rgb=(np.clip(rgba[..., :3], 0, 1) * 255).astype(np.uint8),
+            depth=depth,
+            intrinsics=K,
+            T_world_camera=T_entity @ opencv_in_entity,
+            segmentation=segmentation[..., 1].astype(np.int32),
+        )
+
+    def close_gripper(self) -> bool:
+        if self._grasp is not None:
+            return True
+        T_tool = self.T_world_ee_true()
+        distances = [np.linalg.norm(self.handle_world(i) - T_tool[:3, 3]) for i in range(len(self.spec.parts))]
+        index = int(np.argmin(distances))
+        if distances[index] > self.config.grasp_reach:
+            return False
+        link = self.part_links[index]
+        T_part_tool = screw.inverse_transform(_matrix(link.get_entity_pose())) @ T_tool
+        drive = self.scene.create_drive(
+            self._ee_link, objects._sapien_pose(TOOL_OFFSET), link, objects._sapien_pose(T_part_tool)
+        )
+        c = self.config
+        for set_axis in (drive.set_drive_property_x, drive.set_drive_property_y, drive.set_drive_property_z):
+            set_axis(c.grasp_stiffness, c.grasp_damping)
+        drive.set_drive_property_slerp(c.grasp_rot_stiffness, c.grasp_rot_damping)
+        self._grasp = (drive, index, T_part_tool)
+        return True
+
+    def open_gripper(self) -> None:
+        if self._grasp is not None:
+            drive, index, _ = self._grasp
+            self.part_links[index].entity.remove_component(drive)
+            self._grasp = None
+
+    # ---------------------------------------------------------------------------------------- ground truth
+    def T_world_ee_true(self) -> np.ndarray:
+        """(4, 4) true tool pose (simulation only)."""
+        return _matrix(self._ee_link.get_entity_pose()) @ TOOL_OFFSET
+
+    def handle_world(self, index: int) -> np.ndarray:
+        """(3,) [m] current centre of part ``index``'s handle (simulation only)."""
+        part = self.spec.parts[index]
+        T_now = _matrix(self.part_links[index].get_entity_pose())
+        centre_link = screw.inverse_transform(self._part_link_in_O(index)) @ np.r_[part.handle_center_O, 1.0]
+        return (T_now @ centre_link)[:3]
+
+    def part_joint_positions(self) -> np.ndarray:
+        """(n_parts,) [rad or m] true joint positions of the object's parts."""
+        return np.asarray(self.object.get_qpos(), dtype=np.float64)
+
+    def grasp_separation(self) -> float:
+        """[m] distance between the tool point and its anchor on the held handle (0 when nothing is held)."""
+        if self._grasp is None:
+            return 0.0
+        _, index, T_part_tool = self._grasp
+        anchor = _matrix(self.part_links[index].get_entity_pose()) @ T_part_tool
+        return float(np.linalg.norm(anchor[:3, 3] - self.T_world_ee_true()[:3, 3]))
+
+    def part_twist_world(self, index: int) -> np.ndarray:
+        """(6,) true twist (v, omega) of part ``index`` in the world frame, at its closed configuration."""
+        return self.spec.parts[index].twist_in(self.config.T_world_object)
+
+    def _part_link_in_O(self, index: int) -> np.ndarray:
+        """(4, 4) the part link's frame at the closed configuration, in O (as sim.objects.build places it)."""
+        return objects.part_link_in_O(self.spec.parts[index])
+
+    def _camera_entity_pose(self) -> np.ndarray:
+        c = self.config.camera
+        eye, target = np.array(c.position), np.array(c.look_at)
+        forward = (target - eye) / np.linalg.norm(target - eye)
+        left = np.cross([0.0, 0, 1], forward)
+        left /= np.linalg.norm(left)
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([forward, left, np.cross(forward, left)])  # SAPIEN: x forward, y left, z up
+        T[:3, 3] = eye
+        return T

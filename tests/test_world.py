@@ -1,0 +1,91 @@
+"""The simulated world: the oracle opens every door of the ambiguous cabinet, compliance, sensors, determinism."""
+
+import numpy as np
+import pytest
+
+from pipeline.motion import DifferentialIK, grasp_frame
+from pipeline.robot_interface import backproject
+
+sapien = pytest.importorskip("sapien")
+from sim.oracle import open_with_true_twist  # noqa: E402
+from sim.world import World  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def world():
+    try:
+        return World()
+    except RuntimeError as err:
+        pytest.skip(str(err))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", [0, 1, 2, 3])
+def test_oracle_opens_and_closes_each_cabinet_door(world, index):
+    """Told the true twist, the arm opens each door past 90 % of its range and closes it again, within joint
+    limits, with the grasp point never more than 5 mm from the handle."""
+    result = open_with_true_twist(world, index)
+    part = world.spec.parts[index]
+    assert result.grasped
+    assert result.opened_fraction >= 0.9, result
+    assert abs(result.closed_to) <= 0.05 * part.limits[1], result
+    assert result.max_grasp_separation <= 5e-3, result
+    assert result.within_joint_limits
+
+
+def test_forward_kinematics_of_the_encoders_is_the_simulated_tool_pose(world):
+    T_model = world.kinematics.T_world_ee(world.read_joints())
+    T_true = world.T_world_ee_true()
+    assert np.linalg.norm(T_model[:3, 3] - T_true[:3, 3]) < 1e-4
+    assert np.abs(T_model[:3, :3] - T_true[:3, :3]).max() < 1e-4
+
+
+def test_pulling_a_closed_sliding_door_straight_back_is_blocked():
+    """Commanded the wrong way, the door does not move, the wrist force rises, nothing blows up."""
+    world = World()
+    slider = 3
+    ik = DifferentialIK(world.kinematics)
+    T_grasp = grasp_frame(world.handle_world(slider))
+    q = ik.solve(world.read_joints(), T_grasp)
+    for a in np.linspace(0, 1, 240):
+        world.command_joints((1 - a) * world.read_joints() + a * q)
+        world.step()
+    for _ in range(120):
+        world.step()
+    assert world.close_gripper()
+    pulled = T_grasp.copy()
+    pulled[:3, 3] -= 0.05 * T_grasp[:3, 2]  # 5 cm straight back toward the robot
+    q_pull = ik.solve(q, pulled)
+    threshold = 25.0  # [N] where a controller would stop pulling and record a force factor
+    force = np.zeros(3)
+    for a in np.linspace(0, 1, 240):
+        world.command_joints((1 - a) * q + a * q_pull)
+        world.step()
+        force = world.read_wrench()[:3]
+        assert np.all(np.isfinite(force)) and np.all(np.isfinite(world.read_joints()))
+        if np.linalg.norm(force) > threshold:
+            break
+    world.open_gripper()
+    assert np.linalg.norm(force) > threshold
+    assert np.abs(world.part_joint_positions()).max() < 1e-3  # [m]: the door (and every other part) stayed shut
+    assert force @ T_grasp[:3, 2] > 0.7 * np.linalg.norm(force)  # the door holds the hand back
+
+
+def test_camera_sees_the_parts_where_they_are(world):
+    frame = world.read_camera()
+    assert frame.rgb.shape == (480, 640, 3) and frame.depth.shape == (480, 640)
+    for index, link in enumerate(world.part_links):
+        mask = frame.segmentation == link.entity.per_scene_id
+        assert mask.sum() > 500, f"part {index} hardly visible"
+        points = backproject(frame, mask)
+        centre = world.config.T_world_object[:3, :3] @ np.array(world.spec.parts[index].panel[0])
+        centre += world.config.T_world_object[:3, 3]
+        # every back-projected point lies on the panel (within its half size plus a margin)
+        half = np.max(world.spec.parts[index].panel[1]) + 0.06
+        assert np.abs(points - centre).max() < half + 0.01
+
+
+def test_same_seed_same_trajectory():
+    a = open_with_true_twist(World(), 2).q_trajectory
+    b = open_with_true_twist(World(), 2).q_trajectory
+    np.testing.assert_array_equal(a, b)
