@@ -338,3 +338,35 @@ def track_screw(
         qs.append(q.copy())
         errors.append(pose_error(ik.kin.T_world_ee(q), target))
     return np.array(qs), thetas, np.array(errors)
+
+
+def pre_grasp_pose(T_world_grasp: np.ndarray, distance: float = 0.1) -> np.ndarray:
+    """(4, 4) the grasp pose backed off ``distance`` [m] along the tool's approach axis (its z)."""
+    T = np.array(T_world_grasp, dtype=np.float64)
+    T[:3, 3] -= distance * T[:3, 2]
+    return T
+
+
+def move_to_pose(
+    robot,
+    ik: DifferentialIK,
+    q_cmd: np.ndarray,
+    T_world_target: np.ndarray,
+    duration: float,
+    settle: float = 0.5,
+    on_step=None,
+) -> np.ndarray:
+    """Approach or retreat: solve IK for the target, then command a straight joint-space ramp from ``q_cmd`` over
+    ``duration`` [s] and hold it ``settle`` [s], stepping ``robot`` (a RobotInterface). Returns the final
+    command. ``on_step()`` runs after every step. Raises UnreachableTargetError before moving if out of reach."""
+    q_goal = ik.solve(q_cmd, T_world_target)
+    for a in np.linspace(0.0, 1.0, max(1, int(round(duration / robot.dt)))):
+        robot.command_joints(q_cmd + a * (q_goal - q_cmd))
+        robot.step()
+        if on_step is not None:
+            on_step()
+    for _ in range(int(round(settle / robot.dt))):
+        robot.step()
+        if on_step is not None:
+            on_step()
+    return q_goal

@@ -6,12 +6,15 @@ its front face, +x out of the front (toward whoever opens it), +z up, +y to the 
 :meth:`PartSpec.twist_world` gives the paper's screw in any frame. :func:`build` turns a spec into a SAPIEN
 articulation and returns the handles the world needs (link of each part, its joint index).
 
-So far: the paper's ambiguous cabinet (:func:`ambiguous_cabinet`). The randomised families of the simulated-world
-issue (doors hinged left/right/top/bottom, drawers, sliding doors, fridges, microwaves) are still to come.
+Objects: the paper's ambiguous cabinet (:func:`ambiguous_cabinet`) and randomised families (:data:`FAMILIES`,
+:func:`random_object`): cupboards hinged left or right, wall flaps (top hinge), ovens and dishwashers (bottom
+hinge), drawers, sliding doors, fridges and microwaves, each drawn from a seed in size, handle placement and
+orientation, colour, joint friction, damping and limits. Adding a family is one decorated function.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -107,6 +110,216 @@ def ambiguous_cabinet(width: float = 0.8, height: float = 0.8, depth: float = 0.
             point = (x, y + edge * door_w / 2, z)
         parts.append(PartSpec(name, joint, axis, point, limits, panel, handle))
     return ObjectSpec("ambiguous cabinet", base, parts)
+
+
+# ------------------------------------------------------------------------------------------------ families
+FAMILIES: dict[str, Callable[[np.random.Generator], ObjectSpec]] = {}
+"""Randomised object families by name; each draws one object from a generator. Register with @family."""
+
+
+def family(name: str):
+    """Register a generator ``f(rng) -> ObjectSpec`` as a family: adding a family is this decorator."""
+
+    def register(make: Callable[[np.random.Generator], ObjectSpec]) -> Callable[[np.random.Generator], ObjectSpec]:
+        FAMILIES[name] = make
+        return make
+
+    return register
+
+
+def random_object(seed: int, family_name: str | None = None) -> ObjectSpec:
+    """One object drawn from ``family_name`` (default: a family drawn too); the same seed gives the same object."""
+    rng = np.random.default_rng(seed)
+    name = family_name if family_name is not None else sorted(FAMILIES)[rng.integers(len(FAMILIES))]
+    if name not in FAMILIES:
+        raise ValueError(f"unknown object family {name!r}; known: {sorted(FAMILIES)}")
+    return FAMILIES[name](rng)
+
+
+def _carcass(width: float, height: float, depth: float, elevation: float = 0.0, wall: float = 0.02) -> list[Box]:
+    """Floor, top, sides and back of a box open at the front (x = 0), standing on a plinth of ``elevation``."""
+    z0 = elevation
+    boxes = [
+        ((-depth / 2, 0.0, z0 + wall / 2), (depth / 2, width / 2, wall / 2)),
+        ((-depth / 2, 0.0, z0 + height - wall / 2), (depth / 2, width / 2, wall / 2)),
+        ((-depth / 2, -width / 2 + wall / 2, z0 + height / 2), (depth / 2, wall / 2, height / 2)),
+        ((-depth / 2, width / 2 - wall / 2, z0 + height / 2), (depth / 2, wall / 2, height / 2)),
+        ((-depth + wall / 2, 0.0, z0 + height / 2), (wall / 2, width / 2, height / 2)),
+    ]
+    if elevation > 0:
+        boxes.append(((-depth / 2, 0.0, elevation / 2), (depth / 2, width / 2, elevation / 2)))
+    return boxes
+
+
+def _front_part(
+    rng: np.random.Generator,
+    name: str,
+    motion: str,
+    width: float,
+    height: float,
+    elevation: float,
+    limits: tuple[float, float],
+    handle_at_edge: bool,
+) -> PartSpec:
+    """A panel covering the front opening, moving by ``motion``: hinged "left", "right", "top" or "bottom",
+    "drawer" (pulled out) or "slide left" / "slide right" (on an outer track)."""
+    t, gap = 0.018, 0.004
+    x = t / 2 + (t + 0.002 if motion.startswith("slide") else 0.0)
+    zc = elevation + height / 2
+    panel = ((x, 0.0, zc), (t / 2, width / 2 - gap, height / 2 - gap))
+    vertical = motion in ("left", "right") and handle_at_edge
+    half = (0.015, 0.012, 0.06) if vertical else (0.015, 0.06, 0.012)
+    y, z = 0.0, zc
+    inset = 0.06  # [m] handle centre from the free edge
+    if handle_at_edge:
+        y = {"left": width / 2 - inset, "right": -width / 2 + inset}.get(motion, 0.0)
+        z = {"top": elevation + inset, "bottom": elevation + height - inset}.get(motion, zc)
+    handle = ((x + t / 2 + half[0], y, z), half)
+    axis, point = {
+        "left": ((0, 0, -1.0), (x, -width / 2, zc)),  # the free edge swings out toward +x
+        "right": ((0, 0, 1.0), (x, width / 2, zc)),
+        "top": ((0, -1.0, 0), (x, 0.0, elevation + height)),
+        "bottom": ((0, 1.0, 0), (x, 0.0, elevation)),
+        "drawer": ((1.0, 0, 0), (0.0, 0.0, 0.0)),
+        "slide left": ((0, -1.0, 0), (0.0, 0.0, 0.0)),
+        "slide right": ((0, 1.0, 0), (0.0, 0.0, 0.0)),
+    }[motion]
+    joint = "prismatic" if motion == "drawer" or motion.startswith("slide") else "revolute"
+    return PartSpec(
+        name,
+        joint,
+        axis,
+        point,
+        limits,
+        panel,
+        handle,
+        friction=float(rng.uniform(0.02, 0.1)),
+        damping=float(rng.uniform(0.5, 3.0)),
+    )
+
+
+def _single(rng, name: str, motion: str, width, height, depth, elevation, limits, handle_at_edge=None) -> ObjectSpec:
+    at_edge = bool(rng.integers(2)) if handle_at_edge is None else handle_at_edge
+    part = _front_part(rng, f"{name} ({motion})", motion, width, height, elevation, limits, at_edge)
+    color = tuple(float(c) for c in rng.uniform(0.25, 0.9, 3))
+    return ObjectSpec(name, _carcass(width, height, depth, elevation), [part], color=color)
+
+
+@family("cupboard")
+def _cupboard(rng: np.random.Generator) -> ObjectSpec:
+    return _single(
+        rng,
+        "cupboard",
+        str(rng.choice(["left", "right"])),
+        rng.uniform(0.3, 0.6),
+        rng.uniform(0.4, 0.9),
+        rng.uniform(0.3, 0.5),
+        rng.uniform(0.0, 0.3),
+        (0.0, rng.uniform(np.deg2rad(80), np.deg2rad(110))),
+    )
+
+
+@family("wall flap")
+def _flap(rng: np.random.Generator) -> ObjectSpec:
+    return _single(
+        rng,
+        "wall flap",
+        "top",
+        rng.uniform(0.4, 0.8),
+        rng.uniform(0.3, 0.5),
+        rng.uniform(0.3, 0.4),
+        rng.uniform(0.2, 0.5),
+        (0.0, rng.uniform(np.deg2rad(75), np.deg2rad(100))),
+    )
+
+
+@family("oven")
+def _oven(rng: np.random.Generator) -> ObjectSpec:
+    return _single(
+        rng,
+        "oven",
+        "bottom",
+        rng.uniform(0.5, 0.7),
+        rng.uniform(0.4, 0.6),
+        rng.uniform(0.45, 0.6),
+        rng.uniform(0.0, 0.2),
+        (0.0, rng.uniform(np.deg2rad(80), np.deg2rad(95))),
+        handle_at_edge=True,
+    )
+
+
+@family("dishwasher")
+def _dishwasher(rng: np.random.Generator) -> ObjectSpec:
+    return _single(
+        rng,
+        "dishwasher",
+        "bottom",
+        rng.uniform(0.55, 0.65),
+        rng.uniform(0.6, 0.8),
+        rng.uniform(0.5, 0.6),
+        0.0,
+        (0.0, rng.uniform(np.deg2rad(80), np.deg2rad(95))),
+        handle_at_edge=True,
+    )
+
+
+@family("drawer")
+def _drawer(rng: np.random.Generator) -> ObjectSpec:
+    return _single(
+        rng,
+        "drawer",
+        "drawer",
+        rng.uniform(0.3, 0.6),
+        rng.uniform(0.15, 0.3),
+        rng.uniform(0.35, 0.5),
+        rng.uniform(0.0, 0.5),
+        (0.0, rng.uniform(0.2, 0.35)),
+        handle_at_edge=False,
+    )
+
+
+@family("sliding door")
+def _sliding(rng: np.random.Generator) -> ObjectSpec:
+    return _single(
+        rng,
+        "sliding door",
+        str(rng.choice(["slide left", "slide right"])),
+        rng.uniform(0.3, 0.5),
+        rng.uniform(0.3, 0.7),
+        rng.uniform(0.3, 0.45),
+        rng.uniform(0.0, 0.3),
+        (0.0, rng.uniform(0.2, 0.3)),
+    )
+
+
+@family("fridge")
+def _fridge(rng: np.random.Generator) -> ObjectSpec:
+    return _single(
+        rng,
+        "fridge",
+        str(rng.choice(["left", "right"])),
+        rng.uniform(0.55, 0.75),
+        rng.uniform(1.2, 1.7),
+        rng.uniform(0.55, 0.7),
+        0.0,
+        (0.0, rng.uniform(np.deg2rad(95), np.deg2rad(120))),
+        handle_at_edge=True,
+    )
+
+
+@family("microwave")
+def _microwave(rng: np.random.Generator) -> ObjectSpec:
+    return _single(
+        rng,
+        "microwave",
+        "left",
+        rng.uniform(0.45, 0.55),
+        rng.uniform(0.28, 0.35),
+        rng.uniform(0.3, 0.4),
+        rng.uniform(0.3, 0.5),
+        (0.0, rng.uniform(np.deg2rad(90), np.deg2rad(110))),
+        handle_at_edge=True,
+    )
 
 
 def build(scene, spec: ObjectSpec, T_world_O: np.ndarray):

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import screw
-from pipeline.motion import DifferentialIK, grasp_frame
+from pipeline.motion import DifferentialIK, grasp_frame, move_to_pose, pre_grasp_pose
 from sim.world import World
 
 
@@ -29,21 +29,6 @@ class OracleResult:
     """(T, 7) [rad] measured joints over the whole motion."""
 
 
-def _move_to(
-    world: World, ik: DifferentialIK, q_cmd: np.ndarray, target: np.ndarray, duration: float, log: list
-) -> np.ndarray:
-    """Straight joint-space interpolation to the IK solution for ``target``, then 0.5 s to settle."""
-    q_goal = ik.solve(q_cmd, target)
-    for a in np.linspace(0.0, 1.0, max(1, int(duration / world.dt))):
-        world.command_joints(q_cmd + a * (q_goal - q_cmd))
-        world.step()
-        log.append(world.read_joints())
-    for _ in range(int(0.5 / world.dt)):
-        world.step()
-        log.append(world.read_joints())
-    return q_goal
-
-
 def open_with_true_twist(
     world: World,
     index: int,
@@ -58,11 +43,14 @@ def open_with_true_twist(
     ik = ik if ik is not None else DifferentialIK(world.kinematics)
     log: list[np.ndarray] = []
     T_world_base = grasp_frame(world.handle_world(index))
-    pre = T_world_base.copy()
-    pre[:3, 3] -= approach_distance * T_world_base[:3, 2]
+    pre = pre_grasp_pose(T_world_base, approach_distance)
+
+    def record() -> None:
+        log.append(world.read_joints())
+
     q_cmd = world.read_joints()
-    q_cmd = _move_to(world, ik, q_cmd, pre, 1.0, log)
-    q_cmd = _move_to(world, ik, q_cmd, T_world_base, 1.0, log)
+    q_cmd = move_to_pose(world, ik, q_cmd, pre, 1.0, on_step=record)
+    q_cmd = move_to_pose(world, ik, q_cmd, T_world_base, 1.0, on_step=record)
     grasped = world.close_gripper()
     separations, opened = [], 0.0
     if grasped:
@@ -88,7 +76,7 @@ def open_with_true_twist(
             opened = max(opened, float(world.part_joint_positions()[index]))
     closed_to = float(world.part_joint_positions()[index])
     world.open_gripper()
-    q_cmd = _move_to(world, ik, q_cmd, pre, 0.5, log)
+    move_to_pose(world, ik, q_cmd, pre, 0.5, on_step=record)  # retreat
     qs = np.array(log)
     kin = world.kinematics
     return OracleResult(

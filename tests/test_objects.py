@@ -92,3 +92,36 @@ def test_pushing_along_the_true_motion_opens_each_part_and_pulling_a_slider_does
         links[slider].add_force_at_point(np.array([20.0, 0, 0]), handle)
         scene.step()
     assert abs(np.asarray(articulation.get_qpos())[slider]) < 1e-3
+
+
+FAMILY_SEEDS = [(name, seed) for name in sorted(objects.FAMILIES) for seed in (0, 1, 2)]
+
+
+@pytest.mark.parametrize("name,seed", FAMILY_SEEDS)
+def test_every_family_builds_with_consistent_ground_truth(scene, name, seed):
+    spec = objects.random_object(seed, name)
+    assert spec == objects.random_object(seed, name)  # the same seed, the same object
+    T_world_O = np.eye(4)
+    T_world_O[:3, 3] = [5.0 + 3 * seed, 3.0 * sorted(objects.FAMILIES).index(name), 0.0]  # apart from the others
+    articulation, links = objects.build(scene, spec, T_world_O)
+    for i, part in enumerate(spec.parts):
+        v = screw.point_velocity(part.twist_O(), part.handle_center_O[None])[0]
+        assert v[0] > -1e-9 and np.linalg.norm(v) > 0  # the handle moves out of the front or along it
+        q = np.zeros(len(spec.parts))
+        articulation.set_qpos(q)
+        T0 = _matrix(links[i].get_entity_pose())
+        q[i] = 0.5 * part.limits[1]
+        articulation.set_qpos(q)
+        T1 = _matrix(links[i].get_entity_pose())
+        np.testing.assert_allclose(
+            T1 @ screw.inverse_transform(T0), screw.exp(part.twist_in(T_world_O), q[i]), atol=1e-5
+        )
+
+
+def test_families_vary_with_the_seed():
+    drawn = [objects.random_object(seed) for seed in range(40)]
+    assert len({spec.name for spec in drawn}) >= 6
+    widths = {round(spec.parts[0].panel[1][1], 4) for spec in drawn}
+    assert len(widths) > 20
+    with pytest.raises(ValueError, match="unknown object family"):
+        objects.random_object(0, "spaceship")
