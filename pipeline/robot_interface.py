@@ -68,6 +68,10 @@ class RobotInterface(abc.ABC):
         """(dof,) [rad] measured joint positions (encoders)."""
 
     @abc.abstractmethod
+    def read_T_world_ee(self) -> np.ndarray:
+        """(4, 4) tool pose from forward kinematics of the measured joints (what the kinematic factor gets)."""
+
+    @abc.abstractmethod
     def read_wrench(self) -> np.ndarray:
         """(6,) wrist wrench (force [N], torque [N m]), world frame: what the environment exerts on the hand."""
 

@@ -129,6 +129,7 @@ class World(RobotInterface):
             joint.set_drive_property(k, d, 1e4, "force")
             joint.set_friction(0.0)  # the URDF's 0.05 is stiction we do not want
         self._ee_link = self.robot.get_links()[-1]
+        self._add_gripper_visual()
 
         self.object, self.part_links = objects.build(self.scene, self.spec, c.T_world_object)
         for link in [*self.robot.get_links(), *self.object.get_links()]:
@@ -173,6 +174,9 @@ class World(RobotInterface):
             q = q + self.rng.normal(0.0, self.config.encoder_noise, q.shape)
         return q
 
+    def read_T_world_ee(self) -> np.ndarray:
+        return self.kinematics.T_world_ee(self.read_joints())
+
     def read_wrench(self) -> np.ndarray:
         """The grasp drive's pull on the hand (zero when nothing is held), world frame, with noise."""
         wrench = np.zeros(6)
@@ -192,6 +196,7 @@ class World(RobotInterface):
         return wrench
 
     def read_camera(self) -> RGBDFrame:
+        self._gripper.set_pose(self._ee_link.get_entity_pose())
         self.scene.update_render()
         self._camera.take_picture()
         rgba = np.asarray(self._camera.get_picture("Color"))
@@ -236,6 +241,26 @@ class World(RobotInterface):
             drive, index, _ = self._grasp
             self.part_links[index].entity.remove_component(drive)
             self._grasp = None
+
+    def _add_gripper_visual(self) -> None:
+        """A simple two-finger gripper, visual only (the grasp itself is a drive): its own entity, moved onto
+        link 7 before each render, since SAPIEN cannot add shapes to a link it has already built."""
+        import sapien
+
+        body = sapien.render.RenderBodyComponent()
+        material = sapien.render.RenderMaterial(base_color=[0.2, 0.2, 0.22, 1.0])
+        tip = TOOL_OFFSET[2, 3]
+        for half, centre in (
+            ((0.04, 0.045, 0.015), (0.0, 0.0, tip - 0.07)),  # palm
+            ((0.008, 0.012, 0.03), (0.0, 0.03, tip - 0.025)),  # fingers, either side of the handle
+            ((0.008, 0.012, 0.03), (0.0, -0.03, tip - 0.025)),
+        ):
+            shape = sapien.render.RenderShapeBox(np.array(half, dtype=np.float32), material)
+            shape.local_pose = sapien.Pose(centre)
+            body.attach(shape)
+        self._gripper = sapien.Entity()
+        self._gripper.add_component(body)
+        self.scene.add_entity(self._gripper)
 
     # ---------------------------------------------------------------------------------------- ground truth
     def T_world_ee_true(self) -> np.ndarray:

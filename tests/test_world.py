@@ -34,7 +34,7 @@ def test_oracle_opens_and_closes_each_cabinet_door(world, index):
 
 
 def test_forward_kinematics_of_the_encoders_is_the_simulated_tool_pose(world):
-    T_model = world.kinematics.T_world_ee(world.read_joints())
+    T_model = world.read_T_world_ee()
     T_true = world.T_world_ee_true()
     assert np.linalg.norm(T_model[:3, 3] - T_true[:3, 3]) < 1e-4
     assert np.abs(T_model[:3, :3] - T_true[:3, :3]).max() < 1e-4
@@ -89,3 +89,15 @@ def test_same_seed_same_trajectory():
     a = open_with_true_twist(World(), 2).q_trajectory
     b = open_with_true_twist(World(), 2).q_trajectory
     np.testing.assert_array_equal(a, b)
+
+
+def test_sensor_noise_is_seeded():
+    from sim.world import WorldConfig
+
+    readings = []
+    for _ in range(2):
+        noisy = World(config=WorldConfig(encoder_noise=1e-3, wrench_noise=0.5, seed=7))
+        readings.append(np.concatenate([noisy.read_joints(), noisy.read_wrench()]))
+    np.testing.assert_array_equal(readings[0], readings[1])
+    clean = World()
+    assert 1e-4 < np.abs(readings[0][:7] - clean.read_joints()).max() < 5e-3
