@@ -168,7 +168,10 @@ def _front_part(
     zc = elevation + height / 2
     panel = ((x, 0.0, zc), (t / 2, width / 2 - gap, height / 2 - gap))
     vertical = motion in ("left", "right") and handle_at_edge
-    half = (0.015, 0.012, 0.06) if vertical else (0.015, 0.06, 0.012)
+    if rng.random() < 0.25:  # handle type: a knob, else a bar (vertical beside a side hinge's free edge)
+        half = (0.02, 0.018, 0.018)
+    else:
+        half = (0.015, 0.012, 0.06) if vertical else (0.015, 0.06, 0.012)
     y, z = 0.0, zc
     inset = 0.06  # [m] handle centre from the free edge
     if handle_at_edge:
@@ -322,11 +325,32 @@ def _microwave(rng: np.random.Generator) -> ObjectSpec:
     )
 
 
-def build(scene, spec: ObjectSpec, T_world_O: np.ndarray):
-    """Build ``spec`` as a fixed-base SAPIEN articulation at pose ``T_world_O`` (4, 4).
+@dataclass
+class BuiltObject:
+    """A spec built in a SAPIEN scene. Iterating gives ``(articulation, part_links)``."""
 
-    Returns ``(articulation, part_links)``: the SAPIEN articulation and, per part, its link (same order as
-    ``spec.parts``; its active joint has the same index)."""
+    articulation: object
+    """The SAPIEN articulation (its active joint i moves part i)."""
+    part_links: list
+    """Per part, its SAPIEN link, in ``spec.parts`` order."""
+    base_link: object
+    """The fixed base link."""
+
+    @property
+    def part_segmentation_ids(self) -> list[int]:
+        """Per part, the id its pixels carry in the camera's segmentation image."""
+        return [link.entity.per_scene_id for link in self.part_links]
+
+    @property
+    def base_segmentation_id(self) -> int:
+        return self.base_link.entity.per_scene_id
+
+    def __iter__(self):
+        return iter((self.articulation, self.part_links))
+
+
+def build(scene, spec: ObjectSpec, T_world_O: np.ndarray) -> BuiltObject:
+    """Build ``spec`` as a fixed-base SAPIEN articulation at pose ``T_world_O`` (4, 4)."""
     import sapien
 
     T_world_O = screw.check_rigid_transform(T_world_O, "T_world_O")
@@ -358,7 +382,8 @@ def build(scene, spec: ObjectSpec, T_world_O: np.ndarray):
         joint.set_friction(part.friction)  # the builder's friction argument does not reach the joint
     articulation.set_root_pose(_sapien_pose(T_world_O))
     links = {link.get_name(): link for link in articulation.get_links()}
-    return articulation, [links[f"{spec.name}: {p.name}"] for p in spec.parts]
+    parts = [links[f"{spec.name}: {p.name}"] for p in spec.parts]
+    return BuiltObject(articulation, parts, links[f"{spec.name}: base"])
 
 
 def part_link_in_O(part: PartSpec) -> np.ndarray:

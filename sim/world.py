@@ -131,7 +131,8 @@ class World(RobotInterface):
         self._ee_link = self.robot.get_links()[-1]
         self._add_gripper_visual()
 
-        self.object, self.part_links = objects.build(self.scene, self.spec, c.T_world_object)
+        self.built = objects.build(self.scene, self.spec, c.T_world_object)
+        self.object, self.part_links = self.built
         for link in [*self.robot.get_links(), *self.object.get_links()]:
             for shape in link.get_collision_shapes():
                 groups = shape.get_collision_groups()

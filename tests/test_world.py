@@ -74,8 +74,9 @@ def test_pulling_a_closed_sliding_door_straight_back_is_blocked():
 def test_camera_sees_the_parts_where_they_are(world):
     frame = world.read_camera()
     assert frame.rgb.shape == (480, 640, 3) and frame.depth.shape == (480, 640)
-    for index, link in enumerate(world.part_links):
-        mask = frame.segmentation == link.entity.per_scene_id
+    assert (frame.segmentation == world.built.base_segmentation_id).sum() > 500  # the carcass is seen too
+    for index, seg_id in enumerate(world.built.part_segmentation_ids):
+        mask = frame.segmentation == seg_id
         assert mask.sum() > 500, f"part {index} hardly visible"
         points = backproject(frame, mask)
         centre = world.config.T_world_object[:3, :3] @ np.array(world.spec.parts[index].panel[0])
