@@ -9,12 +9,11 @@ articulation and returns the handles the world needs (link of each part, its joi
 Objects: the paper's ambiguous cabinet (:func:`ambiguous_cabinet`) and randomised families (:data:`FAMILIES`,
 :func:`random_object`): cupboards hinged left or right, wall flaps (top hinge), ovens and dishwashers (bottom
 hinge), drawers, sliding doors, fridges and microwaves, each drawn from a seed in size, handle placement and
-orientation, colour, joint friction, damping and limits. Adding a family is one decorated function.
+orientation, colour, joint friction, damping and limits. Adding a family is one line of FAMILIES.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -113,18 +112,46 @@ def ambiguous_cabinet(width: float = 0.8, height: float = 0.8, depth: float = 0.
 
 
 # ------------------------------------------------------------------------------------------------ families
-FAMILIES: dict[str, Callable[[np.random.Generator], ObjectSpec]] = {}
-"""Randomised object families by name; each draws one object from a generator. Register with @family."""
+@dataclass(frozen=True)
+class Family:
+    """Ranges a family's objects are drawn from (uniformly); one entry of :data:`FAMILIES` per family."""
+
+    motions: tuple[str, ...]
+    """Drawn from: hinged "left", "right", "top", "bottom", "drawer", "slide left", "slide right"."""
+    width: tuple[float, float]  # [m]
+    height: tuple[float, float]  # [m]
+    depth: tuple[float, float]  # [m]
+    elevation: tuple[float, float]  # [m] plinth under the carcass
+    limit: tuple[float, float]  # [rad or m] upper joint limit
+    handle_at_edge: bool | None = None
+    """Handle near the free edge (True), centred (False) or either (None)."""
+
+    def draw(self, name: str, rng: np.random.Generator) -> ObjectSpec:
+        motion = str(rng.choice(self.motions))
+        width, height, depth, elevation = (
+            float(rng.uniform(*r)) for r in (self.width, self.height, self.depth, self.elevation)
+        )
+        at_edge = bool(rng.integers(2)) if self.handle_at_edge is None else self.handle_at_edge
+        limits = (0.0, float(rng.uniform(*self.limit)))
+        part = _front_part(rng, f"{name} ({motion})", motion, width, height, elevation, limits, at_edge)
+        color = tuple(float(c) for c in rng.uniform(0.25, 0.9, 3))
+        return ObjectSpec(name, _carcass(width, height, depth, elevation), [part], color=color)
 
 
-def family(name: str):
-    """Register a generator ``f(rng) -> ObjectSpec`` as a family: adding a family is this decorator."""
-
-    def register(make: Callable[[np.random.Generator], ObjectSpec]) -> Callable[[np.random.Generator], ObjectSpec]:
-        FAMILIES[name] = make
-        return make
-
-    return register
+_DEG = np.pi / 180
+FAMILIES: dict[str, Family] = {  # adding a family is adding a line here
+    "cupboard": Family(("left", "right"), (0.3, 0.6), (0.4, 0.9), (0.3, 0.5), (0.0, 0.3), (80 * _DEG, 110 * _DEG)),
+    "wall flap": Family(("top",), (0.4, 0.8), (0.3, 0.5), (0.3, 0.4), (0.2, 0.5), (75 * _DEG, 100 * _DEG)),
+    "oven": Family(("bottom",), (0.5, 0.7), (0.4, 0.6), (0.45, 0.6), (0.0, 0.2), (80 * _DEG, 95 * _DEG), True),
+    "dishwasher": Family(("bottom",), (0.55, 0.65), (0.6, 0.8), (0.5, 0.6), (0.0, 0.0), (80 * _DEG, 95 * _DEG), True),
+    "drawer": Family(("drawer",), (0.3, 0.6), (0.15, 0.3), (0.35, 0.5), (0.0, 0.5), (0.2, 0.35), False),
+    "sliding door": Family(("slide left", "slide right"), (0.3, 0.5), (0.3, 0.7), (0.3, 0.45), (0.0, 0.3), (0.2, 0.3)),
+    "fridge": Family(
+        ("left", "right"), (0.55, 0.75), (1.2, 1.7), (0.55, 0.7), (0.0, 0.0), (95 * _DEG, 120 * _DEG), True
+    ),
+    "microwave": Family(("left",), (0.45, 0.55), (0.28, 0.35), (0.3, 0.4), (0.3, 0.5), (90 * _DEG, 110 * _DEG), True),
+}
+"""Randomised object families by name."""
 
 
 def random_object(seed: int, family_name: str | None = None) -> ObjectSpec:
@@ -133,7 +160,7 @@ def random_object(seed: int, family_name: str | None = None) -> ObjectSpec:
     name = family_name if family_name is not None else sorted(FAMILIES)[rng.integers(len(FAMILIES))]
     if name not in FAMILIES:
         raise ValueError(f"unknown object family {name!r}; known: {sorted(FAMILIES)}")
-    return FAMILIES[name](rng)
+    return FAMILIES[name].draw(name, rng)
 
 
 def _carcass(width: float, height: float, depth: float, elevation: float = 0.0, wall: float = 0.02) -> list[Box]:
@@ -198,130 +225,6 @@ def _front_part(
         handle,
         friction=float(rng.uniform(0.02, 0.1)),
         damping=float(rng.uniform(0.5, 3.0)),
-    )
-
-
-def _single(rng, name: str, motion: str, width, height, depth, elevation, limits, handle_at_edge=None) -> ObjectSpec:
-    at_edge = bool(rng.integers(2)) if handle_at_edge is None else handle_at_edge
-    part = _front_part(rng, f"{name} ({motion})", motion, width, height, elevation, limits, at_edge)
-    color = tuple(float(c) for c in rng.uniform(0.25, 0.9, 3))
-    return ObjectSpec(name, _carcass(width, height, depth, elevation), [part], color=color)
-
-
-@family("cupboard")
-def _cupboard(rng: np.random.Generator) -> ObjectSpec:
-    return _single(
-        rng,
-        "cupboard",
-        str(rng.choice(["left", "right"])),
-        rng.uniform(0.3, 0.6),
-        rng.uniform(0.4, 0.9),
-        rng.uniform(0.3, 0.5),
-        rng.uniform(0.0, 0.3),
-        (0.0, rng.uniform(np.deg2rad(80), np.deg2rad(110))),
-    )
-
-
-@family("wall flap")
-def _flap(rng: np.random.Generator) -> ObjectSpec:
-    return _single(
-        rng,
-        "wall flap",
-        "top",
-        rng.uniform(0.4, 0.8),
-        rng.uniform(0.3, 0.5),
-        rng.uniform(0.3, 0.4),
-        rng.uniform(0.2, 0.5),
-        (0.0, rng.uniform(np.deg2rad(75), np.deg2rad(100))),
-    )
-
-
-@family("oven")
-def _oven(rng: np.random.Generator) -> ObjectSpec:
-    return _single(
-        rng,
-        "oven",
-        "bottom",
-        rng.uniform(0.5, 0.7),
-        rng.uniform(0.4, 0.6),
-        rng.uniform(0.45, 0.6),
-        rng.uniform(0.0, 0.2),
-        (0.0, rng.uniform(np.deg2rad(80), np.deg2rad(95))),
-        handle_at_edge=True,
-    )
-
-
-@family("dishwasher")
-def _dishwasher(rng: np.random.Generator) -> ObjectSpec:
-    return _single(
-        rng,
-        "dishwasher",
-        "bottom",
-        rng.uniform(0.55, 0.65),
-        rng.uniform(0.6, 0.8),
-        rng.uniform(0.5, 0.6),
-        0.0,
-        (0.0, rng.uniform(np.deg2rad(80), np.deg2rad(95))),
-        handle_at_edge=True,
-    )
-
-
-@family("drawer")
-def _drawer(rng: np.random.Generator) -> ObjectSpec:
-    return _single(
-        rng,
-        "drawer",
-        "drawer",
-        rng.uniform(0.3, 0.6),
-        rng.uniform(0.15, 0.3),
-        rng.uniform(0.35, 0.5),
-        rng.uniform(0.0, 0.5),
-        (0.0, rng.uniform(0.2, 0.35)),
-        handle_at_edge=False,
-    )
-
-
-@family("sliding door")
-def _sliding(rng: np.random.Generator) -> ObjectSpec:
-    return _single(
-        rng,
-        "sliding door",
-        str(rng.choice(["slide left", "slide right"])),
-        rng.uniform(0.3, 0.5),
-        rng.uniform(0.3, 0.7),
-        rng.uniform(0.3, 0.45),
-        rng.uniform(0.0, 0.3),
-        (0.0, rng.uniform(0.2, 0.3)),
-    )
-
-
-@family("fridge")
-def _fridge(rng: np.random.Generator) -> ObjectSpec:
-    return _single(
-        rng,
-        "fridge",
-        str(rng.choice(["left", "right"])),
-        rng.uniform(0.55, 0.75),
-        rng.uniform(1.2, 1.7),
-        rng.uniform(0.55, 0.7),
-        0.0,
-        (0.0, rng.uniform(np.deg2rad(95), np.deg2rad(120))),
-        handle_at_edge=True,
-    )
-
-
-@family("microwave")
-def _microwave(rng: np.random.Generator) -> ObjectSpec:
-    return _single(
-        rng,
-        "microwave",
-        "left",
-        rng.uniform(0.45, 0.55),
-        rng.uniform(0.28, 0.35),
-        rng.uniform(0.3, 0.4),
-        rng.uniform(0.3, 0.5),
-        (0.0, rng.uniform(np.deg2rad(90), np.deg2rad(110))),
-        handle_at_edge=True,
     )
 
 
