@@ -730,7 +730,7 @@ def _affordance_guesses(data_list: list[factors.AffordanceData]) -> list[np.ndar
     for d in data_list:
         w = np.mean(d.inv_std_world, axis=1)[:, None, None]
         M = np.zeros((len(d.points_B), 3, 6))
-        M[:, :, :3] = -factors._hat_batch(d.points_B)
+        M[:, :, :3] = -screw.hat3_batch(d.points_B)
         M[:, :, 3:] = np.eye(3)
         rows.append((w * M).reshape(-1, 6))
         rhs.append((w[:, :, 0] * (d.flow_world @ d.R_world_B) / d.theta).reshape(-1))

@@ -183,6 +183,7 @@ def axis_distance_factor(model: RevoluteModel, min_distance: float, sigma: float
 
 
 def _hat(p: np.ndarray) -> np.ndarray:
+    """screw.hat3 without its argument checks, for the residuals' inner loops."""
     return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
 
 
@@ -288,13 +289,6 @@ class AffordanceData:
         if width not in buffers:
             buffers[width] = np.empty((len(self.points_B), 3, width))
         return buffers[width]
-
-
-def _hat_batch(p: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) skew matrices."""
-    W = np.zeros((len(p), 3, 3))
-    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
-    return W - W.transpose(0, 2, 1)
 
 
 def affordance_factor(model: ScrewModel, key_log_scale: int, data: AffordanceData) -> gtsam.CustomFactor:

@@ -83,7 +83,7 @@ def _rotation_series(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     return a, b, c
 
 
-def _hat_batch(w: np.ndarray) -> np.ndarray:
+def hat3_batch(w: np.ndarray) -> np.ndarray:
     """(K, 3) -> (K, 3, 3) skew matrices."""
     W = np.zeros((len(w), 3, 3))
     W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
@@ -96,7 +96,7 @@ def exp_batch(xi_theta: np.ndarray) -> np.ndarray:
     x = np.asarray(xi_theta, dtype=np.float64)
     v, w = x[:, :3], x[:, 3:]
     a, b, c = _rotation_series(np.sqrt(np.einsum("ki,ki->k", w, w)))
-    W = _hat_batch(w)
+    W = hat3_batch(w)
     W2 = W @ W
     T = np.zeros((len(x), 4, 4))
     T[:, :3, :3] = a[:, None, None] * W + b[:, None, None] * W2
@@ -145,7 +145,7 @@ def log_batch(T: np.ndarray) -> np.ndarray:
     small = t < 1e-4
     t_safe = np.where(small, 1.0, t)
     d = np.where(small, 1 / 12 + t * t / 720, (1 - a / (2 * b)) / (t_safe * t_safe))
-    W = _hat_batch(w)
+    W = hat3_batch(w)
     Wp = (W @ p[:, :, None])[:, :, 0]
     v = p - 0.5 * Wp + d[:, None] * (W @ Wp[:, :, None])[:, :, 0]
     out = np.empty((len(T), 6))
