@@ -257,3 +257,15 @@ def test_online_updates_reuse_the_solver():
         est.add_kinematic(T)
         est.solve()
     assert est._hypotheses["revolute"].isam is solvers["revolute"]
+
+
+def test_estimate_predicts_the_part_pose_along_the_motion():
+    """T_world_part(theta) of a converged estimate is where the grasped part will be (for the controller)."""
+    joint = JOINTS["bottom-hinged oven door"]
+    est = ArticulationEstimator(joint.T_world_base)
+    for T in joint.measurements(np.deg2rad(np.linspace(0, 10, 21)), np.random.default_rng(13)):
+        est.add_kinematic(T)
+    e = est.solve()
+    for theta in np.deg2rad([20.0, 45.0, 80.0]):  # extrapolated well past the observed 10 deg
+        predicted, true = e.T_world_part(theta), joint.T_world_ee(theta)
+        assert np.linalg.norm(predicted[:3, 3] - true[:3, 3]) < 0.01
