@@ -287,10 +287,6 @@ class World(RobotInterface):
         anchor = _matrix(self.part_links[index].get_entity_pose()) @ T_part_tool
         return float(np.linalg.norm(anchor[:3, 3] - self.T_world_ee_true()[:3, 3]))
 
-    def part_twist_world(self, index: int) -> np.ndarray:
-        """(6,) true twist (v, omega) of part ``index`` in the world frame, at its closed configuration."""
-        return self.spec.parts[index].twist_in(self.config.T_world_object)
-
     def _part_link_in_O(self, index: int) -> np.ndarray:
         """(4, 4) the part link's frame at the closed configuration, in O (as sim.objects.build places it)."""
         return objects.part_link_in_O(self.spec.parts[index])
