@@ -316,25 +316,32 @@ class DifferentialIK:
         raise UnreachableTargetError(float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:])), q, limited)
 
 
+def screw_step(
+    ik: DifferentialIK, q: np.ndarray, T_world_base: np.ndarray, twist: np.ndarray, theta: float, theta_rate: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One control step toward ``T_world_base exp(hat(twist) theta)``, moving at ``theta_rate`` [rad/s or m/s]
+    (fed forward). Returns (the next joint command (dof,), the target (4, 4))."""
+    target = T_world_base @ screw.exp(twist, theta)
+    twist_world = screw.adjoint(T_world_base) @ np.asarray(twist, float) * theta_rate  # (v, omega), world
+    v_origin = twist_world[:3] + np.cross(twist_world[3:], target[:3, 3])  # velocity of the target's origin
+    q_dot, _ = ik.step(q, target, np.concatenate([v_origin, twist_world[3:]]))
+    return q + q_dot * ik.config.dt, target
+
+
 def track_screw(
     ik: DifferentialIK, q0: np.ndarray, T_world_base: np.ndarray, twist: np.ndarray, theta_end: float, speed: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Follow ``T_world_A(theta) = T_world_base exp(hat(twist) theta)`` from theta = 0 to ``theta_end`` with
-    ``theta_{t+1} = theta_t + speed dt`` ([rad/s] or [m/s]); one QP step per control period.
+    ``theta_{t+1} = theta_t + speed dt`` ([rad/s] or [m/s]); one QP step per control period, kinematics only.
 
     Returns (q trajectory (T, dof), theta (T,), tool pose error (T, 6) against the target)."""
     q = ik.kin._check_q(q0).copy()
     ik.start_motion(q)
-    dt = ik.config.dt
-    n_steps = int(np.ceil(abs(theta_end) / (speed * dt)))
+    n_steps = int(np.ceil(abs(theta_end) / (speed * ik.config.dt)))
     thetas = np.linspace(0.0, theta_end, n_steps + 1)
     qs, errors = [q.copy()], [pose_error(ik.kin.T_world_ee(q), T_world_base)]
-    twist_world = screw.adjoint(T_world_base) @ np.asarray(twist, float) * np.sign(theta_end) * speed  # (v, w)
     for theta in thetas[1:]:
-        target = T_world_base @ screw.exp(twist, theta)
-        v_origin = twist_world[:3] + np.cross(twist_world[3:], target[:3, 3])  # velocity of the target's origin
-        q_dot, _ = ik.step(q, target, np.concatenate([v_origin, twist_world[3:]]))
-        q = q + q_dot * dt
+        q, target = screw_step(ik, q, T_world_base, twist, theta, np.sign(theta_end) * speed)
         qs.append(q.copy())
         errors.append(pose_error(ik.kin.T_world_ee(q), target))
     return np.array(qs), thetas, np.array(errors)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import screw
-from pipeline.motion import DifferentialIK, grasp_frame, move_to_pose, pre_grasp_pose
+from pipeline.motion import DifferentialIK, grasp_frame, move_to_pose, pre_grasp_pose, screw_step
 from sim.world import World
 
 
@@ -55,7 +55,6 @@ def open_with_true_twist(
     separations, opened = [], 0.0
     if grasped:
         twist_B = part.twist_in(screw.inverse_transform(T_world_base) @ world.config.T_world_object)
-        twist_world = screw.adjoint(T_world_base) @ twist_B
         speed = speed if speed is not None else (0.4 if part.joint_type == "revolute" else 0.1)
         span = fraction * part.limits[1]
         step = speed * world.dt
@@ -63,12 +62,8 @@ def open_with_true_twist(
         ik.start_motion(q_cmd)
         previous = 0.0
         for theta in thetas:
-            target = T_world_base @ screw.exp(twist_B, theta)
-            v = twist_world * (theta - previous) / world.dt
+            q_cmd, _ = screw_step(ik, q_cmd, T_world_base, twist_B, theta, (theta - previous) / world.dt)
             previous = theta
-            feedforward = np.concatenate([v[:3] + np.cross(v[3:], target[:3, 3]), v[3:]])
-            q_dot, _ = ik.step(q_cmd, target, feedforward)
-            q_cmd = q_cmd + q_dot * world.dt
             world.command_joints(q_cmd)
             world.step()
             log.append(world.read_joints())

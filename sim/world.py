@@ -272,7 +272,7 @@ class World(RobotInterface):
         """(3,) [m] current centre of part ``index``'s handle (simulation only)."""
         part = self.spec.parts[index]
         T_now = _matrix(self.part_links[index].get_entity_pose())
-        centre_link = screw.inverse_transform(self._part_link_in_O(index)) @ np.r_[part.handle_center_O, 1.0]
+        centre_link = screw.inverse_transform(objects.part_link_in_O(part)) @ np.r_[part.handle_center_O, 1.0]
         return (T_now @ centre_link)[:3]
 
     def part_joint_positions(self) -> np.ndarray:
@@ -286,10 +286,6 @@ class World(RobotInterface):
         _, index, T_part_tool = self._grasp
         anchor = _matrix(self.part_links[index].get_entity_pose()) @ T_part_tool
         return float(np.linalg.norm(anchor[:3, 3] - self.T_world_ee_true()[:3, 3]))
-
-    def _part_link_in_O(self, index: int) -> np.ndarray:
-        """(4, 4) the part link's frame at the closed configuration, in O (as sim.objects.build places it)."""
-        return objects.part_link_in_O(self.spec.parts[index])
 
     def _camera_entity_pose(self) -> np.ndarray:
         c = self.config.camera
