@@ -222,6 +222,11 @@ class IKConfig:
     freedom away from the joint limits it otherwise drifts into."""
     posture_gain: float = 2.0
     """[1/s] gain of the posture task."""
+    limit_zone: float = 0.5
+    """[rad] within this of a joint limit the posture task also pushes the joint away from it..."""
+    limit_gain: float = 4.0
+    """[1/s] ... at this gain times the depth into the zone (a long motion, say a door swinging 90 degrees, would
+    otherwise run a wrist joint into its stop while the redundant arm had another way)."""
     q_rest: np.ndarray | None = None
     """(dof,) [rad] posture the null space is pulled to; default: where the current motion started (the q0 of
     :meth:`DifferentialIK.solve` or :func:`track_screw`). The middle of the joint ranges would be the
@@ -264,7 +269,10 @@ class DifferentialIK:
         g = np.zeros(n + 6)
         if self._q_rest is None:
             self.start_motion(q)
-        g[:n] = -c.posture_weight * c.posture_gain * (self._q_rest - q)
+        into_lower = np.maximum(c.limit_zone - (q - self.kin.lower), 0.0)
+        into_upper = np.maximum(c.limit_zone - (self.kin.upper - q), 0.0)
+        q_dot_posture = c.posture_gain * (self._q_rest - q) + c.limit_gain * (into_lower - into_upper)
+        g[:n] = -c.posture_weight * q_dot_posture
         lower = np.maximum(-c.velocity_limits, (self.kin.lower + c.limit_margin - q) / c.dt)
         upper = np.minimum(c.velocity_limits, (self.kin.upper - c.limit_margin - q) / c.dt)
         lower = np.minimum(lower, upper)  # a joint already past its margin may only move back

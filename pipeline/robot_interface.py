@@ -56,8 +56,10 @@ class RobotInterface(abc.ABC):
         """[s] control period: one :meth:`step`."""
 
     @abc.abstractmethod
-    def command_joints(self, q_target: np.ndarray) -> None:
-        """Set the joint-impedance target (dof,) [rad] applied from the next step on."""
+    def command_joints(self, q_target: np.ndarray, qd_target: np.ndarray | None = None) -> None:
+        """Set the joint-impedance target (dof,) [rad] applied from the next step on, and optionally the joint
+        velocity (dof,) [rad/s] the impedance damps toward (default 0: the damping brakes any motion, which
+        a controller that moves along a path should feed forward instead)."""
 
     @abc.abstractmethod
     def step(self) -> None:

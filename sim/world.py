@@ -75,7 +75,7 @@ class WorldConfig:
     grasp_rot_damping: float = 20.0
     """[N m s/rad] rotational damping of the grasp drive."""
     grasp_reach: float = 0.02
-    """[m] close_gripper holds a handle whose centre is this close to the tool point."""
+    """[m] close_gripper holds a handle whose surface is this close to the tool point."""
     pedestal: float = 0.1
     """[m] height of the robot's base above the floor."""
     T_world_object: np.ndarray = field(default_factory=_default_T_world_object)
@@ -155,13 +155,17 @@ class World(RobotInterface):
     def dt(self) -> float:
         return self.config.dt
 
-    def command_joints(self, q_target: np.ndarray) -> None:
+    def command_joints(self, q_target: np.ndarray, qd_target: np.ndarray | None = None) -> None:
         q_target = np.asarray(q_target, dtype=np.float64)
         if q_target.shape != (7,) or not np.all(np.isfinite(q_target)):
             raise ValueError(f"q_target must be a finite (7,) joint vector [rad], got {q_target!r}")
+        qd_target = np.zeros(7) if qd_target is None else np.asarray(qd_target, dtype=np.float64)
+        if qd_target.shape != (7,) or not np.all(np.isfinite(qd_target)):
+            raise ValueError(f"qd_target must be a finite (7,) joint velocity [rad/s], got {qd_target!r}")
         self._q_target = np.clip(q_target, self.kinematics.lower, self.kinematics.upper)
-        for joint, q in zip(self._joints, self._q_target, strict=True):
+        for joint, q, qd in zip(self._joints, self._q_target, qd_target, strict=True):
             joint.set_drive_target(float(q))
+            joint.set_drive_velocity_target(float(qd))
 
     def step(self) -> None:
         # set_qf persists across steps: refresh the gravity (and Coriolis) compensation every step
@@ -221,7 +225,7 @@ class World(RobotInterface):
         if self._grasp is not None:
             return True
         T_tool = self.T_world_ee_true()
-        distances = [np.linalg.norm(self.handle_world(i) - T_tool[:3, 3]) for i in range(len(self.spec.parts))]
+        distances = [self.distance_to_handle(i, T_tool[:3, 3]) for i in range(len(self.spec.parts))]
         index = int(np.argmin(distances))
         if distances[index] > self.config.grasp_reach:
             return False
@@ -274,6 +278,16 @@ class World(RobotInterface):
         T_now = _matrix(self.part_links[index].get_entity_pose())
         centre_link = screw.inverse_transform(objects.part_link_in_O(part)) @ np.r_[part.handle_center_O, 1.0]
         return (T_now @ centre_link)[:3]
+
+    def distance_to_handle(self, index: int, point_world: np.ndarray) -> float:
+        """[m] distance from a world point (3,) to part ``index``'s handle box where the part is now (simulation
+        only; 0 inside the box)."""
+        part = self.spec.parts[index]
+        T_world_link = _matrix(self.part_links[index].get_entity_pose())
+        T_O_link = objects.part_link_in_O(part)
+        point_O = (T_O_link @ screw.inverse_transform(T_world_link) @ np.r_[point_world, 1.0])[:3]
+        centre, half = np.array(part.handle[0]), np.array(part.handle[1])
+        return float(np.linalg.norm(np.maximum(np.abs(point_O - centre) - half, 0.0)))
 
     def part_joint_positions(self) -> np.ndarray:
         """(n_parts,) [rad or m] true joint positions of the object's parts."""

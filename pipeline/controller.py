@@ -1,0 +1,423 @@
+"""One trial of shared-autonomy opening (paper sections "Implementation" and "Shared-autonomy Robot Experiments"):
+approach the clicked grasp point, grasp, pull along the current estimate, learn from force and kinematics online,
+open to the limit, close again.
+
+States::
+
+    APPROACH -> GRASP -> PULL --(held at the force threshold without moving)--> one-sided force factor,
+                          |       back to the grasp pose, re-solve, pull along the new estimate (bounded tries)
+                          +--(moving)--> a kinematic measurement every 2 mm / 0.5 deg, re-solve, follow it
+                          +--(configured range reached, or no progress at the threshold: the joint limit)
+                          v
+                        CLOSE -> RELEASE -> SUCCEEDED
+    any state --> FAILED(reason): no motion after the allowed force factors, IK infeasible, force limit, timeout
+
+Motion is an admittance controller around the estimate. The commanded hand pose moves at the opening speed along
+the estimated screw at the hand (feed-forward), and yields to the measured wrist wrench everywhere else: a force
+across the estimated motion or a torque moves the command with it. When the estimate is wrong -- a drawer-like
+pull on a hinged door -- the door's own constraint steers the hand onto its true arc, and kinematics see the arc.
+Along the estimated motion the pull regulates its speed on the resistance: full speed below ``pull_force``,
+slowing to a halt at ``force_threshold`` and backing off above it, so the commanded force stays bounded.
+
+Blocked pulls are recorded as one-sided force factors ("the part cannot move along -F"): a plane constraint would
+also forbid the opposite direction, which is the one a sliding door runs on when the first lateral guess had the
+wrong sign (DESIGN.md, the sliding door).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline import screw
+from pipeline.estimator import ArticulationEstimate, ArticulationEstimator, EstimatorConfig
+from pipeline.motion import ArmKinematics, DifferentialIK, MotionError, move_to_pose, pose_error, pre_grasp_pose
+from pipeline.prior import AffordancePrior
+from pipeline.robot_interface import RobotInterface
+
+
+class TrialState(enum.Enum):
+    APPROACH = "approach"
+    GRASP = "grasp"
+    PULL = "pull"
+    CLOSE = "close"
+    RELEASE = "release"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+
+
+class Failure(enum.Enum):
+    """Named ways a trial fails."""
+
+    GRASP_FAILED = "grasp failed: no handle between the fingers at the grasp point"
+    NO_MOTION = "no motion after the allowed force factors"
+    IK_INFEASIBLE = "IK infeasible"
+    FORCE_LIMIT = "the wrist force reached the configured maximum"
+    TIMEOUT = "timeout"
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Trial settings. Speeds and forces are of the grasp point."""
+
+    approach_distance: float = 0.1
+    """[m] pre-grasp stand-off along the approach axis."""
+    approach_time: float = 1.0
+    """[s] per approach segment (pre-grasp, grasp)."""
+    opening_speed: float = 0.08
+    """[m/s] speed of the grasp point along the estimated motion."""
+    closing_speed: float = 0.1
+    """[m/s] same, closing."""
+    revolute_range: float = math.radians(130)
+    """[rad] the configured range of a revolute joint: opening stops here if no joint limit stops it first."""
+    prismatic_range: float = 0.45
+    """[m] the same for a prismatic joint."""
+    pull_force: float = 10.0
+    """[N] resistance along the estimated motion below which the pull goes at full speed."""
+    force_threshold: float = 20.0
+    """[N] resistance at which the pull stops advancing (and backs off above it): held here without motion
+    means blocked (before the part moved) or the joint limit (after)."""
+    max_force: float = 45.0
+    """[N] the wrist force must never exceed this: above it the arm relaxes to where it is and the trial fails."""
+    compliance: float = 0.01
+    """[m/s per N] admittance of the commanded hand position to the wrist force across the estimated motion."""
+    rot_compliance: float = 0.05
+    """[rad/s per N m] admittance of the commanded hand orientation to the wrist torque."""
+    blocked_time: float = 0.3
+    """[s] held near the threshold this long without moving: blocked."""
+    blocked_fraction: float = 0.8
+    """'Near the threshold' is above this fraction of it."""
+    moved_distance: float = 0.005
+    """[m] the grasp point moved this far from the grasp pose: the part is opening."""
+    stall_time: float = 0.5
+    """[s] once moving: no progress for this long near the threshold means the joint limit."""
+    stall_distance: float = 0.002
+    """[m] 'no progress' is moving less than this over stall_time."""
+    measure_distance: float = 0.002
+    """[m] a kinematic measurement every this much motion of the grasp point..."""
+    measure_angle: float = math.radians(0.5)
+    """[rad] ... or this much rotation of the hand."""
+    max_force_factors: int = 6
+    """Blocked pulls allowed before the trial fails with NO_MOTION."""
+    max_tracking_error: float = 0.03
+    """[m] the IK's commanded hand lagging the admittance command by more than this: the edge of the workspace."""
+    closed_distance: float = 0.004
+    """[m] closing ends when the grasp point is back this close to the grasp pose."""
+    close_after_opening: bool = True
+    """Close the part again after opening it (the paper's trials open and close)."""
+    timeout: float = 90.0
+    """[s] of robot time for the whole trial."""
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One estimate update, as observers (the app, the per-step log) see it."""
+
+    time: float
+    """[s] robot time since the trial started."""
+    state: TrialState
+    twist: np.ndarray
+    """(6,) xi = (v, omega) in the grasp frame B."""
+    twist_std: np.ndarray
+    """(6,) one-sigma std of xi's components (3 sigma is the bound the app draws)."""
+    joint_type: str
+    axis_direction_world: np.ndarray
+    """(3,) rotation axis or sliding direction."""
+    axis_point_world: np.ndarray
+    """(3,) [m] a point on a revolute axis (the grasp point for prismatic)."""
+    theta: float
+    """[rad or m] latest configuration along the estimate."""
+    force: float
+    """[N] wrist force magnitude."""
+    force_factors: int
+    kinematic_measurements: int
+    solve_ms: float
+    """[ms] wall time of the solve."""
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    state: TrialState
+    """SUCCEEDED or FAILED."""
+    reason: str
+    """What ended the trial (a Failure's text, or how opening ended)."""
+    failure: Failure | None
+    estimate: ArticulationEstimate | None
+    log: list[StepRecord]
+    force_factors: int
+    max_force: float
+    """[N] largest wrist force measured during the trial."""
+    duration: float
+    """[s] robot time."""
+    time_to_open: float | None
+    """[s] robot time from grasping to the end of the opening."""
+    opened_theta: float | None
+    """[rad or m] configuration along the final estimate where opening ended."""
+
+
+class _TrialTimeoutError(Exception):
+    pass
+
+
+class _ForceLimitError(Exception):
+    pass
+
+
+class OpeningController:
+    """Runs one trial on ``robot``. ``T_world_grasp`` (4, 4) is the grasp frame at the clicked handle (tool z along
+    the approach); ``prior`` the vision's affordance prediction, or None for kinematics and force alone.
+    ``observer(record)`` is called after every estimate update."""
+
+    def __init__(
+        self,
+        robot: RobotInterface,
+        kinematics: ArmKinematics,
+        T_world_grasp: np.ndarray,
+        prior: AffordancePrior | None,
+        config: ControllerConfig | None = None,
+        observer: Callable[[StepRecord], None] | None = None,
+    ) -> None:
+        self.robot, self.kin = robot, kinematics
+        self.T_world_grasp = screw.check_rigid_transform(T_world_grasp, "T_world_grasp")
+        self.prior = prior
+        self.config = config if config is not None else ControllerConfig()
+        self.observer = observer
+        self.ik = DifferentialIK(kinematics)
+        self.estimator: ArticulationEstimator | None = None
+        self.log: list[StepRecord] = []
+        self.state = TrialState.APPROACH
+        self._force_factors = 0
+        self._max_force = 0.0
+        self._now = 0.0
+        self._stop_requested = False
+
+    def request_stop(self) -> None:
+        """Ask a running trial to end at the next control step (the arm holds where it is)."""
+        self._stop_requested = True
+
+    # ------------------------------------------------------------------------------------------------ run
+    def run(self) -> TrialResult:
+        c = self.config
+        estimate, time_to_open, opened_theta = None, None, None
+        try:
+            q_cmd = self.robot.read_joints()
+            pre = pre_grasp_pose(self.T_world_grasp, c.approach_distance)
+            q_cmd = move_to_pose(self.robot, self.ik, q_cmd, pre, c.approach_time, on_step=self._tick)
+            q_cmd = move_to_pose(self.robot, self.ik, q_cmd, self.T_world_grasp, c.approach_time, on_step=self._tick)
+            self.state = TrialState.GRASP
+            if not self.robot.close_gripper():
+                return self._finish(Failure.GRASP_FAILED)
+            # B is where the hand really is once it holds the handle: the kinematics are relative to it
+            T_world_base = self.robot.read_T_world_ee()
+            self.estimator = ArticulationEstimator(T_world_base, config=c.estimator)
+            if self.prior is not None:
+                self.estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world)
+            self.state = TrialState.PULL
+            t_grasped = self._now
+            estimate = self._solve(0.0)
+            outcome, q_cmd, estimate = self._open(q_cmd, T_world_base, estimate)
+            time_to_open = self._now - t_grasped
+            opened_theta = self._theta_along(estimate, self.robot.read_T_world_ee())
+            if isinstance(outcome, Failure):
+                self._relax()
+                return self._finish(outcome, estimate, time_to_open, opened_theta)
+            if c.close_after_opening and not self._stop_requested:
+                self.state = TrialState.CLOSE
+                q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing=True)[1:]
+            self.state = TrialState.RELEASE
+            self.robot.open_gripper()
+            if not self._stop_requested:
+                T_now = self.robot.read_T_world_ee()
+                move_to_pose(self.robot, self.ik, q_cmd, pre_grasp_pose(T_now, c.approach_distance), 0.5, 0.2)
+            self.state = TrialState.SUCCEEDED
+            return TrialResult(
+                TrialState.SUCCEEDED, outcome, None, estimate, self.log, self._force_factors, self._max_force,
+                self._now, time_to_open, opened_theta,
+            )  # fmt: skip
+        except MotionError as err:
+            self._relax()
+            return self._finish(Failure.IK_INFEASIBLE, estimate, time_to_open, opened_theta, detail=str(err))
+        except _ForceLimitError:
+            self._relax()
+            return self._finish(Failure.FORCE_LIMIT, estimate, time_to_open, opened_theta)
+        except _TrialTimeoutError:
+            self._relax()
+            return self._finish(Failure.TIMEOUT, estimate, time_to_open, opened_theta)
+
+    def _open(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate):
+        """Pull; on a blocked pull add a force factor, return to the grasp pose and pull again.
+        Returns (a Failure or how opening ended, q_cmd, estimate)."""
+        c = self.config
+        while True:
+            outcome, q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing=False)
+            if outcome != "blocked":
+                return outcome, q_cmd, estimate
+            if self._force_factors >= c.max_force_factors:
+                return Failure.NO_MOTION, q_cmd, estimate
+            self.estimator.add_force(self._blocked_force, contact_point_world=T_world_base[:3, 3], one_sided=True)
+            self._force_factors += 1
+            estimate = self._solve(float(np.linalg.norm(self._blocked_force)))
+            q_cmd = self._return_to(q_cmd, T_world_base)
+
+    def _admittance(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate, closing: bool):
+        """Move along the estimate (opening, or back toward theta = 0 when ``closing``) under admittance control
+        until something ends the motion. Returns (outcome, q_cmd, estimate); outcome is "blocked" (opening, held
+        at the threshold before the part moved), "range", "limit" (no progress at the threshold), "workspace",
+        "closed", "stopped", or a Failure."""
+        c, dt = self.config, self.robot.dt
+        sign = -1.0 if closing else 1.0
+        speed = c.closing_speed if closing else c.opening_speed
+        p_base = T_world_base[:3, 3]
+        T_cmd = self.kin.T_world_ee(q_cmd)
+        T_last_measured = self.robot.read_T_world_ee()
+        moving = closing
+        held_for, window_start, window_p = 0.0, self._now, T_last_measured[:3, 3].copy()
+        forces: list[np.ndarray] = []
+        self.ik.start_motion(q_cmd)
+        while True:
+            if self._stop_requested:
+                return "stopped", q_cmd, estimate
+            wrench = self.robot.read_wrench()
+            force = wrench[:3]
+            force_norm = float(np.linalg.norm(force))
+            self._max_force = max(self._max_force, force_norm)
+            if force_norm > c.max_force:
+                raise _ForceLimitError()
+            T_now = self.robot.read_T_world_ee()
+            p_now = T_now[:3, 3]
+            # a kinematic measurement every measure_distance / measure_angle of motion, then re-solve
+            if moving:
+                rotation = np.linalg.norm(pose_error(T_last_measured, T_now)[3:])
+                if np.linalg.norm(p_now - T_last_measured[:3, 3]) >= c.measure_distance or rotation >= c.measure_angle:
+                    self.estimator.add_kinematic(T_now)
+                    T_last_measured = T_now
+                    estimate = self._solve(force_norm)
+            elif np.linalg.norm(p_now - p_base) > c.moved_distance:
+                moving = True
+            # the estimated motion at the hand, per unit of theta, oriented to open (or close)
+            xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
+            v_hand = xi_world[:3] + np.cross(xi_world[3:], p_now)
+            v_norm = float(np.linalg.norm(v_hand))
+            if v_norm < 1e-6:  # the hand sits on the estimated axis: nothing to follow
+                return Failure.NO_MOTION, q_cmd, estimate
+            direction = sign * v_hand / v_norm
+            theta_now = self._theta_along(estimate, T_now)
+            if not closing and theta_now >= self._range(estimate):
+                return "range", q_cmd, estimate
+            if closing and np.linalg.norm(p_now - p_base) < c.closed_distance:
+                return "closed", q_cmd, estimate
+            # speed along the motion, regulated on the resistance; admittance across it and in rotation
+            resistance = -float(force @ direction)
+            span = c.force_threshold - c.pull_force
+            s = speed * float(np.clip((c.force_threshold - resistance) / span, -1.0, 1.0))
+            across = force + resistance * direction
+            v_cmd = s * direction + c.compliance * across
+            omega_cmd = s / v_norm * sign * xi_world[3:] + c.rot_compliance * wrench[3:]
+            # blocked (before motion) or at the limit (after): held near the threshold without progress
+            if resistance > c.blocked_fraction * c.force_threshold:
+                held_for += dt
+                forces.append(force)
+            else:
+                held_for, forces = 0.0, []
+            if not moving and held_for >= c.blocked_time:
+                self._blocked_force = np.mean(forces[-int(0.1 / dt) - 1 :], axis=0)
+                return "blocked", q_cmd, estimate
+            if self._now - window_start >= c.stall_time:
+                progressed = np.linalg.norm(p_now - window_p) >= c.stall_distance
+                if moving and not progressed and held_for >= c.stall_time:
+                    return ("closed" if closing else "limit"), q_cmd, estimate
+                window_start, window_p = self._now, p_now.copy()
+            T_cmd[:3, 3] += v_cmd * dt
+            T_cmd[:3, :3] = _rotation(omega_cmd * dt) @ T_cmd[:3, :3]
+            q_dot, _ = self.ik.step(q_cmd, T_cmd, np.concatenate([v_cmd, omega_cmd]))
+            q_cmd = q_cmd + q_dot * dt
+            if np.linalg.norm(self.kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]) > c.max_tracking_error:
+                return ("closed" if closing else "workspace"), q_cmd, estimate
+            self.robot.command_joints(q_cmd, q_dot)
+            self._step()
+
+    def _return_to(self, q_cmd: np.ndarray, T_world_target: np.ndarray, duration: float = 0.4) -> np.ndarray:
+        """Bring the commanded hand back to a pose (the grasp pose after a blocked pull) and let it settle."""
+        T_start = self.kin.T_world_ee(q_cmd)
+        delta = screw.log(T_world_target @ screw.inverse_transform(T_start))  # world-frame twist to the target
+        self.ik.start_motion(q_cmd)
+        n = max(1, int(round(duration / self.robot.dt)))
+        for i in range(1, n + int(round(0.2 / self.robot.dt)) + 1):
+            a = min(1.0, i / n)
+            target = screw.exp(delta, a) @ T_start
+            q_dot, _ = self.ik.step(q_cmd, target)
+            q_cmd = q_cmd + q_dot * self.robot.dt
+            self.robot.command_joints(q_cmd, q_dot)
+            self._step()
+        return q_cmd
+
+    def _relax(self) -> None:
+        """Hold the arm where it is (no force builds up) and let go."""
+        self.robot.command_joints(self.robot.read_joints())
+        self.robot.open_gripper()
+        self.robot.step()
+
+    # ------------------------------------------------------------------------------------------------ helpers
+    def _range(self, estimate: ArticulationEstimate) -> float:
+        return self.config.revolute_range if estimate.joint_type == "revolute" else self.config.prismatic_range
+
+    @staticmethod
+    def _theta_along(estimate: ArticulationEstimate, T_world_ee: np.ndarray) -> float:
+        """[rad or m] configuration of the hand pose along the estimated screw (least squares on the log)."""
+        log_BA = screw.log(screw.inverse_transform(estimate.T_world_base) @ T_world_ee)
+        return float(log_BA @ estimate.twist / (estimate.twist @ estimate.twist))
+
+    def _solve(self, force: float) -> ArticulationEstimate:
+        start = time.perf_counter()
+        estimate = self.estimator.solve()
+        solve_ms = 1e3 * (time.perf_counter() - start)
+        record = StepRecord(
+            time=self._now,
+            state=self.state,
+            twist=estimate.twist.copy(),
+            twist_std=estimate.twist_std.copy(),
+            joint_type=estimate.joint_type,
+            axis_direction_world=estimate.axis_direction_world.copy(),
+            axis_point_world=estimate.axis_point_world.copy(),
+            theta=float(estimate.theta[-1]) if len(estimate.theta) else 0.0,
+            force=force,
+            force_factors=self._force_factors,
+            kinematic_measurements=self.estimator.num_kinematic,
+            solve_ms=solve_ms,
+        )
+        self.log.append(record)
+        if self.observer is not None:
+            self.observer(record)
+        return estimate
+
+    def _step(self) -> None:
+        self.robot.step()
+        self._tick()
+
+    def _tick(self) -> None:
+        self._now += self.robot.dt
+        if self._now > self.config.timeout:
+            raise _TrialTimeoutError()
+
+    def _finish(self, failure: Failure, estimate=None, time_to_open=None, opened_theta=None, detail: str = ""):
+        self.state = TrialState.FAILED
+        reason = failure.value + (f": {detail}" if detail else "")
+        return TrialResult(
+            TrialState.FAILED, reason, failure, estimate, self.log, self._force_factors, self._max_force, self._now,
+            time_to_open, opened_theta,
+        )  # fmt: skip
+
+
+def _rotation(rotation_vector: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix of a rotation vector (3,) [rad]."""
+    angle = float(np.linalg.norm(rotation_vector))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = screw.hat3(rotation_vector / angle)
+    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)

@@ -1,0 +1,161 @@
+"""A headless trial in simulation: emulate the operator's click, build the visual prior from the camera, run the
+closed-loop controller, score the outcome against ground truth. Used by ``app.cli open``, ``bench.open_cabinet``
+and the controller's tests.
+
+Until click segmentation exists (pipeline.segment), the part's pixels come from the simulator's segmentation
+image; the click itself is emulated as a point on the handle (varied by the seed), as an operator would click.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline import screw
+from pipeline.controller import ControllerConfig, OpeningController, StepRecord, TrialResult
+from pipeline.motion import grasp_frame
+from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
+from pipeline.robot_interface import backproject
+from sim import objects
+from sim.world import World, WorldConfig
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """One headless trial."""
+
+    encoder_noise: float = 2e-4
+    """[rad] std of the joint encoders."""
+    wrench_noise: float = 0.3
+    """[N] (and N m) std of each wrist wrench component."""
+    prior_points: int = 500
+    """The visual prior is subsampled to at most this many points."""
+    click_margin: float = 0.01
+    """[m] emulated clicks land at least this far inside the ends of a bar handle."""
+    controller: ControllerConfig = ControllerConfig()
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    """A trial's result with the ground truth beside it."""
+
+    object_name: str
+    part_name: str
+    part_index: int
+    seed: int
+    result: TrialResult
+    opened_fraction: float
+    """Largest true joint position reached over the joint's range."""
+    success: bool
+    """Opened >= 90 % of the range (the FlowBot3D / ManiSkill criterion)."""
+    closed_to: float
+    """[rad or m] true joint position at the end."""
+    true_joint_type: str
+    joint_type_correct: bool
+    axis_error_deg: float
+    """Angle between the estimated and true axis (revolute) or direction (prismatic) [deg]; nan without one."""
+
+
+def emulated_click(world: World, index: int, rng: np.random.Generator, margin: float = 0.01) -> np.ndarray:
+    """(3,) [m] a world point on the front of part ``index``'s handle: along its longest side, uniformly within
+    ``margin`` of its ends; the centre of a knob."""
+    part = world.spec.parts[index]
+    centre, half = np.array(part.handle[0]), np.array(part.handle[1])
+    point_O = centre.copy()
+    point_O[0] += half[0]  # the handle's front face (+x of O faces the robot)
+    long_axis = int(np.argmax(half[1:])) + 1
+    reach = max(half[long_axis] - margin, 0.0)
+    point_O[long_axis] += rng.uniform(-reach, reach)
+    return (world.config.T_world_object @ np.r_[point_O, 1.0])[:3]
+
+
+def camera_prior(world: World, index: int, rng: np.random.Generator, max_points: int = 500) -> AffordancePrior:
+    """The heuristic prior on part ``index``'s pixels (simulator segmentation) of one camera frame, the pull
+    along the part's fitted surface normal, oriented toward the robot."""
+    frame = world.read_camera()
+    mask = frame.segmentation == world.built.part_segmentation_ids[index]
+    points = backproject(frame, mask)
+    if len(points) < 20:
+        raise RuntimeError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
+    normal = surface_normal(points, toward_world=np.zeros(3))
+    return heuristic_prior(points, normal).subsample(max_points, rng)
+
+
+def run_trial(
+    spec: objects.ObjectSpec,
+    index: int,
+    seed: int,
+    config: TrialConfig | None = None,
+    observer=None,
+) -> TrialOutcome:
+    """Click part ``index`` of ``spec`` (seeded click point and sensor noise) and run one closed-loop trial."""
+    config = config if config is not None else TrialConfig()
+    if not 0 <= index < len(spec.parts):
+        raise ValueError(f"{spec.name} has parts 0..{len(spec.parts) - 1}, not {index}")
+    rng = np.random.default_rng(seed)
+    world = _ScoredWorld(
+        spec, WorldConfig(encoder_noise=config.encoder_noise, wrench_noise=config.wrench_noise, seed=seed)
+    )
+    prior = camera_prior(world, index, rng, config.prior_points)
+    click = emulated_click(world, index, rng, config.click_margin)
+    normal = surface_normal(prior.points_world, toward_world=np.zeros(3))
+    T_world_grasp = grasp_frame(click, approach_world=-normal)
+    controller = OpeningController(world, world.kinematics, T_world_grasp, prior, config.controller, observer)
+    result = controller.run()
+    return score(world, index, seed, result)
+
+
+class _ScoredWorld(World):
+    """The world, remembering the largest joint position each part reached (ground truth for scoring)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.max_joint_positions = self.part_joint_positions()
+
+    def step(self) -> None:
+        super().step()
+        self.max_joint_positions = np.maximum(self.max_joint_positions, self.part_joint_positions())
+
+
+def score(world: _ScoredWorld, index: int, seed: int, result: TrialResult) -> TrialOutcome:
+    """Compare a finished trial on part ``index`` with the world's ground truth."""
+    part = world.spec.parts[index]
+    fraction = float(world.max_joint_positions[index]) / part.limits[1]
+    axis_error = float("nan")
+    if result.estimate is not None:
+        xi_true = part.twist_in(screw.inverse_transform(result.estimate.T_world_base) @ world.config.T_world_object)
+        R = result.estimate.T_world_base[:3, :3]
+        true_dir = R @ (xi_true[3:] if part.joint_type == "revolute" else xi_true[:3])
+        true_dir /= np.linalg.norm(true_dir)
+        cos = float(np.clip(true_dir @ result.estimate.axis_direction_world, -1.0, 1.0))
+        axis_error = float(np.degrees(np.arccos(cos)))
+    return TrialOutcome(
+        object_name=world.spec.name,
+        part_name=part.name,
+        part_index=index,
+        seed=seed,
+        result=result,
+        opened_fraction=fraction,
+        success=fraction >= 0.9,
+        closed_to=float(world.part_joint_positions()[index]),
+        true_joint_type=part.joint_type,
+        joint_type_correct=result.estimate is not None and result.estimate.joint_type == part.joint_type,
+        axis_error_deg=axis_error,
+    )
+
+
+def log_lines(log: list[StepRecord]) -> list[str]:
+    """The per-step estimate log as text lines."""
+    lines = [f"{'t [s]':>7} {'state':>6} {'type':>9} {'theta':>7} {'|F| N':>6} {'nF':>2} {'nK':>4}  axis (3 sigma)"]
+    for r in log:
+        if r.joint_type == "revolute":
+            axis, std = r.axis_direction_world, r.twist_std[3:]
+        else:
+            axis, std = r.axis_direction_world, r.twist_std[:3]
+        axis_text = " ".join(f"{a:+.3f}" for a in axis) + "  (" + " ".join(f"{3 * s:.3f}" for s in std) + ")"
+        lines.append(
+            f"{r.time:7.2f} {r.state.value:>6} {r.joint_type:>9} {r.theta:7.3f} {r.force:6.1f} "
+            f"{r.force_factors:2d} {r.kinematic_measurements:4d}  {axis_text}"
+        )
+    return lines
