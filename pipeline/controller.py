@@ -69,7 +69,7 @@ class ControllerConfig:
     """[m] pre-grasp stand-off along the approach axis."""
     approach_time: float = 1.0
     """[s] per approach segment (pre-grasp, grasp)."""
-    opening_speed: float = 0.08
+    opening_speed: float = 0.06
     """[m/s] speed of the grasp point along the estimated motion."""
     closing_speed: float = 0.1
     """[m/s] same, closing."""
@@ -82,7 +82,7 @@ class ControllerConfig:
     force_threshold: float = 20.0
     """[N] resistance at which the pull stops advancing (and backs off above it): held here without motion
     means blocked (before the part moved) or the joint limit (after)."""
-    max_force: float = 45.0
+    max_force: float = 60.0
     """[N] the wrist force must never exceed this: above it the arm relaxes to where it is and the trial fails."""
     compliance: float = 0.01
     """[m/s per N] admittance of the commanded hand position to the wrist force across the estimated motion."""
@@ -95,7 +95,7 @@ class ControllerConfig:
     moved_distance: float = 0.005
     """[m] the grasp point moved this far from the grasp pose: the part is opening."""
     stall_time: float = 0.5
-    """[s] once moving: no progress for this long near the threshold means the joint limit."""
+    """[s] once moving: no progress for this long means the joint limit (the pull regulates the force meanwhile)."""
     stall_distance: float = 0.002
     """[m] 'no progress' is moving less than this over stall_time."""
     measure_distance: float = 0.002
@@ -215,6 +215,7 @@ class OpeningController:
                 return self._finish(Failure.GRASP_FAILED)
             # B is where the hand really is once it holds the handle: the kinematics are relative to it
             T_world_base = self.robot.read_T_world_ee()
+            self._q_grasp = q_cmd.copy()
             self.estimator = ArticulationEstimator(T_world_base, config=c.estimator)
             if self.prior is not None:
                 self.estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world)
@@ -233,8 +234,7 @@ class OpeningController:
             self.state = TrialState.RELEASE
             self.robot.open_gripper()
             if not self._stop_requested:
-                T_now = self.robot.read_T_world_ee()
-                move_to_pose(self.robot, self.ik, q_cmd, pre_grasp_pose(T_now, c.approach_distance), 0.5, 0.2)
+                outcome += self._retreat(q_cmd)
             self.state = TrialState.SUCCEEDED
             return TrialResult(
                 TrialState.SUCCEEDED, outcome, None, estimate, self.log, self._force_factors, self._max_force,
@@ -279,7 +279,7 @@ class OpeningController:
         moving = closing
         held_for, window_start, window_p = 0.0, self._now, T_last_measured[:3, 3].copy()
         forces: list[np.ndarray] = []
-        self.ik.start_motion(q_cmd)
+        self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
             if self._stop_requested:
                 return "stopped", q_cmd, estimate
@@ -330,7 +330,7 @@ class OpeningController:
                 return "blocked", q_cmd, estimate
             if self._now - window_start >= c.stall_time:
                 progressed = np.linalg.norm(p_now - window_p) >= c.stall_distance
-                if moving and not progressed and held_for >= c.stall_time:
+                if moving and not progressed:  # pulled for stall_time without getting anywhere
                     return ("closed" if closing else "limit"), q_cmd, estimate
                 window_start, window_p = self._now, p_now.copy()
             T_cmd[:3, 3] += v_cmd * dt
@@ -356,6 +356,16 @@ class OpeningController:
             self.robot.command_joints(q_cmd, q_dot)
             self._step()
         return q_cmd
+
+    def _retreat(self, q_cmd: np.ndarray) -> str:
+        """Back the open hand away along its approach axis; the part is already released, so a retreat the arm
+        cannot make ends the trial where it is instead of failing it. Returns a note for the outcome."""
+        T_now = self.robot.read_T_world_ee()
+        try:
+            move_to_pose(self.robot, self.ik, q_cmd, pre_grasp_pose(T_now, self.config.approach_distance), 0.5, 0.2)
+        except MotionError as err:
+            return f"; no retreat ({err})"
+        return ""
 
     def _relax(self) -> None:
         """Hold the arm where it is (no force builds up) and let go."""

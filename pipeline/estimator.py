@@ -494,7 +494,15 @@ class ArticulationEstimator:
                 error = hyp.batch_solve(self._candidates(hyp, shared), base, self._thetas_for, rival)
                 rival = error if name == "prismatic" else None
         self._needs_batch = False
-        self._estimate = self._select()
+        chosen, costs = self._choose()
+        hyp = self._hypotheses[chosen]
+        if hyp.pending_graph.size() > 0:  # the winner was paused while losing: bring it up to date first
+            try:
+                hyp.incremental_update()
+            except RuntimeError:
+                hyp.batch_solve(self._candidates(hyp, self._shared_guesses()), self._base_values(), self._thetas_for)
+            chosen, costs = self._choose()
+        self._estimate = self._make_estimate(self._hypotheses[chosen], costs)
         return self._estimate
 
     def _kinematic_guess_is_better(self, hyp: _Hypothesis) -> bool:
@@ -648,16 +656,16 @@ class ArticulationEstimator:
         f_stat = (gain / 2) / max(cost_rev / dof, 1e-12)
         return bool(f_stat > _f_critical(c.revolute_significance, dof))
 
-    def _select(self) -> ArticulationEstimate:
+    def _choose(self) -> tuple[str, dict[str, float]]:
+        """The joint type to report, and each hypothesis' cost."""
         rev, pri = self._hypotheses["revolute"], self._hypotheses["prismatic"]
         costs = {"revolute": self._profile_cost(rev), "prismatic": self._profile_cost(pri)}
-        chosen = pri
+        chosen = "prismatic"
         if self._prefer_revolute(costs["revolute"], costs["prismatic"]):
-            chosen = rev
             xi_paper = screw.from_gtsam_order(rev.xi)
-            if screw.is_prismatic(xi_paper, self.config.prismatic_omega_threshold):
-                chosen = pri
-        return self._make_estimate(chosen, costs)
+            if not screw.is_prismatic(xi_paper, self.config.prismatic_omega_threshold):
+                chosen = "revolute"
+        return chosen, costs
 
     def _make_estimate(self, hyp: _Hypothesis, costs: dict[str, float]) -> ArticulationEstimate:
         order = [3, 4, 5, 0, 1, 2]  # GTSAM [omega; v] -> (v, omega)

@@ -209,7 +209,8 @@ def _front_part(
         "left": ((0, 0, -1.0), (x, -width / 2, zc)),  # the free edge swings out toward +x
         "right": ((0, 0, 1.0), (x, width / 2, zc)),
         "top": ((0, -1.0, 0), (x, 0.0, elevation + height)),
-        "bottom": ((0, 1.0, 0), (x, 0.0, elevation)),
+        # a bottom hinge sits on the front face: about the panel's mid-plane its front edge would dig into the floor
+        "bottom": ((0, 1.0, 0), (x + t / 2, 0.0, elevation)),
         "drawer": ((1.0, 0, 0), (0.0, 0.0, 0.0)),
         "slide left": ((0, -1.0, 0), (0.0, 0.0, 0.0)),
         "slide right": ((0, 1.0, 0), (0.0, 0.0, 0.0)),
@@ -283,8 +284,13 @@ def build(scene, spec: ObjectSpec, T_world_O: np.ndarray) -> BuiltObject:
     articulation = builder.build(fix_root_link=True)
     for joint, part in zip(articulation.get_active_joints(), spec.parts, strict=True):
         joint.set_friction(part.friction)  # the builder's friction argument does not reach the joint
-    articulation.set_root_pose(_sapien_pose(T_world_O))
     links = {link.get_name(): link for link in articulation.get_links()}
+    for part in spec.parts:
+        if part.joint_type == "revolute" and abs(part.axis_O[2]) < 0.5:
+            # a flap or oven door on a horizontal hinge is counterbalanced (gas struts, springs): its weight
+            # neither slams it open nor has to be lifted, as with the real thing
+            links[f"{spec.name}: {part.name}"].set_disable_gravity(True)
+    articulation.set_root_pose(_sapien_pose(T_world_O))
     parts = [links[f"{spec.name}: {p.name}"] for p in spec.parts]
     return BuiltObject(articulation, parts, links[f"{spec.name}: base"])
 

@@ -8,17 +8,18 @@ image; the click itself is emulated as a point on the handle (varied by the seed
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from pipeline import screw
 from pipeline.controller import ControllerConfig, OpeningController, StepRecord, TrialResult
-from pipeline.motion import grasp_frame
+from pipeline.motion import ArmKinematics, grasp_frame
 from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
 from pipeline.robot_interface import backproject
 from sim import objects
-from sim.world import World, WorldConfig
+from sim.placement import reachable_placement
+from sim.world import TOOL_OFFSET, World, WorldConfig
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,9 @@ class TrialConfig:
     """The visual prior is subsampled to at most this many points."""
     click_margin: float = 0.01
     """[m] emulated clicks land at least this far inside the ends of a bar handle."""
+    place_robot: bool | None = None
+    """Stand the robot where it can reach the whole motion (sim.placement); None: for procedural objects, not for
+    the ambiguous cabinet, which keeps the world's default layout."""
     controller: ControllerConfig = ControllerConfig()
 
 
@@ -94,9 +98,12 @@ def run_trial(
     if not 0 <= index < len(spec.parts):
         raise ValueError(f"{spec.name} has parts 0..{len(spec.parts) - 1}, not {index}")
     rng = np.random.default_rng(seed)
-    world = _ScoredWorld(
-        spec, WorldConfig(encoder_noise=config.encoder_noise, wrench_noise=config.wrench_noise, seed=seed)
-    )
+    world_config = WorldConfig(encoder_noise=config.encoder_noise, wrench_noise=config.wrench_noise, seed=seed)
+    place = config.place_robot if config.place_robot is not None else spec.name != "ambiguous cabinet"
+    if place:
+        stance = reachable_placement(spec, index, ArmKinematics(tool_offset=TOOL_OFFSET))
+        world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
+    world = _ScoredWorld(spec, world_config)
     prior = camera_prior(world, index, rng, config.prior_points)
     click = emulated_click(world, index, rng, config.click_margin)
     normal = surface_normal(prior.points_world, toward_world=np.zeros(3))

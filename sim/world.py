@@ -32,7 +32,9 @@ Q_READY = np.array([0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0])  # [rad] elbow up, hand
 def _default_T_world_object() -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = np.diag([-1.0, -1.0, 1.0])  # the object's front (+x of O) faces the robot
-    T[:3, 3] = [0.8, 0.0, -0.1]  # [m] on the floor, 10 cm below the robot's base (the robot is on a pedestal)
+    # [m] on the floor, 20 cm below the robot's base (the robot is on a pedestal): from here the arm can follow
+    # every door of the default cabinet over its whole range (sim.placement.reachable_fraction: 0.99-1.0)
+    T[:3, 3] = [0.75, 0.0, -0.2]
     return T
 
 
@@ -76,7 +78,7 @@ class WorldConfig:
     """[N m s/rad] rotational damping of the grasp drive."""
     grasp_reach: float = 0.02
     """[m] close_gripper holds a handle whose surface is this close to the tool point."""
-    pedestal: float = 0.1
+    pedestal: float = 0.2
     """[m] height of the robot's base above the floor."""
     T_world_object: np.ndarray = field(default_factory=_default_T_world_object)
     """(4, 4) pose of the object's frame O (sim.objects) in the world."""

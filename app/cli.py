@@ -1,0 +1,69 @@
+"""Headless trials from the command line: one opening in simulation, no browser.
+
+    .venv/bin/python -m app.cli open --object cabinet --door 3 --seed 7
+    .venv/bin/python -m app.cli open --object drawer --seed 12      # a procedural object of that family
+
+Prints the per-step estimate log (every ``--every``-th update) and the outcome; exits 0 when the part opened
+>= 90 % of its range, 1 otherwise, 2 on bad arguments.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import tyro
+
+from sim import objects
+
+
+@dataclass
+class Open:
+    """Open one part of one object in simulation."""
+
+    object: str = "cabinet"
+    """'cabinet' (the ambiguous cabinet) or a procedural family: cupboard, wall flap, oven, dishwasher, drawer,
+    sliding door, fridge, microwave."""
+    door: int = 0
+    """Cabinet door: 0 top left (hinged left), 1 top right (hinged right), 2 drawer, 3 sliding. Ignored for
+    procedural objects (one part each)."""
+    seed: int = 0
+    """Varies the click on the handle, the sensor noise and, for procedural objects, the object itself."""
+    every: int = 5
+    """Print every this many estimate updates (1: all)."""
+
+
+def main(command: Open) -> int:
+    from sim.trial import log_lines, run_trial
+
+    if command.object == "cabinet":
+        spec, index = objects.ambiguous_cabinet(0.6, 0.6), command.door
+        if not 0 <= index < 4:
+            print(f"--door must be 0..3 for the cabinet, got {index}", file=sys.stderr)
+            return 2
+    elif command.object in objects.FAMILIES:
+        spec, index = objects.random_object(command.seed, command.object), 0
+    else:
+        known = ", ".join(["cabinet", *sorted(objects.FAMILIES)])
+        print(f"unknown --object {command.object!r}; known: {known}", file=sys.stderr)
+        return 2
+    outcome = run_trial(spec, index, command.seed)
+    result = outcome.result
+    lines = log_lines(result.log)
+    print(lines[0])
+    for i, line in enumerate(lines[1:]):
+        if i % max(1, command.every) == 0 or i == len(lines) - 2:
+            print(line)
+    print(
+        f"\n{outcome.part_name} (seed {command.seed}): {result.state.value} -- {result.reason}\n"
+        f"opened {100 * outcome.opened_fraction:.1f} % of the range (success: {outcome.success}), closed to "
+        f"{outcome.closed_to:.3f}; force factors {result.force_factors}, largest wrist force {result.max_force:.1f} N; "
+        f"final estimate {result.estimate.joint_type if result.estimate else '-'} "
+        f"(true {outcome.true_joint_type}), axis error {outcome.axis_error_deg:.2f} deg; "
+        f"time to open {result.time_to_open or float('nan'):.1f} s of {result.duration:.1f} s robot time"
+    )
+    return 0 if outcome.success else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.extras.subcommand_cli_from_dict({"open": Open})))

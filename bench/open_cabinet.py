@@ -1,0 +1,214 @@
+"""Closed-loop opening benchmark: the controller, from the heuristic (drawer-like) vision prior, on every door of
+the ambiguous cabinet and on held-out procedural objects. Success = the part opened >= 90 % of its range (the
+FlowBot3D and ManiSkill criterion). The paper: 15 of 20 real trials (75 %), four lost to gripper slip.
+
+Run from the repo root:  .venv/bin/python -m bench.open_cabinet [--quick]
+Progress on stderr; stdout ends with one JSON line. Writes bench/results/open_cabinet.md and
+bench/results/open_cabinet_estimate.png (xi's components over a sliding-door trial with their 3-sigma bands).
+Trials run in parallel worker processes (--workers), each its own simulation.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+RESULTS = Path(__file__).parent / "results"
+HELDOUT_SEED_START = 50_000
+"""Held-out objects are random_object(seed) from here on: seeds the controller was never tuned on (1000-1023)."""
+
+
+@dataclass
+class Args:
+    trials_per_door: int = 20
+    """Trials on each of the cabinet's four doors; the seed varies the click on the handle and the sensor noise."""
+    heldout: int = 50
+    """Trials on held-out procedural objects (one object per seed)."""
+    workers: int = 2
+    """Parallel simulation processes."""
+    quick: bool = False
+    """3 trials per door and 6 held-out objects."""
+
+
+def run_one(job: tuple[str, int, int]) -> dict:
+    """One trial -> a result row. ``job`` = ("cabinet", door, seed) or ("heldout", 0, seed)."""
+    from sim import objects
+    from sim.trial import run_trial
+
+    kind, index, seed = job
+    spec = objects.ambiguous_cabinet(0.6, 0.6) if kind == "cabinet" else objects.random_object(seed)
+    start = time.perf_counter()
+    try:
+        outcome = run_trial(spec, index, seed)
+    except Exception as err:  # a crash is a failed trial with its reason, not a lost benchmark
+        return {"kind": kind, "index": index, "seed": seed, "part": spec.parts[index].name, "success": False,
+                "opened": 0.0, "reason": f"crash: {err!r}", "force_factors": 0, "time_to_open": None,
+                "axis_error_deg": None, "type_correct": False, "max_force": None, "wall_s": 0.0}  # fmt: skip
+    r = outcome.result
+    family = spec.name if kind == "heldout" else "ambiguous cabinet"
+    return {
+        "kind": kind,
+        "family": family,
+        "index": index,
+        "seed": seed,
+        "part": outcome.part_name,
+        "success": outcome.success,
+        "opened": outcome.opened_fraction,
+        "reason": r.reason,
+        "force_factors": r.force_factors,
+        "time_to_open": r.time_to_open,
+        "axis_error_deg": outcome.axis_error_deg,
+        "type_correct": outcome.joint_type_correct,
+        "max_force": r.max_force,
+        "force_limit": 0.0,
+        "wall_s": time.perf_counter() - start,
+    }
+
+
+def estimate_plot(path: Path, door: int = 3, seed: int = 0) -> dict:
+    """Run one trial and plot the estimate's six components with their 3-sigma bands over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sim import objects
+    from sim.trial import run_trial
+
+    outcome = run_trial(objects.ambiguous_cabinet(0.6, 0.6), door, seed)
+    log = outcome.result.log
+    t = np.array([r.time for r in log])
+    xi = np.array([r.twist for r in log])
+    std = np.array([r.twist_std for r in log])
+    fig, axes = plt.subplots(4, 2, figsize=(11, 9), sharex=True)
+    names = ["v_x", "v_y", "v_z", "omega_x", "omega_y", "omega_z"]
+    for i, name in enumerate(names):
+        ax = axes[i % 3, i // 3]
+        ax.fill_between(t, xi[:, i] - 3 * std[:, i], xi[:, i] + 3 * std[:, i], alpha=0.3, label="3 sigma")
+        ax.plot(t, xi[:, i], lw=1.5, label="estimate")
+        ax.set_ylabel(name)
+        ax.set_ylim(-1.3, 1.3)
+    axes[0, 0].legend(loc="upper right")
+    axes[3, 0].plot(t, [r.force for r in log])
+    axes[3, 0].set_ylabel("|F| [N]")
+    axes[3, 1].plot(t, [r.theta for r in log])
+    axes[3, 1].set_ylabel("theta [m or rad]")
+    for ax in axes[3]:
+        ax.set_xlabel("robot time [s]")
+    for r0, r1 in zip(log, log[1:], strict=False):
+        if r1.force_factors > r0.force_factors:
+            for ax in axes.flat:
+                ax.axvline(r1.time, color="r", lw=0.8, ls="--")
+    fig.suptitle(
+        f"{outcome.part_name}, seed {seed}: twist in B from the drawer-like prior; red: force factors. "
+        f"Opened {100 * outcome.opened_fraction:.0f} %, final {log[-1].joint_type}"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return {"door": door, "seed": seed, "opened": outcome.opened_fraction, "updates": len(log)}
+
+
+def main(args: Args) -> dict:
+    per_door, heldout = (3, 6) if args.quick else (args.trials_per_door, args.heldout)
+    jobs = [("cabinet", door, seed) for door in range(4) for seed in range(per_door)]
+    jobs += [("heldout", 0, HELDOUT_SEED_START + i) for i in range(heldout)]
+    start = time.perf_counter()
+    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+        rows = list(tqdm(pool.imap(run_one, jobs), total=len(jobs), desc="trials", file=sys.stderr))
+    wall = time.perf_counter() - start
+    cabinet = [r for r in rows if r["kind"] == "cabinet"]
+    held = [r for r in rows if r["kind"] == "heldout"]
+    per_door_success = [float(np.mean([r["success"] for r in cabinet if r["index"] == d])) for d in range(4)]
+    from pipeline.controller import ControllerConfig
+
+    max_force_limit = ControllerConfig().max_force
+    forces = [r["max_force"] for r in rows if r["max_force"] is not None]
+    summary = {
+        "cabinet_success_rate": float(np.mean([r["success"] for r in cabinet])),
+        "per_door_success": per_door_success,
+        "heldout_success_rate": float(np.mean([r["success"] for r in held])) if held else None,
+        "trials": len(rows),
+        "time_to_open_s_median": _median([r["time_to_open"] for r in rows if r["success"]]),
+        "force_factors_median_per_door": [
+            _median([r["force_factors"] for r in cabinet if r["index"] == d]) for d in range(4)
+        ],
+        "axis_error_deg_median": _median([r["axis_error_deg"] for r in rows if r["success"]]),
+        "axis_error_deg_p90": _percentile([r["axis_error_deg"] for r in rows if r["success"]], 90),
+        "max_force_n": max(forces) if forces else None,
+        "max_force_limit_n": max_force_limit,
+        "wall_s": wall,
+    }
+    RESULTS.mkdir(exist_ok=True)
+    plot = estimate_plot(RESULTS / "open_cabinet_estimate.png")
+    _write_markdown(RESULTS / "open_cabinet.md", rows, summary, plot, args)
+    return summary
+
+
+def _median(values) -> float | None:
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.median(values)) if values else None
+
+
+def _percentile(values, q) -> float | None:
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.percentile(values, q)) if values else None
+
+
+def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, args: Args) -> None:
+    def fmt(v, spec=".2f"):
+        return "-" if v is None else format(v, spec)
+
+    lines = [
+        "# Closed-loop opening (`python -m bench.open_cabinet" + (" --quick" if args.quick else "") + "`)",
+        "",
+        "Heuristic drawer-like prior (pull along the surface normal at the click); success = opened >= 90 % of the"
+        " range. Paper: 15 of 20 real trials (75 %).",
+        "",
+        "| set | trials | success | time to open [s], median | force factors, median | axis error [deg], median |",
+        "|---|---|---|---|---|---|",
+    ]
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        key = f"cabinet door {r['index']}: {r['part']}" if r["kind"] == "cabinet" else f"held-out: {r['family']}"
+        groups.setdefault(key, []).append(r)
+    for key in sorted(groups):
+        g = groups[key]
+        ok = [r for r in g if r["success"]]
+        lines.append(
+            f"| {key} | {len(g)} | {len(ok)}/{len(g)} | {fmt(_median([r['time_to_open'] for r in ok]))} | "
+            f"{fmt(_median([r['force_factors'] for r in g]), '.0f')} | "
+            f"{fmt(_median([r['axis_error_deg'] for r in ok]))} |"
+        )
+    lines += ["", "Failures:", ""]
+    for r in rows:
+        if not r["success"]:
+            lines.append(f"- {r['kind']} seed {r['seed']} {r['part']}: opened {100 * r['opened']:.0f} %, {r['reason']}")
+    if all(r["success"] for r in rows):
+        lines.append("- none")
+    lines += [
+        "",
+        f"Largest wrist force in any trial: {fmt(summary['max_force_n'], '.1f')} N "
+        f"(limit {summary['max_force_limit_n']:.0f} N).",
+        "",
+        f"![estimate](open_cabinet_estimate.png) — door {plot['door']}, seed {plot['seed']}.",
+        "",
+        "```json",
+        json.dumps(summary, indent=1),
+        "```",
+        "",
+    ]
+    path.write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    result = main(tyro.cli(Args))
+    print(json.dumps(result))
