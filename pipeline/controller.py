@@ -57,7 +57,7 @@ class Failure(enum.Enum):
     GRASP_FAILED = "grasp failed: no handle between the fingers at the grasp point"
     NO_MOTION = "no motion after the allowed force factors"
     IK_INFEASIBLE = "IK infeasible"
-    FORCE_LIMIT = "the wrist force reached the configured maximum"
+    FORCE_LIMIT = "the wrist force reached the trip level below the configured maximum"
     TIMEOUT = "timeout"
 
 
@@ -83,7 +83,11 @@ class ControllerConfig:
     """[N] resistance at which the pull stops advancing (and backs off above it): held here without motion
     means blocked (before the part moved) or the joint limit (after)."""
     max_force: float = 60.0
-    """[N] the wrist force must never exceed this: above it the arm relaxes to where it is and the trial fails."""
+    """[N] the wrist force must never exceed this: at force_trip of it the arm relaxes where it is and the trial
+    fails."""
+    force_trip: float = 0.85
+    """The arm relaxes (and the trial fails) once the wrist force reaches this fraction of max_force: a force
+    spike keeps rising for a few steps after it is read."""
     compliance: float = 0.01
     """[m/s per N] admittance of the commanded hand position to the wrist force across the estimated motion."""
     rot_compliance: float = 0.05
@@ -287,7 +291,7 @@ class OpeningController:
             force = wrench[:3]
             force_norm = float(np.linalg.norm(force))
             self._max_force = max(self._max_force, force_norm)
-            if force_norm > c.max_force:
+            if force_norm > c.force_trip * c.max_force:  # trip early: the spike still rising must stay below max
                 raise _ForceLimitError()
             T_now = self.robot.read_T_world_ee()
             p_now = T_now[:3, 3]
