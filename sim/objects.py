@@ -253,6 +253,11 @@ class BuiltObject:
         return iter((self.articulation, self.part_links))
 
 
+PART_DENSITY = 400.0
+"""[kg/m^3] of doors, drawers and handles: a hollow-core or thin-board panel. PhysX's joint friction scales with the
+joint's constraint force, so solid-wood masses (SAPIEN's default 1000) made a wide door's hinge stick like a lock."""
+
+
 def build(scene, spec: ObjectSpec, T_world_O: np.ndarray) -> BuiltObject:
     """Build ``spec`` as a fixed-base SAPIEN articulation at pose ``T_world_O`` (4, 4)."""
     import sapien
@@ -279,7 +284,7 @@ def build(scene, spec: ObjectSpec, T_world_O: np.ndarray) -> BuiltObject:
             T_shape = T_link_O.copy()
             T_shape[:3, 3] = T_link_O[:3, :3] @ np.array(centre) + T_link_O[:3, 3]
             pose = _sapien_pose(T_shape)
-            link.add_box_collision(pose, half)
+            link.add_box_collision(pose, half, density=PART_DENSITY)
             link.add_box_visual(pose, half, material=material)
     articulation = builder.build(fix_root_link=True)
     for joint, part in zip(articulation.get_active_joints(), spec.parts, strict=True):
