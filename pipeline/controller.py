@@ -338,7 +338,7 @@ class OpeningController:
                     return ("closed" if closing else "limit"), q_cmd, estimate
                 window_start, window_p = self._now, p_now.copy()
             T_cmd[:3, 3] += v_cmd * dt
-            T_cmd[:3, :3] = _rotation(omega_cmd * dt) @ T_cmd[:3, :3]
+            T_cmd[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, omega_cmd], dt)[:3, :3] @ T_cmd[:3, :3]
             q_dot, _ = self.ik.step(q_cmd, T_cmd, np.concatenate([v_cmd, omega_cmd]))
             q_cmd = q_cmd + q_dot * dt
             if np.linalg.norm(self.kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]) > c.max_tracking_error:
@@ -426,12 +426,3 @@ class OpeningController:
             TrialState.FAILED, reason, failure, estimate, self.log, self._force_factors, self._max_force, self._now,
             time_to_open, opened_theta,
         )  # fmt: skip
-
-
-def _rotation(rotation_vector: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation matrix of a rotation vector (3,) [rad]."""
-    angle = float(np.linalg.norm(rotation_vector))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = screw.hat3(rotation_vector / angle)
-    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)

@@ -74,16 +74,18 @@ def emulated_click(world: World, index: int, rng: np.random.Generator, margin: f
     return (world.config.T_world_object @ np.r_[point_O, 1.0])[:3]
 
 
-def camera_prior(world: World, index: int, rng: np.random.Generator, max_points: int = 500) -> AffordancePrior:
+def camera_prior(
+    world: World, index: int, rng: np.random.Generator, max_points: int = 500
+) -> tuple[AffordancePrior, np.ndarray]:
     """The heuristic prior on part ``index``'s pixels (simulator segmentation) of one camera frame, the pull
-    along the part's fitted surface normal, oriented toward the robot."""
+    along the part's fitted surface normal, oriented toward the robot. Returns (prior, that normal (3,))."""
     frame = world.read_camera()
     mask = frame.segmentation == world.built.part_segmentation_ids[index]
     points = backproject(frame, mask)
     if len(points) < 20:
         raise RuntimeError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
     normal = surface_normal(points, toward_world=np.zeros(3))
-    return heuristic_prior(points, normal).subsample(max_points, rng)
+    return heuristic_prior(points, normal).subsample(max_points, rng), normal
 
 
 def run_trial(
@@ -104,9 +106,8 @@ def run_trial(
         stance = reachable_placement(spec, index, ArmKinematics(tool_offset=TOOL_OFFSET))
         world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
     world = _ScoredWorld(spec, world_config)
-    prior = camera_prior(world, index, rng, config.prior_points)
+    prior, normal = camera_prior(world, index, rng, config.prior_points)
     click = emulated_click(world, index, rng, config.click_margin)
-    normal = surface_normal(prior.points_world, toward_world=np.zeros(3))
     T_world_grasp = grasp_frame(click, approach_world=-normal)
     controller = OpeningController(world, world.kinematics, T_world_grasp, prior, config.controller, observer)
     result = controller.run()
