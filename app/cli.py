@@ -57,7 +57,8 @@ def main(command: Open) -> int:
     print(
         f"\n{outcome.part_name} (seed {command.seed}): {result.state.value} -- {result.reason}\n"
         f"opened {100 * outcome.opened_fraction:.1f} % of the range (success: {outcome.success}), closed to "
-        f"{outcome.closed_to:.3f}; force factors {result.force_factors}, largest wrist force {result.max_force:.1f} N; "
+        f"{outcome.closed_to:.3f}; force factors {result.force_factors}, re-grasps {result.regrasps}, "
+        f"largest wrist force {result.max_force:.1f} N; "
         f"final estimate {result.estimate.joint_type if result.estimate else '-'} "
         f"(true {outcome.true_joint_type}), axis error {outcome.axis_error_deg:.2f} deg; "
         f"time to open {result.time_to_open or float('nan'):.1f} s of {result.duration:.1f} s robot time"

@@ -50,7 +50,7 @@ def run_one(job: tuple[str, int, int]) -> dict:
         outcome = run_trial(spec, index, seed)
     except Exception as err:  # a crash is a failed trial with its reason, not a lost benchmark
         return {"kind": kind, "index": index, "seed": seed, "part": spec.parts[index].name, "success": False,
-                "opened": 0.0, "reason": f"crash: {err!r}", "force_factors": 0, "time_to_open": None,
+                "opened": 0.0, "reason": f"crash: {err!r}", "force_factors": 0, "regrasps": 0, "time_to_open": None,
                 "axis_error_deg": None, "type_correct": False, "max_force": None, "wall_s": 0.0}  # fmt: skip
     r = outcome.result
     family = spec.name if kind == "heldout" else "ambiguous cabinet"
@@ -64,6 +64,7 @@ def run_one(job: tuple[str, int, int]) -> dict:
         "opened": outcome.opened_fraction,
         "reason": r.reason,
         "force_factors": r.force_factors,
+        "regrasps": r.regrasps,
         "time_to_open": r.time_to_open,
         "axis_error_deg": outcome.axis_error_deg,
         "type_correct": outcome.joint_type_correct,
@@ -173,8 +174,9 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
         "Heuristic drawer-like prior (pull along the surface normal at the click); success = opened >= 90 % of the"
         " range. Paper: 15 of 20 real trials (75 %).",
         "",
-        "| set | trials | success | time to open [s], median | force factors, median | axis error [deg], median |",
-        "|---|---|---|---|---|---|",
+        "| set | trials | success | time to open [s], median | force factors, median | re-grasps, median "
+        "| axis error [deg], median |",
+        "|---|---|---|---|---|---|---|",
     ]
     groups: dict[str, list[dict]] = {}
     for r in rows:
@@ -186,6 +188,7 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
         lines.append(
             f"| {key} | {len(g)} | {len(ok)}/{len(g)} | {fmt(_median([r['time_to_open'] for r in ok]))} | "
             f"{fmt(_median([r['force_factors'] for r in g]), '.0f')} | "
+            f"{fmt(_median([r['regrasps'] for r in g]), '.0f')} | "
             f"{fmt(_median([r['axis_error_deg'] for r in ok]))} |"
         )
     lines += ["", "Failures:", ""]

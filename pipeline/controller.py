@@ -7,9 +7,11 @@ States::
     APPROACH -> GRASP -> PULL --(held at the force threshold without moving)--> one-sided force factor,
                           |       back to the grasp pose, re-solve, pull along the new estimate (bounded tries)
                           +--(moving)--> a kinematic measurement every 2 mm / 0.5 deg, re-solve, follow it
+                          +--(the arm can follow a revolute part no further)--> REGRASP: let go, take hold
+                          |       of the handle again turned about the axis, pull on (bounded re-grasps)
                           +--(configured range reached, or no progress at the threshold: the joint limit)
                           v
-                        CLOSE -> RELEASE -> SUCCEEDED
+                        CLOSE (re-grasping the same way) -> RELEASE -> SUCCEEDED
     any state --> FAILED(reason): no motion after the allowed force factors, IK infeasible, force limit, timeout
 
 Motion is an admittance controller around the estimate. The commanded hand pose moves at the opening speed along
@@ -18,6 +20,13 @@ across the estimated motion or a torque moves the command with it. When the esti
 pull on a hinged door -- the door's own constraint steers the hand onto its true arc, and kinematics see the arc.
 Along the estimated motion the pull regulates its speed on the resistance: full speed below ``pull_force``,
 slowing to a halt at ``force_threshold`` and backing off above it, so the commanded force stays bounded.
+
+A fixed-base arm holding a wide door rigidly runs out of wrist range long before the door is open (a fridge door
+turns its handle through 110 degrees). A person would shift their grip; so does the controller: it plans, with its
+own kinematics and the current estimate, the grasp turned about the joint's axis through the grasp point that lets
+it follow the estimated motion furthest, and takes hold there. The part keeps still while the hand is off it, so
+the hand's pose before letting go and after taking hold again give the new grasp's offset from the first one;
+every later measurement is mapped through it into the first grasp frame B, and the estimator never notices.
 
 Blocked pulls are recorded as one-sided force factors ("the part cannot move along -F"): a plane constraint would
 also forbid the opposite direction, which is the one a sliding door runs on when the first lateral guess had the
@@ -36,7 +45,16 @@ import numpy as np
 
 from pipeline import screw
 from pipeline.estimator import ArticulationEstimate, ArticulationEstimator, EstimatorConfig
-from pipeline.motion import ArmKinematics, DifferentialIK, MotionError, move_to_pose, pose_error, pre_grasp_pose
+from pipeline.motion import (
+    ArmKinematics,
+    DifferentialIK,
+    IKConfig,
+    MotionError,
+    move_to_pose,
+    plan_regrasp,
+    pose_error,
+    pre_grasp_pose,
+)
 from pipeline.prior import AffordancePrior
 from pipeline.robot_interface import RobotInterface
 
@@ -45,6 +63,7 @@ class TrialState(enum.Enum):
     APPROACH = "approach"
     GRASP = "grasp"
     PULL = "pull"
+    REGRASP = "regrasp"
     CLOSE = "close"
     RELEASE = "release"
     SUCCEEDED = "succeeded"
@@ -55,6 +74,7 @@ class Failure(enum.Enum):
     """Named ways a trial fails."""
 
     GRASP_FAILED = "grasp failed: no handle between the fingers at the grasp point"
+    REGRASP_FAILED = "re-grasp failed: the handle was not where the estimate put it"
     NO_MOTION = "no motion after the allowed force factors"
     IK_INFEASIBLE = "IK infeasible"
     FORCE_LIMIT = "the wrist force reached the trip level below the configured maximum"
@@ -108,8 +128,25 @@ class ControllerConfig:
     """[rad] ... or this much rotation of the hand."""
     max_force_factors: int = 6
     """Blocked pulls allowed before the trial fails with NO_MOTION."""
+    max_joint_speed: float = 0.5
+    """[rad/s] the hand slows down so that no joint moves faster than this (a wrist near a singularity would
+    otherwise spin fast, lag its command and shake the grasp)."""
+    min_speed_scale: float = 0.2
+    """Slowed below this fraction of the speed by max_joint_speed: the arm is at a singularity, the edge of its
+    workspace (re-grasp, or end the motion there)."""
     max_tracking_error: float = 0.03
     """[m] the IK's commanded hand lagging the admittance command by more than this: the edge of the workspace."""
+    max_regrasps: int = 2
+    """Times a revolute part may be taken hold of again when the arm can follow it no further, per direction
+    (opening, closing); 0 disables re-grasping."""
+    regrasp_rotations: tuple[float, ...] = tuple(math.radians(a) for a in (-60.0, -30.0, 0.0, 30.0, 60.0))
+    """[rad] grasp rotations about the joint axis, from the first grasp, a re-grasp chooses from (a hand on a bar
+    can turn about 60 degrees either way before its fingers meet the panel)."""
+    regrasp_min_gain: float = math.radians(5)
+    """[rad] a re-grasp must let the arm follow the estimate at least this much further."""
+    regrasp_back_off: tuple[float, ...] = (0.0, math.radians(6), math.radians(12))
+    """[rad] if no re-grasp can be planned where the arm stopped, bring the part back by each of these (total)
+    and plan again: at the very edge of its workspace the arm may not be able to back its hand off the handle."""
     closed_distance: float = 0.004
     """[m] closing ends when the grasp point is back this close to the grasp pose."""
     close_after_opening: bool = True
@@ -163,6 +200,8 @@ class TrialResult:
     """[s] robot time from grasping to the end of the opening."""
     opened_theta: float | None
     """[rad or m] configuration along the final estimate where opening ended."""
+    regrasps: int = 0
+    """Times the hand let go and took hold again (opening and closing together)."""
 
 
 class _TrialTimeoutError(Exception):
@@ -200,6 +239,11 @@ class OpeningController:
         self._max_force = 0.0
         self._now = 0.0
         self._stop_requested = False
+        self._plan_ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30))  # coarse steps: lookahead, not control
+        self._T_ee_first = np.eye(4)  # the first grasp frame seen from the hand (identity until a re-grasp)
+        self._rotation = 0.0  # [rad] the held grasp's rotation about the joint axis from the first grasp
+        self._regrasps = self._regrasps_total = 0
+        self._moved = False  # the part has moved since the grasp
 
     def request_stop(self) -> None:
         """Ask a running trial to end at the next control step (the arm holds where it is)."""
@@ -219,7 +263,7 @@ class OpeningController:
                 return self._finish(Failure.GRASP_FAILED)
             # B is where the hand really is once it holds the handle: the kinematics are relative to it
             T_world_base = self.robot.read_T_world_ee()
-            self._q_grasp = q_cmd.copy()
+            self._q_grasp = self._q_first_grasp = q_cmd.copy()
             self.estimator = ArticulationEstimator(T_world_base, config=c.estimator)
             if self.prior is not None:
                 self.estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world)
@@ -228,13 +272,23 @@ class OpeningController:
             estimate = self._solve(0.0)
             outcome, q_cmd, estimate = self._open(q_cmd, T_world_base, estimate)
             time_to_open = self._now - t_grasped
-            opened_theta = self._theta_along(estimate, self.robot.read_T_world_ee())
+            opened_theta = self._theta_along(estimate, self._T_world_first())
             if isinstance(outcome, Failure):
                 self._relax()
                 return self._finish(outcome, estimate, time_to_open, opened_theta)
             if c.close_after_opening and not self._stop_requested:
                 self.state = TrialState.CLOSE
-                q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing=True)[1:]
+                self._regrasps = 0
+                while True:
+                    closed, q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing=True)
+                    if closed != "workspace":
+                        break
+                    regrasped, q_cmd = self._regrasp(q_cmd, estimate, closing=True)
+                    if isinstance(regrasped, Failure):
+                        self._relax()
+                        return self._finish(regrasped, estimate, time_to_open, opened_theta)
+                    if not regrasped:
+                        break
             self.state = TrialState.RELEASE
             self.robot.open_gripper()
             if not self._stop_requested:
@@ -242,7 +296,7 @@ class OpeningController:
             self.state = TrialState.SUCCEEDED
             return TrialResult(
                 TrialState.SUCCEEDED, outcome, None, estimate, self.log, self._force_factors, self._max_force,
-                self._now, time_to_open, opened_theta,
+                self._now, time_to_open, opened_theta, self._regrasps_total,
             )  # fmt: skip
         except MotionError as err:
             self._relax()
@@ -260,6 +314,12 @@ class OpeningController:
         c = self.config
         while True:
             outcome, q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing=False)
+            if outcome == "workspace":
+                regrasped, q_cmd = self._regrasp(q_cmd, estimate, closing=False)
+                if isinstance(regrasped, Failure):
+                    return regrasped, q_cmd, estimate
+                if regrasped:
+                    continue
             if outcome != "blocked":
                 return outcome, q_cmd, estimate
             if self._force_factors >= c.max_force_factors:
@@ -279,10 +339,12 @@ class OpeningController:
         speed = c.closing_speed if closing else c.opening_speed
         p_base = T_world_base[:3, 3]
         T_cmd = self.kin.T_world_ee(q_cmd)
-        T_last_measured = self.robot.read_T_world_ee()
-        moving = closing
+        T_last_measured = self._T_world_first()
+        moving = closing or self._moved
         held_for, window_start, window_p = 0.0, self._now, T_last_measured[:3, 3].copy()
         forces: list[np.ndarray] = []
+        speed_scale = 1.0
+        window_resistance: list[float] = []
         self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
             if self._stop_requested:
@@ -295,15 +357,18 @@ class OpeningController:
                 raise _ForceLimitError()
             T_now = self.robot.read_T_world_ee()
             p_now = T_now[:3, 3]
+            T_first = T_now @ self._T_ee_first  # the first grasp frame, where the part has carried it
+            p_first = T_first[:3, 3]
             # a kinematic measurement every measure_distance / measure_angle of motion, then re-solve
             if moving:
-                rotation = np.linalg.norm(pose_error(T_last_measured, T_now)[3:])
-                if np.linalg.norm(p_now - T_last_measured[:3, 3]) >= c.measure_distance or rotation >= c.measure_angle:
-                    self.estimator.add_kinematic(T_now)
-                    T_last_measured = T_now
+                rotation = np.linalg.norm(pose_error(T_last_measured, T_first)[3:])
+                moved = np.linalg.norm(p_first - T_last_measured[:3, 3])
+                if moved >= c.measure_distance or rotation >= c.measure_angle:
+                    self.estimator.add_kinematic(T_first)
+                    T_last_measured = T_first
                     estimate = self._solve(force_norm)
-            elif np.linalg.norm(p_now - p_base) > c.moved_distance:
-                moving = True
+            elif np.linalg.norm(p_first - p_base) > c.moved_distance:
+                moving = self._moved = True
             # the estimated motion at the hand, per unit of theta, oriented to open (or close)
             xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
             v_hand = xi_world[:3] + np.cross(xi_world[3:], p_now)
@@ -311,15 +376,15 @@ class OpeningController:
             if v_norm < 1e-6:  # the hand sits on the estimated axis: nothing to follow
                 return Failure.NO_MOTION, q_cmd, estimate
             direction = sign * v_hand / v_norm
-            theta_now = self._theta_along(estimate, T_now)
+            theta_now = self._theta_along(estimate, T_first)
             if not closing and theta_now >= self._range(estimate):
                 return "range", q_cmd, estimate
-            if closing and np.linalg.norm(p_now - p_base) < c.closed_distance:
+            if closing and np.linalg.norm(p_first - p_base) < c.closed_distance:
                 return "closed", q_cmd, estimate
             # speed along the motion, regulated on the resistance; admittance across it and in rotation
             resistance = -float(force @ direction)
             span = c.force_threshold - c.pull_force
-            s = speed * float(np.clip((c.force_threshold - resistance) / span, -1.0, 1.0))
+            s = speed_scale * speed * float(np.clip((c.force_threshold - resistance) / span, -1.0, 1.0))
             across = force + resistance * direction
             v_cmd = s * direction + c.compliance * across
             omega_cmd = s / v_norm * sign * xi_world[3:] + c.rot_compliance * wrench[3:]
@@ -334,17 +399,77 @@ class OpeningController:
                 return "blocked", q_cmd, estimate
             if self._now - window_start >= c.stall_time:
                 progressed = np.linalg.norm(p_now - window_p) >= c.stall_distance
-                if moving and not progressed:  # pulled for stall_time without getting anywhere
-                    return ("closed" if closing else "limit"), q_cmd, estimate
-                window_start, window_p = self._now, p_now.copy()
+                if moving and not progressed:  # stall_time without getting anywhere
+                    if closing:
+                        return "closed", q_cmd, estimate
+                    # pulled against: the part's limit; without resistance: the arm cannot go on
+                    resisted = np.mean(window_resistance) >= c.pull_force
+                    return ("limit" if resisted else "workspace"), q_cmd, estimate
+                window_start, window_p, window_resistance = self._now, p_now.copy(), []
+            window_resistance.append(resistance)
             T_cmd[:3, 3] += v_cmd * dt
             T_cmd[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, omega_cmd], dt)[:3, :3] @ T_cmd[:3, :3]
             q_dot, _ = self.ik.step(q_cmd, T_cmd, np.concatenate([v_cmd, omega_cmd]))
             q_cmd = q_cmd + q_dot * dt
+            # near a wrist singularity a slow hand needs fast joints, which lag and shake the grasp: slow down
+            joint_speed = float(np.abs(q_dot).max())
+            speed_scale = min(1.0, c.max_joint_speed / max(joint_speed, 1e-9), speed_scale * 1.05)
+            if moving and speed_scale < c.min_speed_scale:  # crawling: a singularity, the edge of the workspace
+                return "workspace", q_cmd, estimate
             if np.linalg.norm(self.kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]) > c.max_tracking_error:
-                return ("closed" if closing else "workspace"), q_cmd, estimate
+                return "workspace", q_cmd, estimate
             self.robot.command_joints(q_cmd, q_dot)
             self._step()
+
+    def _regrasp(self, q_cmd: np.ndarray, estimate: ArticulationEstimate, closing: bool):
+        """At the edge of the workspace on a revolute part: plan the grasp, turned about the estimated axis, from
+        which the arm can follow the estimate furthest, let go, take hold there, and carry on. Returns (True if it
+        re-grasped / False if no re-grasp helps or none is left / a Failure, q_cmd)."""
+        c = self.config
+        if self._regrasps >= c.max_regrasps or estimate.joint_type != "revolute":
+            return False, q_cmd
+        xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
+        xi_world = (-1.0 if closing else 1.0) * xi_world / np.linalg.norm(xi_world[3:])
+        backed_off = 0.0
+        for back_off in c.regrasp_back_off:
+            if back_off > backed_off:  # at the very edge the hand may not even let go: bring the part back first
+                target = screw.exp(-xi_world, back_off - backed_off) @ self.robot.read_T_world_ee()
+                q_cmd = self._return_to(q_cmd, target, duration=(back_off - backed_off) / 0.3)
+                backed_off = back_off
+            T_now = self.robot.read_T_world_ee()
+            T_first = T_now @ self._T_ee_first
+            theta_now = self._theta_along(estimate, T_first)
+            to_go = theta_now if closing else self._range(estimate) - theta_now
+            plan = plan_regrasp(
+                self._plan_ik, self.robot.read_joints(), T_now, xi_world, to_go, self._rotation, c.regrasp_rotations,
+                speed=0.3, approach_distance=c.approach_distance, q_rests=(self._q_first_grasp,),
+            )  # fmt: skip
+            if plan is not None and plan.reach >= back_off + c.regrasp_min_gain:
+                break
+        else:
+            return False, q_cmd
+        resumed, self.state = self.state, TrialState.REGRASP
+        self.robot.open_gripper()
+        T_new, retreat = plan.T_world_grasp, pre_grasp_pose(T_now, plan.retreat)
+        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, retreat, c.approach_time, on_step=self._tick)
+        q_cmd = move_to_pose(
+            self.robot, self.ik, q_cmd, pre_grasp_pose(T_new, plan.approach), c.approach_time, on_step=self._tick,
+            q_start=plan.q_rest,
+        )  # fmt: skip
+        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, T_new, c.approach_time, on_step=self._tick)
+        if not self.robot.close_gripper():
+            return Failure.REGRASP_FAILED, q_cmd
+        # the part kept still while the hand was off it: the first grasp frame is where it was before letting go
+        self._T_ee_first = screw.inverse_transform(self.robot.read_T_world_ee()) @ T_first
+        self._rotation, self._q_grasp = plan.rotation, q_cmd.copy()
+        self._regrasps += 1
+        self._regrasps_total += 1
+        self.state = resumed
+        return True, q_cmd
+
+    def _T_world_first(self) -> np.ndarray:
+        """(4, 4) where the first grasp frame is now: the hand pose mapped through the re-grasps' offset."""
+        return self.robot.read_T_world_ee() @ self._T_ee_first
 
     def _return_to(self, q_cmd: np.ndarray, T_world_target: np.ndarray, duration: float = 0.4) -> np.ndarray:
         """Bring the commanded hand back to a pose (the grasp pose after a blocked pull) and let it settle."""
@@ -424,5 +549,5 @@ class OpeningController:
         reason = failure.value + (f": {detail}" if detail else "")
         return TrialResult(
             TrialState.FAILED, reason, failure, estimate, self.log, self._force_factors, self._max_force, self._now,
-            time_to_open, opened_theta,
+            time_to_open, opened_theta, self._regrasps_total,
         )  # fmt: skip

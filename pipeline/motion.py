@@ -161,6 +161,7 @@ class ArmKinematics:
         T = ca.vertcat(ca.horzcat(R_ee, p_ee), ca.DM([[0, 0, 0, 1]]))
         self._fk = ca.Function("T_world_ee", [q], [T])
         self._jac = ca.Function("J_world", [q], [J])
+        self._points = ca.Function("points_world", [q], [ca.horzcat(*origins_world[1:])])
 
     def _check_q(self, q: np.ndarray) -> np.ndarray:
         q = np.asarray(q, dtype=np.float64)
@@ -175,6 +176,11 @@ class ArmKinematics:
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """(6, dof) geometric Jacobian: rows (v, omega) of the tool frame's origin, world frame."""
         return np.asarray(self._jac(self._check_q(q)))
+
+    def points_world(self, q: np.ndarray) -> np.ndarray:
+        """(dof - 1, 3) [m] the origins of joints 2..dof: where the arm's body is, roughly (not the tool point,
+        which may well touch what it holds)."""
+        return np.asarray(self._points(self._check_q(q))).T
 
 
 def grasp_frame(position: np.ndarray, approach_world: np.ndarray | None = None) -> np.ndarray:
@@ -370,11 +376,13 @@ def move_to_pose(
     duration: float,
     settle: float = 0.5,
     on_step=None,
+    q_start: np.ndarray | None = None,
 ) -> np.ndarray:
     """Approach or retreat: solve IK for the target, then command a straight joint-space ramp from ``q_cmd`` over
     ``duration`` [s] and hold it ``settle`` [s], stepping ``robot`` (a RobotInterface). Returns the final
-    command. ``on_step()`` runs after every step. Raises UnreachableTargetError before moving if out of reach."""
-    q_goal = ik.solve(q_cmd, T_world_target)
+    command. ``on_step()`` runs after every step. Raises UnreachableTargetError before moving if out of reach.
+    The IK starts from (and keeps the redundant arm near) ``q_start``, default ``q_cmd``."""
+    q_goal = ik.solve(q_cmd if q_start is None else q_start, T_world_target)
     for a in np.linspace(0.0, 1.0, max(1, int(round(duration / robot.dt)))):
         robot.command_joints(q_cmd + a * (q_goal - q_cmd))
         robot.step()
@@ -385,3 +393,134 @@ def move_to_pose(
         if on_step is not None:
             on_step()
     return q_goal
+
+
+# ------------------------------------------------------------------------------------------------ re-grasping
+def follow_reachable(
+    ik: DifferentialIK,
+    q: np.ndarray,
+    T_world_ee: np.ndarray,
+    twist_world: np.ndarray,
+    theta_max: float,
+    speed: float,
+    tolerance: float = 0.01,
+    min_height: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Follow the rigid motion ``T(theta) = exp(hat(twist_world) theta) T_world_ee`` (twist (6,) (v, omega) in the
+    world) from the hand pose at ``q`` toward ``theta_max`` >= 0 with differential IK, kinematics only, and keep
+    the part of it IK could follow: until the tool is ``tolerance`` [m] off or a joint reaches its limit margin
+    (or, given ``min_height`` [m], a joint origin comes below that height: the floor).
+
+    Returns (theta (K,) [rad or m], q (K, dof)), K >= 1, starting at theta = 0 and q."""
+    q = ik.kin._check_q(q)
+    if theta_max <= 0:
+        return np.zeros(1), q[None].copy()
+    twist_ee = screw.adjoint(screw.inverse_transform(T_world_ee)) @ np.asarray(twist_world, float)
+    try:
+        qs, thetas, errors = track_screw(ik, q, T_world_ee, twist_ee, theta_max, speed)
+    except MotionError:
+        return np.zeros(1), q[None].copy()
+    margin = ik.config.limit_margin - 1e-3
+    ok = np.all((qs > ik.kin.lower + margin) & (qs < ik.kin.upper - margin), axis=1)
+    ok &= np.linalg.norm(errors[:, :3], axis=1) < tolerance
+    if min_height is not None:
+        ok &= np.array([ik.kin.points_world(qk)[:, 2].min() >= min_height for qk in qs])
+    ok[0] = True
+    first_bad = int(np.argmin(ok)) if not ok.all() else len(ok)
+    return thetas[:first_bad], qs[:first_bad]
+
+
+def reach_along(
+    ik: DifferentialIK,
+    q: np.ndarray,
+    T_world_ee: np.ndarray,
+    twist_world: np.ndarray,
+    theta_max: float,
+    speed: float,
+    tolerance: float = 0.01,
+    min_height: float | None = None,
+) -> float:
+    """How far [rad or m] :func:`follow_reachable` gets."""
+    return float(follow_reachable(ik, q, T_world_ee, twist_world, theta_max, speed, tolerance, min_height)[0][-1])
+
+
+@dataclass(frozen=True)
+class RegraspPlan:
+    """Where to take hold of the part again when the arm can follow its motion no further."""
+
+    T_world_grasp: np.ndarray
+    """(4, 4) the new grasp: the held one turned about the joint's axis direction through the grasp point."""
+    q_grasp: np.ndarray
+    """(dof,) [rad] IK solution there (reached via the pre-grasp poses of the old and the new grasp)."""
+    q_rest: np.ndarray
+    """(dof,) [rad] the posture the new pre-grasp's IK started from (pass it to move_to_pose as q_start)."""
+    retreat: float
+    """[m] how far the hand can back off the handle along its approach axis before moving to the new grasp..."""
+    approach: float
+    """[m] ... and the stand-off of the new grasp's pre-grasp pose (both at most the approach distance asked for;
+    near the edge of the workspace a shorter one may be all the arm can do)."""
+    rotation: float
+    """[rad] the new grasp's rotation from the FIRST grasp about the axis (the grasp offset the plan chose)."""
+    reach: float
+    """[rad] how far along the motion IK can follow from the new grasp (kinematics only)."""
+
+
+def plan_regrasp(
+    ik: DifferentialIK,
+    q: np.ndarray,
+    T_world_ee: np.ndarray,
+    twist_world: np.ndarray,
+    theta_max: float,
+    rotation_now: float,
+    rotations: tuple[float, ...],
+    speed: float,
+    approach_distance: float,
+    q_rests: tuple[np.ndarray, ...] = (),
+    min_height: float | None = None,
+) -> RegraspPlan | None:
+    """The best new grasp for the rest of a revolute motion (``twist_world`` (6,) (v, omega), unit omega, oriented
+    to the direction of travel; ``theta_max`` [rad] still to go) from the hand pose ``T_world_ee`` at ``q``.
+
+    Candidates turn the grasp about the axis direction through the grasp point, to each of ``rotations`` [rad]
+    from the first grasp (the held grasp is at ``rotation_now``): a hand holding a bar along the axis turns about
+    the bar, and the clicked grasp point stays where it is. Each candidate must be reachable from ``q`` through the
+    pre-grasp poses; the one from which :func:`reach_along` goes furthest wins. None if no candidate can move.
+    The new grasp's IK starts from ``q`` and from each of ``q_rests`` (postures to come back to, say the first
+    grasp's: the arm at the edge of its workspace is often in a poor posture to start the rest of the motion)."""
+    omega = np.asarray(twist_world[3:], float)
+    if np.linalg.norm(omega) < 1e-9:
+        raise ValueError("plan_regrasp needs a revolute motion (nonzero omega); a prismatic part has no bar to turn")
+    axis = omega / np.linalg.norm(omega)
+    stand_offs = [d for d in (approach_distance, 0.05, 0.03) if d <= approach_distance]
+    retreat, q_retreat = _first_reachable(ik, q, T_world_ee, stand_offs)
+    if q_retreat is None:
+        return None
+    best = None
+    for rotation in rotations:
+        if abs(rotation - rotation_now) < 1e-3:
+            continue
+        T_new = np.array(T_world_ee, dtype=np.float64)
+        T_new[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, axis], rotation - rotation_now)[:3, :3] @ T_new[:3, :3]
+        for q_rest in (q_retreat, *q_rests):
+            approach, q_pre = _first_reachable(ik, q_rest, T_new, stand_offs)
+            try:
+                q_new = ik.solve(q_pre, T_new) if q_pre is not None else None
+            except MotionError:
+                q_new = None
+            if q_new is None:
+                continue
+            reach = reach_along(ik, q_new, T_new, twist_world, theta_max, speed, min_height=min_height)
+            if reach > 0 and (best is None or reach > best.reach):
+                q_rest = np.array(q_rest, dtype=np.float64)
+                best = RegraspPlan(T_new, q_new, q_rest, retreat, approach, float(rotation), reach)
+    return best
+
+
+def _first_reachable(ik: DifferentialIK, q: np.ndarray, T_world_grasp: np.ndarray, stand_offs: list[float]):
+    """(stand-off [m], IK solution) of the first of the grasp's pre-grasp poses IK reaches from q, or (0, None)."""
+    for distance in stand_offs:
+        try:
+            return distance, ik.solve(q, pre_grasp_pose(T_world_grasp, distance))
+        except MotionError:
+            continue
+    return 0.0, None

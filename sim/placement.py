@@ -20,12 +20,18 @@ from pipeline.motion import (
     DifferentialIK,
     IKConfig,
     MotionError,
+    follow_reachable,
     grasp_frame,
+    plan_regrasp,
     pre_grasp_pose,
-    track_screw,
 )
 from sim import objects
 from sim.world import Q_READY
+
+REGRASPS = 2
+"""Times the controller may take hold of a revolute part again (pipeline.controller.ControllerConfig.max_regrasps)."""
+REGRASP_ROTATIONS = tuple(np.radians([-60.0, -30.0, 0.0, 30.0, 60.0]))
+"""[rad] grasp rotations about the axis the controller chooses from (ControllerConfig.regrasp_rotations)."""
 
 
 @dataclass(frozen=True)
@@ -49,11 +55,14 @@ def reachable_fraction(
     kinematics: ArmKinematics,
     part: objects.PartSpec,
     T_world_object: np.ndarray,
-    tolerance: float = 0.01,
+    regrasps: int = REGRASPS,
+    rotations: tuple[float, ...] = REGRASP_ROTATIONS,
 ) -> float:
     """How much of the part's range [0, 1] IK can follow: from the ready posture to the pre-grasp and grasp poses
-    at the handle's centre, then along the true screw until the tool is ``tolerance`` [m] off it or a joint is at
-    its limit (0 if the handle is out of reach)."""
+    at the handle's centre, then along the true screw until the tool is 1 cm off it or a joint is at its limit
+    (0 if the handle is out of reach). A revolute part may be taken hold of again up to ``regrasps`` times, as the
+    controller does (:func:`pipeline.motion.plan_regrasp`, grasp turned to one of ``rotations`` [rad] about the
+    axis)."""
     ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30))
     handle = (T_world_object @ np.r_[part.handle_center_O + [part.handle[1][0], 0.0, 0.0], 1.0])[:3]
     approach = T_world_object[:3, :3] @ np.array([-1.0, 0.0, 0.0])
@@ -61,16 +70,60 @@ def reachable_fraction(
     try:
         q = ik.solve(Q_READY, pre_grasp_pose(T_grasp, 0.1))
         q = ik.solve(q, T_grasp)
-        twist_B = part.twist_in(screw.inverse_transform(T_grasp) @ T_world_object)
-        speed = 0.3 if part.joint_type == "revolute" else 0.1
-        qs, thetas, errors = track_screw(ik, q, T_grasp, twist_B, part.limits[1], speed)
     except MotionError:
         return 0.0
-    margin = ik.config.limit_margin - 1e-3
-    ok = np.all((qs > kinematics.lower + margin) & (qs < kinematics.upper - margin), axis=1)
-    ok &= np.linalg.norm(errors[:, :3], axis=1) < tolerance
-    first_bad = int(np.argmin(ok)) if not ok.all() else len(ok)
-    return float(thetas[first_bad - 1] / part.limits[1]) if first_bad > 0 else 0.0
+    twist_world = part.twist_in(T_world_object)
+    limit = part.limits[1]
+    speed = 0.3 if part.joint_type == "revolute" else 0.1
+    q_first = q
+    floor = T_world_object[2, 3] + FLOOR_CLEARANCE  # the object stands on the floor
+    thetas, qs = follow_reachable(ik, q, T_grasp, twist_world, limit, speed, min_height=floor)
+    theta, rotation, T_hand0 = float(thetas[-1]), 0.0, T_grasp  # T_hand0: the held grasp moved back to theta = 0
+    for _ in range(regrasps if part.joint_type == "revolute" else 0):
+        if theta >= limit * 0.999:
+            break
+        k = int(0.9 * (len(thetas) - 1))  # the controller notices the edge a little late: plan from a bit before
+        theta_back = theta - thetas[-1] + thetas[k]
+        T_back = screw.exp(twist_world, theta_back) @ T_hand0
+        plan = plan_regrasp(
+            ik, qs[k], T_back, twist_world, limit - theta_back, rotation, rotations, speed, 0.1, (q_first,), floor
+        )
+        if plan is None or theta_back + plan.reach <= theta + 1e-3:
+            break
+        rotation = plan.rotation
+        T_hand0 = screw.exp(twist_world, -theta_back) @ plan.T_world_grasp
+        thetas, qs = follow_reachable(
+            ik, plan.q_grasp, plan.T_world_grasp, twist_world, limit - theta_back, speed, min_height=floor
+        )
+        theta = theta_back + float(thetas[-1])
+    return float(min(theta, _clear_of_the_robot(part, T_world_object, twist_world)) / limit)
+
+
+FLOOR_CLEARANCE = 0.1
+"""[m] the arm's joints and tool stay this far above the floor (the links' radius and a margin)."""
+ROBOT_CLEARANCE = 0.2
+"""[m] radius about the robot's base axis, from the floor to its shoulder, the moving part must stay out of (the
+pedestal, links 0-2 and some margin)."""
+SHOULDER_HEIGHT = 0.4
+"""[m] above the robot's base: up to here the arm's column is in the way of a part swinging toward it."""
+
+
+def _clear_of_the_robot(part: objects.PartSpec, T_world_object: np.ndarray, twist_world: np.ndarray) -> float:
+    """[rad or m] how far the part can move before its panel or handle (a grid over each box) comes within
+    ROBOT_CLEARANCE of the robot's base axis below SHOULDER_HEIGHT: an oven door coming down toward the robot
+    stops against its pedestal whatever the arm can reach."""
+    u = np.linspace(-1.0, 1.0, 5)
+    grid = np.stack(np.meshgrid(u, u, u, indexing="ij"), axis=-1).reshape(-1, 3)
+    points_O = np.concatenate([np.asarray(c) + grid * np.asarray(h) for c, h in (part.panel, part.handle)])
+    points_world = points_O @ T_world_object[:3, :3].T + T_world_object[:3, 3]
+    limit = part.limits[1]
+    for theta in np.linspace(0.0, limit, int(np.ceil(limit / 0.01)) + 1):
+        T = screw.exp(twist_world, theta)
+        p = points_world @ T[:3, :3].T + T[:3, 3]
+        low = p[:, 2] < SHOULDER_HEIGHT
+        if np.any(np.hypot(p[low, 0], p[low, 1]) < ROBOT_CLEARANCE):
+            return float(theta)
+    return float(limit)
 
 
 def reachable_placement(
@@ -85,9 +138,13 @@ def reachable_placement(
     x0 = distance + handle_O[0]
     y0 = handle_O[1]  # the object is turned by pi: O's +y is the world's -y
     best = Placement(_T_world_object(x0, y0, pedestal0), pedestal0, 0.0)
-    for dx, dy, dz in _search_offsets():
+    for dx, dy, dz, yaw in _search_offsets():
         pedestal = max(0.0, pedestal0 + dz)
         T = _T_world_object(x0 + dx, y0 + dy, pedestal)
+        if yaw:  # turn the object about the vertical through its handle: the robot stands off to one side
+            T = _yaw_about(T @ np.r_[handle_O, 1.0], yaw) @ T
+        if _clear_of_the_robot(part, T, part.twist_in(T)) / part.limits[1] <= best.reachable_fraction:
+            continue  # the part would run into the robot before it got further than the best so far
         fraction = reachable_fraction(kinematics, part, T)
         if fraction >= required:
             return Placement(T, pedestal, fraction)
@@ -97,6 +154,23 @@ def reachable_placement(
 
 
 def _search_offsets():
-    """Offsets [m] (distance, lateral, height) from the natural stance, nearest first."""
-    grid = [(dx, dy, dz) for dx in (0.0, -0.1, 0.1) for dy in (0.0, -0.2, 0.2, -0.4, 0.4) for dz in (0.0, 0.2, -0.2)]
-    return sorted(grid, key=lambda o: abs(o[0]) + abs(o[1]) + abs(o[2]))
+    """Offsets (distance [m], lateral [m], height [m], yaw [rad]) from the natural stance: squarely in front,
+    nearest first; then, for wide doors whose handle sweeps past the arm, standing off to one side, turned."""
+    lateral = (0.0, -0.2, 0.2, -0.4, 0.4, -0.55, 0.55)
+    square = [(dx, dy, dz, 0.0) for dx in (0.0, -0.1, 0.1) for dy in lateral for dz in (0.0, 0.2, -0.2)]
+    turned = [
+        (dx, side * dy, 0.0, -side * yaw)
+        for dx in (0.0, -0.1)
+        for dy in (0.3, 0.15)
+        for yaw in np.radians([40.0, 25.0])
+        for side in (1.0, -1.0)
+    ]
+    return sorted(square, key=lambda o: abs(o[0]) + abs(o[1]) + abs(o[2])) + turned
+
+
+def _yaw_about(point_world: np.ndarray, yaw: float) -> np.ndarray:
+    """(4, 4) rotation by ``yaw`` [rad] about the vertical line through a point (3,) or (4,) [m]."""
+    T = screw.exp(np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 1.0], yaw)
+    p = np.asarray(point_world, float)[:3]
+    T[:3, 3] = p - T[:3, :3] @ p
+    return T

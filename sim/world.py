@@ -26,7 +26,7 @@ from sim import objects
 
 TOOL_OFFSET = np.eye(4)
 TOOL_OFFSET[2, 3] = 0.126  # [m] the grasp point beyond link 7's frame: flange + a simple two-finger gripper
-Q_READY = np.array([0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0])  # [rad] elbow up, hand in front of the robot
+Q_READY = np.array([0.0, 0.1, 0.0, -1.6, 0.0, 1.2, 0.0])  # [rad] elbow up, hand raised: the camera sees every door
 
 
 def _default_T_world_object() -> np.ndarray:

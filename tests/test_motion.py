@@ -5,7 +5,18 @@ import pytest
 
 from bench import synthetic
 from pipeline import screw
-from pipeline.motion import ArmKinematics, DifferentialIK, UnreachableTargetError, default_iiwa_urdf, track_screw
+from pipeline.motion import (
+    ArmKinematics,
+    DifferentialIK,
+    IKConfig,
+    UnreachableTargetError,
+    default_iiwa_urdf,
+    follow_reachable,
+    grasp_frame,
+    plan_regrasp,
+    reach_along,
+    track_screw,
+)
 
 TOOL = np.eye(4)
 TOOL[2, 3] = 0.126  # [m] flange + a simple two-finger gripper
@@ -103,3 +114,40 @@ def test_tracking_the_true_screw_opens_the_part(kin, name, span, speed):
     assert np.all((qs >= kin.lower) & (qs <= kin.upper))
     speeds = np.abs(np.diff(qs, axis=0)) / ik.config.dt
     assert np.all(speeds <= ik.config.velocity_limits + 1e-3)  # proxsuite's tolerance
+
+
+def test_a_regrasp_turned_about_the_axis_lets_the_arm_follow_a_wide_door_further(kin):
+    """A fridge-like door (handle 0.6 m from a vertical hinge, swinging toward the robot through 110 deg): one
+    rigid grasp follows only part of it; the planned re-grasp keeps the grasp point, turns the hand about the
+    vertical, and reaches further."""
+    ik = DifferentialIK(kin, IKConfig(dt=1 / 30))
+    T_grasp = grasp_frame(np.array([0.7, 0.2, 0.2]))  # approach +x, into the door
+    hinge = T_grasp[:3, 3] + [0.0, 0.6, 0.0]
+    omega = np.array([0.0, 0.0, -1.0])  # the handle swings toward -x, toward the robot
+    twist_world = np.r_[-np.cross(omega, hinge), omega]
+    span = np.radians(110)
+    q_grasp = ik.solve(Q_READY, T_grasp)
+    thetas, qs = follow_reachable(ik, q_grasp, T_grasp, twist_world, span, 0.3)
+    assert 0.2 < thetas[-1] < span - 0.2  # the arm follows some of the way, not all of it
+    k = int(0.9 * (len(thetas) - 1))
+    T_back = screw.exp(twist_world, thetas[k]) @ T_grasp
+    rotations = tuple(np.radians([-60.0, -30.0, 0.0, 30.0, 60.0]))
+    plan = plan_regrasp(ik, qs[k], T_back, twist_world, span - thetas[k], 0.0, rotations, 0.3, 0.1)
+    assert plan is not None
+    assert plan.rotation in rotations and plan.rotation != 0.0
+    np.testing.assert_allclose(plan.T_world_grasp[:3, 3], T_back[:3, 3], atol=1e-9)  # same grasp point
+    R_turn = plan.T_world_grasp[:3, :3] @ T_back[:3, :3].T
+    np.testing.assert_allclose(R_turn @ [0, 0, 1.0], [0, 0, 1.0], atol=1e-9)  # turned about the vertical only
+    assert np.degrees(np.arccos((np.trace(R_turn) - 1) / 2)) == pytest.approx(abs(np.degrees(plan.rotation)))
+    np.testing.assert_allclose(kin.T_world_ee(plan.q_grasp)[:3, 3], T_back[:3, 3], atol=2e-3)
+    assert thetas[k] + plan.reach > thetas[-1] + np.radians(10)
+    assert plan.reach == pytest.approx(
+        reach_along(ik, plan.q_grasp, plan.T_world_grasp, twist_world, span - thetas[k], 0.3)
+    )
+
+
+def test_plan_regrasp_refuses_a_prismatic_motion(kin):
+    ik = DifferentialIK(kin, IKConfig(dt=1 / 30))
+    T_grasp = grasp_frame(np.array([0.75, 0.0, 0.35]))
+    with pytest.raises(ValueError, match="revolute"):
+        plan_regrasp(ik, Q_READY, T_grasp, np.r_[-1.0, 0, 0, 0, 0, 0], 0.3, 0.0, (0.5,), 0.1, 0.1)
