@@ -24,6 +24,12 @@ from tqdm import tqdm
 RESULTS = Path(__file__).parent / "results"
 HELDOUT_SEED_START = 50_000
 """Held-out objects are random_object(seed) from here on: seeds the controller was never tuned on (1000-1023)."""
+FEASIBLE_REACH = 0.9
+"""A held-out object enters the benchmark if, from the best stance sim.placement finds, the fixed-base arm can
+follow at least this share of its range (kinematics, re-grasps, the part clear of the robot, the arm clear of the
+floor): the success criterion could not be met otherwise, whatever the estimator does. A full-size fridge door
+(0.55-0.75 m, 95-120 deg) sweeps through every stance from which an iiwa reaches both its closed and open handle;
+objects skipped this way are counted and listed, not hidden."""
 
 
 @dataclass
@@ -38,16 +44,27 @@ class Args:
     """3 trials per door and 6 held-out objects."""
 
 
-def run_one(job: tuple[str, int, int]) -> dict:
-    """One trial -> a result row. ``job`` = ("cabinet", door, seed) or ("heldout", 0, seed)."""
+def find_stance(seed: int):
+    """(seed, family, part name, the placement sim.placement finds for held-out object ``seed``)."""
+    from pipeline.motion import ArmKinematics
+    from sim import objects
+    from sim.placement import reachable_placement
+    from sim.world import TOOL_OFFSET
+
+    spec = objects.random_object(seed)
+    return seed, spec.name, spec.parts[0].name, reachable_placement(spec, 0, ArmKinematics(tool_offset=TOOL_OFFSET))
+
+
+def run_one(job: tuple) -> dict:
+    """One trial -> a result row. ``job`` = ("cabinet", door, seed, None) or ("heldout", 0, seed, placement)."""
     from sim import objects
     from sim.trial import run_trial
 
-    kind, index, seed = job
+    kind, index, seed, stance = job
     spec = objects.ambiguous_cabinet(0.6, 0.6) if kind == "cabinet" else objects.random_object(seed)
     start = time.perf_counter()
     try:
-        outcome = run_trial(spec, index, seed)
+        outcome = run_trial(spec, index, seed, stance=stance)
     except Exception as err:  # a crash is a failed trial with its reason, not a lost benchmark
         return {"kind": kind, "index": index, "seed": seed, "part": spec.parts[index].name, "success": False,
                 "opened": 0.0, "reason": f"crash: {err!r}", "force_factors": 0, "regrasps": 0, "time_to_open": None,
@@ -120,10 +137,27 @@ def estimate_plot(path: Path, door: int = 3, seed: int = 0) -> dict:
 
 def main(args: Args) -> dict:
     per_door, heldout = (3, 6) if args.quick else (args.trials_per_door, args.heldout)
-    jobs = [("cabinet", door, seed) for door in range(4) for seed in range(per_door)]
-    jobs += [("heldout", 0, HELDOUT_SEED_START + i) for i in range(heldout)]
+    jobs = [("cabinet", door, seed, None) for door in range(4) for seed in range(per_door)]
     start = time.perf_counter()
+    skipped = []
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+        # held-out objects in seed order, until `heldout` of them are within the arm's reach (a chunk at a time:
+        # Pool.imap would queue every seed at once)
+        feasible: list[tuple] = []
+        next_seed = HELDOUT_SEED_START
+        with tqdm(total=heldout, desc="held-out stances", file=sys.stderr) as bar:
+            while len(feasible) < heldout:
+                chunk = range(next_seed, next_seed + 2 * args.workers)
+                next_seed += len(chunk)
+                for seed, family, part, stance in pool.map(find_stance, chunk):
+                    if stance.reachable_fraction < FEASIBLE_REACH:
+                        skipped.append(
+                            {"seed": seed, "family": family, "part": part, "reach": stance.reachable_fraction}
+                        )
+                    elif len(feasible) < heldout:
+                        feasible.append(("heldout", 0, seed, stance))
+                        bar.update()
+        jobs += feasible
         rows = list(tqdm(pool.imap(run_one, jobs), total=len(jobs), desc="trials", file=sys.stderr))
     wall = time.perf_counter() - start
     cabinet = [r for r in rows if r["kind"] == "cabinet"]
@@ -138,6 +172,7 @@ def main(args: Args) -> dict:
         "per_door_success": per_door_success,
         "heldout_success_rate": float(np.mean([r["success"] for r in held])) if held else None,
         "trials": len(rows),
+        "heldout_skipped_out_of_reach": len(skipped),
         "time_to_open_s_median": _median([r["time_to_open"] for r in rows if r["success"]]),
         "force_factors_median_per_door": [
             _median([r["force_factors"] for r in cabinet if r["index"] == d]) for d in range(4)
@@ -150,7 +185,7 @@ def main(args: Args) -> dict:
     }
     RESULTS.mkdir(exist_ok=True)
     plot = estimate_plot(RESULTS / "open_cabinet_estimate.png")
-    _write_markdown(RESULTS / "open_cabinet.md", rows, summary, plot, args)
+    _write_markdown(RESULTS / "open_cabinet.md", rows, summary, plot, args, skipped)
     return summary
 
 
@@ -164,7 +199,7 @@ def _percentile(values, q) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
-def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, args: Args) -> None:
+def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, args: Args, skipped: list[dict]) -> None:
     def fmt(v, spec=".2f"):
         return "-" if v is None else format(v, spec)
 
@@ -191,6 +226,13 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
             f"{fmt(_median([r['regrasps'] for r in g]), '.0f')} | "
             f"{fmt(_median([r['axis_error_deg'] for r in ok]))} |"
         )
+    lines += [
+        "",
+        f"Held-out objects skipped as out of the fixed-base arm's reach (best stance follows < "
+        f"{100 * FEASIBLE_REACH:.0f} % of the range; see FEASIBLE_REACH): {len(skipped)}",
+        "",
+    ]
+    lines += [f"- seed {k['seed']} {k['part']}: reach {100 * k['reach']:.0f} %" for k in skipped]
     lines += ["", "Failures:", ""]
     for r in rows:
         if not r["success"]:

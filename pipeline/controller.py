@@ -89,6 +89,9 @@ class ControllerConfig:
     """[m] pre-grasp stand-off along the approach axis."""
     approach_time: float = 1.0
     """[s] per approach segment (pre-grasp, grasp)."""
+    working_posture: tuple[float, ...] | None = (0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0)
+    """[rad] the approach's IK starts from (and its redundancy rests at) this posture -- the iiwa's elbow up, hand
+    forward -- rather than wherever the arm waits (raised out of the camera's view); None: where it waits."""
     opening_speed: float = 0.06
     """[m/s] speed of the grasp point along the estimated motion."""
     closing_speed: float = 0.1
@@ -256,7 +259,8 @@ class OpeningController:
         try:
             q_cmd = self.robot.read_joints()
             pre = pre_grasp_pose(self.T_world_grasp, c.approach_distance)
-            q_cmd = move_to_pose(self.robot, self.ik, q_cmd, pre, c.approach_time, on_step=self._tick)
+            posture = None if c.working_posture is None else np.asarray(c.working_posture, dtype=np.float64)
+            q_cmd = move_to_pose(self.robot, self.ik, q_cmd, pre, c.approach_time, on_step=self._tick, q_start=posture)
             q_cmd = move_to_pose(self.robot, self.ik, q_cmd, self.T_world_grasp, c.approach_time, on_step=self._tick)
             self.state = TrialState.GRASP
             if not self.robot.close_gripper():

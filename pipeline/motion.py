@@ -444,6 +444,10 @@ def reach_along(
     return float(follow_reachable(ik, q, T_world_ee, twist_world, theta_max, speed, tolerance, min_height)[0][-1])
 
 
+PLAN_IK_STEPS = 300
+"""IK iterations a re-grasp plan allows per pose (a reachable one converges in a few tens at the planning step)."""
+
+
 @dataclass(frozen=True)
 class RegraspPlan:
     """Where to take hold of the part again when the arm can follow its motion no further."""
@@ -504,7 +508,7 @@ def plan_regrasp(
         for q_rest in (q_retreat, *q_rests):
             approach, q_pre = _first_reachable(ik, q_rest, T_new, stand_offs)
             try:
-                q_new = ik.solve(q_pre, T_new) if q_pre is not None else None
+                q_new = ik.solve(q_pre, T_new, max_steps=PLAN_IK_STEPS) if q_pre is not None else None
             except MotionError:
                 q_new = None
             if q_new is None:
@@ -520,7 +524,7 @@ def _first_reachable(ik: DifferentialIK, q: np.ndarray, T_world_grasp: np.ndarra
     """(stand-off [m], IK solution) of the first of the grasp's pre-grasp poses IK reaches from q, or (0, None)."""
     for distance in stand_offs:
         try:
-            return distance, ik.solve(q, pre_grasp_pose(T_world_grasp, distance))
+            return distance, ik.solve(q, pre_grasp_pose(T_world_grasp, distance), max_steps=PLAN_IK_STEPS)
         except MotionError:
             continue
     return 0.0, None

@@ -47,6 +47,21 @@ def backproject(frame: RGBDFrame, mask: np.ndarray | None = None) -> np.ndarray:
     return points_camera @ R.T + t
 
 
+def project(frame: RGBDFrame, points_world: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) (u, v) [px] of world points (N, 3) [m] in the frame's camera (points behind it: NaN)."""
+    points_world = np.asarray(points_world, dtype=np.float64)
+    if points_world.ndim != 2 or points_world.shape[1] != 3:
+        raise ValueError(f"points_world must be (N, 3), got {points_world.shape}")
+    T = frame.T_world_camera
+    points_camera = (points_world - T[:3, 3]) @ T[:3, :3]  # R^T (p - t), row-wise
+    z = points_camera[:, 2]
+    K = frame.intrinsics
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([K[0, 0] * points_camera[:, 0] / z + K[0, 2], K[1, 1] * points_camera[:, 1] / z + K[1, 2]], 1)
+    uv[z <= 0] = np.nan
+    return uv
+
+
 class RobotInterface(abc.ABC):
     """What a controller may do with a robot: the same calls drive the simulation and a real arm."""
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import screw
+from pipeline.controller import ControllerConfig
 from pipeline.motion import (
     ArmKinematics,
     DifferentialIK,
@@ -26,10 +27,13 @@ from pipeline.motion import (
     pre_grasp_pose,
 )
 from sim import objects
-from sim.world import Q_READY
 
+WORKING_POSTURE = np.asarray(ControllerConfig().working_posture)
+"""[rad] where the controller's approach IK starts (ControllerConfig.working_posture)."""
 REGRASPS = 2
 """Times the controller may take hold of a revolute part again (pipeline.controller.ControllerConfig.max_regrasps)."""
+REGRASP_STANCES = 8
+"""Stances (those one grasp follows furthest) whose reach with re-grasps the search works out."""
 REGRASP_ROTATIONS = tuple(np.radians([-60.0, -30.0, 0.0, 30.0, 60.0]))
 """[rad] grasp rotations about the axis the controller chooses from (ControllerConfig.regrasp_rotations)."""
 
@@ -68,7 +72,7 @@ def reachable_fraction(
     approach = T_world_object[:3, :3] @ np.array([-1.0, 0.0, 0.0])
     T_grasp = grasp_frame(handle, approach)
     try:
-        q = ik.solve(Q_READY, pre_grasp_pose(T_grasp, 0.1))
+        q = ik.solve(WORKING_POSTURE, pre_grasp_pose(T_grasp, 0.1))
         q = ik.solve(q, T_grasp)
     except MotionError:
         return 0.0
@@ -126,30 +130,49 @@ def _clear_of_the_robot(part: objects.PartSpec, T_world_object: np.ndarray, twis
     return float(limit)
 
 
+def natural_placement(spec: objects.ObjectSpec, index: int) -> Placement:
+    """The stance an operator would take first: part ``index``'s handle straight ahead, 0.7 m in front of the
+    robot's base and 0.3 m above it (reachable_fraction not worked out: nan)."""
+    handle_O = spec.parts[index].handle_center_O
+    pedestal = float(np.clip(handle_O[2] - 0.3, 0.0, 1.0))
+    # the object is turned by pi: O's +x faces the robot, O's +y is the world's -y
+    return Placement(_T_world_object(0.7 + handle_O[0], handle_O[1], pedestal), pedestal, float("nan"))
+
+
 def reachable_placement(
     spec: objects.ObjectSpec, index: int, kinematics: ArmKinematics, required: float = 0.97
 ) -> Placement:
     """A placement from which part ``index`` can be opened over its whole range (see the module docstring)."""
     part = spec.parts[index]
     handle_O = part.handle_center_O
-    natural_height = 0.3  # [m] handle this far above the robot's base
-    distance = 0.7  # [m] handle this far in front of it
-    pedestal0 = float(np.clip(handle_O[2] - natural_height, 0.0, 1.0))
-    x0 = distance + handle_O[0]
-    y0 = handle_O[1]  # the object is turned by pi: O's +y is the world's -y
-    best = Placement(_T_world_object(x0, y0, pedestal0), pedestal0, 0.0)
+    natural = natural_placement(spec, index)
+    pedestal0 = natural.pedestal
+    x0, y0 = natural.T_world_object[0, 3], natural.T_world_object[1, 3]
+    candidates = []
     for dx, dy, dz, yaw in _search_offsets():
         pedestal = max(0.0, pedestal0 + dz)
         T = _T_world_object(x0 + dx, y0 + dy, pedestal)
         if yaw:  # turn the object about the vertical through its handle: the robot stands off to one side
             T = _yaw_about(T @ np.r_[handle_O, 1.0], yaw) @ T
+        candidates.append((T, pedestal))
+    # one grasp from each stance first (cheap), then re-grasps from the stances that got furthest with one
+    best = Placement(candidates[0][0], candidates[0][1], 0.0)
+    single = []
+    for T, pedestal in candidates:
         if _clear_of_the_robot(part, T, part.twist_in(T)) / part.limits[1] <= best.reachable_fraction:
             continue  # the part would run into the robot before it got further than the best so far
+        fraction = reachable_fraction(kinematics, part, T, regrasps=0)
+        if fraction >= required:
+            return Placement(T, pedestal, fraction)
+        single.append((fraction, T, pedestal))
+        best = max(best, Placement(T, pedestal, fraction), key=lambda p: p.reachable_fraction)
+    if part.joint_type != "revolute":
+        return best
+    for _, T, pedestal in sorted(single, key=lambda c: -c[0])[:REGRASP_STANCES]:
         fraction = reachable_fraction(kinematics, part, T)
         if fraction >= required:
             return Placement(T, pedestal, fraction)
-        if fraction > best.reachable_fraction:
-            best = Placement(T, pedestal, fraction)
+        best = max(best, Placement(T, pedestal, fraction), key=lambda p: p.reachable_fraction)
     return best
 
 
@@ -159,10 +182,9 @@ def _search_offsets():
     lateral = (0.0, -0.2, 0.2, -0.4, 0.4, -0.55, 0.55)
     square = [(dx, dy, dz, 0.0) for dx in (0.0, -0.1, 0.1) for dy in lateral for dz in (0.0, 0.2, -0.2)]
     turned = [
-        (dx, side * dy, 0.0, -side * yaw)
-        for dx in (0.0, -0.1)
-        for dy in (0.3, 0.15)
-        for yaw in np.radians([40.0, 25.0])
+        (dx, side * 0.3, dz, -side * np.radians(40.0))
+        for dx in (0.05, -0.1)
+        for dz in (0.0, -0.2)
         for side in (1.0, -1.0)
     ]
     return sorted(square, key=lambda o: abs(o[0]) + abs(o[1]) + abs(o[2])) + turned

@@ -18,7 +18,7 @@ from pipeline.motion import ArmKinematics, grasp_frame
 from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
 from pipeline.robot_interface import backproject
 from sim import objects
-from sim.placement import reachable_placement
+from sim.placement import Placement, reachable_placement
 from sim.world import TOOL_OFFSET, World, WorldConfig
 
 
@@ -94,16 +94,20 @@ def run_trial(
     seed: int,
     config: TrialConfig | None = None,
     observer=None,
+    stance: Placement | None = None,
 ) -> TrialOutcome:
-    """Click part ``index`` of ``spec`` (seeded click point and sensor noise) and run one closed-loop trial."""
+    """Click part ``index`` of ``spec`` (seeded click point and sensor noise) and run one closed-loop trial.
+    ``stance`` is a placement already searched for (sim.placement.reachable_placement); else one is searched for
+    when the config asks to place the robot."""
     config = config if config is not None else TrialConfig()
     if not 0 <= index < len(spec.parts):
         raise ValueError(f"{spec.name} has parts 0..{len(spec.parts) - 1}, not {index}")
     rng = np.random.default_rng(seed)
     world_config = WorldConfig(encoder_noise=config.encoder_noise, wrench_noise=config.wrench_noise, seed=seed)
     place = config.place_robot if config.place_robot is not None else spec.name != "ambiguous cabinet"
-    if place:
-        stance = reachable_placement(spec, index, ArmKinematics(tool_offset=TOOL_OFFSET))
+    if place or stance is not None:
+        if stance is None:
+            stance = reachable_placement(spec, index, ArmKinematics(tool_offset=TOOL_OFFSET))
         world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
     world = _ScoredWorld(spec, world_config)
     prior, normal = camera_prior(world, index, rng, config.prior_points)

@@ -117,7 +117,7 @@ class World(RobotInterface):
                 "VK_ICD_FILENAMES=/usr/share/vulkan/icd.d/lvp_icd.json"
             ) from err
         self.scene.set_timestep(c.dt)
-        self.scene.add_ground(-c.pedestal)
+        self.ground = self.scene.add_ground(-c.pedestal)
         self.scene.set_ambient_light([0.5, 0.5, 0.5])
         self.scene.add_directional_light([0.3, 0.2, -1.0], [0.8, 0.8, 0.8])
         self.rng = np.random.default_rng(c.seed)

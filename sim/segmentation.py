@@ -1,0 +1,46 @@
+"""The simulator's ground-truth segmentation as a click segmenter, for ablations and for scoring the real one
+(bench.segment). Never the default of the app or the controller: a real camera has no segmentation ids."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.robot_interface import RGBDFrame, project
+from pipeline.segment import SegmentationError, check_inputs
+from sim.world import World
+
+
+class GroundTruthSegmenter:
+    """``segment``'s interface over one rendered frame: the mask of the part whose segmentation id is under the
+    click. ``part_ids`` are the ids of the articulated parts (anything else under the click is not a part)."""
+
+    def __init__(self, frame: RGBDFrame, part_ids: list[int]) -> None:
+        if frame.segmentation is None:
+            raise ValueError("the ground-truth segmenter needs a simulated frame with segmentation ids")
+        self.segmentation = np.asarray(frame.segmentation)
+        self.part_ids = [int(i) for i in part_ids]
+
+    def __call__(self, rgb, depth, intrinsics, click_uv) -> np.ndarray:
+        _, _, _, (u, v) = check_inputs(rgb, depth, intrinsics, click_uv)
+        label = int(self.segmentation[v, u])
+        if label not in self.part_ids:
+            raise SegmentationError("the click is not on an articulated part (ground truth)")
+        return self.segmentation == label
+
+
+def part_mask(world: World, frame: RGBDFrame, index: int) -> np.ndarray:
+    """(H, W) bool ground-truth pixels of part ``index`` in ``frame``."""
+    return np.asarray(frame.segmentation) == world.built.part_segmentation_ids[index]
+
+
+def robot_mask(world: World, frame: RGBDFrame) -> np.ndarray:
+    """(H, W) bool pixels of the robot (and its gripper): what a real robot knows from its own model."""
+    seg = np.asarray(frame.segmentation)
+    others = {0, world.built.base_segmentation_id, *world.built.part_segmentation_ids, world.ground.per_scene_id}
+    return (seg > 0) & ~np.isin(seg, list(others))
+
+
+def click_pixel(frame: RGBDFrame, point_world: np.ndarray) -> tuple[float, float]:
+    """(u, v) [px] of a world point (3,) [m] in the frame, e.g. an emulated click on a handle."""
+    u, v = project(frame, np.asarray(point_world, dtype=np.float64)[None])[0]
+    return float(u), float(v)
