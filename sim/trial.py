@@ -2,8 +2,9 @@
 closed-loop controller, score the outcome against ground truth. Used by ``app.cli open``, ``bench.open_cabinet``
 and the controller's tests.
 
-Until click segmentation exists (pipeline.segment), the part's pixels come from the simulator's segmentation
-image; the click itself is emulated as a point on the handle (varied by the seed), as an operator would click.
+The click is emulated as a point on the handle (varied by the seed), as an operator would click; the camera sees it
+at a pixel, and the default click segmenter (pipeline.segment) finds the part's pixels from there, as in the app.
+The simulator's own mask is an ablation (TrialConfig.segmenter = "ground_truth").
 """
 
 from __future__ import annotations
@@ -17,8 +18,10 @@ from pipeline.controller import ControllerConfig, OpeningController, StepRecord,
 from pipeline.motion import ArmKinematics, grasp_frame
 from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
 from pipeline.robot_interface import backproject
+from pipeline.segment import segment
 from sim import objects
 from sim.placement import Placement, reachable_placement
+from sim.segmentation import click_pixel, part_mask, robot_mask
 from sim.world import TOOL_OFFSET, World, WorldConfig
 
 
@@ -37,6 +40,9 @@ class TrialConfig:
     place_robot: bool | None = None
     """Stand the robot where it can reach the whole motion (sim.placement); None: for procedural objects, not for
     the ambiguous cabinet, which keeps the world's default layout."""
+    segmenter: str = "geometric"
+    """Which mask the prior is taken on: "geometric" (pipeline.segment, the default) or "ground_truth" (the
+    simulator's, for ablations)."""
     controller: ControllerConfig = ControllerConfig()
 
 
@@ -75,12 +81,30 @@ def emulated_click(world: World, index: int, rng: np.random.Generator, margin: f
 
 
 def camera_prior(
-    world: World, index: int, rng: np.random.Generator, max_points: int = 500
+    world: World,
+    index: int,
+    rng: np.random.Generator,
+    max_points: int = 500,
+    click_world: np.ndarray | None = None,
+    segmenter: str = "geometric",
 ) -> tuple[AffordancePrior, np.ndarray]:
-    """The heuristic prior on part ``index``'s pixels (simulator segmentation) of one camera frame, the pull
-    along the part's fitted surface normal, oriented toward the robot. Returns (prior, that normal (3,))."""
+    """The heuristic prior on the clicked part's pixels in one camera frame, the pull along the part's fitted
+    surface normal, oriented toward the robot. Returns (prior, that normal (3,)).
+
+    The click is ``click_world`` (3,) [m] seen by the camera (default: the centre of part ``index``'s handle);
+    ``segmenter`` "geometric" is the default click segmenter (pipeline.segment), "ground_truth" the simulator's
+    mask of part ``index`` (ablations). Raises SegmentationError when the segmenter refuses the click."""
     frame = world.read_camera()
-    mask = frame.segmentation == world.built.part_segmentation_ids[index]
+    if segmenter == "ground_truth":
+        mask = part_mask(world, frame, index)
+    elif segmenter == "geometric":
+        if click_world is None:
+            part = world.spec.parts[index]
+            click_world = (world.config.T_world_object @ np.r_[part.handle_center_O + [part.handle[1][0], 0, 0], 1])[:3]
+        uv = click_pixel(frame, click_world)
+        mask = segment(frame.rgb, frame.depth, frame.intrinsics, uv, exclude=robot_mask(world, frame))
+    else:
+        raise ValueError(f"segmenter must be 'geometric' or 'ground_truth', got {segmenter!r}")
     points = backproject(frame, mask)
     if len(points) < 20:
         raise RuntimeError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
@@ -110,8 +134,8 @@ def run_trial(
             stance = reachable_placement(spec, index, ArmKinematics(tool_offset=TOOL_OFFSET))
         world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
     world = _ScoredWorld(spec, world_config)
-    prior, normal = camera_prior(world, index, rng, config.prior_points)
     click = emulated_click(world, index, rng, config.click_margin)
+    prior, normal = camera_prior(world, index, rng, config.prior_points, click, config.segmenter)
     T_world_grasp = grasp_frame(click, approach_world=-normal)
     controller = OpeningController(world, world.kinematics, T_world_grasp, prior, config.controller, observer)
     result = controller.run()
