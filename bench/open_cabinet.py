@@ -62,15 +62,16 @@ def run_one(job: tuple) -> dict:
 
     kind, index, seed, stance = job
     spec = objects.ambiguous_cabinet(0.6, 0.6) if kind == "cabinet" else objects.random_object(seed)
+    family = spec.name if kind == "heldout" else "ambiguous cabinet"
     start = time.perf_counter()
     try:
         outcome = run_trial(spec, index, seed, stance=stance)
     except Exception as err:  # a crash is a failed trial with its reason, not a lost benchmark
-        return {"kind": kind, "index": index, "seed": seed, "part": spec.parts[index].name, "success": False,
-                "opened": 0.0, "reason": f"crash: {err!r}", "force_factors": 0, "regrasps": 0, "time_to_open": None,
-                "axis_error_deg": None, "type_correct": False, "max_force": None, "wall_s": 0.0}  # fmt: skip
+        return {"kind": kind, "family": family, "index": index, "seed": seed, "part": spec.parts[index].name,
+                "success": False, "opened": 0.0, "reason": f"crash: {err!r}", "force_factors": 0, "regrasps": 0,
+                "time_to_open": None, "axis_error_deg": None, "type_correct": False, "max_force": None,
+                "wall_s": 0.0}  # fmt: skip
     r = outcome.result
-    family = spec.name if kind == "heldout" else "ambiguous cabinet"
     return {
         "kind": kind,
         "family": family,
@@ -160,6 +161,8 @@ def main(args: Args) -> dict:
         jobs += feasible
         rows = list(tqdm(pool.imap(run_one, jobs), total=len(jobs), desc="trials", file=sys.stderr))
     wall = time.perf_counter() - start
+    RESULTS.mkdir(exist_ok=True)  # the raw rows first: a report that fails to render must not lose the run
+    (RESULTS / "open_cabinet_rows.json").write_text(json.dumps({"rows": rows, "skipped": skipped}, default=_plain))
     cabinet = [r for r in rows if r["kind"] == "cabinet"]
     held = [r for r in rows if r["kind"] == "heldout"]
     per_door_success = [float(np.mean([r["success"] for r in cabinet if r["index"] == d])) for d in range(4)]
@@ -187,6 +190,11 @@ def main(args: Args) -> dict:
     plot = estimate_plot(RESULTS / "open_cabinet_estimate.png")
     _write_markdown(RESULTS / "open_cabinet.md", rows, summary, plot, args, skipped)
     return summary
+
+
+def _plain(value):
+    """JSON for numpy scalars (np.bool_, np.float32, ...)."""
+    return value.item() if hasattr(value, "item") else str(value)
 
 
 def _median(values) -> float | None:
