@@ -113,7 +113,7 @@ def test_malformed_images_are_value_errors():
 # ------------------------------------------------------------------------------------------------ simulated camera
 sapien = pytest.importorskip("sapien")
 from sim import objects  # noqa: E402
-from sim.segmentation import click_pixel, part_mask, robot_mask  # noqa: E402
+from sim.segmentation import GroundTruthSegmenter, click_pixel, part_mask, robot_mask  # noqa: E402
 from sim.trial import emulated_click  # noqa: E402
 from sim.world import World  # noqa: E402
 
@@ -150,3 +150,12 @@ def test_clicks_on_the_floor_and_on_the_robot_start_nothing(cabinet_view):
     v, u = np.argwhere(robot)[len(np.argwhere(robot)) // 2]
     with pytest.raises(SegmentationError, match="robot"):
         segment(frame.rgb, frame.depth, frame.intrinsics, (float(u), float(v)), exclude=robot)
+
+
+def test_the_ground_truth_backend_is_the_simulators_mask_and_refuses_non_parts(cabinet_view):
+    world, frame = cabinet_view
+    backend = GroundTruthSegmenter(frame, world.built.part_segmentation_ids)
+    uv = click_pixel(frame, emulated_click(world, 2, np.random.default_rng(0)))
+    np.testing.assert_array_equal(backend(frame.rgb, frame.depth, frame.intrinsics, uv), part_mask(world, frame, 2))
+    with pytest.raises(SegmentationError, match="not on an articulated part"):
+        backend(frame.rgb, frame.depth, frame.intrinsics, (5.0, 5.0))
