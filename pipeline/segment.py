@@ -127,14 +127,14 @@ class GeometricSegmenter:
         points = _backproject_image(depth, K)
         normals = _normals(points, valid, c.normal_step, c.depth_edge)
         p_click = points[seed_uv[1], seed_uv[0]]
-        plane = self._fit_plane(points, valid & ~exclude, normals, p_click)
+        plane = self._fit_plane(points, valid & ~exclude, K, seed_uv, p_click)
         if plane is None:
             raise SegmentationError("no flat part front under the click (a curved or cluttered surface)")
         n, d0 = plane
         if n @ p_click - d0 > c.handle_depth or n @ p_click - d0 < -c.plane_tolerance * 3:
             raise SegmentationError("the click is behind the part's front or too far out of it")
-        distance = points @ n - d0  # signed, toward the camera positive (n points at the camera)
-        facing = np.einsum("hwk,k->hw", normals, n) > math.cos(c.normal_tolerance)
+        distance = points @ n.astype(np.float32) - np.float32(d0)  # signed: + toward the camera (n faces it)
+        facing = normals @ n.astype(np.float32) > math.cos(c.normal_tolerance)
         surface = valid & ~exclude & (np.abs(distance) < c.plane_tolerance) & facing
         surface &= ~self._edges(rgb, depth, valid)
         kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * c.opening + 1, 2 * c.opening + 1))
@@ -156,13 +156,17 @@ class GeometricSegmenter:
         return region
 
     # ------------------------------------------------------------------------------------------------ steps
-    def _fit_plane(self, points, valid, normals, p_click):
+    def _fit_plane(self, points, valid, K, click_uv, p_click):
         """RANSAC plane (unit normal toward the camera, offset) of the valid points in the ``neighbourhood`` ring
         about the click point, or None when too few of them lie on one plane."""
         c = self.config
-        r = np.linalg.norm(points - p_click, axis=-1)
-        near = valid & (r > c.neighbourhood[0]) & (r < c.neighbourhood[1])
-        candidates = points[near]
+        # only the pixels that can be within the ring's outer radius (a surface at least half as far as the click)
+        half = int(np.ceil(2 * c.neighbourhood[1] * max(K[0, 0], K[1, 1]) / max(p_click[2], 1e-3)))
+        u, v = click_uv
+        window = np.s_[max(0, v - half) : v + half + 1, max(0, u - half) : u + half + 1]
+        pts, ok = points[window], valid[window]
+        r = np.linalg.norm(pts - p_click, axis=-1)
+        candidates = pts[ok & (r > c.neighbourhood[0]) & (r < c.neighbourhood[1])].astype(np.float64)
         if len(candidates) < 30:
             return None
         rng = np.random.default_rng(c.seed)
@@ -315,19 +319,19 @@ def check_inputs(rgb, depth, intrinsics, click_uv):
 
 
 def _backproject_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(H, W, 3) camera-frame points [m] of every pixel (zeros where depth is 0)."""
+    """(H, W, 3) float32 camera-frame points [m] of every pixel (zeros where depth is 0)."""
     h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    x = (u - K[0, 2]) / K[0, 0] * depth
-    y = (v - K[1, 2]) / K[1, 1] * depth
-    return np.stack([x, y, depth], axis=-1)
+    z = depth.astype(np.float32)
+    x = ((np.arange(w, dtype=np.float32) - K[0, 2]) / K[0, 0])[None, :] * z
+    y = ((np.arange(h, dtype=np.float32) - K[1, 2]) / K[1, 1])[:, None] * z
+    return np.stack([x, y, z], axis=-1)
 
 
 def _normals(points: np.ndarray, valid: np.ndarray, step: int, depth_edge: float) -> np.ndarray:
     """(H, W, 3) float32 unit normals toward the camera from central differences ``step`` px apart (zero where a
     neighbour has no depth or is across a depth edge). Component-wise float32 arithmetic: this is the segmenter's
     hot loop over every pixel."""
-    p = points.astype(np.float32)
+    p = points
     h, w = valid.shape
     dx = np.zeros_like(p)
     dy = np.zeros_like(p)
