@@ -12,7 +12,7 @@ import pytest
 from pipeline.controller import ControllerConfig, Failure, TrialState
 from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
 from sim import objects
-from sim.trial import run_trial
+from sim.trial import TrialConfig, run_trial
 
 pytestmark = pytest.mark.slow
 
@@ -67,6 +67,24 @@ def test_locked_door_fails_by_name_within_the_force_limit():
     assert result.force_factors == ControllerConfig().max_force_factors
     assert result.max_force <= ControllerConfig().max_force
     assert outcome.opened_fraction < 2.0  # of a 1e-4 rad range: it did not move
+
+
+def test_a_microwave_door_beyond_one_grasp_opens_with_regrasps():
+    """A microwave door swings its handle toward the robot through ~100 deg: the arm follows it only with re-grasps
+    turned about the axis. The re-grasped trial still opens >= 90 % with the right axis (the measurements after a
+    re-grasp are mapped into the first grasp frame) and within the force limit. Seed 1 of the family, not a
+    held-out seed of bench.open_cabinet."""
+    outcome = run_trial(objects.random_object(1, "microwave"), 0, seed=1)
+    result = outcome.result
+    assert result.regrasps >= 1
+    assert outcome.opened_fraction >= 0.9, (outcome.opened_fraction, result.reason)
+    assert outcome.joint_type_correct and outcome.axis_error_deg < 3.0
+    assert result.max_force <= ControllerConfig().max_force
+    with_one_grasp = run_trial(
+        objects.random_object(1, "microwave"), 0, seed=1,
+        config=dataclasses.replace(TrialConfig(), controller=ControllerConfig(max_regrasps=0)),
+    )  # fmt: skip
+    assert with_one_grasp.opened_fraction < 0.9  # the re-grasps are what opened it
 
 
 def test_heuristic_prior_pulls_along_the_normal_with_a_larger_std_along_it():
