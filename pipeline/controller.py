@@ -138,7 +138,8 @@ class ControllerConfig:
     """Slowed below this fraction of the speed by max_joint_speed: the arm is at a singularity, the edge of its
     workspace (re-grasp, or end the motion there)."""
     pinned_time: float = 0.2
-    """[s] a joint held at its limit this long while moving: the edge of the workspace."""
+    """[s] a joint held at its limit this long while moving, the wrist force passing force_threshold meanwhile:
+    the hand pulls against the joint's stop, the edge of the workspace."""
     max_tracking_error: float = 0.03
     """[m] the IK's commanded hand lagging the admittance command by more than this: the edge of the workspace."""
     max_regrasps: int = 2
@@ -349,7 +350,7 @@ class OpeningController:
         moving = closing or self._moved
         held_for, window_start, window_p = 0.0, self._now, T_last_measured[:3, 3].copy()
         forces: list[np.ndarray] = []
-        speed_scale, pinned_for = 1.0, 0.0
+        speed_scale, pinned_for, pinned_force = 1.0, 0.0, 0.0
         window_resistance: list[float] = []
         self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
@@ -422,11 +423,13 @@ class OpeningController:
             speed_scale = min(1.0, c.max_joint_speed / max(joint_speed, 1e-9), speed_scale * 1.05)
             if moving and speed_scale < c.min_speed_scale:  # crawling: a singularity, the edge of the workspace
                 return "workspace", q_cmd, estimate
-            # a joint pinned at its limit: the hand can no longer follow (force would build against the stop)
+            # a joint pinned at its limit while force builds: the hand can no longer follow, it pulls against the stop
+            # (pinned alone is not enough: the redundant arm often carries on around it)
             margin = self.ik.config.limit_margin + 0.005
             pinned = np.any((q_cmd <= self.kin.lower + margin) | (q_cmd >= self.kin.upper - margin))
             pinned_for = pinned_for + dt if pinned else 0.0
-            if moving and pinned_for >= c.pinned_time:
+            pinned_force = max(pinned_force, force_norm) if pinned else 0.0
+            if moving and pinned_for >= c.pinned_time and pinned_force > c.force_threshold:
                 return "workspace", q_cmd, estimate
             if np.linalg.norm(self.kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]) > c.max_tracking_error:
                 return "workspace", q_cmd, estimate
