@@ -84,23 +84,20 @@ def camera_prior(
     world: World,
     index: int,
     rng: np.random.Generator,
+    click_world: np.ndarray,
     max_points: int = 500,
-    click_world: np.ndarray | None = None,
     segmenter: str = "geometric",
 ) -> tuple[AffordancePrior, np.ndarray]:
     """The heuristic prior on the clicked part's pixels in one camera frame, the pull along the part's fitted
     surface normal, oriented toward the robot. Returns (prior, that normal (3,)).
 
-    The click is ``click_world`` (3,) [m] seen by the camera (default: the centre of part ``index``'s handle);
+    The click is ``click_world`` (3,) [m] (say :func:`emulated_click`) at the pixel the camera sees it;
     ``segmenter`` "geometric" is the default click segmenter (pipeline.segment), "ground_truth" the simulator's
     mask of part ``index`` (ablations). Raises SegmentationError when the segmenter refuses the click."""
     frame = world.read_camera()
     if segmenter == "ground_truth":
         mask = part_mask(world, frame, index)
     elif segmenter == "geometric":
-        if click_world is None:
-            part = world.spec.parts[index]
-            click_world = (world.config.T_world_object @ np.r_[part.handle_center_O + [part.handle[1][0], 0, 0], 1])[:3]
         uv = click_pixel(frame, click_world)
         mask = segment(frame.rgb, frame.depth, frame.intrinsics, uv, exclude=robot_mask(world, frame))
     else:
@@ -135,7 +132,7 @@ def run_trial(
         world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
     world = _ScoredWorld(spec, world_config)
     click = emulated_click(world, index, rng, config.click_margin)
-    prior, normal = camera_prior(world, index, rng, config.prior_points, click, config.segmenter)
+    prior, normal = camera_prior(world, index, rng, click, config.prior_points, config.segmenter)
     T_world_grasp = grasp_frame(click, approach_world=-normal)
     controller = OpeningController(world, world.kinematics, T_world_grasp, prior, config.controller, observer)
     result = controller.run()
