@@ -11,8 +11,10 @@ States::
                           |       of the handle again turned about the axis, pull on (bounded re-grasps)
                           +--(configured range reached, or no progress at the threshold: the joint limit)
                           v
+                        [HOLD open until request_close(), when configured]
                         CLOSE (re-grasping the same way) -> RELEASE -> SUCCEEDED
-    any state --> FAILED(reason): no motion after the allowed force factors, IK infeasible, force limit, timeout
+    any state --> FAILED(reason): no motion after the allowed force factors, IK infeasible, force limit, timeout,
+                  or the operator's request_stop() (the arm halts and holds where it is, still grasping)
 
 Motion is an admittance controller around the estimate. The commanded hand pose moves at the opening speed along
 the estimated screw at the hand (feed-forward), and yields to the measured wrist wrench everywhere else: a force
@@ -64,6 +66,7 @@ class TrialState(enum.Enum):
     GRASP = "grasp"
     PULL = "pull"
     REGRASP = "regrasp"
+    HOLD = "hold"
     CLOSE = "close"
     RELEASE = "release"
     SUCCEEDED = "succeeded"
@@ -79,6 +82,7 @@ class Failure(enum.Enum):
     IK_INFEASIBLE = "IK infeasible"
     FORCE_LIMIT = "the wrist force reached the trip level below the configured maximum"
     TIMEOUT = "timeout"
+    STOPPED = "stopped by the operator: the arm holds where it stopped"
 
 
 @dataclass(frozen=True)
@@ -157,6 +161,9 @@ class ControllerConfig:
     """[m] closing ends when the grasp point is back this close to the grasp pose."""
     close_after_opening: bool = True
     """Close the part again after opening it (the paper's trials open and close)."""
+    hold_open: bool = False
+    """After opening, hold the part open until request_close() (the operator's Close) instead of closing at once
+    (or releasing, without close_after_opening). The wait does not count toward the timeout."""
     timeout: float = 90.0
     """[s] of robot time for the whole trial."""
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -186,6 +193,10 @@ class StepRecord:
     kinematic_measurements: int
     solve_ms: float
     """[ms] wall time of the solve."""
+    T_world_base: np.ndarray
+    """(4, 4) the grasp frame B the twist is expressed in."""
+    twist_covariance: np.ndarray
+    """(6, 6) marginal covariance of the twist (v, omega)."""
 
 
 @dataclass(frozen=True)
@@ -218,6 +229,10 @@ class _ForceLimitError(Exception):
     pass
 
 
+class _StoppedError(Exception):
+    pass
+
+
 class OpeningController:
     """Runs one trial on ``robot``. ``T_world_grasp`` (4, 4) is the grasp frame at the clicked handle (tool z along
     the approach); ``prior`` the vision's affordance prediction, or None for kinematics and force alone.
@@ -245,6 +260,8 @@ class OpeningController:
         self._max_force = 0.0
         self._now = 0.0
         self._stop_requested = False
+        self._close_requested = False
+        self._held = 0.0  # [s] robot time spent holding the part open (not counted toward the timeout)
         self._plan_ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30))  # coarse steps: lookahead, not control
         self._T_ee_first = np.eye(4)  # the first grasp frame seen from the hand (identity until a re-grasp)
         self._rotation = 0.0  # [rad] the held grasp's rotation about the joint axis from the first grasp
@@ -252,14 +269,22 @@ class OpeningController:
         self._moved = False  # the part has moved since the grasp
 
     def request_stop(self) -> None:
-        """Ask a running trial to end at the next control step (the arm holds where it is)."""
+        """End the trial at the next control step, from any thread: the arm halts and holds where it is (keeping
+        its grasp, if any); the trial fails with Failure.STOPPED."""
         self._stop_requested = True
+
+    def request_close(self) -> None:
+        """From any thread: end the opening where it is now (or the HOLD) and close the part. Ignored before the
+        part is grasped or once closing."""
+        self._close_requested = True
 
     # ------------------------------------------------------------------------------------------------ run
     def run(self) -> TrialResult:
         c = self.config
         estimate, time_to_open, opened_theta = None, None, None
         try:
+            if self.prior is not None:
+                self._preview()
             q_cmd = self.robot.read_joints()
             pre = pre_grasp_pose(self.T_world_grasp, c.approach_distance)
             posture = None if c.working_posture is None else np.asarray(c.working_posture, dtype=np.float64)
@@ -283,7 +308,9 @@ class OpeningController:
             if isinstance(outcome, Failure):
                 self._relax()
                 return self._finish(outcome, estimate, time_to_open, opened_theta)
-            if c.close_after_opening and not self._stop_requested:
+            if c.hold_open and not self._close_requested:
+                self._hold(q_cmd)
+            if c.close_after_opening or self._close_requested:
                 self.state = TrialState.CLOSE
                 self._regrasps = 0
                 while True:
@@ -298,8 +325,7 @@ class OpeningController:
                         break
             self.state = TrialState.RELEASE
             self.robot.open_gripper()
-            if not self._stop_requested:
-                outcome += self._retreat(q_cmd)
+            outcome += self._retreat(q_cmd)
             self.state = TrialState.SUCCEEDED
             return TrialResult(
                 TrialState.SUCCEEDED, outcome, None, estimate, self.log, self._force_factors, self._max_force,
@@ -314,6 +340,10 @@ class OpeningController:
         except _TrialTimeoutError:
             self._relax()
             return self._finish(Failure.TIMEOUT, estimate, time_to_open, opened_theta)
+        except _StoppedError:
+            self.robot.command_joints(self.robot.read_joints())  # halt here; the grasp (if any) holds
+            self.robot.step()
+            return self._finish(Failure.STOPPED, estimate, time_to_open, opened_theta)
 
     def _open(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate):
         """Pull; on a blocked pull add a force factor, return to the grasp pose and pull again.
@@ -340,7 +370,7 @@ class OpeningController:
         """Move along the estimate (opening, or back toward theta = 0 when ``closing``) under admittance control
         until something ends the motion. Returns (outcome, q_cmd, estimate); outcome is "blocked" (opening, held
         at the threshold before the part moved), "range", "limit" (no progress at the threshold), "workspace",
-        "closed", "stopped", or a Failure."""
+        "closed", "close requested" (opening ended by request_close), or a Failure."""
         c, dt = self.config, self.robot.dt
         sign = -1.0 if closing else 1.0
         speed = c.closing_speed if closing else c.opening_speed
@@ -354,8 +384,8 @@ class OpeningController:
         window_resistance: list[float] = []
         self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
-            if self._stop_requested:
-                return "stopped", q_cmd, estimate
+            if self._close_requested and not closing:
+                return "close requested", q_cmd, estimate
             wrench = self.robot.read_wrench()
             force = wrench[:3]
             force_norm = float(np.linalg.norm(force))
@@ -482,6 +512,15 @@ class OpeningController:
         self.state = resumed
         return True, q_cmd
 
+    def _hold(self, q_cmd: np.ndarray) -> None:
+        """Hold the part open, the arm where it is, until request_close() (request_stop() ends the trial)."""
+        resumed, self.state = self.state, TrialState.HOLD
+        self.robot.command_joints(q_cmd)
+        while not self._close_requested:
+            self._step()
+            self._held += self.robot.dt
+        self.state = resumed
+
     def _T_world_first(self) -> np.ndarray:
         """(4, 4) where the first grasp frame is now: the hand pose mapped through the re-grasps' offset."""
         return self.robot.read_T_world_ee() @ self._T_ee_first
@@ -527,9 +566,17 @@ class OpeningController:
         log_BA = screw.log(screw.inverse_transform(estimate.T_world_base) @ T_world_ee)
         return float(log_BA @ estimate.twist / (estimate.twist @ estimate.twist))
 
-    def _solve(self, force: float) -> ArticulationEstimate:
+    def _preview(self) -> None:
+        """Before the arm moves: what vision alone predicts, solved at the planned grasp frame, for observers (the
+        operator sees the predicted joint at once). The trial's own estimator starts at the real grasp pose."""
+        estimator = ArticulationEstimator(self.T_world_grasp, config=self.config.estimator)
+        estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world)
+        self._solve(0.0, estimator)
+
+    def _solve(self, force: float, estimator: ArticulationEstimator | None = None) -> ArticulationEstimate:
+        estimator = estimator if estimator is not None else self.estimator
         start = time.perf_counter()
-        estimate = self.estimator.solve()
+        estimate = estimator.solve()
         solve_ms = 1e3 * (time.perf_counter() - start)
         record = StepRecord(
             time=self._now,
@@ -542,8 +589,10 @@ class OpeningController:
             theta=float(estimate.theta[-1]) if len(estimate.theta) else 0.0,
             force=force,
             force_factors=self._force_factors,
-            kinematic_measurements=self.estimator.num_kinematic,
+            kinematic_measurements=estimator.num_kinematic,
             solve_ms=solve_ms,
+            T_world_base=estimate.T_world_base.copy(),
+            twist_covariance=estimate.twist_covariance.copy(),
         )
         self.log.append(record)
         if self.observer is not None:
@@ -556,7 +605,9 @@ class OpeningController:
 
     def _tick(self) -> None:
         self._now += self.robot.dt
-        if self._now > self.config.timeout:
+        if self._stop_requested:
+            raise _StoppedError()
+        if self._now - self._held > self.config.timeout:
             raise _TrialTimeoutError()
 
     def _finish(self, failure: Failure, estimate=None, time_to_open=None, opened_theta=None, detail: str = ""):
