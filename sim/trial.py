@@ -14,11 +14,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from pipeline import screw
+from pipeline.click import ClickConfig, interpret_click
 from pipeline.controller import ControllerConfig, OpeningController, StepRecord, TrialResult
 from pipeline.motion import ArmKinematics, grasp_frame
 from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
 from pipeline.robot_interface import backproject
-from pipeline.segment import segment
 from sim import objects
 from sim.placement import Placement, reachable_placement
 from sim.segmentation import click_pixel, part_mask, robot_mask
@@ -95,14 +95,13 @@ def camera_prior(
     ``segmenter`` "geometric" is the default click segmenter (pipeline.segment), "ground_truth" the simulator's
     mask of part ``index`` (ablations). Raises SegmentationError when the segmenter refuses the click."""
     frame = world.read_camera()
-    if segmenter == "ground_truth":
-        mask = part_mask(world, frame, index)
-    elif segmenter == "geometric":
+    if segmenter == "geometric":
         uv = click_pixel(frame, click_world)
-        mask = segment(frame.rgb, frame.depth, frame.intrinsics, uv, exclude=robot_mask(world, frame))
-    else:
+        clicked = interpret_click(frame, uv, rng, ClickConfig(prior_points=max_points), robot_mask(world, frame))
+        return clicked.prior, clicked.normal_world
+    if segmenter != "ground_truth":
         raise ValueError(f"segmenter must be 'geometric' or 'ground_truth', got {segmenter!r}")
-    points = backproject(frame, mask)
+    points = backproject(frame, part_mask(world, frame, index))
     if len(points) < 20:
         raise RuntimeError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
     normal = surface_normal(points, toward_world=np.zeros(3))
@@ -130,7 +129,7 @@ def run_trial(
         if stance is None:
             stance = reachable_placement(spec, index, ArmKinematics(tool_offset=TOOL_OFFSET))
         world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
-    world = _ScoredWorld(spec, world_config)
+    world = ScoredWorld(spec, world_config)
     click = emulated_click(world, index, rng, config.click_margin)
     prior, normal = camera_prior(world, index, rng, click, config.prior_points, config.segmenter)
     T_world_grasp = grasp_frame(click, approach_world=-normal)
@@ -139,7 +138,7 @@ def run_trial(
     return score(world, index, seed, result)
 
 
-class _ScoredWorld(World):
+class ScoredWorld(World):
     """The world, remembering the largest joint position each part reached (ground truth for scoring)."""
 
     def __init__(self, *args, **kwargs) -> None:
@@ -150,8 +149,12 @@ class _ScoredWorld(World):
         super().step()
         self.max_joint_positions = np.maximum(self.max_joint_positions, self.part_joint_positions())
 
+    def reset_scores(self) -> None:
+        """Start scoring afresh (a new trial in the same world) from where the parts are now."""
+        self.max_joint_positions = self.part_joint_positions()
 
-def score(world: _ScoredWorld, index: int, seed: int, result: TrialResult) -> TrialOutcome:
+
+def score(world: ScoredWorld, index: int, seed: int, result: TrialResult) -> TrialOutcome:
     """Compare a finished trial on part ``index`` with the world's ground truth."""
     part = world.spec.parts[index]
     fraction = float(world.max_joint_positions[index]) / part.limits[1]

@@ -146,6 +146,7 @@ class World(RobotInterface):
         self._camera.set_principal_point(c.camera.cx, c.camera.cy)
         self._camera.set_entity_pose(objects._sapien_pose(self._camera_entity_pose()))
 
+        self._scaled_cameras: dict[float, object] = {}
         self._grasp = None  # (drive, part index, pose of the tool frame in the part link)
         self._q_target = Q_READY.copy()
         self.time = 0.0  # [s]
@@ -202,17 +203,21 @@ class World(RobotInterface):
             wrench = wrench + self.rng.normal(0.0, self.config.wrench_noise, 6)
         return wrench
 
-    def read_camera(self) -> RGBDFrame:
+    def read_camera(self, segmentation: bool = True, scale: float = 1.0) -> RGBDFrame:
+        """The RGB-D frame; with ``segmentation`` the simulator's ground-truth ids too (a few ms more). ``scale``
+        < 1 renders a smaller image from the same viewpoint (intrinsics scaled alike): the app's video stream,
+        about a third of the full frame's cost at 0.75."""
+        camera = self._camera_at(scale)
         self._gripper.set_pose(self._ee_link.get_entity_pose())
         self.scene.update_render()
-        self._camera.take_picture()
-        rgba = np.asarray(self._camera.get_picture("Color"))
-        position = np.asarray(self._camera.get_picture("Position"))  # OpenGL camera space: z points backward
-        segmentation = np.asarray(self._camera.get_picture("Segmentation"))
+        camera.take_picture()
+        rgba = np.asarray(camera.get_picture("Color"))
+        position = np.asarray(camera.get_picture("Position"))  # OpenGL camera space: z points backward
+        ids = np.asarray(camera.get_picture("Segmentation"))[..., 1].astype(np.int32) if segmentation else None
         depth = np.where(position[..., 3] < 1, -position[..., 2], 0.0).astype(np.float32)
         c = self.config.camera
-        K = np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1.0]])
-        T_entity = _matrix(self._camera.get_entity_pose())
+        K = np.array([[c.fx * scale, 0, c.cx * scale], [0, c.fy * scale, c.cy * scale], [0, 0, 1.0]])
+        T_entity = _matrix(camera.get_entity_pose())
         opencv_in_entity = np.eye(4)
         opencv_in_entity[:3, :3] = [[0, 0, 1.0], [-1.0, 0, 0], [0, -1.0, 0]]  # SAPIEN camera: x fwd, y left, z up
         return RGBDFrame(
@@ -220,8 +225,34 @@ class World(RobotInterface):
             depth=depth,
             intrinsics=K,
             T_world_camera=T_entity @ opencv_in_entity,
-            segmentation=segmentation[..., 1].astype(np.int32),
+            segmentation=ids,
         )
+
+    def read_colour(self, scale: float = 1.0) -> np.ndarray:
+        """(H, W, 3) uint8 the camera's colour image alone, at ``scale`` of its resolution: a video frame (the depth
+        and ids read_camera adds cost a third more)."""
+        camera = self._camera_at(scale)
+        self._gripper.set_pose(self._ee_link.get_entity_pose())
+        self.scene.update_render()
+        camera.take_picture()
+        rgba = np.asarray(camera.get_picture("Color"))
+        return (np.clip(rgba[..., :3], 0, 1) * 255).astype(np.uint8)
+
+    def _camera_at(self, scale: float):
+        """The camera rendering at ``scale`` of the configured resolution (made on first use)."""
+        if scale == 1.0:
+            return self._camera
+        if not 0.1 <= scale < 1.0:
+            raise ValueError(f"camera scale must be in [0.1, 1], got {scale}")
+        if scale not in self._scaled_cameras:
+            c = self.config.camera
+            width, height = int(round(c.width * scale)), int(round(c.height * scale))
+            camera = self.scene.add_camera(f"rgbd x{scale}", width, height, 1.0, c.near, c.far)
+            camera.set_focal_lengths(c.fx * scale, c.fy * scale)
+            camera.set_principal_point(c.cx * scale, c.cy * scale)
+            camera.set_entity_pose(objects._sapien_pose(self._camera_entity_pose()))
+            self._scaled_cameras[scale] = camera
+        return self._scaled_cameras[scale]
 
     def close_gripper(self) -> bool:
         if self._grasp is not None:
@@ -242,6 +273,11 @@ class World(RobotInterface):
         drive.set_drive_property_slerp(c.grasp_rot_stiffness, c.grasp_rot_damping)
         self._grasp = (drive, index, T_part_tool)
         return True
+
+    @property
+    def grasping(self) -> bool:
+        """The gripper holds a handle."""
+        return self._grasp is not None
 
     def open_gripper(self) -> None:
         if self._grasp is not None:

@@ -1,0 +1,109 @@
+"""From the operator's click to what a trial needs: the clicked part's pixels, a grasp point on its handle, and the
+visual prior (DESIGN.md, steps 2-3 of the data flow). The app, its headless scripted clicks and the kiosk all go
+through :func:`interpret_click`, so a browser click and a scripted one take exactly the same path.
+
+The grasp point is the clicked pixel's 3-D point when the click is on the handle (a point standing out of the
+part's front toward the robot); a click on the front beside the handle grasps the nearest handle point, as an
+operator pointing at a door means "open this". Frames: world = robot base; pixels (u, v) = (column, row).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
+from pipeline.robot_interface import RGBDFrame, backproject
+from pipeline.segment import SegmentationError, SegmentConfig, check_inputs, segment
+
+
+@dataclass(frozen=True)
+class ClickConfig:
+    """How a click becomes a grasp and a prior."""
+
+    prior_points: int = 500
+    """The prior is subsampled to at most this many points (the estimator's affordance factors)."""
+    handle_proud: float = 0.01
+    """[m] a point this far out of the part's fitted front, toward the robot, is on the handle."""
+    max_handle_distance: float = 0.15
+    """[m] a click on the front grasps the nearest handle point only within this distance of the click."""
+    segment: SegmentConfig | None = None
+    """The click segmenter's settings (None: its defaults)."""
+
+
+@dataclass(frozen=True)
+class ClickedPart:
+    """What one click selects."""
+
+    click_uv: tuple[float, float]
+    """[px] the click."""
+    mask: np.ndarray
+    """(H, W) bool the part's pixels."""
+    points_world: np.ndarray
+    """(M, 3) [m] the part's points."""
+    normal_world: np.ndarray
+    """(3,) unit outward normal of the part's front (toward the robot)."""
+    grasp_world: np.ndarray
+    """(3,) [m] where the hand takes hold: a point on the handle."""
+    on_handle: bool
+    """The click itself was on the handle (else the nearest handle point was taken)."""
+    prior: AffordancePrior
+    """The visual prior on the part's points (the heuristic drawer-like pull today)."""
+
+
+def interpret_click(
+    frame: RGBDFrame,
+    click_uv: tuple[float, float],
+    rng: np.random.Generator,
+    config: ClickConfig | None = None,
+    exclude: np.ndarray | None = None,
+    toward_world: np.ndarray | None = None,
+) -> ClickedPart:
+    """Segment the part under ``click_uv`` in ``frame``, find the grasp point on its handle and build the prior.
+
+    ``exclude`` (H, W) bool marks pixels that are not the scene (the robot's own); ``toward_world`` (3,) [m] is
+    where the part's front faces (default: the robot's base, the world origin). Raises SegmentationError (with a
+    reason for the operator) when the click selects no part or the part has no handle to take hold of."""
+    config = config if config is not None else ClickConfig()
+    check_inputs(frame.rgb, frame.depth, frame.intrinsics, click_uv)
+    mask = segment(frame.rgb, frame.depth, frame.intrinsics, click_uv, config.segment, exclude=exclude)
+    points = backproject(frame, mask)
+    if len(points) < 20:
+        raise SegmentationError(f"the clicked part shows only {len(points)} pixels with depth: nothing to grasp")
+    toward = np.zeros(3) if toward_world is None else np.asarray(toward_world, dtype=np.float64)
+    normal = surface_normal(points, toward_world=toward)
+    # heights out of the front plane; the front is the bulk of the mask, the handle the few points proud of it
+    height = (points - np.median(points, axis=0)) @ normal
+    front = np.median(height)
+    handle = points[height - front > config.handle_proud]
+    u, v = int(round(click_uv[0])), int(round(click_uv[1]))
+    clicked = _clicked_point(frame, u, v)
+    on_handle = clicked is not None and (clicked - np.median(points, axis=0)) @ normal - front > config.handle_proud
+    if on_handle:
+        grasp = clicked
+    else:
+        if len(handle) == 0:
+            raise SegmentationError("the clicked part has no handle standing out of its front to take hold of")
+        # a click on a depth hole (say the gap around the handle) measures from the part's centre instead
+        reference = clicked if clicked is not None else np.median(points, axis=0)
+        distance = np.linalg.norm(handle - reference, axis=1)
+        nearest = int(np.argmin(distance))
+        if distance[nearest] > config.max_handle_distance:
+            raise SegmentationError(
+                f"the nearest handle is {100 * distance[nearest]:.0f} cm from the click: click on the handle"
+            )
+        grasp = handle[nearest]
+    prior = heuristic_prior(points, normal).subsample(config.prior_points, rng)
+    return ClickedPart((float(click_uv[0]), float(click_uv[1])), mask, points, normal, grasp, bool(on_handle), prior)
+
+
+def _clicked_point(frame: RGBDFrame, u: int, v: int) -> np.ndarray | None:
+    """(3,) [m] the world point at pixel (u, v), or None on a depth hole."""
+    if not (0 <= v < frame.depth.shape[0] and 0 <= u < frame.depth.shape[1]):
+        return None
+    if not np.isfinite(frame.depth[v, u]) or frame.depth[v, u] <= 0:
+        return None
+    single = np.zeros(frame.depth.shape, dtype=bool)
+    single[v, u] = True
+    return backproject(frame, single)[0]
