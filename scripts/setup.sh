@@ -11,7 +11,8 @@ fail() { echo "[setup] FAILED: $*" >&2; exit 1; }
 # ---------------------------------------------------------------------------------------------- system packages
 # SAPIEN renders on the CPU through Mesa's lavapipe Vulkan driver, which must be >= 24.3 (Debian 12 ships 22.3:
 # take mesa-vulkan-drivers from bookworm-backports). opencv-python (pulled in by sapien) needs libGL and glib.
-APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 libgl1 libglib2.0-0)
+# chromium: the browser tests drive Debian's Chromium through Playwright (`playwright install` cannot download here).
+APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 libgl1 libglib2.0-0 chromium)
 MIN_MESA=24.3
 
 mesa_version() { dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null | sed 's/^[0-9]*://' || true; }

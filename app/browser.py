@@ -1,0 +1,35 @@
+"""Driving the operator app from a real browser, for the browser tests and bench.app: Debian's Chromium through
+Playwright (``playwright install`` cannot download browsers here), and where on a browser's screen a camera pixel
+shows, so a scripted mouse click lands on a given handle of the camera image."""
+
+from __future__ import annotations
+
+import numpy as np
+import viser.transforms as vtf
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = (
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+    "--disable-sync", "--no-first-run",
+)  # fmt: skip
+VIEWPORT = {"width": 1400, "height": 850}
+
+
+def launch_chromium(playwright):
+    """A headless Chromium (WebGL on SwiftShader) from a ``sync_playwright()`` context."""
+    return playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=list(CHROMIUM_ARGS))
+
+
+def screen_point(view, camera, uv: tuple[float, float]) -> tuple[float, float]:
+    """Where pixel ``uv`` of the camera image (full-resolution pixels) shows on a browser's screen [CSS px]: the
+    image node's point (``view``: app.scene_view.SceneView) projected through the browser's own camera
+    (``camera``: a viser client's camera -- position, orientation, vertical fov and canvas size as it reports)."""
+    x = (uv[0] / view.image_size_px[0] - 0.5) * view.image_size_m[0]
+    y = (uv[1] / view.image_size_px[1] - 0.5) * view.image_size_m[1]
+    p_world = (view.T_world_image @ np.array([x, y, 0.0, 1.0]))[:3]
+    p_camera = vtf.SO3(camera.wxyz).as_matrix().T @ (p_world - camera.position)  # OpenCV camera frame
+    if p_camera[2] <= 0:
+        raise ValueError(f"pixel {uv} of the camera image is behind the browser's camera")
+    f = 0.5 * camera.image_height / np.tan(0.5 * camera.fov)
+    x_screen = 0.5 * camera.image_width + f * p_camera[0] / p_camera[2]
+    return x_screen, 0.5 * camera.image_height + f * p_camera[1] / p_camera[2]

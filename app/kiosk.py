@@ -1,0 +1,64 @@
+"""Auto-demo: the kiosk mode. Opens the ambiguous cabinet's four doors in turn with scripted clicks on their
+handles, forever, loading the scene afresh before each trial -- through the same Session commands an operator's
+clicks use (app.session), so the kiosk shows exactly what the operator would see."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from app.session import CABINET, BusyError, SceneChoice, Session
+
+log = logging.getLogger("ajar.kiosk")
+
+
+class AutoDemo:
+    """Runs the demo loop on its own thread while enabled."""
+
+    def __init__(self, session: Session, pause: float = 2.0, doors: tuple[int, ...] = (0, 1, 2, 3)) -> None:
+        self.session = session
+        self.pause = pause
+        """[s] between trials, for the audience to see the result."""
+        self.doors = doors
+        self.trials = 0
+        """Trials the demo has started."""
+        self.results: list[tuple[int, object]] = []
+        """(door, TrialSummary) of each finished demo trial."""
+        self._enabled = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def enabled(self) -> bool:
+        return self._enabled.is_set()
+
+    def start(self) -> None:
+        if self.enabled:
+            return
+        self._enabled.set()
+        self._thread = threading.Thread(target=self._loop, name="ajar-kiosk", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Leave the demo after the running trial (it is not interrupted)."""
+        self._enabled.clear()
+
+    def _loop(self) -> None:
+        door_index = 0
+        while self.enabled:
+            door = self.doors[door_index % len(self.doors)]
+            try:
+                self.session.wait_idle()
+                self.session.reset(SceneChoice(CABINET, 0, door)).result(timeout=60)
+                if not self.enabled:
+                    break
+                self.trials += 1
+                summary = self.session.run_click(handle=door)
+                self.results.append((door, summary))
+                log.info("auto-demo door %d: %.0f %% opened", door, 100 * summary.opened_fraction)
+            except BusyError:
+                pass  # an operator's trial was running: try again after it
+            except Exception:  # noqa: BLE001 -- the kiosk carries on with the next door
+                log.exception("auto-demo trial on door %d failed", door)
+            door_index += 1
+            time.sleep(self.pause)

@@ -1,0 +1,326 @@
+"""The 3-D scene the operator sees (viser): the camera image to click, the point cloud, the robot, the object, the
+predicted flow coloured by its uncertainty, and the current joint estimate with its 3-sigma spread.
+
+Only drawing lives here; which data arrives when is :mod:`app.server`'s business. Every method is called from one
+thread (the app's pusher). Frames: world = robot base (sim.world); the camera's optical frame is OpenCV's (x right,
+y down, z forward). viser draws a scene image as a plane whose node frame has +x = image right (+u), +y = image down
+(+v), z = 0 (DESIGN.md), so the image node is posed as an optical frame and a click ray is intersected with its
+z = 0 plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import viser
+import viser.transforms as vtf
+from viser.extras import ViserUrdf
+
+from pipeline import screw
+from pipeline.controller import StepRecord
+from pipeline.motion import default_iiwa_urdf
+from pipeline.prior import AffordancePrior
+from pipeline.robot_interface import RGBDFrame, backproject
+from sim import objects
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """Where things are drawn."""
+
+    image_width: float = 0.8
+    """[m] width of the clickable camera image in the scene."""
+    image_offset_camera: tuple[float, float, float] = (-0.78, 0.0, -0.3)
+    """[m] the image's centre in the camera's optical frame: beside and behind the camera, facing the same way,
+    so a viewer behind the camera sees the feed on the left and the scene it shows on the right."""
+    cloud_stride: int = 5
+    """[px] the point cloud keeps every this-many-th pixel in each direction."""
+    flow_arrows: int = 150
+    """Arrows drawn of the predicted flow."""
+    flow_length: float = 0.06
+    """[m] length of a flow arrow."""
+    axis_length: float = 0.7
+    """[m] drawn length of an estimated revolute axis (prismatic: of the direction arrow, half of it)."""
+    jpeg_quality: int = 75
+
+
+def wxyz(R: np.ndarray) -> np.ndarray:
+    """(4,) quaternion wxyz (viser's order) of a rotation matrix (3, 3)."""
+    return vtf.SO3.from_matrix(R).wxyz
+
+
+def uncertainty_colours(std: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 colours of per-point flow std (N, 3) [m]: green for the most certain, red for the least
+    (relative to this set's range; one colour when all are alike)."""
+    s = np.linalg.norm(np.asarray(std, dtype=np.float64), axis=1)
+    span = s.max() - s.min()
+    a = (s - s.min()) / span if span > 1e-9 else np.full(len(s), 0.5)
+    return np.stack([255 * a, 200 * (1 - a) + 40, 60 * np.ones_like(a)], axis=1).astype(np.uint8)
+
+
+def axis_lines(record: StepRecord, length: float, sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """The estimated joint as line segments: (mean (1, 2, 3), spread (M, 2, 3)) [m], world frame.
+
+    Revolute: the axis, ``length`` long, centred where it passes closest to the grasp point. Prismatic: the opening
+    direction from the grasp point. The spread is the same line for the twist moved ``sigma`` standard deviations
+    along each of the covariance's three largest principal directions, both ways (the 3-sigma bounds)."""
+    T = record.T_world_base
+    grasp = T[:3, 3]
+    values, vectors = np.linalg.eigh(0.5 * (record.twist_covariance + record.twist_covariance.T))
+    twists = [record.twist]
+    for i in np.argsort(values)[::-1][:3]:
+        step = sigma * np.sqrt(max(values[i], 0.0)) * vectors[:, i]
+        twists += [record.twist + step, record.twist - step]
+    segments = []
+    for xi in twists:
+        xi_world = screw.adjoint(T) @ xi
+        v, w = xi_world[:3], xi_world[3:]
+        if record.joint_type == "revolute" and np.linalg.norm(w) > 1e-6:
+            direction = w / np.linalg.norm(w)
+            point = np.cross(w, v) / (w @ w)  # the axis point closest to the world origin
+            point = point + ((grasp - point) @ direction) * direction  # ... moved to the one closest to the grasp
+            segments.append([point - 0.5 * length * direction, point + 0.5 * length * direction])
+        else:
+            direction = v / max(np.linalg.norm(v), 1e-9)
+            segments.append([grasp, grasp + 0.5 * length * direction])
+    segments = np.asarray(segments, dtype=np.float32)
+    return segments[:1], segments[1:]
+
+
+def image_click_to_pixel(
+    ray_origin: np.ndarray, ray_direction: np.ndarray, T_world_image: np.ndarray, size_m: tuple[float, float],
+    size_px: tuple[int, int],
+) -> tuple[float, float] | None:  # fmt: skip
+    """(u, v) [px] where a world ray hits the scene image posed at ``T_world_image`` (4, 4) and drawn ``size_m``
+    (width, height) [m] for an image of ``size_px`` (width, height); None if it misses."""
+    R, t = T_world_image[:3, :3], T_world_image[:3, 3]
+    o = R.T @ (np.asarray(ray_origin, dtype=np.float64) - t)
+    d = R.T @ np.asarray(ray_direction, dtype=np.float64)
+    if abs(d[2]) < 1e-9:
+        return None
+    s = -o[2] / d[2]
+    if s <= 0:
+        return None
+    x, y = o[:2] + s * d[:2]
+    u, v = (x / size_m[0] + 0.5) * size_px[0], (y / size_m[1] + 0.5) * size_px[1]
+    if not (0 <= u < size_px[0] and 0 <= v < size_px[1]):
+        return None
+    return float(u), float(v)
+
+
+def nearest_point_on_ray(
+    points_world: np.ndarray, ray_origin: np.ndarray, ray_direction: np.ndarray, radius: float = 0.015
+) -> np.ndarray | None:
+    """(3,) the point of a cloud (N, 3) within ``radius`` [m] of a ray that comes first along it, or None."""
+    if len(points_world) == 0:
+        return None
+    d = np.asarray(ray_direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    rel = points_world - np.asarray(ray_origin, dtype=np.float64)
+    along = rel @ d
+    across = np.linalg.norm(rel - along[:, None] * d, axis=1)
+    near = (across < radius) & (along > 0)
+    if not near.any():
+        return None
+    candidates = np.nonzero(near)[0]
+    return points_world[candidates[np.argmin(along[candidates])]]
+
+
+class RobotView:
+    """The robot, drawn by ``viser.extras.ViserUrdf`` from its URDF. A joint update sends only what changes for a
+    revolute joint -- its frame's orientation, origin @ rot(axis, q) -- where ``ViserUrdf.update_cfg`` recomputes
+    the URDF's forward kinematics and re-sends both pose fields of every joint frame (twice the messages, five
+    times the CPU: it cost the simulation thread a fifth of real time). Uses ViserUrdf's joint frames (viser 1.1.1;
+    tests/test_app.py checks this agrees with update_cfg)."""
+
+    def __init__(self, server: viser.ViserServer) -> None:
+        self.urdf = ViserUrdf(server, default_iiwa_urdf(), root_node_name="/robot")
+        names = list(self.urdf.get_actuated_joint_names())
+        by_name = {}
+        for frame, joint in zip(self.urdf._joint_frames, self.urdf._joint_map_values, strict=True):
+            if joint.name in names:
+                if joint.type != "revolute":
+                    raise ValueError(f"RobotView draws revolute joints only; {joint.name} is {joint.type}")
+                origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=np.float64)
+                by_name[joint.name] = (frame, origin[:3, :3], np.asarray(joint.axis, dtype=np.float64))
+        self._joints = [by_name[name] for name in names]
+        self.urdf.update_cfg(np.zeros(len(names)))  # every frame's full pose once; later only orientations
+
+    def update(self, q: np.ndarray) -> None:
+        """Joint positions (n,) [rad], in the URDF's actuated-joint order."""
+        for (frame, R_origin, axis), angle in zip(self._joints, q, strict=True):
+            frame.wxyz = wxyz(R_origin @ vtf.SO3.exp(axis * angle).as_matrix())
+
+
+class SceneView:
+    """The viser scene nodes, created once per loaded scene and updated in place."""
+
+    def __init__(self, server: viser.ViserServer, config: ViewConfig | None = None) -> None:
+        self.server = server
+        self.config = config if config is not None else ViewConfig()
+        # shadows cost a CPU-rendered browser (WebGL on SwiftShader) more than the rest of the scene together
+        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+        self.robot = RobotView(server)
+        self._image: viser.ImageHandle | None = None
+        self._parts: list[viser.FrameHandle] = []
+        self._spec: objects.ObjectSpec | None = None
+        self._object: viser.FrameHandle | None = None
+        self._trial_nodes: list = []  # flow, grasp point: cleared by the next click or scene
+        self._estimate: tuple | None = None  # (mean, spread) line handles, updated in place
+        self._force = None
+        self._shown_q: np.ndarray | None = None
+        self._shown_part_q: dict[int, float] = {}
+        self.T_world_image = np.eye(4)
+        self.T_world_camera = np.eye(4)
+        self.image_size_m = (1.0, 0.75)
+        self.image_size_px = (640, 480)
+        self.cloud_world = np.zeros((0, 3), dtype=np.float32)
+        server.scene.add_grid("/floor", width=4.0, height=4.0, position=(0.6, 0.0, -0.2), cell_size=0.25)
+
+    # ------------------------------------------------------------------------------------------------ per scene
+    @property
+    def has_camera(self) -> bool:
+        return self._image is not None
+
+    def show_scene(self, spec: objects.ObjectSpec, T_world_object: np.ndarray, pedestal: float) -> None:
+        """Draw a newly loaded object (boxes, frame O at ``T_world_object`` (4, 4)) and clear the last trial."""
+        scene = self.server.scene
+        self.clear_trial()
+        if self._object is not None:
+            self._object.remove()  # and its children
+        self._spec = spec
+        self._shown_part_q = {}
+        if self._image is not None:  # the camera may stand elsewhere in the new scene: placed by its first frame
+            self._image.remove()
+            self._image = None
+        R, t = T_world_object[:3, :3], T_world_object[:3, 3]
+        self._object = scene.add_frame("/object", wxyz=wxyz(R), position=t, show_axes=False)
+        for k, (centre, half) in enumerate(spec.base):
+            scene.add_box(f"/object/base/{k}", color=spec.color, dimensions=2 * np.array(half), position=centre)
+        self._parts = []
+        for i, part in enumerate(spec.parts):
+            frame = scene.add_frame(f"/object/part{i}", show_axes=False)
+            colour = spec.part_colors[i] if i < len(spec.part_colors) else spec.color
+            scene.add_box(f"/object/part{i}/panel", color=colour, dimensions=2 * np.array(part.panel[1]),
+                          position=part.panel[0])  # fmt: skip
+            scene.add_box(f"/object/part{i}/handle", color=spec.handle_color, dimensions=2 * np.array(part.handle[1]),
+                          position=part.handle[0])  # fmt: skip
+            self._parts.append(frame)
+        self.server.scene.add_grid("/floor", width=4.0, height=4.0, position=(0.6, 0.0, -pedestal), cell_size=0.25)
+
+    def show_camera(self, frame: RGBDFrame, click_size_px: tuple[int, int]) -> None:
+        """Place the camera frustum and the clickable image for this camera (first frame of a scene). The stream
+        ``frame`` may be smaller than the frame clicks are made in, ``click_size_px`` (width, height)."""
+        c = self.config
+        h, w = frame.rgb.shape[:2]
+        K = frame.intrinsics
+        self.image_size_px = click_size_px
+        self.image_size_m = (c.image_width, c.image_width * h / w)
+        offset = np.eye(4)
+        offset[:3, 3] = c.image_offset_camera
+        self.T_world_camera = frame.T_world_camera
+        self.T_world_image = frame.T_world_camera @ offset
+        fov = 2 * np.arctan2(h / 2, K[1, 1])
+        self.server.scene.add_camera_frustum(
+            "/camera", fov=float(fov), aspect=w / h, scale=0.1, color=(90, 90, 90),
+            wxyz=wxyz(frame.T_world_camera[:3, :3]), position=frame.T_world_camera[:3, 3],
+        )  # fmt: skip
+        self._image = self.server.scene.add_image(
+            "/camera_image", frame.rgb, self.image_size_m[0], self.image_size_m[1], format="jpeg",
+            jpeg_quality=c.jpeg_quality, wxyz=wxyz(self.T_world_image[:3, :3]), position=self.T_world_image[:3, 3],
+            cast_shadow=False, receive_shadow=False,
+        )  # fmt: skip
+
+    def default_view(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position, look_at) (3,) [m] of a viewer camera that shows the image and the scene side by side."""
+        T = self.T_world_camera
+        behind = T[:3, :3] @ np.array([-0.4, -0.1, -1.15]) + T[:3, 3]
+        ahead = T[:3, :3] @ np.array([-0.25, 0.05, 1.0]) + T[:3, 3]
+        return behind, ahead
+
+    # ------------------------------------------------------------------------------------------------ per frame
+    def show_image(self, rgb: np.ndarray) -> None:
+        """A new video frame (h, w, 3) uint8 (after show_camera placed the image)."""
+        if self._image is not None:
+            self._image.image = rgb
+
+    def show_cloud(self, frame: RGBDFrame) -> None:
+        """The camera's point cloud, every cloud_stride-th pixel."""
+        s = self.config.cloud_stride
+        sub = np.zeros(frame.depth.shape, dtype=bool)
+        sub[::s, ::s] = True
+        valid = sub & (frame.depth > 0)
+        points = backproject(frame, valid).astype(np.float32)
+        colours = frame.rgb[valid]
+        self.cloud_world = points
+        self.server.scene.add_point_cloud("/cloud", points, colours, point_size=0.006, point_shape="square")
+
+    def show_state(self, q: np.ndarray, part_q: np.ndarray) -> None:
+        """The robot at joints ``q`` (7,) [rad]; the object's parts at ``part_q`` (n,) [rad or m]. Unchanged
+        joints are not sent again (each update is a message to every browser)."""
+        q, part_q = np.asarray(q, dtype=np.float64), np.asarray(part_q, dtype=np.float64)
+        if self._shown_q is None or np.abs(q - self._shown_q).max() > 1e-4:
+            self.robot.update(q)
+            self._shown_q = q
+        if self._spec is None:
+            return
+        for i, (handle, part, qi) in enumerate(zip(self._parts, self._spec.parts, part_q, strict=False)):
+            if abs(qi - self._shown_part_q.get(i, np.inf)) < 1e-5:
+                continue
+            T = screw.exp(part.twist_O(), float(qi))  # the part's motion in O from its closed pose
+            handle.wxyz, handle.position = wxyz(T[:3, :3]), T[:3, 3]
+            self._shown_part_q[i] = qi
+
+    def show_force(self, T_world_ee: np.ndarray, wrench: np.ndarray, scale: float = 0.01) -> None:
+        """The wrist force as a line from the hand, ``scale`` [m per N]."""
+        start = T_world_ee[:3, 3]
+        segment = np.array([[start, start + scale * np.asarray(wrench[:3])]], dtype=np.float32)
+        if self._force is None:
+            self._force = self.server.scene.add_line_segments(
+                "/force", segment, colors=(240, 160, 0), thickness=4.0, thickness_units="screen"
+            )
+        else:
+            self._force.points = segment
+
+    # ------------------------------------------------------------------------------------------------ per trial
+    def show_click(self, grasp_world: np.ndarray, prior: AffordancePrior) -> None:
+        """The grasp point, and the predicted flow as arrows coloured by its std."""
+        c = self.config
+        rng = np.random.default_rng(0)
+        n = len(prior.points_world)
+        keep = rng.choice(n, min(n, c.flow_arrows), replace=False)
+        points, flow, std = prior.points_world[keep], prior.flow_world[keep], prior.std_world[keep]
+        unit = flow / np.maximum(np.linalg.norm(flow, axis=1, keepdims=True), 1e-12)
+        segments = np.stack([points, points + c.flow_length * unit], axis=1).astype(np.float32)
+        colours = np.repeat(uncertainty_colours(std)[:, None, :], 2, axis=1)
+        self.clear_trial()
+        self._trial_nodes = [
+            self.server.scene.add_line_segments(
+                "/flow", segments, colors=colours, thickness=2.0, thickness_units="screen"
+            ),
+            self.server.scene.add_icosphere("/grasp", radius=0.012, color=(230, 40, 200), position=grasp_world),
+        ]
+
+    def clear_trial(self) -> None:
+        """Remove the last trial's flow, grasp point and estimate."""
+        for node in self._trial_nodes + list(self._estimate or ()):
+            node.remove()
+        self._trial_nodes, self._estimate = [], None
+
+    def show_estimate(self, record: StepRecord) -> None:
+        """The current joint estimate (thick) and its 3-sigma spread (thin)."""
+        mean, spread = axis_lines(record, self.config.axis_length)
+        colour = (30, 110, 255) if record.joint_type == "revolute" else (20, 190, 120)
+        colours = np.tile(np.array(colour, dtype=np.uint8), (1, 2, 1))
+        if self._estimate is None:
+            scene = self.server.scene
+            self._estimate = (
+                scene.add_line_segments("/estimate/mean", mean, colors=colours, thickness=6.0,
+                                        thickness_units="screen"),
+                scene.add_line_segments("/estimate/sigma3", spread, colors=(160, 190, 255), thickness=1.5,
+                                        thickness_units="screen"),
+            )  # fmt: skip
+        else:
+            self._estimate[0].points, self._estimate[0].colors = mean, colours
+            self._estimate[1].points = spread

@@ -1,0 +1,426 @@
+"""The operator app: a viser server that shows the robot's camera feed, point cloud, the robot and the object, takes
+the operator's click on a handle, and streams the trial -- the estimated joint with its 3-sigma bounds, the flow
+prediction, the wrist force -- to every connected browser.
+
+    .venv/bin/python -m app.server                          # the ambiguous cabinet; open the printed URL
+    .venv/bin/python -m app.server --kiosk                  # auto-demo: the four doors in turn, forever
+    .venv/bin/python -m app.server --headless --handle 3    # no browser: a scripted click on door 3's handle
+    .venv/bin/python -m app.server --headless --click 412,300
+
+One browser is the operator (the first to connect, or whoever presses Take control); the others watch the same
+trial, and their clicks are refused with a note. A browser that disconnects mid-trial changes nothing for the
+trial. The headless mode calls exactly what a browser click calls (``Session.click`` with the pixel, or with the
+handle's pixel where the camera sees it) and exits with the outcome: 0 when the part opened >= 90 % of its range,
+1 when it did not, 2 when the click or the arguments were refused.
+
+Threads: viser's (callbacks), the session's (SAPIEN, the controller; app.session), and this app's pusher, which
+takes the latest data the session published and updates the browser scene and panels at the stream rate, so a
+slow browser never slows the robot.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import tyro
+
+from app.kiosk import AutoDemo
+from app.panels import Panels, Series
+from app.scene_view import SceneView, ViewConfig, image_click_to_pixel, nearest_point_on_ray
+from app.session import (
+    CABINET,
+    BusyError,
+    ClickAccepted,
+    Listener,
+    SceneChoice,
+    Session,
+    SessionConfig,
+    Snapshot,
+    TrialSummary,
+)
+from pipeline.controller import StepRecord
+from pipeline.robot_interface import project
+from pipeline.segment import SegmentationError
+from sim import objects
+from sim.world import WorldConfig
+
+log = logging.getLogger("ajar.server")
+
+
+@dataclass
+class Args:
+    """Ajar's operator app (see the module docstring)."""
+
+    object: str = CABINET
+    """'cabinet' (the ambiguous cabinet) or a procedural family: cupboard, wall flap, oven, dishwasher, drawer,
+    sliding door, fridge, microwave."""
+    door: int = 0
+    """The cabinet door a scripted click (--handle, the panel's button) targets by default: 0 top left (hinged
+    left), 1 top right (hinged right), 2 drawer, 3 sliding."""
+    seed: int = 0
+    """Draws the procedural object and the sensor noise."""
+    host: str = "0.0.0.0"
+    port: int = 8080
+    kiosk: bool = False
+    """Start in auto-demo mode."""
+    headless: bool = False
+    """No browser: run one scripted click (--click or --handle) and exit with its outcome."""
+    click: str | None = None
+    """Headless: the click's pixel 'U,V' in the 640x480 camera image."""
+    handle: int | None = None
+    """Headless: click the handle of this part (the cabinet's door 0..3) where the camera sees it."""
+    hold_open: bool = False
+    """Hold the part open after opening until Close is pressed (default: close at once, as the paper's trials)."""
+    stream_fps: float = 15.0
+    """[Hz] camera frames streamed per second."""
+
+
+class OperatorApp(Listener):
+    """The browser side: a Session's listener that draws into a viser server and turns GUI events into commands."""
+
+    def __init__(self, server, session_config: SessionConfig, view_config: ViewConfig | None = None) -> None:
+        self.server = server
+        self.view = SceneView(server, view_config)
+        self.panels = Panels(server)
+        self.series = Series()
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._pending: dict[str, object] = {}
+        self._records: list[StepRecord] = []
+        self._operator: int | None = None
+        self.frames_pushed = 0
+        """Camera frames sent to the browsers (the stream rate is their count over time)."""
+        self.click_times: list[tuple[float, float | None]] = []
+        """Per click: (wall time of the browser's click event, wall time of the first estimate shown, or None)."""
+        self._running = True
+        self._last_plots = 0.0
+        self.snapshot: Snapshot | None = None
+        self._last_record: StepRecord | None = None  # the newest estimate not yet drawn
+        self._estimate_shown: float | None = None  # wall time the estimate was last drawn (None: none this trial)
+        self.depth_frame = None  # the latest stream frame with depth: the point cloud a click ray may hit
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+        server.scene.on_click()(self._on_scene_click)
+        self._wire_controls()
+        for label, choice in self.panels.options.items():  # the picker starts at the scene the app starts with
+            scene = session_config.scene
+            if choice.object == scene.object and (scene.object != CABINET or choice.door == scene.door):
+                self.panels.scene.value = label
+                self.panels.seed.value = scene.seed
+                break
+        self.session = Session(session_config, [self])
+        self.demo = AutoDemo(self.session)
+        self._pusher = threading.Thread(target=self._push_loop, name="ajar-pusher", daemon=True)
+        self._pusher.start()
+
+    def shutdown(self) -> None:
+        self.demo.stop()
+        self._running = False
+        self.session.shutdown()
+        self._pusher.join(timeout=5)
+
+    # ------------------------------------------------------------------------------------------------ Listener
+    def on_scene(self, scene: SceneChoice, spec: objects.ObjectSpec, world_config: WorldConfig) -> None:
+        self._put("scene", (scene, spec, world_config))
+
+    def on_snapshot(self, snapshot: Snapshot) -> None:
+        with self._lock:
+            self._pending["snapshot"] = snapshot
+            if snapshot.frame is not None:  # kept even when a colour-only frame follows before the next push
+                self._pending["depth"] = snapshot.frame
+        self._wake.set()
+
+    def on_click(self, accepted: ClickAccepted) -> None:
+        self.series.start(self.snapshot.time if self.snapshot is not None else 0.0)
+        self._put("click", accepted)
+
+    def on_estimate(self, record: StepRecord) -> None:
+        self.series.add_record(record)
+        with self._lock:
+            self._records.append(record)
+        self._wake.set()
+
+    def on_trial_end(self, summary: TrialSummary) -> None:
+        self._put("trial_end", summary)
+
+    def on_message(self, text: str, error: bool) -> None:
+        self._put("message", (text, error))
+
+    def _put(self, key: str, value) -> None:
+        with self._lock:
+            self._pending[key] = value
+        self._wake.set()
+
+    # ------------------------------------------------------------------------------------------------ pusher
+    def _push_loop(self) -> None:
+        while self._running:
+            self._wake.wait(timeout=0.2)
+            self._wake.clear()
+            with self._lock:
+                pending, self._pending = self._pending, {}
+                records, self._records = self._records, []
+            try:
+                self._push(pending, records)
+            except Exception:  # noqa: BLE001 -- one bad update must not end the stream
+                log.exception("updating the browsers failed")
+
+    def _push(self, pending: dict, records: list[StepRecord]) -> None:
+        view, panels = self.view, self.panels
+        if "scene" in pending:
+            scene, spec, world_config = pending["scene"]
+            view.show_scene(spec, world_config.T_world_object, world_config.pedestal)
+            self.series.clear()
+            panels.set_status(scene=scene.label(), state="idle", joint="-", axis="-", theta="-", factors="-",
+                              solve="-", outcome="-")  # fmt: skip
+        if "click" in pending:
+            accepted: ClickAccepted = pending["click"]
+            view.show_click(accepted.clicked.grasp_world, accepted.clicked.prior)
+            self._last_record, self._estimate_shown = None, None
+            part = "?" if accepted.part_index is None else str(accepted.part_index)
+            panels.set_status(outcome=f"part {part} clicked: opening", message="")
+        if records:
+            self._last_record = records[-1]
+            if self._estimate_shown is None:  # the first estimate of a trial at once (the click's latency)
+                self._estimate_shown = 0.0
+        now = time.monotonic()
+        if self._last_record is not None and now - self._estimate_shown > 0.2:  # then at most 5 Hz
+            view.show_estimate(self._last_record)
+            panels.show_record(self._last_record)
+            self._last_record, self._estimate_shown = None, now
+            if self.click_times and self.click_times[-1][1] is None:
+                self.click_times[-1] = (self.click_times[-1][0], time.monotonic())
+        if "snapshot" in pending:
+            snapshot: Snapshot = pending["snapshot"]
+            self.snapshot = snapshot
+            if "depth" in pending:
+                frame = self.depth_frame = pending["depth"]
+                if not view.has_camera:
+                    h, w = frame.rgb.shape[:2]
+                    view.show_camera(frame, (int(round(w / snapshot.scale)), int(round(h / snapshot.scale))))
+                view.show_cloud(frame)
+            view.show_image(snapshot.rgb)
+            view.show_state(snapshot.q, snapshot.part_q)
+            T_world_ee = self.session.kinematics.T_world_ee(snapshot.q)
+            view.show_force(T_world_ee, snapshot.wrench)
+            self.series.add_force(snapshot.time, float(np.linalg.norm(snapshot.wrench[:3])))
+            panels.set_status(state=snapshot.state, force=f"{np.linalg.norm(snapshot.wrench[:3]):.1f} N")
+            self.frames_pushed += 1
+        if "trial_end" in pending:
+            summary: TrialSummary = pending["trial_end"]
+            r = summary.result
+            panels.set_status(
+                outcome=f"{summary.part_name}: {r.state.value} ({r.reason}); opened "
+                f"{100 * summary.opened_fraction:.0f} % of its range, {r.force_factors} force factors, "
+                f"{r.regrasps} re-grasps, max force {r.max_force:.1f} N"
+            )
+        if "message" in pending:
+            text, error = pending["message"]
+            panels.set_status(message=("error: " if error else "") + text)
+        now = time.monotonic()
+        if now - self._last_plots > 0.25 and self.series.changed:
+            panels.show_series(self.series)
+            self._last_plots = now
+
+    # ------------------------------------------------------------------------------------------------ clients
+    def _on_connect(self, client) -> None:
+        if self._operator is None:
+            self._operator = client.client_id
+        position, look_at = self.view.default_view()
+        client.camera.position, client.camera.look_at = position, look_at
+        client.camera.up_direction = (0.0, 0.0, 1.0)
+        role = "the operator" if self._operator == client.client_id else "watching (press Take control to operate)"
+        client.add_notification("Ajar", f"You are {role}.", auto_close_seconds=5.0)
+        self._show_role()
+
+    def _on_disconnect(self, client) -> None:
+        if self._operator == client.client_id:
+            remaining = sorted(self.server.get_clients())
+            self._operator = remaining[0] if remaining else None
+        self._show_role()
+
+    def _show_role(self) -> None:
+        watchers = max(0, len(self.server.get_clients()) - (self._operator is not None))
+        self.panels.set_status(role=f"operator: client {self._operator}, {watchers} watching")
+
+    def _is_operator(self, client) -> bool:
+        if client is None or client.client_id == self._operator:
+            return True
+        client.add_notification("Watching", "Another browser is operating; press Take control to operate.",
+                                auto_close_seconds=4.0, color="yellow")  # fmt: skip
+        return False
+
+    # ------------------------------------------------------------------------------------------------ controls
+    def _wire_controls(self) -> None:
+        p = self.panels
+
+        @p.reset.on_click
+        def _(event) -> None:
+            if self._is_operator(event.client):
+                self.reset_to_panel()
+
+        @p.click_target.on_click
+        def _(event) -> None:
+            if self._is_operator(event.client):
+                self._report(self.session.click_handle(None, self._trial_config()), event.client)
+
+        @p.stop.on_click
+        def _(event) -> None:
+            if self._is_operator(event.client):
+                self.demo.stop()
+                if not self.session.stop():
+                    event.client.add_notification("Stop", "No trial is running.", auto_close_seconds=3.0)
+
+        @p.close.on_click
+        def _(event) -> None:
+            if self._is_operator(event.client) and not self.session.close():
+                event.client.add_notification("Close", "No trial is running: nothing to close.", auto_close_seconds=3.0)
+
+        @p.auto.on_update
+        def _(event) -> None:
+            if not self._is_operator(event.client):
+                return
+            if p.auto.value:
+                self.demo.start()
+            else:
+                self.demo.stop()
+
+        @p.take.on_click
+        def _(event) -> None:
+            self._operator = event.client.client_id
+            event.client.add_notification("Ajar", "You are the operator.", auto_close_seconds=3.0)
+            self._show_role()
+
+    def reset_to_panel(self):
+        choice = self.panels.options[self.panels.scene.value]
+        choice = replace(choice, seed=int(self.panels.seed.value))
+        return self.session.reset(choice)
+
+    def _trial_config(self):
+        return replace(self.session.config.controller, hold_open=bool(self.panels.hold.value))
+
+    def _on_scene_click(self, event) -> None:
+        """A click in the 3-D view: on the camera image, or on the point cloud (projected into the camera)."""
+        if not self._is_operator(event.client):
+            return
+        clicked_at = time.monotonic()
+        uv = self.pixel_of_ray(np.asarray(event.ray_origin), np.asarray(event.ray_direction))
+        if uv is None:
+            return  # neither on the image nor on the cloud: an orbit of the view, not a command
+        self.click_pixel(uv, clicked_at, event.client)
+
+    def pixel_of_ray(self, origin: np.ndarray, direction: np.ndarray) -> tuple[float, float] | None:
+        """The camera pixel a click ray selects: where it hits the image, else the first cloud point near it."""
+        view = self.view
+        uv = image_click_to_pixel(origin, direction, view.T_world_image, view.image_size_m, view.image_size_px)
+        if uv is not None or self.depth_frame is None:
+            return uv
+        point = nearest_point_on_ray(view.cloud_world, origin, direction)
+        if point is None:
+            return None
+        u, v = project(self.depth_frame, point[None].astype(np.float64))[0] / self.snapshot.scale
+        return float(u), float(v)
+
+    def click_pixel(self, uv: tuple[float, float], clicked_at: float | None = None, client=None):
+        """What a browser click on pixel ``uv`` does (also the benchmark's entry point). Returns the Future."""
+        self.click_times.append((clicked_at if clicked_at is not None else time.monotonic(), None))
+        future = self.session.click(uv[0], uv[1], self._trial_config())
+        self._report(future, client)
+        return future
+
+    def _report(self, future, client) -> None:
+        def done(f) -> None:
+            err = f.exception()
+            if err is None:
+                return
+            title = "Click refused" if isinstance(err, SegmentationError | BusyError | ValueError) else "Error"
+            self.panels.set_status(message=f"{title}: {err}")
+            if client is not None:
+                try:
+                    client.add_notification(title, str(err), auto_close_seconds=6.0, color="red")
+                except Exception:  # noqa: BLE001 -- the browser may have gone
+                    pass
+
+        future.add_done_callback(done)
+
+
+# ---------------------------------------------------------------------------------------------------- CLI
+def _parse_click(text: str) -> tuple[float, float]:
+    try:
+        u, v = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--click must be 'U,V' (two numbers, pixels), got {text!r}") from None
+    return u, v
+
+
+def run_headless(args: Args) -> int:
+    if (args.click is None) == (args.handle is None):
+        print("--headless needs exactly one of --click U,V or --handle N", file=sys.stderr)
+        return 2
+    try:
+        uv = _parse_click(args.click) if args.click is not None else None
+    except ValueError as err:
+        print(err, file=sys.stderr)
+        return 2
+    scene = SceneChoice(args.object, args.seed, args.door if args.handle is None else args.handle)
+    config = SessionConfig(scene=scene, real_time=False, stream_fps=args.stream_fps)
+    if args.object != CABINET and args.object not in objects.FAMILIES:
+        print(f"unknown --object {args.object!r}; known: {', '.join([CABINET, *sorted(objects.FAMILIES)])}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    try:
+        with Session(config) as session:
+            session.wait_idle(120)
+            summary = session.run_click(*(uv or (None, None)), handle=args.handle)
+    except (SegmentationError, BusyError, ValueError) as err:
+        print(f"click refused: {err}", file=sys.stderr)
+        return 2
+    r = summary.result
+    print(
+        f"{summary.part_name}: {r.state.value} -- {r.reason}\n"
+        f"opened {100 * summary.opened_fraction:.1f} % of its range (success: {summary.success}); "
+        f"force factors {r.force_factors}, re-grasps {r.regrasps}, largest wrist force {r.max_force:.1f} N; "
+        f"final estimate {r.estimate.joint_type if r.estimate else '-'}; {r.duration:.1f} s robot time, "
+        f"{summary.wall_s:.1f} s wall"
+    )
+    return 0 if summary.success else 1
+
+
+def main(args: Args) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if args.headless:
+        return run_headless(args)
+    import viser
+
+    scene = SceneChoice(args.object, args.seed, args.door)
+    server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
+    server.gui.configure_theme(titlebar_content=None, control_width="large")
+    app = OperatorApp(
+        server,
+        SessionConfig(
+            scene=scene,
+            stream_fps=args.stream_fps,
+            controller=replace(SessionConfig().controller, hold_open=args.hold_open),
+        ),
+    )
+    if args.kiosk:
+        app.panels.auto.value = True
+        app.demo.start()
+    print(f"Ajar operator app: open http://localhost:{server.get_port()} in a browser (Ctrl+C to quit)", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.shutdown()
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Args)))

@@ -1,0 +1,501 @@
+"""One simulated robot cell and the trials run in it: what the app, its headless scripted clicks and the kiosk drive.
+
+All of SAPIEN lives on the session's own thread: physics, rendering and the closed-loop controller, paced to real
+time. Other threads (viser's callbacks, the kiosk, a test) talk to it through methods that queue a command and
+return a :class:`concurrent.futures.Future`: :meth:`Session.click`, :meth:`Session.reset`; :meth:`Session.stop` and
+:meth:`Session.close` reach a running trial's controller at once. What the session sees it publishes to a listener
+(:class:`Listener`), called on the session's thread -- listeners must return quickly (hand the data to another
+thread). A failing listener is logged and never stops the simulation.
+
+A click goes: camera frame -> click segmentation (pipeline.click) -> visual prior and grasp point -> the
+controller's trial (pipeline.controller) -> outcome scored against the simulator's ground truth -> the arm parks
+again where the camera sees the whole object. A click while a trial runs is refused (the Future raises BusyError).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from concurrent.futures import Future
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from pipeline.click import ClickConfig, ClickedPart, interpret_click
+from pipeline.controller import ControllerConfig, Failure, OpeningController, StepRecord, TrialResult, TrialState
+from pipeline.motion import ArmKinematics, grasp_frame
+from pipeline.robot_interface import RGBDFrame
+from pipeline.segment import SegmentationError
+from sim import objects
+from sim.placement import reachable_placement
+from sim.segmentation import click_pixel, robot_mask
+from sim.trial import ScoredWorld, emulated_click
+from sim.world import Q_READY, TOOL_OFFSET, WorldConfig
+
+log = logging.getLogger("ajar.session")
+
+CABINET = "cabinet"
+DOOR_NAMES = ("top left, hinged left", "top right, hinged right", "bottom left, drawer", "bottom right, sliding")
+
+
+class BusyError(RuntimeError):
+    """A command the session cannot take now (a trial is running); the message says what to do."""
+
+
+@dataclass(frozen=True)
+class SceneChoice:
+    """Which object stands in front of the robot."""
+
+    object: str = CABINET
+    """'cabinet' (the ambiguous cabinet: four doors that look alike) or a procedural family (sim.objects.FAMILIES)."""
+    seed: int = 0
+    """Draws the procedural object (and the sensor noise)."""
+    door: int = 0
+    """The part a scripted click targets: the cabinet's door 0..3 (DOOR_NAMES); procedural objects have part 0."""
+
+    def label(self) -> str:
+        if self.object == CABINET:
+            return f"cabinet, door {self.door} ({DOOR_NAMES[self.door]})"
+        return f"{self.object} (seed {self.seed})"
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """The cell and how trials run in it."""
+
+    scene: SceneChoice = SceneChoice()
+    stream_fps: float = 15.0
+    """[Hz] camera frames published per second of robot time (paced to real time)."""
+    stream_scale: float = 0.75
+    """The published frames are rendered at this fraction of the camera's resolution (a third of the cost at
+    0.75); clicks are still made in the full-resolution frame, in its pixels."""
+    depth_period: float = 1.0
+    """[s] a stream frame carries depth (for the point cloud) this often; the others are colour only (cheaper)."""
+    real_time: bool = True
+    """Pace the simulation to the wall clock (False: as fast as it goes -- tests, benchmarks)."""
+    park_time: float = 1.5
+    """[s] the arm returns to its parked posture (out of the camera's view of the object) over this long."""
+    encoder_noise: float = 2e-4
+    """[rad] std of the joint encoders."""
+    wrench_noise: float = 0.3
+    """[N] std of each wrist force component."""
+    click: ClickConfig = ClickConfig()
+    controller: ControllerConfig = ControllerConfig()
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the cell looks like at one instant (published at stream_fps)."""
+
+    time: float
+    """[s] robot time since the scene was loaded."""
+    rgb: np.ndarray
+    """(h, w, 3) uint8 the camera's colour image at ``scale`` of the click frame's size: the video stream."""
+    frame: RGBDFrame | None
+    """The stream's full RGB-D frame (depth, intrinsics, pose) every ``depth_period`` [s], else None."""
+    scale: float
+    """Stream frame size over the click frame's: a stream pixel (u, v) is the click pixel (u, v) * scale."""
+    q: np.ndarray
+    """(7,) [rad] the arm's joint positions."""
+    part_q: np.ndarray
+    """(n_parts,) [rad or m] the object's joint positions."""
+    T_world_object: np.ndarray
+    """(4, 4) the object's frame O."""
+    wrench: np.ndarray
+    """(6,) wrist force [N] and torque [N m], world frame."""
+    state: str
+    """The trial's state (TrialState value) or 'idle'."""
+
+
+@dataclass(frozen=True)
+class ClickAccepted:
+    """A click that selected a part: the trial starts from it."""
+
+    clicked: ClickedPart
+    part_index: int | None
+    """The part the click selected (simulation ground truth: the part under the grasp point)."""
+    T_world_grasp: np.ndarray
+    """(4, 4) the grasp frame."""
+
+
+@dataclass(frozen=True)
+class TrialSummary:
+    """A finished trial, with the simulator's ground truth beside it."""
+
+    result: TrialResult
+    part_index: int | None
+    part_name: str
+    opened_fraction: float
+    """Largest joint position reached over the part's range (nan if no part was identified)."""
+    success: bool
+    """Opened >= 90 % of the range."""
+    wall_s: float
+    """[s] wall time from the click to the trial's end."""
+
+
+class Listener:
+    """Receives what the session publishes (on the session's thread; return quickly). Override what you need."""
+
+    def on_scene(self, scene: SceneChoice, spec: objects.ObjectSpec, world_config: WorldConfig) -> None:
+        """A scene was (re)loaded."""
+
+    def on_snapshot(self, snapshot: Snapshot) -> None:
+        """A camera frame and the robot's state."""
+
+    def on_click(self, accepted: ClickAccepted) -> None:
+        """A click selected a part; its trial starts."""
+
+    def on_estimate(self, record: StepRecord) -> None:
+        """The estimator re-solved."""
+
+    def on_trial_end(self, summary: TrialSummary) -> None:
+        """A trial ended."""
+
+    def on_message(self, text: str, error: bool) -> None:
+        """Something the operator should read."""
+
+
+@dataclass
+class _Command:
+    kind: str
+    args: tuple = ()
+    future: Future = field(default_factory=Future)
+    queued_at: float = field(default_factory=time.monotonic)
+
+
+class Session:
+    """The cell's thread and its commands (see the module docstring). Use as a context manager or call
+    :meth:`shutdown`."""
+
+    def __init__(self, config: SessionConfig | None = None, listeners: list[Listener] | None = None) -> None:
+        self.config = config if config is not None else SessionConfig()
+        self.listeners: list[Listener] = list(listeners or [])
+        self.kinematics = ArmKinematics(tool_offset=TOOL_OFFSET)
+        self._commands: queue.Queue[_Command] = queue.Queue()
+        self._controller: OpeningController | None = None
+        self._state = "idle"
+        self._placements: dict[tuple[str, int], object] = {}
+        self._running = True
+        self._scene_ready = threading.Event()
+        self.scene = self.config.scene
+        self.world: ScoredWorld | None = None
+        self.last_summary: TrialSummary | None = None
+        self._trials = 0
+        self._trial_ended_at = -math.inf
+        self._errors, self._last_error = 0, None  # commands that raised (a trial that crashed ends run_click)
+        self._thread = threading.Thread(target=self._main, name="ajar-session", daemon=True)
+        self._thread.start()
+        self.reset(self.config.scene)
+
+    # ------------------------------------------------------------------------------------------------ commands
+    def click(self, u: float, v: float, trial_config: ControllerConfig | None = None) -> Future:
+        """Queue a click at pixel (u, v) of the camera image. The Future gives ClickAccepted once the trial starts,
+        or raises SegmentationError (the click selects no part) or BusyError (a trial is running)."""
+        future: Future = Future()
+        try:
+            u, v = float(u), float(v)
+        except (TypeError, ValueError):
+            future.set_exception(SegmentationError(f"the click ({u!r}, {v!r}) is not a pixel"))
+            return future
+        if not (math.isfinite(u) and math.isfinite(v)):
+            future.set_exception(SegmentationError(f"the click ({u}, {v}) is not a finite pixel"))
+            return future
+        if self._controller is not None:
+            future.set_exception(BusyError("a trial is running: Stop it (or wait for it to end) before clicking again"))
+            return future
+        return self._queue("click", (u, v, trial_config))
+
+    def click_handle(self, index: int | None = None, trial_config: ControllerConfig | None = None) -> Future:
+        """A scripted click on the handle of part ``index`` (default: the scene's door) where the camera sees it
+        now; then exactly the path of :meth:`click`."""
+        if self._controller is not None:
+            future: Future = Future()
+            future.set_exception(BusyError("a trial is running: Stop it (or wait for it to end) before clicking again"))
+            return future
+        return self._queue("click_handle", (index, trial_config))
+
+    def reset(self, scene: SceneChoice | None = None) -> Future:
+        """Load ``scene`` (default: the current one) afresh: the object closed, the arm parked. A running trial is
+        stopped first. The Future gives the SceneChoice once loaded (ValueError for an unknown object)."""
+        scene = scene if scene is not None else self.scene
+        if scene.object != CABINET and scene.object not in objects.FAMILIES:
+            future: Future = Future()
+            known = ", ".join([CABINET, *sorted(objects.FAMILIES)])
+            future.set_exception(ValueError(f"unknown object {scene.object!r}; known: {known}"))
+            return future
+        if scene.object == CABINET and not 0 <= scene.door < 4:
+            future = Future()
+            future.set_exception(ValueError(f"the cabinet has doors 0..3, not {scene.door}"))
+            return future
+        self.stop()
+        return self._queue("reset", (scene,))
+
+    def stop(self) -> bool:
+        """Halt a running trial at once: the arm holds where it is. Returns whether a trial was running."""
+        controller = self._controller
+        if controller is None:
+            return False
+        controller.request_stop()
+        return True
+
+    def close(self) -> bool:
+        """End the opening where it is (or the hold) and close the part. Returns whether a trial was running."""
+        controller = self._controller
+        if controller is None:
+            return False
+        controller.request_close()
+        return True
+
+    @property
+    def state(self) -> str:
+        """'idle', 'loading', 'parking', 'segmenting', or the running trial's state."""
+        controller = self._controller
+        return controller.state.value if controller is not None else self._state
+
+    @property
+    def busy(self) -> bool:
+        return self._controller is not None or self._state != "idle"
+
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        """Block until no trial runs and nothing is queued; returns False on timeout."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.busy or not self._commands.empty():
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def run_click(self, u: float | None = None, v: float | None = None, handle: int | None = None,
+                  timeout: float = 300.0) -> TrialSummary:  # fmt: skip
+        """Click (pixel, or the handle of part ``handle``) and wait for the trial to end: the headless path.
+        Raises what the click raises; TimeoutError if the trial outlasts ``timeout`` [s] of wall time."""
+        self.wait_idle(timeout)
+        before, errors = self._trials, self._errors
+        future = self.click(u, v) if handle is None else self.click_handle(handle)
+        future.result(timeout=timeout)
+        deadline = time.monotonic() + timeout
+        while self._trials == before or self.busy:
+            if self._errors > errors:
+                raise RuntimeError(f"the trial crashed: {self._last_error!r} (see the log)")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the trial did not end within {timeout} s")
+            time.sleep(0.02)
+        return self.last_summary
+
+    def shutdown(self) -> None:
+        self.stop()
+        self._running = False
+        self._thread.join(timeout=10)
+
+    def __enter__(self) -> Session:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+    def _queue(self, kind: str, args: tuple) -> Future:
+        if not self._running:
+            raise RuntimeError("the session has shut down")
+        command = _Command(kind, args)
+        self._commands.put(command)
+        return command.future
+
+    # ------------------------------------------------------------------------------------------------ the thread
+    def _main(self) -> None:
+        self._wall_start, self._sim_start = time.monotonic(), 0.0
+        while self._running:
+            try:
+                command = self._commands.get_nowait()
+            except queue.Empty:
+                command = None
+            if command is not None:
+                self._execute(command)
+                continue
+            if self.world is None:
+                time.sleep(0.01)
+                continue
+            # idle: hold the arm, keep the stream going
+            try:
+                for _ in range(max(1, int(round(1 / (self.config.stream_fps * self.world.dt))))):
+                    self.world.step()
+            except Exception:  # noqa: BLE001 -- keep serving; a broken world is replaced by the next Reset
+                log.exception("the idle simulation step failed")
+                time.sleep(1.0)
+
+    def _execute(self, command: _Command) -> None:
+        try:
+            if command.kind == "reset":
+                command.future.set_result(self._load(*command.args))
+            elif command.kind in ("click", "click_handle"):
+                self._run_click(command)
+            else:
+                raise ValueError(f"unknown command {command.kind!r}")
+        except Exception as err:  # noqa: BLE001 -- the session keeps serving; the caller gets the error
+            self._errors += 1
+            self._last_error = err
+            if not command.future.done():
+                command.future.set_exception(err)
+            if not isinstance(err, (SegmentationError, BusyError)):
+                log.exception("command %s failed", command.kind)
+            self._publish("on_message", f"{command.kind}: {err}", True)
+        finally:
+            self._state = "idle"
+
+    def _load(self, scene: SceneChoice) -> SceneChoice:
+        self._state = "loading"
+        c = self.config
+        world_config = WorldConfig(encoder_noise=c.encoder_noise, wrench_noise=c.wrench_noise, seed=scene.seed)
+        if scene.object == CABINET:
+            spec = objects.ambiguous_cabinet(0.6, 0.6)
+        else:
+            spec = objects.random_object(scene.seed, scene.object)
+            key = (scene.object, scene.seed)
+            if key not in self._placements:  # the stance an operator would park a mobile base at (sim.placement)
+                self._placements[key] = reachable_placement(spec, 0, self.kinematics)
+            stance = self._placements[key]
+            world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
+        self.world = _CellWorld(self, spec, world_config)
+        self.scene = scene
+        self._rng = np.random.default_rng(scene.seed)
+        self._sim_start, self._wall_start = self.world.time, time.monotonic()
+        self._publish("on_scene", scene, spec, world_config)
+        self._publish("on_message", f"loaded {scene.label()}", False)
+        self._publish_snapshot()
+        return scene
+
+    def _run_click(self, command: _Command) -> None:
+        world = self.world
+        if command.queued_at < self._trial_ended_at:  # queued while a trial ran: it meant what was on screen then
+            raise BusyError("the click arrived while a trial was running; click again")
+        if command.kind == "click_handle":
+            index, trial_config = command.args
+            index = self.scene.door if index is None else index
+            if not 0 <= index < len(world.spec.parts):
+                raise ValueError(f"{world.spec.name} has parts 0..{len(world.spec.parts) - 1}, not {index}")
+        else:
+            u, v, trial_config = command.args
+        started = time.monotonic()
+        if world.grasping or np.abs(world.read_joints() - Q_READY).max() > 0.05:
+            self._park()  # a stopped trial left the arm where it was: free the view first
+        self._state = "segmenting"
+        frame = world.read_camera()
+        if command.kind == "click_handle":
+            u, v = click_pixel(frame, emulated_click(world, index, self._rng))
+        clicked = interpret_click(frame, (u, v), self._rng, self.config.click, exclude=robot_mask(world, frame))
+        part_index = world.part_at(clicked.grasp_world)
+        T_world_grasp = grasp_frame(clicked.grasp_world, approach_world=-clicked.normal_world)
+        accepted = ClickAccepted(clicked, part_index, T_world_grasp)
+        config = trial_config if trial_config is not None else self.config.controller
+        controller = OpeningController(world, world.kinematics, T_world_grasp, clicked.prior, config,
+                                       observer=lambda record: self._publish("on_estimate", record))  # fmt: skip
+        world.reset_scores()
+        self._controller = controller
+        command.future.set_result(accepted)
+        self._publish("on_click", accepted)
+        try:
+            result = controller.run()
+        finally:
+            self._controller = None
+            self._trial_ended_at = time.monotonic()
+        summary = self._summarise(world, result, part_index, time.monotonic() - started)
+        self.last_summary = summary
+        self._trials += 1
+        self._publish("on_trial_end", summary)
+        self._publish(
+            "on_message",
+            f"{summary.part_name}: {result.state.value} ({result.reason}); opened "
+            f"{100 * summary.opened_fraction:.0f} % of its range",
+            result.state is TrialState.FAILED,
+        )
+        if result.failure is not Failure.STOPPED:
+            self._park()
+
+    def _summarise(self, world: ScoredWorld, result: TrialResult, index: int | None, wall_s: float) -> TrialSummary:
+        if index is None:
+            return TrialSummary(result, None, "?", float("nan"), False, wall_s)
+        part = world.spec.parts[index]
+        fraction = float(world.max_joint_positions[index]) / part.limits[1]
+        return TrialSummary(result, index, part.name, fraction, fraction >= 0.9, wall_s)
+
+    def _park(self) -> None:
+        """Let go and bring the arm back to its parked posture (joint space; the sim ignores robot-object contact)."""
+        self._state = "parking"
+        world = self.world
+        world.open_gripper()
+        q_start = world.read_joints()
+        n = max(1, int(round(self.config.park_time / world.dt)))
+        for i in range(1, n + 1):
+            a = 0.5 - 0.5 * math.cos(math.pi * i / n)
+            world.command_joints(q_start + a * (Q_READY - q_start))
+            world.step()
+        for _ in range(int(round(0.3 / world.dt))):
+            world.step()
+
+    # ------------------------------------------------------------------------------------------------ publishing
+    def _after_step(self) -> None:
+        """Called by the world after every physics step (on this thread): stream frames, pace to real time."""
+        world = self.world
+        period = 1.0 / self.config.stream_fps
+        if world.time - self._last_frame_time < period - 1e-9:
+            return
+        self._last_frame_time = world.time
+        self._publish_snapshot()
+        if self.config.real_time:
+            ahead = (world.time - self._sim_start) - (time.monotonic() - self._wall_start)
+            if ahead > 0:
+                time.sleep(ahead)
+            elif ahead < -0.5:  # fell behind (a slow render, a long solve): do not rush to catch up
+                self._sim_start, self._wall_start = world.time, time.monotonic()
+
+    _last_frame_time = -1.0
+    _last_depth_time = -1.0
+
+    def _publish_snapshot(self) -> None:
+        if not self.listeners:
+            return
+        world, c = self.world, self.config
+        frame = None
+        if world.time - self._last_depth_time >= c.depth_period - 1e-9 or self._last_depth_time < 0:
+            frame = world.read_camera(segmentation=False, scale=c.stream_scale)
+            self._last_depth_time = world.time
+        snapshot = Snapshot(
+            time=world.time,
+            rgb=frame.rgb if frame is not None else world.read_colour(c.stream_scale),
+            frame=frame,
+            scale=c.stream_scale,
+            q=world.read_joints(),
+            part_q=world.part_joint_positions(),
+            T_world_object=world.config.T_world_object,
+            wrench=world.read_wrench(),
+            state=self.state,
+        )
+        self._publish("on_snapshot", snapshot)
+
+    def _publish(self, method: str, *args) -> None:
+        for listener in list(self.listeners):
+            try:
+                getattr(listener, method)(*args)
+            except Exception:  # noqa: BLE001 -- a broken view must not stop the robot
+                log.exception("listener %s.%s failed", type(listener).__name__, method)
+
+
+class _CellWorld(ScoredWorld):
+    """The simulated world, telling the session after every step (streaming and pacing happen there)."""
+
+    def __init__(self, session: Session, spec: objects.ObjectSpec, config: WorldConfig) -> None:
+        super().__init__(spec, config)
+        self._session = session
+        session._last_frame_time = session._last_depth_time = -1.0
+
+    def step(self) -> None:
+        super().step()
+        self._session._after_step()
+
+    def part_at(self, point_world: np.ndarray, tolerance: float = 0.02) -> int | None:
+        """The part whose handle is within ``tolerance`` [m] of a world point (ground truth, for scoring)."""
+        distances = [self.distance_to_handle(i, point_world) for i in range(len(self.spec.parts))]
+        index = int(np.argmin(distances))
+        return index if distances[index] <= tolerance else None

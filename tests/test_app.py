@@ -1,0 +1,203 @@
+"""The operator app without a browser: click geometry, the session's commands (bad clicks, busy, stop, close), and the
+headless scripted-click path that opens each cabinet door (slow)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from app.scene_view import axis_lines, image_click_to_pixel, nearest_point_on_ray, uncertainty_colours
+from app.server import Args, run_headless
+from app.session import BusyError, SceneChoice, Session, SessionConfig
+from pipeline import screw
+from pipeline.controller import ControllerConfig, Failure, StepRecord, TrialState
+from pipeline.segment import SegmentationError
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ---------------------------------------------------------------------------------------------------- geometry
+def test_a_ray_through_an_image_pixel_maps_back_to_that_pixel():
+    rng = np.random.default_rng(0)
+    T_world_image = screw.exp(rng.normal(size=6), 1.0)
+    size_m, size_px = (0.8, 0.6), (640, 480)
+    for u, v in [(0.5, 0.5), (320, 240), (600.2, 13.7), (12.0, 470.0)]:
+        x, y = (u / 640 - 0.5) * 0.8, (v / 480 - 0.5) * 0.6
+        target = T_world_image @ np.array([x, y, 0.0, 1.0])
+        origin = target[:3] + T_world_image[:3, :3] @ np.array([0.1, -0.2, -1.5])
+        uv = image_click_to_pixel(origin, target[:3] - origin, T_world_image, size_m, size_px)
+        assert uv is not None and np.allclose(uv, (u, v), atol=1e-6)
+    # a ray beside the image, and one pointing away from it, select nothing
+    centre = T_world_image[:3, 3]
+    normal = T_world_image[:3, 2]
+    beside = centre + T_world_image[:3, 0] * 0.5  # 0.5 m right of the centre: off a 0.8 m wide image
+    assert image_click_to_pixel(beside - normal, normal, T_world_image, size_m, size_px) is None
+    assert image_click_to_pixel(centre - normal, -normal, T_world_image, size_m, size_px) is None
+
+
+def test_a_ray_selects_the_first_cloud_point_along_it():
+    cloud = np.array([[0.0, 0.0, 2.0], [0.0, 0.005, 1.0], [0.5, 0.0, 0.5]])
+    point = nearest_point_on_ray(cloud, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    assert np.allclose(point, cloud[1])  # the nearer of the two on the ray; the third is off it
+    assert nearest_point_on_ray(cloud, np.zeros(3), np.array([0.0, 1.0, 0.0])) is None
+
+
+def test_uncertainty_colours_go_from_green_to_red():
+    colours = uncertainty_colours(np.array([[0.01, 0.01, 0.01], [0.05, 0.05, 0.05]]))
+    assert colours[0, 1] > colours[0, 0] and colours[1, 0] > colours[1, 1]
+
+
+def _record(joint_type: str, twist: np.ndarray, covariance: np.ndarray) -> StepRecord:
+    return StepRecord(
+        time=0.0, state=TrialState.PULL, twist=twist, twist_std=np.sqrt(np.diag(covariance)), joint_type=joint_type,
+        axis_direction_world=np.zeros(3), axis_point_world=np.zeros(3), theta=0.0, force=0.0, force_factors=0,
+        kinematic_measurements=0, solve_ms=0.0, T_world_base=np.eye(4), twist_covariance=covariance,
+    )  # fmt: skip
+
+
+def test_the_drawn_axis_is_the_estimated_hinge_and_its_spread_grows_with_the_covariance():
+    # a hinge along world z through (0, -0.3, 0), seen from a grasp frame at the origin
+    twist = screw.twist_from_joint("revolute", np.array([0.0, 0.0, 1.0]), np.array([0.0, -0.3, 0.0]))
+    tight, loose = np.eye(6) * 1e-6, np.eye(6) * 1e-2
+    mean, spread = axis_lines(_record("revolute", twist, tight), length=0.6)
+    assert mean.shape == (1, 2, 3) and spread.shape == (6, 2, 3)
+    direction = mean[0, 1] - mean[0, 0]
+    assert np.allclose(direction / np.linalg.norm(direction), [0, 0, 1], atol=1e-6)
+    assert np.allclose(mean[0].mean(axis=0), [0, -0.3, 0], atol=1e-6)  # centred nearest the grasp point
+    width_tight = np.abs(axis_lines(_record("revolute", twist, tight), 0.6)[1] - mean).max()
+    width_loose = np.abs(axis_lines(_record("revolute", twist, loose), 0.6)[1] - mean).max()
+    assert width_tight < 0.01 < width_loose
+    # prismatic: an arrow from the grasp point along the direction
+    mean, _ = axis_lines(_record("prismatic", np.array([1.0, 0, 0, 0, 0, 0]), tight), length=0.6)
+    assert np.allclose(mean[0], [[0, 0, 0], [0.3, 0, 0]], atol=1e-6)
+
+
+def test_the_light_robot_update_poses_the_joints_as_viser_urdf_does():
+    import viser
+
+    from app.scene_view import RobotView
+
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        robot = RobotView(server)
+        q = np.array([0.3, -0.5, 1.1, -1.4, 0.7, 1.2, -2.0])
+        robot.update(q)
+        ours = [(f.wxyz.copy(), f.position.copy()) for f in robot.urdf._joint_frames]
+        robot.urdf.update_cfg(q)
+        for (wxyz, position), frame in zip(ours, robot.urdf._joint_frames, strict=True):
+            assert np.allclose(position, frame.position, atol=1e-9)
+            assert min(np.abs(wxyz - frame.wxyz).max(), np.abs(wxyz + frame.wxyz).max()) < 1e-6
+    finally:
+        server.stop()
+
+
+# ---------------------------------------------------------------------------------------------------- session
+@pytest.fixture(scope="module")
+def session():
+    with Session(SessionConfig(real_time=False)) as s:
+        assert s.wait_idle(60)
+        yield s
+
+
+@pytest.mark.slow
+def test_bad_clicks_are_refused_and_the_session_keeps_serving(session):
+    for uv, words in [
+        ((float("nan"), 10.0), "finite"),
+        (("left", 3), "not a pixel"),
+        ((-5.0, 10.0), "outside"),
+        ((5000.0, 10.0), "outside"),
+        ((20.0, 20.0), "depth"),  # the sky above the cabinet: nothing hit
+    ]:
+        future = session.click(*uv)
+        with pytest.raises(SegmentationError, match=words):
+            future.result(timeout=30)
+    assert session.wait_idle(30) and session.state == "idle"
+    # and it still opens a door afterwards: the scripted click of the sliding door
+    summary = session.run_click(handle=3)
+    assert summary.success, summary.result.reason
+
+
+@pytest.mark.slow
+def test_stop_halts_the_arm_where_it_is_and_a_click_meanwhile_is_refused(session):
+    session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
+    session.click_handle(2).result(timeout=30)
+    deadline = time.monotonic() + 60
+    while session.state != "pull" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert session.state == "pull"
+    with pytest.raises(BusyError):
+        session.click(300.0, 300.0).result(timeout=5)
+    time.sleep(0.5)
+    assert session.stop()
+    assert session.wait_idle(30)
+    summary = session.last_summary
+    assert summary.result.failure is Failure.STOPPED
+    world = session.world
+    assert world.grasping, "a stopped arm keeps its grasp"
+    q_before, part_before = world.robot.get_qpos().copy(), world.part_joint_positions()
+    time.sleep(0.5)  # the session keeps stepping the held arm meanwhile
+    assert np.abs(world.robot.get_qpos() - q_before).max() < 2e-3
+    assert np.abs(world.part_joint_positions() - part_before).max() < 2e-3
+    session.reset().result(timeout=60)
+
+
+@pytest.mark.slow
+def test_hold_open_waits_for_close(session):
+    session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
+    config = replace(ControllerConfig(), hold_open=True)
+    session.click_handle(2, config).result(timeout=30)
+    deadline = time.monotonic() + 120
+    while session.state != "hold" and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert session.state == "hold"
+    opened = session.world.part_joint_positions()[2]
+    time.sleep(1.0)
+    assert session.state == "hold" and abs(session.world.part_joint_positions()[2] - opened) < 2e-3
+    assert session.close()
+    assert session.wait_idle(120)
+    summary = session.last_summary
+    assert summary.result.state is TrialState.SUCCEEDED and summary.success
+    assert session.world.part_joint_positions()[2] < 0.2 * opened, "Close closed the drawer"
+
+
+@pytest.mark.slow
+def test_the_auto_demo_opens_the_doors_in_turn_resetting_between_trials():
+    from app.kiosk import AutoDemo
+
+    with Session(SessionConfig(real_time=False)) as kiosk_session:
+        demo = AutoDemo(kiosk_session, pause=0.1, doors=(2, 3))
+        demo.start()
+        deadline = time.monotonic() + 240
+        while len(demo.results) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        demo.stop()
+        assert kiosk_session.wait_idle(120)
+    assert [door for door, _ in demo.results[:2]] == [2, 3]
+    for door, summary in demo.results[:2]:
+        assert summary.part_index == door and summary.success, summary.result.reason
+
+
+# ---------------------------------------------------------------------------------------------------- headless
+@pytest.mark.slow
+@pytest.mark.parametrize("door", [0, 1, 2, 3])
+def test_the_headless_scripted_click_opens_each_cabinet_door(door, capsys):
+    code = run_headless(Args(headless=True, handle=door))
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "success: True" in out
+
+
+def test_headless_arguments_are_checked(capsys):
+    assert run_headless(Args(headless=True)) == 2
+    assert run_headless(Args(headless=True, click="12;30")) == 2
+    assert run_headless(Args(headless=True, click="1,2", object="spaceship")) == 2
+    assert "unknown --object" in capsys.readouterr().err

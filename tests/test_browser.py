@@ -1,0 +1,108 @@
+"""A real browser on the operator app: Debian's Chromium (driven by Playwright) opens the page, the operator clicks a
+door's handle on the camera image, the door opens in the simulation and the page shows the estimate; a second
+browser watches, has its click refused, and disconnects mid-trial without disturbing it. Saves screenshots to
+tests/artifacts/ (not committed)."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ARTIFACTS = Path(__file__).parent / "artifacts"
+
+pytestmark = [pytest.mark.slow, pytest.mark.browser]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(condition, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def app():
+    from app.browser import CHROMIUM
+
+    if not Path(CHROMIUM).exists() or shutil.which("chromium") is None:
+        pytest.skip("Debian's chromium is not installed (bash scripts/setup.sh installs it)")
+    pytest.importorskip("playwright")
+    import viser
+
+    from app.server import OperatorApp
+    from app.session import SessionConfig
+
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    app = OperatorApp(server, SessionConfig())
+    assert app.session.wait_idle(60)
+    yield app
+    app.shutdown()
+    server.stop()
+
+
+def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_the_estimate(app):
+    from playwright.sync_api import sync_playwright
+
+    from app.browser import VIEWPORT, launch_chromium, screen_point
+    from sim.segmentation import click_pixel
+    from sim.trial import emulated_click
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    url = f"http://127.0.0.1:{app.server.get_port()}"
+    door = 3
+    with sync_playwright() as pw:
+        browser = launch_chromium(pw)
+        operator = browser.new_page(viewport=VIEWPORT)
+        operator.goto(url)
+        _wait(lambda: len(app.server.get_clients()) == 1, 30, "the operator's browser to connect")
+        operator_client = next(iter(app.server.get_clients().values()))
+        watcher = browser.new_page(viewport=VIEWPORT)
+        watcher.goto(url)
+        _wait(lambda: len(app.server.get_clients()) == 2, 30, "the watcher's browser to connect")
+        watcher_client = next(c for i, c in app.server.get_clients().items() if i != operator_client.client_id)
+        operator.locator("#ajar-status").wait_for(timeout=30_000)
+        _wait(lambda: operator_client.camera.image_height > 0 and app.snapshot is not None, 30, "the first frame")
+        operator.wait_for_timeout(3000)  # the image texture reaches the page
+
+        # where the camera sees the door's handle, and where that pixel is on each browser's screen
+        world = app.session.world
+        handle_uv = click_pixel(app.depth_frame, emulated_click(world, door, np.random.default_rng(0)))
+        handle_uv = (handle_uv[0] / app.snapshot.scale, handle_uv[1] / app.snapshot.scale)
+
+        # the watcher's click is refused: no trial starts
+        watcher.mouse.click(*screen_point(app.view, watcher_client.camera, handle_uv))
+        watcher.wait_for_timeout(1500)
+        assert app.session.state == "idle" and app.session.last_summary is None
+
+        # the operator's click starts the trial on that door
+        operator.mouse.click(*screen_point(app.view, operator_client.camera, handle_uv))
+        _wait(lambda: app.session.busy, 10, "the click to start a trial")
+        _wait(lambda: app.session.state == "pull", 30, "the pull to start")
+        watcher.close()  # a watcher leaves mid-trial
+        _wait(lambda: app.session.last_summary is not None, 180, "the trial to end")
+        summary = app.session.last_summary
+        assert summary.part_index == door
+        assert summary.success, f"opened {summary.opened_fraction:.2f}: {summary.result.reason}"
+
+        # the page shows the estimate and the outcome
+        operator.wait_for_function(
+            "document.querySelector('#ajar-outcome') && "
+            "document.querySelector('#ajar-outcome').textContent.includes('succeeded')",
+            timeout=20_000,
+        )
+        assert operator.locator("#ajar-joint").inner_text() == "prismatic"
+        assert "kinematic" in operator.locator("#ajar-factors").inner_text()
+        operator.screenshot(path=str(ARTIFACTS / "browser_after_trial.png"))
+        browser.close()
