@@ -106,3 +106,26 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         assert "kinematic" in operator.locator("#ajar-factors").inner_text()
         operator.screenshot(path=str(ARTIFACTS / "browser_after_trial.png"))
         browser.close()
+
+
+def test_a_click_on_the_point_cloud_selects_the_pixel_it_shows(app):
+    """The other way to click: a ray through the 3-D view that misses the camera image but hits the point cloud
+    selects the pixel of the cloud point it hits, and the session takes it as a click on that door."""
+    from pipeline.robot_interface import project
+
+    door = 1
+    app.session.reset().result(timeout=60)
+    _wait(lambda: app.session.state == "idle" and app.depth_frame is not None and len(app.view.cloud_world) > 0,
+          60, "the point cloud")  # fmt: skip
+    handle = app.session.world.handle_world(door)
+    cloud = app.view.cloud_world
+    target = cloud[np.argmin(np.linalg.norm(cloud - handle, axis=1))].astype(np.float64)
+    origin = target + np.array([-1.0, -0.2, 0.6])  # from behind the robot, away from the camera image
+    uv = app.pixel_of_ray(origin, target - origin)
+    assert uv is not None
+    expected = project(app.depth_frame, target[None])[0] / app.snapshot.scale
+    assert np.linalg.norm(np.asarray(uv) - expected) < 1.0
+    accepted = app.click_pixel(uv).result(timeout=30)
+    assert accepted.part_index == door
+    app.session.stop()
+    assert app.session.wait_idle(60)
