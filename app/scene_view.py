@@ -223,7 +223,7 @@ class SceneView:
         self.T_world_image = frame.T_world_camera @ offset
         fov = 2 * np.arctan2(h / 2, K[1, 1])
         self.server.scene.add_camera_frustum(
-            "/camera", fov=float(fov), aspect=w / h, scale=0.1, color=(90, 90, 90),
+            "/camera", fov=float(fov), aspect=w / h, scale=0.04, color=(90, 90, 90),
             wxyz=wxyz(frame.T_world_camera[:3, :3]), position=frame.T_world_camera[:3, 3],
         )  # fmt: skip
         self._image = self.server.scene.add_image(

@@ -91,6 +91,8 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         _wait(lambda: app.session.busy, 10, "the click to start a trial")
         _wait(lambda: app.session.state == "pull", 30, "the pull to start")
         watcher.close()  # a watcher leaves mid-trial
+        operator.wait_for_timeout(3000)
+        operator.screenshot(path=str(ARTIFACTS / "browser_mid_trial.png"))
         _wait(lambda: app.session.last_summary is not None, 180, "the trial to end")
         summary = app.session.last_summary
         assert summary.part_index == door
