@@ -212,7 +212,10 @@ class _Hypothesis:
             optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
             error = optimizer.error()
             for iteration in range(self.config.max_iterations):
-                optimizer.iterate()
+                try:
+                    optimizer.iterate()
+                except ValueError:  # GTSAM: "Unit3::localCoordinates derivative at antipode" -- a step that
+                    break  # flips an axis onto its opposite; this start ends where it was (its last values)
                 gain, error = error - optimizer.error(), optimizer.error()
                 # converged: a step gains less than 1 unit of chi^2 or 0.1 %
                 if gain < max(0.5, 1e-3 * error) or (

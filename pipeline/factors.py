@@ -37,6 +37,11 @@ AFFORDANCE_THETA = 0.05
 MAX_AXIS_DISTANCE = 2.0
 """[m] std of a weak zero-mean prior on the revolute axis point (relative to the grasp point)."""
 
+GAUGE_DIRECTION = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+"""Mean of the (very weak) prior on a joint's direction. Oblique on purpose: Unit3's local coordinates are singular
+at the antipode of the mean (GTSAM raises "derivative at antipode"), and an axis-aligned mean is the antipode of
+real joints seen in an axis-aligned frame (a drawer along -x, a hinge along -z)."""
+
 
 # ------------------------------------------------------------------------------------------------ screw models
 class ScrewModel(abc.ABC):
@@ -113,7 +118,7 @@ class RevoluteModel(ScrewModel):
             axis_point_gauge_factor(),
             axis_distance_factor(self, self.min_axis_distance),
             gtsam.PriorFactorPoint3(P(0), np.zeros(3), far),
-            gtsam.PriorFactorUnit3(W(0), gtsam.Unit3(np.array([0.0, 0, 1])), noise),
+            gtsam.PriorFactorUnit3(W(0), gtsam.Unit3(GAUGE_DIRECTION), noise),
         ]
 
 
@@ -142,7 +147,7 @@ class PrismaticModel(ScrewModel):
 
     def prior_factors(self, direction_sigma: float) -> list:
         noise = gtsam.noiseModel.Isotropic.Sigma(2, direction_sigma)
-        return [gtsam.PriorFactorUnit3(V(0), gtsam.Unit3(np.array([1.0, 0, 0])), noise)]
+        return [gtsam.PriorFactorUnit3(V(0), gtsam.Unit3(GAUGE_DIRECTION), noise)]
 
 
 def axis_point_gauge_factor(sigma: float = 1e-3) -> gtsam.CustomFactor:
