@@ -31,10 +31,12 @@ class Open:
     """Varies the click on the handle, the sensor noise and, for procedural objects, the object itself."""
     every: int = 5
     """Print every this many estimate updates (1: all)."""
+    prior: str = "heuristic"
+    """The visual prior: "heuristic" or "network" (the flow network, pipeline/weights/flow.pt)."""
 
 
 def main(command: Open) -> int:
-    from sim.trial import log_lines, run_trial
+    from sim.trial import TrialConfig, log_lines, run_trial
 
     if command.object == "cabinet":
         spec, index = objects.ambiguous_cabinet(0.6, 0.6), command.door
@@ -47,7 +49,7 @@ def main(command: Open) -> int:
         known = ", ".join(["cabinet", *sorted(objects.FAMILIES)])
         print(f"unknown --object {command.object!r}; known: {known}", file=sys.stderr)
         return 2
-    outcome = run_trial(spec, index, command.seed)
+    outcome = run_trial(spec, index, command.seed, TrialConfig(prior=command.prior))
     result = outcome.result
     lines = log_lines(result.log)
     print(lines[0])

@@ -43,6 +43,7 @@ from app.session import (
     Snapshot,
     TrialSummary,
 )
+from pipeline.click import ClickConfig
 from pipeline.controller import StepRecord
 from pipeline.robot_interface import project
 from pipeline.segment import SegmentationError
@@ -78,6 +79,9 @@ class Args:
     """Hold the part open after opening until Close is pressed (default: close at once, as the paper's trials)."""
     stream_fps: float = 15.0
     """[Hz] camera frames streamed per second."""
+    prior: str = "heuristic"
+    """The visual prior: "heuristic" (a drawer-like pull along the clicked front's normal) or "network" (the
+    articulation-flow network, pipeline/weights/flow.pt)."""
 
 
 class OperatorApp(Listener):
@@ -367,7 +371,8 @@ def run_headless(args: Args) -> int:
         print(err, file=sys.stderr)
         return 2
     scene = SceneChoice(args.object, args.seed, args.door if args.handle is None else args.handle)
-    config = SessionConfig(scene=scene, real_time=False, stream_fps=args.stream_fps)
+    click = ClickConfig(prior=args.prior)
+    config = SessionConfig(scene=scene, real_time=False, stream_fps=args.stream_fps, click=click)
     if args.object != CABINET and args.object not in objects.FAMILIES:
         print(f"unknown --object {args.object!r}; known: {', '.join([CABINET, *sorted(objects.FAMILIES)])}",
               file=sys.stderr)  # fmt: skip

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
+from pipeline.prior import AffordancePrior, heuristic_prior, network_prior, surface_normal
 from pipeline.robot_interface import RGBDFrame, backproject
 from pipeline.segment import SegmentationError, SegmentConfig, check_inputs, segment
 
@@ -30,6 +30,9 @@ class ClickConfig:
     """[m] a click on the front grasps the nearest handle point only within this distance of the click."""
     segment: SegmentConfig | None = None
     """The click segmenter's settings (None: its defaults)."""
+    prior: str = "heuristic"
+    """"heuristic" (the drawer-like pull along the front's normal) or "network" (pipeline.flow's prediction on the
+    scene around the part, with its learned std)."""
 
 
 @dataclass(frozen=True)
@@ -49,7 +52,7 @@ class ClickedPart:
     on_handle: bool
     """The click itself was on the handle (else the nearest handle point was taken)."""
     prior: AffordancePrior
-    """The visual prior on the part's points (the heuristic drawer-like pull today)."""
+    """The visual prior on the part's points (ClickConfig.prior: the heuristic pull or the flow network)."""
 
 
 def interpret_click(
@@ -59,12 +62,14 @@ def interpret_click(
     config: ClickConfig | None = None,
     exclude: np.ndarray | None = None,
     toward_world: np.ndarray | None = None,
+    predictor=None,
 ) -> ClickedPart:
     """Segment the part under ``click_uv`` in ``frame``, find the grasp point on its handle and build the prior.
 
     ``exclude`` (H, W) bool marks pixels that are not the scene (the robot's own); ``toward_world`` (3,) [m] is
-    where the part's front faces (default: the robot's base, the world origin). Raises SegmentationError (with a
-    reason for the operator) when the click selects no part or the part has no handle to take hold of."""
+    where the part's front faces (default: the robot's base, the world origin); ``predictor`` the flow network
+    for ``config.prior == "network"`` (default: the committed weights). Raises SegmentationError (with a reason for
+    the operator) when the click selects no part or the part has no handle to take hold of."""
     config = config if config is not None else ClickConfig()
     check_inputs(frame.rgb, frame.depth, frame.intrinsics, click_uv)
     mask = segment(frame.rgb, frame.depth, frame.intrinsics, click_uv, config.segment, exclude=exclude)
@@ -94,7 +99,18 @@ def interpret_click(
                 f"the nearest handle is {100 * distance[nearest]:.0f} cm from the click: click on the handle"
             )
         grasp = handle[nearest]
-    prior = heuristic_prior(points, normal).subsample(config.prior_points, rng)
+    if config.prior == "network":
+        from pipeline.flow import FlowPredictor, scene_points
+
+        predictor = predictor if predictor is not None else FlowPredictor()
+        seen = frame.depth > 0 if exclude is None else (frame.depth > 0) & ~exclude
+        cloud = backproject(frame, seen)
+        cut, on_part = scene_points(cloud, mask[seen], rng)
+        prior = network_prior(predictor, cut, on_part).subsample(config.prior_points, rng)
+    elif config.prior == "heuristic":
+        prior = heuristic_prior(points, normal).subsample(config.prior_points, rng)
+    else:
+        raise ValueError(f"ClickConfig.prior must be 'heuristic' or 'network', got {config.prior!r}")
     return ClickedPart((float(click_uv[0]), float(click_uv[1])), mask, points, normal, grasp, bool(on_handle), prior)
 
 

@@ -6,7 +6,7 @@ their predicted flow and its std, world frame (``ArticulationEstimator.add_affor
 - :func:`heuristic_prior`: no learning -- a drawer-like pull along the outward surface normal at the click, with a
   larger std along the pull than across it. The paper reports networks predicting exactly this for doors without
   a visual cue, which is what makes the ambiguous cabinet ambiguous; it stays as the fallback.
-- the articulation-flow network (pipeline.flow, when it exists) with its learned per-point std.
+- :func:`network_prior`: the articulation-flow network (pipeline.flow) with its learned per-point std.
 """
 
 from __future__ import annotations
@@ -78,3 +78,14 @@ def heuristic_prior(
     flow = np.tile(AFFORDANCE_THETA * n, (len(points_world), 1))
     std_axis = np.sqrt(std_along**2 * n**2 + std_across**2 * (1 - n**2))
     return AffordancePrior(points_world, flow, np.tile(std_axis, (len(points_world), 1)))
+
+
+def network_prior(predictor, points_world: np.ndarray, on_part: np.ndarray, min_std: float = 1e-4) -> AffordancePrior:
+    """The flow network's prediction (``predictor``: pipeline.flow.FlowPredictor) on a scene cut (N, 3) [m] with
+    ``on_part`` (N,) bool (pipeline.flow.scene_points), as a prior on the part's points; std floored at ``min_std``
+    [m] (the affordance factors divide by it)."""
+    flow, std = predictor.predict(points_world, on_part)
+    on_part = np.asarray(on_part, dtype=bool)
+    return AffordancePrior(
+        np.asarray(points_world, dtype=np.float64)[on_part], flow[on_part], np.maximum(std[on_part], min_std)
+    )

@@ -40,6 +40,8 @@ class TrialConfig:
     place_robot: bool | None = None
     """Stand the robot where it can reach the whole motion (sim.placement); None: for procedural objects, not for
     the ambiguous cabinet, which keeps the world's default layout."""
+    prior: str = "heuristic"
+    """The visual prior: "heuristic" (drawer-like pull along the front's normal) or "network" (pipeline.flow)."""
     segmenter: str = "geometric"
     """Which mask the prior is taken on: "geometric" (pipeline.segment, the default) or "ground_truth" (the
     simulator's, for ablations)."""
@@ -87,9 +89,11 @@ def camera_prior(
     click_world: np.ndarray,
     max_points: int = 500,
     segmenter: str = "geometric",
+    prior: str = "heuristic",
 ) -> tuple[AffordancePrior, np.ndarray]:
-    """The heuristic prior on the clicked part's pixels in one camera frame, the pull along the part's fitted
-    surface normal, oriented toward the robot. Returns (prior, that normal (3,)).
+    """The visual prior on the clicked part in one camera frame -- ``prior`` "heuristic": the pull along the part's
+    fitted surface normal, oriented toward the robot; "network": the flow network's prediction (pipeline.flow).
+    Returns (prior, that normal (3,)).
 
     The click is ``click_world`` (3,) [m] (say :func:`emulated_click`) at the pixel the camera sees it;
     ``segmenter`` "geometric" is the default click segmenter (pipeline.segment), "ground_truth" the simulator's
@@ -97,10 +101,13 @@ def camera_prior(
     frame = world.read_camera()
     if segmenter == "geometric":
         uv = click_pixel(frame, click_world)
-        clicked = interpret_click(frame, uv, rng, ClickConfig(prior_points=max_points), robot_mask(world, frame))
+        config = ClickConfig(prior_points=max_points, prior=prior)
+        clicked = interpret_click(frame, uv, rng, config, robot_mask(world, frame))
         return clicked.prior, clicked.normal_world
     if segmenter != "ground_truth":
         raise ValueError(f"segmenter must be 'geometric' or 'ground_truth', got {segmenter!r}")
+    if prior != "heuristic":
+        raise ValueError("the ground-truth mask ablation takes the heuristic prior only")
     points = backproject(frame, part_mask(world, frame, index))
     if len(points) < 20:
         raise RuntimeError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
@@ -131,7 +138,7 @@ def run_trial(
         world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
     world = ScoredWorld(spec, world_config)
     click = emulated_click(world, index, rng, config.click_margin)
-    prior, normal = camera_prior(world, index, rng, click, config.prior_points, config.segmenter)
+    prior, normal = camera_prior(world, index, rng, click, config.prior_points, config.segmenter, config.prior)
     T_world_grasp = grasp_frame(click, approach_world=-normal)
     controller = OpeningController(world, world.kinematics, T_world_grasp, prior, config.controller, observer)
     result = controller.run()

@@ -1,0 +1,260 @@
+"""The articulation-flow network with per-point uncertainty (paper section "Uncertainty-aware Articulation
+Prediction from Vision"): a PointNet++-style network in pure PyTorch (no custom ops) that takes a point cloud with a
+mask channel, (N, 4) = xyz + [point on the articulated part], and predicts per point the flow f (3) -- the point's
+displacement for a step of AFFORDANCE_THETA along the part's unit twist, opening (DESIGN.md's label convention) --
+and its log-std u (3), Sigma = diag(exp(2u)). Trained with the paper's Gaussian negative log-likelihood
+(:func:`gaussian_nll`): the flow is supervised, the std learned without labels.
+
+Frames: points and flow in the world frame (z up, as the robot's base sees them), centred on the part's centroid
+before they enter the network (:class:`FlowPredictor` does it). Metres throughout.
+
+Architecture (single-scale grouping, slimmed for a 2-core CPU): two set-abstraction levels (farthest-point sampled
+centroids, k nearest neighbours within a radius, shared MLP, max-pool), a global feature, and three feature-
+propagation levels (inverse-distance interpolation of the 3 nearest) back to every point, then a per-point head.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from pipeline.factors import AFFORDANCE_THETA
+
+
+@dataclass(frozen=True)
+class FlowNetConfig:
+    """Network shape. Radii in metres."""
+
+    sa1_centroids: int = 128
+    sa1_radius: float = 0.1
+    sa1_neighbours: int = 16
+    sa1_mlp: tuple[int, ...] = (32, 32, 64)
+    sa2_centroids: int = 32
+    sa2_radius: float = 0.25
+    sa2_neighbours: int = 16
+    sa2_mlp: tuple[int, ...] = (64, 64, 128)
+    global_mlp: tuple[int, ...] = (128, 256)
+    fp_channels: int = 96
+    log_std_range: tuple[float, float] = (-8.0, 0.0)
+    """u is squashed into this range (std from 0.3 mm to 1 m): keeps the likelihood finite early in training."""
+
+
+def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    """(B, m) indices of ``m`` points of ``xyz`` (B, N, 3), each the farthest from those before (the first: the
+    point farthest from the centroid, so the result does not depend on the points' order)."""
+    b, n, _ = xyz.shape
+    m = min(m, n)
+    index = torch.empty(b, m, dtype=torch.long, device=xyz.device)
+    distance = torch.full((b, n), float("inf"), device=xyz.device)
+    farthest = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1).argmax(1)
+    batch = torch.arange(b, device=xyz.device)
+    for i in range(m):
+        index[:, i] = farthest
+        d = ((xyz - xyz[batch, farthest][:, None, :]) ** 2).sum(-1)
+        distance = torch.minimum(distance, d)
+        farthest = distance.argmax(1)
+    return index
+
+
+def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x (B, N, C) at index (B, ...) -> (B, ..., C)."""
+    b = x.shape[0]
+    flat = index.reshape(b, -1)
+    out = torch.gather(x, 1, flat[..., None].expand(-1, -1, x.shape[-1]))
+    return out.reshape(*index.shape, x.shape[-1])
+
+
+class SetAbstraction(nn.Module):
+    """Sample centroids, group their k nearest neighbours within ``radius`` (farther ones replaced by the nearest:
+    PointNet++'s ball query), run a shared MLP on (relative xyz, features) and max-pool."""
+
+    def __init__(self, centroids: int, radius: float, neighbours: int, in_channels: int, mlp: tuple[int, ...]):
+        super().__init__()
+        self.centroids, self.radius, self.neighbours = centroids, radius, neighbours
+        layers, c = [], in_channels + 3
+        for width in mlp:
+            layers += [nn.Linear(c, width), nn.LayerNorm(width), nn.ReLU()]
+            c = width
+        self.mlp = nn.Sequential(*layers)
+
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None):
+        centre_index = farthest_point_sample(xyz, self.centroids)
+        centres = _gather(xyz, centre_index)  # (B, M, 3)
+        d = torch.cdist(centres, xyz)  # (B, M, N)
+        d_near, near = d.topk(min(self.neighbours, xyz.shape[1]), dim=-1, largest=False)
+        near = torch.where(d_near <= self.radius, near, near[..., :1])
+        grouped = (_gather(xyz, near) - centres[:, :, None, :]) / self.radius  # (B, M, K, 3)
+        if features is not None:
+            grouped = torch.cat([grouped, _gather(features, near)], dim=-1)
+        return centres, self.mlp(grouped).max(dim=2).values
+
+
+class FeaturePropagation(nn.Module):
+    """Interpolate coarse features to finer points (inverse distance of the 3 nearest), concatenate the finer
+    level's own features, shared MLP."""
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(in_channels, out_channels), nn.LayerNorm(out_channels), nn.ReLU(),
+            nn.Linear(out_channels, out_channels), nn.LayerNorm(out_channels), nn.ReLU(),
+        )  # fmt: skip
+
+    def forward(self, xyz_fine, xyz_coarse, features_fine, features_coarse):
+        if xyz_coarse.shape[1] == 1:
+            interpolated = features_coarse.expand(-1, xyz_fine.shape[1], -1)
+        else:
+            d, near = torch.cdist(xyz_fine, xyz_coarse).topk(min(3, xyz_coarse.shape[1]), dim=-1, largest=False)
+            weight = 1.0 / (d + 1e-8)
+            weight = weight / weight.sum(-1, keepdim=True)
+            interpolated = (_gather(features_coarse, near) * weight[..., None]).sum(2)
+        if features_fine is not None:
+            interpolated = torch.cat([interpolated, features_fine], dim=-1)
+        return self.mlp(interpolated)
+
+
+class FlowNet(nn.Module):
+    """(B, N, 4) points (xyz centred on the part [m], mask) -> flow (B, N, 3) [m], log-std (B, N, 3)."""
+
+    def __init__(self, config: FlowNetConfig | None = None):
+        super().__init__()
+        c = self.config = config if config is not None else FlowNetConfig()
+        self.sa1 = SetAbstraction(c.sa1_centroids, c.sa1_radius, c.sa1_neighbours, 1, c.sa1_mlp)
+        self.sa2 = SetAbstraction(c.sa2_centroids, c.sa2_radius, c.sa2_neighbours, c.sa1_mlp[-1], c.sa2_mlp)
+        layers, width = [], c.sa2_mlp[-1] + 3
+        for w in c.global_mlp:
+            layers += [nn.Linear(width, w), nn.LayerNorm(w), nn.ReLU()]
+            width = w
+        self.global_mlp = nn.Sequential(*layers)
+        f = c.fp_channels
+        self.fp3 = FeaturePropagation(c.global_mlp[-1] + c.sa2_mlp[-1], f)
+        self.fp2 = FeaturePropagation(f + c.sa1_mlp[-1], f)
+        self.fp1 = FeaturePropagation(f + 1 + 3, f)
+        self.head = nn.Sequential(nn.Linear(f, 64), nn.ReLU(), nn.Linear(64, 6))
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if points.ndim != 3 or points.shape[-1] != 4:
+            raise ValueError(f"FlowNet takes (B, N, 4) points (xyz, mask), got {tuple(points.shape)}")
+        xyz, mask = points[..., :3], points[..., 3:]
+        xyz1, f1 = self.sa1(xyz, mask)
+        xyz2, f2 = self.sa2(xyz1, f1)
+        g = self.global_mlp(torch.cat([xyz2, f2], dim=-1)).max(dim=1, keepdim=True).values  # (B, 1, C)
+        f2 = self.fp3(xyz2, xyz.new_zeros(xyz.shape[0], 1, 3), f2, g)
+        f1 = self.fp2(xyz1, xyz2, f1, f2)
+        f0 = self.fp1(xyz, xyz1, torch.cat([mask, xyz], dim=-1), f1)
+        out = self.head(f0)
+        low, high = self.config.log_std_range
+        log_std = low + (high - low) * torch.sigmoid(out[..., 3:])
+        return AFFORDANCE_THETA * out[..., :3], log_std
+
+
+def gaussian_nll(flow: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The paper's Gaussian negative log-likelihood per part point, averaged over the part points (``mask`` (B, N)
+    bool): 0.5 |(f - f_hat) / sigma|^2 + sum(log sigma) + 1.5 log(2 pi), Sigma = diag(exp(2u))."""
+    z = (target - flow) * torch.exp(-log_std)
+    per_point = 0.5 * (z**2).sum(-1) + log_std.sum(-1) + 1.5 * math.log(2 * math.pi)
+    weight = mask.to(per_point.dtype)
+    return (per_point * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def flow_cosine(flow: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean cosine similarity between predicted and true flow over the part points (a revolute part's points
+    near the axis barely move; they count as much as the rest)."""
+    cos = torch.nn.functional.cosine_similarity(flow, target, dim=-1, eps=1e-9)
+    weight = mask.to(cos.dtype)
+    return (cos * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+# ---------------------------------------------------------------------------------------------------- weights
+WEIGHTS = Path(__file__).parent / "weights" / "flow.pt"
+"""The weights trained by this project's own code (the command that reproduced them is stored inside)."""
+
+
+@dataclass
+class TrainedWeights:
+    """What a weights file holds."""
+
+    config: FlowNetConfig
+    state: dict
+    meta: dict = field(default_factory=dict)
+    """How they were made: the exact command, data config, final metrics."""
+
+
+def save_weights(path: Path, model: FlowNet, meta: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to(torch.float16) if v.is_floating_point() else v for k, v in model.state_dict().items()}
+    torch.save({"format": "ajar-flownet-1", "config": asdict(model.config), "state": state, "meta": meta}, path)
+
+
+def load_weights(path: Path) -> TrainedWeights:
+    """Read a weights file; a missing, corrupted or mismatched file raises ValueError naming it and what is wrong."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"flow network weights not found: {path} (train them: see pipeline/flow_train.py)")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 -- torch raises many kinds on a damaged file
+        raise ValueError(f"{path} is not a readable weights file ({type(err).__name__}: {err})") from err
+    if not isinstance(blob, dict) or blob.get("format") != "ajar-flownet-1":
+        raise ValueError(f"{path} is not an Ajar flow-network weights file (format ajar-flownet-1)")
+    try:
+        config = FlowNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in blob["config"].items()})
+        model = FlowNet(config)
+        state = {k: v.float() if v.is_floating_point() else v for k, v in blob["state"].items()}
+        model.load_state_dict(state)
+    except (TypeError, KeyError, RuntimeError) as err:
+        raise ValueError(f"{path} does not match the flow network ({type(err).__name__}: {err})") from err
+    return TrainedWeights(config, state, blob.get("meta", {}))
+
+
+def scene_points(
+    points_world: np.ndarray, on_part: np.ndarray, rng: np.random.Generator, n: int = 1024,
+    neighbourhood: float = 0.6,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The network's input cut from a scene: the points (M, 3) [m] within ``neighbourhood`` [m] of the part's
+    centroid (part, base, floor -- as sim.flow_data renders them), ``n`` of them drawn at random. ``on_part`` (M,)
+    bool marks the part. Returns (points (n, 3), on_part (n,))."""
+    points_world = np.asarray(points_world, dtype=np.float64)
+    on_part = np.asarray(on_part, dtype=bool)
+    if not on_part.any():
+        raise ValueError("scene_points needs at least one point on the part")
+    near = np.linalg.norm(points_world - points_world[on_part].mean(axis=0), axis=1) < neighbourhood
+    points_world, on_part = points_world[near], on_part[near]
+    keep = rng.choice(len(points_world), n, replace=len(points_world) < n)
+    return points_world[keep], on_part[keep]
+
+
+class FlowPredictor:
+    """The trained network on numpy arrays: ``predict(points_world, mask) -> (flow_world, std_world)``."""
+
+    def __init__(self, weights: Path | TrainedWeights = WEIGHTS, threads: int | None = None) -> None:
+        w = weights if isinstance(weights, TrainedWeights) else load_weights(weights)
+        self.meta = w.meta
+        self.model = FlowNet(w.config)
+        self.model.load_state_dict(w.state)
+        self.model.eval()
+        if threads is not None:
+            torch.set_num_threads(threads)
+
+    def predict(self, points_world: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flow (N, 3) [m] and its std (N, 3) [m] for points (N, 3) [m] (world frame, z up) with ``mask`` (N,)
+        bool marking the articulated part (at least one point). Base points get a prediction too; use the part's."""
+        points_world = np.asarray(points_world, dtype=np.float64)
+        mask = np.asarray(mask, dtype=bool)
+        if points_world.ndim != 2 or points_world.shape[1] != 3 or len(points_world) < 8:
+            raise ValueError(f"points_world must be (N >= 8, 3), got {points_world.shape}")
+        if mask.shape != (len(points_world),) or not mask.any():
+            raise ValueError(f"mask must be (N,) bool with at least one part point, got {mask.shape}")
+        if not np.isfinite(points_world).all():
+            raise ValueError("points_world has non-finite entries")
+        centre = points_world[mask].mean(axis=0)
+        x = np.concatenate([points_world - centre, mask[:, None]], axis=1).astype(np.float32)
+        with torch.no_grad():
+            flow, log_std = self.model(torch.from_numpy(x)[None])
+        return flow[0].numpy().astype(np.float64), np.exp(log_std[0].numpy().astype(np.float64))

@@ -1,0 +1,192 @@
+"""Train the articulation-flow network (pipeline.flow) on the rendered dataset (sim.flow_data), reproducibly from a
+seed, on the CPU (or a GPU when there is one). The weights committed in pipeline/weights/flow.pt came from:
+
+    .venv/bin/python -m sim.flow_data --out data/flow
+    .venv/bin/python -m pipeline.flow_train --data data/flow
+
+and carry the exact command, the data's config and the final metrics inside (``FlowPredictor(...).meta``).
+Writes the weights, the loss curves (bench/results/flow_training.png) and their numbers (flow_training.json).
+Progress on stderr. The final weights are kept (no selection on the test splits: they report, they do not tune).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+from tqdm import tqdm
+
+from pipeline.flow import WEIGHTS, FlowNet, FlowNetConfig, flow_cosine, gaussian_nll, save_weights
+
+RESULTS = Path(__file__).resolve().parent.parent / "bench" / "results"
+
+
+@dataclass
+class Args:
+    data: Path = Path("data/flow")
+    """Directory of train.npz, test_seen.npz, test_unseen.npz (python -m sim.flow_data)."""
+    out: Path = WEIGHTS
+    minutes: float = 45.0
+    """[min] wall-clock training budget (the run stops at the first of this and max_steps)."""
+    max_steps: int = 100_000
+    batch: int = 16
+    lr: float = 1e-3
+    rotate_deg: float = 30.0
+    """[deg] random rotation of each sample about the vertical (points and flow alike)."""
+    jitter: float = 0.002
+    """[m] std of the noise added to the points."""
+    eval_every: int = 100
+    """Steps between evaluations on the test splits."""
+    seed: int = 0
+    threads: int = 2
+    network: FlowNetConfig = FlowNetConfig()
+
+
+def load_split(path: Path) -> dict[str, np.ndarray]:
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: render the data (python -m sim.flow_data --out {path.parent})")
+    with np.load(path) as data:
+        return {k: data[k] for k in ("points", "mask", "flow", "family")}
+
+
+def centred(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(B, N, 4) network input: xyz minus each sample's part centroid, and the mask."""
+    weight = mask[..., None].astype(np.float32)
+    centre = (points * weight).sum(1, keepdims=True) / weight.sum(1, keepdims=True)
+    return np.concatenate([points - centre, weight], axis=-1).astype(np.float32)
+
+
+def augment(x: np.ndarray, flow: np.ndarray, rng: np.random.Generator, rotate_deg: float, jitter: float):
+    """Rotate each sample about z (flow rotates with it) and jitter the points."""
+    angles = np.radians(rng.uniform(-rotate_deg, rotate_deg, len(x)))
+    c, s = np.cos(angles), np.sin(angles)
+    R = np.zeros((len(x), 3, 3), dtype=np.float32)
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    x = x.copy()
+    x[..., :3] = np.einsum("bij,bnj->bni", R, x[..., :3]) + rng.normal(0, jitter, x[..., :3].shape)
+    return x.astype(np.float32), np.einsum("bij,bnj->bni", R, flow).astype(np.float32)
+
+
+def evaluate(model: FlowNet, split: dict[str, np.ndarray], batch: int, device, limit: int = 240) -> dict[str, float]:
+    """NLL and flow cosine similarity on the part points of (up to ``limit``) samples of a split."""
+    model.eval()
+    n = min(limit, len(split["points"]))
+    nll, cos, count = 0.0, 0.0, 0
+    with torch.no_grad():
+        for i in range(0, n, batch):
+            x = torch.from_numpy(centred(split["points"][i : i + batch], split["mask"][i : i + batch])).to(device)
+            target = torch.from_numpy(split["flow"][i : i + batch]).to(device)
+            mask = x[..., 3] > 0.5
+            flow, log_std = model(x)
+            k = len(x)
+            nll += float(gaussian_nll(flow, log_std, target, mask)) * k
+            cos += float(flow_cosine(flow, target, mask)) * k
+            count += k
+    model.train()
+    return {"nll": nll / count, "cosine": cos / count}
+
+
+def main(args: Args) -> dict:
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    train = load_split(args.data / "train.npz")
+    tests = {name: load_split(args.data / f"test_{name}.npz") for name in ("seen", "unseen")}
+    model = FlowNet(args.network).to(device)
+    optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
+    n = len(train["points"])
+    steps_per_epoch = math.ceil(n / args.batch)
+    history: dict[str, list] = {"step": [], "train_nll": [], "seen_nll": [], "unseen_nll": [], "seen_cosine": [],
+                                "unseen_cosine": []}  # fmt: skip
+    start, step, running = time.monotonic(), 0, []
+    budget = 60.0 * args.minutes
+    progress = tqdm(total=args.max_steps, desc="training", file=sys.stderr, mininterval=5.0)
+    done = False
+    while not done:
+        order = rng.permutation(n)
+        for b in range(steps_per_epoch):
+            index = order[b * args.batch : (b + 1) * args.batch]
+            x, flow = augment(centred(train["points"][index], train["mask"][index]), train["flow"][index], rng,
+                              args.rotate_deg, args.jitter)  # fmt: skip
+            x, target = torch.from_numpy(x).to(device), torch.from_numpy(flow).to(device)
+            # cosine-annealed learning rate over the time budget
+            fraction = min(1.0, (time.monotonic() - start) / budget)
+            for group in optimiser.param_groups:
+                group["lr"] = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * fraction)))
+            predicted, log_std = model(x)
+            loss = gaussian_nll(predicted, log_std, target, x[..., 3] > 0.5)
+            optimiser.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            optimiser.step()
+            running.append(float(loss))
+            step += 1
+            progress.update(1)
+            last = step >= args.max_steps or time.monotonic() - start > budget
+            if step % args.eval_every == 0 or last:
+                metrics = {name: evaluate(model, split, args.batch, device) for name, split in tests.items()}
+                history["step"].append(step)
+                history["train_nll"].append(float(np.mean(running)))
+                for name in ("seen", "unseen"):
+                    history[f"{name}_nll"].append(metrics[name]["nll"])
+                    history[f"{name}_cosine"].append(metrics[name]["cosine"])
+                running = []
+                progress.set_postfix(train=f"{history['train_nll'][-1]:.2f}", seen=f"{metrics['seen']['nll']:.2f}",
+                                     cos=f"{metrics['unseen']['cosine']:.2f}")  # fmt: skip
+                _save(args, model, history, step, time.monotonic() - start, n)
+            if last:
+                done = True
+                break
+    progress.close()
+    return {k: v[-1] for k, v in history.items()}
+
+
+def _save(args: Args, model: FlowNet, history: dict, step: int, seconds: float, n_train: int) -> None:
+    """Weights, curves and their numbers so far (a run cut short still leaves its latest state)."""
+    config_file = args.data / "config.txt"
+    meta = {
+        "command": "python -m pipeline.flow_train " + " ".join(sys.argv[1:]),
+        "data_config": config_file.read_text() if config_file.exists() else "?",
+        "train_args": {k: str(v) for k, v in asdict(args).items()},
+        "steps": step,
+        "train_seconds": round(seconds),
+        "train_samples": n_train,
+        "final": {k: v[-1] for k, v in history.items()},
+    }
+    save_weights(args.out, model, meta)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "flow_training.json").write_text(json.dumps({"meta": meta, "history": history}, indent=1))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    ax1.plot(history["step"], history["train_nll"], label="train (augmented)")
+    ax1.plot(history["step"], history["seen_nll"], label="test, seen families")
+    ax1.plot(history["step"], history["unseen_nll"], label="test, unseen families")
+    ax1.set_xlabel("step")
+    ax1.set_ylabel("Gaussian NLL per part point")
+    ax1.legend()
+    ax2.plot(history["step"], history["seen_cosine"], label="seen families")
+    ax2.plot(history["step"], history["unseen_cosine"], label="unseen families")
+    ax2.set_xlabel("step")
+    ax2.set_ylabel("flow cosine similarity")
+    ax2.set_ylim(-0.1, 1.0)
+    ax2.legend()
+    fig.suptitle(f"flow network training ({step} steps, {seconds / 60:.0f} min)")
+    fig.tight_layout()
+    fig.savefig(RESULTS / "flow_training.png", dpi=90)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(tyro.cli(Args))))

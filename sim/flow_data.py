@@ -1,0 +1,178 @@
+"""Training data for the articulation-flow network (pipeline.flow): point clouds of procedural objects rendered by
+the RGB-D camera from randomised viewpoints and part states -- the scene around the part as the camera sees it:
+the part, its base and the floor -- with a mask channel (articulated part vs the rest) and the ground-truth flow of
+every point (DESIGN.md's label convention, :data:`pipeline.factors.AFFORDANCE_THETA`):
+
+    f_i = exp(xi^ * 0.05) p_i - p_i,   |omega| = 1 (revolute) or |v| = 1 (prismatic), in the opening direction
+
+zero on the base. Points and flow are in the world frame (z up), as the robot sees them.
+
+Splits: whole families held out (``heldout_families``: never trained on, the "unseen" test), and within the seen
+families a fraction of the object instances (all their views) held out as the "seen" test. Everything follows
+from the seed; the result is cached as one .npz per split under the cache directory.
+
+    .venv/bin/python -m sim.flow_data --out data/flow      # about 13 minutes on this 2-core CPU
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+from pipeline import screw
+from pipeline.factors import AFFORDANCE_THETA
+from pipeline.robot_interface import backproject
+from sim import objects
+from sim.placement import natural_placement
+from sim.world import World, WorldConfig
+
+
+@dataclass(frozen=True)
+class FlowDataConfig:
+    """What is rendered."""
+
+    objects_per_family: int = 20
+    views_per_object: int = 12
+    points: int = 1024
+    """Points per sample (drawn from the object's pixels)."""
+    min_part_points: int = 64
+    """A view whose part shows fewer sampled points is drawn again (the part hidden or edge-on)."""
+    neighbourhood: float = 0.6
+    """[m] the sample is the scene's points (part, base, floor) within this of the part's centroid."""
+    heldout_families: tuple[str, ...] = ("microwave", "wall flap")
+    """Families never trained on (the unseen test)."""
+    test_fraction: float = 0.15
+    """Of each seen family's instances, held out as the seen test."""
+    max_open: float = 0.8
+    """Part states are drawn uniformly in [0, max_open] of the joint range."""
+    camera_distance: tuple[float, float] = (0.9, 1.8)
+    """[m] from the part's handle."""
+    camera_azimuth: tuple[float, float] = (-55.0, 55.0)
+    """[deg] about the vertical, 0 straight in front of the part."""
+    camera_elevation: tuple[float, float] = (5.0, 45.0)
+    """[deg] above the handle."""
+    seed: int = 0
+    seed_start: int = 70_000
+    """Objects are random_object(seed_start + k): not the benchmarks' seeds (50000+, 60000+)."""
+
+
+def part_flow(world: World, index: int, points_world: np.ndarray) -> np.ndarray:
+    """(N, 3) [m] ground-truth flow of world points on part ``index``: a step of AFFORDANCE_THETA along the part's
+    unit twist, opening. The joint's axis is fixed in the base, so the world twist holds at every part state."""
+    xi_world = screw.adjoint(world.config.T_world_object) @ world.spec.parts[index].twist_O()
+    T = screw.exp(xi_world, AFFORDANCE_THETA)
+    return points_world @ T[:3, :3].T + T[:3, 3] - points_world
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(4, 4) SAPIEN camera entity pose (x forward, y left, z up) at ``eye`` looking at ``target``."""
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    left = np.cross([0.0, 0.0, 1.0], forward)
+    left /= np.linalg.norm(left)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([forward, left, np.cross(forward, left)])
+    T[:3, 3] = eye
+    return T
+
+
+def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.random.Generator):
+    """Yield (points (N, 3) float32, mask (N,) bool, flow (N, 3) float32) views of ``spec``'s part 0."""
+    from sim.objects import _sapien_pose
+
+    stance = natural_placement(spec, 0)
+    world = World(spec, WorldConfig(T_world_object=stance.T_world_object, pedestal=stance.pedestal))
+    import sapien
+
+    world.robot.set_root_pose(sapien.Pose([0.0, 0.0, -20.0]))  # out of the picture
+    part = spec.parts[0]
+    part_id = world.built.part_segmentation_ids[0]
+    T_world_O = world.config.T_world_object
+    handle = (T_world_O @ np.r_[part.handle_center_O, 1.0])[:3]
+    front = T_world_O[:3, 0]  # the object's front faces +x of O
+    made, tries = 0, 0
+    while made < config.views_per_object and tries < 4 * config.views_per_object:
+        tries += 1
+        q = rng.uniform(0.0, config.max_open) * part.limits[1]
+        world.object.set_qpos(np.array([q]))
+        azimuth = np.radians(rng.uniform(*config.camera_azimuth))
+        elevation = np.radians(rng.uniform(*config.camera_elevation))
+        distance = rng.uniform(*config.camera_distance)
+        heading = np.arctan2(front[1], front[0]) + azimuth
+        eye = handle + distance * np.array(
+            [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
+        )
+        target = handle + rng.normal(0.0, 0.05, 3)
+        world._camera.set_entity_pose(_sapien_pose(_look_at(eye, target)))
+        frame = world.read_camera()
+        on_part_px = frame.segmentation == part_id
+        if on_part_px.sum() < config.min_part_points:
+            continue
+        # the scene around the part, as a robot would cut it out: part, base and floor within reach of the part
+        # (pipeline.flow.scene_points does the same at run time)
+        seen = frame.depth > 0
+        points = backproject(frame, seen)
+        on_part = on_part_px[seen]
+        near = np.linalg.norm(points - points[on_part].mean(axis=0), axis=1) < config.neighbourhood
+        points, on_part = points[near], on_part[near]
+        keep = rng.choice(len(points), config.points, replace=len(points) < config.points)
+        points, on_part = points[keep], on_part[keep]
+        if on_part.sum() < config.min_part_points:
+            continue
+        flow = np.where(on_part[:, None], part_flow(world, 0, points), 0.0)
+        made += 1
+        yield points.astype(np.float32), on_part, flow.astype(np.float32)
+
+
+def generate(config: FlowDataConfig, out: Path) -> dict[str, Path]:
+    """Render the dataset into ``out``/{train,test_seen,test_unseen}.npz (skipped when already there with the same
+    config). Returns the split files."""
+    out.mkdir(parents=True, exist_ok=True)
+    files = {split: out / f"{split}.npz" for split in ("train", "test_seen", "test_unseen")}
+    stamp = out / "config.txt"
+    if all(f.exists() for f in files.values()) and stamp.exists() and stamp.read_text() == repr(asdict(config)):
+        return files
+    rng = np.random.default_rng(config.seed)
+    families = sorted(objects.FAMILIES)
+    jobs = []
+    for family in families:
+        n_test = int(round(config.test_fraction * config.objects_per_family))
+        for k in range(config.objects_per_family):
+            seed = config.seed_start + 1000 * families.index(family) + k
+            split = "test_unseen" if family in config.heldout_families else ("test_seen" if k < n_test else "train")
+            jobs.append((family, seed, split))
+    samples: dict[str, list] = {split: [] for split in files}
+    for family, seed, split in tqdm(jobs, desc="rendering objects", file=sys.stderr):
+        spec = objects.random_object(seed, family)
+        for points, mask, flow in render_views(spec, config, rng):
+            samples[split].append((points, mask, flow, families.index(family), seed))
+    for split, rows in samples.items():
+        np.savez_compressed(
+            files[split],
+            points=np.stack([r[0] for r in rows]),
+            mask=np.stack([r[1] for r in rows]),
+            flow=np.stack([r[2] for r in rows]),
+            family=np.array([r[3] for r in rows], dtype=np.int16),
+            instance=np.array([r[4] for r in rows], dtype=np.int32),
+            family_names=np.array(families),
+        )
+    stamp.write_text(repr(asdict(config)))
+    return files
+
+
+@dataclass
+class Args:
+    out: Path = Path("data/flow")
+    """Cache directory (not committed)."""
+    config: FlowDataConfig = FlowDataConfig()
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    for split, path in generate(args.config, args.out).items():
+        with np.load(path) as data:
+            print(f"{split}: {len(data['points'])} samples -> {path}")

@@ -1,0 +1,132 @@
+"""The articulation-flow network: sampling and grouping, the paper's likelihood, weights files, and that it learns."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.flow import (
+    FlowNet,
+    FlowNetConfig,
+    FlowPredictor,
+    farthest_point_sample,
+    flow_cosine,
+    gaussian_nll,
+    load_weights,
+    save_weights,
+)
+
+SMALL = FlowNetConfig(sa1_centroids=32, sa2_centroids=8, fp_channels=32, global_mlp=(64, 64))
+
+
+def test_farthest_point_sampling_spreads_over_the_cloud():
+    rng = np.random.default_rng(0)
+    cluster = rng.normal(0.0, 0.01, (200, 3))
+    outliers = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0]])
+    xyz = torch.tensor(np.vstack([cluster, outliers]), dtype=torch.float32)[None]
+    chosen = set(farthest_point_sample(xyz, 4)[0].tolist())
+    assert {200, 201, 202} <= chosen, "the three far points are among the first four picked"
+
+
+def test_the_likelihood_is_the_gaussian_one():
+    flow = torch.zeros(1, 2, 3)
+    target = torch.tensor([[[0.01, 0.0, 0.0], [5.0, 5.0, 5.0]]])
+    log_std = torch.full((1, 2, 3), math.log(0.02))
+    mask = torch.tensor([[True, False]])  # the second point is base: not counted
+    expected = 0.5 * (0.01 / 0.02) ** 2 + 3 * math.log(0.02) + 1.5 * math.log(2 * math.pi)
+    assert float(gaussian_nll(flow, log_std, target, mask)) == pytest.approx(expected, rel=1e-5)
+    assert float(flow_cosine(target, target, mask)) == pytest.approx(1.0)
+
+
+def test_the_network_is_equivariant_to_the_order_of_the_points():
+    torch.manual_seed(0)
+    model = FlowNet(SMALL).eval()
+    x = torch.randn(1, 300, 4) * 0.2
+    x[..., 3] = (x[..., 0] > 0).float()
+    permutation = torch.randperm(300)
+    with torch.no_grad():
+        flow, log_std = model(x)
+        flow_p, log_std_p = model(x[:, permutation])
+    assert flow.shape == (1, 300, 3) and log_std.shape == (1, 300, 3)
+    low, high = SMALL.log_std_range
+    assert float(log_std.min()) >= low and float(log_std.max()) <= high
+    assert torch.allclose(flow[:, permutation], flow_p, atol=1e-5)
+    assert torch.allclose(log_std[:, permutation], log_std_p, atol=1e-5)
+    with pytest.raises(ValueError, match=r"\(B, N, 4\)"):
+        model(torch.zeros(1, 10, 3))
+
+
+def test_weights_round_trip_and_bad_files_name_themselves(tmp_path):
+    torch.manual_seed(0)
+    model = FlowNet(SMALL)
+    path = tmp_path / "flow.pt"
+    save_weights(path, model, {"command": "test"})
+    predictor = FlowPredictor(path)
+    assert predictor.meta["command"] == "test"
+    rng = np.random.default_rng(0)
+    points = rng.normal(0.0, 0.2, (200, 3))
+    mask = points[:, 0] > 0
+    flow, std = predictor.predict(points, mask)
+    assert flow.shape == (200, 3) and std.shape == (200, 3) and np.all(std > 0)
+    with pytest.raises(ValueError, match="at least one part point"):
+        predictor.predict(points, np.zeros(200, bool))
+    with pytest.raises(ValueError, match="non-finite"):
+        predictor.predict(np.full((200, 3), np.nan), mask)
+    corrupted = tmp_path / "corrupted.pt"
+    corrupted.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(ValueError, match="corrupted.pt"):
+        load_weights(corrupted)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"something": 1}, foreign)
+    with pytest.raises(ValueError, match="foreign.pt is not an Ajar"):
+        load_weights(foreign)
+    with pytest.raises(ValueError, match="not found"):
+        load_weights(tmp_path / "missing.pt")
+    mismatched = tmp_path / "mismatched.pt"
+    blob = torch.load(path, weights_only=True)
+    blob["config"]["fp_channels"] = 48  # the shapes in the state no longer fit
+    torch.save(blob, mismatched)
+    with pytest.raises(ValueError, match="does not match"):
+        load_weights(mismatched)
+
+
+@pytest.mark.slow
+def test_the_network_learns_a_hinge_from_points():
+    """Doors hinged on their left edge, random sizes: after a short training the predicted flow on an unseen
+    door points along the true tangent."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+
+    def door(width: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # a panel in the y-z plane (front facing -x), hinge along z at y = -width / 2; base points behind it
+        panel = np.column_stack([np.zeros(300), rng.uniform(-width / 2, width / 2, 300), rng.uniform(-0.3, 0.3, 300)])
+        base = np.column_stack(
+            [rng.uniform(0.02, 0.4, 200), rng.uniform(-0.4, 0.4, 200), rng.uniform(-0.35, 0.35, 200)]
+        )
+        points = np.vstack([panel, base])
+        mask = np.r_[np.ones(300, bool), np.zeros(200, bool)]
+        r = points[:, 1] + width / 2  # distance from the hinge
+        flow = np.zeros_like(points)
+        flow[mask, 0] = -0.05 * r[mask]  # opening swings the free edge toward -x
+        points = points - points[mask].mean(0)
+        return np.column_stack([points, mask]).astype(np.float32), flow.astype(np.float32), mask
+
+    model = FlowNet(SMALL)
+    optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(150):
+        batch = [door(rng.uniform(0.3, 0.6)) for _ in range(8)]
+        x = torch.from_numpy(np.stack([b[0] for b in batch]))
+        target = torch.from_numpy(np.stack([b[1] for b in batch]))
+        flow, log_std = model(x)
+        loss = gaussian_nll(flow, log_std, target, x[..., 3] > 0.5)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    x, target, mask = door(0.45)
+    with torch.no_grad():
+        flow, _ = model(torch.from_numpy(x)[None])
+    cosine = float(flow_cosine(flow, torch.from_numpy(target)[None], torch.from_numpy(mask)[None]))
+    assert cosine > 0.9, cosine
