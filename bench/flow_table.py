@@ -17,7 +17,8 @@ estimator (build and solve) for the factor methods, network alone for maxflow. A
 and NLL on the part points, seen and unseen families.
 
 Run from the repo root:  .venv/bin/python -m bench.flow_table [--quick]
-Progress on stderr; stdout ends with one JSON line. Writes bench/results/flow_table.md and flow_table_rows.json.
+Progress on stderr; stdout ends with one JSON line. Writes bench/results/flow_table.md and flow_table_rows.json
+(``--oracle``: flow_table_oracle.*, the true flow in place of the network's -- the protocol's own ceiling).
 """
 
 from __future__ import annotations
@@ -196,7 +197,8 @@ def main(args: Args) -> dict:
                            seen=family not in heldout)  # fmt: skip
                 rows.append(row)
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "flow_table_rows.json").write_text(json.dumps(rows, indent=1))
+    name = "flow_table_oracle" if args.oracle else "flow_table"
+    (RESULTS / f"{name}_rows.json").write_text(json.dumps(rows, indent=1))
 
     def rate(method: str, mode: str) -> float:
         return float(np.mean([r["success"] for r in rows if r["method"] == method and r["mode"] == mode]))
@@ -222,7 +224,8 @@ def main(args: Args) -> dict:
         "nll_unseen": float(np.mean([q[1] for q in quality["unseen"]])) if quality["unseen"] else float("nan"),
     }
     lines = [
-        "# bench.flow_table: the paper's simulation table on our network",
+        "# bench.flow_table: the paper's simulation table on our network"
+        + (" -- ORACLE (true flow in place of the network's)" if args.oracle else ""),
         "",
         f"{n} held-out objects (seeds {SEED_START}+, families in turn; unseen families: {', '.join(sorted(heldout))}),",
         f"a {args.force:.0f} N pull for {args.duration:.0f} s at the largest predicted flow; success: opened >= 90 %.",
@@ -246,7 +249,7 @@ def main(args: Args) -> dict:
         "Summary: `" + json.dumps(summary) + "`",
         "",
     ]
-    (RESULTS / "flow_table.md").write_text("\n".join(lines))
+    (RESULTS / f"{name}.md").write_text("\n".join(lines))
     print("\n".join(lines))
     print(json.dumps(summary))
     return summary

@@ -33,7 +33,7 @@ class Args:
     data: Path = Path("data/flow")
     """Directory of train.npz, test_seen.npz, test_unseen.npz (python -m sim.flow_data)."""
     out: Path = WEIGHTS
-    minutes: float = 45.0
+    minutes: float = 35.0
     """[min] wall-clock training budget (the run stops at the first of this and max_steps)."""
     max_steps: int = 100_000
     batch: int = 16
@@ -42,7 +42,7 @@ class Args:
     """[deg] random rotation of each sample about the vertical (points and flow alike)."""
     jitter: float = 0.002
     """[m] std of the noise added to the points."""
-    eval_every: int = 100
+    eval_every: int = 200
     """Steps between evaluations on the test splits."""
     seed: int = 0
     threads: int = 2
@@ -74,7 +74,7 @@ def augment(x: np.ndarray, flow: np.ndarray, rng: np.random.Generator, rotate_de
     return x.astype(np.float32), np.einsum("bij,bnj->bni", R, flow).astype(np.float32)
 
 
-def evaluate(model: FlowNet, split: dict[str, np.ndarray], batch: int, device, limit: int = 240) -> dict[str, float]:
+def evaluate(model: FlowNet, split: dict[str, np.ndarray], batch: int, device, limit: int = 160) -> dict[str, float]:
     """NLL and flow cosine similarity on the part points of (up to ``limit``) samples of a split."""
     model.eval()
     n = min(limit, len(split["points"]))
