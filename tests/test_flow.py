@@ -130,3 +130,50 @@ def test_the_network_learns_a_hinge_from_points():
         flow, _ = model(torch.from_numpy(x)[None])
     cosine = float(flow_cosine(flow, torch.from_numpy(target)[None], torch.from_numpy(mask)[None]))
     assert cosine > 0.9, cosine
+
+
+@pytest.mark.slow
+def test_the_committed_weights_predict_the_flow_of_objects_they_never_saw():
+    """The weights in pipeline/weights/flow.pt (trained by pipeline.flow_train) on fresh instances of a seen family
+    and on a family held out of training: the predicted flow points along the true flow."""
+    from pipeline.flow import WEIGHTS
+    from sim import objects
+    from sim.flow_data import FlowDataConfig, render_views
+
+    assert WEIGHTS.stat().st_size < 10e6
+    predictor = FlowPredictor()
+    assert "flow_train" in predictor.meta["command"]
+    rng = np.random.default_rng(1)
+    config = FlowDataConfig(views_per_object=2)
+    for family, seed, threshold in [("drawer", 90_001, 0.8), ("cupboard", 90_002, 0.7), ("microwave", 90_003, 0.6)]:
+        cosines = []
+        for points, mask, flow in render_views(objects.random_object(seed, family), config, rng):
+            predicted, std = predictor.predict(points, mask)
+            assert np.all(std > 0)
+            cos = np.sum(predicted[mask] * flow[mask], axis=1) / (
+                np.linalg.norm(predicted[mask], axis=1) * np.linalg.norm(flow[mask], axis=1) + 1e-12
+            )
+            cosines.append(float(np.mean(cos)))
+        assert np.mean(cosines) > threshold, (family, cosines)
+
+
+@pytest.mark.slow
+def test_a_click_can_take_its_prior_from_the_network():
+    from pipeline.click import ClickConfig, interpret_click
+    from sim.segmentation import click_pixel, robot_mask
+    from sim.trial import emulated_click
+    from sim.world import World
+
+    world = World()
+    frame = world.read_camera()
+    rng = np.random.default_rng(0)
+    uv = click_pixel(frame, emulated_click(world, 2, rng))
+    clicked = interpret_click(frame, uv, rng, ClickConfig(prior="network"), exclude=robot_mask(world, frame))
+    prior = clicked.prior
+    # the network sees 1024 points of the scene around the part; the prior is the ones on the part
+    assert 20 <= len(prior.points_world) <= 500 and np.all(prior.std_world > 0)
+    # the prior lies on the clicked part and predicts motion (its direction is the estimator's to weigh)
+    assert np.linalg.norm(prior.points_world - clicked.points_world.mean(axis=0), axis=1).max() < 0.5
+    assert np.linalg.norm(prior.flow_world, axis=1).mean() > 1e-3
+    with pytest.raises(ValueError, match="heuristic' or 'network'"):
+        interpret_click(frame, uv, rng, ClickConfig(prior="magic"), exclude=robot_mask(world, frame))
