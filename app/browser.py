@@ -4,6 +4,9 @@ shows, so a scripted mouse click lands on a given handle of the camera image."""
 
 from __future__ import annotations
 
+import socket
+import time
+
 import numpy as np
 import viser.transforms as vtf
 
@@ -13,6 +16,22 @@ CHROMIUM_ARGS = (
     "--disable-sync", "--no-first-run",
 )  # fmt: skip
 VIEWPORT = {"width": 1400, "height": 850}
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 nothing listens on now (for a server started by a test or benchmark)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(condition, timeout: float, what: str) -> None:
+    """Poll ``condition()`` every 10 ms; TimeoutError naming ``what`` after ``timeout`` [s]."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.01)
 
 
 def launch_chromium(playwright):

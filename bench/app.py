@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import sys
 import threading
 import time
@@ -45,20 +44,6 @@ class Args:
 
 def _log(*args) -> None:
     print(*args, file=sys.stderr, flush=True)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(condition, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.01)
 
 
 class _Meter:
@@ -114,7 +99,7 @@ def _scripted_trial(app, door: int) -> dict:
 
 
 def _browser_trial(app, page, client, door: int) -> dict:
-    from app.browser import screen_point
+    from app.browser import screen_point, wait_until
     from app.session import SceneChoice
     from sim.segmentation import click_pixel
     from sim.trial import emulated_click
@@ -132,7 +117,7 @@ def _browser_trial(app, page, client, door: int) -> dict:
     page.mouse.click(*screen_point(app.view, client.camera, uv))
     page.wait_for_function("document.querySelector('#ajar-joint')?.textContent !== '-'", timeout=30_000)
     latency = time.monotonic() - clicked
-    _wait(lambda: app.session._trials > before and not app.session.busy, 240, "the trial to end")
+    wait_until(lambda: app.session._trials > before and not app.session.busy, 240, "the trial to end")
     cpu, fps = meter.read()
     summary = app.session.last_summary
     return {"opened": int(summary.success and summary.part_index == door), "cpu": cpu, "fps": fps, "latency": latency}
@@ -142,11 +127,11 @@ def main(args: Args) -> dict:
     import viser
     from playwright.sync_api import sync_playwright
 
-    from app.browser import VIEWPORT, launch_chromium
+    from app.browser import VIEWPORT, free_port, launch_chromium, wait_until
     from app.server import OperatorApp
     from app.session import SceneChoice, SessionConfig
 
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     app = OperatorApp(server, SessionConfig(scene=SceneChoice("cabinet", 0, args.door)))
     app.session.wait_idle(60)
     url = f"http://127.0.0.1:{server.get_port()}"
@@ -155,7 +140,7 @@ def main(args: Args) -> dict:
         for clients in (0, 1, 3):
             streams = [_StreamClient(server.get_port()) for _ in range(clients)]
             # (viser lists a client only once it sends something; these only listen)
-            _wait(lambda c=streams: all(s.messages > 0 for s in c), 30, f"{clients} stream clients to receive")
+            wait_until(lambda c=streams: all(s.messages > 0 for s in c), 30, f"{clients} stream clients to receive")
             for _ in range(args.trials):
                 received = [(c.messages, c.bytes) for c in streams]
                 start = time.monotonic()
@@ -175,10 +160,10 @@ def main(args: Args) -> dict:
             browser = launch_chromium(pw)
             page = browser.new_page(viewport=VIEWPORT)
             page.goto(url)
-            _wait(lambda: len(server.get_clients()) == 1, 30, "the browser to connect")
+            wait_until(lambda: len(server.get_clients()) == 1, 30, "the browser to connect")
             operator = next(iter(server.get_clients().values()))
             page.locator("#ajar-status").wait_for(timeout=30_000)
-            _wait(lambda: operator.camera.image_height > 0, 30, "the browser's camera")
+            wait_until(lambda: operator.camera.image_height > 0, 30, "the browser's camera")
             page.wait_for_timeout(3000)
             for _ in range(args.trials):
                 row = _browser_trial(app, page, operator, args.door)

@@ -9,20 +9,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from app.browser import free_port
 from app.scene_view import axis_lines, image_click_to_pixel, nearest_point_on_ray, uncertainty_colours
 from app.server import Args, run_headless
 from app.session import BusyError, SceneChoice, Session, SessionConfig
 from pipeline import screw
 from pipeline.controller import ControllerConfig, Failure, StepRecord, TrialState
 from pipeline.segment import SegmentationError
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # ---------------------------------------------------------------------------------------------------- geometry
@@ -86,7 +79,7 @@ def test_the_light_robot_update_poses_the_joints_as_viser_urdf_does():
 
     from app.scene_view import RobotView
 
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
         robot = RobotView(server)
         q = np.array([0.3, -0.5, 1.1, -1.4, 0.7, 1.2, -2.0])

@@ -6,30 +6,16 @@ tests/artifacts/ (not committed)."""
 from __future__ import annotations
 
 import shutil
-import socket
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from app.browser import free_port, wait_until
+
 ARTIFACTS = Path(__file__).parent / "artifacts"
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(condition, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.05)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +30,7 @@ def app():
     from app.server import OperatorApp
     from app.session import SessionConfig
 
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     app = OperatorApp(server, SessionConfig())
     assert app.session.wait_idle(60)
     yield app
@@ -66,14 +52,14 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         browser = launch_chromium(pw)
         operator = browser.new_page(viewport=VIEWPORT)
         operator.goto(url)
-        _wait(lambda: len(app.server.get_clients()) == 1, 30, "the operator's browser to connect")
+        wait_until(lambda: len(app.server.get_clients()) == 1, 30, "the operator's browser to connect")
         operator_client = next(iter(app.server.get_clients().values()))
         watcher = browser.new_page(viewport=VIEWPORT)
         watcher.goto(url)
-        _wait(lambda: len(app.server.get_clients()) == 2, 30, "the watcher's browser to connect")
+        wait_until(lambda: len(app.server.get_clients()) == 2, 30, "the watcher's browser to connect")
         watcher_client = next(c for i, c in app.server.get_clients().items() if i != operator_client.client_id)
         operator.locator("#ajar-status").wait_for(timeout=30_000)
-        _wait(lambda: operator_client.camera.image_height > 0 and app.snapshot is not None, 30, "the first frame")
+        wait_until(lambda: operator_client.camera.image_height > 0 and app.snapshot is not None, 30, "the first frame")
         operator.wait_for_timeout(3000)  # the image texture reaches the page
 
         # where the camera sees the door's handle, and where that pixel is on each browser's screen
@@ -88,12 +74,12 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
 
         # the operator's click starts the trial on that door
         operator.mouse.click(*screen_point(app.view, operator_client.camera, handle_uv))
-        _wait(lambda: app.session.busy, 10, "the click to start a trial")
-        _wait(lambda: app.session.state == "pull", 30, "the pull to start")
+        wait_until(lambda: app.session.busy, 10, "the click to start a trial")
+        wait_until(lambda: app.session.state == "pull", 30, "the pull to start")
         watcher.close()  # a watcher leaves mid-trial
         operator.wait_for_timeout(3000)
         operator.screenshot(path=str(ARTIFACTS / "browser_mid_trial.png"))
-        _wait(lambda: app.session.last_summary is not None, 180, "the trial to end")
+        wait_until(lambda: app.session.last_summary is not None, 180, "the trial to end")
         summary = app.session.last_summary
         assert summary.part_index == door
         assert summary.success, f"opened {summary.opened_fraction:.2f}: {summary.result.reason}"
@@ -117,7 +103,7 @@ def test_a_click_on_the_point_cloud_selects_the_pixel_it_shows(app):
 
     door = 1
     app.session.reset().result(timeout=60)
-    _wait(lambda: app.session.state == "idle" and app.depth_frame is not None and len(app.view.cloud_world) > 0,
+    wait_until(lambda: app.session.state == "idle" and app.depth_frame is not None and len(app.view.cloud_world) > 0,
           60, "the point cloud")  # fmt: skip
     handle = app.session.world.handle_world(door)
     cloud = app.view.cloud_world
