@@ -176,7 +176,6 @@ class SceneView:
         self.image_size_m = (1.0, 0.75)
         self.image_size_px = (640, 480)
         self.cloud_world = np.zeros((0, 3), dtype=np.float32)
-        server.scene.add_grid("/floor", width=4.0, height=4.0, position=(0.6, 0.0, -0.2), cell_size=0.25)
 
     # ------------------------------------------------------------------------------------------------ per scene
     @property

@@ -32,7 +32,7 @@ from pipeline.segment import SegmentationError
 from sim import objects
 from sim.placement import reachable_placement
 from sim.segmentation import click_pixel, robot_mask
-from sim.trial import ScoredWorld, emulated_click
+from sim.trial import ScoredWorld, emulated_click, score
 from sim.world import Q_READY, TOOL_OFFSET, WorldConfig
 
 log = logging.getLogger("ajar.session")
@@ -158,6 +158,16 @@ class Listener:
         """Something the operator should read."""
 
 
+_BUSY = "a trial is running: Stop it (or wait for it to end) before clicking again"
+
+
+def _failed(err: Exception) -> Future:
+    """A Future already holding ``err``: a command refused before it reaches the session's thread."""
+    future: Future = Future()
+    future.set_exception(err)
+    return future
+
+
 @dataclass
 class _Command:
     kind: str
@@ -194,27 +204,21 @@ class Session:
     def click(self, u: float, v: float, trial_config: ControllerConfig | None = None) -> Future:
         """Queue a click at pixel (u, v) of the camera image. The Future gives ClickAccepted once the trial starts,
         or raises SegmentationError (the click selects no part) or BusyError (a trial is running)."""
-        future: Future = Future()
         try:
             u, v = float(u), float(v)
         except (TypeError, ValueError):
-            future.set_exception(SegmentationError(f"the click ({u!r}, {v!r}) is not a pixel"))
-            return future
+            return _failed(SegmentationError(f"the click ({u!r}, {v!r}) is not a pixel"))
         if not (math.isfinite(u) and math.isfinite(v)):
-            future.set_exception(SegmentationError(f"the click ({u}, {v}) is not a finite pixel"))
-            return future
+            return _failed(SegmentationError(f"the click ({u}, {v}) is not a finite pixel"))
         if self._controller is not None:
-            future.set_exception(BusyError("a trial is running: Stop it (or wait for it to end) before clicking again"))
-            return future
+            return _failed(BusyError(_BUSY))
         return self._queue("click", (u, v, trial_config))
 
     def click_handle(self, index: int | None = None, trial_config: ControllerConfig | None = None) -> Future:
         """A scripted click on the handle of part ``index`` (default: the scene's door) where the camera sees it
         now; then exactly the path of :meth:`click`."""
         if self._controller is not None:
-            future: Future = Future()
-            future.set_exception(BusyError("a trial is running: Stop it (or wait for it to end) before clicking again"))
-            return future
+            return _failed(BusyError(_BUSY))
         return self._queue("click_handle", (index, trial_config))
 
     def reset(self, scene: SceneChoice | None = None) -> Future:
@@ -222,20 +226,16 @@ class Session:
         stopped first. The Future gives the SceneChoice once loaded (ValueError for an unknown object)."""
         scene = scene if scene is not None else self.scene
         if scene.object != CABINET and scene.object not in objects.FAMILIES:
-            future: Future = Future()
             known = ", ".join([CABINET, *sorted(objects.FAMILIES)])
-            future.set_exception(ValueError(f"unknown object {scene.object!r}; known: {known}"))
-            return future
+            return _failed(ValueError(f"unknown object {scene.object!r}; known: {known}"))
         if scene.object == CABINET and not 0 <= scene.door < 4:
-            future = Future()
-            future.set_exception(ValueError(f"the cabinet has doors 0..3, not {scene.door}"))
-            return future
+            return _failed(ValueError(f"the cabinet has doors 0..3, not {scene.door}"))
         self.stop()
         return self._queue("reset", (scene,))
 
     def stop(self) -> bool:
         """Halt a running trial at once: the arm holds where it is. Returns whether a trial was running."""
-        controller = self._controller
+        controller = self._controller  # read once: the session's thread may clear it meanwhile
         if controller is None:
             return False
         controller.request_stop()
@@ -416,9 +416,8 @@ class Session:
     def _summarise(self, world: ScoredWorld, result: TrialResult, index: int | None, wall_s: float) -> TrialSummary:
         if index is None:
             return TrialSummary(result, None, "?", float("nan"), False, wall_s)
-        part = world.spec.parts[index]
-        fraction = float(world.max_joint_positions[index]) / part.limits[1]
-        return TrialSummary(result, index, part.name, fraction, fraction >= 0.9, wall_s)
+        outcome = score(world, index, self.scene.seed, result)
+        return TrialSummary(result, index, outcome.part_name, outcome.opened_fraction, outcome.success, wall_s)
 
     def _park(self) -> None:
         """Let go and bring the arm back to its parked posture (joint space; the sim ignores robot-object contact)."""

@@ -38,10 +38,7 @@ from pipeline.estimator import ArticulationEstimator
 from pipeline.flow import WEIGHTS, FlowPredictor, flow_cosine, gaussian_nll, scene_points
 from pipeline.robot_interface import backproject
 from sim import objects
-from sim.flow_data import FlowDataConfig, _look_at, part_flow
-from sim.objects import _sapien_pose
-from sim.placement import natural_placement
-from sim.world import World, WorldConfig
+from sim.flow_data import FlowDataConfig, aim_camera, object_scene, part_flow
 
 RESULTS = Path(__file__).parent / "results"
 SEED_START = 80_000
@@ -81,22 +78,11 @@ class _Scene:
     """One object in SAPIEN with the camera on its part, the robot out of the way."""
 
     def __init__(self, spec: objects.ObjectSpec, rng: np.random.Generator) -> None:
-        import sapien
-
-        stance = natural_placement(spec, 0)
-        self.world = World(spec, WorldConfig(T_world_object=stance.T_world_object, pedestal=stance.pedestal))
-        self.world.robot.set_root_pose(sapien.Pose([0.0, 0.0, -20.0]))
+        self.world = object_scene(spec)
         self.part = spec.parts[0]
         self.link = self.world.part_links[0]
         self.part_id = self.world.built.part_segmentation_ids[0]
-        T_world_O = self.world.config.T_world_object
-        handle = (T_world_O @ np.r_[self.part.handle_center_O, 1.0])[:3]
-        heading = np.arctan2(T_world_O[1, 0], T_world_O[0, 0]) + np.radians(rng.uniform(-30, 30))
-        elevation = np.radians(rng.uniform(15, 35))
-        eye = handle + 1.3 * np.array(
-            [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
-        )
-        self.world._camera.set_entity_pose(_sapien_pose(_look_at(eye, handle)))
+        aim_camera(self.world, 1.3, np.radians(rng.uniform(-30, 30)), np.radians(rng.uniform(15, 35)))
         self.rng = rng
 
     def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

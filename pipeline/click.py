@@ -118,8 +118,9 @@ def _clicked_point(frame: RGBDFrame, u: int, v: int) -> np.ndarray | None:
     """(3,) [m] the world point at pixel (u, v), or None on a depth hole."""
     if not (0 <= v < frame.depth.shape[0] and 0 <= u < frame.depth.shape[1]):
         return None
-    if not np.isfinite(frame.depth[v, u]) or frame.depth[v, u] <= 0:
+    z = float(frame.depth[v, u])
+    if not np.isfinite(z) or z <= 0:
         return None
-    single = np.zeros(frame.depth.shape, dtype=bool)
-    single[v, u] = True
-    return backproject(frame, single)[0]
+    K, T = frame.intrinsics, frame.T_world_camera
+    point_camera = np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
+    return T[:3, :3] @ point_camera + T[:3, 3]

@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from pipeline import screw
 from pipeline.factors import AFFORDANCE_THETA
+from pipeline.flow import scene_points
 from pipeline.robot_interface import backproject
 from sim import objects
 from sim.placement import natural_placement
@@ -80,20 +81,35 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return T
 
 
-def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.random.Generator):
-    """Yield (points (N, 3) float32, mask (N,) bool, flow (N, 3) float32) views of ``spec``'s part 0."""
-    from sim.objects import _sapien_pose
+def object_scene(spec: objects.ObjectSpec) -> World:
+    """``spec`` at its natural stance (sim.placement) with the robot moved out of the camera's picture."""
+    import sapien
 
     stance = natural_placement(spec, 0)
     world = World(spec, WorldConfig(T_world_object=stance.T_world_object, pedestal=stance.pedestal))
-    import sapien
+    world.robot.set_root_pose(sapien.Pose([0.0, 0.0, -20.0]))
+    return world
 
-    world.robot.set_root_pose(sapien.Pose([0.0, 0.0, -20.0]))  # out of the picture
+
+def aim_camera(world: World, distance: float, azimuth: float, elevation: float, target_offset=(0.0, 0.0, 0.0)):
+    """Put the camera ``distance`` [m] from part 0's handle, ``azimuth`` [rad] about the vertical from straight in
+    front of it and ``elevation`` [rad] above it, looking at the handle (+ ``target_offset`` [m])."""
+    from sim.objects import _sapien_pose
+
+    T_world_O = world.config.T_world_object
+    handle = (T_world_O @ np.r_[world.spec.parts[0].handle_center_O, 1.0])[:3]
+    heading = np.arctan2(T_world_O[1, 0], T_world_O[0, 0]) + azimuth  # the object's front faces +x of O
+    eye = handle + distance * np.array(
+        [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
+    )
+    world._camera.set_entity_pose(_sapien_pose(_look_at(eye, handle + np.asarray(target_offset))))
+
+
+def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.random.Generator):
+    """Yield (points (N, 3) float32, mask (N,) bool, flow (N, 3) float32) views of ``spec``'s part 0."""
+    world = object_scene(spec)
     part = spec.parts[0]
     part_id = world.built.part_segmentation_ids[0]
-    T_world_O = world.config.T_world_object
-    handle = (T_world_O @ np.r_[part.handle_center_O, 1.0])[:3]
-    front = T_world_O[:3, 0]  # the object's front faces +x of O
     made, tries = 0, 0
     while made < config.views_per_object and tries < 4 * config.views_per_object:
         tries += 1
@@ -102,25 +118,15 @@ def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.rando
         azimuth = np.radians(rng.uniform(*config.camera_azimuth))
         elevation = np.radians(rng.uniform(*config.camera_elevation))
         distance = rng.uniform(*config.camera_distance)
-        heading = np.arctan2(front[1], front[0]) + azimuth
-        eye = handle + distance * np.array(
-            [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
-        )
-        target = handle + rng.normal(0.0, 0.05, 3)
-        world._camera.set_entity_pose(_sapien_pose(_look_at(eye, target)))
+        aim_camera(world, distance, azimuth, elevation, rng.normal(0.0, 0.05, 3))
         frame = world.read_camera()
         on_part_px = frame.segmentation == part_id
         if on_part_px.sum() < config.min_part_points:
             continue
-        # the scene around the part, as a robot would cut it out: part, base and floor within reach of the part
-        # (pipeline.flow.scene_points does the same at run time)
+        # the scene around the part, as a robot cuts it out at run time: part, base and floor near the part
         seen = frame.depth > 0
-        points = backproject(frame, seen)
-        on_part = on_part_px[seen]
-        near = np.linalg.norm(points - points[on_part].mean(axis=0), axis=1) < config.neighbourhood
-        points, on_part = points[near], on_part[near]
-        keep = rng.choice(len(points), config.points, replace=len(points) < config.points)
-        points, on_part = points[keep], on_part[keep]
+        points, on_part = scene_points(backproject(frame, seen), on_part_px[seen], rng, config.points,
+                                       config.neighbourhood)  # fmt: skip
         if on_part.sum() < config.min_part_points:
             continue
         flow = np.where(on_part[:, None], part_flow(world, 0, points), 0.0)

@@ -94,6 +94,11 @@ def _use_lavapipe_if_no_icd_chosen() -> None:
             os.environ["VK_ICD_FILENAMES"] = found[0]
 
 
+def _colour(camera) -> np.ndarray:
+    """(H, W, 3) uint8 of a camera's last picture."""
+    return (np.clip(np.asarray(camera.get_picture("Color"))[..., :3], 0, 1) * 255).astype(np.uint8)
+
+
 def _matrix(pose) -> np.ndarray:
     return np.asarray(pose.to_transformation_matrix(), dtype=np.float64)
 
@@ -207,11 +212,8 @@ class World(RobotInterface):
         """The RGB-D frame; with ``segmentation`` the simulator's ground-truth ids too (a few ms more). ``scale``
         < 1 renders a smaller image from the same viewpoint (intrinsics scaled alike): the app's video stream,
         about a third of the full frame's cost at 0.75."""
-        camera = self._camera_at(scale)
-        self._gripper.set_pose(self._ee_link.get_entity_pose())
-        self.scene.update_render()
-        camera.take_picture()
-        rgba = np.asarray(camera.get_picture("Color"))
+        camera = self._take_picture(scale)
+        rgb = _colour(camera)
         position = np.asarray(camera.get_picture("Position"))  # OpenGL camera space: z points backward
         ids = np.asarray(camera.get_picture("Segmentation"))[..., 1].astype(np.int32) if segmentation else None
         depth = np.where(position[..., 3] < 1, -position[..., 2], 0.0).astype(np.float32)
@@ -221,7 +223,7 @@ class World(RobotInterface):
         opencv_in_entity = np.eye(4)
         opencv_in_entity[:3, :3] = [[0, 0, 1.0], [-1.0, 0, 0], [0, -1.0, 0]]  # SAPIEN camera: x fwd, y left, z up
         return RGBDFrame(
-            rgb=(np.clip(rgba[..., :3], 0, 1) * 255).astype(np.uint8),
+            rgb=rgb,
             depth=depth,
             intrinsics=K,
             T_world_camera=T_entity @ opencv_in_entity,
@@ -231,12 +233,15 @@ class World(RobotInterface):
     def read_colour(self, scale: float = 1.0) -> np.ndarray:
         """(H, W, 3) uint8 the camera's colour image alone, at ``scale`` of its resolution: a video frame (the depth
         and ids read_camera adds cost a third more)."""
+        return _colour(self._take_picture(scale))
+
+    def _take_picture(self, scale: float):
+        """Render the camera at ``scale`` (the gripper's visual moved onto the hand first); returns the camera."""
         camera = self._camera_at(scale)
         self._gripper.set_pose(self._ee_link.get_entity_pose())
         self.scene.update_render()
         camera.take_picture()
-        rgba = np.asarray(camera.get_picture("Color"))
-        return (np.clip(rgba[..., :3], 0, 1) * 255).astype(np.uint8)
+        return camera
 
     def _camera_at(self, scale: float):
         """The camera rendering at ``scale`` of the configured resolution (made on first use)."""
