@@ -1,10 +1,11 @@
-"""Closed-loop opening benchmark: the controller, from the heuristic (drawer-like) vision prior, on every door of
-the ambiguous cabinet and on held-out procedural objects. Success = the part opened >= 90 % of its range (the
+"""Closed-loop opening benchmark: the controller, from a vision prior (``--prior``: the system's default, or the
+heuristic drawer-like pull or the flow network), on every door of the ambiguous cabinet and on held-out procedural
+objects. Success = the part opened >= 90 % of its range (the
 FlowBot3D and ManiSkill criterion). The paper: 15 of 20 real trials (75 %), four lost to gripper slip.
 
 Run from the repo root:  .venv/bin/python -m bench.open_cabinet [--quick]
-Progress on stderr; stdout ends with one JSON line. Writes bench/results/open_cabinet.md and
-bench/results/open_cabinet_estimate.png (xi's components over a sliding-door trial with their 3-sigma bands).
+Progress on stderr; stdout ends with one JSON line. Writes bench/results/open_cabinet_<prior>.md (+ _rows.json) and
+bench/results/open_cabinet_<prior>_estimate.png (xi's components over a sliding-door trial with their 3-sigma bands).
 Trials run in parallel worker processes (--workers), each its own simulation.
 """
 
@@ -14,14 +15,19 @@ import json
 import multiprocessing
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import tyro
 from tqdm import tqdm
 
 RESULTS = Path(__file__).parent / "results"
+PRIOR_TEXT = {
+    "heuristic": "Heuristic drawer-like prior (pull along the surface normal at the click)",
+    "network": "Flow-network prior (pipeline.flow: predicted flow and std on the clicked part)",
+}
 HELDOUT_SEED_START = 50_000
 """Held-out objects are random_object(seed) from here on: seeds the controller was never tuned on (1000-1023)."""
 FEASIBLE_REACH = 0.9
@@ -42,6 +48,13 @@ class Args:
     """Parallel simulation processes."""
     quick: bool = False
     """3 trials per door and 6 held-out objects."""
+    prior: Literal["heuristic", "network"] | None = None
+    """The vision prior (sim.trial.TrialConfig.prior); None: TrialConfig's default."""
+
+    def trial_config(self):
+        from sim.trial import TrialConfig
+
+        return TrialConfig() if self.prior is None else replace(TrialConfig(), prior=self.prior)
 
 
 def find_stance(seed: int):
@@ -56,16 +69,17 @@ def find_stance(seed: int):
 
 
 def run_one(job: tuple) -> dict:
-    """One trial -> a result row. ``job`` = ("cabinet", door, seed, None) or ("heldout", 0, seed, placement)."""
+    """One trial -> a result row. ``job`` = ("cabinet", door, seed, None, TrialConfig) or ("heldout", 0, seed,
+    placement, TrialConfig)."""
     from sim import objects
     from sim.trial import run_trial
 
-    kind, index, seed, stance = job
+    kind, index, seed, stance, config = job
     spec = objects.ambiguous_cabinet(0.6, 0.6) if kind == "cabinet" else objects.random_object(seed)
     family = spec.name if kind == "heldout" else "ambiguous cabinet"
     start = time.perf_counter()
     try:
-        outcome = run_trial(spec, index, seed, stance=stance)
+        outcome = run_trial(spec, index, seed, config, stance=stance)
     except Exception as err:  # a crash is a failed trial with its reason, not a lost benchmark
         return {"kind": kind, "family": family, "index": index, "seed": seed, "part": spec.parts[index].name,
                 "success": False, "opened": 0.0, "reason": f"crash: {err!r}", "force_factors": 0, "regrasps": 0,
@@ -92,7 +106,7 @@ def run_one(job: tuple) -> dict:
     }
 
 
-def estimate_plot(path: Path, door: int = 3, seed: int = 0) -> dict:
+def estimate_plot(path: Path, config, door: int = 3, seed: int = 0) -> dict:
     """Run one trial and plot the estimate's six components with their 3-sigma bands over time."""
     import matplotlib
 
@@ -102,7 +116,7 @@ def estimate_plot(path: Path, door: int = 3, seed: int = 0) -> dict:
     from sim import objects
     from sim.trial import run_trial
 
-    outcome = run_trial(objects.ambiguous_cabinet(0.6, 0.6), door, seed)
+    outcome = run_trial(objects.ambiguous_cabinet(0.6, 0.6), door, seed, config)
     log = outcome.result.log
     t = np.array([r.time for r in log])
     xi = np.array([r.twist for r in log])
@@ -127,7 +141,7 @@ def estimate_plot(path: Path, door: int = 3, seed: int = 0) -> dict:
             for ax in axes.flat:
                 ax.axvline(r1.time, color="r", lw=0.8, ls="--")
     fig.suptitle(
-        f"{outcome.part_name}, seed {seed}: twist in B from the drawer-like prior; red: force factors. "
+        f"{outcome.part_name}, seed {seed}: twist in B from the {config.prior} prior; red: force factors. "
         f"Opened {100 * outcome.opened_fraction:.0f} %, final {log[-1].joint_type}"
     )
     fig.tight_layout()
@@ -138,7 +152,9 @@ def estimate_plot(path: Path, door: int = 3, seed: int = 0) -> dict:
 
 def main(args: Args) -> dict:
     per_door, heldout = (3, 6) if args.quick else (args.trials_per_door, args.heldout)
-    jobs = [("cabinet", door, seed, None) for door in range(4) for seed in range(per_door)]
+    config = args.trial_config()
+    name = f"open_cabinet_{config.prior}"
+    jobs = [("cabinet", door, seed, None, config) for door in range(4) for seed in range(per_door)]
     start = time.perf_counter()
     skipped = []
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
@@ -156,13 +172,13 @@ def main(args: Args) -> dict:
                             {"seed": seed, "family": family, "part": part, "reach": stance.reachable_fraction}
                         )
                     elif len(feasible) < heldout:
-                        feasible.append(("heldout", 0, seed, stance))
+                        feasible.append(("heldout", 0, seed, stance, config))
                         bar.update()
         jobs += feasible
         rows = list(tqdm(pool.imap(run_one, jobs), total=len(jobs), desc="trials", file=sys.stderr))
     wall = time.perf_counter() - start
     RESULTS.mkdir(exist_ok=True)  # the raw rows first: a report that fails to render must not lose the run
-    (RESULTS / "open_cabinet_rows.json").write_text(json.dumps({"rows": rows, "skipped": skipped}, default=_plain))
+    (RESULTS / f"{name}_rows.json").write_text(json.dumps({"rows": rows, "skipped": skipped}, default=_plain))
     cabinet = [r for r in rows if r["kind"] == "cabinet"]
     held = [r for r in rows if r["kind"] == "heldout"]
     per_door_success = [float(np.mean([r["success"] for r in cabinet if r["index"] == d])) for d in range(4)]
@@ -184,11 +200,12 @@ def main(args: Args) -> dict:
         "axis_error_deg_p90": _percentile([r["axis_error_deg"] for r in rows if r["success"]], 90),
         "max_force_n": max(forces) if forces else None,
         "max_force_limit_n": max_force_limit,
+        "prior": config.prior,
         "wall_s": wall,
     }
     RESULTS.mkdir(exist_ok=True)
-    plot = estimate_plot(RESULTS / "open_cabinet_estimate.png")
-    _write_markdown(RESULTS / "open_cabinet.md", rows, summary, plot, args, skipped)
+    plot = estimate_plot(RESULTS / f"{name}_estimate.png", config)
+    _write_markdown(RESULTS / f"{name}.md", rows, summary, plot, args, skipped)
     return summary
 
 
@@ -212,10 +229,10 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
         return "-" if v is None else format(v, spec)
 
     lines = [
-        "# Closed-loop opening (`python -m bench.open_cabinet" + (" --quick" if args.quick else "") + "`)",
+        "# Closed-loop opening (`python -m bench.open_cabinet --prior " + summary["prior"]
+        + (" --quick" if args.quick else "") + "`)",
         "",
-        "Heuristic drawer-like prior (pull along the surface normal at the click); success = opened >= 90 % of the"
-        " range. Paper: 15 of 20 real trials (75 %).",
+        PRIOR_TEXT[summary["prior"]] + "; success = opened >= 90 % of the range. Paper: 15 of 20 real trials (75 %).",
         "",
         "| set | trials | success | time to open [s], median | force factors, median | re-grasps, median "
         "| axis error [deg], median |",
@@ -252,7 +269,7 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
         f"Largest wrist force in any trial: {fmt(summary['max_force_n'], '.1f')} N "
         f"(limit {summary['max_force_limit_n']:.0f} N).",
         "",
-        f"![estimate](open_cabinet_estimate.png) — door {plot['door']}, seed {plot['seed']}.",
+        f"![estimate]({path.stem}_estimate.png) — door {plot['door']}, seed {plot['seed']}.",
         "",
         "```json",
         json.dumps(summary, indent=1),

@@ -40,8 +40,9 @@ class FlowNetConfig:
     sa2_mlp: tuple[int, ...] = (64, 64, 128)
     global_mlp: tuple[int, ...] = (128, 256)
     fp_channels: int = 96
-    log_std_range: tuple[float, float] = (-8.0, 0.0)
-    """u is squashed into this range (std from 0.3 mm to 1 m): keeps the likelihood finite early in training."""
+    log_std_range: tuple[float, float] = (-6.0, 0.0)
+    """u is squashed into this range (std from 2.5 mm to 1 m): keeps the likelihood finite early in training, and
+    the floor keeps the network from claiming sub-millimetre certainty on shapes it has never seen."""
 
 
 def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
@@ -213,20 +214,36 @@ def load_weights(path: Path) -> TrainedWeights:
     return TrainedWeights(config, state, blob.get("meta", {}))
 
 
+PART_SHARE = 0.5
+"""Of the network's input points, the share drawn on the part (the rest from the scene around it): a small part
+(a drawer front 1.5 m away) would otherwise get a few dozen of 1024 points."""
+
+
 def scene_points(
     points_world: np.ndarray, on_part: np.ndarray, rng: np.random.Generator, n: int = 1024,
-    neighbourhood: float = 0.6,
+    neighbourhood: float = 0.6, part_share: float = PART_SHARE,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """The network's input cut from a scene: the points (M, 3) [m] within ``neighbourhood`` [m] of the part's
-    centroid (part, base, floor -- as sim.flow_data renders them), ``n`` of them drawn at random. ``on_part`` (M,)
-    bool marks the part. Returns (points (n, 3), on_part (n,))."""
+    """The network's input cut from a scene: ``n`` points (n, 3) [m] within ``neighbourhood`` [m] of the part's
+    centroid (part, base, floor -- as sim.flow_data renders them), ``part_share`` of them drawn at random from the
+    part and the rest from the scene around it (with repeats where there are too few). ``on_part`` (M,) bool marks
+    the part. Returns (points (n, 3), on_part (n,))."""
     points_world = np.asarray(points_world, dtype=np.float64)
     on_part = np.asarray(on_part, dtype=bool)
+    if points_world.ndim != 2 or points_world.shape[1] != 3 or on_part.shape != (len(points_world),):
+        raise ValueError(f"scene_points needs points (M, 3) and on_part (M,), got {points_world.shape}, "
+                         f"{on_part.shape}")  # fmt: skip
     if not on_part.any():
         raise ValueError("scene_points needs at least one point on the part")
+    if not 0.0 < part_share <= 1.0:
+        raise ValueError(f"part_share must be in (0, 1], got {part_share}")
     near = np.linalg.norm(points_world - points_world[on_part].mean(axis=0), axis=1) < neighbourhood
-    points_world, on_part = points_world[near], on_part[near]
-    keep = rng.choice(len(points_world), n, replace=len(points_world) < n)
+    part, rest = np.nonzero(on_part)[0], np.nonzero(near & ~on_part)[0]
+    n_part = n if len(rest) == 0 else int(round(part_share * n))
+    keep = np.concatenate([
+        rng.choice(part, n_part, replace=len(part) < n_part),
+        rng.choice(rest, n - n_part, replace=len(rest) < n - n_part) if n > n_part else np.zeros(0, dtype=int),
+    ])  # fmt: skip
+    keep = rng.permutation(keep)
     return points_world[keep], on_part[keep]
 
 

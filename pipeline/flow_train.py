@@ -6,7 +6,8 @@ seed, on the CPU (or a GPU when there is one). The weights committed in pipeline
 
 and carry the exact command, the data's config and the final metrics inside (``FlowPredictor(...).meta``).
 Writes the weights, the loss curves (bench/results/flow_training.png) and their numbers (flow_training.json).
-Progress on stderr. The final weights are kept (no selection on the test splits: they report, they do not tune).
+Progress on stderr. The weights kept are those of the evaluation with the lowest NLL on the validation split (other
+instances of the seen families); the test splits report, they do not choose.
 """
 
 from __future__ import annotations
@@ -31,9 +32,11 @@ RESULTS = Path(__file__).resolve().parent.parent / "bench" / "results"
 @dataclass
 class Args:
     data: Path = Path("data/flow")
-    """Directory of train.npz, test_seen.npz, test_unseen.npz (python -m sim.flow_data)."""
+    """Directory of train.npz, val.npz, test_seen.npz, test_unseen.npz (python -m sim.flow_data)."""
     out: Path = WEIGHTS
-    minutes: float = 35.0
+    results: Path = RESULTS
+    """Where the loss curves (flow_training.png) and their numbers (flow_training.json) go."""
+    minutes: float = 45.0
     """[min] wall-clock training budget (the run stops at the first of this and max_steps)."""
     max_steps: int = 100_000
     batch: int = 16
@@ -43,7 +46,7 @@ class Args:
     jitter: float = 0.002
     """[m] std of the noise added to the points."""
     eval_every: int = 200
-    """Steps between evaluations on the test splits."""
+    """Steps between evaluations on the validation and test splits."""
     seed: int = 0
     threads: int = 2
     network: FlowNetConfig = FlowNetConfig()
@@ -99,14 +102,16 @@ def main(args: Args) -> dict:
     rng = np.random.default_rng(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     train = load_split(args.data / "train.npz")
-    tests = {name: load_split(args.data / f"test_{name}.npz") for name in ("seen", "unseen")}
+    tests = {"val": load_split(args.data / "val.npz")}
+    tests.update({name: load_split(args.data / f"test_{name}.npz") for name in ("seen", "unseen")})
     model = FlowNet(args.network).to(device)
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
     n = len(train["points"])
     steps_per_epoch = math.ceil(n / args.batch)
-    history: dict[str, list] = {"step": [], "train_nll": [], "seen_nll": [], "unseen_nll": [], "seen_cosine": [],
-                                "unseen_cosine": []}  # fmt: skip
-    start, step, running = time.monotonic(), 0, []
+    history: dict[str, list] = {"step": [], "train_nll": []}
+    for name in tests:
+        history[f"{name}_nll"], history[f"{name}_cosine"] = [], []
+    start, step, running, best = time.monotonic(), 0, [], None
     budget = 60.0 * args.minutes
     progress = tqdm(total=args.max_steps, desc="training", file=sys.stderr, mininterval=5.0)
     done = False
@@ -127,7 +132,7 @@ def main(args: Args) -> dict:
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             optimiser.step()
-            running.append(float(loss))
+            running.append(loss.item())
             step += 1
             progress.update(1)
             last = step >= args.max_steps or time.monotonic() - start > budget
@@ -135,35 +140,41 @@ def main(args: Args) -> dict:
                 metrics = {name: evaluate(model, split, args.batch, device) for name, split in tests.items()}
                 history["step"].append(step)
                 history["train_nll"].append(float(np.mean(running)))
-                for name in ("seen", "unseen"):
+                for name in tests:
                     history[f"{name}_nll"].append(metrics[name]["nll"])
                     history[f"{name}_cosine"].append(metrics[name]["cosine"])
                 running = []
-                progress.set_postfix(train=f"{history['train_nll'][-1]:.2f}", seen=f"{metrics['seen']['nll']:.2f}",
-                                     cos=f"{metrics['unseen']['cosine']:.2f}")  # fmt: skip
-                _save(args, model, history, step, time.monotonic() - start, n)
+                improved = best is None or metrics["val"]["nll"] < history["val_nll"][best]
+                if improved:
+                    best = len(history["step"]) - 1
+                progress.set_postfix(train=f"{history['train_nll'][-1]:.2f}", val=f"{metrics['val']['nll']:.2f}",
+                                     best=history["step"][best], cos=f"{metrics['unseen']['cosine']:.2f}")  # fmt: skip
+                _save(args, model, history, best, improved, time.monotonic() - start, n)
             if last:
                 done = True
                 break
     progress.close()
-    return {k: v[-1] for k, v in history.items()}
+    return {k: v[best] for k, v in history.items()}
 
 
-def _save(args: Args, model: FlowNet, history: dict, step: int, seconds: float, n_train: int) -> None:
-    """Weights, curves and their numbers so far (a run cut short still leaves its latest state)."""
+def _save(args: Args, model: FlowNet, history: dict, best: int, improved: bool, seconds: float, n_train: int) -> None:
+    """Curves and their numbers so far, and the weights when this evaluation is the best on the validation split
+    (a run cut short still leaves its best state). ``best`` indexes the history."""
     config_file = args.data / "config.txt"
     meta = {
         "command": "python -m pipeline.flow_train " + " ".join(sys.argv[1:]),
         "data_config": config_file.read_text() if config_file.exists() else "?",
         "train_args": {k: str(v) for k, v in asdict(args).items()},
-        "steps": step,
+        "steps": history["step"][best],
+        "steps_run": history["step"][-1],
         "train_seconds": round(seconds),
         "train_samples": n_train,
-        "final": {k: v[-1] for k, v in history.items()},
+        "final": {k: v[best] for k, v in history.items()},
     }
-    save_weights(args.out, model, meta)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "flow_training.json").write_text(json.dumps({"meta": meta, "history": history}, indent=1))
+    if improved:
+        save_weights(args.out, model, meta)
+    args.results.mkdir(parents=True, exist_ok=True)
+    (args.results / "flow_training.json").write_text(json.dumps({"meta": meta, "history": history}, indent=1))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -171,20 +182,25 @@ def _save(args: Args, model: FlowNet, history: dict, step: int, seconds: float, 
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     ax1.plot(history["step"], history["train_nll"], label="train (augmented)")
+    ax1.plot(history["step"], history["val_nll"], label="validation (seen families)")
     ax1.plot(history["step"], history["seen_nll"], label="test, seen families")
     ax1.plot(history["step"], history["unseen_nll"], label="test, unseen families")
     ax1.set_xlabel("step")
     ax1.set_ylabel("Gaussian NLL per part point")
+    ax1.set_yscale("symlog")
     ax1.legend()
+    for ax in (ax1, ax2):
+        ax.axvline(history["step"][best], color="grey", ls=":", label="kept (lowest validation NLL)")
     ax2.plot(history["step"], history["seen_cosine"], label="seen families")
     ax2.plot(history["step"], history["unseen_cosine"], label="unseen families")
     ax2.set_xlabel("step")
     ax2.set_ylabel("flow cosine similarity")
     ax2.set_ylim(-0.1, 1.0)
     ax2.legend()
-    fig.suptitle(f"flow network training ({step} steps, {seconds / 60:.0f} min)")
+    fig.suptitle(f"flow network training ({history['step'][-1]} steps, {seconds / 60:.0f} min; "
+                 f"kept step {history['step'][best]})")
     fig.tight_layout()
-    fig.savefig(RESULTS / "flow_training.png", dpi=90)
+    fig.savefig(args.results / "flow_training.png", dpi=90)
     plt.close(fig)
 
 

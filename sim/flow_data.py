@@ -8,10 +8,11 @@ every point (DESIGN.md's label convention, :data:`pipeline.factors.AFFORDANCE_TH
 zero on the base. Points and flow are in the world frame (z up), as the robot sees them.
 
 Splits: whole families held out (``heldout_families``: never trained on, the "unseen" test), and within the seen
-families a fraction of the object instances (all their views) held out as the "seen" test. Everything follows
+families a fraction of the object instances (all their views) held out as the "seen" test and another as the
+validation split the trainer picks its step on. Everything follows
 from the seed; the result is cached as one .npz per split under the cache directory.
 
-    .venv/bin/python -m sim.flow_data --out data/flow      # about 13 minutes on this 2-core CPU
+    .venv/bin/python -m sim.flow_data --out data/flow      # about 22 minutes on this 2-core CPU
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from tqdm import tqdm
 
 from pipeline import screw
 from pipeline.factors import AFFORDANCE_THETA
-from pipeline.flow import scene_points
+from pipeline.flow import PART_SHARE, scene_points
 from pipeline.robot_interface import backproject
 from sim import objects
 from sim.placement import natural_placement
@@ -37,7 +38,7 @@ from sim.world import World, WorldConfig
 class FlowDataConfig:
     """What is rendered."""
 
-    objects_per_family: int = 20
+    objects_per_family: int = 30
     views_per_object: int = 12
     points: int = 1024
     """Points per sample (drawn from the object's pixels)."""
@@ -49,8 +50,14 @@ class FlowDataConfig:
     """Families never trained on (the unseen test)."""
     test_fraction: float = 0.15
     """Of each seen family's instances, held out as the seen test."""
+    val_fraction: float = 0.1
+    """Of each seen family's instances, held out for choosing the training step (pipeline.flow_train)."""
+    closed_fraction: float = 0.3
+    """Share of views with the part exactly closed (flush with its base: the hardest views, and how every trial
+    starts); the others are drawn uniformly in [0, max_open] of the joint range."""
     max_open: float = 0.8
-    """Part states are drawn uniformly in [0, max_open] of the joint range."""
+    part_share: float = PART_SHARE
+    """Of the ``points``, the share drawn on the part (pipeline.flow.scene_points)."""
     camera_distance: tuple[float, float] = (0.9, 1.8)
     """[m] from the part's handle."""
     camera_azimuth: tuple[float, float] = (-55.0, 55.0)
@@ -113,7 +120,8 @@ def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.rando
     made, tries = 0, 0
     while made < config.views_per_object and tries < 4 * config.views_per_object:
         tries += 1
-        q = rng.uniform(0.0, config.max_open) * part.limits[1]
+        closed = rng.uniform() < config.closed_fraction
+        q = 0.0 if closed else rng.uniform(0.0, config.max_open) * part.limits[1]
         world.object.set_qpos(np.array([q]))
         azimuth = np.radians(rng.uniform(*config.camera_azimuth))
         elevation = np.radians(rng.uniform(*config.camera_elevation))
@@ -126,7 +134,7 @@ def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.rando
         # the scene around the part, as a robot cuts it out at run time: part, base and floor near the part
         seen = frame.depth > 0
         points, on_part = scene_points(backproject(frame, seen), on_part_px[seen], rng, config.points,
-                                       config.neighbourhood)  # fmt: skip
+                                       config.neighbourhood, config.part_share)  # fmt: skip
         if on_part.sum() < config.min_part_points:
             continue
         flow = np.where(on_part[:, None], part_flow(world, 0, points), 0.0)
@@ -135,10 +143,10 @@ def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.rando
 
 
 def generate(config: FlowDataConfig, out: Path) -> dict[str, Path]:
-    """Render the dataset into ``out``/{train,test_seen,test_unseen}.npz (skipped when already there with the same
-    config). Returns the split files."""
+    """Render the dataset into ``out``/{train,val,test_seen,test_unseen}.npz (skipped when already there with the
+    same config). Returns the split files."""
     out.mkdir(parents=True, exist_ok=True)
-    files = {split: out / f"{split}.npz" for split in ("train", "test_seen", "test_unseen")}
+    files = {split: out / f"{split}.npz" for split in ("train", "val", "test_seen", "test_unseen")}
     stamp = out / "config.txt"
     if all(f.exists() for f in files.values()) and stamp.exists() and stamp.read_text() == repr(asdict(config)):
         return files
@@ -147,9 +155,13 @@ def generate(config: FlowDataConfig, out: Path) -> dict[str, Path]:
     jobs = []
     for family in families:
         n_test = int(round(config.test_fraction * config.objects_per_family))
+        n_val = int(round(config.val_fraction * config.objects_per_family))
         for k in range(config.objects_per_family):
             seed = config.seed_start + 1000 * families.index(family) + k
-            split = "test_unseen" if family in config.heldout_families else ("test_seen" if k < n_test else "train")
+            if family in config.heldout_families:
+                split = "test_unseen"
+            else:
+                split = "test_seen" if k < n_test else ("val" if k < n_test + n_val else "train")
             jobs.append((family, seed, split))
     samples: dict[str, list] = {split: [] for split in files}
     for family, seed, split in tqdm(jobs, desc="rendering objects", file=sys.stderr):

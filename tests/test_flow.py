@@ -17,6 +17,7 @@ from pipeline.flow import (
     gaussian_nll,
     load_weights,
     save_weights,
+    scene_points,
 )
 
 SMALL = FlowNetConfig(sa1_centroids=32, sa2_centroids=8, fp_channels=32, global_mlp=(64, 64))
@@ -91,6 +92,51 @@ def test_weights_round_trip_and_bad_files_name_themselves(tmp_path):
     torch.save(blob, mismatched)
     with pytest.raises(ValueError, match="does not match"):
         load_weights(mismatched)
+
+
+def test_the_scene_cut_draws_half_its_points_on_the_part():
+    """A small part among many scene points still gets its share (with repeats); scene points beyond the
+    neighbourhood are left out; a part alone fills the whole cut; bad input is refused."""
+    rng = np.random.default_rng(0)
+    scene = np.column_stack([rng.uniform(-2, 2, 5000), rng.uniform(-2, 2, 5000), rng.uniform(0, 1, 5000)])
+    on_part = np.zeros(5000, bool)
+    on_part[:40] = True
+    scene[:40] = rng.normal(0.0, 0.05, (40, 3))
+    points, mask = scene_points(scene, on_part, rng, n=1024, neighbourhood=0.6)
+    assert points.shape == (1024, 3) and mask.sum() == 512
+    assert np.all(np.linalg.norm(points - scene[:40].mean(0), axis=1) < 0.6)
+    assert len(np.unique(points[mask], axis=0)) == 40
+    alone, mask = scene_points(scene[:40], on_part[:40], rng, n=256)
+    assert mask.all() and alone.shape == (256, 3)
+    with pytest.raises(ValueError, match="at least one point"):
+        scene_points(scene, np.zeros(5000, bool), rng)
+    with pytest.raises(ValueError, match="part_share"):
+        scene_points(scene, on_part, rng, part_share=0.0)
+
+
+def test_the_trainer_keeps_the_step_with_the_lowest_validation_nll(tmp_path):
+    """pipeline.flow_train on a tiny rendered-like dataset: the weights it writes are those of the evaluation with
+    the lowest validation NLL, their metadata says which step, and the curves are written where asked."""
+    from pipeline import flow_train
+
+    rng = np.random.default_rng(1)
+    data = tmp_path / "data"
+    data.mkdir()
+    for split in ("train", "val", "test_seen", "test_unseen"):
+        points = rng.normal(0.0, 0.2, (6, 128, 3)).astype(np.float32)
+        mask = points[..., 1] > 0.0
+        flow = np.where(mask[..., None], 0.05 * np.stack([-points[..., 1], points[..., 0], 0 * points[..., 0]], -1), 0)
+        np.savez(data / f"{split}.npz", points=points, mask=mask, flow=flow.astype(np.float32),
+                 family=np.zeros(6, np.int16))  # fmt: skip
+    args = flow_train.Args(data=data, out=tmp_path / "w.pt", results=tmp_path / "results", max_steps=12,
+                           eval_every=2, batch=3, network=SMALL)  # fmt: skip
+    best = flow_train.main(args)
+    history = __import__("json").loads((tmp_path / "results" / "flow_training.json").read_text())["history"]
+    k = int(np.argmin(history["val_nll"]))
+    meta = load_weights(tmp_path / "w.pt").meta
+    assert meta["steps"] == history["step"][k] and meta["steps_run"] == 12
+    assert best["val_nll"] == min(history["val_nll"])
+    assert (tmp_path / "results" / "flow_training.png").exists()
 
 
 @pytest.mark.slow
