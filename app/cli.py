@@ -2,15 +2,19 @@
 
     .venv/bin/python -m app.cli open --object cabinet --door 3 --seed 7
     .venv/bin/python -m app.cli open --object drawer --seed 12      # a procedural object of that family
+    .venv/bin/python -m app.cli episodes                            # the recorded trials under runs/
+    .venv/bin/python -m app.cli replay runs/<file>.episode.jsonl    # re-run the estimator on one
 
-Prints the per-step estimate log (every ``--every``-th update) and the outcome; exits 0 when the part opened
->= 90 % of its range, 1 otherwise, 2 on bad arguments.
+``open`` prints the per-step estimate log (every ``--every``-th update) and the outcome; exits 0 when the part
+opened >= 90 % of its range, 1 otherwise, 2 on bad arguments. ``replay`` exits 0 when every recorded estimate is
+reproduced, 1 when not, 2 when the file is not a readable episode.
 """
 
 from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import tyro
 
@@ -33,9 +37,30 @@ class Open:
     """Print every this many estimate updates (1: all)."""
     prior: str = "heuristic"
     """The visual prior: "heuristic" or "network" (the flow network, pipeline/weights/flow.pt)."""
+    runs_dir: Path | None = Path("runs")
+    """Record the trial as an episode here (None: not recorded)."""
 
 
-def main(command: Open) -> int:
+@dataclass
+class Episodes:
+    """List the recorded trials, newest first."""
+
+    runs_dir: Path = Path("runs")
+
+
+@dataclass
+class Replay:
+    """Re-run the estimator on a recorded episode and compare with the estimates it recorded."""
+
+    episode: tyro.conf.Positional[Path]
+    """An episode file (runs/*.episode.jsonl)."""
+
+
+def main(command: Open | Episodes | Replay) -> int:
+    if isinstance(command, Episodes):
+        return list_runs(command)
+    if isinstance(command, Replay):
+        return replay_one(command)
     from sim.trial import TrialConfig, log_lines, run_trial
 
     if command.object == "cabinet":
@@ -49,7 +74,7 @@ def main(command: Open) -> int:
         known = ", ".join(["cabinet", *sorted(objects.FAMILIES)])
         print(f"unknown --object {command.object!r}; known: {known}", file=sys.stderr)
         return 2
-    outcome = run_trial(spec, index, command.seed, TrialConfig(prior=command.prior))
+    outcome = run_trial(spec, index, command.seed, TrialConfig(prior=command.prior, runs_dir=command.runs_dir))
     result = outcome.result
     lines = log_lines(result.log)
     print(lines[0])
@@ -68,5 +93,31 @@ def main(command: Open) -> int:
     return 0 if outcome.success else 1
 
 
+def list_runs(command: Episodes) -> int:
+    from pipeline.episode import list_episodes
+
+    if not command.runs_dir.is_dir():
+        print(f"no runs directory {command.runs_dir}: no trials recorded yet", file=sys.stderr)
+        return 0
+    for info in list_episodes(command.runs_dir):
+        print(f"{info.outcome:>11}  {info.events:6d} events  {info.path}  {info.reason}")
+    return 0
+
+
+def replay_one(command: Replay) -> int:
+    from pipeline.episode import read_episode, replay
+
+    try:
+        report = replay(read_episode(command.episode))
+    except ValueError as err:
+        print(err, file=sys.stderr)
+        return 2
+    verdict = "reproduced" if report.reproduced else "NOT reproduced"
+    print(f"{command.episode}: {report.solves} estimates replayed, {verdict}; largest differences: twist "
+          f"{report.max_twist_difference:.3g}, covariance {report.max_covariance_difference:.3g}; joint types "
+          f"{'agree' if report.joint_types_agree else 'differ'}")  # fmt: skip
+    return 0 if report.reproduced else 1
+
+
 if __name__ == "__main__":
-    sys.exit(main(tyro.extras.subcommand_cli_from_dict({"open": Open})))
+    sys.exit(main(tyro.extras.subcommand_cli_from_dict({"open": Open, "episodes": Episodes, "replay": Replay})))

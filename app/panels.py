@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import html
 import threading
+import time
 
 import numpy as np
 import viser
@@ -17,6 +18,7 @@ import viser.uplot as uplot
 
 from app.session import CABINET, DOOR_NAMES, SceneChoice
 from pipeline.controller import StepRecord
+from pipeline.episode import EpisodeInfo
 from sim import objects
 
 TWIST_NAMES = ("v_x", "v_y", "v_z", "ω_x", "ω_y", "ω_z")
@@ -125,7 +127,15 @@ class Panels:
                 (x, x), (uplot.Series(label="t [s]"), uplot.Series(label="θ", stroke="#20a060", width=2)),
                 scales={"x": uplot.Scale(time=False)}, title="θ [rad or m]", aspect=2.5,
             )  # fmt: skip
+        with gui.add_folder("Episodes", expand_by_default=False):
+            self.episodes = gui.add_html(self._episodes_html([]))
+            self.episode_pick = gui.add_dropdown("Episode", ("-",), initial_value="-")
+            self.replay = gui.add_button("Replay estimator", hint="Re-run the estimator on the episode's recorded "
+                                         "measurements and compare with its recorded estimates")  # fmt: skip
+            self.replay_result = gui.add_html('<div id="ajar-replay"></div>')
         self._fields: dict[str, str] = {}
+        self.episode_paths: dict[str, object] = {}
+        """Episode dropdown label -> its file."""
 
     # ------------------------------------------------------------------------------------------------ status
     def set_status(self, **fields: str) -> None:
@@ -152,6 +162,34 @@ class Panels:
             factors=f"{record.kinematic_measurements} kinematic, {record.force_factors} force",
             solve=f"{record.solve_ms:.1f} ms",
         )
+
+    # ------------------------------------------------------------------------------------------------ episodes
+    def show_episodes(self, infos: list[EpisodeInfo], shown: int = 12) -> None:
+        """The newest ``shown`` episodes in the table and the dropdown."""
+        infos = infos[:shown]
+        self.episodes.content = self._episodes_html(infos)
+        self.episode_paths = {f"{time.strftime('%H:%M:%S', time.localtime(i.started))} {i.label} ({i.outcome})": i.path
+                              for i in infos}  # fmt: skip
+        options = tuple(self.episode_paths) or ("-",)
+        self.episode_pick.options = options
+        if self.episode_pick.value not in options:
+            self.episode_pick.value = options[0]
+
+    def show_replay(self, text: str) -> None:
+        self.replay_result.content = f'<div id="ajar-replay" style="font-size:0.85em">{html.escape(text)}</div>'
+
+    @staticmethod
+    def _episodes_html(infos: list[EpisodeInfo]) -> str:
+        rows = "".join(
+            f"<tr><td>{time.strftime('%m-%d %H:%M:%S', time.localtime(i.started))}</td><td>{html.escape(i.label)}</td>"
+            f'<td title="{html.escape(i.reason)}">{i.outcome}</td><td>{i.events}</td></tr>'
+            for i in infos
+        )
+        return (
+            '<table id="ajar-episodes" style="font-size:0.8em;font-family:monospace">'
+            "<tr><th>started</th><th>trial</th><th>outcome</th><th>events</th></tr>" + (rows or
+            '<tr><td colspan="4">no episodes yet</td></tr>') + "</table>"
+        )  # fmt: skip
 
     # ------------------------------------------------------------------------------------------------ plots
     def show_series(self, series: Series) -> None:

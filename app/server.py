@@ -25,6 +25,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import tyro
@@ -45,6 +46,7 @@ from app.session import (
 )
 from pipeline.click import ClickConfig
 from pipeline.controller import StepRecord
+from pipeline.episode import list_episodes, read_episode, replay
 from pipeline.robot_interface import project
 from pipeline.segment import SegmentationError
 from sim import objects
@@ -82,6 +84,8 @@ class Args:
     prior: str = "heuristic"
     """The visual prior: "heuristic" (a drawer-like pull along the clicked front's normal) or "network" (the
     articulation-flow network, pipeline/weights/flow.pt)."""
+    runs_dir: Path = Path("runs")
+    """Every trial is recorded here as an episode file (pipeline.episode); the panel lists them."""
 
 
 class OperatorApp(Listener):
@@ -119,6 +123,7 @@ class OperatorApp(Listener):
                 break
         self.session = Session(session_config, [self])
         self.demo = AutoDemo(self.session)
+        self.refresh_episodes()
         self._pusher = threading.Thread(target=self._push_loop, name="ajar-pusher", daemon=True)
         self._pusher.start()
 
@@ -151,6 +156,7 @@ class OperatorApp(Listener):
 
     def on_trial_end(self, summary: TrialSummary) -> None:
         self._put("trial_end", summary)
+        self._put("episodes", True)
 
     def on_message(self, text: str, error: bool) -> None:
         self._put("message", (text, error))
@@ -222,6 +228,8 @@ class OperatorApp(Listener):
                 f"{100 * summary.opened_fraction:.0f} % of its range, {r.force_factors} force factors, "
                 f"{r.regrasps} re-grasps, max force {r.max_force:.1f} N"
             )
+        if "episodes" in pending:
+            self.refresh_episodes()
         if "message" in pending:
             text, error = pending["message"]
             panels.set_status(message=("error: " if error else "") + text)
@@ -293,11 +301,37 @@ class OperatorApp(Listener):
             else:
                 self.demo.stop()
 
+        @p.replay.on_click
+        def _(event) -> None:
+            path = p.episode_paths.get(p.episode_pick.value)
+            if path is None:
+                event.client.add_notification("Replay", "No episode chosen.", auto_close_seconds=3.0)
+                return
+            p.show_replay(f"replaying {path.name} ...")
+            threading.Thread(target=self.replay_episode, args=(path,), name="ajar-replay", daemon=True).start()
+
         @p.take.on_click
         def _(event) -> None:
             self._operator = event.client.client_id
             event.client.add_notification("Ajar", "You are the operator.", auto_close_seconds=3.0)
             self._show_role()
+
+    def refresh_episodes(self) -> None:
+        runs_dir = self.session.config.runs_dir
+        self.panels.show_episodes(list_episodes(runs_dir) if runs_dir is not None and runs_dir.exists() else [])
+
+    def replay_episode(self, path: Path) -> str:
+        """Re-run the estimator on a recorded episode; returns the verdict (also shown in the panel)."""
+        try:
+            report = replay(read_episode(path))
+        except (ValueError, KeyError, TypeError) as err:
+            text = f"cannot replay {path.name}: {err}"
+        else:
+            text = (f"{path.name}: {report.solves} estimates replayed, "
+                    + ("all reproduced" if report.reproduced else "NOT reproduced")
+                    + f" (largest twist difference {report.max_twist_difference:.2e})")  # fmt: skip
+        self.panels.show_replay(text)
+        return text
 
     def reset_to_panel(self):
         choice = self.panels.options[self.panels.scene.value]
@@ -372,7 +406,8 @@ def run_headless(args: Args) -> int:
         return 2
     scene = SceneChoice(args.object, args.seed, args.door if args.handle is None else args.handle)
     click = ClickConfig(prior=args.prior)
-    config = SessionConfig(scene=scene, real_time=False, stream_fps=args.stream_fps, click=click)
+    config = SessionConfig(scene=scene, real_time=False, stream_fps=args.stream_fps, click=click,
+                           runs_dir=args.runs_dir)  # fmt: skip
     if args.object != CABINET and args.object not in objects.FAMILIES:
         print(f"unknown --object {args.object!r}; known: {', '.join([CABINET, *sorted(objects.FAMILIES)])}",
               file=sys.stderr)  # fmt: skip
@@ -409,7 +444,9 @@ def main(args: Args) -> int:
         SessionConfig(
             scene=scene,
             stream_fps=args.stream_fps,
+            click=ClickConfig(prior=args.prior),
             controller=replace(SessionConfig().controller, hold_open=args.hold_open),
+            runs_dir=args.runs_dir,
         ),
     )
     if args.kiosk:

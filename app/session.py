@@ -21,6 +21,7 @@ import threading
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -32,7 +33,7 @@ from pipeline.segment import SegmentationError
 from sim import objects
 from sim.placement import reachable_placement
 from sim.segmentation import click_pixel, robot_mask
-from sim.trial import ScoredWorld, emulated_click, score
+from sim.trial import ScoredWorld, emulated_click, recorded_trial
 from sim.world import Q_READY, TOOL_OFFSET, WorldConfig
 
 log = logging.getLogger("ajar.session")
@@ -84,6 +85,8 @@ class SessionConfig:
     """[N] std of each wrist force component."""
     click: ClickConfig = ClickConfig()
     controller: ControllerConfig = ControllerConfig()
+    runs_dir: Path | None = Path("runs")
+    """Every trial is recorded here as an episode (pipeline.episode); None: not recorded."""
 
 
 @dataclass(frozen=True)
@@ -389,18 +392,32 @@ class Session:
         T_world_grasp = grasp_frame(clicked.grasp_world, approach_world=-clicked.normal_world)
         accepted = ClickAccepted(clicked, part_index, T_world_grasp)
         config = trial_config if trial_config is not None else self.config.controller
-        controller = OpeningController(world, world.kinematics, T_world_grasp, clicked.prior, config,
-                                       observer=lambda record: self._publish("on_estimate", record))  # fmt: skip
-        world.reset_scores()
-        self._controller = controller
-        command.future.set_result(accepted)
-        self._publish("on_click", accepted)
+
+        def start_trial(robot, recorder) -> OpeningController:
+            controller = OpeningController(robot, world.kinematics, T_world_grasp, clicked.prior, config,
+                                           observer=lambda record: self._publish("on_estimate", record),
+                                           recorder=recorder)  # fmt: skip
+            world.reset_scores()
+            self._controller = controller
+            command.future.set_result(accepted)
+            self._publish("on_click", accepted)
+            return controller
+
+        start = {"object": world.spec.name, "scene": self.scene, "pixel": [u, v], "index": part_index,
+                 "seed": self.scene.seed, "click_world": clicked.grasp_world, "T_world_grasp": T_world_grasp,
+                 "config": config, "click_config": self.config.click}  # fmt: skip
         try:
-            result = controller.run()
+            result, outcome = recorded_trial(world, part_index, self.scene.seed, self.config.runs_dir, start,
+                                             start_trial)  # fmt: skip
         finally:
             self._controller = None
             self._trial_ended_at = time.monotonic()
-        summary = self._summarise(world, result, part_index, time.monotonic() - started)
+        wall_s = time.monotonic() - started
+        if outcome is None:
+            summary = TrialSummary(result, None, "?", float("nan"), False, wall_s)
+        else:
+            summary = TrialSummary(result, part_index, outcome.part_name, outcome.opened_fraction, outcome.success,
+                                   wall_s)  # fmt: skip
         self.last_summary = summary
         self._trials += 1
         self._publish("on_trial_end", summary)
@@ -412,12 +429,6 @@ class Session:
         )
         if result.failure is not Failure.STOPPED:
             self._park()
-
-    def _summarise(self, world: ScoredWorld, result: TrialResult, index: int | None, wall_s: float) -> TrialSummary:
-        if index is None:
-            return TrialSummary(result, None, "?", float("nan"), False, wall_s)
-        outcome = score(world, index, self.scene.seed, result)
-        return TrialSummary(result, index, outcome.part_name, outcome.opened_fraction, outcome.success, wall_s)
 
     def _park(self) -> None:
         """Let go and bring the arm back to its parked posture (joint space; the sim ignores robot-object contact)."""

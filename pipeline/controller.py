@@ -46,7 +46,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline import screw
-from pipeline.estimator import ArticulationEstimate, ArticulationEstimator, EstimatorConfig
+from pipeline.episode import EstimatorJournal, Sink
+from pipeline.estimator import ArticulationEstimate, EstimatorConfig
 from pipeline.motion import (
     ArmKinematics,
     DifferentialIK,
@@ -236,7 +237,10 @@ class _StoppedError(Exception):
 class OpeningController:
     """Runs one trial on ``robot``. ``T_world_grasp`` (4, 4) is the grasp frame at the clicked handle (tool z along
     the approach); ``prior`` the vision's affordance prediction, or None for kinematics and force alone.
-    ``observer(record)`` is called after every estimate update."""
+    ``observer(record)`` is called after every estimate update. ``recorder(event, **fields)`` (an episode's
+    :meth:`pipeline.episode.EpisodeWriter.write`) gets every estimator input and solve, the state changes and the
+    result as they happen; hand it a :class:`pipeline.episode.RecordingRobot` as ``robot`` to record the robot's
+    measurements and commands too."""
 
     def __init__(
         self,
@@ -246,19 +250,22 @@ class OpeningController:
         prior: AffordancePrior | None,
         config: ControllerConfig | None = None,
         observer: Callable[[StepRecord], None] | None = None,
+        recorder: Sink | None = None,
     ) -> None:
         self.robot, self.kin = robot, kinematics
         self.T_world_grasp = screw.check_rigid_transform(T_world_grasp, "T_world_grasp")
         self.prior = prior
         self.config = config if config is not None else ControllerConfig()
         self.observer = observer
+        self.recorder = recorder
         self.ik = DifferentialIK(kinematics)
-        self.estimator: ArticulationEstimator | None = None
+        self.estimator: EstimatorJournal | None = None
         self.log: list[StepRecord] = []
+        self._now = 0.0
+        self._state = None
         self.state = TrialState.APPROACH
         self._force_factors = 0
         self._max_force = 0.0
-        self._now = 0.0
         self._stop_requested = False
         self._close_requested = False
         self._held = 0.0  # [s] robot time spent holding the part open (not counted toward the timeout)
@@ -267,6 +274,20 @@ class OpeningController:
         self._rotation = 0.0  # [rad] the held grasp's rotation about the joint axis from the first grasp
         self._regrasps = self._regrasps_total = 0
         self._moved = False  # the part has moved since the grasp
+
+    @property
+    def state(self) -> TrialState:
+        return self._state
+
+    @state.setter
+    def state(self, value: TrialState) -> None:
+        if value != self._state:
+            self._record("state", t=self._now, state=value)
+        self._state = value
+
+    def _record(self, event: str, **fields) -> None:
+        if self.recorder is not None:
+            self.recorder(event, **fields)
 
     def request_stop(self) -> None:
         """End the trial at the next control step, from any thread: the arm halts and holds where it is (keeping
@@ -280,6 +301,14 @@ class OpeningController:
 
     # ------------------------------------------------------------------------------------------------ run
     def run(self) -> TrialResult:
+        """Run the trial to its end (SUCCEEDED or FAILED) and return what happened."""
+        result = self._run()
+        self._record("result", t=self._now, state=result.state, reason=result.reason, failure=result.failure,
+                     force_factors=result.force_factors, max_force=result.max_force, duration=result.duration,
+                     time_to_open=result.time_to_open, opened_theta=result.opened_theta, regrasps=result.regrasps)
+        return result
+
+    def _run(self) -> TrialResult:
         c = self.config
         estimate, time_to_open, opened_theta = None, None, None
         try:
@@ -296,7 +325,7 @@ class OpeningController:
             # B is where the hand really is once it holds the handle: the kinematics are relative to it
             T_world_base = self.robot.read_T_world_ee()
             self._q_grasp = self._q_first_grasp = q_cmd.copy()
-            self.estimator = ArticulationEstimator(T_world_base, config=c.estimator)
+            self.estimator = EstimatorJournal(T_world_base, c.estimator, self._record, "trial")
             if self.prior is not None:
                 self.estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world)
             self.state = TrialState.PULL
@@ -569,14 +598,14 @@ class OpeningController:
     def _preview(self) -> None:
         """Before the arm moves: what vision alone predicts, solved at the planned grasp frame, for observers (the
         operator sees the predicted joint at once). The trial's own estimator starts at the real grasp pose."""
-        estimator = ArticulationEstimator(self.T_world_grasp, config=self.config.estimator)
+        estimator = EstimatorJournal(self.T_world_grasp, self.config.estimator, self._record, "preview")
         estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world)
         self._solve(0.0, estimator)
 
-    def _solve(self, force: float, estimator: ArticulationEstimator | None = None) -> ArticulationEstimate:
+    def _solve(self, force: float, estimator: EstimatorJournal | None = None) -> ArticulationEstimate:
         estimator = estimator if estimator is not None else self.estimator
         start = time.perf_counter()
-        estimate = estimator.solve()
+        estimate = estimator.solve(t=self._now)
         solve_ms = 1e3 * (time.perf_counter() - start)
         record = StepRecord(
             time=self._now,

@@ -9,13 +9,16 @@ The simulator's own mask is an ablation (TrialConfig.segmenter = "ground_truth")
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
 from pipeline import screw
 from pipeline.click import ClickConfig, interpret_click
 from pipeline.controller import ControllerConfig, OpeningController, StepRecord, TrialResult
+from pipeline.episode import EpisodeWriter, RecordingRobot, new_episode_path
 from pipeline.motion import ArmKinematics, grasp_frame
 from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
 from pipeline.robot_interface import backproject
@@ -46,6 +49,8 @@ class TrialConfig:
     """Which mask the prior is taken on: "geometric" (pipeline.segment, the default) or "ground_truth" (the
     simulator's, for ablations)."""
     controller: ControllerConfig = ControllerConfig()
+    runs_dir: Path | None = None
+    """Record the trial as an episode file here (pipeline.episode); None: not recorded."""
 
 
 @dataclass(frozen=True)
@@ -140,9 +145,39 @@ def run_trial(
     click = emulated_click(world, index, rng, config.click_margin)
     prior, normal = camera_prior(world, index, rng, click, config.prior_points, config.segmenter, config.prior)
     T_world_grasp = grasp_frame(click, approach_world=-normal)
-    controller = OpeningController(world, world.kinematics, T_world_grasp, prior, config.controller, observer)
-    result = controller.run()
-    return score(world, index, seed, result)
+    start = {"object": spec.name, "part": spec.parts[index].name, "index": index, "seed": seed, "click_world": click,
+             "T_world_grasp": T_world_grasp, "config": config, "stance": stance}  # fmt: skip
+    _, outcome = recorded_trial(world, index, seed, config.runs_dir, start, lambda robot, recorder: OpeningController(
+        robot, world.kinematics, T_world_grasp, prior, config.controller, observer, recorder))  # fmt: skip
+    return outcome
+
+
+def recorded_trial(
+    world: ScoredWorld, index: int | None, seed: int, runs_dir: Path | None, start: dict,
+    make_controller: Callable[..., OpeningController],
+) -> tuple[TrialResult, TrialOutcome | None]:  # fmt: skip
+    """Run the controller ``make_controller(robot, recorder)`` builds and score it on part ``index`` (None: a part
+    the world does not know, not scored); with ``runs_dir``, record it as an episode as it runs (``start``: what
+    was asked) and close the episode with the outcome -- or with the exception that ended it, raised on."""
+    if runs_dir is None:
+        result = make_controller(world, None).run()
+        return result, None if index is None else score(world, index, seed, result)
+    label = f"{world.spec.name}-{'x' if index is None else index}-seed{seed}"
+    with EpisodeWriter(new_episode_path(runs_dir, label), label=label, **start) as episode:
+        controller = make_controller(RecordingRobot(world, episode.write, sample_every=8), episode.write)
+        try:
+            result = controller.run()
+            outcome = None if index is None else score(world, index, seed, result)
+        except BaseException as err:
+            episode.write("end", success=False, reason=f"crash: {err!r}")
+            raise
+        end = {"t": result.duration, "success": False, "reason": result.reason,
+               "joint_type": result.estimate.joint_type if result.estimate else None}  # fmt: skip
+        if outcome is not None:
+            end.update(success=outcome.success, opened=outcome.opened_fraction, axis_error_deg=outcome.axis_error_deg,
+                       true_joint_type=outcome.true_joint_type)  # fmt: skip
+        episode.write("end", **end)
+    return result, outcome
 
 
 class ScoredWorld(World):

@@ -1,0 +1,391 @@
+"""Episodes: every trial recorded as it happens, and replayed.
+
+An episode is one JSON-Lines file under a runs directory: one event per line, written and flushed the moment it
+happens, so a process killed mid-trial (kill -9, a crash, a power cut after the OS wrote its cache) loses at most
+the event it was writing. A torn last line is skipped on reading. Events (``"event"`` names the kind, ``"wall"``
+is the wall-clock time [s since the epoch], ``"t"`` the robot time [s] since the trial started where known)::
+
+    start        what was asked: the scene, the click, the configuration (written by whoever runs the trial)
+    estimator    an estimator was made: its stream ("preview": vision alone at the planned grasp, "trial"),
+                 T_world_base (4, 4), EstimatorConfig
+    affordance   the vision prior it was given: points, flow, std (N, 3) [m], world frame
+    force        a force factor: force (3,) [N], contact point (3,) [m], one_sided
+    kinematic    a kinematic measurement: T_world_ee (4, 4) (in the first grasp frame, as the estimator gets it)
+    solve        a solve's result: twist (6,), covariance (6, 6), joint type, theta
+    rollback     the estimator was rebuilt from its inputs, keeping the first ``keep_kinematic`` measurements
+                 (the controller found the grasp had slipped: the measurements after the slip are not the part's)
+    sample       the robot, every few control periods: measured joints q (7,) [rad], commanded q_cmd (7,), the
+                 wrist wrench (6,), the hand position (3,) [m]
+    gripper      closed (held: bool) or opened
+    state        the controller's state changed
+    slip         the controller detected a slip (why, and where it re-grasps)
+    result       the controller's result: outcome, reason, failure, forces, times
+    end          the trial is over: the outcome as scored by whoever ran it
+
+:func:`replay` feeds an episode's estimator events into fresh estimators and compares every solve with the
+recorded one: the estimator is deterministic, so an episode reproduces its estimates to the last bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import math
+import os
+import re
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.estimator import ArticulationEstimate, ArticulationEstimator, EstimatorConfig
+from pipeline.robot_interface import RGBDFrame, RobotInterface
+
+EPISODE_SUFFIX = ".episode.jsonl"
+FORMAT = "ajar-episode/1"
+
+Sink = Callable[..., None]
+"""``sink(event: str, **fields)``: where recorded events go (an :meth:`EpisodeWriter.write`)."""
+
+
+def _jsonable(value):
+    """json.dumps' fallback: arrays as nested lists, numpy scalars as numbers, enums as their value."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, Path):
+        return str(value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    raise TypeError(f"cannot record a {type(value).__name__} in an episode")
+
+
+class EpisodeWriter:
+    """Appends events to one episode file, each flushed to the OS as it is written. Never overwrites a file."""
+
+    def __init__(self, path: Path, **start_fields) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "x", encoding="utf-8")  # noqa: SIM115 -- kept open for the trial's events
+        self.write("start", format=FORMAT, **start_fields)
+
+    def write(self, event: str, **fields) -> None:
+        """One event. NaN and infinite numbers are written as null (JSON has none)."""
+        if self._file.closed:
+            raise ValueError(f"episode {self.path} is closed; start a new one")
+        record = {"event": event, "wall": time.time(), **fields}
+        line = json.dumps(_finite(record), default=_jsonable, allow_nan=False)
+        self._file.write(line + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            os.fsync(self._file.fileno())
+            self._file.close()
+
+    def __enter__(self) -> EpisodeWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _finite(value):
+    """``value`` with non-finite floats (also inside arrays) replaced by None."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.isfinite(value).all():
+        return [_finite(v) for v in value.tolist()] if value.ndim else None
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def new_episode_path(runs_dir: Path, label: str) -> Path:
+    """A fresh file name under ``runs_dir``: the UTC start time, then ``label`` (letters, digits, -, _ kept)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + f"-{time.time_ns() % 1_000_000_000:09d}"
+    safe = re.sub(r"[^A-Za-z0-9_-]+", "-", label).strip("-")[:60] or "trial"
+    return Path(runs_dir) / f"{stamp}_{safe}{EPISODE_SUFFIX}"
+
+
+@dataclass(frozen=True)
+class Episode:
+    path: Path
+    events: list[dict]
+    torn: bool
+    """The last line was cut off mid-write (the process died while writing it); it is not in ``events``."""
+
+    @property
+    def start(self) -> dict:
+        return self.events[0]
+
+    @property
+    def end(self) -> dict | None:
+        """The closing event, or None for an episode that was interrupted."""
+        return self.events[-1] if self.events[-1]["event"] == "end" else None
+
+    def of(self, kind: str) -> list[dict]:
+        return [e for e in self.events if e["event"] == kind]
+
+
+def read_episode(path: Path) -> Episode:
+    """Read an episode file. Raises ValueError naming the file if it is not one (a torn last line is fine)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"cannot read episode {path}: {err}") from err
+    lines = text.split("\n")
+    events, torn = [], False
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            events.append(json.loads(line))
+        except json.JSONDecodeError as err:
+            if number >= len(lines) - 1 and not text.endswith("\n"):  # the last line, cut off mid-write
+                torn = True
+                continue
+            if not events:
+                raise ValueError(f"{path} is not an Ajar episode (its first line is not JSON)") from err
+            raise ValueError(f"{path} line {number} is not an episode event ({err}); the file is damaged") from err
+    if not events or events[0].get("event") != "start" or events[0].get("format") != FORMAT:
+        raise ValueError(f"{path} is not an Ajar episode (its first line must be a {FORMAT} start event)")
+    return Episode(path, events, torn)
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    """One line of an episode listing."""
+
+    path: Path
+    started: float
+    """[s since the epoch]"""
+    label: str
+    outcome: str
+    """"succeeded", "failed", or "interrupted" (no end event: the process stopped mid-trial)."""
+    reason: str
+    events: int
+
+
+def list_episodes(runs_dir: Path) -> list[EpisodeInfo]:
+    """The episodes under ``runs_dir``, newest first. A damaged file is listed as such, not skipped."""
+    infos = []
+    for path in Path(runs_dir).glob(f"*{EPISODE_SUFFIX}"):
+        try:
+            ep = read_episode(path)
+        except ValueError as err:
+            infos.append(EpisodeInfo(path, path.stat().st_mtime, path.name, "damaged", str(err), 0))
+            continue
+        end = ep.end
+        outcome = "interrupted" if end is None else ("succeeded" if end.get("success") else "failed")
+        reason = "" if end is None else str(end.get("reason", ""))
+        infos.append(EpisodeInfo(path, ep.start["wall"], str(ep.start.get("label", path.name)), outcome, reason,
+                                 len(ep.events)))  # fmt: skip
+    return sorted(infos, key=lambda i: i.started, reverse=True)
+
+
+# ------------------------------------------------------------------------------------------------ the estimator
+class EstimatorJournal:
+    """An :class:`ArticulationEstimator` whose every input and solve is kept (and sent to ``sink``), so that it can
+    be rebuilt without chosen measurements (:meth:`rollback`) and an episode replayed exactly. Same calls as the
+    estimator; ``stream`` names it in the episode."""
+
+    def __init__(
+        self, T_world_base: np.ndarray, config: EstimatorConfig | None = None, sink: Sink | None = None,
+        stream: str = "trial",
+    ) -> None:  # fmt: skip
+        self.config = config if config is not None else EstimatorConfig()
+        self.T_world_base = np.array(T_world_base, dtype=np.float64)
+        self.stream, self._sink = stream, sink
+        self._inputs: list[tuple[str, dict]] = []
+        self.estimator = ArticulationEstimator(self.T_world_base, config=self.config)
+        self._emit("estimator", T_world_base=self.T_world_base, config=self.config)
+
+    @property
+    def num_kinematic(self) -> int:
+        return self.estimator.num_kinematic
+
+    def add_affordance(self, points_world, flow_world, flow_std_world) -> None:
+        fields = {"points": np.asarray(points_world, float), "flow": np.asarray(flow_world, float),
+                  "std": np.asarray(flow_std_world, float)}  # fmt: skip
+        self.estimator.add_affordance(fields["points"], fields["flow"], fields["std"])
+        self._keep("affordance", fields)
+
+    def add_force(self, force_world, contact_point_world=None, one_sided: bool = False) -> None:
+        if contact_point_world is None:
+            raise ValueError("EstimatorJournal.add_force needs the contact point (it is recorded)")
+        fields = {"force": np.asarray(force_world, float), "contact": np.asarray(contact_point_world, float),
+                  "one_sided": bool(one_sided)}  # fmt: skip
+        self.estimator.add_force(fields["force"], fields["contact"], fields["one_sided"])
+        self._keep("force", fields)
+
+    def add_kinematic(self, T_world_ee) -> None:
+        fields = {"T_world_ee": np.asarray(T_world_ee, float)}
+        self.estimator.add_kinematic(fields["T_world_ee"])
+        self._keep("kinematic", fields)
+
+    def solve(self, t: float | None = None) -> ArticulationEstimate:
+        estimate = self.estimator.solve()
+        self._emit("solve", t=t, twist=estimate.twist, covariance=estimate.twist_covariance,
+                   joint_type=estimate.joint_type, theta=float(estimate.theta[-1]) if len(estimate.theta) else 0.0)
+        return estimate
+
+    def rollback(self, keep_kinematic: int, t: float | None = None) -> None:
+        """Rebuild the estimator from its inputs, keeping only the first ``keep_kinematic`` kinematic measurements
+        (vision and force factors all stay). Call solve() after."""
+        if not 0 <= keep_kinematic <= self.num_kinematic:
+            raise ValueError(f"keep_kinematic must be in 0..{self.num_kinematic}, got {keep_kinematic}")
+        self._emit("rollback", t=t, keep_kinematic=keep_kinematic)
+        kept, seen = [], 0
+        for kind, fields in self._inputs:
+            if kind == "kinematic":
+                seen += 1
+                if seen > keep_kinematic:
+                    continue
+            kept.append((kind, fields))
+        self._inputs = kept
+        self.estimator = ArticulationEstimator(self.T_world_base, config=self.config)
+        for kind, fields in kept:
+            _apply(self.estimator, kind, fields)
+
+    def _keep(self, kind: str, fields: dict) -> None:
+        self._inputs.append((kind, fields))
+        self._emit(kind, **fields)
+
+    def _emit(self, kind: str, **fields) -> None:
+        if self._sink is not None:
+            self._sink(kind, stream=self.stream, **fields)
+
+
+def _apply(estimator: ArticulationEstimator, kind: str, fields: dict) -> None:
+    if kind == "affordance":
+        estimator.add_affordance(fields["points"], fields["flow"], fields["std"])
+    elif kind == "force":
+        estimator.add_force(fields["force"], fields["contact"], fields["one_sided"])
+    elif kind == "kinematic":
+        estimator.add_kinematic(fields["T_world_ee"])
+    else:
+        raise ValueError(f"not an estimator input: {kind}")
+
+
+@dataclass(frozen=True)
+class ReplayReport:
+    solves: int
+    """Solves replayed (all streams)."""
+    max_twist_difference: float
+    """Largest |twist component| difference between a recorded and a replayed solve."""
+    max_covariance_difference: float
+    joint_types_agree: bool
+    replayed: list[ArticulationEstimate]
+    """The replayed estimates of the "trial" stream, in order."""
+
+    @property
+    def reproduced(self) -> bool:
+        """Every recorded estimate came back (to 1e-9)."""
+        return self.joint_types_agree and self.max_twist_difference <= 1e-9 and self.max_covariance_difference <= 1e-9
+
+
+def replay(episode: Episode | Path) -> ReplayReport:
+    """Re-run the estimator on a recorded episode's measurements and compare its estimates with the recorded ones."""
+    ep = episode if isinstance(episode, Episode) else read_episode(episode)
+    journals: dict[str, EstimatorJournal] = {}
+    solves, d_twist, d_cov, agree, replayed = 0, 0.0, 0.0, True, []
+    for event in ep.events:
+        kind, stream = event["event"], event.get("stream")
+        if kind == "estimator":
+            config = EstimatorConfig(**event["config"])
+            journals[stream] = EstimatorJournal(np.array(event["T_world_base"]), config, stream=stream)
+        elif kind in ("affordance", "force", "kinematic", "solve", "rollback"):
+            if stream not in journals:
+                raise ValueError(f"{ep.path}: a {kind} event of stream {stream!r} before its estimator event")
+            journal = journals[stream]
+            if kind == "affordance":
+                journal.add_affordance(np.array(event["points"]), np.array(event["flow"]), np.array(event["std"]))
+            elif kind == "force":
+                journal.add_force(np.array(event["force"]), np.array(event["contact"]), event["one_sided"])
+            elif kind == "kinematic":
+                journal.add_kinematic(np.array(event["T_world_ee"]))
+            elif kind == "rollback":
+                journal.rollback(event["keep_kinematic"])
+            else:
+                estimate = journal.solve()
+                solves += 1
+                d_twist = max(d_twist, float(np.abs(estimate.twist - np.array(event["twist"])).max()))
+                d_cov = max(d_cov, float(np.abs(estimate.twist_covariance - np.array(event["covariance"])).max()))
+                agree &= estimate.joint_type == event["joint_type"]
+                if stream == "trial":
+                    replayed.append(estimate)
+    return ReplayReport(solves, d_twist, d_cov, agree, replayed)
+
+
+# ------------------------------------------------------------------------------------------------ the robot
+class RecordingRobot(RobotInterface):
+    """Passes every call to ``robot`` and records what the controller measured and commanded: a ``sample`` event
+    every ``sample_every`` control periods (the latest readings), and every grasp and release. Takes no extra
+    sensor readings (a simulated sensor's noise draws stay as they were)."""
+
+    def __init__(self, robot: RobotInterface, sink: Sink, sample_every: int = 4, clock: Callable[[], float] | None = None):
+        if sample_every < 1:
+            raise ValueError(f"sample_every must be >= 1, got {sample_every}")
+        self.robot, self._sink, self.sample_every = robot, sink, sample_every
+        self._clock = clock
+        self._steps = 0
+        self._q = self._q_cmd = self._wrench = self._p = None
+
+    @property
+    def dt(self) -> float:
+        return self.robot.dt
+
+    def command_joints(self, q_target: np.ndarray, qd_target: np.ndarray | None = None) -> None:
+        self.robot.command_joints(q_target, qd_target)
+        self._q_cmd = np.asarray(q_target, dtype=np.float64)
+
+    def step(self) -> None:
+        self.robot.step()
+        self._steps += 1
+        if self._steps % self.sample_every == 0:
+            self._sink("sample", t=self._time(), q=self._q, q_cmd=self._q_cmd, wrench=self._wrench, p=self._p)
+
+    def read_joints(self) -> np.ndarray:
+        self._q = self.robot.read_joints()
+        return self._q
+
+    def read_T_world_ee(self) -> np.ndarray:
+        T = self.robot.read_T_world_ee()
+        self._p = T[:3, 3].copy()
+        return T
+
+    def read_wrench(self) -> np.ndarray:
+        self._wrench = self.robot.read_wrench()
+        return self._wrench
+
+    def read_camera(self) -> RGBDFrame:
+        return self.robot.read_camera()
+
+    def close_gripper(self) -> bool:
+        held = self.robot.close_gripper()
+        self._sink("gripper", t=self._time(), closed=True, held=bool(held))
+        return held
+
+    def open_gripper(self) -> None:
+        self.robot.open_gripper()
+        self._sink("gripper", t=self._time(), closed=False)
+
+    def _time(self) -> float:
+        return self._clock() if self._clock is not None else self._steps * self.robot.dt
+
+
+def iter_samples(episode: Episode) -> Iterator[dict]:
+    """The episode's robot samples, in order."""
+    return (e for e in episode.events if e["event"] == "sample")

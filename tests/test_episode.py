@@ -1,0 +1,142 @@
+"""Episodes (pipeline.episode): recorded as trials run, lost by no crash, replayed to the same estimates."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import screw
+from pipeline.episode import (
+    EpisodeWriter,
+    EstimatorJournal,
+    list_episodes,
+    new_episode_path,
+    read_episode,
+    replay,
+)
+from pipeline.estimator import ArticulationEstimator
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_events_round_trip_and_a_torn_last_line_is_skipped(tmp_path):
+    path = new_episode_path(tmp_path, "cabinet door/2 (test)")
+    assert path.name.endswith("_cabinet-door-2-test.episode.jsonl")
+    with EpisodeWriter(path, label="t") as episode:
+        episode.write("kinematic", T_world_ee=np.eye(4), value=np.float32(1.5))
+        episode.write("sample", wrench=np.array([np.nan, 1.0]), force=float("inf"))
+    ep = read_episode(path)
+    assert [e["event"] for e in ep.events] == ["start", "kinematic", "sample"] and not ep.torn
+    assert ep.events[1]["T_world_ee"] == np.eye(4).tolist() and ep.events[1]["value"] == 1.5
+    assert ep.events[2]["wrench"] == [None, 1.0] and ep.events[2]["force"] is None
+    assert ep.end is None  # no end event: interrupted
+    with open(path, "a") as f:
+        f.write('{"event": "sample", "q": [0.1, 0.')  # the process died mid-write
+    ep = read_episode(path)
+    assert ep.torn and len(ep.events) == 3
+    with pytest.raises(FileExistsError):  # never overwrites an episode
+        EpisodeWriter(path)
+
+
+def test_damaged_and_foreign_files_say_which_file(tmp_path):
+    damaged = tmp_path / "a.episode.jsonl"
+    with EpisodeWriter(damaged) as episode:
+        episode.write("x")
+    damaged.write_text(damaged.read_text().replace('"x"', "{{{") + '{"event": "end"}\n')
+    with pytest.raises(ValueError, match="a.episode.jsonl line 2"):
+        read_episode(damaged)
+    foreign = tmp_path / "b.episode.jsonl"
+    foreign.write_text('{"hello": 1}\n')
+    with pytest.raises(ValueError, match="b.episode.jsonl is not an Ajar episode"):
+        read_episode(foreign)
+    listed = {i.path.name: i.outcome for i in list_episodes(tmp_path)}
+    assert listed == {"a.episode.jsonl": "damaged", "b.episode.jsonl": "damaged"}
+
+
+def test_a_rollback_is_the_estimator_fed_only_what_it_kept():
+    """EstimatorJournal.rollback(k) == a fresh estimator given the same inputs without the measurements after k."""
+    rng = np.random.default_rng(0)
+    T_world_base = np.eye(4)
+    T_world_base[:3, 3] = [0.7, 0.1, 0.5]
+    xi = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    xi[:3] = -np.cross(xi[3:], [0.0, -0.3, 0.0])  # hinge 0.3 m to the side of the grasp
+    poses = [T_world_base @ screw.exp(xi, th) for th in np.linspace(0.01, 0.3, 12)]
+    events: list[tuple[str, dict]] = []
+    journal = EstimatorJournal(T_world_base, sink=lambda kind, **f: events.append((kind, f)))
+    for T in poses:
+        journal.add_kinematic(T @ screw.exp(rng.normal(0, 1e-4, 6), 1.0))
+    journal.add_kinematic(poses[-1] @ screw.exp(np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0]), 1.0))  # a slip
+    journal.rollback(12)
+    kept = journal.solve()
+    fresh = ArticulationEstimator(T_world_base)
+    for kind, fields in events[1:13]:
+        assert kind == "kinematic"
+        fresh.add_kinematic(fields["T_world_ee"])
+    expected = fresh.solve()
+    np.testing.assert_array_equal(kept.twist, expected.twist)
+    assert [k for k, _ in events].count("rollback") == 1
+    with pytest.raises(ValueError, match="keep_kinematic"):
+        journal.rollback(13)
+
+
+@pytest.mark.slow
+def test_a_recorded_trial_replays_to_the_same_estimates(tmp_path):
+    """The drawer of the cabinet, recorded: every estimate the controller made comes back from the episode's
+    measurements, the robot was sampled, and the episode closes with the scored outcome."""
+    from sim import objects
+    from sim.trial import TrialConfig, run_trial
+
+    outcome = run_trial(objects.ambiguous_cabinet(0.6, 0.6), 2, 0, TrialConfig(runs_dir=tmp_path))
+    (info,) = list_episodes(tmp_path)
+    assert info.outcome == ("succeeded" if outcome.success else "failed") and outcome.success
+    ep = read_episode(info.path)
+    assert ep.end["opened"] == pytest.approx(outcome.opened_fraction)
+    assert len(ep.of("kinematic")) == outcome.result.log[-1].kinematic_measurements
+    assert len(ep.of("sample")) > 100 and {e["state"] for e in ep.of("state")} >= {"approach", "pull", "close"}
+    report = replay(ep)
+    assert report.reproduced, report
+    trial_solves = [e for e in ep.of("solve") if e["stream"] == "trial"]
+    assert len(report.replayed) == len(trial_solves) == len([r for r in outcome.result.log]) - 1  # minus preview
+    np.testing.assert_array_equal(report.replayed[-1].twist, outcome.result.estimate.twist)
+
+
+@pytest.mark.slow
+def test_killing_the_process_mid_trial_loses_at_most_the_last_event(tmp_path):
+    """kill -9 while a trial is opening: the episode is still there, listed as interrupted, and what it recorded
+    replays to the estimates the controller had made."""
+    code = (
+        "from pathlib import Path; from sim import objects; from sim.trial import TrialConfig, run_trial; "
+        f"run_trial(objects.ambiguous_cabinet(0.6, 0.6), 0, 1, TrialConfig(runs_dir=Path({str(tmp_path)!r})))"
+    )
+    process = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            files = list(tmp_path.glob("*.episode.jsonl"))
+            if files and files[0].read_text().count('"event": "kinematic"') >= 30:
+                break
+            assert process.poll() is None, "the trial ended before it could be killed"
+            time.sleep(0.2)
+        else:
+            pytest.fail("the trial never reached 30 kinematic measurements")
+        os.kill(process.pid, signal.SIGKILL)
+        process.wait(10)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    (info,) = list_episodes(tmp_path)
+    assert info.outcome == "interrupted"
+    ep = read_episode(info.path)
+    assert len(ep.of("kinematic")) >= 30
+    report = replay(ep)
+    assert report.reproduced and report.solves >= 30
+    json.dumps(ep.start)  # the start event is plain JSON
