@@ -84,6 +84,8 @@ class Failure(enum.Enum):
     FORCE_LIMIT = "the wrist force reached the trip level below the configured maximum"
     TIMEOUT = "timeout"
     STOPPED = "stopped by the operator: the arm holds where it stopped"
+    SLIPPED = "the grasp kept slipping: the part needs more force than the grip holds"
+    SENSOR_LOST = "the joint readings stopped arriving"
 
 
 @dataclass(frozen=True)
@@ -165,9 +167,52 @@ class ControllerConfig:
     hold_open: bool = False
     """After opening, hold the part open until request_close() (the operator's Close) instead of closing at once
     (or releasing, without close_after_opening). The wait does not count toward the timeout."""
+    slip_min_force: float = 4.0
+    """[N] a slip is only looked for once the wrist force has reached this (below it a grip does not slip)."""
+    slip_window: float = 0.15
+    """[s] a slip: the wrist force falls, within this long, from its peak ..."""
+    slip_drop: float = 0.25
+    """... to below this fraction of it, while the hand is pulling (the fingers came off the handle)."""
+    slip_force_margin: float = 0.75
+    """After a slip at peak force F the pull stops advancing at this fraction of F (the grip's strength), or of the
+    force it stopped at before, if lower."""
+    slip_slow_down: float = 0.7
+    """... and goes this much slower (a part stopping dead at its limit overshoots the force less)."""
+    max_slips: int = 4
+    """Slips re-grasped before the trial fails with SLIPPED."""
+    slip_retreat: float = 0.04
+    """[m] after a slip the hand backs this far off the handle along its approach axis before taking hold again."""
+    probe_distance: float = 0.005
+    """[m] a suspected slip is probed by moving the commanded hand this far across the estimated motion and back
+    (a held part resists it: the arm's own stiffness at the hand gives several newtons) ..."""
+    probe_time: float = 0.1
+    """[s] ... over this long each way ..."""
+    probe_force: float = 2.0
+    """[N] ... and the hand counts as free when the part resisted the probe less than this."""
+    max_dropped_time: float = 0.25
+    """[s] joint readings missing this long in a row: the trial fails with SENSOR_LOST."""
     timeout: float = 90.0
     """[s] of robot time for the whole trial."""
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"ControllerConfig.{name} must be a finite number >= 0, got {value}")
+        if not 0 < self.pull_force < self.force_threshold < self.force_trip * self.max_force:
+            raise ValueError(
+                "ControllerConfig needs 0 < pull_force < force_threshold < force_trip * max_force, got "
+                f"{self.pull_force}, {self.force_threshold}, {self.force_trip} * {self.max_force}"
+            )
+        if not 0 < self.force_trip <= 1:
+            raise ValueError(f"ControllerConfig.force_trip must be in (0, 1], got {self.force_trip}")
+        for name in ("opening_speed", "closing_speed", "approach_time", "timeout", "measure_distance", "slip_window"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"ControllerConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not all(0 < v < 1 for v in (self.slip_drop, self.slip_force_margin, self.slip_slow_down)):
+            raise ValueError("ControllerConfig.slip_drop, slip_force_margin and slip_slow_down must be in (0, 1)")
 
 
 @dataclass(frozen=True)
@@ -220,6 +265,10 @@ class TrialResult:
     """[rad or m] configuration along the final estimate where opening ended."""
     regrasps: int = 0
     """Times the hand let go and took hold again (opening and closing together)."""
+    slips: int = 0
+    """Slips detected (each re-grasped, or the last one ended the trial)."""
+    dropped_readings: int = 0
+    """Joint readings that did not arrive (NaN) and were skipped."""
 
 
 class _TrialTimeoutError(Exception):
@@ -231,6 +280,10 @@ class _ForceLimitError(Exception):
 
 
 class _StoppedError(Exception):
+    pass
+
+
+class _SensorLostError(Exception):
     pass
 
 
@@ -274,6 +327,15 @@ class OpeningController:
         self._rotation = 0.0  # [rad] the held grasp's rotation about the joint axis from the first grasp
         self._regrasps = self._regrasps_total = 0
         self._moved = False  # the part has moved since the grasp
+        self._force_threshold, self._pull_force = self.config.force_threshold, self.config.pull_force  # lowered by slips
+        self._slips = 0
+        self._dropped = 0  # joint readings that did not arrive
+        self._last_joints: np.ndarray | None = None
+        self._last_pose: np.ndarray | None = None
+        self._measured: list[tuple[float, float, np.ndarray]] = []  # per kinematic measurement: (t, |F|, T_first)
+        self._slip_peak = self._slip_time = 0.0
+        self._slip_pose: np.ndarray | None = None  # where the last slip left the part (the first grasp frame)
+        self._slip_speed = 1.0  # the pull's speed, scaled down by each slip
 
     @property
     def state(self) -> TrialState:
@@ -314,7 +376,7 @@ class OpeningController:
         try:
             if self.prior is not None:
                 self._preview()
-            q_cmd = self.robot.read_joints()
+            q_cmd = self._read_joints()
             pre = pre_grasp_pose(self.T_world_grasp, c.approach_distance)
             posture = None if c.working_posture is None else np.asarray(c.working_posture, dtype=np.float64)
             q_cmd = move_to_pose(self.robot, self.ik, q_cmd, pre, c.approach_time, on_step=self._tick, q_start=posture)
@@ -323,7 +385,7 @@ class OpeningController:
             if not self.robot.close_gripper():
                 return self._finish(Failure.GRASP_FAILED)
             # B is where the hand really is once it holds the handle: the kinematics are relative to it
-            T_world_base = self.robot.read_T_world_ee()
+            T_world_base = self._read_pose()
             self._q_grasp = self._q_first_grasp = q_cmd.copy()
             self.estimator = EstimatorJournal(T_world_base, c.estimator, self._record, "trial")
             if self.prior is not None:
@@ -344,6 +406,14 @@ class OpeningController:
                 self._regrasps = 0
                 while True:
                     closed, q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing=True)
+                    if closed == "slip":
+                        recovered, q_cmd, estimate = self._recover_slip(q_cmd, T_world_base)
+                        if isinstance(recovered, Failure):
+                            self._relax()
+                            return self._finish(recovered, estimate, time_to_open, opened_theta)
+                        if recovered == "stopped":  # slipped twice at one place: it closes no further
+                            break
+                        continue
                     if closed != "workspace":
                         break
                     regrasped, q_cmd = self._regrasp(q_cmd, estimate, closing=True)
@@ -358,7 +428,7 @@ class OpeningController:
             self.state = TrialState.SUCCEEDED
             return TrialResult(
                 TrialState.SUCCEEDED, outcome, None, estimate, self.log, self._force_factors, self._max_force,
-                self._now, time_to_open, opened_theta, self._regrasps_total,
+                self._now, time_to_open, opened_theta, self._regrasps_total, self._slips, self._dropped,
             )  # fmt: skip
         except MotionError as err:
             self._relax()
@@ -369,8 +439,13 @@ class OpeningController:
         except _TrialTimeoutError:
             self._relax()
             return self._finish(Failure.TIMEOUT, estimate, time_to_open, opened_theta)
+        except _SensorLostError:
+            self._relax()
+            return self._finish(Failure.SENSOR_LOST, estimate, time_to_open, opened_theta)
         except _StoppedError:
-            self.robot.command_joints(self.robot.read_joints())  # halt here; the grasp (if any) holds
+            q = self._latest_joints()
+            if q is not None:
+                self.robot.command_joints(q)  # halt here; the grasp (if any) holds
             self.robot.step()
             return self._finish(Failure.STOPPED, estimate, time_to_open, opened_theta)
 
@@ -380,6 +455,13 @@ class OpeningController:
         c = self.config
         while True:
             outcome, q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing=False)
+            if outcome == "slip":
+                recovered, q_cmd, estimate = self._recover_slip(q_cmd, T_world_base)
+                if isinstance(recovered, Failure):
+                    return recovered, q_cmd, estimate
+                if recovered == "stopped" and self._moved:  # slipped twice at one place after moving: the limit
+                    return "limit (slipped there twice)", q_cmd, estimate
+                continue
             if outcome == "workspace":
                 regrasped, q_cmd = self._regrasp(q_cmd, estimate, closing=False)
                 if isinstance(regrasped, Failure):
@@ -402,7 +484,7 @@ class OpeningController:
         "closed", "close requested" (opening ended by request_close), or a Failure."""
         c, dt = self.config, self.robot.dt
         sign = -1.0 if closing else 1.0
-        speed = c.closing_speed if closing else c.opening_speed
+        speed = self._slip_speed * (c.closing_speed if closing else c.opening_speed)
         p_base = T_world_base[:3, 3]
         T_cmd = self.kin.T_world_ee(q_cmd)
         T_last_measured = self._T_world_first()
@@ -411,26 +493,53 @@ class OpeningController:
         forces: list[np.ndarray] = []
         speed_scale, pinned_for, pinned_force = 1.0, 0.0, 0.0
         window_resistance: list[float] = []
+        recent: list[tuple[float, float]] = []  # (robot time, |F|) over the last slip_window: the slip check
+        phase_start, dropped_for = self._now, 0.0
+        wrench = np.zeros(6)
         self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
             if self._close_requested and not closing:
                 return "close requested", q_cmd, estimate
-            wrench = self.robot.read_wrench()
+            reading = self.robot.read_wrench()
+            wrench = reading if np.all(np.isfinite(reading)) else wrench  # a lost reading: keep the last
             force = wrench[:3]
             force_norm = float(np.linalg.norm(force))
             self._max_force = max(self._max_force, force_norm)
             if force_norm > c.force_trip * c.max_force:  # trip early: the spike still rising must stay below max
                 raise _ForceLimitError()
-            T_now = self.robot.read_T_world_ee()
+            reading = self.robot.read_T_world_ee()
+            fresh = bool(np.all(np.isfinite(reading)))
+            if fresh:
+                T_now, dropped_for = reading, 0.0
+                self._last_pose = reading
+            else:  # the joint reading did not arrive: carry on from the last one, measure nothing from it
+                T_now, dropped_for = self._last_pose, dropped_for + dt
+                self._dropped += 1
+                if dropped_for > c.max_dropped_time:
+                    raise _SensorLostError()
+            # a slip? The force fell from its peak to a fraction of it within slip_window (after the phase's own
+            # start-up transient); then a probe across the estimated motion tells a free hand from a held part
+            if self._now - phase_start > c.slip_window:
+                recent = [(t, f) for t, f in recent if self._now - t <= c.slip_window] + [(self._now, force_norm)]
+                peak_t, peak = max(recent, key=lambda tf: tf[1])
+                if peak >= c.slip_min_force and all(f < c.slip_drop * peak for _, f in recent[-3:]):
+                    free, q_cmd = self._probe(q_cmd, T_cmd, estimate)
+                    if free:
+                        self._slip_peak, self._slip_time = peak, peak_t
+                        return "slip", q_cmd, estimate
+                    recent = []
+                    window_start, window_p = self._now, T_now[:3, 3].copy()
+                    continue
             p_now = T_now[:3, 3]
             T_first = T_now @ self._T_ee_first  # the first grasp frame, where the part has carried it
             p_first = T_first[:3, 3]
             # a kinematic measurement every measure_distance / measure_angle of motion, then re-solve
-            if moving:
+            if moving and fresh:
                 rotation = np.linalg.norm(pose_error(T_last_measured, T_first)[3:])
                 moved = np.linalg.norm(p_first - T_last_measured[:3, 3])
                 if moved >= c.measure_distance or rotation >= c.measure_angle:
                     self.estimator.add_kinematic(T_first)
+                    self._measured.append((self._now, force_norm, T_first))
                     T_last_measured = T_first
                     estimate = self._solve(force_norm)
             elif np.linalg.norm(p_first - p_base) > c.moved_distance:
@@ -449,13 +558,13 @@ class OpeningController:
                 return "closed", q_cmd, estimate
             # speed along the motion, regulated on the resistance; admittance across it and in rotation
             resistance = -float(force @ direction)
-            span = c.force_threshold - c.pull_force
-            s = speed_scale * speed * float(np.clip((c.force_threshold - resistance) / span, -1.0, 1.0))
             across = force + resistance * direction
+            span = self._force_threshold - self._pull_force
+            s = speed_scale * speed * float(np.clip((self._force_threshold - resistance) / span, -1.0, 1.0))
             v_cmd = s * direction + c.compliance * across
             omega_cmd = s / v_norm * sign * xi_world[3:] + c.rot_compliance * wrench[3:]
             # blocked (before motion) or at the limit (after): held near the threshold without progress
-            if resistance > c.blocked_fraction * c.force_threshold:
+            if resistance > c.blocked_fraction * self._force_threshold:
                 held_for += dt
                 forces.append(force)
             else:
@@ -469,7 +578,7 @@ class OpeningController:
                     if closing:
                         return "closed", q_cmd, estimate
                     # pulled against: the part's limit; without resistance: the arm cannot go on
-                    resisted = np.mean(window_resistance) >= c.pull_force
+                    resisted = np.mean(window_resistance) >= self._pull_force
                     return ("limit" if resisted else "workspace"), q_cmd, estimate
                 window_start, window_p, window_resistance = self._now, p_now.copy(), []
             window_resistance.append(resistance)
@@ -488,12 +597,106 @@ class OpeningController:
             pinned = np.any((q_cmd <= self.kin.lower + margin) | (q_cmd >= self.kin.upper - margin))
             pinned_for = pinned_for + dt if pinned else 0.0
             pinned_force = max(pinned_force, force_norm) if pinned else 0.0
-            if moving and pinned_for >= c.pinned_time and pinned_force > c.force_threshold:
+            if moving and pinned_for >= c.pinned_time and pinned_force > self._force_threshold:
                 return "workspace", q_cmd, estimate
             if np.linalg.norm(self.kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]) > c.max_tracking_error:
                 return "workspace", q_cmd, estimate
             self.robot.command_joints(q_cmd, q_dot)
             self._step()
+
+    def _recover_slip(self, q_cmd: np.ndarray, T_world_base: np.ndarray):
+        """The fingers came off the handle (:meth:`_admittance` returned "slip"). The kinematic measurements since
+        the force reached its pre-slip level are the hand sliding, not the part moving: the estimator is rebuilt
+        without them. The part is where the last measurement before them put it; the hand takes hold of the
+        handle there again, and from now on the pull stops advancing below the force the grip gave way at.
+        Returns (True; "stopped" when it slipped where the last slip left the part, which therefore goes no
+        further; or a Failure, q_cmd, estimate)."""
+        c = self.config
+        self._slips += 1
+        peak, t_peak = self._slip_peak, self._slip_time
+        keep = len(self._measured)
+        while keep > 0 and self._measured[keep - 1][0] > t_peak:  # after the fall: the hand came free
+            keep -= 1
+        while keep > 0 and self._measured[keep - 1][1] >= 0.8 * peak:  # at the peak: the fingers were sliding
+            keep -= 1
+        T_first_kept = self._measured[keep - 1][2] if keep > 0 else T_world_base
+        self._record("slip", t=self._now, peak_force=peak, dropped_measurements=len(self._measured) - keep,
+                     T_world_first=T_first_kept, slips=self._slips)  # fmt: skip
+        self.robot.open_gripper()  # whatever the fingers still touch, let go before moving
+        # slipping again where the last slip left the part: it stops there (its limit, or it is stuck)
+        again = self._slip_pose is not None and np.linalg.norm(T_first_kept[:3, 3] - self._slip_pose[:3, 3]) < 0.01
+        self._slip_pose = T_first_kept
+        if self._slips > c.max_slips and not again:
+            return Failure.SLIPPED, q_cmd, self._solve(peak)
+        self.estimator.rollback(keep, t=self._now)
+        del self._measured[keep:]
+        self._moved = keep > 0
+        estimate = self._solve(peak)
+        self._force_threshold = c.slip_force_margin * min(self._force_threshold, peak)
+        self._pull_force = min(self._pull_force, 0.5 * self._force_threshold)
+        self._slip_speed *= c.slip_slow_down
+        resumed, self.state = self.state, TrialState.REGRASP
+        T_now = self._read_pose()
+        T_target = T_first_kept @ screw.inverse_transform(self._T_ee_first)  # the held grasp, on the part as it is
+        # back off the handle and come in again along the approach axis; at the edge of the workspace (a drawer
+        # pulled out to its stop) the arm may manage neither way-point: then straight to the grasp
+        for waypoint in (pre_grasp_pose(T_now, c.slip_retreat), pre_grasp_pose(T_target, c.slip_retreat)):
+            try:
+                q_cmd = move_to_pose(self.robot, self.ik, q_cmd, waypoint, c.approach_time / 2, on_step=self._tick)
+            except MotionError:  # raised before the arm moves: it stays where it is
+                continue
+        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, T_target, c.approach_time, on_step=self._tick)
+        if not self.robot.close_gripper():
+            return Failure.REGRASP_FAILED, q_cmd, estimate
+        self._T_ee_first = screw.inverse_transform(self._read_pose()) @ T_first_kept
+        self._q_grasp = q_cmd.copy()
+        self._regrasps_total += 1
+        self.state = resumed
+        return ("stopped" if again else True), q_cmd, estimate
+
+    def _probe(self, q_cmd: np.ndarray, T_cmd: np.ndarray, estimate: ArticulationEstimate):
+        """Is the hand still holding the part? The articulation model says a held handle cannot move across the
+        estimated motion: move the commanded hand probe_distance across it (the most vertical such direction) and
+        back, and see whether the wrist feels the part resist. Returns (free: nothing resisted, q_cmd)."""
+        c, dt = self.config, self.robot.dt
+        p = T_cmd[:3, 3]
+        xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
+        motion = xi_world[:3] + np.cross(xi_world[3:], p)
+        motion = motion / max(np.linalg.norm(motion), 1e-9)
+        across = np.array([0.0, 0.0, 1.0]) - motion[2] * motion
+        if np.linalg.norm(across) < 0.3:  # a vertical motion: probe along the hand's approach axis instead
+            across = T_cmd[:3, 2] - (T_cmd[:3, 2] @ motion) * motion
+        across /= np.linalg.norm(across)
+        baseline = float(self._read_force() @ across)
+        n, hold = max(1, int(round(c.probe_time / dt))), max(1, int(round(0.05 / dt)))
+        # out over n steps, held for `hold` (the part's push back read there: the grip may give way meanwhile), back
+        ramp = [*(np.arange(1, n + 1) / n), *np.ones(hold), *(1.0 - np.arange(1, n + 1) / n)]
+        pushed_back = []
+        self.ik.start_motion(q_cmd)
+        for i, a in enumerate(ramp):
+            target = T_cmd.copy()
+            target[:3, 3] = p + a * c.probe_distance * across
+            q_dot, _ = self.ik.step(q_cmd, target)
+            q_cmd = q_cmd + q_dot * dt
+            self.robot.command_joints(q_cmd, q_dot)
+            self._step()
+            force = self._read_force()
+            if n <= i < n + hold:
+                pushed_back.append(baseline - float(force @ across))
+        resisted = float(np.mean(pushed_back))
+        free = resisted < c.probe_force
+        self._record("probe", t=self._now, resisted=resisted, free=free)
+        return free, q_cmd
+
+    def _read_force(self) -> np.ndarray:
+        """(3,) [N] the wrist force (zeros for a reading that did not arrive); trips the force limit like the pull."""
+        wrench = self.robot.read_wrench()
+        force = wrench[:3] if np.all(np.isfinite(wrench)) else np.zeros(3)
+        norm = float(np.linalg.norm(force))
+        self._max_force = max(self._max_force, norm)
+        if norm > self.config.force_trip * self.config.max_force:
+            raise _ForceLimitError()
+        return force
 
     def _regrasp(self, q_cmd: np.ndarray, estimate: ArticulationEstimate, closing: bool):
         """At the edge of the workspace on a revolute part: plan the grasp, turned about the estimated axis, from
@@ -507,15 +710,15 @@ class OpeningController:
         backed_off = 0.0
         for back_off in c.regrasp_back_off:
             if back_off > backed_off:  # at the very edge the hand may not even let go: bring the part back first
-                target = screw.exp(-xi_world, back_off - backed_off) @ self.robot.read_T_world_ee()
+                target = screw.exp(-xi_world, back_off - backed_off) @ self._read_pose()
                 q_cmd = self._return_to(q_cmd, target, duration=(back_off - backed_off) / 0.3)
                 backed_off = back_off
-            T_now = self.robot.read_T_world_ee()
+            T_now = self._read_pose()
             T_first = T_now @ self._T_ee_first
             theta_now = self._theta_along(estimate, T_first)
             to_go = theta_now if closing else self._range(estimate) - theta_now
             plan = plan_regrasp(
-                self._plan_ik, self.robot.read_joints(), T_now, xi_world, to_go, self._rotation, c.regrasp_rotations,
+                self._plan_ik, self._read_joints(), T_now, xi_world, to_go, self._rotation, c.regrasp_rotations,
                 speed=0.3, approach_distance=c.approach_distance, q_rests=(self._q_first_grasp,),
             )  # fmt: skip
             if plan is not None and plan.reach >= back_off + c.regrasp_min_gain:
@@ -534,7 +737,7 @@ class OpeningController:
         if not self.robot.close_gripper():
             return Failure.REGRASP_FAILED, q_cmd
         # the part kept still while the hand was off it: the first grasp frame is where it was before letting go
-        self._T_ee_first = screw.inverse_transform(self.robot.read_T_world_ee()) @ T_first
+        self._T_ee_first = screw.inverse_transform(self._read_pose()) @ T_first
         self._rotation, self._q_grasp = plan.rotation, q_cmd.copy()
         self._regrasps += 1
         self._regrasps_total += 1
@@ -550,9 +753,39 @@ class OpeningController:
             self._held += self.robot.dt
         self.state = resumed
 
+    def _read_joints(self) -> np.ndarray:
+        """(7,) [rad] a joint reading; one that did not arrive (NaN) is waited for, a control period at a time,
+        for up to max_dropped_time (then the trial fails with SENSOR_LOST)."""
+        return self._read(self.robot.read_joints, "_last_joints")
+
+    def _read_pose(self) -> np.ndarray:
+        """(4, 4) the hand pose from a joint reading, waited for like :meth:`_read_joints`."""
+        return self._read(self.robot.read_T_world_ee, "_last_pose")
+
+    def _read(self, read: Callable[[], np.ndarray], last: str) -> np.ndarray:
+        waited = 0.0
+        while True:
+            value = read()
+            if np.all(np.isfinite(value)):
+                setattr(self, last, value)
+                return value
+            self._dropped += 1
+            if waited >= self.config.max_dropped_time:
+                raise _SensorLostError()
+            self._step()
+            waited += self.robot.dt
+
+    def _latest_joints(self) -> np.ndarray | None:
+        """(7,) [rad] the latest joint reading that arrived, without waiting (to halt the arm where it is); None if
+        none ever did."""
+        q = self.robot.read_joints()
+        if np.all(np.isfinite(q)):
+            self._last_joints = q
+        return self._last_joints
+
     def _T_world_first(self) -> np.ndarray:
         """(4, 4) where the first grasp frame is now: the hand pose mapped through the re-grasps' offset."""
-        return self.robot.read_T_world_ee() @ self._T_ee_first
+        return self._read_pose() @ self._T_ee_first
 
     def _return_to(self, q_cmd: np.ndarray, T_world_target: np.ndarray, duration: float = 0.4) -> np.ndarray:
         """Bring the commanded hand back to a pose (the grasp pose after a blocked pull) and let it settle."""
@@ -572,7 +805,7 @@ class OpeningController:
     def _retreat(self, q_cmd: np.ndarray) -> str:
         """Back the open hand away along its approach axis; the part is already released, so a retreat the arm
         cannot make ends the trial where it is instead of failing it. Returns a note for the outcome."""
-        T_now = self.robot.read_T_world_ee()
+        T_now = self._read_pose()
         try:
             move_to_pose(self.robot, self.ik, q_cmd, pre_grasp_pose(T_now, self.config.approach_distance), 0.5, 0.2)
         except MotionError as err:
@@ -581,7 +814,9 @@ class OpeningController:
 
     def _relax(self) -> None:
         """Hold the arm where it is (no force builds up) and let go."""
-        self.robot.command_joints(self.robot.read_joints())
+        q = self._latest_joints()
+        if q is not None:
+            self.robot.command_joints(q)
         self.robot.open_gripper()
         self.robot.step()
 
@@ -644,5 +879,5 @@ class OpeningController:
         reason = failure.value + (f": {detail}" if detail else "")
         return TrialResult(
             TrialState.FAILED, reason, failure, estimate, self.log, self._force_factors, self._max_force, self._now,
-            time_to_open, opened_theta, self._regrasps_total,
+            time_to_open, opened_theta, self._regrasps_total, self._slips, self._dropped,
         )  # fmt: skip

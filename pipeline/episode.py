@@ -237,27 +237,33 @@ class EstimatorJournal:
 
     def solve(self, t: float | None = None) -> ArticulationEstimate:
         estimate = self.estimator.solve()
+        self._inputs.append(("solve", {}))
         self._emit("solve", t=t, twist=estimate.twist, covariance=estimate.twist_covariance,
                    joint_type=estimate.joint_type, theta=float(estimate.theta[-1]) if len(estimate.theta) else 0.0)
         return estimate
 
     def rollback(self, keep_kinematic: int, t: float | None = None) -> None:
-        """Rebuild the estimator from its inputs, keeping only the first ``keep_kinematic`` kinematic measurements
-        (vision and force factors all stay). Call solve() after."""
+        """Take the estimator back to where it was before its kinematic measurements after the first
+        ``keep_kinematic``: its inputs and solves up to then are run again in order (the estimator is
+        deterministic, so it is the very estimator it was then, incremental history and all -- a fresh batch solve
+        could, say, settle a slide's sign the other way), and the vision and force factors that came later are
+        added on. Call solve() after."""
         if not 0 <= keep_kinematic <= self.num_kinematic:
             raise ValueError(f"keep_kinematic must be in 0..{self.num_kinematic}, got {keep_kinematic}")
         self._emit("rollback", t=t, keep_kinematic=keep_kinematic)
         kept, seen = [], 0
+        self.estimator = ArticulationEstimator(self.T_world_base, config=self.config)
         for kind, fields in self._inputs:
             if kind == "kinematic":
                 seen += 1
-                if seen > keep_kinematic:
-                    continue
+            if seen > keep_kinematic and kind in ("kinematic", "solve"):
+                continue  # after the kept measurements: only the vision and force factors are taken on
             kept.append((kind, fields))
+            if kind == "solve":
+                self.estimator.solve()
+            else:
+                _apply(self.estimator, kind, fields)
         self._inputs = kept
-        self.estimator = ArticulationEstimator(self.T_world_base, config=self.config)
-        for kind, fields in kept:
-            _apply(self.estimator, kind, fields)
 
     def _keep(self, kind: str, fields: dict) -> None:
         self._inputs.append((kind, fields))

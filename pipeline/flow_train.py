@@ -36,9 +36,11 @@ class Args:
     out: Path = WEIGHTS
     results: Path = RESULTS
     """Where the loss curves (flow_training.png) and their numbers (flow_training.json) go."""
-    minutes: float = 45.0
+    minutes: float = 120.0
     """[min] wall-clock training budget (the run stops at the first of this and max_steps)."""
-    max_steps: int = 100_000
+    max_steps: int = 15_000
+    """Training steps (the learning rate anneals over them): about 45 min on this 2-core CPU, so the run is the
+    same whatever else the machine does."""
     batch: int = 16
     lr: float = 1e-3
     rotate_deg: float = 30.0
@@ -122,8 +124,8 @@ def main(args: Args) -> dict:
             x, flow = augment(centred(train["points"][index], train["mask"][index]), train["flow"][index], rng,
                               args.rotate_deg, args.jitter)  # fmt: skip
             x, target = torch.from_numpy(x).to(device), torch.from_numpy(flow).to(device)
-            # cosine-annealed learning rate over the time budget
-            fraction = min(1.0, (time.monotonic() - start) / budget)
+            # cosine-annealed learning rate over the run: max_steps, or the time budget if that ends it first
+            fraction = min(1.0, max(step / args.max_steps, (time.monotonic() - start) / budget))
             for group in optimiser.param_groups:
                 group["lr"] = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * fraction)))
             predicted, log_std = model(x)

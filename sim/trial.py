@@ -23,6 +23,7 @@ from pipeline.motion import ArmKinematics, grasp_frame
 from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
 from pipeline.robot_interface import backproject
 from sim import objects
+from sim.faults import FaultConfig
 from sim.placement import Placement, reachable_placement
 from sim.segmentation import click_pixel, part_mask, robot_mask
 from sim.world import TOOL_OFFSET, World, WorldConfig
@@ -51,6 +52,8 @@ class TrialConfig:
     controller: ControllerConfig = ControllerConfig()
     runs_dir: Path | None = None
     """Record the trial as an episode file here (pipeline.episode); None: not recorded."""
+    faults: FaultConfig = FaultConfig()
+    """Faults the world injects (sim.faults)."""
 
 
 @dataclass(frozen=True)
@@ -135,7 +138,8 @@ def run_trial(
     if not 0 <= index < len(spec.parts):
         raise ValueError(f"{spec.name} has parts 0..{len(spec.parts) - 1}, not {index}")
     rng = np.random.default_rng(seed)
-    world_config = WorldConfig(encoder_noise=config.encoder_noise, wrench_noise=config.wrench_noise, seed=seed)
+    world_config = WorldConfig(encoder_noise=config.encoder_noise, wrench_noise=config.wrench_noise, seed=seed,
+                               faults=config.faults)  # fmt: skip
     place = config.place_robot if config.place_robot is not None else spec.name != "ambiguous cabinet"
     if place or stance is not None:
         if stance is None:

@@ -23,6 +23,7 @@ from pipeline import screw
 from pipeline.motion import ArmKinematics, default_iiwa_urdf
 from pipeline.robot_interface import RGBDFrame, RobotInterface
 from sim import objects
+from sim.faults import FaultConfig, FaultState
 
 TOOL_OFFSET = np.eye(4)
 TOOL_OFFSET[2, 3] = 0.126  # [m] the grasp point beyond link 7's frame: flange + a simple two-finger gripper
@@ -83,8 +84,10 @@ class WorldConfig:
     T_world_object: np.ndarray = field(default_factory=_default_T_world_object)
     """(4, 4) pose of the object's frame O (sim.objects) in the world."""
     camera: CameraConfig = field(default_factory=CameraConfig)
+    faults: FaultConfig = FaultConfig()
+    """Injected faults (sim.faults): slip, noise bursts, dropped readings, a locked or part-way part."""
     seed: int = 0
-    """Seed of the sensor noise."""
+    """Seed of the sensor noise (and of the faults' timing)."""
 
 
 def _use_lavapipe_if_no_icd_chosen() -> None:
@@ -140,6 +143,11 @@ class World(RobotInterface):
 
         self.built = objects.build(self.scene, self.spec, c.T_world_object)
         self.object, self.part_links = self.built
+        self.faults = FaultState(c.faults, self.rng)
+        for i, (joint, part) in enumerate(zip(self.object.get_active_joints(), self.spec.parts, strict=True)):
+            limit = self.faults.joint_limit(i, part.limits[1])
+            if limit != part.limits[1]:  # a locked part, or one that opens part way
+                joint.set_limit(np.array([[part.limits[0], max(limit, part.limits[0] + 1e-6)]]))
         for link in [*self.robot.get_links(), *self.object.get_links()]:
             for shape in link.get_collision_shapes():
                 groups = shape.get_collision_groups()
@@ -180,11 +188,36 @@ class World(RobotInterface):
         self.robot.set_qf(self.robot.compute_passive_force(gravity=True, coriolis_and_centrifugal=True))
         self.scene.step()
         self.time += self.config.dt
+        self.faults.step(self.config.dt)
+        if self._grasp is not None and self.config.faults.grasp_hold_force is not None:
+            self._slip()
+
+    def _slip(self) -> None:
+        """The grip holds up to grasp_hold_force: a harder pull slides the fingers along the handle (the anchor
+        moves toward the hand), and fingers that slid slip_release off it have let go."""
+        drive, index, T_part_tool = self._grasp
+        T_world_part = _matrix(self.part_links[index].get_entity_pose())
+        anchor = (T_world_part @ T_part_tool)[:3, 3]
+        tool = self.T_world_ee_true()[:3, 3]
+        kept = self.faults.slide(anchor - tool, self.config.grasp_stiffness)
+        if kept is None:
+            return
+        if self.faults.lost_hold():
+            self.open_gripper()
+            self.faults.slips += 1
+            return
+        T_part_tool = T_part_tool.copy()
+        T_part_tool[:3, 3] = (screw.inverse_transform(T_world_part) @ np.r_[tool + kept, 1.0])[:3]
+        drive.set_pose_in_child(objects._sapien_pose(T_part_tool))
+        self._grasp = (drive, index, T_part_tool)
 
     def read_joints(self) -> np.ndarray:
         q = np.asarray(self.robot.get_qpos(), dtype=np.float64)
-        if self.config.encoder_noise > 0:
-            q = q + self.rng.normal(0.0, self.config.encoder_noise, q.shape)
+        if self.faults.drop():
+            return np.full_like(q, np.nan)
+        noise = self.faults.noise(self.config.encoder_noise, 1e-4)
+        if noise > 0:
+            q = q + self.rng.normal(0.0, noise, q.shape)
         return q
 
     def read_T_world_ee(self) -> np.ndarray:
@@ -204,8 +237,9 @@ class World(RobotInterface):
             R_err = np.eye(4)
             R_err[:3, :3] = T_anchor[:3, :3] @ T_tool[:3, :3].T
             wrench[3:] = c.grasp_rot_stiffness * screw.log(R_err)[3:]
-        if self.config.wrench_noise > 0:
-            wrench = wrench + self.rng.normal(0.0, self.config.wrench_noise, 6)
+        noise = self.faults.noise(self.config.wrench_noise, 0.1)
+        if noise > 0:
+            wrench = wrench + self.rng.normal(0.0, noise, 6)
         return wrench
 
     def read_camera(self, segmentation: bool = True, scale: float = 1.0) -> RGBDFrame:
@@ -262,6 +296,7 @@ class World(RobotInterface):
     def close_gripper(self) -> bool:
         if self._grasp is not None:
             return True
+        self.faults.slipped = 0.0  # a fresh grip
         T_tool = self.T_world_ee_true()
         distances = [self.distance_to_handle(i, T_tool[:3, 3]) for i in range(len(self.spec.parts))]
         index = int(np.argmin(distances))
