@@ -86,6 +86,28 @@ class Args:
     articulation-flow network, pipeline/weights/flow.pt)."""
     runs_dir: Path = Path("runs")
     """Every trial is recorded here as an episode file (pipeline.episode); the panel lists them."""
+    weights: Path | None = None
+    """The flow network's weights for --prior network (default: the committed pipeline/weights/flow.pt)."""
+
+
+def session_config(args: Args, **overrides) -> SessionConfig:
+    """The session the arguments ask for. Raises ValueError saying which argument is wrong."""
+    if args.object != CABINET and args.object not in objects.FAMILIES:
+        raise ValueError(f"unknown --object {args.object!r}; known: {', '.join([CABINET, *sorted(objects.FAMILIES)])}")
+    if args.object == CABINET and not 0 <= args.door < 4:
+        raise ValueError(f"--door must be 0..3 for the cabinet, got {args.door}")
+    if args.prior == "network":  # a missing or damaged weights file is said at once, not at the first click
+        from pipeline.flow import WEIGHTS, load_weights
+
+        load_weights(args.weights if args.weights is not None else WEIGHTS)
+    return SessionConfig(
+        scene=SceneChoice(args.object, args.seed, args.door),
+        stream_fps=args.stream_fps,
+        click=ClickConfig(prior=args.prior, weights=args.weights),
+        controller=replace(SessionConfig().controller, hold_open=args.hold_open),
+        runs_dir=args.runs_dir,
+        **overrides,
+    )
 
 
 class OperatorApp(Listener):
@@ -404,13 +426,11 @@ def run_headless(args: Args) -> int:
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
-    scene = SceneChoice(args.object, args.seed, args.door if args.handle is None else args.handle)
-    click = ClickConfig(prior=args.prior)
-    config = SessionConfig(scene=scene, real_time=False, stream_fps=args.stream_fps, click=click,
-                           runs_dir=args.runs_dir)  # fmt: skip
-    if args.object != CABINET and args.object not in objects.FAMILIES:
-        print(f"unknown --object {args.object!r}; known: {', '.join([CABINET, *sorted(objects.FAMILIES)])}",
-              file=sys.stderr)  # fmt: skip
+    try:
+        door = args.door if args.handle is None else args.handle
+        config = session_config(replace(args, door=door if args.object == CABINET else args.door), real_time=False)
+    except ValueError as err:
+        print(err, file=sys.stderr)
         return 2
     try:
         with Session(config) as session:
@@ -436,19 +456,14 @@ def main(args: Args) -> int:
         return run_headless(args)
     import viser
 
-    scene = SceneChoice(args.object, args.seed, args.door)
+    try:
+        config = session_config(args)
+    except ValueError as err:
+        print(err, file=sys.stderr)
+        return 2
     server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
     server.gui.configure_theme(titlebar_content=None, control_width="large")
-    app = OperatorApp(
-        server,
-        SessionConfig(
-            scene=scene,
-            stream_fps=args.stream_fps,
-            click=ClickConfig(prior=args.prior),
-            controller=replace(SessionConfig().controller, hold_open=args.hold_open),
-            runs_dir=args.runs_dir,
-        ),
-    )
+    app = OperatorApp(server, config)
     if args.kiosk:
         app.panels.auto.value = True
         app.demo.start()

@@ -88,6 +88,15 @@ class SessionConfig:
     runs_dir: Path | None = Path("runs")
     """Every trial is recorded here as an episode (pipeline.episode); None: not recorded."""
 
+    def __post_init__(self) -> None:
+        checks = {"stream_fps": self.stream_fps > 0, "stream_scale": 0 < self.stream_scale <= 1,
+                  "depth_period": self.depth_period > 0, "park_time": self.park_time > 0,
+                  "encoder_noise": self.encoder_noise >= 0, "wrench_noise": self.wrench_noise >= 0}  # fmt: skip
+        for name, ok in checks.items():
+            value = getattr(self, name)
+            if not (ok and math.isfinite(value)):
+                raise ValueError(f"SessionConfig.{name} = {value} is out of range (see its docstring)")
+
 
 @dataclass(frozen=True)
 class Snapshot:

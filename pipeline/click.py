@@ -10,6 +10,7 @@ operator pointing at a door means "open this". Frames: world = robot base; pixel
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -33,6 +34,18 @@ class ClickConfig:
     prior: str = "heuristic"
     """"heuristic" (the drawer-like pull along the front's normal) or "network" (pipeline.flow's prediction on the
     scene around the part, with its learned std)."""
+    weights: Path | None = None
+    """The flow network's weights file for the "network" prior (None: the committed pipeline/weights/flow.pt)."""
+
+    def __post_init__(self) -> None:
+        if self.prior not in ("heuristic", "network"):
+            raise ValueError(f"ClickConfig.prior must be 'heuristic' or 'network', got {self.prior!r}")
+        if self.prior_points < 1:
+            raise ValueError(f"ClickConfig.prior_points must be >= 1, got {self.prior_points}")
+        for name in ("handle_proud", "max_handle_distance"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"ClickConfig.{name} must be a positive number [m], got {value}")
 
 
 @dataclass(frozen=True)
@@ -102,7 +115,8 @@ def interpret_click(
     if config.prior == "network":
         from pipeline.flow import FlowPredictor, scene_points
 
-        predictor = predictor if predictor is not None else FlowPredictor()
+        if predictor is None:
+            predictor = FlowPredictor() if config.weights is None else FlowPredictor(config.weights)
         seen = frame.depth > 0 if exclude is None else (frame.depth > 0) & ~exclude
         cloud = backproject(frame, seen)
         cut, on_part = scene_points(cloud, mask[seen], rng)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+import logging
 import math
 import os
 import re
@@ -44,6 +45,7 @@ import numpy as np
 from pipeline.estimator import ArticulationEstimate, ArticulationEstimator, EstimatorConfig
 from pipeline.robot_interface import RGBDFrame, RobotInterface
 
+log = logging.getLogger("ajar.episode")
 EPISODE_SUFFIX = ".episode.jsonl"
 FORMAT = "ajar-episode/1"
 
@@ -74,6 +76,7 @@ class EpisodeWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "x", encoding="utf-8")  # noqa: SIM115 -- kept open for the trial's events
         self.write("start", format=FORMAT, **start_fields)
+        log.info("recording episode %s", self.path)
 
     def write(self, event: str, **fields) -> None:
         """One event. NaN and infinite numbers are written as null (JSON has none)."""

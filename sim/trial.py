@@ -55,6 +55,14 @@ class TrialConfig:
     faults: FaultConfig = FaultConfig()
     """Faults the world injects (sim.faults)."""
 
+    def __post_init__(self) -> None:
+        if self.prior not in ("heuristic", "network"):
+            raise ValueError(f"TrialConfig.prior must be 'heuristic' or 'network', got {self.prior!r}")
+        if self.segmenter not in ("geometric", "ground_truth"):
+            raise ValueError(f"TrialConfig.segmenter must be 'geometric' or 'ground_truth', got {self.segmenter!r}")
+        if not (self.encoder_noise >= 0 and self.wrench_noise >= 0 and self.prior_points >= 1):
+            raise ValueError("TrialConfig: the noise levels must be >= 0 and prior_points >= 1")
+
 
 @dataclass(frozen=True)
 class TrialOutcome:

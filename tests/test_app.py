@@ -13,6 +13,7 @@ from app.browser import free_port
 from app.scene_view import axis_lines, image_click_to_pixel, nearest_point_on_ray, uncertainty_colours
 from app.server import Args, run_headless
 from app.session import BusyError, SceneChoice, Session, SessionConfig
+from pipeline.click import ClickConfig
 from pipeline import screw
 from pipeline.controller import ControllerConfig, Failure, StepRecord, TrialState
 from pipeline.segment import SegmentationError
@@ -189,8 +190,65 @@ def test_the_headless_scripted_click_opens_each_cabinet_door(door, capsys):
     assert "success: True" in out
 
 
-def test_headless_arguments_are_checked(capsys):
+def test_headless_arguments_are_checked(capsys, tmp_path):
     assert run_headless(Args(headless=True)) == 2
     assert run_headless(Args(headless=True, click="12;30")) == 2
     assert run_headless(Args(headless=True, click="1,2", object="spaceship")) == 2
     assert "unknown --object" in capsys.readouterr().err
+    assert run_headless(Args(headless=True, handle=1, stream_fps=0.0)) == 2
+    assert "stream_fps" in capsys.readouterr().err
+    damaged = tmp_path / "flow.pt"
+    damaged.write_bytes(b"not a weights file")
+    assert run_headless(Args(headless=True, handle=1, prior="network", weights=damaged)) == 2
+    assert str(damaged) in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_damaged_weights_file_refuses_the_click_and_the_session_serves_on(tmp_path):
+    """A trial is recorded; then the weights file is damaged: the network-prior click is refused naming the file,
+    no episode is begun, the recorded one is untouched, and the session still loads scenes."""
+    from pipeline.episode import list_episodes, read_episode
+
+    runs = tmp_path / "runs"
+    config = SessionConfig(real_time=False, runs_dir=runs)
+    with Session(config) as s:
+        assert s.wait_idle(60)
+        assert s.run_click(handle=2).success
+    (recorded,) = list_episodes(runs)
+    before = recorded.path.read_bytes()
+    damaged = tmp_path / "flow.pt"
+    damaged.write_bytes(b"\x80\x04 truncated")
+    with Session(replace(config, click=ClickConfig(prior="network", weights=damaged))) as s:
+        assert s.wait_idle(60)
+        with pytest.raises(ValueError, match="flow.pt"):
+            s.click_handle(2).result(timeout=60)
+        assert s.wait_idle(30) and s.state == "idle"
+        assert s.reset(SceneChoice("cabinet", 0, 1)).result(timeout=60) == SceneChoice("cabinet", 0, 1)
+    assert [i.path for i in list_episodes(runs)] == [recorded.path]
+    assert recorded.path.read_bytes() == before and read_episode(recorded.path).end["success"]
+
+
+@pytest.mark.slow
+def test_nan_depth_is_a_hole_not_a_crash():
+    """A depth image with NaN in a tenth of its pixels and all over door 3's handle: a click on that handle is
+    refused with a reason, a click on door 2's handle still selects a part and builds a prior."""
+    from pipeline.click import interpret_click
+    from sim import objects
+    from sim.segmentation import click_pixel, robot_mask
+    from sim.trial import emulated_click
+    from sim.world import World
+
+    world = World(objects.ambiguous_cabinet(0.6, 0.6))
+    rng = np.random.default_rng(0)
+    frame = world.read_camera()
+    depth = frame.depth.copy()
+    depth[rng.uniform(size=depth.shape) < 0.1] = np.nan
+    u3, v3 = click_pixel(frame, emulated_click(world, 3, rng))
+    depth[int(v3) - 25 : int(v3) + 25, int(u3) - 25 : int(u3) + 25] = np.nan
+    holed = replace(frame, depth=depth)
+    with pytest.raises(SegmentationError):
+        interpret_click(holed, (u3, v3), rng, exclude=robot_mask(world, frame))
+    clicked = interpret_click(holed, click_pixel(frame, emulated_click(world, 2, rng)), rng,
+                              exclude=robot_mask(world, frame))  # fmt: skip
+    assert np.all(np.isfinite(clicked.points_world)) and len(clicked.prior.points_world) > 50
+    assert np.all(np.isfinite(clicked.prior.flow_world))

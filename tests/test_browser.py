@@ -19,7 +19,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.browser]
 
 
 @pytest.fixture(scope="module")
-def app():
+def app(tmp_path_factory):
     from app.browser import CHROMIUM
 
     if not Path(CHROMIUM).exists() or shutil.which("chromium") is None:
@@ -31,7 +31,7 @@ def app():
     from app.session import SessionConfig
 
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
-    app = OperatorApp(server, SessionConfig())
+    app = OperatorApp(server, SessionConfig(runs_dir=tmp_path_factory.mktemp("runs")))
     assert app.session.wait_idle(60)
     yield app
     app.shutdown()
@@ -94,6 +94,12 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         assert "kinematic" in operator.locator("#ajar-factors").inner_text()
         operator.screenshot(path=str(ARTIFACTS / "browser_after_trial.png"))
         browser.close()
+
+    # the trial was recorded: the panel lists it, and its estimates replay
+    wait_until(lambda: "succeeded" in app.panels.episodes.content, 10, "the episode list to show the trial")
+    (path,) = app.panels.episode_paths.values()
+    assert "all reproduced" in app.replay_episode(path)
+    assert "all reproduced" in app.panels.replay_result.content
 
 
 def test_a_click_on_the_point_cloud_selects_the_pixel_it_shows(app):

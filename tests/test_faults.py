@@ -1,0 +1,93 @@
+"""Injected faults (sim.faults) and what the controller does about them: a slipping grip is re-grasped and the
+estimate survives it, noise bursts and lost joint readings are ridden out, a locked part fails cleanly below the
+force limit, a part that opens part way ends at its stop and closes again."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.controller import ControllerConfig, Failure, TrialState
+from sim.faults import FaultConfig
+
+
+def _cabinet_trial(door: int, seed: int, faults: FaultConfig, runs_dir=None):
+    from sim import objects
+    from sim.trial import TrialConfig, run_trial
+
+    return run_trial(objects.ambiguous_cabinet(0.6, 0.6), door, seed, TrialConfig(faults=faults, runs_dir=runs_dir))
+
+
+def test_fault_and_controller_settings_refuse_nonsense():
+    for bad, match in [
+        ({"grasp_hold_force": -1.0}, "grasp_hold_force"),
+        ({"drop_rate": 1.0}, "drop_rate"),
+        ({"open_limit": 0.0}, "open_limit"),
+        ({"noise_burst_rate": float("nan")}, "noise_burst_rate"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            FaultConfig(**bad)
+    for bad, match in [
+        ({"max_force": 15.0}, "force_threshold < force_trip"),
+        ({"opening_speed": 0.0}, "opening_speed"),
+        ({"timeout": float("inf")}, "timeout"),
+        ({"slip_drop": 1.5}, "slip_drop"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            ControllerConfig(**bad)
+    assert not FaultConfig().any and FaultConfig(locked=True).any
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("door", [0, 3])
+def test_a_slipping_grip_is_regrasped_and_the_part_still_opens(door, tmp_path):
+    """A grip that gives way above 12 N (the pull regulates up to 20 N): the hinged door slips at its stop, the
+    sliding door on its first, blocked pull. Each slip is detected, the slid measurements are dropped from the
+    estimate (the episode records the rollback), the hand takes hold again and the part opens, the axis right."""
+    from pipeline.episode import list_episodes, read_episode, replay
+
+    outcome = _cabinet_trial(door, 0, FaultConfig(grasp_hold_force=12.0), tmp_path)
+    r = outcome.result
+    assert outcome.success and r.slips >= 1, (r.reason, r.slips)
+    assert r.state is TrialState.SUCCEEDED, r.reason
+    assert outcome.joint_type_correct and outcome.axis_error_deg < 5.0, outcome.axis_error_deg
+    assert r.max_force < ControllerConfig().max_force
+    ep = read_episode(list_episodes(tmp_path)[0].path)
+    assert len(ep.of("slip")) == r.slips and len(ep.of("rollback")) >= 1
+    assert all(p["free"] for p in ep.of("probe") if any(abs(s["t"] - p["t"]) < 1e-9 for s in ep.of("slip")))
+    assert replay(ep).reproduced  # the rollbacks replay too
+
+
+@pytest.mark.slow
+def test_noise_bursts_and_lost_joint_readings_are_ridden_out():
+    """Sensor-noise bursts (one a second on average, 20x the noise) and 5 % of the joint readings lost: the drawer
+    still opens, and the lost readings were seen and skipped."""
+    outcome = _cabinet_trial(2, 0, FaultConfig(noise_burst_rate=1.0, drop_rate=0.05))
+    r = outcome.result
+    assert outcome.success and r.state is TrialState.SUCCEEDED, r.reason
+    assert r.dropped_readings > 100
+    assert outcome.axis_error_deg < 5.0
+
+
+@pytest.mark.slow
+def test_a_locked_part_fails_cleanly_below_the_force_limit():
+    """The drawer is locked: the controller tries its force factors, then gives up with NO_MOTION; the wrist force
+    never came near the configured maximum, and the hand let go."""
+    outcome = _cabinet_trial(2, 0, FaultConfig(locked=True, part=2))
+    r = outcome.result
+    assert r.failure is Failure.NO_MOTION, r.reason
+    assert outcome.opened_fraction < 0.02
+    assert r.max_force < ControllerConfig().force_trip * ControllerConfig().max_force
+    assert r.force_factors == ControllerConfig().max_force_factors
+
+
+@pytest.mark.slow
+def test_a_part_that_opens_part_way_ends_at_its_stop_and_closes_again():
+    """The drawer stops at 40 % of its range: opening ends at the stop ("limit"), the drawer is closed again, and
+    the trial is scored as not opened (40 % < 90 %) without a failure."""
+    outcome = _cabinet_trial(2, 0, FaultConfig(open_limit=0.4, part=2))
+    r = outcome.result
+    assert r.state is TrialState.SUCCEEDED and r.reason.startswith("limit"), r.reason
+    assert 0.35 < outcome.opened_fraction < 0.42, outcome.opened_fraction
+    assert not outcome.success
+    assert outcome.closed_to < 0.02
