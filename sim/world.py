@@ -221,7 +221,10 @@ class World(RobotInterface):
         return q
 
     def read_T_world_ee(self) -> np.ndarray:
-        return self.kinematics.T_world_ee(self.read_joints())
+        q = self.read_joints()
+        if not np.all(np.isfinite(q)):  # a dropped reading (sim.faults): no pose either
+            return np.full((4, 4), np.nan)
+        return self.kinematics.T_world_ee(q)
 
     def read_wrench(self) -> np.ndarray:
         """The grasp drive's pull on the hand (zero when nothing is held), world frame, with noise."""
