@@ -61,30 +61,34 @@ def test_damaged_and_foreign_files_say_which_file(tmp_path):
     assert listed == {"a.episode.jsonl": "damaged", "b.episode.jsonl": "damaged"}
 
 
-def test_a_rollback_is_the_estimator_fed_only_what_it_kept():
-    """EstimatorJournal.rollback(k) == a fresh estimator given the same inputs without the measurements after k."""
+def test_a_rollback_is_the_estimator_as_it_was_before_the_dropped_measurements():
+    """EstimatorJournal.rollback(k): the estimator comes back as it was after its k-th measurement (its history of
+    solves re-run, so its incremental state too): the next solve gives the estimate it gave then."""
     rng = np.random.default_rng(0)
     T_world_base = np.eye(4)
     T_world_base[:3, 3] = [0.7, 0.1, 0.5]
     xi = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
     xi[:3] = -np.cross(xi[3:], [0.0, -0.3, 0.0])  # hinge 0.3 m to the side of the grasp
-    poses = [T_world_base @ screw.exp(xi, th) for th in np.linspace(0.01, 0.3, 12)]
     events: list[tuple[str, dict]] = []
     journal = EstimatorJournal(T_world_base, sink=lambda kind, **f: events.append((kind, f)))
-    for T in poses:
-        journal.add_kinematic(T @ screw.exp(rng.normal(0, 1e-4, 6), 1.0))
-    journal.add_kinematic(poses[-1] @ screw.exp(np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0]), 1.0))  # a slip
+    then = []
+    for th in np.linspace(0.01, 0.3, 12):
+        journal.add_kinematic(T_world_base @ screw.exp(xi, th) @ screw.exp(rng.normal(0, 1e-4, 6), 1.0))
+        then.append(journal.solve())
+    for _ in range(3):  # the hand slides 1 cm a step along the pull: not the part's motion
+        journal.add_kinematic(journal.estimator._T_world_ee[-1] @ screw.exp(np.r_[0.01, 0.0, 0.0, 0, 0, 0], 1.0))
+        journal.solve()
     journal.rollback(12)
-    kept = journal.solve()
-    fresh = ArticulationEstimator(T_world_base)
-    for kind, fields in events[1:13]:
-        assert kind == "kinematic"
-        fresh.add_kinematic(fields["T_world_ee"])
-    expected = fresh.solve()
-    np.testing.assert_array_equal(kept.twist, expected.twist)
+    assert journal.num_kinematic == 12
+    np.testing.assert_allclose(journal.solve().twist, then[-1].twist, atol=1e-9)
     assert [k for k, _ in events].count("rollback") == 1
     with pytest.raises(ValueError, match="keep_kinematic"):
         journal.rollback(13)
+    fresh = ArticulationEstimator(T_world_base)  # what a batch rebuild would do instead: the same joint here
+    for kind, fields in events[1:]:
+        if kind == "kinematic" and fresh.num_kinematic < 12:
+            fresh.add_kinematic(fields["T_world_ee"])
+    assert np.degrees(np.arccos(abs(fresh.solve().twist[3:] @ then[-1].twist[3:]))) < 1.0
 
 
 @pytest.mark.slow
