@@ -6,7 +6,8 @@
    opened >= 90 % of the range. Also the largest wrist force of any trial against the configured maximum, and
    whether each recorded episode replays to its estimates.
 2. Killed server: ``kills`` times, the headless app (``python -m app.server --headless --handle D``) is started,
-   and once it logs the episode it records, killed with SIGKILL a random 1-8 s later (mid-trial); then the server
+   and once it logs the episode it records, killed with SIGKILL a random 0.5-4 s later (mid-trial: the headless
+   trial runs faster than real time, 5-15 s; one that already ended is not killed, and counted); then the server
    runs once more to the end in the same runs directory ("restart"), and the episodes are counted: an episode is
    lost if its file is gone or unreadable. The interrupted ones must still replay.
 
@@ -96,7 +97,8 @@ def kill_mid_trial(runs_dir: Path, door: int, seed: int, delay: float) -> dict:
         raise RuntimeError(f"the server (door {door}) never started an episode")
     time.sleep(delay)
     alive = process.poll() is None
-    os.kill(process.pid, signal.SIGKILL)
+    if alive:
+        os.kill(process.pid, signal.SIGKILL)
     process.wait(10)
     return {"door": door, "seed": seed, "episode": started[0], "delay_s": delay, "killed_mid_trial": alive}
 
@@ -110,11 +112,13 @@ def main(args: Args) -> dict:
         jobs = [(k % 4, k // 4, args.hold_force, tmp) for k in range(n_trials)]
         with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
             rows = list(tqdm(pool.imap(slip_trial, jobs), total=len(jobs), desc="slip trials", file=sys.stderr))
+        RESULTS.mkdir(exist_ok=True)  # raw rows as soon as there are some: a later failure must not lose them
+        (RESULTS / "faults_rows.json").write_text(json.dumps({"slip": rows}, indent=1, default=str))
         runs_dir = Path(tmp) / "server-runs"
         rng = np.random.default_rng(0)
         kills = []
         for k in tqdm(range(n_kills), desc="kill -9 mid-trial", file=sys.stderr):
-            kills.append(kill_mid_trial(runs_dir, k % 4, k, float(rng.uniform(1.0, 8.0))))
+            kills.append(kill_mid_trial(runs_dir, k % 4, k, float(rng.uniform(0.5, 4.0))))
         restart = subprocess.run([sys.executable, "-m", "app.server", "--headless", "--handle", "2", "--runs-dir",
                                   str(runs_dir)], cwd=ROOT, capture_output=True, text=True, timeout=600)  # fmt: skip
         listed = {info.path.resolve(): info for info in list_episodes(runs_dir)}
