@@ -188,7 +188,10 @@ class ControllerConfig:
     probe_time: float = 0.1
     """[s] ... over this long each way ..."""
     probe_force: float = 2.0
-    """[N] ... and the hand counts as free when the part resisted the probe less than this."""
+    """[N] ... and the hand counts as free when the part resisted the probe less than this (the probe stops going out
+    once it resists twice this: it must not itself pull the fingers off a weak grip)."""
+    probe_holdoff: float = 1.0
+    """[s] after a probe found the part held, no other for this long (the pull's own force swings meanwhile)."""
     max_dropped_time: float = 0.25
     """[s] joint readings missing this long in a row: the trial fails with SENSOR_LOST."""
     timeout: float = 90.0
@@ -494,7 +497,7 @@ class OpeningController:
         speed_scale, pinned_for, pinned_force = 1.0, 0.0, 0.0
         window_resistance: list[float] = []
         recent: list[tuple[float, float]] = []  # (robot time, |F|) over the last slip_window: the slip check
-        phase_start, dropped_for = self._now, 0.0
+        phase_start, dropped_for, probe_again_at = self._now, 0.0, 0.0
         wrench = np.zeros(6)
         self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
@@ -522,12 +525,13 @@ class OpeningController:
             if self._now - phase_start > c.slip_window:
                 recent = [(t, f) for t, f in recent if self._now - t <= c.slip_window] + [(self._now, force_norm)]
                 peak_t, peak = max(recent, key=lambda tf: tf[1])
-                if peak >= c.slip_min_force and all(f < c.slip_drop * peak for _, f in recent[-3:]):
+                if (peak >= c.slip_min_force and all(f < c.slip_drop * peak for _, f in recent[-3:])
+                        and self._now >= probe_again_at):  # fmt: skip
                     free, q_cmd = self._probe(q_cmd, T_cmd, estimate)
                     if free:
                         self._slip_peak, self._slip_time = peak, peak_t
                         return "slip", q_cmd, estimate
-                    recent = []
+                    recent, probe_again_at = [], self._now + c.probe_holdoff  # held: the pull's own force swings
                     window_start, window_p = self._now, T_now[:3, 3].copy()
                     continue
             p_now = T_now[:3, 3]
@@ -669,20 +673,29 @@ class OpeningController:
         across /= np.linalg.norm(across)
         baseline = float(self._read_force() @ across)
         n, hold = max(1, int(round(c.probe_time / dt))), max(1, int(round(0.05 / dt)))
-        # out over n steps, held for `hold` (the part's push back read there: the grip may give way meanwhile), back
-        ramp = [*(np.arange(1, n + 1) / n), *np.ones(hold), *(1.0 - np.arange(1, n + 1) / n)]
-        pushed_back = []
+        # out over n steps -- stopping as soon as the part clearly pushes back: a probe must not itself pull the
+        # fingers off a weak grip -- held for `hold` steps (the push back is read there), and back
+        a, pushed_back, held_early = 0.0, [], False
         self.ik.start_motion(q_cmd)
-        for i, a in enumerate(ramp):
-            target = T_cmd.copy()
-            target[:3, 3] = p + a * c.probe_distance * across
-            q_dot, _ = self.ik.step(q_cmd, target)
-            q_cmd = q_cmd + q_dot * dt
-            self.robot.command_joints(q_cmd, q_dot)
-            self._step()
-            force = self._read_force()
-            if n <= i < n + hold:
-                pushed_back.append(baseline - float(force @ across))
+        for phase, steps in (("out", n), ("hold", hold), ("back", n)):
+            if phase == "hold" and held_early:
+                continue
+            if phase == "back":
+                steps = int(np.ceil(a * n - 1e-9))
+            for i in range(steps):
+                a = (i + 1) / n if phase == "out" else (max(0.0, a - 1.0 / n) if phase == "back" else a)
+                target = T_cmd.copy()
+                target[:3, 3] = p + a * c.probe_distance * across
+                q_dot, _ = self.ik.step(q_cmd, target)
+                q_cmd = q_cmd + q_dot * dt
+                self.robot.command_joints(q_cmd, q_dot)
+                self._step()
+                push = baseline - float(self._read_force() @ across)
+                if phase == "hold":
+                    pushed_back.append(push)
+                if phase == "out" and push > 2.0 * c.probe_force:  # clearly held: enough
+                    held_early, pushed_back = True, [push]
+                    break
         resisted = float(np.mean(pushed_back))
         free = resisted < c.probe_force
         self._record("probe", t=self._now, resisted=resisted, free=free)
