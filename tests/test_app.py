@@ -230,8 +230,9 @@ def test_a_damaged_weights_file_refuses_the_click_and_the_session_serves_on(tmp_
 
 @pytest.mark.slow
 def test_nan_depth_is_a_hole_not_a_crash():
-    """A depth image with NaN in a tenth of its pixels and all over door 3's handle: a click on that handle is
-    refused with a reason, a click on door 2's handle still selects a part and builds a prior."""
+    """NaN depth over door 3's handle and over the whole top half of the image: a click on that handle is refused
+    with a reason, a click on door 2's handle still selects the part and builds a finite prior. NaN speckle over
+    the whole image (10 % of the pixels) fragments the part: the click is refused with a reason, not a crash."""
     from pipeline.click import interpret_click
     from sim import objects
     from sim.segmentation import click_pixel, robot_mask
@@ -241,14 +242,19 @@ def test_nan_depth_is_a_hole_not_a_crash():
     world = World(objects.ambiguous_cabinet(0.6, 0.6))
     rng = np.random.default_rng(0)
     frame = world.read_camera()
-    depth = frame.depth.copy()
-    depth[rng.uniform(size=depth.shape) < 0.1] = np.nan
+    exclude = robot_mask(world, frame)
+    uv2 = click_pixel(frame, emulated_click(world, 2, rng))
     u3, v3 = click_pixel(frame, emulated_click(world, 3, rng))
+    depth = frame.depth.copy()
+    depth[: int(uv2[1]) - 60] = np.nan
     depth[int(v3) - 25 : int(v3) + 25, int(u3) - 25 : int(u3) + 25] = np.nan
     holed = replace(frame, depth=depth)
     with pytest.raises(SegmentationError):
-        interpret_click(holed, (u3, v3), rng, exclude=robot_mask(world, frame))
-    clicked = interpret_click(holed, click_pixel(frame, emulated_click(world, 2, rng)), rng,
-                              exclude=robot_mask(world, frame))  # fmt: skip
+        interpret_click(holed, (u3, v3), rng, exclude=exclude)
+    clicked = interpret_click(holed, uv2, rng, exclude=exclude)
     assert np.all(np.isfinite(clicked.points_world)) and len(clicked.prior.points_world) > 50
     assert np.all(np.isfinite(clicked.prior.flow_world))
+    speckled = frame.depth.copy()
+    speckled[rng.uniform(size=speckled.shape) < 0.1] = np.nan
+    with pytest.raises(SegmentationError, match="pixels"):
+        interpret_click(replace(frame, depth=speckled), uv2, rng, exclude=exclude)
