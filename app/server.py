@@ -427,8 +427,8 @@ def run_headless(args: Args) -> int:
         print(err, file=sys.stderr)
         return 2
     try:
-        door = args.door if args.handle is None else args.handle
-        config = session_config(replace(args, door=door if args.object == CABINET else args.door), real_time=False)
+        scripted = args.handle is not None and args.object == CABINET  # the scene shows the door to be clicked
+        config = session_config(replace(args, door=args.handle) if scripted else args, real_time=False)
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2

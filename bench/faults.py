@@ -71,7 +71,8 @@ def slip_trial(job: tuple[int, int, float, str]) -> dict:
         "door": door, "seed": seed, "part": outcome.part_name, "success": outcome.success,
         "opened": outcome.opened_fraction, "state": r.state.value, "reason": r.reason, "slips": r.slips,
         "regrasps": r.regrasps, "max_force": r.max_force, "force_limit": ControllerConfig().max_force,
-        "axis_error_deg": outcome.axis_error_deg, "replay_reproduced": report.reproduced, "wall_s": time.perf_counter() - start,
+        "axis_error_deg": outcome.axis_error_deg, "replay_reproduced": report.reproduced,
+        "wall_s": time.perf_counter() - start,
     }  # fmt: skip
 
 

@@ -40,6 +40,7 @@ from __future__ import annotations
 import enum
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -330,10 +331,12 @@ class OpeningController:
         self._rotation = 0.0  # [rad] the held grasp's rotation about the joint axis from the first grasp
         self._regrasps = self._regrasps_total = 0
         self._moved = False  # the part has moved since the grasp
-        self._force_threshold, self._pull_force = self.config.force_threshold, self.config.pull_force  # lowered by slips
+        # lowered by slips:
+        self._force_threshold, self._pull_force = self.config.force_threshold, self.config.pull_force
         self._slips = 0
         self._dropped = 0  # joint readings that did not arrive
         self._last_joints: np.ndarray | None = None
+        self._last_wrench = np.zeros(6)
         self._last_pose: np.ndarray | None = None
         self._measured: list[tuple[float, float, np.ndarray]] = []  # per kinematic measurement: (t, |F|, T_first)
         self._slip_peak = self._slip_time = 0.0
@@ -496,20 +499,15 @@ class OpeningController:
         forces: list[np.ndarray] = []
         speed_scale, pinned_for, pinned_force = 1.0, 0.0, 0.0
         window_resistance: list[float] = []
-        recent: list[tuple[float, float]] = []  # (robot time, |F|) over the last slip_window: the slip check
+        recent: deque[tuple[float, float]] = deque()  # (robot time, |F|) over the last slip_window: the slip check
         phase_start, dropped_for, probe_again_at = self._now, 0.0, 0.0
-        wrench = np.zeros(6)
         self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
             if self._close_requested and not closing:
                 return "close requested", q_cmd, estimate
-            reading = self.robot.read_wrench()
-            wrench = reading if np.all(np.isfinite(reading)) else wrench  # a lost reading: keep the last
+            wrench = self._read_wrench()
             force = wrench[:3]
             force_norm = float(np.linalg.norm(force))
-            self._max_force = max(self._max_force, force_norm)
-            if force_norm > c.force_trip * c.max_force:  # trip early: the spike still rising must stay below max
-                raise _ForceLimitError()
             reading = self.robot.read_T_world_ee()
             fresh = bool(np.all(np.isfinite(reading)))
             if fresh:
@@ -523,15 +521,17 @@ class OpeningController:
             # a slip? The force fell from its peak to a fraction of it within slip_window (after the phase's own
             # start-up transient); then a probe across the estimated motion tells a free hand from a held part
             if self._now - phase_start > c.slip_window:
-                recent = [(t, f) for t, f in recent if self._now - t <= c.slip_window] + [(self._now, force_norm)]
+                recent.append((self._now, force_norm))
+                while self._now - recent[0][0] > c.slip_window:
+                    recent.popleft()
                 peak_t, peak = max(recent, key=lambda tf: tf[1])
-                if (peak >= c.slip_min_force and all(f < c.slip_drop * peak for _, f in recent[-3:])
+                if (peak >= c.slip_min_force and all(f < c.slip_drop * peak for _, f in list(recent)[-3:])
                         and self._now >= probe_again_at):  # fmt: skip
                     free, q_cmd = self._probe(q_cmd, T_cmd, estimate)
                     if free:
                         self._slip_peak, self._slip_time = peak, peak_t
                         return "slip", q_cmd, estimate
-                    recent, probe_again_at = [], self._now + c.probe_holdoff  # held: the pull's own force swings
+                    recent, probe_again_at = deque(), self._now + c.probe_holdoff  # held: the pull's own force swings
                     window_start, window_p = self._now, T_now[:3, 3].copy()
                     continue
             p_now = T_now[:3, 3]
@@ -650,12 +650,8 @@ class OpeningController:
             except MotionError:  # raised before the arm moves: it stays where it is
                 continue
         q_cmd = move_to_pose(self.robot, self.ik, q_cmd, T_target, c.approach_time, on_step=self._tick)
-        if not self.robot.close_gripper():
+        if not self._take_hold(q_cmd, T_first_kept, resumed):
             return Failure.REGRASP_FAILED, q_cmd, estimate
-        self._T_ee_first = screw.inverse_transform(self._read_pose()) @ T_first_kept
-        self._q_grasp = q_cmd.copy()
-        self._regrasps_total += 1
-        self.state = resumed
         return ("stopped" if again else True), q_cmd, estimate
 
     def _probe(self, q_cmd: np.ndarray, T_cmd: np.ndarray, estimate: ArticulationEstimate):
@@ -671,7 +667,7 @@ class OpeningController:
         if np.linalg.norm(across) < 0.3:  # a vertical motion: probe along the hand's approach axis instead
             across = T_cmd[:3, 2] - (T_cmd[:3, 2] @ motion) * motion
         across /= np.linalg.norm(across)
-        baseline = float(self._read_force() @ across)
+        baseline = float(self._read_wrench()[:3] @ across)
         n, hold = max(1, int(round(c.probe_time / dt))), max(1, int(round(0.05 / dt)))
         # out over n steps -- stopping as soon as the part clearly pushes back: a probe must not itself pull the
         # fingers off a weak grip -- held for `hold` steps (the push back is read there), and back
@@ -683,14 +679,17 @@ class OpeningController:
             if phase == "back":
                 steps = int(np.ceil(a * n - 1e-9))
             for i in range(steps):
-                a = (i + 1) / n if phase == "out" else (max(0.0, a - 1.0 / n) if phase == "back" else a)
+                if phase == "out":
+                    a = (i + 1) / n
+                elif phase == "back":
+                    a = max(0.0, a - 1.0 / n)
                 target = T_cmd.copy()
                 target[:3, 3] = p + a * c.probe_distance * across
                 q_dot, _ = self.ik.step(q_cmd, target)
                 q_cmd = q_cmd + q_dot * dt
                 self.robot.command_joints(q_cmd, q_dot)
                 self._step()
-                push = baseline - float(self._read_force() @ across)
+                push = baseline - float(self._read_wrench()[:3] @ across)
                 if phase == "hold":
                     pushed_back.append(push)
                 if phase == "out" and push > 2.0 * c.probe_force:  # clearly held: enough
@@ -701,15 +700,17 @@ class OpeningController:
         self._record("probe", t=self._now, resisted=resisted, free=free)
         return free, q_cmd
 
-    def _read_force(self) -> np.ndarray:
-        """(3,) [N] the wrist force (zeros for a reading that did not arrive); trips the force limit like the pull."""
-        wrench = self.robot.read_wrench()
-        force = wrench[:3] if np.all(np.isfinite(wrench)) else np.zeros(3)
-        norm = float(np.linalg.norm(force))
+    def _read_wrench(self) -> np.ndarray:
+        """(6,) the wrist wrench (the last one for a reading that did not arrive). Keeps the largest force, and
+        trips at force_trip of max_force: the spike still rising must stay below the maximum."""
+        reading = self.robot.read_wrench()
+        if np.all(np.isfinite(reading)):
+            self._last_wrench = reading
+        norm = float(np.linalg.norm(self._last_wrench[:3]))
         self._max_force = max(self._max_force, norm)
         if norm > self.config.force_trip * self.config.max_force:
             raise _ForceLimitError()
-        return force
+        return self._last_wrench
 
     def _regrasp(self, q_cmd: np.ndarray, estimate: ArticulationEstimate, closing: bool):
         """At the edge of the workspace on a revolute part: plan the grasp, turned about the estimated axis, from
@@ -747,15 +748,23 @@ class OpeningController:
             q_start=plan.q_rest,
         )  # fmt: skip
         q_cmd = move_to_pose(self.robot, self.ik, q_cmd, T_new, c.approach_time, on_step=self._tick)
-        if not self.robot.close_gripper():
+        if not self._take_hold(q_cmd, T_first, resumed):
             return Failure.REGRASP_FAILED, q_cmd
-        # the part kept still while the hand was off it: the first grasp frame is where it was before letting go
-        self._T_ee_first = screw.inverse_transform(self._read_pose()) @ T_first
-        self._rotation, self._q_grasp = plan.rotation, q_cmd.copy()
+        self._rotation = plan.rotation
         self._regrasps += 1
+        return True, q_cmd
+
+    def _take_hold(self, q_cmd: np.ndarray, T_world_first: np.ndarray, resumed: TrialState) -> bool:
+        """Close the gripper on the handle again (the hand is there); False if nothing is held. The part kept still
+        while the hand was off it, so ``T_world_first`` (4, 4) -- the first grasp frame where the part was left --
+        gives the new grasp's offset from the first one; the trial resumes in state ``resumed``."""
+        if not self.robot.close_gripper():
+            return False
+        self._T_ee_first = screw.inverse_transform(self._read_pose()) @ T_world_first
+        self._q_grasp = q_cmd.copy()
         self._regrasps_total += 1
         self.state = resumed
-        return True, q_cmd
+        return True
 
     def _hold(self, q_cmd: np.ndarray) -> None:
         """Hold the part open, the arm where it is, until request_close() (request_stop() ends the trial)."""

@@ -36,7 +36,7 @@ import math
 import os
 import re
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -219,6 +219,10 @@ class EstimatorJournal:
     def num_kinematic(self) -> int:
         return self.estimator.num_kinematic
 
+    def add(self, kind: str, fields: dict) -> None:
+        """An input by its event name and fields ("affordance", "force", "kinematic"), as an episode records it."""
+        _apply(self, kind, fields)
+
     def add_affordance(self, points_world, flow_world, flow_std_world) -> None:
         fields = {"points": np.asarray(points_world, float), "flow": np.asarray(flow_world, float),
                   "std": np.asarray(flow_std_world, float)}  # fmt: skip
@@ -277,7 +281,8 @@ class EstimatorJournal:
             self._sink(kind, stream=self.stream, **fields)
 
 
-def _apply(estimator: ArticulationEstimator, kind: str, fields: dict) -> None:
+def _apply(estimator: ArticulationEstimator | EstimatorJournal, kind: str, fields: dict) -> None:
+    """Give ``estimator`` one recorded input (an episode event's name and fields)."""
     if kind == "affordance":
         estimator.add_affordance(fields["points"], fields["flow"], fields["std"])
     elif kind == "force":
@@ -285,7 +290,7 @@ def _apply(estimator: ArticulationEstimator, kind: str, fields: dict) -> None:
     elif kind == "kinematic":
         estimator.add_kinematic(fields["T_world_ee"])
     else:
-        raise ValueError(f"not an estimator input: {kind}")
+        raise ValueError(f"not an estimator input: {kind!r}")
 
 
 @dataclass(frozen=True)
@@ -319,14 +324,10 @@ def replay(episode: Episode | Path) -> ReplayReport:
             if stream not in journals:
                 raise ValueError(f"{ep.path}: a {kind} event of stream {stream!r} before its estimator event")
             journal = journals[stream]
-            if kind == "affordance":
-                journal.add_affordance(np.array(event["points"]), np.array(event["flow"]), np.array(event["std"]))
-            elif kind == "force":
-                journal.add_force(np.array(event["force"]), np.array(event["contact"]), event["one_sided"])
-            elif kind == "kinematic":
-                journal.add_kinematic(np.array(event["T_world_ee"]))
-            elif kind == "rollback":
+            if kind == "rollback":
                 journal.rollback(event["keep_kinematic"])
+            elif kind != "solve":
+                journal.add(kind, event)
             else:
                 estimate = journal.solve()
                 solves += 1
@@ -344,11 +345,10 @@ class RecordingRobot(RobotInterface):
     every ``sample_every`` control periods (the latest readings), and every grasp and release. Takes no extra
     sensor readings (a simulated sensor's noise draws stay as they were)."""
 
-    def __init__(self, robot: RobotInterface, sink: Sink, sample_every: int = 4, clock: Callable[[], float] | None = None):
+    def __init__(self, robot: RobotInterface, sink: Sink, sample_every: int = 8) -> None:
         if sample_every < 1:
             raise ValueError(f"sample_every must be >= 1, got {sample_every}")
         self.robot, self._sink, self.sample_every = robot, sink, sample_every
-        self._clock = clock
         self._steps = 0
         self._q = self._q_cmd = self._wrench = self._p = None
 
@@ -392,9 +392,5 @@ class RecordingRobot(RobotInterface):
         self._sink("gripper", t=self._time(), closed=False)
 
     def _time(self) -> float:
-        return self._clock() if self._clock is not None else self._steps * self.robot.dt
-
-
-def iter_samples(episode: Episode) -> Iterator[dict]:
-    """The episode's robot samples, in order."""
-    return (e for e in episode.events if e["event"] == "sample")
+        """[s] robot time since the wrapper was made (the trial's start)."""
+        return self._steps * self.robot.dt

@@ -63,26 +63,17 @@ class FaultConfig:
         if self.open_limit is not None and not 0.0 < self.open_limit <= 1.0:
             raise ValueError(f"FaultConfig.open_limit must be in (0, 1], got {self.open_limit}")
 
-    @property
-    def any(self) -> bool:
-        return self != FaultConfig()
-
 
 class FaultState:
-    """The faults' running state in one world: the bursts' timing, what slipped. ``rng`` is the world's own."""
+    """The faults' running state in one world: the bursts' timing, how far the fingers slid. ``rng`` is the
+    world's own."""
 
     def __init__(self, config: FaultConfig, rng: np.random.Generator) -> None:
         self.config = config
         self._rng = rng
         self._burst_left = 0.0  # [s] of the current burst still to go
-        self.bursts = 0
-        """Bursts so far."""
         self.slipped = 0.0
         """[m] the fingers have slid along the handle in the current grasp."""
-        self.slips = 0
-        """Grasps lost to slipping."""
-        self.dropped = 0
-        """Joint readings dropped."""
 
     def step(self, dt: float) -> None:
         c = self.config
@@ -90,7 +81,6 @@ class FaultState:
             self._burst_left -= dt
         elif c.noise_burst_rate > 0 and self._rng.uniform() < c.noise_burst_rate * dt:
             self._burst_left = c.noise_burst_duration
-            self.bursts += 1
 
     @property
     def in_burst(self) -> bool:
@@ -102,10 +92,7 @@ class FaultState:
 
     def drop(self) -> bool:
         """This joint reading is lost."""
-        if self.config.drop_rate > 0 and self._rng.uniform() < self.config.drop_rate:
-            self.dropped += 1
-            return True
-        return False
+        return self.config.drop_rate > 0 and self._rng.uniform() < self.config.drop_rate
 
     def joint_limit(self, index: int, limit: float) -> float:
         """[rad or m] the upper limit part ``index`` (full range ``limit``) really has."""

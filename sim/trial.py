@@ -176,7 +176,7 @@ def recorded_trial(
         return result, None if index is None else score(world, index, seed, result)
     label = f"{world.spec.name}-{'x' if index is None else index}-seed{seed}"
     with EpisodeWriter(new_episode_path(runs_dir, label), label=label, **start) as episode:
-        controller = make_controller(RecordingRobot(world, episode.write, sample_every=8), episode.write)
+        controller = make_controller(RecordingRobot(world, episode.write), episode.write)
         try:
             result = controller.run()
             outcome = None if index is None else score(world, index, seed, result)

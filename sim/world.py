@@ -204,7 +204,6 @@ class World(RobotInterface):
             return
         if self.faults.lost_hold():
             self.open_gripper()
-            self.faults.slips += 1
             return
         T_part_tool = T_part_tool.copy()
         T_part_tool[:3, 3] = (screw.inverse_transform(T_world_part) @ np.r_[tool + kept, 1.0])[:3]

@@ -13,8 +13,8 @@ from app.browser import free_port
 from app.scene_view import axis_lines, image_click_to_pixel, nearest_point_on_ray, uncertainty_colours
 from app.server import Args, run_headless
 from app.session import BusyError, SceneChoice, Session, SessionConfig
-from pipeline.click import ClickConfig
 from pipeline import screw
+from pipeline.click import ClickConfig
 from pipeline.controller import ControllerConfig, Failure, StepRecord, TrialState
 from pipeline.segment import SegmentationError
 

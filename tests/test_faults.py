@@ -4,7 +4,6 @@ force limit, a part that opens part way ends at its stop and closes again."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from pipeline.controller import ControllerConfig, Failure, TrialState
@@ -35,7 +34,6 @@ def test_fault_and_controller_settings_refuse_nonsense():
     ]:
         with pytest.raises(ValueError, match=match):
             ControllerConfig(**bad)
-    assert not FaultConfig().any and FaultConfig(locked=True).any
 
 
 @pytest.mark.slow
