@@ -44,12 +44,15 @@ RESULTS = Path(__file__).parent / "results"
 SEED_START = 80_000
 """Objects random_object(SEED_START + k): instances neither the training data (70000+) nor other benchmarks use."""
 METHODS = ("maxflow", "factor200", "factor500", "factor1000")
+HINGE_SIDE_CORR = 0.5
+"""A hinged part's predicted flow has the hinge on the right side when its magnitude correlates with the true
+flow's over the part's points above this (the flow grows linearly away from the hinge)."""
 
 
 @dataclass
 class Args:
-    objects: int = 48
-    """Held-out objects (families in turn)."""
+    objects: int = 96
+    """Held-out objects (families in turn): 12 per family; one object is about one point of a success rate."""
     force: float = 15.0
     """[N] the applied pull."""
     duration: float = 5.0
@@ -163,7 +166,7 @@ def main(args: Args) -> dict:
     families = sorted(objects.FAMILIES)
     n = 8 if args.quick else args.objects
     rng = np.random.default_rng(0)
-    rows, quality = [], {"seen": [], "unseen": []}
+    rows, quality, hinge = [], {"seen": [], "unseen": []}, []
     for k in tqdm(range(n), desc="objects", file=sys.stderr):
         family = families[k % len(families)]
         spec = objects.random_object(SEED_START + k, family)
@@ -176,6 +179,9 @@ def main(args: Args) -> dict:
         quality["unseen" if family in heldout else "seen"].append(
             (float(flow_cosine(flow, target, mask)), float(gaussian_nll(flow, torch.log(std), target, mask)))
         )
+        if spec.parts[0].joint_type == "revolute":  # is the hinge on the right side? The flow grows away from it
+            speed_true, speed = np.linalg.norm(true_flow[on_part], axis=1), np.linalg.norm(flow[0][mask[0]], axis=1)
+            hinge.append((family, float(np.corrcoef(speed_true, speed)[0, 1])))
         for method in METHODS:
             for multi in (False, True):
                 row = _pull(scene, predictor, method, multi, args, rng)
@@ -208,6 +214,7 @@ def main(args: Args) -> dict:
         "cosine_unseen": float(np.mean([q[0] for q in quality["unseen"]])) if quality["unseen"] else float("nan"),
         "nll_seen": float(np.mean([q[1] for q in quality["seen"]])) if quality["seen"] else float("nan"),
         "nll_unseen": float(np.mean([q[1] for q in quality["unseen"]])) if quality["unseen"] else float("nan"),
+        "hinge_side_right": float(np.mean([c > HINGE_SIDE_CORR for _, c in hinge])) if hinge else float("nan"),
     }
     lines = [
         "# bench.flow_table: the paper's simulation table on our network"
@@ -231,6 +238,26 @@ def main(args: Args) -> dict:
         "",
         f"Flow on the part points: cosine similarity seen {summary['cosine_seen']:.3f} / unseen "
         f"{summary['cosine_unseen']:.3f}; NLL seen {summary['nll_seen']:.2f} / unseen {summary['nll_unseen']:.2f}.",
+        f"Hinged parts whose predicted flow grows away from the true hinge (correlation of predicted and true flow "
+        f"magnitude > {HINGE_SIDE_CORR}): {100 * summary['hinge_side_right']:.0f} % of {len(hinge)}.",
+        "",
+        "| family | objects | maxflow Single | factor1000 Single | maxflow Multi | factor1000 Multi | hinge right |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def hits(family: str, method: str, mode: str) -> str:
+        won = [r["success"] for r in rows if r["family"] == family and r["method"] == method and r["mode"] == mode]
+        return f"{sum(won)} / {len(won)}"
+
+    for family in families:
+        sides = [c > HINGE_SIDE_CORR for f, c in hinge if f == family]
+        count = sum(r["family"] == family for r in rows if r["method"] == "maxflow" and r["mode"] == "single")
+        lines.append(
+            f"| {family}{' (unseen)' if family in heldout else ''} | {count} | {hits(family, 'maxflow', 'single')} | "
+            f"{hits(family, 'factor1000', 'single')} | {hits(family, 'maxflow', 'multi')} | "
+            f"{hits(family, 'factor1000', 'multi')} | {f'{sum(sides)} / {len(sides)}' if sides else '-'} |"
+        )
+    lines += [
         "",
         "Summary: `" + json.dumps(summary) + "`",
         "",

@@ -217,16 +217,32 @@ def load_weights(path: Path) -> TrainedWeights:
 PART_SHARE = 0.5
 """Of the network's input points, the share drawn on the part (the rest from the scene around it): a small part
 (a drawer front 1.5 m away) would otherwise get a few dozen of 1024 points."""
+PROUD_SHARE = 0.2
+"""Of the part's points, the share drawn from the points that stand out of its front plane (the handle): a handle
+is 0.6-2.5 % of a door's pixels, 3-13 of 512 random points -- too few to tell which edge it is on, the only cue to
+a closed door's hinge side."""
+PROUD_HEIGHT = 0.015
+"""[m] a part point this far out of the part's plane (either side) counts as standing out."""
+
+
+def proud_of_plane(points: np.ndarray, height: float = PROUD_HEIGHT) -> np.ndarray:
+    """(M,) bool: the points (M, 3) [m] that lie more than ``height`` [m] from the plane of the bulk of them (the
+    least-variance direction through the centroid, offset to the median point): a handle or knob on a panel."""
+    centred = points - points.mean(axis=0)
+    _, vectors = np.linalg.eigh(centred.T @ centred)
+    d = centred @ vectors[:, 0]
+    return np.abs(d - np.median(d)) > height
 
 
 def scene_points(
     points_world: np.ndarray, on_part: np.ndarray, rng: np.random.Generator, n: int = 1024,
-    neighbourhood: float = 0.6, part_share: float = PART_SHARE,
+    neighbourhood: float = 0.6, part_share: float = PART_SHARE, proud_share: float = PROUD_SHARE,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The network's input cut from a scene: ``n`` points (n, 3) [m] within ``neighbourhood`` [m] of the part's
     centroid (part, base, floor -- as sim.flow_data renders them), ``part_share`` of them drawn at random from the
-    part and the rest from the scene around it (with repeats where there are too few). ``on_part`` (M,) bool marks
-    the part. Returns (points (n, 3), on_part (n,))."""
+    part and the rest from the scene around it (with repeats where there are too few). Of the part's points,
+    ``proud_share`` are drawn from those standing out of its plane (:func:`proud_of_plane`, the handle) when it
+    has any. ``on_part`` (M,) bool marks the part. Returns (points (n, 3), on_part (n,))."""
     points_world = np.asarray(points_world, dtype=np.float64)
     on_part = np.asarray(on_part, dtype=bool)
     if points_world.ndim != 2 or points_world.shape[1] != 3 or on_part.shape != (len(points_world),):
@@ -236,11 +252,16 @@ def scene_points(
         raise ValueError("scene_points needs at least one point on the part")
     if not 0.0 < part_share <= 1.0:
         raise ValueError(f"part_share must be in (0, 1], got {part_share}")
+    if not 0.0 <= proud_share < 1.0:
+        raise ValueError(f"proud_share must be in [0, 1), got {proud_share}")
     near = np.linalg.norm(points_world - points_world[on_part].mean(axis=0), axis=1) < neighbourhood
     part, rest = np.nonzero(on_part)[0], np.nonzero(near & ~on_part)[0]
     n_part = n if len(rest) == 0 else int(round(part_share * n))
+    proud = part[proud_of_plane(points_world[part])] if len(part) >= 8 else part[:0]
+    n_proud = int(round(proud_share * n_part)) if len(proud) else 0
     keep = np.concatenate([
-        rng.choice(part, n_part, replace=len(part) < n_part),
+        rng.choice(proud, n_proud, replace=len(proud) < n_proud) if n_proud else np.zeros(0, dtype=int),
+        rng.choice(part, n_part - n_proud, replace=len(part) < n_part - n_proud),
         rng.choice(rest, n - n_part, replace=len(rest) < n - n_part) if n > n_part else np.zeros(0, dtype=int),
     ])  # fmt: skip
     keep = rng.permutation(keep)

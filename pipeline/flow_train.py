@@ -47,6 +47,10 @@ class Args:
     """[deg] random rotation of each sample about the vertical (points and flow alike)."""
     jitter: float = 0.002
     """[m] std of the noise added to the points."""
+    mirror: float = 0.5
+    """Probability a sample is mirrored across the vertical plane through its part centroid (points and flow
+    alike): a left hinge becomes a right hinge with its handle on the other edge, so the handle's side, not a
+    family's habit, is what tells the network where the hinge is."""
     eval_every: int = 200
     """Steps between evaluations on the validation and test splits."""
     seed: int = 0
@@ -68,12 +72,16 @@ def centred(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.concatenate([points - centre, weight], axis=-1).astype(np.float32)
 
 
-def augment(x: np.ndarray, flow: np.ndarray, rng: np.random.Generator, rotate_deg: float, jitter: float):
-    """Rotate each sample about z (flow rotates with it) and jitter the points."""
+def augment(
+    x: np.ndarray, flow: np.ndarray, rng: np.random.Generator, rotate_deg: float, jitter: float, mirror: float = 0.0
+):
+    """Rotate each sample (B, N, 4) about z (its flow (B, N, 3) rotates with it), mirror it across the vertical
+    plane x = 0 with probability ``mirror`` (the rotation then turns that plane any way), jitter the points."""
     angles = np.radians(rng.uniform(-rotate_deg, rotate_deg, len(x)))
     c, s = np.cos(angles), np.sin(angles)
-    R = np.zeros((len(x), 3, 3), dtype=np.float32)
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    flip = np.where(rng.uniform(size=len(x)) < mirror, -1.0, 1.0)
+    R = np.zeros((len(x), 3, 3), dtype=np.float32)  # rotation @ diag(flip, 1, 1)
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = flip * c, -s, flip * s, c, 1.0
     x = x.copy()
     x[..., :3] = np.einsum("bij,bnj->bni", R, x[..., :3]) + rng.normal(0, jitter, x[..., :3].shape)
     return x.astype(np.float32), np.einsum("bij,bnj->bni", R, flow).astype(np.float32)
@@ -122,7 +130,7 @@ def main(args: Args) -> dict:
         for b in range(steps_per_epoch):
             index = order[b * args.batch : (b + 1) * args.batch]
             x, flow = augment(centred(train["points"][index], train["mask"][index]), train["flow"][index], rng,
-                              args.rotate_deg, args.jitter)  # fmt: skip
+                              args.rotate_deg, args.jitter, args.mirror)  # fmt: skip
             x, target = torch.from_numpy(x).to(device), torch.from_numpy(flow).to(device)
             # cosine-annealed learning rate over the run: max_steps, or the time budget if that ends it first
             fraction = min(1.0, max(step / args.max_steps, (time.monotonic() - start) / budget))

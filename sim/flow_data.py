@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from pipeline import screw
 from pipeline.factors import AFFORDANCE_THETA
-from pipeline.flow import PART_SHARE, scene_points
+from pipeline.flow import PART_SHARE, PROUD_SHARE, scene_points
 from pipeline.robot_interface import backproject
 from sim import objects
 from sim.placement import natural_placement
@@ -58,6 +58,8 @@ class FlowDataConfig:
     max_open: float = 0.8
     part_share: float = PART_SHARE
     """Of the ``points``, the share drawn on the part (pipeline.flow.scene_points)."""
+    proud_share: float = PROUD_SHARE
+    """Of the part's points, the share drawn from those standing out of its plane: the handle."""
     camera_distance: tuple[float, float] = (0.9, 1.8)
     """[m] from the part's handle."""
     camera_azimuth: tuple[float, float] = (-55.0, 55.0)
@@ -134,7 +136,7 @@ def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.rando
         # the scene around the part, as a robot cuts it out at run time: part, base and floor near the part
         seen = frame.depth > 0
         points, on_part = scene_points(backproject(frame, seen), on_part_px[seen], rng, config.points,
-                                       config.neighbourhood, config.part_share)  # fmt: skip
+                                       config.neighbourhood, config.part_share, config.proud_share)  # fmt: skip
         if on_part.sum() < config.min_part_points:
             continue
         flow = np.where(on_part[:, None], part_flow(world, 0, points), 0.0)

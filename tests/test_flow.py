@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.factors import AFFORDANCE_THETA
 from pipeline.flow import (
     FlowNet,
     FlowNetConfig,
@@ -16,6 +17,7 @@ from pipeline.flow import (
     flow_cosine,
     gaussian_nll,
     load_weights,
+    proud_of_plane,
     save_weights,
     scene_points,
 )
@@ -92,6 +94,29 @@ def test_weights_round_trip_and_bad_files_name_themselves(tmp_path):
     torch.save(blob, mismatched)
     with pytest.raises(ValueError, match="does not match"):
         load_weights(mismatched)
+
+
+def test_the_scene_cut_draws_a_share_of_the_part_from_its_handle():
+    """A handle of 1 % of a tilted panel's points gets PROUD_SHARE of the part's points in the cut (the hinge-side
+    cue); a flat panel has no point standing out and is drawn uniformly."""
+    rng = np.random.default_rng(1)
+    u, v = rng.uniform(-0.3, 0.3, 20000), rng.uniform(-0.4, 0.4, 20000)
+    height = np.zeros(20000)
+    handle = (np.abs(u - 0.24) < 0.012) & (np.abs(v) < 0.06)  # a bar near one edge, 3 cm proud
+    height[handle] = rng.uniform(0.02, 0.03, handle.sum())
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]  # the panel at any orientation
+    part = np.column_stack([u, v, height]) @ R.T + [0.5, 0.2, 0.8]
+    assert 0.005 < handle.mean() < 0.02
+    assert np.array_equal(proud_of_plane(part), handle)
+    on_part = np.ones(20000, bool)
+    points, mask = scene_points(part, on_part, rng, n=1000)
+    drawn_on_handle = np.isin(points, part[handle]).all(axis=1)
+    assert 0.2 <= drawn_on_handle.mean() < 0.25  # 20 % on purpose, plus the random draws that land there
+    flat = part.copy()
+    flat[handle] = np.column_stack([u, v, np.zeros(20000)])[handle] @ R.T + [0.5, 0.2, 0.8]
+    assert not proud_of_plane(flat).any()
+    with pytest.raises(ValueError, match="proud_share"):
+        scene_points(part, on_part, rng, proud_share=1.0)
 
 
 def test_the_scene_cut_draws_half_its_points_on_the_part():
@@ -223,3 +248,25 @@ def test_a_click_can_take_its_prior_from_the_network():
     assert np.linalg.norm(prior.flow_world, axis=1).mean() > 1e-3
     with pytest.raises(ValueError, match="heuristic' or 'network'"):
         interpret_click(frame, uv, rng, ClickConfig(prior="magic"), exclude=robot_mask(world, frame))
+
+
+def test_mirroring_a_hinged_door_gives_the_flow_of_the_mirrored_hinge():
+    """augment(mirror=1): a door hinged at x = -0.3 about +z becomes one hinged at x = +0.3 about -z -- its flow is
+    that joint's flow, not just reflected arrows -- and every sample is mirrored."""
+    from pipeline.flow_train import augment
+
+    rng = np.random.default_rng(0)
+    door = np.column_stack([rng.uniform(-0.3, 0.3, 200), np.zeros(200), rng.uniform(0, 0.8, 200)])
+
+    def hinge_flow(points, hinge_x, axis_z):
+        r = points - [hinge_x, 0.0, 0.0]
+        return AFFORDANCE_THETA * np.cross([0.0, 0.0, axis_z], r)  # first order, exact enough for the check
+
+    x = np.concatenate([door, np.ones((200, 1))], axis=1)[None].repeat(3, 0).astype(np.float32)
+    flow = hinge_flow(door, -0.3, 1.0)[None].repeat(3, 0).astype(np.float32)
+    x2, flow2 = augment(x, flow, rng, rotate_deg=0.0, jitter=0.0, mirror=1.0)
+    for b in range(3):
+        np.testing.assert_allclose(x2[b, :, 0], -x[b, :, 0], atol=1e-6)
+        np.testing.assert_allclose(flow2[b], hinge_flow(x2[b, :, :3], 0.3, -1.0), atol=1e-6)
+    kept, _ = augment(x, flow, rng, rotate_deg=0.0, jitter=0.0, mirror=0.0)
+    np.testing.assert_allclose(kept, x)
