@@ -36,6 +36,11 @@ class ClickConfig:
     scene around the part, with its learned std)."""
     weights: Path | None = None
     """The flow network's weights file for the "network" prior (None: the committed pipeline/weights/flow.pt)."""
+    network_min_std: float = 0.02
+    """[m] floor on the network's per-point std in the prior. The hundreds of per-point factors of one prediction
+    share its errors (a hinge on the wrong edge is wrong at every point), so their stds -- 2.5 mm at the least --
+    would make one picture outweigh the arm's measurements of how the part really moves: a confidently wrong hinge
+    on a drawer jams the pull. The heuristic prior's is 2-5 cm."""
 
     def __post_init__(self) -> None:
         if self.prior not in ("heuristic", "network"):
@@ -120,7 +125,7 @@ def interpret_click(
         seen = frame.depth > 0 if exclude is None else (frame.depth > 0) & ~exclude
         cloud = backproject(frame, seen)
         cut, on_part = scene_points(cloud, mask[seen], rng)
-        prior = network_prior(predictor, cut, on_part).subsample(config.prior_points, rng)
+        prior = network_prior(predictor, cut, on_part, config.network_min_std).subsample(config.prior_points, rng)
     elif config.prior == "heuristic":
         prior = heuristic_prior(points, normal).subsample(config.prior_points, rng)
     else:

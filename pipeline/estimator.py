@@ -55,7 +55,7 @@ class EstimatorConfig:
     """[rad] std of the articulation factor's rotation residual."""
     articulation_sigma_trans: float = 1e-3
     """[m] std of the articulation factor's translation residual."""
-    min_axis_distance: float = 0.05
+    min_axis_distance: float = 0.12
     """[m] a revolute axis stays at least this far from the grasp point (the operator clicks a handle, not a
     hinge); a nearly hard one-sided prior."""
     force_sigma: float = 1e-3

@@ -20,7 +20,7 @@ from pipeline.click import ClickConfig, interpret_click
 from pipeline.controller import ControllerConfig, OpeningController, StepRecord, TrialResult
 from pipeline.episode import EpisodeWriter, RecordingRobot, new_episode_path
 from pipeline.motion import ArmKinematics, grasp_frame
-from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
+from pipeline.prior import AffordancePrior, heuristic_prior, network_prior, surface_normal
 from pipeline.robot_interface import backproject
 from sim import objects
 from sim.faults import FaultConfig
@@ -122,13 +122,21 @@ def camera_prior(
         return clicked.prior, clicked.normal_world
     if segmenter != "ground_truth":
         raise ValueError(f"segmenter must be 'geometric' or 'ground_truth', got {segmenter!r}")
-    if prior != "heuristic":
-        raise ValueError("the ground-truth mask ablation takes the heuristic prior only")
-    points = backproject(frame, part_mask(world, frame, index))
+    mask = part_mask(world, frame, index)
+    points = backproject(frame, mask)
     if len(points) < 20:
         raise RuntimeError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
     normal = surface_normal(points, toward_world=np.zeros(3))
-    return heuristic_prior(points, normal).subsample(max_points, rng), normal
+    if prior == "heuristic":
+        return heuristic_prior(points, normal).subsample(max_points, rng), normal
+    if prior != "network":
+        raise ValueError(f"prior must be 'heuristic' or 'network', got {prior!r}")
+    from pipeline.flow import FlowPredictor, scene_points  # torch: loaded only when the network is asked for
+
+    seen = (frame.depth > 0) & ~robot_mask(world, frame)
+    cut, on_part = scene_points(backproject(frame, seen), mask[seen], rng)
+    prior_ = network_prior(FlowPredictor(), cut, on_part, ClickConfig().network_min_std)
+    return prior_.subsample(max_points, rng), normal
 
 
 def run_trial(
