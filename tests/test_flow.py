@@ -215,16 +215,22 @@ def test_the_committed_weights_predict_the_flow_of_objects_they_never_saw():
     predictor = FlowPredictor()
     assert "flow_train" in predictor.meta["command"]
     rng = np.random.default_rng(1)
-    config = FlowDataConfig(views_per_object=2)
-    for family, seed, threshold in [("drawer", 90_001, 0.8), ("cupboard", 90_002, 0.7), ("microwave", 90_003, 0.6)]:
+    config = FlowDataConfig(views_per_object=4)
+    # 3 instances x 4 views each; measured means 1.00 / 0.98 / 0.84 (one microwave view of 12 reversed: -0.66)
+    for family, first_seed, threshold in [
+        ("drawer", 90_001, 0.9),
+        ("cupboard", 90_002, 0.85),
+        ("microwave", 90_003, 0.7),
+    ]:
         cosines = []
-        for points, mask, flow in render_views(objects.random_object(seed, family), config, rng):
-            predicted, std = predictor.predict(points, mask)
-            assert np.all(std > 0)
-            cos = np.sum(predicted[mask] * flow[mask], axis=1) / (
-                np.linalg.norm(predicted[mask], axis=1) * np.linalg.norm(flow[mask], axis=1) + 1e-12
-            )
-            cosines.append(float(np.mean(cos)))
+        for seed in (first_seed, first_seed + 10, first_seed + 20):
+            for points, mask, flow in render_views(objects.random_object(seed, family), config, rng):
+                predicted, std = predictor.predict(points, mask)
+                assert np.all(std > 0)
+                cos = np.sum(predicted[mask] * flow[mask], axis=1) / (
+                    np.linalg.norm(predicted[mask], axis=1) * np.linalg.norm(flow[mask], axis=1) + 1e-12
+                )
+                cosines.append(float(np.mean(cos)))
         assert np.mean(cosines) > threshold, (family, cosines)
 
 
