@@ -118,14 +118,7 @@ def interpret_click(
             )
         grasp = handle[nearest]
     if config.prior == "network":
-        from pipeline.flow import FlowPredictor, scene_points
-
-        if predictor is None:
-            predictor = FlowPredictor() if config.weights is None else FlowPredictor(config.weights)
-        seen = frame.depth > 0 if exclude is None else (frame.depth > 0) & ~exclude
-        cloud = backproject(frame, seen)
-        cut, on_part = scene_points(cloud, mask[seen], rng)
-        prior = network_prior(predictor, cut, on_part, config.network_min_std).subsample(config.prior_points, rng)
+        prior = network_part_prior(frame, mask, rng, config, exclude, predictor)
     elif config.prior == "heuristic":
         prior = heuristic_prior(points, normal).subsample(config.prior_points, rng)
     else:
@@ -143,3 +136,24 @@ def _clicked_point(frame: RGBDFrame, u: int, v: int) -> np.ndarray | None:
     K, T = frame.intrinsics, frame.T_world_camera
     point_camera = np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
     return T[:3, :3] @ point_camera + T[:3, 3]
+
+
+def network_part_prior(
+    frame: RGBDFrame,
+    part_mask: np.ndarray,
+    rng: np.random.Generator,
+    config: ClickConfig,
+    exclude: np.ndarray | None = None,
+    predictor=None,
+) -> AffordancePrior:
+    """The flow network's prior on the part ``part_mask`` (H, W) bool marks in ``frame``: the scene cut around it
+    (pipeline.flow.scene_points; ``exclude`` (H, W) bool pixels left out, the robot's own), the prediction with its
+    std floored at ``config.network_min_std``, ``config.prior_points`` of its points. ``predictor`` defaults to
+    ``config.weights`` (or the committed weights)."""
+    from pipeline.flow import FlowPredictor, scene_points  # torch: loaded only when the network is asked for
+
+    if predictor is None:
+        predictor = FlowPredictor() if config.weights is None else FlowPredictor(config.weights)
+    seen = frame.depth > 0 if exclude is None else (frame.depth > 0) & ~exclude
+    cut, on_part = scene_points(backproject(frame, seen), part_mask[seen], rng)
+    return network_prior(predictor, cut, on_part, config.network_min_std).subsample(config.prior_points, rng)

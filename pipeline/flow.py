@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from pipeline.factors import AFFORDANCE_THETA
+from pipeline.prior import plane_normal
 
 
 @dataclass(frozen=True)
@@ -226,11 +227,10 @@ PROUD_HEIGHT = 0.015
 
 
 def proud_of_plane(points: np.ndarray, height: float = PROUD_HEIGHT) -> np.ndarray:
-    """(M,) bool: the points (M, 3) [m] that lie more than ``height`` [m] from the plane of the bulk of them (the
-    least-variance direction through the centroid, offset to the median point): a handle or knob on a panel."""
-    centred = points - points.mean(axis=0)
-    _, vectors = np.linalg.eigh(centred.T @ centred)
-    d = centred @ vectors[:, 0]
+    """(M,) bool: the points (M, 3) [m], M >= 3, that lie more than ``height`` [m] from the plane of the bulk of them
+    (pipeline.prior.plane_normal, offset to the median point): a handle or knob on a panel. One-sided, toward the
+    viewer, the click's handle finder (pipeline.click) does the same."""
+    d = points @ plane_normal(points)
     return np.abs(d - np.median(d)) > height
 
 

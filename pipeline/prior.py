@@ -49,15 +49,21 @@ class AffordancePrior:
         return AffordancePrior(self.points_world[keep], self.flow_world[keep], self.std_world[keep])
 
 
+def plane_normal(points_world: np.ndarray) -> np.ndarray:
+    """(3,) unit normal, either sign, of the plane best fitting ``points_world`` (N, 3), N >= 3: the least-variance
+    direction through their centroid."""
+    points_world = np.asarray(points_world, dtype=np.float64)
+    if points_world.ndim != 2 or points_world.shape[1] != 3 or len(points_world) < 3:
+        raise ValueError(f"a plane fit needs (N >= 3, 3) points, got shape {points_world.shape}")
+    centred = points_world - points_world.mean(axis=0)
+    return np.linalg.svd(centred, full_matrices=False)[2][-1]
+
+
 def surface_normal(points_world: np.ndarray, toward_world: np.ndarray) -> np.ndarray:
     """(3,) unit normal of the plane best fitting ``points_world`` (N, 3), N >= 3, oriented toward the point
     ``toward_world`` (3,) (the camera or the robot: a closed part faces whoever sees it)."""
-    points_world = np.asarray(points_world, dtype=np.float64)
-    if points_world.ndim != 2 or points_world.shape[1] != 3 or len(points_world) < 3:
-        raise ValueError(f"surface_normal needs (N >= 3, 3) points, got shape {points_world.shape}")
-    centred = points_world - points_world.mean(axis=0)
-    normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
-    if normal @ (np.asarray(toward_world, dtype=np.float64) - points_world.mean(axis=0)) < 0:
+    normal = plane_normal(points_world)
+    if normal @ (np.asarray(toward_world, dtype=np.float64) - np.mean(points_world, axis=0)) < 0:
         normal = -normal
     return normal
 

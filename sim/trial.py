@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import screw
-from pipeline.click import ClickConfig, interpret_click
+from pipeline.click import ClickConfig, interpret_click, network_part_prior
 from pipeline.controller import ControllerConfig, OpeningController, StepRecord, TrialResult
 from pipeline.episode import EpisodeWriter, RecordingRobot, new_episode_path
 from pipeline.motion import ArmKinematics, grasp_frame
-from pipeline.prior import AffordancePrior, heuristic_prior, network_prior, surface_normal
+from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
 from pipeline.robot_interface import backproject
 from sim import objects
 from sim.faults import FaultConfig
@@ -131,12 +131,8 @@ def camera_prior(
         return heuristic_prior(points, normal).subsample(max_points, rng), normal
     if prior != "network":
         raise ValueError(f"prior must be 'heuristic' or 'network', got {prior!r}")
-    from pipeline.flow import FlowPredictor, scene_points  # torch: loaded only when the network is asked for
-
-    seen = (frame.depth > 0) & ~robot_mask(world, frame)
-    cut, on_part = scene_points(backproject(frame, seen), mask[seen], rng)
-    prior_ = network_prior(FlowPredictor(), cut, on_part, ClickConfig().network_min_std)
-    return prior_.subsample(max_points, rng), normal
+    config = ClickConfig(prior_points=max_points, prior=prior)
+    return network_part_prior(frame, mask, rng, config, robot_mask(world, frame)), normal
 
 
 def run_trial(

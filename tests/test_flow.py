@@ -237,6 +237,7 @@ def test_the_committed_weights_predict_the_flow_of_objects_they_never_saw():
 @pytest.mark.slow
 def test_a_click_can_take_its_prior_from_the_network():
     from pipeline.click import ClickConfig, interpret_click
+    from pipeline.robot_interface import backproject
     from sim.segmentation import click_pixel, robot_mask
     from sim.trial import emulated_click
     from sim.world import World
@@ -252,8 +253,18 @@ def test_a_click_can_take_its_prior_from_the_network():
     # the prior lies on the clicked part and predicts motion (its direction is the estimator's to weigh)
     assert np.linalg.norm(prior.points_world - clicked.points_world.mean(axis=0), axis=1).max() < 0.5
     assert np.linalg.norm(prior.flow_world, axis=1).mean() > 1e-3
+    assert prior.std_world.min() >= ClickConfig().network_min_std  # the floor one prediction's weight is held to
     with pytest.raises(ValueError, match="heuristic' or 'network'"):
         interpret_click(frame, uv, rng, ClickConfig(prior="magic"), exclude=robot_mask(world, frame))
+    # the ground-truth-mask ablation builds the same kind of prior on the simulator's mask of the part
+    from sim.segmentation import part_mask
+    from sim.trial import camera_prior
+
+    truth, normal = camera_prior(world, 2, rng, emulated_click(world, 2, rng), 300, "ground_truth", "network")
+    assert len(truth.points_world) == 300 and truth.std_world.min() >= ClickConfig().network_min_std
+    on_part = backproject(frame, part_mask(world, frame, 2))
+    nearest = np.min(np.linalg.norm(truth.points_world[:, None] - on_part[None], axis=2), axis=1)
+    assert nearest.max() < 1e-6 and abs(normal[0]) > 0.9  # every prior point is a pixel of the part
 
 
 def test_mirroring_a_hinged_door_gives_the_flow_of_the_mirrored_hinge():
