@@ -2,16 +2,22 @@
 
     .venv/bin/python -m app.cli open --object cabinet --door 3 --seed 7
     .venv/bin/python -m app.cli open --object drawer --seed 12      # a procedural object of that family
+    .venv/bin/python -m app.cli open --urdf my_cabinet.urdf --joint door_hinge   # a model of your own (or --mjcf)
     .venv/bin/python -m app.cli episodes                            # the recorded trials under runs/
     .venv/bin/python -m app.cli replay runs/<file>.episode.jsonl    # re-run the estimator on one
 
-``open`` prints the per-step estimate log (every ``--every``-th update) and the outcome; exits 0 when the part
-opened >= 90 % of its range, 1 otherwise, 2 on bad arguments. ``replay`` exits 0 when every recorded estimate is
+``open`` prints the per-step estimate log (every ``--every``-th update) and the outcome, and ends its stdout with
+one JSON line (success, opened, joint_type, true_joint_type, axis_error_deg, max_force, force_factors, reason, ...);
+exits 0 when the part opened >= 90 % of its range, 1 otherwise, 2 on bad input (an unknown object or joint, a model
+file that cannot be read or has no movable joint) with the reason on stderr. ``replay`` exits 0 when every recorded
+estimate is
 reproduced, 1 when not, 2 when the file is not a readable episode.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +45,14 @@ class Open:
     """The visual prior: "heuristic" or "network" (the flow network, pipeline/weights/flow.pt)."""
     runs_dir: Path | None = Path("runs")
     """Record the trial as an episode here (None: not recorded)."""
+    urdf: Path | None = None
+    """Open a part of this URDF model instead of --object (every movable joint is a part)."""
+    mjcf: Path | None = None
+    """Open a part of this MJCF model (compiled by MuJoCo) instead of --object."""
+    joint: str | None = None
+    """With --urdf / --mjcf: the movable joint to open (default: the first in the file)."""
+    scale: float = 1.0
+    """With --urdf / --mjcf: every length of the file is multiplied by this."""
 
 
 @dataclass
@@ -61,20 +75,45 @@ def main(command: Open | Episodes | Replay) -> int:
         return list_runs(command)
     if isinstance(command, Replay):
         return replay_one(command)
+    return open_one(command)
+
+
+def choose_part(command: Open):
+    """(model or spec, part index) the command asks for. Raises ValueError (sim.articulated.ModelError for a model
+    file) saying what is wrong."""
+    from sim.articulated import load_model
+
+    if command.urdf is not None and command.mjcf is not None:
+        raise ValueError("give one of --urdf and --mjcf")
+    path = command.urdf if command.urdf is not None else command.mjcf
+    if path is not None:
+        if command.urdf is not None and path.suffix.lower() != ".urdf":
+            raise ValueError(f"--urdf {path}: expected a .urdf file")
+        if command.mjcf is not None and path.suffix.lower() not in (".xml", ".mjcf"):
+            raise ValueError(f"--mjcf {path}: expected an .xml or .mjcf file")
+        model = load_model(path, scale=command.scale)
+        return model, (0 if command.joint is None else model.part_index(command.joint))
+    if command.joint is not None:
+        raise ValueError("--joint needs --urdf or --mjcf")
+    if command.object == "cabinet":
+        if not 0 <= command.door < 4:
+            raise ValueError(f"--door must be 0..3 for the cabinet, got {command.door}")
+        return objects.ambiguous_cabinet(), command.door
+    if command.object in objects.FAMILIES:
+        return objects.random_object(command.seed, command.object), 0
+    raise ValueError(f"unknown --object {command.object!r}; known: {', '.join(['cabinet', *sorted(objects.FAMILIES)])}")
+
+
+def open_one(command: Open) -> int:
     from sim.trial import TrialConfig, log_lines, run_trial
 
-    if command.object == "cabinet":
-        spec, index = objects.ambiguous_cabinet(0.6, 0.6), command.door
-        if not 0 <= index < 4:
-            print(f"--door must be 0..3 for the cabinet, got {index}", file=sys.stderr)
-            return 2
-    elif command.object in objects.FAMILIES:
-        spec, index = objects.random_object(command.seed, command.object), 0
-    else:
-        known = ", ".join(["cabinet", *sorted(objects.FAMILIES)])
-        print(f"unknown --object {command.object!r}; known: {known}", file=sys.stderr)
+    try:
+        model, index = choose_part(command)
+        config = TrialConfig(prior=command.prior, runs_dir=command.runs_dir)
+    except ValueError as err:
+        print(err, file=sys.stderr)
         return 2
-    outcome = run_trial(spec, index, command.seed, TrialConfig(prior=command.prior, runs_dir=command.runs_dir))
+    outcome = run_trial(model, index, command.seed, config)
     result = outcome.result
     lines = log_lines(result.log)
     print(lines[0])
@@ -90,7 +129,25 @@ def main(command: Open | Episodes | Replay) -> int:
         f"(true {outcome.true_joint_type}), axis error {outcome.axis_error_deg:.2f} deg; "
         f"time to open {result.time_to_open or float('nan'):.1f} s of {result.duration:.1f} s robot time"
     )
+    print(json.dumps(outcome_figures(outcome)))
     return 0 if outcome.success else 1
+
+
+def outcome_figures(outcome) -> dict:
+    """A trial's outcome as the JSON object ``open`` prints last (finite floats, or null)."""
+    result = outcome.result
+
+    def number(x):
+        return None if x is None or not math.isfinite(x) else round(float(x), 4)
+
+    return {
+        "object": outcome.object_name, "part": outcome.part_name, "seed": outcome.seed, "success": outcome.success,
+        "opened": number(outcome.opened_fraction),
+        "joint_type": result.estimate.joint_type if result.estimate else None,
+        "true_joint_type": outcome.true_joint_type, "axis_error_deg": number(outcome.axis_error_deg),
+        "max_force": number(result.max_force), "force_factors": result.force_factors, "regrasps": result.regrasps,
+        "reason": result.reason, "failure": result.failure.name if result.failure else None,
+    }  # fmt: skip
 
 
 def list_runs(command: Episodes) -> int:

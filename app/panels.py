@@ -25,11 +25,14 @@ TWIST_NAMES = ("v_x", "v_y", "v_z", "ω_x", "ω_y", "ω_z")
 STATUS_FIELDS = ("role", "scene", "state", "joint", "axis", "theta", "force", "factors", "solve", "outcome", "message")
 
 
-def scene_options() -> dict[str, SceneChoice]:
-    """The scene picker's entries: each cabinet door scenario, then each procedural family (seeded below it)."""
+def scene_options(extra: list[SceneChoice] = ()) -> dict[str, SceneChoice]:
+    """The scene picker's entries: each cabinet door scenario, each procedural family (seeded below it), then the
+    ``extra`` scenes (outside models' parts)."""
     options = {SceneChoice(CABINET, 0, d).label(): SceneChoice(CABINET, 0, d) for d in range(len(DOOR_NAMES))}
     for family in sorted(objects.FAMILIES):
         options[family] = SceneChoice(family, 0, 0)
+    for choice in extra:
+        options[choice.label()] = choice
     return options
 
 
@@ -81,9 +84,9 @@ class Series:
 class Panels:
     """The GUI elements. Callbacks are attached by the app (app.server)."""
 
-    def __init__(self, server: viser.ViserServer) -> None:
+    def __init__(self, server: viser.ViserServer, extra_scenes: list[SceneChoice] = ()) -> None:
         gui = server.gui
-        self.options = scene_options()
+        self.options = scene_options(extra_scenes)
         gui.add_markdown(
             "**Ajar** -- click a handle on the camera image (or on the point cloud) to open it. "
             "The blue line is the estimated hinge (green: sliding direction), thin lines its 3σ bounds."

@@ -22,7 +22,7 @@ from pipeline.controller import StepRecord
 from pipeline.motion import default_iiwa_urdf
 from pipeline.prior import AffordancePrior
 from pipeline.robot_interface import RGBDFrame, backproject
-from sim import objects
+from sim.articulated import ArticulatedModel
 
 
 @dataclass(frozen=True)
@@ -163,14 +163,15 @@ class SceneView:
         server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         self.robot = RobotView(server)
         self._image: viser.ImageHandle | None = None
-        self._parts: list[viser.FrameHandle] = []
-        self._spec: objects.ObjectSpec | None = None
+        self._links: dict[str, viser.FrameHandle] = {}
+        self._model: ArticulatedModel | None = None
         self._object: viser.FrameHandle | None = None
         self._trial_nodes: list = []  # flow, grasp point: cleared by the next click or scene
         self._estimate: tuple | None = None  # (mean, spread) line handles, updated in place
         self._force = None
         self._shown_q: np.ndarray | None = None
-        self._shown_part_q: dict[int, float] = {}
+        self._shown_part_q: np.ndarray | None = None
+        self._shown_link_poses: dict[str, np.ndarray] = {}
         self.T_world_image = np.eye(4)
         self.T_world_camera = np.eye(4)
         self.image_size_m = (1.0, 0.75)
@@ -182,30 +183,30 @@ class SceneView:
     def has_camera(self) -> bool:
         return self._image is not None
 
-    def show_scene(self, spec: objects.ObjectSpec, T_world_object: np.ndarray, pedestal: float) -> None:
-        """Draw a newly loaded object (boxes, frame O at ``T_world_object`` (4, 4)) and clear the last trial."""
+    def show_scene(self, model: ArticulatedModel, T_world_object: np.ndarray, pedestal: float) -> None:
+        """Draw a newly loaded object (its links' meshes, frame O at ``T_world_object`` (4, 4)) and clear the last
+        trial."""
         scene = self.server.scene
         self.clear_trial()
         if self._object is not None:
             self._object.remove()  # and its children
-        self._spec = spec
-        self._shown_part_q = {}
+        self._model = model
+        self._shown_part_q = None
         if self._image is not None:  # the camera may stand elsewhere in the new scene: placed by its first frame
             self._image.remove()
             self._image = None
         R, t = T_world_object[:3, :3], T_world_object[:3, 3]
         self._object = scene.add_frame("/object", wxyz=wxyz(R), position=t, show_axes=False)
-        for k, (centre, half) in enumerate(spec.base):
-            scene.add_box(f"/object/base/{k}", color=spec.color, dimensions=2 * np.array(half), position=centre)
-        self._parts = []
-        for i, part in enumerate(spec.parts):
-            frame = scene.add_frame(f"/object/part{i}", show_axes=False)
-            colour = spec.part_colors[i] if i < len(spec.part_colors) else spec.color
-            scene.add_box(f"/object/part{i}/panel", color=colour, dimensions=2 * np.array(part.panel[1]),
-                          position=part.panel[0])  # fmt: skip
-            scene.add_box(f"/object/part{i}/handle", color=spec.handle_color, dimensions=2 * np.array(part.handle[1]),
-                          position=part.handle[0])  # fmt: skip
-            self._parts.append(frame)
+        self._links = {}
+        self._shown_link_poses = model.link_poses_O()
+        for k, (name, T_O_link) in enumerate(model.link_poses_O().items()):  # each link's frame is a node
+            frame = scene.add_frame(f"/object/link{k}", wxyz=wxyz(T_O_link[:3, :3]), position=T_O_link[:3, 3],
+                                    show_axes=False)  # fmt: skip
+            for j, mesh in enumerate(model.links[name].meshes):
+                colour = tuple(int(255 * c) for c in mesh.rgba[:3])
+                scene.add_mesh_simple(f"/object/link{k}/mesh{j}", mesh.vertices.astype(np.float32),
+                                      mesh.faces.astype(np.uint32), color=colour, flat_shading=True)  # fmt: skip
+            self._links[name] = frame
         self.server.scene.add_grid("/floor", width=4.0, height=4.0, position=(0.6, 0.0, -pedestal), cell_size=0.25)
 
     def show_camera(self, frame: RGBDFrame, click_size_px: tuple[int, int]) -> None:
@@ -262,14 +263,17 @@ class SceneView:
         if self._shown_q is None or np.abs(q - self._shown_q).max() > 1e-4:
             self.robot.update(q)
             self._shown_q = q
-        if self._spec is None:
+        model = self._model
+        if model is None or part_q.shape != (len(model.parts),):
             return
-        for i, (handle, part, qi) in enumerate(zip(self._parts, self._spec.parts, part_q, strict=False)):
-            if abs(qi - self._shown_part_q.get(i, np.inf)) < 1e-5:
-                continue
-            T = screw.exp(part.twist_O(), float(qi))  # the part's motion in O from its closed pose
-            handle.wxyz, handle.position = wxyz(T[:3, :3]), T[:3, 3]
-            self._shown_part_q[i] = qi
+        if self._shown_part_q is not None and np.abs(part_q - self._shown_part_q).max() < 1e-5:
+            return
+        for name, T in model.link_poses_O(part_q).items():  # only the links that moved are sent
+            shown = self._shown_link_poses.get(name)
+            if shown is None or np.abs(T - shown).max() > 1e-6:
+                self._links[name].wxyz, self._links[name].position = wxyz(T[:3, :3]), T[:3, 3]
+                self._shown_link_poses[name] = T
+        self._shown_part_q = part_q
 
     def show_force(self, T_world_ee: np.ndarray, wrench: np.ndarray, scale: float = 0.01) -> None:
         """The wrist force as a line from the hand, ``scale`` [m per N]."""

@@ -6,6 +6,8 @@ prediction, the wrist force -- to every connected browser.
     .venv/bin/python -m app.server --kiosk                  # auto-demo: the four doors in turn, forever
     .venv/bin/python -m app.server --headless --handle 3    # no browser: a scripted click on door 3's handle
     .venv/bin/python -m app.server --headless --click 412,300
+    .venv/bin/python -m app.server --urdf my_cabinet.urdf [--joint door_hinge]   # a model of your own
+    .venv/bin/python -m app.server --objects data/external  # every URDF / MJCF model under a folder in the picker
 
 One browser is the operator (the first to connect, or whoever presses Take control); the others watch the same
 trial, and their clicks are refused with a note. A browser that disconnects mid-trial changes nothing for the
@@ -43,6 +45,7 @@ from app.session import (
     SessionConfig,
     Snapshot,
     TrialSummary,
+    model_choices,
 )
 from pipeline.click import ClickConfig
 from pipeline.controller import StepRecord
@@ -50,6 +53,7 @@ from pipeline.episode import list_episodes, read_episode, replay
 from pipeline.robot_interface import project
 from pipeline.segment import SegmentationError
 from sim import objects
+from sim.articulated import ArticulatedModel
 from sim.world import WorldConfig
 
 log = logging.getLogger("ajar.server")
@@ -88,10 +92,62 @@ class Args:
     """Every trial is recorded here as an episode file (pipeline.episode); the panel lists them."""
     weights: Path | None = None
     """The flow network's weights for --prior network (default: the committed pipeline/weights/flow.pt)."""
+    urdf: Path | None = None
+    """Start on this URDF model (its movable joints are its parts; the robot stands in front of --joint)."""
+    mjcf: Path | None = None
+    """Start on this MJCF model (compiled by MuJoCo), as --urdf."""
+    joint: str | None = None
+    """With --urdf / --mjcf: the movable joint to stand in front of and to click with --handle (default: the
+    first)."""
+    objects: Path | None = None
+    """List every model file (.urdf, .mjcf, .xml) under this folder in the scene picker; files that are not
+    usable models are skipped with a note in the log."""
 
 
-def session_config(args: Args, **overrides) -> SessionConfig:
-    """The session the arguments ask for. Raises ValueError saying which argument is wrong."""
+def model_scene(args: Args) -> tuple[SceneChoice | None, list[SceneChoice]]:
+    """(the scene --urdf / --mjcf asks for or None, every model part the picker lists besides the built-in
+    scenes). Raises ValueError naming the file and the reason when --urdf / --mjcf is not a usable model."""
+    if args.urdf is not None and args.mjcf is not None:
+        raise ValueError("give one of --urdf and --mjcf")
+    path = args.urdf if args.urdf is not None else args.mjcf
+    extra: list[SceneChoice] = []
+    first = None
+    if path is not None:
+        if args.urdf is not None and path.suffix.lower() != ".urdf":
+            raise ValueError(f"--urdf {path}: expected a .urdf file")
+        choices = model_choices(path)  # ModelError (a ValueError) names the file and what is wrong
+        first = choices[0]
+        if args.joint is not None:
+            named = [c for c in choices if c.part_name == args.joint]
+            if not named:
+                raise ValueError(f"{path}: no movable joint {args.joint!r}; movable: {[c.part_name for c in choices]}")
+            first = named[0]
+        extra += choices
+    elif args.joint is not None:
+        raise ValueError("--joint needs --urdf or --mjcf")
+    if args.objects is not None:
+        if not args.objects.is_dir():
+            raise ValueError(f"--objects {args.objects}: not a folder")
+        extra += folder_choices(args.objects)
+    return (replace(first, seed=args.seed) if first is not None else None), extra
+
+
+def folder_choices(folder: Path) -> list[SceneChoice]:
+    """A SceneChoice per movable part of every usable model file under ``folder`` (sorted by path); the others
+    are skipped and logged (an MJCF fragment meant to be included, a URDF without movable joints)."""
+    choices = []
+    paths = sorted(p for p in folder.rglob("*") if p.suffix.lower() in (".urdf", ".mjcf", ".xml") and p.is_file())
+    for path in paths:
+        try:
+            choices += model_choices(path)
+        except ValueError as err:
+            log.info("not listed: %s", err)
+    return choices
+
+
+def session_config(args: Args, model: SceneChoice | None = None, **overrides) -> SessionConfig:
+    """The session the arguments ask for (``model``: an outside model's scene, from :func:`model_scene`). Raises
+    ValueError saying which argument is wrong."""
     if args.object != CABINET and args.object not in objects.FAMILIES:
         raise ValueError(f"unknown --object {args.object!r}; known: {', '.join([CABINET, *sorted(objects.FAMILIES)])}")
     if args.object == CABINET and not 0 <= args.door < 4:
@@ -101,7 +157,7 @@ def session_config(args: Args, **overrides) -> SessionConfig:
 
         load_weights(args.weights if args.weights is not None else WEIGHTS)
     return SessionConfig(
-        scene=SceneChoice(args.object, args.seed, args.door),
+        scene=model if model is not None else SceneChoice(args.object, args.seed, args.door),
         stream_fps=args.stream_fps,
         click=ClickConfig(prior=args.prior, weights=args.weights),
         controller=replace(SessionConfig().controller, hold_open=args.hold_open),
@@ -113,10 +169,12 @@ def session_config(args: Args, **overrides) -> SessionConfig:
 class OperatorApp(Listener):
     """The browser side: a Session's listener that draws into a viser server and turns GUI events into commands."""
 
-    def __init__(self, server, session_config: SessionConfig, view_config: ViewConfig | None = None) -> None:
+    def __init__(self, server, session_config: SessionConfig, view_config: ViewConfig | None = None,
+                 extra_scenes: list[SceneChoice] = ()) -> None:  # fmt: skip
+        """``extra_scenes``: outside models' parts the scene picker lists beside the cabinet and the families."""
         self.server = server
         self.view = SceneView(server, view_config)
-        self.panels = Panels(server)
+        self.panels = Panels(server, extra_scenes)
         self.series = Series()
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -139,7 +197,8 @@ class OperatorApp(Listener):
         self._wire_controls()
         for label, choice in self.panels.options.items():  # the picker starts at the scene the app starts with
             scene = session_config.scene
-            if choice.object == scene.object and (scene.object != CABINET or choice.door == scene.door):
+            same_model = (choice.path, choice.door) == (scene.path, scene.door)
+            if choice.object == scene.object and (scene.object in (CABINET, *objects.FAMILIES) or same_model):
                 self.panels.scene.value = label
                 self.panels.seed.value = scene.seed
                 break
@@ -156,8 +215,8 @@ class OperatorApp(Listener):
         self._pusher.join(timeout=5)
 
     # ------------------------------------------------------------------------------------------------ Listener
-    def on_scene(self, scene: SceneChoice, spec: objects.ObjectSpec, world_config: WorldConfig) -> None:
-        self._put("scene", (scene, spec, world_config))
+    def on_scene(self, scene: SceneChoice, model: ArticulatedModel, world_config: WorldConfig) -> None:
+        self._put("scene", (scene, model, world_config))
 
     def on_snapshot(self, snapshot: Snapshot) -> None:
         with self._lock:
@@ -204,8 +263,8 @@ class OperatorApp(Listener):
     def _push(self, pending: dict, records: list[StepRecord]) -> None:
         view, panels = self.view, self.panels
         if "scene" in pending:
-            scene, spec, world_config = pending["scene"]
-            view.show_scene(spec, world_config.T_world_object, world_config.pedestal)
+            scene, model, world_config = pending["scene"]
+            view.show_scene(model, world_config.T_world_object, world_config.pedestal)
             self.series.clear()
             panels.set_status(scene=scene.label(), state="idle", joint="-", axis="-", theta="-", factors="-",
                               solve="-", outcome="-")  # fmt: skip
@@ -427,8 +486,11 @@ def run_headless(args: Args) -> int:
         print(err, file=sys.stderr)
         return 2
     try:
+        model, _ = model_scene(args)
+        if model is not None and args.handle is not None:
+            model = replace(model, door=args.handle)  # the robot stands in front of the part to be clicked
         scripted = args.handle is not None and args.object == CABINET  # the scene shows the door to be clicked
-        config = session_config(replace(args, door=args.handle) if scripted else args, real_time=False)
+        config = session_config(replace(args, door=args.handle) if scripted else args, model, real_time=False)
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
@@ -457,13 +519,14 @@ def main(args: Args) -> int:
     import viser
 
     try:
-        config = session_config(args)
+        model, extra = model_scene(args)
+        config = session_config(args, model)
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
     server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
     server.gui.configure_theme(titlebar_content=None, control_width="large")
-    app = OperatorApp(server, config)
+    app = OperatorApp(server, config, extra_scenes=extra)
     if args.kiosk:
         app.panels.auto.value = True
         app.demo.start()

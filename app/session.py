@@ -30,10 +30,11 @@ from pipeline.controller import ControllerConfig, Failure, OpeningController, St
 from pipeline.motion import ArmKinematics, grasp_frame
 from pipeline.robot_interface import RGBDFrame
 from pipeline.segment import SegmentationError
-from sim import objects
+from sim import articulated, objects
+from sim.articulated import ArticulatedModel
 from sim.placement import reachable_placement
 from sim.segmentation import click_pixel, robot_mask
-from sim.trial import ScoredWorld, emulated_click, recorded_trial
+from sim.trial import ScoredWorld, recorded_trial, visible_click
 from sim.world import Q_READY, TOOL_OFFSET, WorldConfig
 
 log = logging.getLogger("ajar.session")
@@ -46,21 +47,50 @@ class BusyError(RuntimeError):
     """A command the session cannot take now (a trial is running); the message says what to do."""
 
 
+MODEL = "model"
+"""SceneChoice.object of an outside model file (SceneChoice.path)."""
+
+
 @dataclass(frozen=True)
 class SceneChoice:
     """Which object stands in front of the robot."""
 
     object: str = CABINET
-    """'cabinet' (the ambiguous cabinet: four doors that look alike) or a procedural family (sim.objects.FAMILIES)."""
+    """'cabinet' (the ambiguous cabinet: four doors that look alike), a procedural family (sim.objects.FAMILIES), or
+    'model': the URDF or MJCF file ``path``."""
     seed: int = 0
     """Draws the procedural object (and the sensor noise)."""
     door: int = 0
-    """The part a scripted click targets: the cabinet's door 0..3 (DOOR_NAMES); procedural objects have part 0."""
+    """The part a scripted click targets and the robot stands in front of: the cabinet's door 0..3 (DOOR_NAMES), a
+    model's part (its movable joints in file order); procedural objects have part 0."""
+    path: Path | None = None
+    """The model file (object 'model'): .urdf, or .xml / .mjcf (MJCF)."""
+    part_name: str = ""
+    """The model's part ``door``, by its joint's name (for the label)."""
 
     def label(self) -> str:
         if self.object == CABINET:
             return f"cabinet, door {self.door} ({DOOR_NAMES[self.door]})"
+        if self.object == MODEL:
+            return f"{self.path.name if self.path else '?'}: {self.part_name or f'part {self.door}'}"
         return f"{self.object} (seed {self.seed})"
+
+    def check(self) -> None:
+        """ValueError saying what is wrong with the choice."""
+        if self.object == MODEL:
+            if self.path is None or not Path(self.path).is_file():
+                raise ValueError(f"no model file {self.path}")
+        elif self.object != CABINET and self.object not in objects.FAMILIES:
+            known = ", ".join([CABINET, *sorted(objects.FAMILIES)])
+            raise ValueError(f"unknown object {self.object!r}; known: {known}")
+        if self.object == CABINET and not 0 <= self.door < 4:
+            raise ValueError(f"the cabinet has doors 0..3, not {self.door}")
+
+
+def model_choices(path: Path) -> list[SceneChoice]:
+    """One SceneChoice per movable part of a model file (ModelError when the file is not a usable model)."""
+    model = articulated.load_model(Path(path))
+    return [SceneChoice(MODEL, 0, i, Path(path), part.name) for i, part in enumerate(model.parts)]
 
 
 @dataclass(frozen=True)
@@ -151,7 +181,7 @@ class TrialSummary:
 class Listener:
     """Receives what the session publishes (on the session's thread; return quickly). Override what you need."""
 
-    def on_scene(self, scene: SceneChoice, spec: objects.ObjectSpec, world_config: WorldConfig) -> None:
+    def on_scene(self, scene: SceneChoice, model: ArticulatedModel, world_config: WorldConfig) -> None:
         """A scene was (re)loaded."""
 
     def on_snapshot(self, snapshot: Snapshot) -> None:
@@ -237,11 +267,10 @@ class Session:
         """Load ``scene`` (default: the current one) afresh: the object closed, the arm parked. A running trial is
         stopped first. The Future gives the SceneChoice once loaded (ValueError for an unknown object)."""
         scene = scene if scene is not None else self.scene
-        if scene.object != CABINET and scene.object not in objects.FAMILIES:
-            known = ", ".join([CABINET, *sorted(objects.FAMILIES)])
-            return _failed(ValueError(f"unknown object {scene.object!r}; known: {known}"))
-        if scene.object == CABINET and not 0 <= scene.door < 4:
-            return _failed(ValueError(f"the cabinet has doors 0..3, not {scene.door}"))
+        try:
+            scene.check()
+        except ValueError as err:
+            return _failed(err)
         self.stop()
         return self._queue("reset", (scene,))
 
@@ -361,19 +390,23 @@ class Session:
         c = self.config
         world_config = WorldConfig(encoder_noise=c.encoder_noise, wrench_noise=c.wrench_noise, seed=scene.seed)
         if scene.object == CABINET:
-            spec = objects.ambiguous_cabinet(0.6, 0.6)
+            model = objects.model(objects.ambiguous_cabinet())
         else:
-            spec = objects.random_object(scene.seed, scene.object)
-            key = (scene.object, scene.seed)
+            if scene.object == MODEL:
+                model, part, key = articulated.load_model(scene.path), scene.door, (str(scene.path), scene.door)
+                if not 0 <= part < len(model.parts):
+                    raise ValueError(f"{scene.path} has parts 0..{len(model.parts) - 1}, not {part}")
+            else:
+                model, part, key = objects.model(objects.random_object(scene.seed, scene.object)), 0, scene
             if key not in self._placements:  # the stance an operator would park a mobile base at (sim.placement)
-                self._placements[key] = reachable_placement(spec, 0, self.kinematics)
+                self._placements[key] = reachable_placement(model, part, self.kinematics)
             stance = self._placements[key]
             world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
-        self.world = _CellWorld(self, spec, world_config)
+        self.world = _CellWorld(self, model, world_config)
         self.scene = scene
         self._rng = np.random.default_rng(scene.seed)
         self._sim_start, self._wall_start = self.world.time, time.monotonic()
-        self._publish("on_scene", scene, spec, world_config)
+        self._publish("on_scene", scene, model, world_config)
         self._publish("on_message", f"loaded {scene.label()}", False)
         self._publish_snapshot()
         return scene
@@ -385,8 +418,8 @@ class Session:
         if command.kind == "click_handle":
             index, trial_config = command.args
             index = self.scene.door if index is None else index
-            if not 0 <= index < len(world.spec.parts):
-                raise ValueError(f"{world.spec.name} has parts 0..{len(world.spec.parts) - 1}, not {index}")
+            if not 0 <= index < len(world.model.parts):
+                raise ValueError(f"{world.model.name} has parts 0..{len(world.model.parts) - 1}, not {index}")
         else:
             u, v, trial_config = command.args
         started = time.monotonic()
@@ -395,7 +428,7 @@ class Session:
         self._state = "segmenting"
         frame = world.read_camera()
         if command.kind == "click_handle":
-            u, v = click_pixel(frame, emulated_click(world, index, self._rng))
+            u, v = click_pixel(frame, visible_click(world, frame, index, self._rng))
         clicked = interpret_click(frame, (u, v), self._rng, self.config.click, exclude=robot_mask(world, frame))
         part_index = world.part_at(clicked.grasp_world)
         T_world_grasp = grasp_frame(clicked.grasp_world, approach_world=-clicked.normal_world)
@@ -412,7 +445,7 @@ class Session:
             self._publish("on_click", accepted)
             return controller
 
-        start = {"object": world.spec.name, "scene": self.scene, "pixel": [u, v], "index": part_index,
+        start = {"object": world.model.name, "scene": self.scene, "pixel": [u, v], "index": part_index,
                  "seed": self.scene.seed, "click_world": clicked.grasp_world, "T_world_grasp": T_world_grasp,
                  "config": config, "click_config": self.config.click}  # fmt: skip
         try:
@@ -504,8 +537,8 @@ class Session:
 class _CellWorld(ScoredWorld):
     """The simulated world, telling the session after every step (streaming and pacing happen there)."""
 
-    def __init__(self, session: Session, spec: objects.ObjectSpec, config: WorldConfig) -> None:
-        super().__init__(spec, config)
+    def __init__(self, session: Session, model: ArticulatedModel, config: WorldConfig) -> None:
+        super().__init__(model, config)
         self._session = session
         session._last_frame_time = session._last_depth_time = -1.0
 
@@ -514,7 +547,7 @@ class _CellWorld(ScoredWorld):
         self._session._after_step()
 
     def part_at(self, point_world: np.ndarray, tolerance: float = 0.02) -> int | None:
-        """The part whose handle is within ``tolerance`` [m] of a world point (ground truth, for scoring)."""
-        distances = [self.distance_to_handle(i, point_world) for i in range(len(self.spec.parts))]
+        """The part whose surface is within ``tolerance`` [m] of a world point (ground truth, for scoring)."""
+        distances = [self.distance_to_part(i, point_world) for i in range(len(self.model.parts))]
         index = int(np.argmin(distances))
         return index if distances[index] <= tolerance else None

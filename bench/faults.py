@@ -64,7 +64,7 @@ def slip_trial(job: tuple[int, int, float, str]) -> dict:
     runs_dir = Path(runs) / f"door{door}-seed{seed}"
     config = TrialConfig(faults=FaultConfig(grasp_hold_force=hold), runs_dir=runs_dir)
     start = time.perf_counter()
-    outcome = run_trial(objects.ambiguous_cabinet(0.6, 0.6), door, seed, config)
+    outcome = run_trial(objects.ambiguous_cabinet(), door, seed, config)
     r = outcome.result
     report = replay(read_episode(list_episodes(runs_dir)[0].path))
     return {

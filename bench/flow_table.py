@@ -82,9 +82,9 @@ class _Scene:
 
     def __init__(self, spec: objects.ObjectSpec, rng: np.random.Generator) -> None:
         self.world = object_scene(spec)
-        self.part = spec.parts[0]
+        self.part = self.world.model.parts[0]
         self.link = self.world.part_links[0]
-        self.part_id = self.world.built.part_segmentation_ids[0]
+        self.part_ids = self.world.built.part_segmentation_ids[0]
         aim_camera(self.world, 1.3, np.radians(rng.uniform(-30, 30)), np.radians(rng.uniform(15, 35)))
         self.rng = rng
 
@@ -93,12 +93,11 @@ class _Scene:
         frame = self.world.read_camera()
         seen = frame.depth > 0
         cloud = backproject(frame, seen)
-        points, on_part = scene_points(cloud, (frame.segmentation == self.part_id)[seen], self.rng)
+        points, on_part = scene_points(cloud, np.isin(frame.segmentation, self.part_ids)[seen], self.rng)
         return points, on_part, np.where(on_part[:, None], part_flow(self.world, 0, points), 0.0)
 
     def reset(self) -> None:
-        self.world.object.set_qpos(np.zeros(1))
-        self.world.object.set_qvel(np.zeros(1))
+        self.world.set_part_positions(np.zeros(1))
 
     def T_world_link(self) -> np.ndarray:
         return np.asarray(self.link.get_entity_pose().to_transformation_matrix(), dtype=np.float64)

@@ -65,7 +65,8 @@ def find_stance(seed: int):
     from sim.world import TOOL_OFFSET
 
     spec = objects.random_object(seed)
-    return seed, spec.name, spec.parts[0].name, reachable_placement(spec, 0, ArmKinematics(tool_offset=TOOL_OFFSET))
+    stance = reachable_placement(objects.model(spec), 0, ArmKinematics(tool_offset=TOOL_OFFSET))
+    return seed, spec.name, spec.parts[0].name, stance
 
 
 def run_one(job: tuple) -> dict:
@@ -75,7 +76,7 @@ def run_one(job: tuple) -> dict:
     from sim.trial import run_trial
 
     kind, index, seed, stance, config = job
-    spec = objects.ambiguous_cabinet(0.6, 0.6) if kind == "cabinet" else objects.random_object(seed)
+    spec = objects.ambiguous_cabinet() if kind == "cabinet" else objects.random_object(seed)
     family = spec.name if kind == "heldout" else "ambiguous cabinet"
     start = time.perf_counter()
     try:
@@ -116,7 +117,7 @@ def estimate_plot(path: Path, config, door: int = 3, seed: int = 0) -> dict:
     from sim import objects
     from sim.trial import run_trial
 
-    outcome = run_trial(objects.ambiguous_cabinet(0.6, 0.6), door, seed, config)
+    outcome = run_trial(objects.ambiguous_cabinet(), door, seed, config)
     log = outcome.result.log
     t = np.array([r.time for r in log])
     xi = np.array([r.twist for r in log])
@@ -153,7 +154,7 @@ def estimate_plot(path: Path, config, door: int = 3, seed: int = 0) -> dict:
 def main(args: Args) -> dict:
     per_door, heldout = (3, 6) if args.quick else (args.trials_per_door, args.heldout)
     config = args.trial_config()
-    name = f"open_cabinet_{config.prior}"
+    name = f"open_cabinet_{config.prior}" + ("_quick" if args.quick else "")  # a quick run never overwrites
     jobs = [("cabinet", door, seed, None, config) for door in range(4) for seed in range(per_door)]
     start = time.perf_counter()
     skipped = []

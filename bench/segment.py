@@ -46,9 +46,10 @@ class Args:
     """6 held-out objects."""
 
 
-def front_click(world: World, index: int, rng: np.random.Generator) -> np.ndarray:
-    """(3,) [m] a point on part ``index``'s front face, at least 4 cm from its edges and 3 cm from its handle."""
-    part = world.spec.parts[index]
+def front_click(world: World, spec: objects.ObjectSpec, index: int, rng: np.random.Generator) -> np.ndarray:
+    """(3,) [m] a point on part ``index``'s front face, at least 4 cm from its edges and 3 cm from its handle (the
+    procedural spec's boxes: where the generator put them)."""
+    part = spec.parts[index]
     (cx, cy, cz), (hx, hy, hz) = part.panel
     (kx, ky, kz), (kx_half, ky_half, kz_half) = part.handle
     for _ in range(100):
@@ -58,14 +59,14 @@ def front_click(world: World, index: int, rng: np.random.Generator) -> np.ndarra
     return (world.config.T_world_object @ np.array([cx + hx, y, z, 1.0]))[:3]
 
 
-def score_scene(world: World, label: str, rng: np.random.Generator, args: Args) -> list[dict]:
+def score_scene(world: World, spec: objects.ObjectSpec, label: str, rng: np.random.Generator, args: Args) -> list[dict]:
     frame = world.read_camera()
     exclude = robot_mask(world, frame)
     rows = []
-    for index in range(len(world.spec.parts)):
+    for index in range(len(world.model.parts)):
         truth = part_mask(world, frame, index)
         clicks = [("handle", emulated_click(world, index, rng)) for _ in range(args.handle_clicks)]
-        clicks += [("front", front_click(world, index, rng)) for _ in range(args.front_clicks)]
+        clicks += [("front", front_click(world, spec, index, rng)) for _ in range(args.front_clicks)]
         for where, point in clicks:
             uv = click_pixel(frame, point)
             start = time.perf_counter()
@@ -77,7 +78,7 @@ def score_scene(world: World, label: str, rng: np.random.Generator, args: Args) 
             ms = 1e3 * (time.perf_counter() - start)
             iou = float((mask & truth).sum() / max((mask | truth).sum(), 1))
             rows.append(
-                {"scene": label, "part": world.spec.parts[index].name, "where": where, "uv": uv, "iou": iou,
+                {"scene": label, "part": world.model.parts[index].name, "where": where, "uv": uv, "iou": iou,
                  "ms": ms, "refused": reason, "truth_px": int(truth.sum()), "_overlay": (frame.rgb, mask, truth)}
             )  # fmt: skip
     return rows
@@ -86,16 +87,16 @@ def score_scene(world: World, label: str, rng: np.random.Generator, args: Args) 
 def main(args: Args) -> dict:
     heldout = 6 if args.quick else args.heldout
     rng = np.random.default_rng(0)
-    scenes = [("ambiguous cabinet", objects.ambiguous_cabinet(0.6, 0.6), None)]
+    scenes = [("ambiguous cabinet", objects.ambiguous_cabinet(), None)]
     for seed in range(HELDOUT_SEED_START, HELDOUT_SEED_START + heldout):
         spec = objects.random_object(seed)
-        scenes.append((f"{spec.name} (seed {seed})", spec, natural_placement(spec, 0)))
+        scenes.append((f"{spec.name} (seed {seed})", spec, natural_placement(objects.model(spec), 0)))
     rows = []
     for label, spec, stance in tqdm(scenes, desc="scenes", file=sys.stderr):
         config = WorldConfig()
         if stance is not None:
             config = replace(config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
-        rows += score_scene(World(spec, config), label, rng, args)
+        rows += score_scene(World(spec, config), spec, label, rng, args)
     ious = np.array([r["iou"] for r in rows])
     cabinet = [r["iou"] for r in rows if r["scene"] == "ambiguous cabinet"]
     held = [r["iou"] for r in rows if r["scene"] != "ambiguous cabinet"]

@@ -87,7 +87,7 @@ def main(args: Args) -> None:
         and abs(r.closed_to) <= 0.05 * p.limits[1]
         and r.max_grasp_separation <= 5e-3
         and r.within_joint_limits
-        for r, p in zip(results, world.spec.parts, strict=True)
+        for r, p in zip(results, world.model.parts, strict=True)
     )
     log(f"physics + control, no rendering: real-time factor {rtf_physics:.2f}")
     camera_world = _CameraWorld()

@@ -4,7 +4,8 @@ through :func:`interpret_click`, so a browser click and a scripted one take exac
 
 The grasp point is the clicked pixel's 3-D point when the click is on the handle (a point standing out of the
 part's front toward the robot); a click on the front beside the handle grasps the nearest handle point, as an
-operator pointing at a door means "open this". Frames: world = robot base; pixels (u, v) = (column, row).
+operator pointing at a door means "open this"; on a part with nothing standing out of its front (a drawer without
+a pull, a lid) the hand takes hold where the click is. Frames: world = robot base; pixels (u, v) = (column, row).
 """
 
 from __future__ import annotations
@@ -66,9 +67,9 @@ class ClickedPart:
     normal_world: np.ndarray
     """(3,) unit outward normal of the part's front (toward the robot)."""
     grasp_world: np.ndarray
-    """(3,) [m] where the hand takes hold: a point on the handle."""
+    """(3,) [m] where the hand takes hold: a point on the handle (or the clicked point of a part without one)."""
     on_handle: bool
-    """The click itself was on the handle (else the nearest handle point was taken)."""
+    """The click itself was on the handle (else the nearest handle point, or the clicked point, was taken)."""
     prior: AffordancePrior
     """The visual prior on the part's points (ClickConfig.prior: the heuristic pull or the flow network)."""
 
@@ -87,7 +88,7 @@ def interpret_click(
     ``exclude`` (H, W) bool marks pixels that are not the scene (the robot's own); ``toward_world`` (3,) [m] is
     where the part's front faces (default: the robot's base, the world origin); ``predictor`` the flow network
     for ``config.prior == "network"`` (default: the committed weights). Raises SegmentationError (with a reason for
-    the operator) when the click selects no part or the part has no handle to take hold of."""
+    the operator) when the click selects no part."""
     config = config if config is not None else ClickConfig()
     check_inputs(frame.rgb, frame.depth, frame.intrinsics, click_uv)
     mask = segment(frame.rgb, frame.depth, frame.intrinsics, click_uv, config.segment, exclude=exclude)
@@ -105,9 +106,11 @@ def interpret_click(
     on_handle = clicked is not None and (clicked - np.median(points, axis=0)) @ normal - front > config.handle_proud
     if on_handle:
         grasp = clicked
+    elif len(handle) == 0:  # a plain front (a drawer without a pull, a lid): take hold where it was clicked
+        if clicked is None:
+            raise SegmentationError("the click is on a depth hole of a part with no handle: click on its front")
+        grasp = clicked
     else:
-        if len(handle) == 0:
-            raise SegmentationError("the clicked part has no handle standing out of its front to take hold of")
         # a click on a depth hole (say the gap around the handle) measures from the part's centre instead
         reference = clicked if clicked is not None else np.median(points, axis=0)
         distance = np.linalg.norm(handle - reference, axis=1)

@@ -16,7 +16,6 @@ Twists, where they appear, are (v, omega) as in :mod:`pipeline.screw`.
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,45 +76,34 @@ class _Joint:
     upper: float  # [rad]
 
 
-def _rpy_xyz(element: ET.Element | None) -> np.ndarray:
-    T = np.eye(4)
-    if element is None:
-        return T
-    roll, pitch, yaw = (float(v) for v in element.get("rpy", "0 0 0").split())
-    T[:3, 3] = [float(v) for v in element.get("xyz", "0 0 0").split()]
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    T[:3, :3] = Rz @ Ry @ Rx  # URDF: fixed-axis roll, then pitch, then yaw
-    return T
-
-
 def _chain_from_urdf(path: Path, tip_link: str) -> list[_Joint]:
-    root = ET.parse(path).getroot()
-    by_child = {j.find("child").get("link"): j for j in root.findall("joint")}
+    """The joints from the root to ``tip_link``, read with yourdfpy (the project's one URDF reader: it applies the
+    spec's defaults, such as an axis of x when ``<axis>`` is absent). Continuous joints turn without limit."""
+    import yourdfpy
+
+    try:
+        robot = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False).robot
+    except Exception as err:  # noqa: BLE001 -- yourdfpy raises many kinds; all mean the file is not usable
+        raise ValueError(f"{path}: not a readable URDF ({type(err).__name__}: {err})") from err
+    by_child = {j.child: j for j in robot.joints}
     chain, link = [], tip_link
     while link in by_child:
         joint = by_child[link]
-        if joint.get("type") == "revolute":
-            limit = joint.find("limit")
-            axis = np.array([float(v) for v in joint.find("axis").get("xyz").split()])
-            chain.append(
-                _Joint(
-                    _rpy_xyz(joint.find("origin")),
-                    axis / np.linalg.norm(axis),
-                    float(limit.get("lower")),
-                    float(limit.get("upper")),
-                )
-            )
-        elif joint.get("type") == "fixed":
-            chain.append(_Joint(_rpy_xyz(joint.find("origin")), np.zeros(3), 0.0, 0.0))
+        origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=np.float64)
+        if joint.type in ("revolute", "continuous"):
+            axis = np.array([1.0, 0, 0]) if joint.axis is None else np.asarray(joint.axis, dtype=np.float64)
+            limit = joint.limit
+            bounded = joint.type == "revolute" and limit is not None and limit.lower is not None
+            lower, upper = (float(limit.lower), float(limit.upper)) if bounded else (-np.inf, np.inf)
+            chain.append(_Joint(origin, axis / np.linalg.norm(axis), lower, upper))
+        elif joint.type == "fixed":
+            chain.append(_Joint(origin, np.zeros(3), 0.0, 0.0))
         else:
             raise ValueError(
-                f"{path}: joint {joint.get('name')} has type {joint.get('type')}; only revolute and "
-                "fixed joints are supported"
+                f"{path}: joint {joint.name} has type {joint.type}; an arm chain has revolute, continuous and "
+                "fixed joints only"
             )
-        link = joint.find("parent").get("link")
+        link = joint.parent
     if not chain:
         raise ValueError(f"{path}: no joint leads to link {tip_link!r}")
     return chain[::-1]
@@ -185,10 +173,14 @@ class ArmKinematics:
 
 def grasp_frame(position: np.ndarray, approach_world: np.ndarray | None = None) -> np.ndarray:
     """(4, 4) grasp frame B at ``position``: the paper's predetermined grasp orientation, the tool's z axis along
-    the approach direction (default +x, from the robot toward the part), x horizontal."""
+    the approach direction (default +x, from the robot toward the part), x horizontal (for an approach within
+    26 deg of vertical, the world's x made orthogonal to it)."""
     approach_world = np.array([1.0, 0, 0]) if approach_world is None else np.asarray(approach_world, float)
+    if approach_world.shape != (3,) or not np.all(np.isfinite(approach_world)) or not np.linalg.norm(approach_world):
+        raise ValueError(f"approach_world must be a finite non-zero (3,) direction, got {approach_world!r}")
     z = approach_world / np.linalg.norm(approach_world)
-    x = np.cross([0.0, 0, 1], z) if abs(z[2]) < 0.9 else np.array([1.0, 0, 0])
+    # x horizontal; for a near-vertical approach (a lid, seen from above) x is the world's x made orthogonal to z
+    x = np.cross([0.0, 0, 1], z) if abs(z[2]) < 0.9 else np.array([1.0, 0, 0]) - z[0] * z
     x /= np.linalg.norm(x)
     T = np.eye(4)
     T[:3, :3] = np.column_stack([x, np.cross(z, x), z])

@@ -30,8 +30,9 @@ from pipeline.factors import AFFORDANCE_THETA
 from pipeline.flow import PART_SHARE, PROUD_SHARE, scene_points
 from pipeline.robot_interface import backproject
 from sim import objects
+from sim.articulated import ArticulatedModel
 from sim.placement import natural_placement
-from sim.world import World, WorldConfig
+from sim.world import World, WorldConfig, sapien_pose
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,7 @@ class FlowDataConfig:
 def part_flow(world: World, index: int, points_world: np.ndarray) -> np.ndarray:
     """(N, 3) [m] ground-truth flow of world points on part ``index``: a step of AFFORDANCE_THETA along the part's
     unit twist, opening. The joint's axis is fixed in the base, so the world twist holds at every part state."""
-    xi_world = screw.adjoint(world.config.T_world_object) @ world.spec.parts[index].twist_O()
+    xi_world = screw.adjoint(world.config.T_world_object) @ world.model.parts[index].twist_O()
     T = screw.exp(xi_world, AFFORDANCE_THETA)
     return points_world @ T[:3, :3].T + T[:3, 3] - points_world
 
@@ -90,12 +91,13 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return T
 
 
-def object_scene(spec: objects.ObjectSpec) -> World:
+def object_scene(spec: objects.ObjectSpec | ArticulatedModel) -> World:
     """``spec`` at its natural stance (sim.placement) with the robot moved out of the camera's picture."""
     import sapien
 
-    stance = natural_placement(spec, 0)
-    world = World(spec, WorldConfig(T_world_object=stance.T_world_object, pedestal=stance.pedestal))
+    model = objects.model(spec) if isinstance(spec, objects.ObjectSpec) else spec
+    stance = natural_placement(model, 0)
+    world = World(model, WorldConfig(T_world_object=stance.T_world_object, pedestal=stance.pedestal))
     world.robot.set_root_pose(sapien.Pose([0.0, 0.0, -20.0]))
     return world
 
@@ -103,34 +105,33 @@ def object_scene(spec: objects.ObjectSpec) -> World:
 def aim_camera(world: World, distance: float, azimuth: float, elevation: float, target_offset=(0.0, 0.0, 0.0)):
     """Put the camera ``distance`` [m] from part 0's handle, ``azimuth`` [rad] about the vertical from straight in
     front of it and ``elevation`` [rad] above it, looking at the handle (+ ``target_offset`` [m])."""
-    from sim.objects import _sapien_pose
 
     T_world_O = world.config.T_world_object
-    handle = (T_world_O @ np.r_[world.spec.parts[0].handle_center_O, 1.0])[:3]
+    handle = (T_world_O @ np.r_[world.model.parts[0].handle_center_O, 1.0])[:3]
     heading = np.arctan2(T_world_O[1, 0], T_world_O[0, 0]) + azimuth  # the object's front faces +x of O
     eye = handle + distance * np.array(
         [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
     )
-    world._camera.set_entity_pose(_sapien_pose(_look_at(eye, handle + np.asarray(target_offset))))
+    world._camera.set_entity_pose(sapien_pose(_look_at(eye, handle + np.asarray(target_offset))))
 
 
 def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.random.Generator):
     """Yield (points (N, 3) float32, mask (N,) bool, flow (N, 3) float32) views of ``spec``'s part 0."""
     world = object_scene(spec)
-    part = spec.parts[0]
-    part_id = world.built.part_segmentation_ids[0]
+    part = world.model.parts[0]
+    part_ids = world.built.part_segmentation_ids[0]
     made, tries = 0, 0
     while made < config.views_per_object and tries < 4 * config.views_per_object:
         tries += 1
         closed = rng.uniform() < config.closed_fraction
         q = 0.0 if closed else rng.uniform(0.0, config.max_open) * part.limits[1]
-        world.object.set_qpos(np.array([q]))
+        world.set_part_positions(np.array([q]))
         azimuth = np.radians(rng.uniform(*config.camera_azimuth))
         elevation = np.radians(rng.uniform(*config.camera_elevation))
         distance = rng.uniform(*config.camera_distance)
         aim_camera(world, distance, azimuth, elevation, rng.normal(0.0, 0.05, 3))
         frame = world.read_camera()
-        on_part_px = frame.segmentation == part_id
+        on_part_px = np.isin(frame.segmentation, part_ids)
         if on_part_px.sum() < config.min_part_points:
             continue
         # the scene around the part, as a robot cuts it out at run time: part, base and floor near the part

@@ -1,10 +1,10 @@
-"""Procedural articulated objects with ground truth, built in SAPIEN (PartNet-Mobility cannot be downloaded here).
+"""Procedural articulated objects, written as URDF (PartNet-Mobility cannot be downloaded here).
 
 An object is described by an :class:`ObjectSpec` in its own frame O: origin on the floor below the middle of
 its front face, +x out of the front (toward whoever opens it), +z up, +y to the opener's right. Each moving part
-(:class:`PartSpec`) carries its joint's ground truth -- type, axis, a point on it, limits -- from which
-:meth:`PartSpec.twist_world` gives the paper's screw in any frame. :func:`build` turns a spec into a SAPIEN
-articulation and returns the handles the world needs (link of each part, its joint index).
+(:class:`PartSpec`) is a panel with a handle on one joint: type, axis, a point on it, range. :func:`to_urdf` writes
+a spec as a URDF and :func:`model` loads that file through the one loader every outside model goes through
+(sim.articulated): the ground truth the simulator, the trials and the scores use is what the file says.
 
 Objects: the paper's ambiguous cabinet (:func:`ambiguous_cabinet`) and randomised families (:data:`FAMILIES`,
 :func:`random_object`): cupboards hinged left or right, wall flaps (top hinge), ovens and dishwashers (bottom
@@ -14,12 +14,19 @@ orientation, colour, joint friction, damping and limits. Adding a family is one 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import os
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Literal
+from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from pipeline import screw
+from sim.articulated import ArticulatedModel, file_digest, load_urdf
+
+CABINET_NAME = "ambiguous cabinet"
+"""The ambiguous cabinet's name: the one object that keeps the world's default layout (no stance search)."""
 
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]  # (centre, half size) [m] in frame O
 
@@ -43,19 +50,6 @@ class PartSpec:
     damping: float = 1.0
     """[N m s/rad or N s/m] joint damping."""
 
-    @property
-    def handle_center_O(self) -> np.ndarray:
-        return np.array(self.handle[0], dtype=np.float64)
-
-    def twist_O(self) -> np.ndarray:
-        """(6,) normalised twist (v, omega) in frame O at the closed configuration."""
-        point = None if self.joint_type == "prismatic" else np.array(self.point_O, dtype=np.float64)
-        return screw.twist_from_joint(self.joint_type, np.array(self.axis_O, dtype=np.float64), point)
-
-    def twist_in(self, T_frame_O: np.ndarray) -> np.ndarray:
-        """(6,) the part's twist expressed in another frame (say the grasp frame B): adjoint(T_frame_O) xi_O."""
-        return screw.adjoint(T_frame_O) @ self.twist_O()
-
 
 @dataclass(frozen=True)
 class ObjectSpec:
@@ -69,7 +63,7 @@ class ObjectSpec:
     part_colors: list[tuple[float, float, float]] = field(default_factory=list)
 
 
-def ambiguous_cabinet(width: float = 0.8, height: float = 0.8, depth: float = 0.45, gap: float = 0.004) -> ObjectSpec:
+def ambiguous_cabinet(width: float = 0.6, height: float = 0.6, depth: float = 0.45, gap: float = 0.004) -> ObjectSpec:
     """The paper's first figure: four closed doors that look alike, with identical centred handles.
 
     Index 0 top left, hinged on its left edge; 1 top right, hinged on its right edge; 2 bottom left, a drawer;
@@ -108,7 +102,7 @@ def ambiguous_cabinet(width: float = 0.8, height: float = 0.8, depth: float = 0.
             edge = -1 if index == 0 else 1
             point = (x, y + edge * door_w / 2, z)
         parts.append(PartSpec(name, joint, axis, point, limits, panel, handle))
-    return ObjectSpec("ambiguous cabinet", base, parts)
+    return ObjectSpec(CABINET_NAME, base, parts)
 
 
 # ------------------------------------------------------------------------------------------------ families
@@ -229,28 +223,9 @@ def _front_part(
     )
 
 
-@dataclass
-class BuiltObject:
-    """A spec built in a SAPIEN scene. Iterating gives ``(articulation, part_links)``."""
-
-    articulation: object
-    """The SAPIEN articulation (its active joint i moves part i)."""
-    part_links: list
-    """Per part, its SAPIEN link, in ``spec.parts`` order."""
-    base_link: object
-    """The fixed base link."""
-
-    @property
-    def part_segmentation_ids(self) -> list[int]:
-        """Per part, the id its pixels carry in the camera's segmentation image."""
-        return [link.entity.per_scene_id for link in self.part_links]
-
-    @property
-    def base_segmentation_id(self) -> int:
-        return self.base_link.entity.per_scene_id
-
-    def __iter__(self):
-        return iter((self.articulation, self.part_links))
+def escape(text: str) -> str:
+    """Text for an XML attribute value (between the quotes)."""
+    return quoteattr(text)[1:-1]
 
 
 PART_DENSITY = 400.0
@@ -258,79 +233,82 @@ PART_DENSITY = 400.0
 joint's constraint force, so solid-wood masses (SAPIEN's default 1000) made a wide door's hinge stick like a lock."""
 
 
-def build(scene, spec: ObjectSpec, T_world_O: np.ndarray) -> BuiltObject:
-    """Build ``spec`` as a fixed-base SAPIEN articulation at pose ``T_world_O`` (4, 4)."""
-    import sapien
-
-    T_world_O = screw.check_rigid_transform(T_world_O, "T_world_O")
-    builder = scene.create_articulation_builder()
-    base = builder.create_link_builder()
-    base.set_name(f"{spec.name}: base")
-    for centre, half in spec.base:
-        base.add_box_collision(sapien.Pose(centre), half)
-        base.add_box_visual(sapien.Pose(centre), half, material=spec.color)
+def to_urdf(spec: ObjectSpec) -> str:
+    """The spec as URDF text: a base link of boxes and one link per part on its joint, every length in metres.
+    Links: ``base`` and ``part{i}``; joints carry the parts' names; visuals are named ``carcass {k}``, ``panel``
+    and ``handle`` (sim.articulated finds the handle by that name). Each part link's frame is its joint frame
+    (origin on the hinge line, or at the panel's centre for a slide), axes parallel to O's."""
+    lines = ['<?xml version="1.0"?>', f'<robot name="{escape(spec.name)}">']
+    base = [(c, h, spec.color, f"carcass {k}") for k, (c, h) in enumerate(spec.base)]
+    lines += _urdf_link("base", base, (0.0, 0.0, 0.0))
     for i, part in enumerate(spec.parts):
-        link = builder.create_link_builder(base)
-        link.set_name(f"{spec.name}: {part.name}")
-        T_joint = part_link_in_O(part)  # SAPIEN joints move along/about their frame's x axis
-        link.set_joint_name(f"joint {i}: {part.name}")
-        # the part's link frame is the joint frame at the closed configuration
-        link.set_joint_properties(
-            part.joint_type, [list(part.limits)], _sapien_pose(T_joint), sapien.Pose(), part.friction, part.damping
-        )
-        T_link_O = screw.inverse_transform(T_joint)
-        color = spec.part_colors[i] if i < len(spec.part_colors) else spec.color
-        for (centre, half), material in ((part.panel, color), (part.handle, spec.handle_color)):
-            T_shape = T_link_O.copy()
-            T_shape[:3, 3] = T_link_O[:3, :3] @ np.array(centre) + T_link_O[:3, 3]
-            pose = _sapien_pose(T_shape)
-            link.add_box_collision(pose, half, density=PART_DENSITY)
-            link.add_box_visual(pose, half, material=material)
-    articulation = builder.build(fix_root_link=True)
-    for joint, part in zip(articulation.get_active_joints(), spec.parts, strict=True):
-        joint.set_friction(part.friction)  # the builder's friction argument does not reach the joint
-    links = {link.get_name(): link for link in articulation.get_links()}
-    for part in spec.parts:
-        if part.joint_type == "revolute" and abs(part.axis_O[2]) < 0.5:
-            # a flap or oven door on a horizontal hinge is counterbalanced (gas struts, springs): its weight
-            # neither slams it open nor has to be lifted, as with the real thing
-            links[f"{spec.name}: {part.name}"].set_disable_gravity(True)
-    articulation.set_root_pose(_sapien_pose(T_world_O))
-    parts = [links[f"{spec.name}: {p.name}"] for p in spec.parts]
-    return BuiltObject(articulation, parts, links[f"{spec.name}: base"])
+        origin = np.asarray(part.point_O if part.joint_type == "revolute" else part.panel[0], dtype=np.float64)
+        colour = spec.part_colors[i] if i < len(spec.part_colors) else spec.color
+        boxes = [(np.asarray(part.panel[0]) - origin, part.panel[1], colour, "panel"),
+                 (np.asarray(part.handle[0]) - origin, part.handle[1], spec.handle_color, "handle")]  # fmt: skip
+        lines += _urdf_link(f"part{i}", boxes, origin)
+        lines += [
+            f'  <joint name="{escape(part.name)}" type="{part.joint_type}">',
+            f'    <parent link="base"/><child link="part{i}"/>',
+            f'    <origin xyz="{_xyz(origin)}" rpy="0 0 0"/><axis xyz="{_xyz(part.axis_O)}"/>',
+            f'    <limit lower="{_num(part.limits[0])}" upper="{_num(part.limits[1])}" effort="1000" velocity="10"/>',
+            f'    <dynamics damping="{_num(part.damping)}" friction="{_num(part.friction)}"/>',
+            "  </joint>",
+        ]
+    lines.append("</robot>")
+    return "\n".join(lines) + "\n"
 
 
-def part_link_in_O(part: PartSpec) -> np.ndarray:
-    """(4, 4) frame of a part's link (= its joint frame at the closed configuration) in O: x along the joint
-    axis, origin on the hinge line (revolute) or at the panel centre (prismatic)."""
-    T = np.eye(4)
-    T[:3, :3] = _rotation_x_to(np.array(part.axis_O, dtype=np.float64))
-    T[:3, 3] = part.point_O if part.joint_type == "revolute" else part.panel[0]
-    return T
+def _num(x) -> str:
+    return repr(float(x))
 
 
-def _sapien_pose(T: np.ndarray):
-    import sapien
-
-    return sapien.Pose(T[:3, 3], _quat_of(T[:3, :3]))
+def _xyz(v) -> str:
+    return " ".join(_num(x) for x in v)
 
 
-def _rotation_x_to(axis: np.ndarray) -> np.ndarray:
-    """A rotation whose x axis is ``axis``."""
-    x = axis / np.linalg.norm(axis)
-    helper = np.array([0.0, 0, 1]) if abs(x[2]) < 0.9 else np.array([0.0, 1, 0])
-    y = np.cross(helper, x)
-    y /= np.linalg.norm(y)
-    return np.column_stack([x, y, np.cross(x, y)])
+def _urdf_link(name: str, boxes: list, origin: np.ndarray) -> list[str]:
+    """A link of boxes (centre in the link frame, half size, colour, visual name), with its inertia at
+    PART_DENSITY (the base too: it is fixed, its mass does not matter)."""
+    lines = [f'  <link name="{name}">']
+    masses, centres, inertias = [], [], []
+    for centre, half, colour, label in boxes:
+        centre, size = np.asarray(centre, dtype=np.float64), 2 * np.asarray(half, dtype=np.float64)
+        geometry = f'<geometry><box size="{_xyz(size)}"/></geometry>'
+        pose = f'<origin xyz="{_xyz(centre)}" rpy="0 0 0"/>'
+        rgba = f"{_xyz(colour)} 1"
+        lines.append(f'    <visual name="{escape(label)}">{pose}{geometry}'
+                     f'<material name="{escape(label)} colour"><color rgba="{rgba}"/></material></visual>')  # fmt: skip
+        lines.append(f"    <collision>{pose}{geometry}</collision>")
+        m = PART_DENSITY * float(np.prod(size))
+        masses.append(m)
+        centres.append(centre)
+        inertias.append(m / 12 * np.diag([size[1] ** 2 + size[2] ** 2, size[0] ** 2 + size[2] ** 2,
+                                          size[0] ** 2 + size[1] ** 2]))  # fmt: skip
+    mass = sum(masses)
+    com = sum(m * c for m, c in zip(masses, centres, strict=True)) / mass
+    inertia = sum(box + m * ((c - com) @ (c - com) * np.eye(3) - np.outer(c - com, c - com))
+                  for m, c, box in zip(masses, centres, inertias, strict=True))  # fmt: skip
+    index = {"xx": (0, 0), "xy": (0, 1), "xz": (0, 2), "yy": (1, 1), "yz": (1, 2), "zz": (2, 2)}
+    terms = " ".join(f'i{name}="{_num(inertia[i, j])}"' for name, (i, j) in index.items())
+    mass_xml = f'<mass value="{_num(mass)}"/>'
+    lines.append(f'    <inertial><origin xyz="{_xyz(com)}" rpy="0 0 0"/>{mass_xml}<inertia {terms}/></inertial>')
+    lines.append("  </link>")
+    return lines
 
 
-def _quat_of(R: np.ndarray) -> np.ndarray:
-    """wxyz quaternion of a rotation matrix (SAPIEN's order)."""
-    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
-    y = np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
-    z = np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
-    x = np.copysign(x, R[2, 1] - R[1, 2])
-    y = np.copysign(y, R[0, 2] - R[2, 0])
-    z = np.copysign(z, R[1, 0] - R[0, 1])
-    return np.array([w, x, y, z])
+def model(spec: ObjectSpec, cache_dir: Path | None = None) -> ArticulatedModel:
+    """The spec written as URDF (into ``cache_dir``, default a folder under the system's temp dir, named by the
+    text's hash) and loaded back through the one loader (sim.articulated.load_urdf): its ground truth is what the
+    file says, as for any outside model."""
+    text = to_urdf(spec)
+    folder = (cache_dir if cache_dir is not None else Path(tempfile.gettempdir()) / "ajar-objects") / file_digest(text)
+    path = folder / "object.urdf"
+    if not path.is_file() or path.read_text() != text:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f"object.{os.getpid()}.tmp"
+        tmp.write_text(text)
+        tmp.replace(path)  # atomic: parallel benchmark workers may write the same file
+    loaded = load_urdf(path, name=spec.name)
+    colours = [spec.part_colors[i] if i < len(spec.part_colors) else spec.color for i in range(len(spec.parts))]
+    return replace(loaded, source="procedural", part_colors=colours)

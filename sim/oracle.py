@@ -39,10 +39,11 @@ def open_with_true_twist(
 ) -> OracleResult:
     """Approach the handle of part ``index``, grasp, open to ``fraction`` of its range along the true screw,
     close again, release and retreat. ``speed`` [rad/s or m/s] defaults to 0.4 rad/s or 0.1 m/s."""
-    part = world.spec.parts[index]
+    part = world.model.parts[index]
     ik = ik if ik is not None else DifferentialIK(world.kinematics)
     log: list[np.ndarray] = []
-    T_world_base = grasp_frame(world.handle_world(index))
+    approach = -(world.config.T_world_object[:3, :3] @ part.normal_O)  # into the part's outward face
+    T_world_base = grasp_frame(world.handle_world(index), approach_world=approach)
     pre = pre_grasp_pose(T_world_base, approach_distance)
 
     def record() -> None:

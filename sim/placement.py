@@ -26,7 +26,7 @@ from pipeline.motion import (
     plan_regrasp,
     pre_grasp_pose,
 )
-from sim import objects
+from sim.articulated import ArticulatedModel, Part
 
 WORKING_POSTURE = np.asarray(ControllerConfig().working_posture)
 """[rad] where the controller's approach IK starts (ControllerConfig.working_posture)."""
@@ -48,28 +48,41 @@ class Placement:
     """Share of the part's range IK could follow from here (the best candidate's if none reached the required)."""
 
 
-def _T_world_object(x: float, y: float, pedestal: float) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = np.diag([-1.0, -1.0, 1.0])  # the object's front (+x of O) faces the robot
-    T[:3, 3] = [x, y, -pedestal]
+def facing_yaw(part: Part) -> float:
+    """[rad] the turn about the vertical that makes the part's outward face look at the robot (world -x); a face
+    looking up or down (a lid) keeps O's +x toward the robot."""
+    n = part.normal_O
+    if np.hypot(n[0], n[1]) < 0.7:
+        return float(np.pi)
+    return float(np.pi - np.arctan2(n[1], n[0]))
+
+
+def _T_world_object(model: ArticulatedModel, part: Part, handle_world: np.ndarray, pedestal: float) -> np.ndarray:
+    """The object turned by facing_yaw, standing on the floor (``pedestal`` below the robot's base), with the
+    part's grasp point at ``handle_world``'s x and y."""
+    T = screw.exp(np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 1.0], facing_yaw(part))
+    lowest = model.bounds_O[0, 2]  # O's origin need not be on the floor: the model's lowest point is
+    xy = np.asarray(handle_world[:2]) - (T[:3, :3] @ part.grasp_O)[:2]
+    T[:3, 3] = [xy[0], xy[1], -pedestal - lowest]
     return T
 
 
 def reachable_fraction(
     kinematics: ArmKinematics,
-    part: objects.PartSpec,
+    part: Part,
     T_world_object: np.ndarray,
+    floor_z: float,
     regrasps: int = REGRASPS,
     rotations: tuple[float, ...] = REGRASP_ROTATIONS,
 ) -> float:
     """How much of the part's range [0, 1] IK can follow: from the ready posture to the pre-grasp and grasp poses
-    at the handle's centre, then along the true screw until the tool is 1 cm off it or a joint is at its limit
-    (0 if the handle is out of reach). A revolute part may be taken hold of again up to ``regrasps`` times, as the
-    controller does (:func:`pipeline.motion.plan_regrasp`, grasp turned to one of ``rotations`` [rad] about the
-    axis)."""
+    at the part's grasp point, then along the true screw until the tool is 1 cm off it or a joint is at its limit
+    (0 if the handle is out of reach). The floor is at ``floor_z`` [m] in the world. A revolute part may be taken
+    hold of again up to ``regrasps`` times, as the controller does (:func:`pipeline.motion.plan_regrasp`, grasp
+    turned to one of ``rotations`` [rad] about the axis)."""
     ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30))
-    handle = (T_world_object @ np.r_[part.handle_center_O + [part.handle[1][0], 0.0, 0.0], 1.0])[:3]
-    approach = T_world_object[:3, :3] @ np.array([-1.0, 0.0, 0.0])
+    handle = (T_world_object @ np.r_[part.grasp_O, 1.0])[:3]
+    approach = -(T_world_object[:3, :3] @ part.normal_O)
     T_grasp = grasp_frame(handle, approach)
     try:
         q = ik.solve(WORKING_POSTURE, pre_grasp_pose(T_grasp, 0.1))
@@ -80,7 +93,7 @@ def reachable_fraction(
     limit = part.limits[1]
     speed = 0.3 if part.joint_type == "revolute" else 0.1
     q_first = q
-    floor = T_world_object[2, 3] + FLOOR_CLEARANCE  # the object stands on the floor
+    floor = floor_z + FLOOR_CLEARANCE
     thetas, qs = follow_reachable(ik, q, T_grasp, twist_world, limit, speed, min_height=floor)
     theta, rotation, T_hand0 = float(thetas[-1]), 0.0, T_grasp  # T_hand0: the held grasp moved back to theta = 0
     for _ in range(regrasps if part.joint_type == "revolute" else 0):
@@ -112,14 +125,11 @@ SHOULDER_HEIGHT = 0.4
 """[m] above the robot's base: up to here the arm's column is in the way of a part swinging toward it."""
 
 
-def _clear_of_the_robot(part: objects.PartSpec, T_world_object: np.ndarray, twist_world: np.ndarray) -> float:
-    """[rad or m] how far the part can move before its panel or handle (a grid over each box) comes within
-    ROBOT_CLEARANCE of the robot's base axis below SHOULDER_HEIGHT: an oven door coming down toward the robot
-    stops against its pedestal whatever the arm can reach."""
-    u = np.linspace(-1.0, 1.0, 5)
-    grid = np.stack(np.meshgrid(u, u, u, indexing="ij"), axis=-1).reshape(-1, 3)
-    points_O = np.concatenate([np.asarray(c) + grid * np.asarray(h) for c, h in (part.panel, part.handle)])
-    points_world = points_O @ T_world_object[:3, :3].T + T_world_object[:3, 3]
+def _clear_of_the_robot(part: Part, T_world_object: np.ndarray, twist_world: np.ndarray) -> float:
+    """[rad or m] how far the part can move before a point of its surface comes within ROBOT_CLEARANCE of the
+    robot's base axis below SHOULDER_HEIGHT: an oven door coming down toward the robot stops against its pedestal
+    whatever the arm can reach."""
+    points_world = part.surface_points_O @ T_world_object[:3, :3].T + T_world_object[:3, 3]
     limit = part.limits[1]
     for theta in np.linspace(0.0, limit, int(np.ceil(limit / 0.01)) + 1):
         T = screw.exp(twist_world, theta)
@@ -130,30 +140,29 @@ def _clear_of_the_robot(part: objects.PartSpec, T_world_object: np.ndarray, twis
     return float(limit)
 
 
-def natural_placement(spec: objects.ObjectSpec, index: int) -> Placement:
-    """The stance an operator would take first: part ``index``'s handle straight ahead, 0.7 m in front of the
-    robot's base and 0.3 m above it (reachable_fraction not worked out: nan)."""
-    handle_O = spec.parts[index].handle_center_O
-    pedestal = float(np.clip(handle_O[2] - 0.3, 0.0, 1.0))
-    # the object is turned by pi: O's +x faces the robot, O's +y is the world's -y
-    return Placement(_T_world_object(0.7 + handle_O[0], handle_O[1], pedestal), pedestal, float("nan"))
+def natural_placement(model: ArticulatedModel, index: int) -> Placement:
+    """The stance an operator would take first: part ``index``'s outward face turned to the robot, its grasp point
+    straight ahead 0.7 m in front of the robot's base and 0.3 m above it (reachable_fraction not worked out:
+    nan)."""
+    part = model.parts[index]
+    height = part.grasp_O[2] - model.bounds_O[0, 2]  # [m] above the floor
+    pedestal = float(np.clip(height - 0.3, 0.0, 1.0))
+    return Placement(_T_world_object(model, part, np.array([0.7, 0.0]), pedestal), pedestal, float("nan"))
 
 
 def reachable_placement(
-    spec: objects.ObjectSpec, index: int, kinematics: ArmKinematics, required: float = 0.97
+    model: ArticulatedModel, index: int, kinematics: ArmKinematics, required: float = 0.97
 ) -> Placement:
     """A placement from which part ``index`` can be opened over its whole range (see the module docstring)."""
-    part = spec.parts[index]
-    handle_O = part.handle_center_O
-    natural = natural_placement(spec, index)
+    part = model.parts[index]
+    natural = natural_placement(model, index)
     pedestal0 = natural.pedestal
-    x0, y0 = natural.T_world_object[0, 3], natural.T_world_object[1, 3]
     candidates = []
     for dx, dy, dz, yaw in _search_offsets():
         pedestal = max(0.0, pedestal0 + dz)
-        T = _T_world_object(x0 + dx, y0 + dy, pedestal)
+        T = _T_world_object(model, part, np.array([0.7 + dx, dy]), pedestal)
         if yaw:  # turn the object about the vertical through its handle: the robot stands off to one side
-            T = _yaw_about(T @ np.r_[handle_O, 1.0], yaw) @ T
+            T = _yaw_about(T @ np.r_[part.grasp_O, 1.0], yaw) @ T
         candidates.append((T, pedestal))
     # one grasp from each stance first (cheap), then re-grasps from the stances that got furthest with one
     best = Placement(candidates[0][0], candidates[0][1], 0.0)
@@ -161,7 +170,7 @@ def reachable_placement(
     for T, pedestal in candidates:
         if _clear_of_the_robot(part, T, part.twist_in(T)) / part.limits[1] <= best.reachable_fraction:
             continue  # the part would run into the robot before it got further than the best so far
-        fraction = reachable_fraction(kinematics, part, T, regrasps=0)
+        fraction = reachable_fraction(kinematics, part, T, -pedestal, regrasps=0)
         if fraction >= required:
             return Placement(T, pedestal, fraction)
         single.append((fraction, T, pedestal))
@@ -169,7 +178,7 @@ def reachable_placement(
     if part.joint_type != "revolute":
         return best
     for _, T, pedestal in sorted(single, key=lambda c: -c[0])[:REGRASP_STANCES]:
-        fraction = reachable_fraction(kinematics, part, T)
+        fraction = reachable_fraction(kinematics, part, T, -pedestal)
         if fraction >= required:
             return Placement(T, pedestal, fraction)
         best = max(best, Placement(T, pedestal, fraction), key=lambda p: p.reachable_fraction)

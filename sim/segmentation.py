@@ -12,31 +12,34 @@ from sim.world import World
 
 class GroundTruthSegmenter:
     """``segment``'s interface over one rendered frame: the mask of the part whose segmentation id is under the
-    click. ``part_ids`` are the ids of the articulated parts (anything else under the click is not a part)."""
+    click. ``part_ids`` are, per articulated part, the ids of its links (anything else under the click is not a
+    part)."""
 
-    def __init__(self, frame: RGBDFrame, part_ids: list[int]) -> None:
+    def __init__(self, frame: RGBDFrame, part_ids: list[list[int]]) -> None:
         if frame.segmentation is None:
             raise ValueError("the ground-truth segmenter needs a simulated frame with segmentation ids")
         self.segmentation = np.asarray(frame.segmentation)
-        self.part_ids = [int(i) for i in part_ids]
+        self.part_ids = [[int(i) for i in ids] for ids in part_ids]
 
     def __call__(self, rgb, depth, intrinsics, click_uv) -> np.ndarray:
         _, _, _, (u, v) = check_inputs(rgb, depth, intrinsics, click_uv)
         label = int(self.segmentation[v, u])
-        if label not in self.part_ids:
-            raise SegmentationError("the click is not on an articulated part (ground truth)")
-        return self.segmentation == label
+        for ids in self.part_ids:
+            if label in ids:
+                return np.isin(self.segmentation, ids)
+        raise SegmentationError("the click is not on an articulated part (ground truth)")
 
 
 def part_mask(world: World, frame: RGBDFrame, index: int) -> np.ndarray:
     """(H, W) bool ground-truth pixels of part ``index`` in ``frame``."""
-    return np.asarray(frame.segmentation) == world.built.part_segmentation_ids[index]
+    return np.isin(np.asarray(frame.segmentation), world.built.part_segmentation_ids[index])
 
 
 def robot_mask(world: World, frame: RGBDFrame) -> np.ndarray:
     """(H, W) bool pixels of the robot (and its gripper): what a real robot knows from its own model."""
     seg = np.asarray(frame.segmentation)
-    others = {0, world.built.base_segmentation_id, *world.built.part_segmentation_ids, world.ground.per_scene_id}
+    parts = [i for ids in world.built.part_segmentation_ids for i in ids]
+    others = {0, *world.built.base_segmentation_ids, *parts, world.ground.per_scene_id}
     return (seg > 0) & ~np.isin(seg, list(others))
 
 

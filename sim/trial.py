@@ -17,12 +17,13 @@ import numpy as np
 
 from pipeline import screw
 from pipeline.click import ClickConfig, interpret_click, network_part_prior
-from pipeline.controller import ControllerConfig, OpeningController, StepRecord, TrialResult
+from pipeline.controller import ControllerConfig, Failure, OpeningController, StepRecord, TrialResult, TrialState
 from pipeline.episode import EpisodeWriter, RecordingRobot, new_episode_path
 from pipeline.motion import ArmKinematics, grasp_frame
 from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
 from pipeline.robot_interface import backproject
-from sim import objects
+from pipeline.segment import SegmentationError
+from sim import articulated, objects
 from sim.faults import FaultConfig
 from sim.placement import Placement, reachable_placement
 from sim.segmentation import click_pixel, part_mask, robot_mask
@@ -86,16 +87,53 @@ class TrialOutcome:
 
 
 def emulated_click(world: World, index: int, rng: np.random.Generator, margin: float = 0.01) -> np.ndarray:
-    """(3,) [m] a world point on the front of part ``index``'s handle: along its longest side, uniformly within
-    ``margin`` of its ends; the centre of a knob."""
-    part = world.spec.parts[index]
-    centre, half = np.array(part.handle[0]), np.array(part.handle[1])
-    point_O = centre.copy()
-    point_O[0] += half[0]  # the handle's front face (+x of O faces the robot)
-    long_axis = int(np.argmax(half[1:])) + 1
-    reach = max(half[long_axis] - margin, 0.0)
-    point_O[long_axis] += rng.uniform(-reach, reach)
+    """(3,) [m] a world point where a person would click to grasp part ``index`` (sim.articulated.Part.grasp_O and
+    click_points_O): on a named handle, along its longest side uniformly within ``margin`` of its ends, on its
+    front; else near the grasp point on the part's outward face. Closed-part coordinates: call it on a closed
+    part."""
+    part = world.model.parts[index]
+    points = part.click_points_O
+    if part.named_handle and len(points) > 3:
+        centred = points - points.mean(axis=0)
+        _, _, vt = np.linalg.svd(centred, full_matrices=False)
+        along = centred @ vt[0]  # the handle's longest extent on its front
+        lo, hi = along.min() + margin, along.max() - margin
+        s = rng.uniform(lo, hi) if hi > lo else 0.5 * (along.min() + along.max())
+        line = np.abs(centred @ vt[1]) <= np.percentile(np.abs(centred @ vt[1]), 30)  # near the front's mid-line
+        pick = np.flatnonzero(line)[np.argmin(np.abs(along[line] - s))]
+        point_O = points[pick]
+    else:
+        point_O = points[rng.integers(min(len(points), 40))]
     return (world.config.T_world_object @ np.r_[point_O, 1.0])[:3]
+
+
+def visible(world: World, frame, index: int, point_world: np.ndarray, tolerance: float = 0.015) -> bool:
+    """Whether the camera sees part ``index`` at a world point (3,): the pixel it projects to shows that part at
+    that depth (simulation ground truth; the emulated operator clicks what is on the screen)."""
+    u, v = click_pixel(frame, point_world)
+    h, w = frame.depth.shape
+    if not (0 <= u < w and 0 <= v < h):
+        return False
+    ui, vi = int(u), int(v)
+    if not part_mask(world, frame, index)[vi, ui]:
+        return False
+    depth_point = (screw.inverse_transform(frame.T_world_camera) @ np.r_[point_world, 1.0])[2]
+    return abs(float(frame.depth[vi, ui]) - depth_point) <= tolerance
+
+
+def visible_click(world: World, frame, index: int, rng: np.random.Generator, margin: float = 0.01) -> np.ndarray:
+    """:func:`emulated_click` where the camera sees it: the seeded click if visible, else the nearest visible one
+    of the part's click points. Raises SegmentationError when the camera sees none of them (the arm or another
+    part hides the handle)."""
+    click = emulated_click(world, index, rng, margin)
+    if visible(world, frame, index, click):
+        return click
+    T = world.config.T_world_object
+    candidates = world.model.parts[index].click_points_O @ T[:3, :3].T + T[:3, 3]
+    for point in candidates[np.argsort(np.linalg.norm(candidates - click, axis=1))]:
+        if visible(world, frame, index, point):
+            return point
+    raise SegmentationError(f"the camera does not see where a person would grasp {world.model.parts[index].name!r}")
 
 
 def camera_prior(
@@ -125,7 +163,7 @@ def camera_prior(
     mask = part_mask(world, frame, index)
     points = backproject(frame, mask)
     if len(points) < 20:
-        raise RuntimeError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
+        raise SegmentationError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
     normal = surface_normal(points, toward_world=np.zeros(3))
     if prior == "heuristic":
         return heuristic_prior(points, normal).subsample(max_points, rng), normal
@@ -136,36 +174,49 @@ def camera_prior(
 
 
 def run_trial(
-    spec: objects.ObjectSpec,
+    model: articulated.ArticulatedModel | objects.ObjectSpec,
     index: int,
     seed: int,
     config: TrialConfig | None = None,
     observer=None,
     stance: Placement | None = None,
 ) -> TrialOutcome:
-    """Click part ``index`` of ``spec`` (seeded click point and sensor noise) and run one closed-loop trial.
+    """Click part ``index`` of ``model`` (seeded click point and sensor noise) and run one closed-loop trial.
     ``stance`` is a placement already searched for (sim.placement.reachable_placement); else one is searched for
-    when the config asks to place the robot."""
+    when the config asks to place the robot. A click the segmenter refuses, or a part the camera does not show,
+    ends the trial as Failure.CLICK_REFUSED with the reason, before the arm moves."""
     config = config if config is not None else TrialConfig()
-    if not 0 <= index < len(spec.parts):
-        raise ValueError(f"{spec.name} has parts 0..{len(spec.parts) - 1}, not {index}")
+    model = objects.model(model) if isinstance(model, objects.ObjectSpec) else model
+    if not 0 <= index < len(model.parts):
+        raise ValueError(f"{model.name} has parts 0..{len(model.parts) - 1}, not {index}")
     rng = np.random.default_rng(seed)
     world_config = WorldConfig(encoder_noise=config.encoder_noise, wrench_noise=config.wrench_noise, seed=seed,
                                faults=config.faults)  # fmt: skip
-    place = config.place_robot if config.place_robot is not None else spec.name != "ambiguous cabinet"
+    place = config.place_robot if config.place_robot is not None else model.name != objects.CABINET_NAME
     if place or stance is not None:
         if stance is None:
-            stance = reachable_placement(spec, index, ArmKinematics(tool_offset=TOOL_OFFSET))
+            stance = reachable_placement(model, index, ArmKinematics(tool_offset=TOOL_OFFSET))
         world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
-    world = ScoredWorld(spec, world_config)
-    click = emulated_click(world, index, rng, config.click_margin)
-    prior, normal = camera_prior(world, index, rng, click, config.prior_points, config.segmenter, config.prior)
+    world = ScoredWorld(model, world_config)
+    try:
+        frame = world.read_camera()
+        click = visible_click(world, frame, index, rng, config.click_margin)
+        prior, normal = camera_prior(world, index, rng, click, config.prior_points, config.segmenter, config.prior)
+    except SegmentationError as err:
+        return score(world, index, seed, refused(str(err)))
     T_world_grasp = grasp_frame(click, approach_world=-normal)
-    start = {"object": spec.name, "part": spec.parts[index].name, "index": index, "seed": seed, "click_world": click,
+    start = {"object": model.name, "part": model.parts[index].name, "index": index, "seed": seed, "click_world": click,
              "T_world_grasp": T_world_grasp, "config": config, "stance": stance}  # fmt: skip
     _, outcome = recorded_trial(world, index, seed, config.runs_dir, start, lambda robot, recorder: OpeningController(
         robot, world.kinematics, T_world_grasp, prior, config.controller, observer, recorder))  # fmt: skip
     return outcome
+
+
+def refused(reason: str) -> TrialResult:
+    """The result of a trial that ended at the click (Failure.CLICK_REFUSED): nothing moved."""
+    return TrialResult(state=TrialState.FAILED, reason=f"click refused: {reason}", failure=Failure.CLICK_REFUSED,
+                       estimate=None, log=[], force_factors=0, max_force=0.0, duration=0.0, time_to_open=None,
+                       opened_theta=None)  # fmt: skip
 
 
 def recorded_trial(
@@ -178,7 +229,7 @@ def recorded_trial(
     if runs_dir is None:
         result = make_controller(world, None).run()
         return result, None if index is None else score(world, index, seed, result)
-    label = f"{world.spec.name}-{'x' if index is None else index}-seed{seed}"
+    label = f"{world.model.name}-{'x' if index is None else index}-seed{seed}"
     with EpisodeWriter(new_episode_path(runs_dir, label), label=label, **start) as episode:
         controller = make_controller(RecordingRobot(world, episode.write), episode.write)
         try:
@@ -214,7 +265,7 @@ class ScoredWorld(World):
 
 def score(world: ScoredWorld, index: int, seed: int, result: TrialResult) -> TrialOutcome:
     """Compare a finished trial on part ``index`` with the world's ground truth."""
-    part = world.spec.parts[index]
+    part = world.model.parts[index]
     fraction = float(world.max_joint_positions[index]) / part.limits[1]
     axis_error = float("nan")
     if result.estimate is not None:
@@ -225,7 +276,7 @@ def score(world: ScoredWorld, index: int, seed: int, result: TrialResult) -> Tri
         cos = float(np.clip(true_dir @ result.estimate.axis_direction_world, -1.0, 1.0))
         axis_error = float(np.degrees(np.arccos(cos)))
     return TrialOutcome(
-        object_name=world.spec.name,
+        object_name=world.model.name,
         part_name=part.name,
         part_index=index,
         seed=seed,

@@ -22,7 +22,7 @@ import numpy as np
 from pipeline import screw
 from pipeline.motion import ArmKinematics, default_iiwa_urdf
 from pipeline.robot_interface import RGBDFrame, RobotInterface
-from sim import objects
+from sim import articulated, objects
 from sim.faults import FaultConfig, FaultState
 
 TOOL_OFFSET = np.eye(4)
@@ -106,15 +106,94 @@ def _matrix(pose) -> np.ndarray:
     return np.asarray(pose.to_transformation_matrix(), dtype=np.float64)
 
 
+def sapien_pose(T: np.ndarray):
+    """A sapien.Pose of a (4, 4) rigid transform (SAPIEN converts the matrix itself)."""
+    import sapien
+
+    return sapien.Pose(np.asarray(T, dtype=np.float32))
+
+
+@dataclass
+class BuiltObject:
+    """An ArticulatedModel built in a SAPIEN scene by SAPIEN's URDF loader."""
+
+    articulation: object
+    """The SAPIEN articulation."""
+    part_links: list
+    """Per part, the SAPIEN link its joint moves (the joint's child), in ``model.parts`` order."""
+    part_qpos_index: list[int]
+    """Per part, the index of its joint in the articulation's qpos."""
+    part_link_groups: list[list]
+    """Per part, its SAPIEN links (the child and the links fixed to it)."""
+    base_links: list
+    """The links no part moves."""
+
+    @classmethod
+    def load(cls, scene, model: articulated.ArticulatedModel, T_world_O: np.ndarray, faults: FaultState):
+        """Load ``model``'s URDF at ``T_world_O`` (4, 4) with the parts closed. Joint friction and damping are set
+        from the model (SAPIEN's loader leaves its own), a fault may lock a part or stop it part way (not a
+        continuous joint: it turns freely, its stated range is the score's), and a part on a horizontal hinge is
+        counterbalanced (no gravity: a flap or an oven door on gas struts neither slams open nor has to be
+        lifted)."""
+        T_world_O = screw.check_rigid_transform(T_world_O, "T_world_O")
+        loader = scene.create_urdf_loader()
+        loader.fix_root_link = True
+        loader.scale = model.scale
+        articulation = loader.load(str(model.urdf_path))
+        if articulation is None:
+            raise articulated.ModelError(f"{model.urdf_path}: SAPIEN's URDF loader built nothing from it")
+        links = {link.get_name(): link for link in articulation.get_links()}
+        active = [joint.get_name() for joint in articulation.get_active_joints()]
+        joints = dict(zip(active, articulation.get_active_joints(), strict=True))
+        missing = [p.name for p in model.parts if p.name not in joints or p.link not in links]
+        if missing:
+            raise articulated.ModelError(f"{model.urdf_path}: SAPIEN did not build the movable joints {missing}")
+        qpos = np.zeros(len(active))
+        for i, part in enumerate(model.parts):
+            joint = joints[part.name]
+            joint.set_friction(part.friction)
+            joint.set_drive_property(0.0, part.damping)  # no spring: a damper against the joint's velocity
+            stop = faults.joint_limit(i, part.limits[1])  # a locked part, or one that opens part way
+            if part.file_joint_type != "continuous":  # PhysX cannot give a free joint a limit once built
+                joint.set_limit(np.array([sorted((part.closed_q, part.file_q(max(stop, 1e-6))))]))
+            qpos[active.index(part.name)] = part.closed_q
+            if part.joint_type == "revolute" and abs(part.axis_O[2]) < 0.5:
+                for name in part.links:
+                    links[name].set_disable_gravity(True)
+        articulation.set_qpos(qpos)
+        articulation.set_root_pose(sapien_pose(T_world_O))
+        moved = {name for part in model.parts for name in part.links}
+        return cls(
+            articulation=articulation,
+            part_links=[links[p.link] for p in model.parts],
+            part_qpos_index=[active.index(p.name) for p in model.parts],
+            part_link_groups=[[links[n] for n in p.links] for p in model.parts],
+            base_links=[link for name, link in links.items() if name not in moved],
+        )
+
+    @property
+    def part_segmentation_ids(self) -> list[list[int]]:
+        """Per part, the ids its pixels carry in the camera's segmentation image (one per link)."""
+        return [[link.entity.per_scene_id for link in group] for group in self.part_link_groups]
+
+    @property
+    def base_segmentation_ids(self) -> list[int]:
+        return [link.entity.per_scene_id for link in self.base_links]
+
+
 class World(RobotInterface):
     """The simulated robot, object and camera."""
 
-    def __init__(self, spec: objects.ObjectSpec | None = None, config: WorldConfig | None = None) -> None:
+    def __init__(
+        self, model: articulated.ArticulatedModel | objects.ObjectSpec | None = None, config: WorldConfig | None = None
+    ) -> None:
         _use_lavapipe_if_no_icd_chosen()
         import sapien
 
         self.config = config if config is not None else WorldConfig()
-        self.spec = spec if spec is not None else objects.ambiguous_cabinet(width=0.6, height=0.6)
+        if model is None:
+            model = objects.ambiguous_cabinet()
+        self.model = objects.model(model) if isinstance(model, objects.ObjectSpec) else model
         c = self.config
         try:
             self.scene = sapien.Scene()
@@ -141,13 +220,9 @@ class World(RobotInterface):
         self._ee_link = self.robot.get_links()[-1]
         self._add_gripper_visual()
 
-        self.built = objects.build(self.scene, self.spec, c.T_world_object)
-        self.object, self.part_links = self.built
         self.faults = FaultState(c.faults, self.rng)
-        for i, (joint, part) in enumerate(zip(self.object.get_active_joints(), self.spec.parts, strict=True)):
-            limit = self.faults.joint_limit(i, part.limits[1])
-            if limit != part.limits[1]:  # a locked part, or one that opens part way
-                joint.set_limit(np.array([[part.limits[0], max(limit, part.limits[0] + 1e-6)]]))
+        self.built = BuiltObject.load(self.scene, self.model, c.T_world_object, self.faults)
+        self.object, self.part_links = self.built.articulation, self.built.part_links
         for link in [*self.robot.get_links(), *self.object.get_links()]:
             for shape in link.get_collision_shapes():
                 groups = shape.get_collision_groups()
@@ -157,7 +232,7 @@ class World(RobotInterface):
         self._camera = self.scene.add_camera("rgbd", c.camera.width, c.camera.height, 1.0, c.camera.near, c.camera.far)
         self._camera.set_focal_lengths(c.camera.fx, c.camera.fy)
         self._camera.set_principal_point(c.camera.cx, c.camera.cy)
-        self._camera.set_entity_pose(objects._sapien_pose(self._camera_entity_pose()))
+        self._camera.set_entity_pose(sapien_pose(self._camera_entity_pose()))
 
         self._scaled_cameras: dict[float, object] = {}
         self._grasp = None  # (drive, part index, pose of the tool frame in the part link)
@@ -207,7 +282,7 @@ class World(RobotInterface):
             return
         T_part_tool = T_part_tool.copy()
         T_part_tool[:3, 3] = (screw.inverse_transform(T_world_part) @ np.r_[tool + kept, 1.0])[:3]
-        drive.set_pose_in_child(objects._sapien_pose(T_part_tool))
+        drive.set_pose_in_child(sapien_pose(T_part_tool))
         self._grasp = (drive, index, T_part_tool)
 
     def read_joints(self) -> np.ndarray:
@@ -291,7 +366,7 @@ class World(RobotInterface):
             camera = self.scene.add_camera(f"rgbd x{scale}", width, height, 1.0, c.near, c.far)
             camera.set_focal_lengths(c.fx * scale, c.fy * scale)
             camera.set_principal_point(c.cx * scale, c.cy * scale)
-            camera.set_entity_pose(objects._sapien_pose(self._camera_entity_pose()))
+            camera.set_entity_pose(sapien_pose(self._camera_entity_pose()))
             self._scaled_cameras[scale] = camera
         return self._scaled_cameras[scale]
 
@@ -300,15 +375,13 @@ class World(RobotInterface):
             return True
         self.faults.slipped = 0.0  # a fresh grip
         T_tool = self.T_world_ee_true()
-        distances = [self.distance_to_handle(i, T_tool[:3, 3]) for i in range(len(self.spec.parts))]
+        distances = [self.distance_to_part(i, T_tool[:3, 3]) for i in range(len(self.model.parts))]
         index = int(np.argmin(distances))
         if distances[index] > self.config.grasp_reach:
             return False
         link = self.part_links[index]
         T_part_tool = screw.inverse_transform(_matrix(link.get_entity_pose())) @ T_tool
-        drive = self.scene.create_drive(
-            self._ee_link, objects._sapien_pose(TOOL_OFFSET), link, objects._sapien_pose(T_part_tool)
-        )
+        drive = self.scene.create_drive(self._ee_link, sapien_pose(TOOL_OFFSET), link, sapien_pose(T_part_tool))
         c = self.config
         for set_axis in (drive.set_drive_property_x, drive.set_drive_property_y, drive.set_drive_property_z):
             set_axis(c.grasp_stiffness, c.grasp_damping)
@@ -353,25 +426,33 @@ class World(RobotInterface):
         return _matrix(self._ee_link.get_entity_pose()) @ TOOL_OFFSET
 
     def handle_world(self, index: int) -> np.ndarray:
-        """(3,) [m] current centre of part ``index``'s handle (simulation only)."""
-        part = self.spec.parts[index]
-        T_now = _matrix(self.part_links[index].get_entity_pose())
-        centre_link = screw.inverse_transform(objects.part_link_in_O(part)) @ np.r_[part.handle_center_O, 1.0]
-        return (T_now @ centre_link)[:3]
+        """(3,) [m] where part ``index``'s grasp point (sim.articulated.Part.grasp_O) is now (simulation only)."""
+        part = self.model.parts[index]
+        grasp_link = screw.inverse_transform(part.T_O_link) @ np.r_[part.grasp_O, 1.0]
+        return (_matrix(self.part_links[index].get_entity_pose()) @ grasp_link)[:3]
 
-    def distance_to_handle(self, index: int, point_world: np.ndarray) -> float:
-        """[m] distance from a world point (3,) to part ``index``'s handle box where the part is now (simulation
-        only; 0 inside the box)."""
-        part = self.spec.parts[index]
-        T_world_link = _matrix(self.part_links[index].get_entity_pose())
-        T_O_link = objects.part_link_in_O(part)
-        point_O = (T_O_link @ screw.inverse_transform(T_world_link) @ np.r_[point_world, 1.0])[:3]
-        centre, half = np.array(part.handle[0]), np.array(part.handle[1])
-        return float(np.linalg.norm(np.maximum(np.abs(point_O - centre) - half, 0.0)))
+    def distance_to_part(self, index: int, point_world: np.ndarray) -> float:
+        """[m] distance from a world point (3,) to the surface of part ``index`` where the part is now (simulation
+        only; the gripper closes on whatever part lies within grasp_reach)."""
+        T_link_world = screw.inverse_transform(_matrix(self.part_links[index].get_entity_pose()))
+        point_link = (T_link_world @ np.r_[np.asarray(point_world, dtype=np.float64), 1.0])[:3]
+        return articulated.distance_to_triangles(point_link, self.model.parts[index].triangles_link)
 
     def part_joint_positions(self) -> np.ndarray:
-        """(n_parts,) [rad or m] true joint positions of the object's parts."""
-        return np.asarray(self.object.get_qpos(), dtype=np.float64)
+        """(n_parts,) [rad or m] true opening of the object's parts (0 closed; sim.articulated's coordinate)."""
+        q = np.asarray(self.object.get_qpos(), dtype=np.float64)
+        return np.array([p.opening(q[i]) for p, i in zip(self.model.parts, self.built.part_qpos_index, strict=True)])
+
+    def set_part_positions(self, opening: np.ndarray) -> None:
+        """Put the parts at ``opening`` (n_parts,) [rad or m], at rest (simulation only: data generation)."""
+        opening = np.asarray(opening, dtype=np.float64)
+        if opening.shape != (len(self.model.parts),):
+            raise ValueError(f"opening must be ({len(self.model.parts)},), got {opening.shape}")
+        q = np.asarray(self.object.get_qpos(), dtype=np.float64)
+        for part, i, s in zip(self.model.parts, self.built.part_qpos_index, opening, strict=True):
+            q[i] = part.file_q(s)
+        self.object.set_qpos(q)
+        self.object.set_qvel(np.zeros_like(q))
 
     def grasp_separation(self) -> float:
         """[m] distance between the tool point and its anchor on the held handle (0 when nothing is held)."""

@@ -239,7 +239,7 @@ def test_nan_depth_is_a_hole_not_a_crash():
     from sim.trial import emulated_click
     from sim.world import World
 
-    world = World(objects.ambiguous_cabinet(0.6, 0.6))
+    world = World(objects.ambiguous_cabinet())
     rng = np.random.default_rng(0)
     frame = world.read_camera()
     exclude = robot_mask(world, frame)

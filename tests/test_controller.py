@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def cabinet_trials():
-    cabinet = objects.ambiguous_cabinet(0.6, 0.6)
+    cabinet = objects.ambiguous_cabinet()
     return {door: run_trial(cabinet, door, seed=3) for door in range(4)}
 
 
@@ -33,7 +33,7 @@ def test_each_cabinet_door_opens_from_the_heuristic_prior(cabinet_trials, door):
     assert outcome.axis_error_deg < 3.0
     assert result.max_force <= ControllerConfig().max_force
     # closed again afterwards: within 5 % of the range
-    part = objects.ambiguous_cabinet(0.6, 0.6).parts[door]
+    part = objects.ambiguous_cabinet().parts[door]
     assert outcome.closed_to < 0.05 * part.limits[1]
 
 
@@ -57,7 +57,7 @@ def test_three_sigma_shrinks_as_measurements_arrive(cabinet_trials):
 
 
 def test_locked_door_fails_by_name_within_the_force_limit():
-    cabinet = objects.ambiguous_cabinet(0.6, 0.6)
+    cabinet = objects.ambiguous_cabinet()
     locked = dataclasses.replace(cabinet.parts[0], limits=(0.0, 1e-4))
     spec = dataclasses.replace(cabinet, parts=[locked, *cabinet.parts[1:]])
     outcome = run_trial(spec, 0, seed=1)

@@ -14,7 +14,7 @@ def _cabinet_trial(door: int, seed: int, faults: FaultConfig, runs_dir=None):
     from sim import objects
     from sim.trial import TrialConfig, run_trial
 
-    return run_trial(objects.ambiguous_cabinet(0.6, 0.6), door, seed, TrialConfig(faults=faults, runs_dir=runs_dir))
+    return run_trial(objects.ambiguous_cabinet(), door, seed, TrialConfig(faults=faults, runs_dir=runs_dir))
 
 
 def test_fault_and_controller_settings_refuse_nonsense():

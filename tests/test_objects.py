@@ -1,4 +1,5 @@
-"""Procedural articulated objects: the ground truth they carry agrees with the SAPIEN articulation built."""
+"""Procedural articulated objects: written as URDF, loaded through the one loader (sim.articulated), and the ground
+truth the loader reads agrees with what the generator meant and with the SAPIEN articulation built from the file."""
 
 import glob
 import os
@@ -13,12 +14,12 @@ LAVAPIPE = sorted(glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"))  # Mesa's 
 
 
 @pytest.fixture(scope="module")
-def scene():
+def sapien_ok():
     if "VK_ICD_FILENAMES" not in os.environ and LAVAPIPE:
         os.environ["VK_ICD_FILENAMES"] = LAVAPIPE[0]
     sapien = pytest.importorskip("sapien")
     try:
-        return sapien.Scene()
+        sapien.Scene()
     except RuntimeError as err:
         pytest.skip(f"no Vulkan device for SAPIEN: {err}")
 
@@ -27,92 +28,112 @@ def _matrix(pose) -> np.ndarray:
     return np.asarray(pose.to_transformation_matrix(), dtype=np.float64)
 
 
+def _world(model, T_world_O):
+    from sim.world import World, WorldConfig
+
+    return World(model, WorldConfig(T_world_object=T_world_O))
+
+
 def test_cabinet_parts_look_alike_but_move_differently():
     spec = objects.ambiguous_cabinet()
     assert [p.joint_type for p in spec.parts] == ["revolute", "revolute", "prismatic", "prismatic"]
     assert len({tuple(p.panel[1]) for p in spec.parts}) == 1  # identical doors
     assert len({tuple(p.handle[1]) for p in spec.parts}) == 1  # identical handles
-    for part in spec.parts:  # opening moves every handle out of the front or along it, never into the cabinet
-        v = screw.point_velocity(part.twist_O(), part.handle_center_O[None])[0]
+    model = objects.model(spec)
+    for part in model.parts:  # opening moves every handle out of the front or along it, never into the cabinet
+        assert part.named_handle
+        v = screw.point_velocity(part.twist_O(), part.grasp_O[None])[0]
         assert v[0] >= -1e-9
+        np.testing.assert_allclose(part.normal_O, [1.0, 0, 0], atol=1e-9)  # the front faces +x of O
 
 
-def test_ground_truth_matches_the_built_articulation(scene):
+def test_the_loaded_ground_truth_is_what_the_generator_meant():
     spec = objects.ambiguous_cabinet()
+    model = objects.model(spec)
+    assert [p.name for p in model.parts] == [p.name for p in spec.parts]
+    for meant, loaded in zip(spec.parts, model.parts, strict=True):
+        assert loaded.joint_type == meant.joint_type
+        assert loaded.limits == pytest.approx(meant.limits)
+        np.testing.assert_allclose(loaded.axis_O, meant.axis_O, atol=1e-12)
+        if meant.joint_type == "revolute":
+            np.testing.assert_allclose(loaded.point_O, meant.point_O, atol=1e-12)
+        (cx, cy, cz), (hx, _, _) = meant.handle
+        np.testing.assert_allclose(loaded.grasp_O, [cx + hx, cy, cz], atol=2e-3)  # the middle of the handle's front
+
+
+def test_ground_truth_matches_the_built_articulation(sapien_ok):
     T_world_O = np.eye(4)
     T_world_O[:3, :3] = np.array([[-1.0, 0, 0], [0, -1, 0], [0, 0, 1]])  # front faces a robot at the origin
     T_world_O[:3, 3] = [1.3, 0.0, 0.0]
-    articulation, links = objects.build(scene, spec, T_world_O)
-    assert articulation.get_dof() == 4
-    limits = np.asarray(articulation.get_qlimits())
-    for i, part in enumerate(spec.parts):
-        np.testing.assert_allclose(limits[i], part.limits, atol=1e-6)
+    world = _world(objects.ambiguous_cabinet(), T_world_O)
+    links = world.part_links
+    assert world.object.get_dof() == 4
+    for i, part in enumerate(world.model.parts):
         xi_world = part.twist_in(T_world_O)
-        articulation.set_qpos(np.zeros(4))
+        world.set_part_positions(np.zeros(4))
         T0 = _matrix(links[i].get_entity_pose())
         theta = 0.6 * part.limits[1]
         q = np.zeros(4)
         q[i] = theta
-        articulation.set_qpos(q)
+        world.set_part_positions(q)
+        np.testing.assert_allclose(world.part_joint_positions(), q, atol=1e-6)
         T1 = _matrix(links[i].get_entity_pose())
         np.testing.assert_allclose(T1 @ screw.inverse_transform(T0), screw.exp(xi_world, theta), atol=1e-5)
         for j, other in enumerate(links):  # the other doors stay put
             if j != i:
-                articulation.set_qpos(np.zeros(4))
+                world.set_part_positions(np.zeros(4))
                 T_closed = _matrix(other.get_entity_pose())
-                articulation.set_qpos(q)
+                world.set_part_positions(q)
                 np.testing.assert_allclose(_matrix(other.get_entity_pose()), T_closed, atol=1e-6)
 
 
-def test_pushing_along_the_true_motion_opens_each_part_and_pulling_a_slider_does_not(scene):
-    spec = objects.ambiguous_cabinet()
+def test_pushing_along_the_true_motion_opens_each_part_and_pulling_a_slider_does_not(sapien_ok):
     T_world_O = np.eye(4)
-    T_world_O[:3, 3] = [0.0, 3.0, 0.0]  # out of the way of the other test's cabinet
-    articulation, links = objects.build(scene, spec, T_world_O)
-    scene.set_timestep(1 / 240)
-    for i, part in enumerate(spec.parts):
-        articulation.set_qpos(np.zeros(4))
-        articulation.set_qvel(np.zeros(4))
-        handle = T_world_O[:3, :3] @ part.handle_center_O + T_world_O[:3, 3]
-        direction = T_world_O[:3, :3] @ screw.point_velocity(part.twist_O(), part.handle_center_O[None])[0]
+    T_world_O[:3, 3] = [0.0, 3.0, 0.0]
+    world = _world(objects.ambiguous_cabinet(), T_world_O)
+    links = world.part_links
+    for i, part in enumerate(world.model.parts):
+        world.set_part_positions(np.zeros(4))
+        handle = T_world_O[:3, :3] @ part.grasp_O + T_world_O[:3, 3]
+        direction = T_world_O[:3, :3] @ screw.point_velocity(part.twist_O(), part.grasp_O[None])[0]
         direction /= np.linalg.norm(direction)
         T_closed = _matrix(links[i].get_entity_pose())
         for _ in range(120):  # 0.5 s of a 20 N push at the handle, along the handle's initial motion
             moved = _matrix(links[i].get_entity_pose()) @ screw.inverse_transform(T_closed)
             links[i].add_force_at_point(20.0 * direction, moved[:3, :3] @ handle + moved[:3, 3])
-            scene.step()
-        q = np.asarray(articulation.get_qpos())
+            world.scene.step()
+        q = world.part_joint_positions()
         assert q[i] > 0.05 * part.limits[1], (part.name, q)
         assert np.all(np.isfinite(q))
     slider = 3
-    articulation.set_qpos(np.zeros(4))
-    articulation.set_qvel(np.zeros(4))
-    handle = spec.parts[slider].handle_center_O + T_world_O[:3, 3]
+    world.set_part_positions(np.zeros(4))
+    handle = world.model.parts[slider].grasp_O + T_world_O[:3, 3]
     for _ in range(120):  # pull the sliding door straight out of the front: it must not move
         links[slider].add_force_at_point(np.array([20.0, 0, 0]), handle)
-        scene.step()
-    assert abs(np.asarray(articulation.get_qpos())[slider]) < 1e-3
+        world.scene.step()
+    assert abs(world.part_joint_positions()[slider]) < 1e-3
 
 
 FAMILY_SEEDS = [(name, seed) for name in sorted(objects.FAMILIES) for seed in (0, 1, 2)]
 
 
 @pytest.mark.parametrize("name,seed", FAMILY_SEEDS)
-def test_every_family_builds_with_consistent_ground_truth(scene, name, seed):
+def test_every_family_loads_with_consistent_ground_truth(sapien_ok, name, seed):
     spec = objects.random_object(seed, name)
     assert spec == objects.random_object(seed, name)  # the same seed, the same object
+    model = objects.model(spec)
     T_world_O = np.eye(4)
-    T_world_O[:3, 3] = [5.0 + 3 * seed, 3.0 * sorted(objects.FAMILIES).index(name), 0.0]  # apart from the others
-    articulation, links = objects.build(scene, spec, T_world_O)
-    for i, part in enumerate(spec.parts):
-        v = screw.point_velocity(part.twist_O(), part.handle_center_O[None])[0]
+    world = _world(model, T_world_O)
+    for i, part in enumerate(model.parts):
+        assert part.joint_type == spec.parts[i].joint_type and part.named_handle
+        v = screw.point_velocity(part.twist_O(), part.grasp_O[None])[0]
         assert v[0] > -1e-9 and np.linalg.norm(v) > 0  # the handle moves out of the front or along it
-        q = np.zeros(len(spec.parts))
-        articulation.set_qpos(q)
-        T0 = _matrix(links[i].get_entity_pose())
+        q = np.zeros(len(model.parts))
+        world.set_part_positions(q)
+        T0 = _matrix(world.part_links[i].get_entity_pose())
         q[i] = 0.5 * part.limits[1]
-        articulation.set_qpos(q)
-        T1 = _matrix(links[i].get_entity_pose())
+        world.set_part_positions(q)
+        T1 = _matrix(world.part_links[i].get_entity_pose())
         np.testing.assert_allclose(
             T1 @ screw.inverse_transform(T0), screw.exp(part.twist_in(T_world_O), q[i]), atol=1e-5
         )

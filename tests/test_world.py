@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 
+from pipeline import screw
 from pipeline.motion import DifferentialIK, grasp_frame
 from pipeline.robot_interface import backproject
 
 sapien = pytest.importorskip("sapien")
+from sim.articulated import distance_to_triangles  # noqa: E402
 from sim.oracle import open_with_true_twist  # noqa: E402
 from sim.world import World  # noqa: E402
 
@@ -25,7 +27,7 @@ def test_oracle_opens_and_closes_each_cabinet_door(world, index):
     """Told the true twist, the arm opens each door past 90 % of its range and closes it again, within joint
     limits, with the grasp point never more than 5 mm from the handle."""
     result = open_with_true_twist(world, index)
-    part = world.spec.parts[index]
+    part = world.model.parts[index]
     assert result.grasped
     assert result.opened_fraction >= 0.9, result
     assert abs(result.closed_to) <= 0.05 * part.limits[1], result
@@ -74,16 +76,18 @@ def test_pulling_a_closed_sliding_door_straight_back_is_blocked():
 def test_camera_sees_the_parts_where_they_are(world):
     frame = world.read_camera()
     assert frame.rgb.shape == (480, 640, 3) and frame.depth.shape == (480, 640)
-    assert (frame.segmentation == world.built.base_segmentation_id).sum() > 500  # the carcass is seen too
-    for index, seg_id in enumerate(world.built.part_segmentation_ids):
-        mask = frame.segmentation == seg_id
+    assert np.isin(frame.segmentation, world.built.base_segmentation_ids).sum() > 500  # the carcass is seen too
+    for index, seg_ids in enumerate(world.built.part_segmentation_ids):
+        mask = np.isin(frame.segmentation, seg_ids)
         assert mask.sum() > 500, f"part {index} hardly visible"
         points = backproject(frame, mask)
-        centre = world.config.T_world_object[:3, :3] @ np.array(world.spec.parts[index].panel[0])
-        centre += world.config.T_world_object[:3, 3]
-        # every back-projected point lies on the panel (within its half size plus a margin)
-        half = np.max(world.spec.parts[index].panel[1]) + 0.06
-        assert np.abs(points - centre).max() < half + 0.01
+        # every back-projected point lies on the part's surface (its triangles, where the part is now)
+        T_link_world = screw.inverse_transform(
+            np.asarray(world.part_links[index].get_entity_pose().to_transformation_matrix(), dtype=np.float64)
+        )
+        tris = world.model.parts[index].triangles_link
+        worst = max(distance_to_triangles((T_link_world @ np.r_[p, 1.0])[:3], tris) for p in points[::25])
+        assert worst < 0.005, f"part {index}: a seen point {worst * 1e3:.1f} mm off its surface"
 
 
 def test_same_seed_same_trajectory():
