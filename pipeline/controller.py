@@ -107,8 +107,8 @@ class ControllerConfig:
     """[m/s] same, closing."""
     revolute_range: float = math.radians(130)
     """[rad] the configured range of a revolute joint: opening stops here if no joint limit stops it first."""
-    prismatic_range: float = 0.45
-    """[m] the same for a prismatic joint."""
+    prismatic_range: float = 0.7
+    """[m] the same for a prismatic joint (outside drawers slide out 0.55-0.7 m: nearly their depth)."""
     pull_force: float = 10.0
     """[N] resistance along the estimated motion below which the pull goes at full speed."""
     force_threshold: float = 20.0

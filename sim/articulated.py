@@ -51,6 +51,8 @@ DEFAULT_DAMPING = 1.0
 HANDLE_WORDS = ("handle", "knob", "pull")
 """A link or visual whose name contains one of these (case-insensitive) is a handle."""
 MOVABLE = ("revolute", "continuous", "prismatic")
+GENERIC_NAMES = ("scene", "robot", "object", "mobility")
+"""A URDF's robot name that says nothing (scene-synthesizer writes "Scene"): the file's stem names the model."""
 
 
 class ModelError(ValueError):
@@ -126,8 +128,8 @@ class Part:
     normal_O: np.ndarray
     """(3,) unit outward normal of the grasped face in O (the hand approaches along -normal_O)."""
     click_points_O: np.ndarray
-    """(M, 3) [m] points a person might click to grasp: the front of the named handle, or the outward face
-    around :attr:`grasp_O`. The first row is grasp_O."""
+    """(M, 3) [m] points a person might click to grasp, nearest first: the front of the named handle, or the
+    outward face around :attr:`grasp_O`. The first row is grasp_O."""
     named_handle: bool
     """The grasp is on a link or visual named like a handle."""
     surface_points_O: np.ndarray
@@ -288,10 +290,11 @@ def load_urdf(
     T_O = _forward_kinematics(links, roots[0], {name: end[0] for name, end in ends.items()})
     bounds = _bounds(links, T_O)
     parts = [_part(j, ends[j.name], links, T_O, bounds, path) for j in movable]
+    if name is None:
+        name = robot.name if robot.name and robot.name.lower() not in GENERIC_NAMES else path.stem
     return ArticulatedModel(
-        name=name or robot.name or path.stem, urdf_path=path, scale=float(scale), links=links, root=roots[0],
-        parts=parts, source=str(path),
-    )  # fmt: skip
+        name=name, urdf_path=path, scale=float(scale), links=links, root=roots[0], parts=parts, source=str(path)
+    )
 
 
 def _scaled(T: np.ndarray, scale: float) -> np.ndarray:
@@ -360,13 +363,17 @@ def _forward_kinematics(links: dict[str, Link], root: str, q_by_joint: dict[str,
     return poses
 
 
-def _triangles(links: dict[str, Link], names, T_frame_link: dict[str, np.ndarray], handles: bool | None = None):
-    """(T, 3, 3) triangles of the named links' meshes in one frame (handles None: all; True/False: only those)."""
+def _triangles(links: dict[str, Link], names, T_frame_link: dict[str, np.ndarray], handles: bool | None = None,
+               opaque: bool = False):  # fmt: skip
+    """(T, 3, 3) triangles of the named links' meshes in one frame (handles None: all; True/False: only those;
+    ``opaque``: leave out see-through visuals, alpha < 0.5, such as a window's glass)."""
     out = []
     for name in names:
         T = T_frame_link[name]
         for mesh in links[name].meshes:
             if handles is not None and mesh.handle != handles:
+                continue
+            if opaque and mesh.rgba[3] < 0.5:
                 continue
             v = mesh.vertices @ T[:3, :3].T + T[:3, 3]
             out.append(v[mesh.faces])
@@ -473,8 +480,9 @@ def _part(joint, end: tuple[float, int, float], links: dict[str, Link], T_O: dic
         raise ModelError(f"{path}: the part moved by joint {joint.name!r} has no visual geometry to see or grasp")
     T_O_link = T_O[joint.child]
     tris_O = tris_link @ T_O_link[:3, :3].T + T_O_link[:3, 3]
-    handle_tris = _triangles(links, part_links, {n: T_O_link @ T for n, T in T_link.items()}, handles=True)
-    body_tris = _triangles(links, part_links, {n: T_O_link @ T for n, T in T_link.items()}, handles=False)
+    T_O_part = {n: T_O_link @ T for n, T in T_link.items()}
+    handle_tris = _triangles(links, part_links, T_O_part, handles=True, opaque=True)
+    body_tris = _triangles(links, part_links, T_O_part, handles=False, opaque=True)
     if len(body_tris) == 0:
         body_tris = tris_O
     rng = np.random.default_rng(0)
@@ -482,10 +490,10 @@ def _part(joint, end: tuple[float, int, float], links: dict[str, Link], T_O: dic
         body_tris, handle_tris, joint_type, axis_O, T_O_joint[:3, 3], bounds.mean(axis=0), rng
     )
     dynamics = joint.dynamics
-    friction = dynamics.friction if dynamics is not None and dynamics.friction is not None else DEFAULT_FRICTION
+    friction = float(dynamics.friction) if dynamics is not None and dynamics.friction is not None else DEFAULT_FRICTION
     if not 0 <= friction <= MAX_FRICTION_COEFFICIENT:  # a force (MuJoCo's frictionloss 2 N m), not a coefficient
         friction = DEFAULT_FRICTION
-    damping = dynamics.damping if dynamics is not None and dynamics.damping is not None else DEFAULT_DAMPING
+    damping = float(dynamics.damping) if dynamics is not None and dynamics.damping is not None else DEFAULT_DAMPING
     return Part(
         name=joint.name, link=joint.child, links=part_links, joint_type=joint_type, file_joint_type=joint.type,
         axis_O=axis_O, point_O=T_O_joint[:3, 3].copy(), limits=(0.0, float(span)), closed_q=float(closed_q),
@@ -556,7 +564,12 @@ def _grasp_site(body_tris: np.ndarray, handle_tris: np.ndarray, joint_type: str,
         points = _sample(handle_tris, 600, rng)
         height = points @ normal
         front = points[height >= height.max() - 0.004]
-        middle = front.mean(axis=0)  # on the handle's front for a bar, a knob or a bow handle
+        normals, area = _normals_areas(handle_tris)
+        centroids = handle_tris.mean(axis=1)
+        facing = (normals @ normal > COS_FACE) & (centroids @ normal >= height.max() - 0.004)
+        # on the handle's front for a bar, a knob or a bow handle: the area-weighted middle of its front triangles
+        middle = (area[facing, None] * centroids[facing]).sum(axis=0) / area[facing].sum() if facing.any() else (
+            front.mean(axis=0))  # fmt: skip
         order = np.argsort(np.linalg.norm(front - middle, axis=1))
         return middle, normal, np.concatenate([middle[None], front[order]])
     points = _sample(face, 2000, rng)
@@ -571,9 +584,8 @@ def _grasp_site(body_tris: np.ndarray, handle_tris: np.ndarray, joint_type: str,
         target = points[band][np.argmin(np.abs(along[band] - mid))]
     else:
         target = points[np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1))]
-    near = points[np.linalg.norm(points - target, axis=1) < 0.03]
-    order = np.argsort(np.linalg.norm(near - target, axis=1))
-    return target, normal, np.concatenate([target[None], near[order]])
+    order = np.argsort(np.linalg.norm(points - target, axis=1))[:400]  # the face, nearest first: where it is seen
+    return target, normal, np.concatenate([target[None], points[order]])
 
 
 def distance_to_triangles(point: np.ndarray, tris: np.ndarray) -> float:

@@ -27,7 +27,7 @@ from sim import articulated, objects
 from sim.faults import FaultConfig
 from sim.placement import Placement, reachable_placement
 from sim.segmentation import click_pixel, part_mask, robot_mask
-from sim.world import TOOL_OFFSET, World, WorldConfig
+from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
 
 
 @dataclass(frozen=True)
@@ -103,7 +103,7 @@ def emulated_click(world: World, index: int, rng: np.random.Generator, margin: f
         pick = np.flatnonzero(line)[np.argmin(np.abs(along[line] - s))]
         point_O = points[pick]
     else:
-        point_O = points[rng.integers(min(len(points), 40))]
+        point_O = points[rng.integers(min(len(points), 40))]  # within a few cm of the grasp point
     return (world.config.T_world_object @ np.r_[point_O, 1.0])[:3]
 
 
@@ -134,6 +134,26 @@ def visible_click(world: World, frame, index: int, rng: np.random.Generator, mar
         if visible(world, frame, index, point):
             return point
     raise SegmentationError(f"the camera does not see where a person would grasp {world.model.parts[index].name!r}")
+
+
+WAIT_POSTURES = (Q_READY, Q_READY + [0.9, 0, 0, 0, 0, 0, 0], Q_READY + [-0.9, 0, 0, 0, 0, 0, 0])
+"""[rad] where the arm waits for the click: raised (the camera sees every door of the cabinet), else swung to one
+side or the other -- what an operator does when the raised hand hides the handle on the screen."""
+
+
+def click_in_view(world: World, index: int, rng: np.random.Generator, margin: float = 0.01):
+    """(camera frame, click (3,) [m]) of :func:`visible_click`, with the arm waiting in the first of WAIT_POSTURES
+    from which the camera sees part ``index``'s grasp; SegmentationError when it is hidden from all of them."""
+    seed_state = rng.bit_generator.state
+    for posture in WAIT_POSTURES:
+        world.set_robot_posture(posture)
+        frame = world.read_camera()
+        rng.bit_generator.state = seed_state  # the same seeded click whichever posture shows it
+        try:
+            return frame, visible_click(world, frame, index, rng, margin)
+        except SegmentationError as err:
+            hidden = err
+    raise hidden
 
 
 def camera_prior(
@@ -199,8 +219,7 @@ def run_trial(
         world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
     world = ScoredWorld(model, world_config)
     try:
-        frame = world.read_camera()
-        click = visible_click(world, frame, index, rng, config.click_margin)
+        frame, click = click_in_view(world, index, rng, config.click_margin)
         prior, normal = camera_prior(world, index, rng, click, config.prior_points, config.segmenter, config.prior)
     except SegmentationError as err:
         return score(world, index, seed, refused(str(err)))

@@ -420,6 +420,16 @@ class World(RobotInterface):
         self._gripper.add_component(body)
         self.scene.add_entity(self._gripper)
 
+    def set_robot_posture(self, q: np.ndarray) -> None:
+        """Put the arm at rest at joints ``q`` (7,) [rad] and hold it there (simulation only: where it waits before
+        a trial, set before anything moves)."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (7,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q must be a finite (7,) joint vector [rad], got {q!r}")
+        self.robot.set_qpos(q)
+        self.robot.set_qvel(np.zeros(7))
+        self.command_joints(q)
+
     # ---------------------------------------------------------------------------------------- ground truth
     def T_world_ee_true(self) -> np.ndarray:
         """(4, 4) true tool pose (simulation only)."""

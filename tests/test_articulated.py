@@ -146,6 +146,7 @@ def test_bad_files_say_what_is_wrong(tmp_path):
         load_model(tmp_path / "cupboard.obj")
 
 
+@pytest.mark.slow
 def test_cli_opens_a_urdf_part_and_reports_json(cupboard):
     """The headless trial on a file: the drawer (no handle: grasped on its front) opens; the last stdout line is
     the JSON outcome; a joint that is not in the file exits 2 with the reason."""
@@ -157,3 +158,127 @@ def test_cli_opens_a_urdf_part_and_reports_json(cupboard):
     assert figures["true_joint_type"] == "prismatic" and figures["joint_type"] == "prismatic", figures
     assert done.returncode == 0 and figures["success"] and figures["opened"] >= 0.9, (figures, done.stderr[-2000:])
     assert figures["max_force"] < 60.0
+
+
+def lid_box():
+    """A chest whose lid (front facing up) is hinged along its back edge: the hand approaches from above."""
+    from sim.objects import ObjectSpec, PartSpec
+
+    w, d, h, t = 0.5, 0.4, 0.3, 0.018
+    base = [((-d / 2, 0.0, 0.01), (d / 2, w / 2, 0.01)), ((-d + 0.01, 0.0, h / 2), (0.01, w / 2, h / 2)),
+            ((-0.01, 0.0, h / 2), (0.01, w / 2, h / 2)), ((-d / 2, -w / 2 + 0.01, h / 2), (d / 2, 0.01, h / 2)),
+            ((-d / 2, w / 2 - 0.01, h / 2), (d / 2, 0.01, h / 2))]  # fmt: skip
+    lid = PartSpec("lid", "revolute", (0.0, -1.0, 0.0), (-d, 0.0, h), (0.0, 1.4),  # the front edge swings up
+                   panel=((-d / 2, 0.0, h + t / 2), (d / 2, w / 2, t / 2)),
+                   handle=((-0.05, 0.0, h + t + 0.012), (0.02, 0.06, 0.012)))  # fmt: skip
+    return ObjectSpec("lid box", base, [lid])
+
+
+@pytest.mark.slow
+def test_a_lid_faces_up_and_its_trial_ends_by_name():
+    """The lid's front faces up: the grasp approaches from above (the near-vertical approach that once raised
+    'T_world_grasp has a rotation block that is not orthonormal'), and the trial ends with a result, not a
+    traceback."""
+    pytest.importorskip("sapien")
+    from sim import objects
+    from sim.trial import TrialConfig, run_trial
+
+    model = objects.model(lid_box())
+    lid = model.parts[0]
+    np.testing.assert_allclose(lid.normal_O, [0, 0, 1.0], atol=1e-6)
+    outcome = run_trial(model, 0, 0, TrialConfig())
+    assert outcome.result.reason, outcome
+    assert outcome.result.max_force < 60.0
+    if outcome.result.estimate is not None:  # it got hold of the lid: the estimate is the hinge
+        assert outcome.true_joint_type == "revolute"
+
+
+MICROWAVE_MJCF = """<mujoco model="test microwave">
+  <compiler angle="degree"/>
+  <worldbody>
+    <body name="carcass" pos="0 0 0.15">
+      <geom name="shell" type="box" size="0.2 0.15 0.15" pos="-0.2 0 0"/>
+      <body name="door" pos="0.005 -0.15 0">
+        <joint name="door_hinge" type="hinge" axis="0 0 1" range="-120 0"/>
+        <geom name="door_panel" type="box" size="0.005 0.15 0.14" pos="0 0.15 0"/>
+        <body name="door_handle" pos="0.02 0.27 0"><geom name="handle_bar" type="box" size="0.01 0.01 0.06"/></body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_an_mjcf_goes_through_the_same_loader_with_its_ranges_in_radians(tmp_path):
+    """<compiler angle="degree"> and range -120..0: closed at 0, opening 2.094 rad toward negative q; the handle
+    body fixed to the door is part of it and is where the grasp goes."""
+    path = tmp_path / "microwave.xml"
+    path.write_text(MICROWAVE_MJCF)
+    model = load_model(path, cache_dir=tmp_path / "cache")
+    (door,) = model.parts
+    assert door.name == "door_hinge" and door.joint_type == "revolute"
+    assert door.limits == pytest.approx((0.0, np.radians(120)), abs=1e-6) and door.direction == -1
+    np.testing.assert_allclose(door.axis_O, [0, 0, -1.0], atol=1e-9)
+    assert door.named_handle and "door_handle" in door.links
+    np.testing.assert_allclose(door.grasp_O[1:], [-0.15 + 0.27, 0.15], atol=2e-3)
+    assert screw.point_velocity(door.twist_O(), door.grasp_O[None])[0][0] > 0  # the door swings out toward +x
+
+
+def test_sapien_pose_of_a_half_turn_about_a_diagonal_axis():
+    """sim.world.sapien_pose lets SAPIEN convert the matrix: the hand-written quaternion it replaced returned a
+    wrong one for 180 deg about (1, -1, 0)/sqrt 2, where the off-diagonal differences are exactly zero."""
+    pytest.importorskip("sapien")
+    from sim.world import sapien_pose
+
+    T = screw.exp(np.r_[0, 0, 0, np.array([1.0, -1.0, 0.0]) / np.sqrt(2)], np.pi)
+    T[:3, 3] = [0.1, 0.2, 0.3]
+    np.testing.assert_allclose(np.asarray(sapien_pose(T).to_transformation_matrix()), T, atol=1e-6)
+
+
+def test_the_arm_is_read_with_the_same_urdf_reader(tmp_path):
+    """pipeline.motion reads the arm with yourdfpy: a joint without <axis> turns about x (the URDF default) and a
+    continuous joint has no limits; the kinematics agree with a hand-composed chain."""
+    from pipeline.motion import ArmKinematics
+
+    arm = """<robot name="arm"><link name="base"/><link name="l1"/><link name="l2"/>
+      <joint name="j1" type="continuous"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/></joint>
+      <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0 0 0.5"/>
+        <limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>"""
+    path = tmp_path / "arm.urdf"
+    path.write_text(arm)
+    kin = ArmKinematics(path, tip_link="l2")
+    assert kin.dof == 2 and np.isinf(kin.lower[0]) and kin.upper[1] == 1.0
+    q = np.array([0.7, 0.4])
+    expected = screw.exp(np.r_[0, 0, 0, 0, 0, 1.0], 0.7)
+    expected[:3, 3] += expected[:3, :3] @ [0, 0, 0.5]
+    expected[:3, :3] = expected[:3, :3] @ screw.exp(np.r_[0, 0, 0, 1.0, 0, 0], 0.4)[:3, :3]  # about x: no <axis>
+    np.testing.assert_allclose(kin.T_world_ee(q), expected, atol=1e-9)
+
+
+def test_the_app_lists_every_model_under_a_folder(cupboard, tmp_path):
+    """app.server --objects DIR: one picker entry per movable part of each usable model; a file that is not a
+    model is skipped, not fatal; --urdf with an unknown --joint is refused with the reason."""
+    from app.server import Args, folder_choices, model_scene
+
+    (tmp_path / "notes.xml").write_text("<notes>not a model</notes>")
+    (tmp_path / "micro.xml").write_text(MICROWAVE_MJCF)
+    choices = folder_choices(tmp_path)
+    assert sorted(c.part_name for c in choices) == ["door_hinge", "door_hinge", "drawer_slide", "knob_turn"]
+    assert all(c.label() for c in choices)
+    first, extra = model_scene(Args(urdf=cupboard, joint="drawer_slide"))
+    assert first.part_name == "drawer_slide" and first.door == 1 and len(extra) == 3
+    with pytest.raises(ValueError, match="no movable joint 'lid'"):
+        model_scene(Args(urdf=cupboard, joint="lid"))
+
+
+@pytest.mark.slow
+def test_the_app_opens_a_urdf_part_headless(cupboard, capsys):
+    """app.server --headless --urdf FILE --handle N: the session loads the model, stands the robot in front of part
+    N, clicks its grasp point where the camera sees it and opens it (the path a browser click takes)."""
+    from app.server import Args, run_headless
+
+    code = run_headless(Args(headless=True, urdf=cupboard, handle=1, runs_dir=cupboard.parent / "runs"))
+    out = capsys.readouterr().out
+    assert code == 0 and "success: True" in out, out
+    assert run_headless(Args(headless=True, urdf=cupboard.with_suffix(".missing.urdf"), handle=0)) == 2
+    assert "no such file" in capsys.readouterr().err
