@@ -103,7 +103,7 @@ def run_one(job: tuple) -> dict:
         failure=r.failure.name if r.failure else None, joint_type=r.estimate.joint_type if r.estimate else None,
         true_joint_type=outcome.true_joint_type, axis_error_deg=_finite(outcome.axis_error_deg),
         max_force=float(r.max_force), force_factors=r.force_factors, regrasps=r.regrasps,
-        time_to_open=r.time_to_open, wall_s=time.perf_counter() - start,
+        time_to_open=r.time_to_open, click_iou=_finite(outcome.click_iou), wall_s=time.perf_counter() - start,
     )  # fmt: skip
     if picture and r.estimate is not None:
         row["picture"] = camera_picture(model, index, stance, r.estimate)
@@ -192,6 +192,9 @@ def main(args: Args) -> dict:
         "max_force_limit": limit,
         "force_limit_exceeded": bool(forces and max(forces) > limit),
         "axis_error_deg_median": _median([r.get("axis_error_deg") for r in rows]),
+        "click_iou_median": _median([r.get("click_iou") for r in rows]),
+        "click_iou_per_source": {s: _median([r.get("click_iou") for r in rows if r["source"] == s]) for s in sources},
+        "clicks_refused": sum(r.get("failure") == "CLICK_REFUSED" for r in rows),
         "wall_s": wall,
     }
     _picture(RESULTS / f"{name}.png", pictures)

@@ -3,11 +3,14 @@
 ``segment(rgb, depth, intrinsics, click_uv) -> mask`` returns the (H, W) bool mask of the articulated part under the
 operator's click: the door or drawer front and the handle on it. Backends:
 
-- :class:`GeometricSegmenter` (the default; no learned weights): the part's front is the plane around the click.
-  Its pixels are the ones on that plane, facing the same way, connected to the click without crossing a depth or
-  colour edge; the gaps around a door (a few millimetres: two or three pixels at a metre) are such edges, and a
-  one-pixel morphological opening cuts whatever thin bridge is left across them. The handle is what stands out of
-  the plane, toward the camera, under the click.
+- :class:`GeometricSegmenter` (the default; no learned weights): the part's front is the plane around the click
+  (fitted by the surface each pixel covers, so that a front seen at a grazing angle still outweighs a face seen
+  square-on beside it). Its pixels are the ones on that plane, facing the same way, in the component that holds
+  most of the click's neighbourhood, bounded by depth and colour edges; the gaps around a door (a few millimetres:
+  two or three pixels at a metre) are such edges, a one-pixel morphological opening cuts whatever thin bridge is
+  left across them, and a gap the image shows only in stretches (seen at a grazing angle it projects to less than
+  a pixel) is continued straight across the region. The handles are what stands out of the plane, toward the
+  camera: the one under the click and the small ones the front borders.
 - :class:`SamSegmenter`: Segment Anything through the optional ``segment-anything`` package, prompted with the click,
   when the user passes a checkpoint path.
 - The simulator's ground truth lives in ``sim`` (ablations only; never the default).
@@ -52,12 +55,23 @@ class SegmentConfig:
     """[px] pixel step of the finite differences normals are taken from."""
     depth_edge: float = 0.02
     """[1] neighbouring pixels whose depths differ by more than this fraction of their depth are an edge."""
-    colour_edge: float = 40.0
-    """[grey levels] Canny's upper threshold on the grey image (lower: half of it); 0 disables colour edges."""
+    colour_edge: float = 30.0
+    """[grey levels] Canny's upper threshold on the grey image (lower: half of it); 0 disables colour edges. Low
+    enough to find, on its own, the faint one-pixel line a gap seen at a grazing angle leaves (~9 grey levels:
+    a Sobel response of ~36)."""
     opening: int = 1
     """[px] radius of the morphological opening that cuts thin bridges across the gaps around a part."""
+    gap_min_length: int = 12
+    """[px] a straight run this long of thin slits in the front's region (other pixels with the region on both
+    sides; dashes up to half this apart joined) is the gap to a neighbour in the same plane, seen in part..."""
+    gap_extension: float = 2.0
+    """[1] ... and it is continued, up to this many times its length at either end, to where the region ends: seen
+    at a grazing angle a 4 mm gap projects to less than a pixel and the image samples it only in stretches."""
     handle_depth: float = 0.1
-    """[m] a handle stands at most this far out of the part's front."""
+    """[m] a handle stands at most this far out of the part's front..."""
+    max_handle_fraction: float = 0.25
+    """... and covers at most this share of the front's pixels (a larger thing standing out of it, say a sliding
+    door on an outer track, is a neighbour)."""
     rim_depth: float = 0.016
     """[m] the part's own edges (a door's sides) reach this far behind its front; the body it is set in lies
     further back (an 18 mm door stands in front of its carcass)."""
@@ -68,11 +82,12 @@ class SegmentConfig:
     max_extent: float = 1.6
     """[m] ... and at most this (the floor or a wall run further)."""
     min_pixels: int = 150
-    """A mask with fewer pixels is too small to act on."""
+    """A mask, or the front in it, with fewer pixels is too small to act on."""
     max_image_fraction: float = 0.35
     """A mask covering more of the image than this is background, not a part."""
     min_plane_inliers: float = 0.4
-    """Share of the click's neighbourhood that must lie on one plane: a curved surface (the robot) is no part front."""
+    """Share of the click's neighbourhood (of its surface area) that must lie on one plane: a curved surface (the
+    robot) is no part front."""
     ransac_iterations: int = 64
     seed: int = 0
     """Seed of the plane fit's random sampling (the mask is deterministic for a given image and click)."""
@@ -124,10 +139,11 @@ class GeometricSegmenter:
         seed_uv = _nearest_valid(valid, u, v, radius=3)
         if seed_uv is None:
             raise SegmentationError("no depth at the click (a depth hole): click again on the part's surface")
+        seed_uv = _nearer_side(depth, valid & ~exclude, seed_uv, c.depth_edge)
         points = _backproject_image(depth, K)
         normals = _normals(points, valid, c.normal_step, c.depth_edge)
         p_click = points[seed_uv[1], seed_uv[0]]
-        plane = self._fit_plane(points, valid & ~exclude, K, seed_uv, p_click)
+        plane = self._fit_plane(points, normals, valid & ~exclude, K, seed_uv, p_click)
         if plane is None:
             raise SegmentationError("no flat part front under the click (a curved or cluttered surface)")
         n, d0 = plane
@@ -136,19 +152,33 @@ class GeometricSegmenter:
         distance = points @ n.astype(np.float32) - np.float32(d0)  # signed: + toward the camera (n faces it)
         facing = normals @ n.astype(np.float32) > math.cos(c.normal_tolerance)
         surface = valid & ~exclude & (np.abs(distance) < c.plane_tolerance) & facing
-        surface &= ~self._edges(rgb, depth, valid)
+        edges = self._edges(rgb, depth, valid)
+        surface &= ~edges
         kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * c.opening + 1, 2 * c.opening + 1))
         opened = cv2.morphologyEx(surface.astype(np.uint8), cv2.MORPH_OPEN, kernel) if c.opening else surface
-        start = _nearest_valid(opened.astype(bool), u, v, radius=40)
-        if start is None:
-            raise SegmentationError("no part front around the click")
         _, labels = cv2.connectedComponents(np.asarray(opened, np.uint8), connectivity=4)
-        region = labels == labels[start[1], start[0]]
+        label = self._front_label(labels, points, K, p_click, *seed_uv)
+        if label is None:
+            raise SegmentationError("no part front around the click")
+        region = labels == label
+        cut = self._continued_gaps(region)
+        if cut.any():  # the gap to a coplanar neighbour, where the view lost it, is continued across the region
+            _, labels = cv2.connectedComponents(np.asarray(region & ~cut, np.uint8), connectivity=4)
+            region = labels == self._front_label(labels, points, K, p_click, *seed_uv)
         # give back the rim the opening took, but only pixels of the same surface
         region = cv2.dilate(region.astype(np.uint8), kernel).astype(bool) & surface
-        region |= self._handle(distance, valid & ~exclude, region, u, v)
-        rim = valid & ~exclude & ~facing & (distance > -c.rim_depth) & (distance < c.plane_tolerance)
+        if np.count_nonzero(region) < c.min_pixels:  # before the handles and edges added to it outweigh it
+            raise SegmentationError(
+                f"the part's front under the click has only {np.count_nonzero(region)} pixels: too small to be a part"
+            )
+        region |= self._handles(distance, valid & ~exclude, surface, region, *seed_uv)
+        near_plane = valid & ~exclude & (distance > -c.rim_depth) & (distance < c.plane_tolerance)
         small = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+        # the front's outline: edge pixels next to it, but not those next to another front in its plane too
+        grown = cv2.dilate(region.astype(np.uint8), small).astype(bool)
+        neighbours = cv2.dilate((surface & ~grown).astype(np.uint8), small).astype(bool)
+        region |= grown & edges & near_plane & ~neighbours
+        rim = near_plane & ~facing & (distance < c.plane_tolerance / 5)  # behind the front: not the floor before it
         for _ in range(c.rim_width):
             region |= cv2.dilate(region.astype(np.uint8), small).astype(bool) & rim
         region = _fill_holes(region)
@@ -156,32 +186,42 @@ class GeometricSegmenter:
         return region
 
     # ------------------------------------------------------------------------------------------------ steps
-    def _fit_plane(self, points, valid, K, click_uv, p_click):
+    def _fit_plane(self, points, normals, valid, K, click_uv, p_click):
         """RANSAC plane (unit normal toward the camera, offset) of the valid points in the ``neighbourhood`` ring
-        about the click point, or None when too few of them lie on one plane."""
+        about the click point that has the click on it or in front of it (on a handle), or None when too little of
+        the ring lies on one plane. Points count by the surface they cover, not by pixels: seen at a grazing angle
+        the front fills few pixels of the ring, and a face seen square-on beside it (a carcass side) many."""
         c = self.config
-        # only the pixels that can be within the ring's outer radius (a surface at least half as far as the click)
-        half = int(np.ceil(2 * c.neighbourhood[1] * max(K[0, 0], K[1, 1]) / max(p_click[2], 1e-3)))
-        u, v = click_uv
-        window = np.s_[max(0, v - half) : v + half + 1, max(0, u - half) : u + half + 1]
+        window = self._ring_window(K, p_click, click_uv)
         pts, ok = points[window], valid[window]
         r = np.linalg.norm(pts - p_click, axis=-1)
-        candidates = pts[ok & (r > c.neighbourhood[0]) & (r < c.neighbourhood[1])].astype(np.float64)
+        in_ring = ok & (r > c.neighbourhood[0]) & (r < c.neighbourhood[1])
+        candidates = pts[in_ring].astype(np.float64)
         if len(candidates) < 30:
             return None
+        # [m^2 per focal length^2] each pixel's footprint: depth^2 over the cosine between its normal and its ray
+        ray_cos = np.abs(np.einsum("nk,nk->n", normals[window][in_ring], candidates))
+        ray_cos /= np.linalg.norm(candidates, axis=1)
+        ray_cos[~(ray_cos > 0)] = 1.0  # no normal (at an edge): as if seen square-on
+        area = candidates[:, 2] ** 2 / np.maximum(ray_cos, 0.15)
         rng = np.random.default_rng(c.seed)
-        best, best_count = None, 0
-        for _ in range(c.ransac_iterations):
-            a, b, e = candidates[rng.choice(len(candidates), 3, replace=False)]
+        cumulative = np.cumsum(area)  # samples drawn by area (a repeated point gives no plane and is skipped)
+        samples = np.searchsorted(cumulative, rng.random((c.ransac_iterations, 3)) * cumulative[-1])
+        best, best_count = None, 0.0
+        for a, b, e in candidates[np.minimum(samples, len(candidates) - 1)]:
             n = np.cross(b - a, e - a)
             norm = np.linalg.norm(n)
             if norm < 1e-9:
                 continue
             n /= norm
-            count = int(np.count_nonzero(np.abs((candidates - a) @ n) < c.plane_tolerance / 2))
+            if n @ a > 0:  # face the camera (at the origin)
+                n = -n
+            if not -3 * c.plane_tolerance <= n @ (p_click - a) <= c.handle_depth:
+                continue  # the click is on the front or on what stands out of it: not a face seen beside it
+            count = float(area[np.abs((candidates - a) @ n) < c.plane_tolerance / 2].sum())
             if count > best_count:
                 best, best_count = (n, a), count
-        if best is None or best_count < c.min_plane_inliers * len(candidates):
+        if best is None or best_count < c.min_plane_inliers * area.sum():
             return None
         n, a = best
         inliers = candidates[np.abs((candidates - a) @ n) < c.plane_tolerance / 2]
@@ -190,6 +230,52 @@ class GeometricSegmenter:
         if n @ centroid > 0:  # face the camera (at the origin)
             n = -n
         return n, float(n @ centroid)
+
+    def _ring_window(self, K, p_click, click_uv) -> tuple[slice, slice]:
+        """The image window holding every pixel that can be within the ``neighbourhood``'s outer radius of the click
+        point (on a surface at least half as far as the click)."""
+        half = int(np.ceil(2 * self.config.neighbourhood[1] * max(K[0, 0], K[1, 1]) / max(p_click[2], 1e-3)))
+        u, v = click_uv
+        return np.s_[max(0, v - half) : v + half + 1, max(0, u - half) : u + half + 1]
+
+    def _front_label(self, labels, points, K, p_click, u, v) -> int | None:
+        """The label (of ``labels``, (H, W) int, 0: none) of the front the click's handle is mounted on: the
+        component holding most of the surface within the ``neighbourhood``'s outer radius of the click point --
+        where the plane was fitted. Not simply the component nearest the click: seen at a grazing angle a handle
+        hides most of the front on one side of it, and what shows there is a sliver that the edges around the
+        handle cut off from the rest of its front. None when no component is near the click."""
+        window = self._ring_window(K, p_click, (u, v))
+        offset = points[window] - p_click.astype(np.float32)
+        near = (labels[window] > 0) & (np.einsum("hwk,hwk->hw", offset, offset) < self.config.neighbourhood[1] ** 2)
+        if near.any():
+            return int(np.argmax(np.bincount(labels[window][near])))
+        start = _nearest_valid(labels > 0, u, v, radius=40)
+        return None if start is None else int(labels[start[1], start[0]])
+
+    def _continued_gaps(self, region: np.ndarray) -> np.ndarray:
+        """(H, W) bool lines that cut ``region`` (H, W) bool along the straight slits in it: thin runs of other pixels
+        with the region on both sides (the gap to a neighbouring front in the same plane, where the image shows it),
+        each continued straight on at both ends, within ``gap_extension`` times its length, to where the region
+        ends. Empty where there is no such slit."""
+        c = self.config
+        cut = np.zeros(region.shape, dtype=np.uint8)
+        closed = cv2.morphologyEx(region.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)) > 0
+        slits = closed & ~region
+        within = _fill_holes(closed)  # the region's outline, with what lies on it (handles, slits) inside
+        # straight runs of slit pixels, dashed ones joined: a gap at a grazing angle shows in stretches
+        segments = cv2.HoughLinesP(
+            slits.astype(np.uint8), 1, np.pi / 180, c.gap_min_length, minLineLength=c.gap_min_length,
+            maxLineGap=c.gap_min_length // 2,
+        )  # fmt: skip
+        for x0, y0, x1, y1 in np.zeros((0, 4)) if segments is None else segments.reshape(-1, 4):
+            a, b = np.array([x0, y0], np.float64), np.array([x1, y1], np.float64)
+            length = np.linalg.norm(b - a)
+            direction = (b - a) / max(length, 1e-9)
+            ends = [_walk_across(region, within, a, -direction, c.gap_extension * length),
+                    _walk_across(region, within, b, direction, c.gap_extension * length)]  # fmt: skip
+            if ends[0] is not None and ends[1] is not None:
+                cv2.line(cut, ends[0], ends[1], 1, 1)
+        return cut.astype(bool) & region
 
     def _edges(self, rgb, depth, valid) -> np.ndarray:
         """(H, W) bool depth and colour edges."""
@@ -209,19 +295,35 @@ class GeometricSegmenter:
             edge |= cv2.Canny(grey, c.colour_edge / 2, c.colour_edge, L2gradient=True) > 0
         return edge
 
-    def _handle(self, distance, valid, region, u, v) -> np.ndarray:
-        """(H, W) bool pixels standing out of the front toward the camera, connected to the click, inside the
-        front's image bounds: the handle."""
+    def _handles(self, distance, valid, surface, region, u, v) -> np.ndarray:
+        """(H, W) bool pixels standing out of the front toward the camera, inside the front's image bounds: the
+        handle connected to the click, and those the front's pixels border more than any other surface's (small
+        beside the front). Seen at a grazing angle a handle reaches past its front's outline, so that it is no
+        hole in the front that filling would close."""
         c = self.config
         proud = valid & (distance >= c.plane_tolerance) & (distance < c.handle_depth)
-        if not proud[v, u] or not region.any():
+        if not region.any():
             return np.zeros_like(region)
-        _, labels = cv2.connectedComponents(proud.astype(np.uint8), connectivity=8)
-        handle = labels == labels[v, u]
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(proud.astype(np.uint8), connectivity=8)
+        small = np.ones((3, 3), np.uint8)
+        touching = np.unique(labels[cv2.dilate(region.astype(np.uint8), small).astype(bool) & proud])
+        keep = np.zeros(count, dtype=bool)
+        if proud[v, u]:
+            keep[labels[v, u]] = True
+        max_area = c.max_handle_fraction * region.sum()
+        for k in touching[~keep[touching]]:
+            x0, y0, bw, bh, area = stats[k]
+            if area > max_area:
+                continue
+            box = np.s_[max(0, y0 - 2) : y0 + bh + 2, max(0, x0 - 2) : x0 + bw + 2]
+            blob = labels[box] == k
+            ring = cv2.dilate(blob.astype(np.uint8), small, iterations=2).astype(bool) & ~blob & surface[box]
+            keep[k] = np.count_nonzero(ring & region[box]) > 0.5 * np.count_nonzero(ring)
+        keep[0] = False
         rows, cols = np.nonzero(region)
         inside = np.zeros_like(region)
         inside[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1] = True
-        return handle & inside
+        return keep[labels] & inside
 
     def _check_size(self, region, points, shape) -> None:
         c = self.config
@@ -355,6 +457,41 @@ def _normals(points: np.ndarray, valid: np.ndarray, step: int, depth_edge: float
     n[flip] *= -1
     n[~ok] = 0.0
     return n
+
+
+def _nearer_side(depth: np.ndarray, valid: np.ndarray, uv: tuple[int, int], depth_edge: float) -> tuple[int, int]:
+    """(u, v) [px] of the nearest-to-the-camera valid pixel next to ``uv`` (3 x 3) when ``uv`` is on a depth edge
+    (a jump over ``depth_edge`` of the depth there), else ``uv``: a click on a silhouette is on what stands in
+    front -- seen at a grazing angle a handle's face is a pixel or two wide, and the pixel beside it shows whatever
+    lies far behind."""
+    u, v = uv
+    window = np.s_[max(0, v - 1) : v + 2, max(0, u - 1) : u + 2]
+    z = np.where(valid[window], depth[window], np.inf)
+    if not np.isfinite(z.min()) or depth[v, u] - z.min() <= depth_edge * depth[v, u]:
+        return uv
+    row, col = np.unravel_index(int(np.argmin(z)), z.shape)
+    return max(0, u - 1) + int(col), max(0, v - 1) + int(row)
+
+
+def _walk_across(region, within, start, direction, max_steps) -> tuple[int, int] | None:
+    """(x, y) [px] where a line from ``start`` (x, y) along unit ``direction`` leaves ``region`` (H, W) bool: past
+    the pixels off the region it starts on while they lie ``within`` (H, W) bool the region's outline (a gap the
+    image lost beside a handle, the handle itself), the last region pixel before the next pixel off it; ``start``
+    itself where the line leaves ``within`` first (the slit reaches the outline). None when the region runs on for
+    more than ``max_steps`` pixels."""
+    h, w = region.shape
+    last = (int(round(start[0])), int(round(start[1])))
+    on_region = 0
+    for step in range(1, 4 * int(max_steps) + 2):
+        x, y = (int(round(q)) for q in start + step * direction)
+        inside = 0 <= x < w and 0 <= y < h
+        if inside and region[y, x]:
+            on_region, last = on_region + 1, (x, y)
+            if on_region > max_steps:
+                return None
+        elif on_region or not inside or not within[y, x]:
+            return last
+    return None
 
 
 def _fill_holes(mask: np.ndarray) -> np.ndarray:

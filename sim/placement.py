@@ -74,12 +74,14 @@ def reachable_fraction(
     floor_z: float,
     regrasps: int = REGRASPS,
     rotations: tuple[float, ...] = REGRASP_ROTATIONS,
+    overreach: float = 0.0,
 ) -> float:
     """How much of the part's range [0, 1] IK can follow: from the ready posture to the pre-grasp and grasp poses
     at the part's grasp point, then along the true screw until the tool is 1 cm off it or a joint is at its limit
     (0 if the handle is out of reach). The floor is at ``floor_z`` [m] in the world. A revolute part may be taken
     hold of again up to ``regrasps`` times, as the controller does (:func:`pipeline.motion.plan_regrasp`, grasp
-    turned to one of ``rotations`` [rad] about the axis)."""
+    turned to one of ``rotations`` [rad] about the axis). With ``overreach`` the motion is followed that share
+    beyond the range too (the fraction can then exceed 1): a stance with slack."""
     ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30))
     handle = (T_world_object @ np.r_[part.grasp_O, 1.0])[:3]
     approach = -(T_world_object[:3, :3] @ part.normal_O)
@@ -94,7 +96,7 @@ def reachable_fraction(
     speed = 0.3 if part.joint_type == "revolute" else 0.1
     q_first = q
     floor = floor_z + FLOOR_CLEARANCE
-    thetas, qs = follow_reachable(ik, q, T_grasp, twist_world, limit, speed, min_height=floor)
+    thetas, qs = follow_reachable(ik, q, T_grasp, twist_world, limit * (1 + overreach), speed, min_height=floor)
     theta, rotation, T_hand0 = float(thetas[-1]), 0.0, T_grasp  # T_hand0: the held grasp moved back to theta = 0
     for _ in range(regrasps if part.joint_type == "revolute" else 0):
         if theta >= limit * 0.999:
@@ -116,6 +118,10 @@ def reachable_fraction(
     return float(min(theta, _clear_of_the_robot(part, T_world_object, twist_world)) / limit)
 
 
+PRISMATIC_SLACK = 0.25
+"""A drawer's stance must let kinematics follow it this share beyond its range: the controller's compliant pull
+follows less far than kinematics alone (an outside 0.57 m drawer from a stance kinematics followed 98 % of the way
+stopped at the workspace edge at 60 %)."""
 FLOOR_CLEARANCE = 0.1
 """[m] the arm's joints and tool stay this far above the floor (the links' radius and a margin)."""
 ROBOT_CLEARANCE = 0.2
@@ -155,6 +161,7 @@ def reachable_placement(
 ) -> Placement:
     """A placement from which part ``index`` can be opened over its whole range (see the module docstring)."""
     part = model.parts[index]
+    slack = PRISMATIC_SLACK if part.joint_type == "prismatic" else 0.0
     natural = natural_placement(model, index)
     pedestal0 = natural.pedestal
     candidates = []
@@ -170,9 +177,10 @@ def reachable_placement(
     for T, pedestal in candidates:
         if _clear_of_the_robot(part, T, part.twist_in(T)) / part.limits[1] <= best.reachable_fraction:
             continue  # the part would run into the robot before it got further than the best so far
-        fraction = reachable_fraction(kinematics, part, T, -pedestal, regrasps=0)
-        if fraction >= required:
-            return Placement(T, pedestal, fraction)
+        fraction = reachable_fraction(kinematics, part, T, -pedestal, regrasps=0, overreach=slack)
+        if fraction >= required + slack:
+            return Placement(T, pedestal, min(fraction, 1.0))
+        fraction = min(fraction, 1.0)
         single.append((fraction, T, pedestal))
         best = max(best, Placement(T, pedestal, fraction), key=lambda p: p.reachable_fraction)
     if part.joint_type != "revolute":

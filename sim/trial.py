@@ -84,6 +84,9 @@ class TrialOutcome:
     joint_type_correct: bool
     axis_error_deg: float
     """Angle between the estimated and true axis (revolute) or direction (prismatic) [deg]; nan without one."""
+    click_iou: float = float("nan")
+    """IoU of the clicked part's mask (the click segmenter's) with the simulator's mask; nan if the click was
+    refused, 1 with the ground-truth segmenter."""
 
 
 def emulated_click(world: World, index: int, rng: np.random.Generator, margin: float = 0.01) -> np.ndarray:
@@ -164,10 +167,10 @@ def camera_prior(
     max_points: int = 500,
     segmenter: str = "geometric",
     prior: str = "heuristic",
-) -> tuple[AffordancePrior, np.ndarray]:
+) -> tuple[AffordancePrior, np.ndarray, float]:
     """The visual prior on the clicked part in one camera frame -- ``prior`` "heuristic": the pull along the part's
     fitted surface normal, oriented toward the robot; "network": the flow network's prediction (pipeline.flow).
-    Returns (prior, that normal (3,)).
+    Returns (prior, that normal (3,), the clicked mask's IoU with the simulator's mask of part ``index``).
 
     The click is ``click_world`` (3,) [m] (say :func:`emulated_click`) at the pixel the camera sees it;
     ``segmenter`` "geometric" is the default click segmenter (pipeline.segment), "ground_truth" the simulator's
@@ -177,7 +180,9 @@ def camera_prior(
         uv = click_pixel(frame, click_world)
         config = ClickConfig(prior_points=max_points, prior=prior)
         clicked = interpret_click(frame, uv, rng, config, robot_mask(world, frame))
-        return clicked.prior, clicked.normal_world
+        truth = part_mask(world, frame, index)
+        iou = float((clicked.mask & truth).sum() / max((clicked.mask | truth).sum(), 1))
+        return clicked.prior, clicked.normal_world, iou
     if segmenter != "ground_truth":
         raise ValueError(f"segmenter must be 'geometric' or 'ground_truth', got {segmenter!r}")
     mask = part_mask(world, frame, index)
@@ -186,11 +191,11 @@ def camera_prior(
         raise SegmentationError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
     normal = surface_normal(points, toward_world=np.zeros(3))
     if prior == "heuristic":
-        return heuristic_prior(points, normal).subsample(max_points, rng), normal
+        return heuristic_prior(points, normal).subsample(max_points, rng), normal, 1.0
     if prior != "network":
         raise ValueError(f"prior must be 'heuristic' or 'network', got {prior!r}")
     config = ClickConfig(prior_points=max_points, prior=prior)
-    return network_part_prior(frame, mask, rng, config, robot_mask(world, frame)), normal
+    return network_part_prior(frame, mask, rng, config, robot_mask(world, frame)), normal, 1.0
 
 
 def run_trial(
@@ -220,7 +225,8 @@ def run_trial(
     world = ScoredWorld(model, world_config)
     try:
         frame, click = click_in_view(world, index, rng, config.click_margin)
-        prior, normal = camera_prior(world, index, rng, click, config.prior_points, config.segmenter, config.prior)
+        prior, normal, iou = camera_prior(world, index, rng, click, config.prior_points, config.segmenter,
+                                          config.prior)  # fmt: skip
     except SegmentationError as err:
         return score(world, index, seed, refused(str(err)))
     T_world_grasp = grasp_frame(click, approach_world=-normal)
@@ -228,7 +234,7 @@ def run_trial(
              "T_world_grasp": T_world_grasp, "config": config, "stance": stance}  # fmt: skip
     _, outcome = recorded_trial(world, index, seed, config.runs_dir, start, lambda robot, recorder: OpeningController(
         robot, world.kinematics, T_world_grasp, prior, config.controller, observer, recorder))  # fmt: skip
-    return outcome
+    return replace(outcome, click_iou=iou)
 
 
 def refused(reason: str) -> TrialResult:

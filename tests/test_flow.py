@@ -260,7 +260,7 @@ def test_a_click_can_take_its_prior_from_the_network():
     from sim.segmentation import part_mask
     from sim.trial import camera_prior
 
-    truth, normal = camera_prior(world, 2, rng, emulated_click(world, 2, rng), 300, "ground_truth", "network")
+    truth, normal, _ = camera_prior(world, 2, rng, emulated_click(world, 2, rng), 300, "ground_truth", "network")
     assert len(truth.points_world) == 300 and truth.std_world.min() >= ClickConfig().network_min_std
     on_part = backproject(frame, part_mask(world, frame, 2))
     nearest = np.min(np.linalg.norm(truth.points_world[:, None] - on_part[None], axis=2), axis=1)

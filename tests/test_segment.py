@@ -115,13 +115,13 @@ sapien = pytest.importorskip("sapien")
 from sim import objects  # noqa: E402
 from sim.segmentation import GroundTruthSegmenter, click_pixel, part_mask, robot_mask  # noqa: E402
 from sim.trial import emulated_click  # noqa: E402
-from sim.world import World  # noqa: E402
+from sim.world import World, WorldConfig  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def cabinet_view():
     try:
-        world = World(objects.ambiguous_cabinet(0.6, 0.6))
+        world = World(objects.ambiguous_cabinet())
     except RuntimeError as err:
         pytest.skip(str(err))
     return world, world.read_camera()
@@ -138,6 +138,39 @@ def test_each_cabinet_door_is_segmented_from_clicks_along_its_handle(cabinet_vie
         uv = click_pixel(frame, emulated_click(world, door, rng))
         mask = segment(frame.rgb, frame.depth, frame.intrinsics, uv, exclude=robot_mask(world, frame))
         assert _iou(mask, truth) >= 0.9, (door, uv, _iou(mask, truth))
+
+
+def _turned_about_the_vertical(T_world_object: np.ndarray, degrees: float) -> np.ndarray:
+    """(4, 4) ``T_world_object`` turned by ``degrees`` about the vertical through its frame's origin (the middle of
+    the cabinet's front, on the floor)."""
+    a = np.radians(degrees)
+    turned = T_world_object.copy()
+    turned[:2, :3] = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ T_world_object[:2, :3]
+    return turned
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("degrees", [20.0, -20.0])
+def test_a_cabinet_turned_about_the_vertical_is_segmented_door_by_door(degrees):
+    """Turned +20 deg its fronts are seen at ~77 deg to the line of sight (the camera stands to the robot's left):
+    the gap between the two top doors shows only in stretches, a handle hides most of the drawer's front on one side
+    of it (the click's nearest front pixels were a sliver: "only 85 pixels: too small to be a part") and the
+    handle's faces are a pixel or two wide. Clicks along each handle still select that door, IoU >= 0.85 against
+    the simulator's mask (the cabinet as it stands: 0.96)."""
+    T_world_object = _turned_about_the_vertical(WorldConfig().T_world_object, degrees)
+    try:
+        world = World(objects.ambiguous_cabinet(0.6, 0.6), WorldConfig(T_world_object=T_world_object))
+    except RuntimeError as err:
+        pytest.skip(str(err))
+    frame = world.read_camera()
+    exclude = robot_mask(world, frame)
+    rng = np.random.default_rng(0)
+    for door in range(4):
+        truth = part_mask(world, frame, door)
+        for _ in range(3):
+            uv = click_pixel(frame, emulated_click(world, door, rng))
+            mask = segment(frame.rgb, frame.depth, frame.intrinsics, uv, exclude=exclude)
+            assert _iou(mask, truth) >= 0.85, (degrees, door, uv, _iou(mask, truth))
 
 
 def test_clicks_on_the_floor_and_on_the_robot_start_nothing(cabinet_view):
