@@ -112,14 +112,15 @@ def emulated_click(world: World, index: int, rng: np.random.Generator, margin: f
 
 def visible(world: World, frame, index: int, point_world: np.ndarray, tolerance: float = 0.015) -> bool:
     """Whether the camera sees part ``index`` at a world point (3,): the pixel it projects to shows that part at
-    that depth (simulation ground truth; the emulated operator clicks what is on the screen)."""
+    that depth, and none of its 8 neighbours is the robot (simulation ground truth; the emulated operator clicks
+    what is on the screen, not a pixel at the edge of the arm's silhouette)."""
     u, v = click_pixel(frame, point_world)
     h, w = frame.depth.shape
-    if not (0 <= u < w and 0 <= v < h):
+    ui, vi = int(round(u)), int(round(v))  # the pixel the segmenter takes the click at (pipeline.segment)
+    if not (1 <= ui < w - 1 and 1 <= vi < h - 1):
         return False
-    ui, vi = int(u), int(v)
-    if not part_mask(world, frame, index)[vi, ui]:
-        return False
+    if not part_mask(world, frame, index)[vi, ui] or robot_mask(world, frame)[vi - 1 : vi + 2, ui - 1 : ui + 2].any():
+        return False  # not the part, or at the edge of the arm's silhouette (the segmenter refuses robot pixels)
     depth_point = (screw.inverse_transform(frame.T_world_camera) @ np.r_[point_world, 1.0])[2]
     return abs(float(frame.depth[vi, ui]) - depth_point) <= tolerance
 
