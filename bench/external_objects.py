@@ -256,15 +256,20 @@ def _microwave(rng: np.random.Generator, seed: int, tmp: Path):
     )
 
 
-def _refrigerator(rng: np.random.Generator, seed: int, tmp: Path):
+def _with_door_and_handle(class_name: str, seed: int, tmp: Path):
+    """A scene-synthesizer asset drawn by its own ``random``, its door and handle meshes written under ``tmp``."""
     from scene_synthesizer import procedural_assets as pa
 
-    cls = pa.RefrigeratorAsset
+    cls = getattr(pa, class_name)
     return cls.random(
         seed=seed,
         handle_shape_args=_default_in_tmp(cls, "handle_shape_args", tmp),
         door_shape_args=_default_in_tmp(cls, "door_shape_args", tmp),
     )
+
+
+def _refrigerator(rng: np.random.Generator, seed: int, tmp: Path):
+    return _with_door_and_handle("RefrigeratorAsset", seed, tmp)
 
 
 def _dishwasher(rng: np.random.Generator, seed: int, tmp: Path):
@@ -275,14 +280,7 @@ def _dishwasher(rng: np.random.Generator, seed: int, tmp: Path):
 
 
 def _range(rng: np.random.Generator, seed: int, tmp: Path):
-    from scene_synthesizer import procedural_assets as pa
-
-    cls = pa.RangeAsset
-    return cls.random(
-        seed=seed,
-        handle_shape_args=_default_in_tmp(cls, "handle_shape_args", tmp),
-        door_shape_args=_default_in_tmp(cls, "door_shape_args", tmp),
-    )
+    return _with_door_and_handle("RangeAsset", seed, tmp)
 
 
 SYNTH_MAKERS: dict[str, Callable] = {

@@ -110,16 +110,19 @@ def emulated_click(world: World, index: int, rng: np.random.Generator, margin: f
     return (world.config.T_world_object @ np.r_[point_O, 1.0])[:3]
 
 
-def visible(world: World, frame, index: int, point_world: np.ndarray, tolerance: float = 0.015) -> bool:
-    """Whether the camera sees part ``index`` at a world point (3,): the pixel it projects to shows that part at
-    that depth, and none of its 8 neighbours is the robot (simulation ground truth; the emulated operator clicks
-    what is on the screen, not a pixel at the edge of the arm's silhouette)."""
+def visible(
+    frame, part_px: np.ndarray, robot_px: np.ndarray, point_world: np.ndarray, tolerance: float = 0.015
+) -> bool:
+    """Whether the camera sees the part whose pixels are ``part_px`` (H, W) bool at a world point (3,): the pixel
+    it projects to shows that part at that depth, and none of its 8 neighbours is the robot (``robot_px``)
+    (simulation ground truth; the emulated operator clicks what is on the screen, not a pixel at the edge of the
+    arm's silhouette)."""
     u, v = click_pixel(frame, point_world)
     h, w = frame.depth.shape
     ui, vi = int(round(u)), int(round(v))  # the pixel the segmenter takes the click at (pipeline.segment)
     if not (1 <= ui < w - 1 and 1 <= vi < h - 1):
         return False
-    if not part_mask(world, frame, index)[vi, ui] or robot_mask(world, frame)[vi - 1 : vi + 2, ui - 1 : ui + 2].any():
+    if not part_px[vi, ui] or robot_px[vi - 1 : vi + 2, ui - 1 : ui + 2].any():
         return False  # not the part, or at the edge of the arm's silhouette (the segmenter refuses robot pixels)
     depth_point = (screw.inverse_transform(frame.T_world_camera) @ np.r_[point_world, 1.0])[2]
     return abs(float(frame.depth[vi, ui]) - depth_point) <= tolerance
@@ -130,12 +133,13 @@ def visible_click(world: World, frame, index: int, rng: np.random.Generator, mar
     of the part's click points. Raises SegmentationError when the camera sees none of them (the arm or another
     part hides the handle)."""
     click = emulated_click(world, index, rng, margin)
-    if visible(world, frame, index, click):
+    part_px, robot_px = part_mask(world, frame, index), robot_mask(world, frame)
+    if visible(frame, part_px, robot_px, click):
         return click
     T = world.config.T_world_object
     candidates = world.model.parts[index].click_points_O @ T[:3, :3].T + T[:3, 3]
     for point in candidates[np.argsort(np.linalg.norm(candidates - click, axis=1))]:
-        if visible(world, frame, index, point):
+        if visible(frame, part_px, robot_px, point):
             return point
     raise SegmentationError(f"the camera does not see where a person would grasp {world.model.parts[index].name!r}")
 
@@ -168,6 +172,7 @@ def camera_prior(
     max_points: int = 500,
     segmenter: str = "geometric",
     prior: str = "heuristic",
+    frame=None,
 ) -> tuple[AffordancePrior, np.ndarray, float]:
     """The visual prior on the clicked part in one camera frame -- ``prior`` "heuristic": the pull along the part's
     fitted surface normal, oriented toward the robot; "network": the flow network's prediction (pipeline.flow).
@@ -175,8 +180,9 @@ def camera_prior(
 
     The click is ``click_world`` (3,) [m] (say :func:`emulated_click`) at the pixel the camera sees it;
     ``segmenter`` "geometric" is the default click segmenter (pipeline.segment), "ground_truth" the simulator's
-    mask of part ``index`` (ablations). Raises SegmentationError when the segmenter refuses the click."""
-    frame = world.read_camera()
+    mask of part ``index`` (ablations); ``frame`` the camera frame already read (default: a new one). Raises
+    SegmentationError when the segmenter refuses the click."""
+    frame = world.read_camera() if frame is None else frame
     if segmenter == "geometric":
         uv = click_pixel(frame, click_world)
         config = ClickConfig(prior_points=max_points, prior=prior)
@@ -227,7 +233,7 @@ def run_trial(
     try:
         frame, click = click_in_view(world, index, rng, config.click_margin)
         prior, normal, iou = camera_prior(world, index, rng, click, config.prior_points, config.segmenter,
-                                          config.prior)  # fmt: skip
+                                          config.prior, frame)  # fmt: skip
     except SegmentationError as err:
         return score(world, index, seed, refused(str(err)))
     T_world_grasp = grasp_frame(click, approach_world=-normal)

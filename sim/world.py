@@ -125,6 +125,10 @@ class BuiltObject:
     """Per part, the index of its joint in the articulation's qpos."""
     part_link_groups: list[list]
     """Per part, its SAPIEN links (the child and the links fixed to it)."""
+    part_closed_q: np.ndarray
+    """(n_parts,) [rad or m] each part's file joint value when closed (sim.articulated.Part.closed_q)."""
+    part_direction: np.ndarray
+    """(n_parts,) +1 or -1: the file's joint value grows (+1) or falls as the part opens."""
     base_links: list
     """The links no part moves."""
 
@@ -168,6 +172,8 @@ class BuiltObject:
             part_links=[links[p.link] for p in model.parts],
             part_qpos_index=[active.index(p.name) for p in model.parts],
             part_link_groups=[[links[n] for n in p.links] for p in model.parts],
+            part_closed_q=np.array([p.closed_q for p in model.parts]),
+            part_direction=np.array([p.direction for p in model.parts], dtype=np.float64),
             base_links=[link for name, link in links.items() if name not in moved],
         )
 
@@ -450,8 +456,8 @@ class World(RobotInterface):
 
     def part_joint_positions(self) -> np.ndarray:
         """(n_parts,) [rad or m] true opening of the object's parts (0 closed; sim.articulated's coordinate)."""
-        q = np.asarray(self.object.get_qpos(), dtype=np.float64)
-        return np.array([p.opening(q[i]) for p, i in zip(self.model.parts, self.built.part_qpos_index, strict=True)])
+        q = np.asarray(self.object.get_qpos(), dtype=np.float64)[self.built.part_qpos_index]  # every physics step
+        return self.built.part_direction * (q - self.built.part_closed_q)
 
     def set_part_positions(self, opening: np.ndarray) -> None:
         """Put the parts at ``opening`` (n_parts,) [rad or m], at rest (simulation only: data generation)."""
