@@ -140,6 +140,33 @@ class Part:
         """(3,) [m] the grasp point in O (older name)."""
         return self.grasp_O
 
+    def click_span_O(self, margin: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Where along a named handle a person may click: (points (M, 3) [m] near the front's mid-line, their
+        coordinate (M,) [m] along the handle's longest extent, (lo, hi) [m] the coordinates within ``margin`` of
+        its ends); None when the grasp is not on a named handle (the click is then near grasp_O)."""
+        points = self.click_points_O
+        if not self.named_handle or len(points) <= 3:
+            return None
+        centred = points - points.mean(axis=0)
+        _, _, vt = np.linalg.svd(centred, full_matrices=False)
+        along = centred @ vt[0]  # the handle's longest extent on its front
+        across = np.abs(centred @ vt[1])
+        line = across <= np.percentile(across, 30)  # near the front's mid-line
+        lo, hi = along.min() + margin, along.max() - margin
+        if hi <= lo:
+            lo = hi = 0.5 * (along.min() + along.max())
+        return points[line], along[line], np.array([lo, hi])
+
+    def click_extremes_O(self, margin: float = 0.01) -> np.ndarray:
+        """(N, 3) [m] the grasp point and, on a named handle, the two clicks nearest its ends (the stance search
+        checks the reach from each: the emulated operator clicks anywhere along the handle)."""
+        span = self.click_span_O(margin)
+        if span is None:
+            return self.grasp_O[None].copy()
+        points, along, (lo, hi) = span
+        ends = [points[np.argmin(np.abs(along - s))] for s in (lo, hi)]
+        return np.vstack([self.grasp_O, *ends])
+
     def twist_O(self) -> np.ndarray:
         """(6,) unit twist (v, omega) in O at the closed configuration, opening positive."""
         point = None if self.joint_type == "prismatic" else self.point_O

@@ -75,15 +75,17 @@ def reachable_fraction(
     regrasps: int = REGRASPS,
     rotations: tuple[float, ...] = REGRASP_ROTATIONS,
     overreach: float = 0.0,
+    grasp_O: np.ndarray | None = None,
 ) -> float:
     """How much of the part's range [0, 1] IK can follow: from the ready posture to the pre-grasp and grasp poses
     at the part's grasp point, then along the true screw until the tool is 1 cm off it or a joint is at its limit
     (0 if the handle is out of reach). The floor is at ``floor_z`` [m] in the world. A revolute part may be taken
     hold of again up to ``regrasps`` times, as the controller does (:func:`pipeline.motion.plan_regrasp`, grasp
     turned to one of ``rotations`` [rad] about the axis). With ``overreach`` the motion is followed that share
-    beyond the range too (the fraction can then exceed 1): a stance with slack."""
+    beyond the range too (the fraction can then exceed 1): a stance with slack. ``grasp_O`` (3,) [m]: grasp there
+    instead of at the part's grasp point (another click on its handle)."""
     ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30))
-    handle = (T_world_object @ np.r_[part.grasp_O, 1.0])[:3]
+    handle = (T_world_object @ np.r_[part.grasp_O if grasp_O is None else grasp_O, 1.0])[:3]
     approach = -(T_world_object[:3, :3] @ part.normal_O)
     T_grasp = grasp_frame(handle, approach)
     try:
@@ -115,7 +117,8 @@ def reachable_fraction(
             ik, plan.q_grasp, plan.T_world_grasp, twist_world, limit - theta_back, speed, min_height=floor
         )
         theta = theta_back + float(thetas[-1])
-    return float(min(theta, _clear_of_the_robot(part, T_world_object, twist_world)) / limit)
+    clear = _clear_of_the_robot(part, T_world_object, twist_world)  # at most the range: the part stops there
+    return float((theta if clear >= limit else min(theta, clear)) / limit)
 
 
 PRISMATIC_SLACK = 0.25
@@ -178,8 +181,10 @@ def reachable_placement(
         if _clear_of_the_robot(part, T, part.twist_in(T)) / part.limits[1] <= best.reachable_fraction:
             continue  # the part would run into the robot before it got further than the best so far
         fraction = reachable_fraction(kinematics, part, T, -pedestal, regrasps=0, overreach=slack)
-        if fraction >= required + slack:
-            return Placement(T, pedestal, min(fraction, 1.0))
+        if fraction >= required + slack:  # from the grasp point; then from the ends of the handle too
+            fraction = min([fraction, *_from_clicks(kinematics, part, T, pedestal, regrasps=0, overreach=slack)])
+            if fraction >= required + slack:
+                return Placement(T, pedestal, min(fraction, 1.0))
         fraction = min(fraction, 1.0)
         single.append((fraction, T, pedestal))
         best = max(best, Placement(T, pedestal, fraction), key=lambda p: p.reachable_fraction)
@@ -188,9 +193,18 @@ def reachable_placement(
     for _, T, pedestal in sorted(single, key=lambda c: -c[0])[:REGRASP_STANCES]:
         fraction = reachable_fraction(kinematics, part, T, -pedestal)
         if fraction >= required:
-            return Placement(T, pedestal, fraction)
+            fraction = min([fraction, *_from_clicks(kinematics, part, T, pedestal)])
+            if fraction >= required:
+                return Placement(T, pedestal, fraction)
         best = max(best, Placement(T, pedestal, fraction), key=lambda p: p.reachable_fraction)
     return best
+
+
+def _from_clicks(kinematics: ArmKinematics, part: Part, T_world_object: np.ndarray, pedestal: float, **options):
+    """reachable_fraction from each end of a named handle (none otherwise): the operator may click anywhere
+    along it, and a wide drawer's handle end can be 10 cm nearer the edge of the arm's workspace."""
+    ends = part.click_extremes_O()[1:]
+    return [reachable_fraction(kinematics, part, T_world_object, -pedestal, grasp_O=p, **options) for p in ends]
 
 
 def _search_offsets():

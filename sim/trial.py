@@ -95,17 +95,12 @@ def emulated_click(world: World, index: int, rng: np.random.Generator, margin: f
     front; else near the grasp point on the part's outward face. Closed-part coordinates: call it on a closed
     part."""
     part = world.model.parts[index]
-    points = part.click_points_O
-    if part.named_handle and len(points) > 3:
-        centred = points - points.mean(axis=0)
-        _, _, vt = np.linalg.svd(centred, full_matrices=False)
-        along = centred @ vt[0]  # the handle's longest extent on its front
-        lo, hi = along.min() + margin, along.max() - margin
-        s = rng.uniform(lo, hi) if hi > lo else 0.5 * (along.min() + along.max())
-        line = np.abs(centred @ vt[1]) <= np.percentile(np.abs(centred @ vt[1]), 30)  # near the front's mid-line
-        pick = np.flatnonzero(line)[np.argmin(np.abs(along[line] - s))]
-        point_O = points[pick]
+    span = part.click_span_O(margin)
+    if span is not None:
+        points, along, (lo, hi) = span
+        point_O = points[np.argmin(np.abs(along - rng.uniform(lo, hi)))]
     else:
+        points = part.click_points_O
         point_O = points[rng.integers(min(len(points), 40))]  # within a few cm of the grasp point
     return (world.config.T_world_object @ np.r_[point_O, 1.0])[:3]
 
