@@ -284,7 +284,7 @@ def test_the_app_opens_a_urdf_part_headless(cupboard, capsys):
     assert "no such file" in capsys.readouterr().err
 
 
-def test_the_clicks_span_a_named_handle_and_the_stance_reaches_both_ends():
+def test_the_clicks_span_a_named_handle_and_the_stance_reaches_both_ends(cupboard):
     """The emulated operator clicks anywhere along a handle; the stance search checks the reach from its ends (a
     wide drawer's handle end sits 10 cm nearer the edge of the arm's workspace than its middle: bench.open_external
     found drawers stopping at 65-86 % from stances checked only at the handle's middle)."""
@@ -292,7 +292,8 @@ def test_the_clicks_span_a_named_handle_and_the_stance_reaches_both_ends():
     from sim.placement import PRISMATIC_SLACK, reachable_fraction, reachable_placement
     from sim.trial import TOOL_OFFSET
 
-    door = load_urdf_text(CUPBOARD).parts[0]
+    model = load_urdf(cupboard)
+    door, drawer = model.parts[:2]
     ends = door.click_extremes_O(margin=0.01)
     assert ends.shape == (3, 3)
     np.testing.assert_allclose(ends[0], door.grasp_O)
@@ -300,19 +301,7 @@ def test_the_clicks_span_a_named_handle_and_the_stance_reaches_both_ends():
     assert abs(ends[1, 2] - ends[2, 2]) == pytest.approx(0.10, abs=0.01)
     np.testing.assert_allclose(ends[1:, :2], np.tile(door.grasp_O[:2], (2, 1)), atol=5e-3)
     # a drawer with slack to spare: the reach beyond its range is counted (it was capped at the range)
-    drawer_model = load_urdf_text(CUPBOARD)
-    drawer = drawer_model.parts[1]
     kin = ArmKinematics(tool_offset=TOOL_OFFSET)
-    stance = reachable_placement(drawer_model, 1, kin)
+    stance = reachable_placement(model, 1, kin)
     reach = reachable_fraction(kin, drawer, stance.T_world_object, -stance.pedestal, overreach=PRISMATIC_SLACK)
     assert reach > 1.0
-
-
-def load_urdf_text(text: str, _cache={}):
-    if text not in _cache:
-        import tempfile
-
-        path = Path(tempfile.mkdtemp()) / "model.urdf"
-        path.write_text(text)
-        _cache[text] = load_urdf(path)
-    return _cache[text]
