@@ -5,7 +5,7 @@ operator's click: the door or drawer front and the handle on it. Backends:
 
 - :class:`GeometricSegmenter` (the default; no learned weights): the part's front is the plane around the click
   (fitted by the surface each pixel covers, so that a front seen at a grazing angle still outweighs a face seen
-  square-on beside it). Its pixels are the ones on that plane, facing the same way, in the component that holds
+  square-on beside it; in a wider ring where a long bar standing far out of its door fills the narrow one). Its pixels are the ones on that plane, facing the same way, in the component that holds
   most of the click's neighbourhood, bounded by depth and colour edges; the gaps around a door (a few millimetres:
   two or three pixels at a metre) are such edges, a one-pixel morphological opening cuts whatever thin bridge is
   left across them, and a gap the image shows only in stretches (seen at a grazing angle it projects to less than
@@ -46,7 +46,10 @@ class SegmentConfig:
 
     neighbourhood: tuple[float, float] = (0.04, 0.1)
     """[m] the part's front plane is fitted to the pixels between these distances from the click point: a ring
-    around the handle the operator clicked, on the front it is mounted on."""
+    around the handle the operator clicked, on the front it is mounted on..."""
+    wide_neighbourhood: tuple[float, float] = (0.08, 0.2)
+    """[m] ... or, where too little of that ring lies on one plane, this wider one: a long bar or a bow handle
+    standing 5-10 cm out of its front (a sliding cabinet's, a sash window's) fills most of the narrow ring."""
     plane_tolerance: float = 0.005
     """[m] a pixel within this of the plane is on the part's front..."""
     normal_tolerance: float = math.radians(30)
@@ -143,7 +146,11 @@ class GeometricSegmenter:
         points = _backproject_image(depth, K)
         normals = _normals(points, valid, c.normal_step, c.depth_edge)
         p_click = points[seed_uv[1], seed_uv[0]]
-        plane = self._fit_plane(points, normals, valid & ~exclude, K, seed_uv, p_click)
+        plane, ring = None, c.neighbourhood
+        for ring in (c.neighbourhood, c.wide_neighbourhood):
+            plane = self._fit_plane(points, normals, valid & ~exclude, K, seed_uv, p_click, ring)
+            if plane is not None:
+                break
         if plane is None:
             raise SegmentationError("no flat part front under the click (a curved or cluttered surface)")
         n, d0 = plane
@@ -157,14 +164,14 @@ class GeometricSegmenter:
         kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * c.opening + 1, 2 * c.opening + 1))
         opened = cv2.morphologyEx(surface.astype(np.uint8), cv2.MORPH_OPEN, kernel) if c.opening else surface
         _, labels = cv2.connectedComponents(np.asarray(opened, np.uint8), connectivity=4)
-        label = self._front_label(labels, points, K, p_click, *seed_uv)
+        label = self._front_label(labels, points, K, p_click, *seed_uv, ring)
         if label is None:
             raise SegmentationError("no part front around the click")
         region = labels == label
         cut = self._continued_gaps(region)
         if cut.any():  # the gap to a coplanar neighbour, where the view lost it, is continued across the region
             _, labels = cv2.connectedComponents(np.asarray(region & ~cut, np.uint8), connectivity=4)
-            region = labels == self._front_label(labels, points, K, p_click, *seed_uv)
+            region = labels == self._front_label(labels, points, K, p_click, *seed_uv, ring)
         # give back the rim the opening took, but only pixels of the same surface
         region = cv2.dilate(region.astype(np.uint8), kernel).astype(bool) & surface
         if np.count_nonzero(region) < c.min_pixels:  # before the handles and edges added to it outweigh it
@@ -186,16 +193,16 @@ class GeometricSegmenter:
         return region
 
     # ------------------------------------------------------------------------------------------------ steps
-    def _fit_plane(self, points, normals, valid, K, click_uv, p_click):
-        """RANSAC plane (unit normal toward the camera, offset) of the valid points in the ``neighbourhood`` ring
-        about the click point that has the click on it or in front of it (on a handle), or None when too little of
-        the ring lies on one plane. Points count by the surface they cover, not by pixels: seen at a grazing angle
-        the front fills few pixels of the ring, and a face seen square-on beside it (a carcass side) many."""
+    def _fit_plane(self, points, normals, valid, K, click_uv, p_click, ring):
+        """RANSAC plane (unit normal toward the camera, offset) of the valid points in the ``ring`` (inner, outer
+        radius [m]) about the click point that has the click on it or in front of it (on a handle), or None when too
+        little of the ring lies on one plane. Points count by the surface they cover, not by pixels: seen at a grazing
+        angle the front fills few pixels of the ring, and a face seen square-on beside it (a carcass side) many."""
         c = self.config
-        window = self._ring_window(K, p_click, click_uv)
+        window = self._ring_window(K, p_click, click_uv, ring[1])
         pts, ok = points[window], valid[window]
         r = np.linalg.norm(pts - p_click, axis=-1)
-        in_ring = ok & (r > c.neighbourhood[0]) & (r < c.neighbourhood[1])
+        in_ring = ok & (r > ring[0]) & (r < ring[1])
         candidates = pts[in_ring].astype(np.float64)
         if len(candidates) < 30:
             return None
@@ -231,22 +238,22 @@ class GeometricSegmenter:
             n = -n
         return n, float(n @ centroid)
 
-    def _ring_window(self, K, p_click, click_uv) -> tuple[slice, slice]:
-        """The image window holding every pixel that can be within the ``neighbourhood``'s outer radius of the click
-        point (on a surface at least half as far as the click)."""
-        half = int(np.ceil(2 * self.config.neighbourhood[1] * max(K[0, 0], K[1, 1]) / max(p_click[2], 1e-3)))
+    def _ring_window(self, K, p_click, click_uv, radius: float) -> tuple[slice, slice]:
+        """The image window holding every pixel that can be within ``radius`` [m] of the click point (on a surface
+        at least half as far as the click)."""
+        half = int(np.ceil(2 * radius * max(K[0, 0], K[1, 1]) / max(p_click[2], 1e-3)))
         u, v = click_uv
         return np.s_[max(0, v - half) : v + half + 1, max(0, u - half) : u + half + 1]
 
-    def _front_label(self, labels, points, K, p_click, u, v) -> int | None:
+    def _front_label(self, labels, points, K, p_click, u, v, ring) -> int | None:
         """The label (of ``labels``, (H, W) int, 0: none) of the front the click's handle is mounted on: the
-        component holding most of the surface within the ``neighbourhood``'s outer radius of the click point --
+        component holding most of the surface within the ``ring``'s outer radius [m] of the click point --
         where the plane was fitted. Not simply the component nearest the click: seen at a grazing angle a handle
         hides most of the front on one side of it, and what shows there is a sliver that the edges around the
         handle cut off from the rest of its front. None when no component is near the click."""
-        window = self._ring_window(K, p_click, (u, v))
+        window = self._ring_window(K, p_click, (u, v), ring[1])
         offset = points[window] - p_click.astype(np.float32)
-        near = (labels[window] > 0) & (np.einsum("hwk,hwk->hw", offset, offset) < self.config.neighbourhood[1] ** 2)
+        near = (labels[window] > 0) & (np.einsum("hwk,hwk->hw", offset, offset) < ring[1] ** 2)
         if near.any():
             return int(np.argmax(np.bincount(labels[window][near])))
         start = _nearest_valid(labels > 0, u, v, radius=40)

@@ -14,7 +14,9 @@ runs toward the other end, so q = closed_q + direction * s with direction = +1 o
 :data:`CONTINUOUS_RANGE` from 0 (it turns on freely in the simulator: PhysX cannot limit a free joint once built).
 
 Where a person would grasp a part (:attr:`Part.grasp_O`): on its link or visual named like a handle or knob
-(:data:`HANDLE_WORDS`) if there is one, else on the part's outward face near its free edge (revolute: 4-8 cm in
+(:data:`HANDLE_WORDS`) if there is one; else on the small visuals that stand out of the front of its panels, if
+any (:func:`_protruding_handle`: MJCF models mark handles with sites, which carry no geometry); else on the part's
+outward face near its free edge (revolute: 4-8 cm in
 from the edge farthest from the axis, halfway along it; prismatic: the face's middle). The outward face is the one
 the opening motion pushes forward: its normal along the velocity of the part's far points (revolute) or along the
 slide (a drawer); when that face is a thin edge (a sliding door), the largest face across the motion facing away
@@ -131,7 +133,10 @@ class Part:
     """(M, 3) [m] points a person might click to grasp, nearest first: the front of the named handle, or the
     outward face around :attr:`grasp_O`. The first row is grasp_O."""
     named_handle: bool
-    """The grasp is on a link or visual named like a handle."""
+    """The grasp is on a handle: a link or visual named like one, or (:attr:`handle_by_shape`) visuals that stand
+    out of the part's front."""
+    handle_by_shape: bool
+    """The handle was found by its shape (:func:`_protruding_handle`), not by its name."""
     surface_points_O: np.ndarray
     """(K, 3) [m] points spread over the part's surfaces, closed, in O (reach and clearance checks)."""
 
@@ -510,11 +515,16 @@ def _part(joint, end: tuple[float, int, float], links: dict[str, Link], T_O: dic
     T_O_part = {n: T_O_link @ T for n, T in T_link.items()}
     handle_tris = _triangles(links, part_links, T_O_part, handles=True, opaque=True)
     body_tris = _triangles(links, part_links, T_O_part, handles=False, opaque=True)
+    named, outward = len(handle_tris) > 0, None
+    if not named:  # no handle by name: what stands out of the part, if anything, is its handle
+        found = _protruding_handle(links, part_links, T_O_part)
+        if found is not None:
+            handle_tris, body_tris, outward = found
     if len(body_tris) == 0:
         body_tris = tris_O
     rng = np.random.default_rng(0)
     grasp, normal, clicks = _grasp_site(
-        body_tris, handle_tris, joint_type, axis_O, T_O_joint[:3, 3], bounds.mean(axis=0), rng
+        body_tris, handle_tris, joint_type, axis_O, T_O_joint[:3, 3], bounds.mean(axis=0), rng, outward
     )
     dynamics = joint.dynamics
     friction = float(dynamics.friction) if dynamics is not None and dynamics.friction is not None else DEFAULT_FRICTION
@@ -526,7 +536,8 @@ def _part(joint, end: tuple[float, int, float], links: dict[str, Link], T_O: dic
         axis_O=axis_O, point_O=T_O_joint[:3, 3].copy(), limits=(0.0, float(span)), closed_q=float(closed_q),
         direction=int(direction), friction=float(friction), damping=float(damping), T_O_link=T_O_link,
         triangles_link=tris_link, grasp_O=grasp, normal_O=normal, click_points_O=clicks,
-        named_handle=len(handle_tris) > 0, surface_points_O=_sample(tris_O, 400, rng),
+        named_handle=len(handle_tris) > 0, handle_by_shape=len(handle_tris) > 0 and not named,
+        surface_points_O=_sample(tris_O, 400, rng),
     )  # fmt: skip
 
 
@@ -583,11 +594,60 @@ def _outward_face(tris: np.ndarray, joint_type: str, axis_O: np.ndarray, point_O
     return normal, tris[on_face][outer]
 
 
+HANDLE_OUT = 0.015
+"""[m] a visual standing at least this far out of the front of the panels its part is made of (and no more than
+1 cm into it) ..."""
+HANDLE_MAX_SHARE = 0.15
+"""... smaller than this share of the part's surface (larger ones are its panels) ..."""
+HANDLE_MAX_EXTENT = 0.35
+"""[m] ... and no longer than this is part of a handle (:func:`_protruding_handle`)."""
+
+
+def _protruding_handle(links: dict[str, Link], part_links, T_O_part: dict[str, np.ndarray]):
+    """A handle found by its shape when nothing is named like one (MJCF models mark handles with sites, which
+    carry no geometry): the small opaque visuals that stand out of the front of the part's panels along one of
+    O's six axis directions, as a bar, a bow or a knob stands out of a door. Returns (handle triangles (H, 3, 3),
+    the rest's triangles (B, 3, 3), the outward direction (3,)) for the direction with the most such surface, or
+    None."""
+    meshes = []
+    for name in part_links:
+        T = T_O_part[name]
+        for mesh in links[name].meshes:
+            if mesh.rgba[3] >= 0.5:
+                meshes.append((mesh.vertices @ T[:3, :3].T + T[:3, 3])[mesh.faces])
+    if len(meshes) < 2:
+        return None
+    areas = np.array([_normals_areas(t)[1].sum() for t in meshes])
+    extents = np.array([np.ptp(t.reshape(-1, 3), axis=0).max() for t in meshes])
+    body = areas > HANDLE_MAX_SHARE * areas.sum()  # the panels and boxes a handle is mounted on
+    body[np.argmax(areas)] = True
+    small = ~body & (extents <= HANDLE_MAX_EXTENT)
+    best = None
+    for d in np.vstack([np.eye(3), -np.eye(3)]):
+        front = max(float((meshes[i].reshape(-1, 3) @ d).max()) for i in np.flatnonzero(body))
+        out = [i for i in np.flatnonzero(small)
+               if (meshes[i].reshape(-1, 3) @ d).min() >= front - 0.01
+               and (meshes[i].reshape(-1, 3) @ d).max() >= front + HANDLE_OUT]  # fmt: skip
+        if out and (best is None or areas[out].sum() > areas[best[1]].sum()):
+            best = (d, out)
+    if best is None:
+        return None
+    d, out = best
+    if np.ptp(np.concatenate([meshes[i] for i in out]).reshape(-1, 3), axis=0).max() > HANDLE_MAX_EXTENT:
+        return None  # several such pieces spread over the part: trim, not one handle
+    rest = [m for i, m in enumerate(meshes) if i not in out]
+    return np.concatenate([meshes[i] for i in out]), np.concatenate(rest), d
+
+
 def _grasp_site(body_tris: np.ndarray, handle_tris: np.ndarray, joint_type: str, axis_O: np.ndarray,
-                point_O: np.ndarray, centre_O: np.ndarray, rng: np.random.Generator):  # fmt: skip
-    """(grasp point (3,), outward normal (3,), click candidates (M, 3)) of one closed part, in O."""
+                point_O: np.ndarray, centre_O: np.ndarray, rng: np.random.Generator,
+                outward: np.ndarray | None = None):  # fmt: skip
+    """(grasp point (3,), outward normal (3,), click candidates (M, 3)) of one closed part, in O. ``outward``: the
+    front's normal where it is known (the direction a handle found by shape stands out)."""
     normal, face = _outward_face(body_tris, joint_type, axis_O, point_O, centre_O)
-    if len(handle_tris):  # the front of the named handle, its middle first
+    if outward is not None:
+        normal = np.asarray(outward, float)
+    if len(handle_tris):  # the front of the handle, its middle first
         points = _sample(handle_tris, 600, rng)
         height = points @ normal
         front = points[height >= height.max() - 0.004]

@@ -305,3 +305,63 @@ def test_the_clicks_span_a_named_handle_and_the_stance_reaches_both_ends(cupboar
     stance = reachable_placement(model, 1, kin)
     reach = reachable_fraction(kin, drawer, stance.T_world_object, -stance.pedestal, overreach=PRISMATIC_SLACK)
     assert reach > 1.0
+
+
+# A sliding cabinet door with a long bar standing 8 cm out of it on two posts, none of it named like a handle (as
+# the MuJoCo kitchen's slide cabinet: MJCF marks handles with sites, which carry no geometry).
+SLIDER = f"""<?xml version="1.0"?>
+<robot name="slider">
+  <link name="carcass">{box_visual("back", "-0.39 0 0.2", "0.02 0.9 0.4")}
+    {box_visual("top", "-0.2 0 0.39", "0.4 0.9 0.02")}
+    {box_visual("bottom", "-0.2 0 0.01", "0.4 0.9 0.02")}{box_visual("side", "-0.2 -0.44 0.2", "0.4 0.02 0.4")}
+    {box_visual("other side", "-0.2 0.44 0.2", "0.4 0.02 0.4")}{INERTIAL}</link>
+  <link name="panel">{box_visual("panel", "0.01 0 0", "0.02 0.44 0.38")}
+    {box_visual("post a", "0.04 0.17 0.11", "0.04 0.02 0.02", "0.9 0.9 0.9 1")}
+    {box_visual("post b", "0.04 0.17 -0.11", "0.04 0.02 0.02", "0.9 0.9 0.9 1")}
+    {box_visual("bar", "0.08 0.17 0", "0.04 0.04 0.32", "0.9 0.9 0.9 1")}{INERTIAL}</link>
+  <joint name="slide" type="prismatic"><parent link="carcass"/><child link="panel"/>
+    <origin xyz="0 -0.22 0.2"/><axis xyz="0 1 0"/><limit lower="0" upper="0.4" effort="100" velocity="1"/></joint>
+</robot>
+"""
+
+
+def test_a_handle_no_one_named_is_found_by_its_shape(tmp_path):
+    path = tmp_path / "slider.urdf"
+    path.write_text(SLIDER)
+    part = load_urdf(path).parts[0]
+    assert part.named_handle and part.handle_by_shape
+    np.testing.assert_allclose(part.normal_O, [1.0, 0.0, 0.0])  # the way the bar stands out: the front
+    assert part.grasp_O[0] == pytest.approx(0.10, abs=2e-3)  # on the bar's front, 8 cm out of the panel
+    assert part.grasp_O[1] == pytest.approx(-0.22 + 0.17, abs=0.01)
+    ends = part.click_extremes_O()
+    assert np.ptp(ends[:, 2]) == pytest.approx(0.30, abs=0.02)  # clicks run along the 0.32 m bar
+
+
+@pytest.mark.slow
+def test_a_long_bar_standing_far_out_of_its_door_is_segmented_with_its_door(tmp_path):
+    """The bar fills most of the click's 4-10 cm ring, where the door's front plane is looked for: the segmenter
+    looks again in a wider ring (it refused the MuJoCo kitchen's slide cabinet: "no flat part front"). Not yet: a
+    click within ~7 cm of the floor on the bar's lower end, where the floor fills most of either ring (the floor is
+    taken for the front, and the region refused as background)."""
+    from pipeline.motion import ArmKinematics
+    from pipeline.segment import segment
+    from sim.placement import reachable_placement
+    from sim.segmentation import click_pixel, part_mask, robot_mask
+    from sim.trial import TOOL_OFFSET
+    from sim.world import World, WorldConfig
+
+    path = tmp_path / "slider.urdf"
+    path.write_text(SLIDER)
+    model = load_urdf(path)
+    stance = reachable_placement(model, 0, ArmKinematics(tool_offset=TOOL_OFFSET))
+    world = World(model, WorldConfig(T_world_object=stance.T_world_object, pedestal=stance.pedestal))
+    frame = world.read_camera()
+    truth = part_mask(world, frame, 0)
+    points, along, (lo, hi) = model.parts[0].click_span_O()
+    for share in np.linspace(0.2, 1.0, 9):  # from 0.11 m above the floor to the bar's top (at 0.3 and 0.7 the narrow
+        # ring alone finds no plane)
+        point_O = points[np.argmin(np.abs(along - (lo + share * (hi - lo))))]
+        uv = click_pixel(frame, (stance.T_world_object @ np.r_[point_O, 1.0])[:3])
+        mask = segment(frame.rgb, frame.depth, frame.intrinsics, uv, exclude=robot_mask(world, frame))
+        iou = np.count_nonzero(mask & truth) / np.count_nonzero(mask | truth)
+        assert iou >= 0.7, (share, uv, iou)
