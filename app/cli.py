@@ -42,7 +42,7 @@ class Open:
     every: int = 5
     """Print every this many estimate updates (1: all)."""
     prior: str = "heuristic"
-    """The visual prior: "heuristic" or "network" (the flow network, pipeline/weights/flow.pt)."""
+    """The visual prior: "heuristic" or "network" (the flow network, pipeline/perception/weights/flow.pt)."""
     runs_dir: Path | None = Path("runs")
     """Record the trial as an episode here (None: not recorded)."""
     urdf: Path | None = None
@@ -95,13 +95,10 @@ def choose_part(command: Open):
         return model, (0 if command.joint is None else model.part_index(command.joint))
     if command.joint is not None:
         raise ValueError("--joint needs --urdf or --mjcf")
-    if command.object == "cabinet":
-        if not 0 <= command.door < 4:
-            raise ValueError(f"--door must be 0..3 for the cabinet, got {command.door}")
+    objects.check_scene_object(command.object, command.door, "--object")
+    if command.object == objects.CABINET:
         return objects.ambiguous_cabinet(), command.door
-    if command.object in objects.FAMILIES:
-        return objects.random_object(command.seed, command.object), 0
-    raise ValueError(f"unknown --object {command.object!r}; known: {', '.join(['cabinet', *sorted(objects.FAMILIES)])}")
+    return objects.random_object(command.seed, command.object), 0
 
 
 def open_one(command: Open) -> int:
@@ -113,7 +110,7 @@ def open_one(command: Open) -> int:
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
-    outcome = run_trial(model, index, command.seed, config)
+    outcome = run_trial(model, index, command.seed, config=config)
     result = outcome.result
     lines = log_lines(result.log)
     print(lines[0])
@@ -151,7 +148,7 @@ def outcome_figures(outcome) -> dict:
 
 
 def list_runs(command: Episodes) -> int:
-    from pipeline.episode import list_episodes
+    from pipeline.recording.episode import list_episodes
 
     if not command.runs_dir.is_dir():
         print(f"no runs directory {command.runs_dir}: no trials recorded yet", file=sys.stderr)
@@ -162,7 +159,7 @@ def list_runs(command: Episodes) -> int:
 
 
 def replay_one(command: Replay) -> int:
-    from pipeline.episode import read_episode, replay
+    from pipeline.recording.episode import read_episode, replay
 
     try:
         report = replay(read_episode(command.episode))

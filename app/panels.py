@@ -17,8 +17,8 @@ import viser
 import viser.uplot as uplot
 
 from app.session import CABINET, DOOR_NAMES, SceneChoice
-from pipeline.controller import StepRecord
-from pipeline.episode import EpisodeInfo
+from pipeline.control.controller import StepRecord
+from pipeline.recording.episode import EpisodeInfo
 from sim import objects
 
 TWIST_NAMES = ("v_x", "v_y", "v_z", "ω_x", "ω_y", "ω_z")

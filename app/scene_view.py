@@ -18,9 +18,9 @@ import viser.transforms as vtf
 from viser.extras import ViserUrdf
 
 from pipeline import screw
-from pipeline.controller import StepRecord
-from pipeline.motion import default_iiwa_urdf
-from pipeline.prior import AffordancePrior
+from pipeline.control.controller import StepRecord
+from pipeline.control.motion import default_iiwa_urdf
+from pipeline.perception.prior import AffordancePrior
 from pipeline.robot_interface import RGBDFrame, backproject
 from sim.articulated import ArticulatedModel
 

@@ -47,11 +47,11 @@ from app.session import (
     TrialSummary,
     model_choices,
 )
-from pipeline.click import ClickConfig
-from pipeline.controller import StepRecord
-from pipeline.episode import list_episodes, read_episode, replay
+from pipeline.control.controller import StepRecord
+from pipeline.perception.click import ClickConfig
+from pipeline.perception.segment import SegmentationError
+from pipeline.recording.episode import list_episodes, read_episode, replay
 from pipeline.robot_interface import project
-from pipeline.segment import SegmentationError
 from sim import objects
 from sim.articulated import ArticulatedModel
 from sim.world import WorldConfig
@@ -87,11 +87,11 @@ class Args:
     """[Hz] camera frames streamed per second."""
     prior: str = "heuristic"
     """The visual prior: "heuristic" (a drawer-like pull along the clicked front's normal) or "network" (the
-    articulation-flow network, pipeline/weights/flow.pt)."""
+    articulation-flow network, pipeline/perception/weights/flow.pt)."""
     runs_dir: Path = Path("runs")
-    """Every trial is recorded here as an episode file (pipeline.episode); the panel lists them."""
+    """Every trial is recorded here as an episode file (pipeline.recording.episode); the panel lists them."""
     weights: Path | None = None
-    """The flow network's weights for --prior network (default: the committed pipeline/weights/flow.pt)."""
+    """The flow network's weights for --prior network (default: the committed pipeline/perception/weights/flow.pt)."""
     urdf: Path | None = None
     """Start on this URDF model (its movable joints are its parts; the robot stands in front of --joint)."""
     mjcf: Path | None = None
@@ -148,12 +148,9 @@ def folder_choices(folder: Path) -> list[SceneChoice]:
 def session_config(args: Args, model: SceneChoice | None = None, **overrides) -> SessionConfig:
     """The session the arguments ask for (``model``: an outside model's scene, from :func:`model_scene`). Raises
     ValueError saying which argument is wrong."""
-    if args.object != CABINET and args.object not in objects.FAMILIES:
-        raise ValueError(f"unknown --object {args.object!r}; known: {', '.join([CABINET, *sorted(objects.FAMILIES)])}")
-    if args.object == CABINET and not 0 <= args.door < 4:
-        raise ValueError(f"--door must be 0..3 for the cabinet, got {args.door}")
+    objects.check_scene_object(args.object, args.door, "--object")
     if args.prior == "network":  # a missing or damaged weights file is said at once, not at the first click
-        from pipeline.flow import WEIGHTS, load_weights
+        from pipeline.perception.flow import WEIGHTS, load_weights
 
         load_weights(args.weights if args.weights is not None else WEIGHTS)
     return SessionConfig(

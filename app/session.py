@@ -7,8 +7,8 @@ return a :class:`concurrent.futures.Future`: :meth:`Session.click`, :meth:`Sessi
 (:class:`Listener`), called on the session's thread -- listeners must return quickly (hand the data to another
 thread). A failing listener is logged and never stops the simulation.
 
-A click goes: camera frame -> click segmentation (pipeline.click) -> visual prior and grasp point -> the
-controller's trial (pipeline.controller) -> outcome scored against the simulator's ground truth -> the arm parks
+A click goes: camera frame -> click segmentation (pipeline.perception.click) -> visual prior and grasp point -> the
+controller's trial (pipeline.control.controller) -> outcome scored against the simulator's ground truth -> the arm parks
 again where the camera sees the whole object. A click while a trial runs is refused (the Future raises BusyError).
 """
 
@@ -20,26 +20,33 @@ import queue
 import threading
 import time
 from concurrent.futures import Future
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.click import ClickConfig, ClickedPart, interpret_click
-from pipeline.controller import ControllerConfig, Failure, OpeningController, StepRecord, TrialResult, TrialState
-from pipeline.motion import ArmKinematics, grasp_frame
-from pipeline.robot_interface import RGBDFrame
-from pipeline.segment import SegmentationError
+from pipeline.control.controller import (
+    ControllerConfig,
+    Failure,
+    OpeningController,
+    StepRecord,
+    TrialResult,
+    TrialState,
+)
+from pipeline.control.motion import ArmKinematics
+from pipeline.perception.click import ClickConfig
+from pipeline.perception.segment import SegmentationError
+from pipeline.robot_interface import RGBDFrame, RobotDecorator
 from sim import articulated, objects
 from sim.articulated import ArticulatedModel
 from sim.placement import reachable_placement
-from sim.segmentation import click_pixel, robot_mask
-from sim.trial import ScoredWorld, recorded_trial, visible_click
-from sim.world import Q_READY, TOOL_OFFSET, WorldConfig
+from sim.segmentation import click_pixel
+from sim.trial import ClickAccepted, TrialRunner, visible_click
+from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
 
 log = logging.getLogger("ajar.session")
 
-CABINET = "cabinet"
+CABINET = objects.CABINET
 DOOR_NAMES = ("top left, hinged left", "top right, hinged right", "bottom left, drawer", "bottom right, sliding")
 
 
@@ -80,11 +87,8 @@ class SceneChoice:
         if self.object == MODEL:
             if self.path is None or not Path(self.path).is_file():
                 raise ValueError(f"no model file {self.path}")
-        elif self.object != CABINET and self.object not in objects.FAMILIES:
-            known = ", ".join([CABINET, *sorted(objects.FAMILIES)])
-            raise ValueError(f"unknown object {self.object!r}; known: {known}")
-        if self.object == CABINET and not 0 <= self.door < 4:
-            raise ValueError(f"the cabinet has doors 0..3, not {self.door}")
+        else:
+            objects.check_scene_object(self.object, self.door)
 
 
 def model_choices(path: Path) -> list[SceneChoice]:
@@ -116,7 +120,7 @@ class SessionConfig:
     click: ClickConfig = ClickConfig()
     controller: ControllerConfig = ControllerConfig()
     runs_dir: Path | None = Path("runs")
-    """Every trial is recorded here as an episode (pipeline.episode); None: not recorded."""
+    """Every trial is recorded here as an episode (pipeline.recording.episode); None: not recorded."""
 
     def __post_init__(self) -> None:
         checks = {"stream_fps": self.stream_fps > 0, "stream_scale": 0 < self.stream_scale <= 1,
@@ -150,17 +154,6 @@ class Snapshot:
     """(6,) wrist force [N] and torque [N m], world frame."""
     state: str
     """The trial's state (TrialState value) or 'idle'."""
-
-
-@dataclass(frozen=True)
-class ClickAccepted:
-    """A click that selected a part: the trial starts from it."""
-
-    clicked: ClickedPart
-    part_index: int | None
-    """The part the click selected (simulation ground truth: the part under the grasp point)."""
-    T_world_grasp: np.ndarray
-    """(4, 4) the grasp frame."""
 
 
 @dataclass(frozen=True)
@@ -233,7 +226,8 @@ class Session:
         self._running = True
         self._scene_ready = threading.Event()
         self.scene = self.config.scene
-        self.world: ScoredWorld | None = None
+        self.world: World | None = None
+        self.robot: _StreamingRobot | None = None  # the world, streaming and pacing after every step
         self.last_summary: TrialSummary | None = None
         self._trials = 0
         self._trial_ended_at = -math.inf
@@ -361,7 +355,7 @@ class Session:
             # idle: hold the arm, keep the stream going
             try:
                 for _ in range(max(1, int(round(1 / (self.config.stream_fps * self.world.dt))))):
-                    self.world.step()
+                    self.robot.step()
             except Exception:  # noqa: BLE001 -- keep serving; a broken world is replaced by the next Reset
                 log.exception("the idle simulation step failed")
                 time.sleep(1.0)
@@ -401,8 +395,10 @@ class Session:
             if key not in self._placements:  # the stance an operator would park a mobile base at (sim.placement)
                 self._placements[key] = reachable_placement(model, part, self.kinematics)
             stance = self._placements[key]
-            world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
-        self.world = _CellWorld(self, model, world_config)
+            world_config = stance.world_config(world_config)
+        self.world = World(model, world_config)
+        self.robot = _StreamingRobot(self.world, self._after_step)
+        self._last_frame_time = self._last_depth_time = -1.0
         self.scene = scene
         self._rng = np.random.default_rng(scene.seed)
         self._sim_start, self._wall_start = self.world.time, time.monotonic()
@@ -429,31 +425,27 @@ class Session:
         frame = world.read_camera()
         if command.kind == "click_handle":
             u, v = click_pixel(frame, visible_click(world, frame, index, self._rng))
-        clicked = interpret_click(frame, (u, v), self._rng, self.config.click, exclude=robot_mask(world, frame))
-        part_index = world.part_at(clicked.grasp_world)
-        T_world_grasp = grasp_frame(clicked.grasp_world, approach_world=-clicked.normal_world)
-        accepted = ClickAccepted(clicked, part_index, T_world_grasp)
+        runner = TrialRunner(world, robot=self.robot, runs_dir=self.config.runs_dir, click=self.config.click,
+                             observer=lambda record: self._publish("on_estimate", record))  # fmt: skip
+        accepted = runner.accept(frame, (u, v), self._rng)
         config = trial_config if trial_config is not None else self.config.controller
 
-        def start_trial(robot, recorder) -> OpeningController:
-            controller = OpeningController(robot, world.kinematics, T_world_grasp, clicked.prior, config,
-                                           observer=lambda record: self._publish("on_estimate", record),
-                                           recorder=recorder)  # fmt: skip
-            world.reset_scores()
+        def on_start(controller: OpeningController) -> None:
             self._controller = controller
             command.future.set_result(accepted)
             self._publish("on_click", accepted)
-            return controller
 
-        start = {"object": world.model.name, "scene": self.scene, "pixel": [u, v], "index": part_index,
-                 "seed": self.scene.seed, "click_world": clicked.grasp_world, "T_world_grasp": T_world_grasp,
-                 "config": config, "click_config": self.config.click}  # fmt: skip
+        start = {"object": world.model.name, "scene": self.scene, "pixel": [u, v], "index": accepted.part_index,
+                 "seed": self.scene.seed, "click_world": accepted.clicked.grasp_world,
+                 "T_world_grasp": accepted.T_world_grasp, "config": config,
+                 "click_config": self.config.click}  # fmt: skip
         try:
-            result, outcome = recorded_trial(world, part_index, self.scene.seed, self.config.runs_dir, start,
-                                             start_trial)  # fmt: skip
+            result, outcome = runner.run(accepted, config, self.scene.seed, start, part_index=accepted.part_index,
+                                         on_start=on_start)  # fmt: skip
         finally:
             self._controller = None
             self._trial_ended_at = time.monotonic()
+        part_index = accepted.part_index
         wall_s = time.monotonic() - started
         if outcome is None:
             summary = TrialSummary(result, None, "?", float("nan"), False, wall_s)
@@ -475,16 +467,16 @@ class Session:
     def _park(self) -> None:
         """Let go and bring the arm back to its parked posture (joint space; the sim ignores robot-object contact)."""
         self._state = "parking"
-        world = self.world
-        world.open_gripper()
-        q_start = world.read_joints()
-        n = max(1, int(round(self.config.park_time / world.dt)))
+        robot = self.robot
+        robot.open_gripper()
+        q_start = robot.read_joints()
+        n = max(1, int(round(self.config.park_time / robot.dt)))
         for i in range(1, n + 1):
             a = 0.5 - 0.5 * math.cos(math.pi * i / n)
-            world.command_joints(q_start + a * (Q_READY - q_start))
-            world.step()
-        for _ in range(int(round(0.3 / world.dt))):
-            world.step()
+            robot.command_joints(q_start + a * (Q_READY - q_start))
+            robot.step()
+        for _ in range(int(round(0.3 / robot.dt))):
+            robot.step()
 
     # ------------------------------------------------------------------------------------------------ publishing
     def _after_step(self) -> None:
@@ -534,20 +526,13 @@ class Session:
                 log.exception("listener %s.%s failed", type(listener).__name__, method)
 
 
-class _CellWorld(ScoredWorld):
-    """The simulated world, telling the session after every step (streaming and pacing happen there)."""
+class _StreamingRobot(RobotDecorator):
+    """The world, calling ``after_step`` (the session's streaming and pacing) after every physics step."""
 
-    def __init__(self, session: Session, model: ArticulatedModel, config: WorldConfig) -> None:
-        super().__init__(model, config)
-        self._session = session
-        session._last_frame_time = session._last_depth_time = -1.0
+    def __init__(self, world: World, after_step) -> None:
+        super().__init__(world)
+        self._after_step = after_step
 
     def step(self) -> None:
         super().step()
-        self._session._after_step()
-
-    def part_at(self, point_world: np.ndarray, tolerance: float = 0.02) -> int | None:
-        """The part whose surface is within ``tolerance`` [m] of a world point (ground truth, for scoring)."""
-        distances = [self.distance_to_part(i, point_world) for i in range(len(self.model.parts))]
-        index = int(np.argmin(distances))
-        return index if distances[index] <= tolerance else None
+        self._after_step()

@@ -26,8 +26,9 @@ import tyro
 from tqdm import tqdm
 
 from bench import synthetic
-from pipeline import factors, screw
-from pipeline.estimator import ArticulationEstimator
+from pipeline import screw
+from pipeline.estimation import factors
+from pipeline.estimation.estimator import ArticulationEstimator
 
 RESULTS = Path(__file__).parent / "results"
 PAPER_SOLVE_S = {200: (0.03, 0.35), 500: (0.11, 0.82), 1000: (0.22, 1.55)}  # average, worst (paper's table)

@@ -54,8 +54,8 @@ class Args:
 
 def slip_trial(job: tuple[int, int, float, str]) -> dict:
     """One cabinet trial with the grip limited; the row, with the episode's replay verdict."""
-    from pipeline.controller import ControllerConfig
-    from pipeline.episode import list_episodes, read_episode, replay
+    from pipeline.control.controller import ControllerConfig
+    from pipeline.recording.episode import list_episodes, read_episode, replay
     from sim import objects
     from sim.faults import FaultConfig
     from sim.trial import TrialConfig, run_trial
@@ -64,7 +64,7 @@ def slip_trial(job: tuple[int, int, float, str]) -> dict:
     runs_dir = Path(runs) / f"door{door}-seed{seed}"
     config = TrialConfig(faults=FaultConfig(grasp_hold_force=hold), runs_dir=runs_dir)
     start = time.perf_counter()
-    outcome = run_trial(objects.ambiguous_cabinet(), door, seed, config)
+    outcome = run_trial(objects.ambiguous_cabinet(), door, seed, config=config)
     r = outcome.result
     report = replay(read_episode(list_episodes(runs_dir)[0].path))
     return {
@@ -105,7 +105,7 @@ def kill_mid_trial(runs_dir: Path, door: int, seed: int, delay: float) -> dict:
 
 
 def main(args: Args) -> dict:
-    from pipeline.episode import list_episodes, read_episode, replay
+    from pipeline.recording.episode import list_episodes, read_episode, replay
 
     n_trials, n_kills = (4, 2) if args.quick else (args.trials, args.kills)
     start = time.perf_counter()

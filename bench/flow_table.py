@@ -3,8 +3,8 @@ objects turned into a pull, FlowBot3D's rule against the affordance factors.
 
 Per object (procedural families, fresh seeds: seen families with new instances, and the families the network never
 saw): the part starts closed; the camera renders the scene; the network predicts flow and std on the scene cut
-(pipeline.flow.scene_points, the simulator's part mask as in the paper). The grasp point is the part point with
-the largest predicted flow (FlowBot3D's rule, for every method). A force of ``force`` newtons is applied at that
+(pipeline.perception.flow.scene_points, the simulator's part mask as in the paper). The grasp point is the part point
+with the largest predicted flow (FlowBot3D's rule, for every method). A force of ``force`` newtons is applied at that
 point of the part (it moves with the part) for ``duration`` seconds, along
 
 - maxflow: the predicted flow at the grasp point (FlowBot3D);
@@ -34,8 +34,8 @@ import torch
 import tyro
 from tqdm import tqdm
 
-from pipeline.estimator import ArticulationEstimator
-from pipeline.flow import WEIGHTS, FlowPredictor, flow_cosine, gaussian_nll, scene_points
+from pipeline.estimation.estimator import ArticulationEstimator
+from pipeline.perception.flow import WEIGHTS, FlowPredictor, flow_cosine, gaussian_nll, scene_points
 from pipeline.robot_interface import backproject
 from sim import objects
 from sim.flow_data import FlowDataConfig, aim_camera, object_scene, part_flow

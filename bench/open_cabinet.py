@@ -26,7 +26,7 @@ from tqdm import tqdm
 RESULTS = Path(__file__).parent / "results"
 PRIOR_TEXT = {
     "heuristic": "Heuristic drawer-like prior (pull along the surface normal at the click)",
-    "network": "Flow-network prior (pipeline.flow: predicted flow and std on the clicked part)",
+    "network": "Flow-network prior (pipeline.perception.flow: predicted flow and std on the clicked part)",
 }
 HELDOUT_SEED_START = 50_000
 """Held-out objects are random_object(seed) from here on: seeds the controller was never tuned on (1000-1023)."""
@@ -59,7 +59,7 @@ class Args:
 
 def find_stance(seed: int):
     """(seed, family, part name, the placement sim.placement finds for held-out object ``seed``)."""
-    from pipeline.motion import ArmKinematics
+    from pipeline.control.motion import ArmKinematics
     from sim import objects
     from sim.placement import reachable_placement
     from sim.world import TOOL_OFFSET
@@ -80,7 +80,7 @@ def run_one(job: tuple) -> dict:
     family = spec.name if kind == "heldout" else "ambiguous cabinet"
     start = time.perf_counter()
     try:
-        outcome = run_trial(spec, index, seed, config, stance=stance)
+        outcome = run_trial(spec, index, seed, config=config, stance=stance)
     except Exception as err:  # a crash is a failed trial with its reason, not a lost benchmark
         return {"kind": kind, "family": family, "index": index, "seed": seed, "part": spec.parts[index].name,
                 "success": False, "opened": 0.0, "reason": f"crash: {err!r}", "force_factors": 0, "regrasps": 0,
@@ -117,7 +117,7 @@ def estimate_plot(path: Path, config, door: int = 3, seed: int = 0) -> dict:
     from sim import objects
     from sim.trial import run_trial
 
-    outcome = run_trial(objects.ambiguous_cabinet(), door, seed, config)
+    outcome = run_trial(objects.ambiguous_cabinet(), door, seed, config=config)
     log = outcome.result.log
     t = np.array([r.time for r in log])
     xi = np.array([r.twist for r in log])
@@ -183,7 +183,7 @@ def main(args: Args) -> dict:
     cabinet = [r for r in rows if r["kind"] == "cabinet"]
     held = [r for r in rows if r["kind"] == "heldout"]
     per_door_success = [float(np.mean([r["success"] for r in cabinet if r["index"] == d])) for d in range(4)]
-    from pipeline.controller import ControllerConfig
+    from pipeline.control.controller import ControllerConfig
 
     max_force_limit = ControllerConfig().max_force
     forces = [r["max_force"] for r in rows if r["max_force"] is not None]

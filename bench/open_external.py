@@ -67,7 +67,7 @@ def _closed(obj, part) -> dict[str, float]:
 
 def find_stance(job: tuple) -> tuple:
     """job + (placement or None, error text)."""
-    from pipeline.motion import ArmKinematics
+    from pipeline.control.motion import ArmKinematics
     from sim.articulated import load_model
     from sim.placement import reachable_placement
     from sim.world import TOOL_OFFSET
@@ -93,7 +93,7 @@ def run_one(job: tuple) -> dict:
     try:
         model = load_model(Path(path), closed=closed)
         index = model.part_index(joint)
-        outcome = run_trial(model, index, seed, replace(TrialConfig(), prior=prior), stance=stance)
+        outcome = run_trial(model, index, seed, config=replace(TrialConfig(), prior=prior), stance=stance)
     except Exception as err:  # noqa: BLE001 -- a crash is a failed trial with its reason, not a lost benchmark
         row.update(crash=True, reason=f"crash: {err!r}", traceback=traceback.format_exc(limit=6))
         return row
@@ -116,9 +116,9 @@ def camera_picture(model, index: int, stance, estimate) -> list:
     import cv2
 
     from pipeline.robot_interface import project
-    from sim.world import World, WorldConfig
+    from sim.world import World
 
-    world = World(model, WorldConfig(T_world_object=stance.T_world_object, pedestal=stance.pedestal))
+    world = World(model, stance.world_config())
     frame = world.read_camera(segmentation=False)
     image = np.ascontiguousarray(frame.rgb[..., ::-1])
     part = model.parts[index]
@@ -173,7 +173,7 @@ def main(args: Args) -> dict:
     (RESULTS / f"{name}_rows.json").write_text(
         json.dumps({"rows": rows, "skipped": skipped_rows, "stance_crashes": crash_rows}, indent=1, default=str)
     )
-    from pipeline.controller import ControllerConfig
+    from pipeline.control.controller import ControllerConfig
 
     limit = ControllerConfig().max_force
     forces = [r["max_force"] for r in rows if r.get("max_force") is not None]

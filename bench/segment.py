@@ -1,5 +1,5 @@
-"""Segmentation benchmark: the default click segmenter (pipeline.segment) against the simulator's ground-truth
-mask, for clicks along the handle and on the front of every door of the ambiguous cabinet and of held-out
+"""Segmentation benchmark: the default click segmenter (pipeline.perception.segment) against the simulator's
+ground-truth mask, for clicks along the handle and on the front of every door of the ambiguous cabinet and of held-out
 procedural objects, and the time per mask.
 
 A click the segmenter refuses (SegmentationError) scores IoU 0: every click here is on a real part.
@@ -13,14 +13,14 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import tyro
 from tqdm import tqdm
 
-from pipeline.segment import SegmentationError, segment
+from pipeline.perception.segment import SegmentationError, segment
 from sim import objects
 from sim.placement import natural_placement
 from sim.segmentation import click_pixel, part_mask, robot_mask
@@ -95,7 +95,7 @@ def main(args: Args) -> dict:
     for label, spec, stance in tqdm(scenes, desc="scenes", file=sys.stderr):
         config = WorldConfig()
         if stance is not None:
-            config = replace(config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
+            config = stance.world_config(config)
         rows += score_scene(World(spec, config), spec, label, rng, args)
     ious = np.array([r["iou"] for r in rows])
     cabinet = [r["iou"] for r in rows if r["scene"] == "ambiguous cabinet"]

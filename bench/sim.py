@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from pipeline.motion import DifferentialIK
+from pipeline.control.motion import DifferentialIK
 from sim.oracle import open_with_true_twist
 from sim.world import World
 

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline import screw
-from pipeline.motion import grasp_frame
+from pipeline.control.motion import grasp_frame
 
 FLOW_THETA = 0.05  # [rad or m] the flow label step (DESIGN.md)
 

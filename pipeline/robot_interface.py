@@ -47,6 +47,18 @@ def backproject(frame: RGBDFrame, mask: np.ndarray | None = None) -> np.ndarray:
     return points_camera @ R.T + t
 
 
+def pixel_point(frame: RGBDFrame, u: int, v: int) -> np.ndarray | None:
+    """(3,) [m] the world point at pixel (u, v), or None outside the image or on a depth hole."""
+    if not (0 <= v < frame.depth.shape[0] and 0 <= u < frame.depth.shape[1]):
+        return None
+    z = float(frame.depth[v, u])
+    if not np.isfinite(z) or z <= 0:
+        return None
+    K, T = frame.intrinsics, frame.T_world_camera
+    point_camera = np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
+    return T[:3, :3] @ point_camera + T[:3, 3]
+
+
 def project(frame: RGBDFrame, points_world: np.ndarray) -> np.ndarray:
     """Pixels (N, 2) (u, v) [px] of world points (N, 3) [m] in the frame's camera (points behind it: NaN)."""
     points_world = np.asarray(points_world, dtype=np.float64)
@@ -103,3 +115,39 @@ class RobotInterface(abc.ABC):
     @abc.abstractmethod
     def open_gripper(self) -> None:
         """Release the grasp."""
+
+
+class RobotDecorator(RobotInterface):
+    """A robot that passes every call to ``robot``: subclass it to watch or pace what a controller does (record
+    it, score it, stream it) without touching the robot or the controller. Override a method and call super()."""
+
+    def __init__(self, robot: RobotInterface) -> None:
+        self.robot = robot
+
+    @property
+    def dt(self) -> float:
+        return self.robot.dt
+
+    def command_joints(self, q_target: np.ndarray, qd_target: np.ndarray | None = None) -> None:
+        self.robot.command_joints(q_target, qd_target)
+
+    def step(self) -> None:
+        self.robot.step()
+
+    def read_joints(self) -> np.ndarray:
+        return self.robot.read_joints()
+
+    def read_T_world_ee(self) -> np.ndarray:
+        return self.robot.read_T_world_ee()
+
+    def read_wrench(self) -> np.ndarray:
+        return self.robot.read_wrench()
+
+    def read_camera(self) -> RGBDFrame:
+        return self.robot.read_camera()
+
+    def close_gripper(self) -> bool:
+        return self.robot.close_gripper()
+
+    def open_gripper(self) -> None:
+        self.robot.open_gripper()

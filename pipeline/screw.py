@@ -268,6 +268,13 @@ def joint_from_twist(xi: np.ndarray, threshold: float = PRISMATIC_OMEGA_THRESHOL
     return JointParameters("revolute", w.copy(), np.cross(w, v), float(w @ v))
 
 
+def project_theta(log_B_A: np.ndarray, xi: np.ndarray) -> float:
+    """[rad or m] least-squares configuration theta with ``log_B_A ~ theta xi`` (both (6,), (v, omega)): how far
+    along the screw ``xi`` a pose whose log relative to the base frame is ``log_B_A`` lies."""
+    xi = np.asarray(xi, dtype=np.float64)
+    return float(np.asarray(log_B_A, dtype=np.float64) @ xi / max(float(xi @ xi), 1e-12))
+
+
 def point_velocity(xi: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Velocity ``v + omega x p`` of points (M, 3) moving with twist ``xi`` (6,), both in one frame -> (M, 3)."""
     xi = _as_vec(xi, 6, "xi")

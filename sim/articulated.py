@@ -32,7 +32,6 @@ import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
@@ -104,7 +103,7 @@ class Part:
     """The joint's child link."""
     links: tuple[str, ...]
     """The child link and every link fixed to it (a handle on its own link, say)."""
-    joint_type: Literal["revolute", "prismatic"]
+    joint_type: screw.JointType
     file_joint_type: str
     """'revolute', 'continuous' or 'prismatic' as the file says."""
     axis_O: np.ndarray

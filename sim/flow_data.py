@@ -1,7 +1,7 @@
-"""Training data for the articulation-flow network (pipeline.flow): point clouds of procedural objects rendered by
-the RGB-D camera from randomised viewpoints and part states -- the scene around the part as the camera sees it:
-the part, its base and the floor -- with a mask channel (articulated part vs the rest) and the ground-truth flow of
-every point (DESIGN.md's label convention, :data:`pipeline.factors.AFFORDANCE_THETA`):
+"""Training data for the articulation-flow network (pipeline.perception.flow): point clouds of procedural objects
+rendered by the RGB-D camera from randomised viewpoints and part states -- the scene around the part as the camera sees
+it: the part, its base and the floor -- with a mask channel (articulated part vs the rest) and the ground-truth flow of
+every point (DESIGN.md's label convention, :data:`pipeline.estimation.factors.AFFORDANCE_THETA`):
 
     f_i = exp(xi^ * 0.05) p_i - p_i,   |omega| = 1 (revolute) or |v| = 1 (prismatic), in the opening direction
 
@@ -26,13 +26,13 @@ import tyro
 from tqdm import tqdm
 
 from pipeline import screw
-from pipeline.factors import AFFORDANCE_THETA
-from pipeline.flow import PART_SHARE, PROUD_SHARE, scene_points
+from pipeline.estimation.factors import AFFORDANCE_THETA
+from pipeline.perception.flow import PART_SHARE, PROUD_SHARE, scene_points
 from pipeline.robot_interface import backproject
 from sim import objects
 from sim.articulated import ArticulatedModel
 from sim.placement import natural_placement
-from sim.world import World, WorldConfig, sapien_pose
+from sim.world import World, sapien_pose
 
 
 @dataclass(frozen=True)
@@ -52,13 +52,13 @@ class FlowDataConfig:
     test_fraction: float = 0.15
     """Of each seen family's instances, held out as the seen test."""
     val_fraction: float = 0.1
-    """Of each seen family's instances, held out for choosing the training step (pipeline.flow_train)."""
+    """Of each seen family's instances, held out for choosing the training step (pipeline.perception.flow_train)."""
     closed_fraction: float = 0.3
     """Share of views with the part exactly closed (flush with its base: the hardest views, and how every trial
     starts); the others are drawn uniformly in [0, max_open] of the joint range."""
     max_open: float = 0.8
     part_share: float = PART_SHARE
-    """Of the ``points``, the share drawn on the part (pipeline.flow.scene_points)."""
+    """Of the ``points``, the share drawn on the part (pipeline.perception.flow.scene_points)."""
     proud_share: float = PROUD_SHARE
     """Of the part's points, the share drawn from those standing out of its plane: the handle."""
     camera_distance: tuple[float, float] = (0.9, 1.8)
@@ -97,7 +97,7 @@ def object_scene(spec: objects.ObjectSpec | ArticulatedModel) -> World:
 
     model = objects.model(spec) if isinstance(spec, objects.ObjectSpec) else spec
     stance = natural_placement(model, 0)
-    world = World(model, WorldConfig(T_world_object=stance.T_world_object, pedestal=stance.pedestal))
+    world = World(model, stance.world_config())
     world.robot.set_root_pose(sapien.Pose([0.0, 0.0, -20.0]))
     return world
 

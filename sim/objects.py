@@ -148,6 +148,19 @@ FAMILIES: dict[str, Family] = {  # adding a family is adding a line here
 """Randomised object families by name."""
 
 
+CABINET = "cabinet"
+"""How the ambiguous cabinet is asked for by name (beside the FAMILIES)."""
+
+
+def check_scene_object(name: str, door: int = 0, flag: str = "object") -> None:
+    """ValueError saying what is wrong when ``name`` is neither the cabinet nor a family, or ``door`` is not one
+    of the cabinet's doors 0..3 (``flag``: how the caller's user named the option, say "--object")."""
+    if name != CABINET and name not in FAMILIES:
+        raise ValueError(f"unknown {flag} {name!r}; known: {', '.join([CABINET, *sorted(FAMILIES)])}")
+    if name == CABINET and not 0 <= door < 4:
+        raise ValueError(f"the cabinet has doors 0..3, not {door}")
+
+
 def random_object(seed: int, family_name: str | None = None) -> ObjectSpec:
     """One object drawn from ``family_name`` (default: a family drawn too); the same seed gives the same object."""
     rng = np.random.default_rng(seed)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import screw
-from pipeline.motion import DifferentialIK, grasp_frame, move_to_pose, pre_grasp_pose, screw_step
+from pipeline.control.motion import DifferentialIK, grasp_frame, move_to_pose, pre_grasp_pose, screw_step
 from sim.world import World
 
 

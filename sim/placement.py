@@ -10,13 +10,13 @@ simulated trials, whose floating gripper had no reach limit at all).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from pipeline import screw
-from pipeline.controller import ControllerConfig
-from pipeline.motion import (
+from pipeline.control.controller import ControllerConfig
+from pipeline.control.motion import (
     ArmKinematics,
     DifferentialIK,
     IKConfig,
@@ -27,11 +27,12 @@ from pipeline.motion import (
     pre_grasp_pose,
 )
 from sim.articulated import ArticulatedModel, Part
+from sim.world import WorldConfig
 
 WORKING_POSTURE = np.asarray(ControllerConfig().working_posture)
 """[rad] where the controller's approach IK starts (ControllerConfig.working_posture)."""
 REGRASPS = 2
-"""Times the controller may take hold of a revolute part again (pipeline.controller.ControllerConfig.max_regrasps)."""
+"""Times the controller may take hold of a revolute part again (ControllerConfig.max_regrasps)."""
 REGRASP_STANCES = 8
 """Stances (those one grasp follows furthest) whose reach with re-grasps the search works out."""
 REGRASP_ROTATIONS = tuple(np.radians([-60.0, -30.0, 0.0, 30.0, 60.0]))
@@ -46,6 +47,11 @@ class Placement:
     """[m] height of the robot base above the floor."""
     reachable_fraction: float
     """Share of the part's range IK could follow from here (the best candidate's if none reached the required)."""
+
+    def world_config(self, config: WorldConfig | None = None) -> WorldConfig:
+        """``config`` (default: the defaults) with the object and the robot's pedestal placed here."""
+        return replace(config if config is not None else WorldConfig(), T_world_object=self.T_world_object,
+                       pedestal=self.pedestal)  # fmt: skip
 
 
 def facing_yaw(part: Part) -> float:
@@ -80,7 +86,7 @@ def reachable_fraction(
     """How much of the part's range [0, 1] IK can follow: from the ready posture to the pre-grasp and grasp poses
     at the part's grasp point, then along the true screw until the tool is 1 cm off it or a joint is at its limit
     (0 if the handle is out of reach). The floor is at ``floor_z`` [m] in the world. A revolute part may be taken
-    hold of again up to ``regrasps`` times, as the controller does (:func:`pipeline.motion.plan_regrasp`, grasp
+    hold of again up to ``regrasps`` times, as the controller does (:func:`pipeline.control.motion.plan_regrasp`, grasp
     turned to one of ``rotations`` [rad] about the axis). With ``overreach`` the motion is followed that share
     beyond the range too (the fraction can then exceed 1): a stance with slack. ``grasp_O`` (3,) [m]: grasp there
     instead of at the part's grasp point (another click on its handle)."""

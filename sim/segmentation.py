@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.perception.segment import SegmentationError, check_inputs
 from pipeline.robot_interface import RGBDFrame, project
-from pipeline.segment import SegmentationError, check_inputs
 from sim.world import World
 
 

@@ -1,10 +1,12 @@
-"""A headless trial in simulation: emulate the operator's click, build the visual prior from the camera, run the
-closed-loop controller, score the outcome against ground truth. Used by ``app.cli open``, ``bench.open_cabinet``
-and the controller's tests.
+"""Trials in simulation: :class:`TrialRunner` is the one path from a click to a scored, recorded trial -- click ->
+mask and prior (pipeline.perception.click) -> grasp frame -> controller -> score against the ground truth, recorded
+as an episode -- used by the app's session (sim clicks from the browser) and by :func:`run_trial`, the headless
+trial of ``app.cli open``, the benchmarks and the controller's tests. Scoring, like recording and the app's
+streaming, wraps the robot the controller drives (pipeline.robot_interface.RobotDecorator).
 
-The click is emulated as a point on the handle (varied by the seed), as an operator would click; the camera sees it
-at a pixel, and the default click segmenter (pipeline.segment) finds the part's pixels from there, as in the app.
-The simulator's own mask is an ablation (TrialConfig.segmenter = "ground_truth").
+The headless click is emulated as a point on the handle (varied by the seed), as an operator would click; the camera
+sees it at a pixel, and the click segmenter (pipeline.perception.segment) finds the part's pixels from there, as in
+the app. The simulator's own mask is an ablation (TrialConfig.segmenter = "ground_truth").
 """
 
 from __future__ import annotations
@@ -16,17 +18,24 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import screw
-from pipeline.click import ClickConfig, interpret_click, network_part_prior
-from pipeline.controller import ControllerConfig, Failure, OpeningController, StepRecord, TrialResult, TrialState
-from pipeline.episode import EpisodeWriter, RecordingRobot, new_episode_path
-from pipeline.motion import ArmKinematics, grasp_frame
-from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
-from pipeline.robot_interface import backproject
-from pipeline.segment import SegmentationError
+from pipeline.control.controller import (
+    ControllerConfig,
+    Failure,
+    OpeningController,
+    StepRecord,
+    TrialResult,
+    TrialState,
+)
+from pipeline.control.motion import ArmKinematics, grasp_frame
+from pipeline.perception.click import ClickConfig, ClickedPart, interpret_click
+from pipeline.perception.prior import AffordancePrior, check_prior_name
+from pipeline.perception.segment import SEGMENTERS, SegmentationError, Segmenter, make_segmenter
+from pipeline.recording.episode import EpisodeWriter, RecordingRobot, new_episode_path
+from pipeline.robot_interface import RobotDecorator, RobotInterface
 from sim import articulated, objects
 from sim.faults import FaultConfig
 from sim.placement import Placement, reachable_placement
-from sim.segmentation import click_pixel, part_mask, robot_mask
+from sim.segmentation import GroundTruthSegmenter, click_pixel, part_mask, robot_mask
 from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
 
 
@@ -46,21 +55,25 @@ class TrialConfig:
     """Stand the robot where it can reach the whole motion (sim.placement); None: for procedural objects, not for
     the ambiguous cabinet, which keeps the world's default layout."""
     prior: str = "heuristic"
-    """The visual prior: "heuristic" (drawer-like pull along the front's normal) or "network" (pipeline.flow)."""
+    """The visual prior by name (pipeline.perception.prior.PRIORS): "heuristic" (drawer-like pull along the front's
+    normal) or "network" (pipeline.perception.flow)."""
     segmenter: str = "geometric"
-    """Which mask the prior is taken on: "geometric" (pipeline.segment, the default) or "ground_truth" (the
-    simulator's, for ablations)."""
+    """The click segmenter by name (pipeline.perception.segment.SEGMENTERS; "geometric", the default), or
+    "ground_truth" (the simulator's mask, for ablations)."""
     controller: ControllerConfig = ControllerConfig()
     runs_dir: Path | None = None
-    """Record the trial as an episode file here (pipeline.episode); None: not recorded."""
+    """Record the trial as an episode file here (pipeline.recording.episode); None: not recorded."""
     faults: FaultConfig = FaultConfig()
     """Faults the world injects (sim.faults)."""
 
     def __post_init__(self) -> None:
-        if self.prior not in ("heuristic", "network"):
-            raise ValueError(f"TrialConfig.prior must be 'heuristic' or 'network', got {self.prior!r}")
-        if self.segmenter not in ("geometric", "ground_truth"):
-            raise ValueError(f"TrialConfig.segmenter must be 'geometric' or 'ground_truth', got {self.segmenter!r}")
+        try:
+            check_prior_name(self.prior)
+        except ValueError as err:
+            raise ValueError(f"TrialConfig.prior: {err}") from None
+        if self.segmenter not in (*SEGMENTERS, "ground_truth"):
+            raise ValueError(f"TrialConfig.segmenter must be one of {[*SEGMENTERS, 'ground_truth']}, got "
+                             f"{self.segmenter!r}")  # fmt: skip
         if not (self.encoder_noise >= 0 and self.wrench_noise >= 0 and self.prior_points >= 1):
             raise ValueError("TrialConfig: the noise levels must be >= 0 and prior_points >= 1")
 
@@ -80,7 +93,7 @@ class TrialOutcome:
     """Opened >= 90 % of the range (the FlowBot3D / ManiSkill criterion)."""
     closed_to: float
     """[rad or m] true joint position at the end."""
-    true_joint_type: str
+    true_joint_type: screw.JointType
     joint_type_correct: bool
     axis_error_deg: float
     """Angle between the estimated and true axis (revolute) or direction (prismatic) [deg]; nan without one."""
@@ -114,7 +127,7 @@ def visible(
     arm's silhouette)."""
     u, v = click_pixel(frame, point_world)
     h, w = frame.depth.shape
-    ui, vi = int(round(u)), int(round(v))  # the pixel the segmenter takes the click at (pipeline.segment)
+    ui, vi = int(round(u)), int(round(v))  # the pixel the segmenter takes the click at (pipeline.perception.segment)
     if not (1 <= ui < w - 1 and 1 <= vi < h - 1):
         return False
     if not part_px[vi, ui] or robot_px[vi - 1 : vi + 2, ui - 1 : ui + 2].any():
@@ -169,41 +182,33 @@ def camera_prior(
     prior: str = "heuristic",
     frame=None,
 ) -> tuple[AffordancePrior, np.ndarray, float]:
-    """The visual prior on the clicked part in one camera frame -- ``prior`` "heuristic": the pull along the part's
-    fitted surface normal, oriented toward the robot; "network": the flow network's prediction (pipeline.flow).
-    Returns (prior, that normal (3,), the clicked mask's IoU with the simulator's mask of part ``index``).
+    """The visual prior ``prior`` (pipeline.perception.prior.PRIORS) on the part the click selects in one camera frame,
+    as the app builds it (pipeline.perception.click.interpret_click). Returns (prior, the front's normal (3,) toward
+    the robot, the clicked mask's IoU with the simulator's mask of part ``index``).
 
     The click is ``click_world`` (3,) [m] (say :func:`emulated_click`) at the pixel the camera sees it;
-    ``segmenter`` "geometric" is the default click segmenter (pipeline.segment), "ground_truth" the simulator's
-    mask of part ``index`` (ablations); ``frame`` the camera frame already read (default: a new one). Raises
+    ``segmenter`` names the click segmenter (pipeline.perception.segment.SEGMENTERS), or "ground_truth" for the
+    simulator's mask (ablations); ``frame`` the camera frame already read (default: a new one). Raises
     SegmentationError when the segmenter refuses the click."""
     frame = world.read_camera() if frame is None else frame
-    if segmenter == "geometric":
-        uv = click_pixel(frame, click_world)
-        config = ClickConfig(prior_points=max_points, prior=prior)
-        clicked = interpret_click(frame, uv, rng, config, robot_mask(world, frame))
-        truth = part_mask(world, frame, index)
-        iou = float((clicked.mask & truth).sum() / max((clicked.mask | truth).sum(), 1))
-        return clicked.prior, clicked.normal_world, iou
-    if segmenter != "ground_truth":
-        raise ValueError(f"segmenter must be 'geometric' or 'ground_truth', got {segmenter!r}")
-    mask = part_mask(world, frame, index)
-    points = backproject(frame, mask)
-    if len(points) < 20:
-        raise SegmentationError(f"part {index} shows only {len(points)} pixels to the camera: nothing to predict from")
-    normal = surface_normal(points, toward_world=np.zeros(3))
-    if prior == "heuristic":
-        return heuristic_prior(points, normal).subsample(max_points, rng), normal, 1.0
-    if prior != "network":
-        raise ValueError(f"prior must be 'heuristic' or 'network', got {prior!r}")
-    config = ClickConfig(prior_points=max_points, prior=prior)
-    return network_part_prior(frame, mask, rng, config, robot_mask(world, frame)), normal, 1.0
+    runner = TrialRunner(world, click=ClickConfig(prior_points=max_points, prior=prior), segmenter=segmenter)
+    accepted = runner.accept(frame, click_pixel(frame, click_world), rng)
+    return accepted.clicked.prior, accepted.clicked.normal_world, accepted.iou(part_mask(world, frame, index))
+
+
+def trial_segmenter(name: str, world: World, frame, exclude: np.ndarray) -> Segmenter:
+    """The click segmenter ``name`` (pipeline.perception.segment.SEGMENTERS), or "ground_truth": the simulator's own
+    mask of the part under the click (ablations)."""
+    if name == "ground_truth":
+        return GroundTruthSegmenter(frame, world.built.part_segmentation_ids)
+    return make_segmenter(name, exclude=exclude)
 
 
 def run_trial(
     model: articulated.ArticulatedModel | objects.ObjectSpec,
     index: int,
     seed: int,
+    *,
     config: TrialConfig | None = None,
     observer=None,
     stance: Placement | None = None,
@@ -223,20 +228,20 @@ def run_trial(
     if place or stance is not None:
         if stance is None:
             stance = reachable_placement(model, index, ArmKinematics(tool_offset=TOOL_OFFSET))
-        world_config = replace(world_config, T_world_object=stance.T_world_object, pedestal=stance.pedestal)
-    world = ScoredWorld(model, world_config)
+        world_config = stance.world_config(world_config)
+    world = World(model, world_config)
+    click = ClickConfig(prior_points=config.prior_points, prior=config.prior)
+    runner = TrialRunner(world, runs_dir=config.runs_dir, observer=observer, click=click, segmenter=config.segmenter)
     try:
-        frame, click = click_in_view(world, index, rng, config.click_margin)
-        prior, normal, iou = camera_prior(world, index, rng, click, config.prior_points, config.segmenter,
-                                          config.prior, frame)  # fmt: skip
+        frame, click_world = click_in_view(world, index, rng, config.click_margin)
+        accepted = runner.accept(frame, click_pixel(frame, click_world), rng)
     except SegmentationError as err:
-        return score(world, index, seed, refused(str(err)))
-    T_world_grasp = grasp_frame(click, approach_world=-normal)
-    start = {"object": model.name, "part": model.parts[index].name, "index": index, "seed": seed, "click_world": click,
-             "T_world_grasp": T_world_grasp, "config": config, "stance": stance}  # fmt: skip
-    _, outcome = recorded_trial(world, index, seed, config.runs_dir, start, lambda robot, recorder: OpeningController(
-        robot, world.kinematics, T_world_grasp, prior, config.controller, observer, recorder))  # fmt: skip
-    return replace(outcome, click_iou=iou)
+        return score(ScoringRobot(world), index, seed, refused(str(err)))
+    start = {"object": model.name, "part": model.parts[index].name, "index": index, "seed": seed,
+             "click_world": click_world, "T_world_grasp": accepted.T_world_grasp, "config": config,
+             "stance": stance}  # fmt: skip
+    _, outcome = runner.run(accepted, config.controller, seed, start, part_index=index)
+    return replace(outcome, click_iou=accepted.iou(part_mask(world, frame, index)))
 
 
 def refused(reason: str) -> TrialResult:
@@ -246,54 +251,102 @@ def refused(reason: str) -> TrialResult:
                        opened_theta=None)  # fmt: skip
 
 
-def recorded_trial(
-    world: ScoredWorld, index: int | None, seed: int, runs_dir: Path | None, start: dict,
-    make_controller: Callable[..., OpeningController],
-) -> tuple[TrialResult, TrialOutcome | None]:  # fmt: skip
-    """Run the controller ``make_controller(robot, recorder)`` builds and score it on part ``index`` (None: a part
-    the world does not know, not scored); with ``runs_dir``, record it as an episode as it runs (``start``: what
-    was asked) and close the episode with the outcome -- or with the exception that ended it, raised on."""
-    if runs_dir is None:
-        result = make_controller(world, None).run()
-        return result, None if index is None else score(world, index, seed, result)
-    label = f"{world.model.name}-{'x' if index is None else index}-seed{seed}"
-    with EpisodeWriter(new_episode_path(runs_dir, label), label=label, **start) as episode:
-        controller = make_controller(RecordingRobot(world, episode.write), episode.write)
-        try:
-            result = controller.run()
-            outcome = None if index is None else score(world, index, seed, result)
-        except BaseException as err:
-            episode.write("end", success=False, reason=f"crash: {err!r}")
-            raise
-        end = {"t": result.duration, "success": False, "reason": result.reason,
-               "joint_type": result.estimate.joint_type if result.estimate else None}  # fmt: skip
-        if outcome is not None:
-            end.update(success=outcome.success, opened=outcome.opened_fraction, axis_error_deg=outcome.axis_error_deg,
-                       true_joint_type=outcome.true_joint_type)  # fmt: skip
-        episode.write("end", **end)
-    return result, outcome
+@dataclass(frozen=True)
+class ClickAccepted:
+    """A click that selected a part: the trial starts from it."""
+
+    clicked: ClickedPart
+    part_index: int | None
+    """The part under the grasp point (simulation ground truth), or None."""
+    T_world_grasp: np.ndarray
+    """(4, 4) the grasp frame at the grasp point, the tool's z along the approach (into the part's front)."""
+
+    def iou(self, truth: np.ndarray) -> float:
+        """The clicked mask's intersection over union with a mask (H, W) bool (the simulator's, of a part)."""
+        return float((self.clicked.mask & truth).sum() / max((self.clicked.mask | truth).sum(), 1))
 
 
-class ScoredWorld(World):
-    """The world, remembering the largest joint position each part reached (ground truth for scoring)."""
+class ScoringRobot(RobotDecorator):
+    """The world as the controller drives it, remembering after every step the largest opening each part reached
+    (ground truth for scoring). ``robot``: the world wrapped by others (the app's streaming), default the world."""
 
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.max_joint_positions = self.part_joint_positions()
+    def __init__(self, world: World, robot: RobotInterface | None = None) -> None:
+        super().__init__(robot if robot is not None else world)
+        self.world = world
+        self.max_joint_positions = world.part_joint_positions()
 
     def step(self) -> None:
         super().step()
-        self.max_joint_positions = np.maximum(self.max_joint_positions, self.part_joint_positions())
-
-    def reset_scores(self) -> None:
-        """Start scoring afresh (a new trial in the same world) from where the parts are now."""
-        self.max_joint_positions = self.part_joint_positions()
+        self.max_joint_positions = np.maximum(self.max_joint_positions, self.world.part_joint_positions())
 
 
-def score(world: ScoredWorld, index: int, seed: int, result: TrialResult) -> TrialOutcome:
-    """Compare a finished trial on part ``index`` with the world's ground truth."""
+class TrialRunner:
+    """The one path from a click to a scored, recorded trial -- the app's session and the headless trials alike:
+    click -> mask and prior (pipeline.perception.click.interpret_click, the ``segmenter`` by name) -> grasp frame ->
+    controller -> score against the world's ground truth, and with ``runs_dir`` record it as an episode.
+
+    ``robot`` is what the controller drives (default the world; the app passes the world wrapped so that every
+    step streams and paces); ``observer(record)`` gets every estimate update."""
+
+    def __init__(self, world: World, *, robot: RobotInterface | None = None, runs_dir: Path | None = None,
+                 observer: Callable[[StepRecord], None] | None = None, click: ClickConfig | None = None,
+                 segmenter: str = "geometric") -> None:  # fmt: skip
+        self.world, self.robot = world, (robot if robot is not None else world)
+        self.runs_dir, self.observer, self.segmenter = runs_dir, observer, segmenter
+        self.click = click if click is not None else ClickConfig()
+
+    def accept(self, frame, click_uv: tuple[float, float], rng: np.random.Generator) -> ClickAccepted:
+        """Interpret a click at ``click_uv`` [px] in ``frame`` (SegmentationError with the reason if it selects no
+        part): its mask, prior, grasp point and grasp frame, and the part it selected."""
+        exclude = robot_mask(self.world, frame)
+        segmenter = trial_segmenter(self.segmenter, self.world, frame, exclude)
+        clicked = interpret_click(frame, click_uv, rng, self.click, exclude, segmenter=segmenter)
+        T_world_grasp = grasp_frame(clicked.grasp_world, approach_world=-clicked.normal_world)
+        return ClickAccepted(clicked, self.world.part_at(clicked.grasp_world), T_world_grasp)
+
+    def run(self, accepted: ClickAccepted, controller: ControllerConfig, seed: int, start: dict, *,
+            part_index: int | None, on_start: Callable[[OpeningController], None] | None = None,
+            ) -> tuple[TrialResult, TrialOutcome | None]:  # fmt: skip
+        """Run the controller from ``accepted`` and score it on part ``part_index`` (None: a part the world does not
+        know, not scored). ``start`` is what was asked (the episode's header); ``on_start(controller)`` is called
+        once the controller exists, before it moves (the app keeps it to stop it). An exception that ends the
+        trial closes its episode with the crash and is raised on."""
+        world, scoring = self.world, ScoringRobot(self.world, self.robot)
+
+        def make(robot: RobotInterface, recorder) -> OpeningController:
+            controller_ = OpeningController(robot, world.kinematics, accepted.T_world_grasp, accepted.clicked.prior,
+                                            config=controller, observer=self.observer, recorder=recorder)  # fmt: skip
+            if on_start is not None:
+                on_start(controller_)
+            return controller_
+
+        if self.runs_dir is None:
+            result = make(scoring, None).run()
+            return result, None if part_index is None else score(scoring, part_index, seed, result)
+        label = f"{world.model.name}-{'x' if part_index is None else part_index}-seed{seed}"
+        with EpisodeWriter(new_episode_path(self.runs_dir, label), label=label, **start) as episode:
+            trial = make(RecordingRobot(scoring, episode.write), episode.write)
+            try:
+                result = trial.run()
+                outcome = None if part_index is None else score(scoring, part_index, seed, result)
+            except BaseException as err:
+                episode.write("end", success=False, reason=f"crash: {err!r}")
+                raise
+            end = {"t": result.duration, "success": False, "reason": result.reason,
+                   "joint_type": result.estimate.joint_type if result.estimate else None}  # fmt: skip
+            if outcome is not None:
+                end.update(success=outcome.success, opened=outcome.opened_fraction,
+                           axis_error_deg=outcome.axis_error_deg, true_joint_type=outcome.true_joint_type)  # fmt: skip
+            episode.write("end", **end)
+        return result, outcome
+
+
+def score(scoring: ScoringRobot, index: int, seed: int, result: TrialResult) -> TrialOutcome:
+    """Compare a finished trial on part ``index`` with the world's ground truth (``scoring``: the robot the
+    controller drove, which saw how far each part opened)."""
+    world = scoring.world
     part = world.model.parts[index]
-    fraction = float(world.max_joint_positions[index]) / part.limits[1]
+    fraction = float(scoring.max_joint_positions[index]) / part.limits[1]
     axis_error = float("nan")
     if result.estimate is not None:
         xi_true = part.twist_in(screw.inverse_transform(result.estimate.T_world_base) @ world.config.T_world_object)

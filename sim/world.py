@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline import screw
-from pipeline.motion import ArmKinematics, default_iiwa_urdf
+from pipeline.control.motion import ArmKinematics, default_iiwa_urdf
 from pipeline.robot_interface import RGBDFrame, RobotInterface
 from sim import articulated, objects
 from sim.faults import FaultConfig, FaultState
@@ -453,6 +453,13 @@ class World(RobotInterface):
         T_link_world = screw.inverse_transform(_matrix(self.part_links[index].get_entity_pose()))
         point_link = (T_link_world @ np.r_[np.asarray(point_world, dtype=np.float64), 1.0])[:3]
         return articulated.distance_to_triangles(point_link, self.model.parts[index].triangles_link)
+
+    def part_at(self, point_world: np.ndarray, tolerance: float = 0.02) -> int | None:
+        """The part whose surface is within ``tolerance`` [m] of a world point (3,), or None (simulation ground
+        truth: which part a click selected)."""
+        distances = [self.distance_to_part(i, point_world) for i in range(len(self.model.parts))]
+        index = int(np.argmin(distances))
+        return index if distances[index] <= tolerance else None
 
     def part_joint_positions(self) -> np.ndarray:
         """(n_parts,) [rad or m] true opening of the object's parts (0 closed; sim.articulated's coordinate)."""

@@ -14,9 +14,9 @@ from app.scene_view import axis_lines, image_click_to_pixel, nearest_point_on_ra
 from app.server import Args, run_headless
 from app.session import BusyError, SceneChoice, Session, SessionConfig
 from pipeline import screw
-from pipeline.click import ClickConfig
-from pipeline.controller import ControllerConfig, Failure, StepRecord, TrialState
-from pipeline.segment import SegmentationError
+from pipeline.control.controller import ControllerConfig, Failure, StepRecord, TrialState
+from pipeline.perception.click import ClickConfig
+from pipeline.perception.segment import SegmentationError
 
 
 # ---------------------------------------------------------------------------------------------------- geometry
@@ -207,7 +207,7 @@ def test_headless_arguments_are_checked(capsys, tmp_path):
 def test_a_damaged_weights_file_refuses_the_click_and_the_session_serves_on(tmp_path):
     """A trial is recorded; then the weights file is damaged: the network-prior click is refused naming the file,
     no episode is begun, the recorded one is untouched, and the session still loads scenes."""
-    from pipeline.episode import list_episodes, read_episode
+    from pipeline.recording.episode import list_episodes, read_episode
 
     runs = tmp_path / "runs"
     config = SessionConfig(real_time=False, runs_dir=runs)
@@ -233,7 +233,7 @@ def test_nan_depth_is_a_hole_not_a_crash():
     """NaN depth over door 3's handle and over the whole top half of the image: a click on that handle is refused
     with a reason, a click on door 2's handle still selects the part and builds a finite prior. NaN speckle over
     the whole image (10 % of the pixels) fragments the part: the click is refused with a reason, not a crash."""
-    from pipeline.click import interpret_click
+    from pipeline.perception.click import interpret_click
     from sim import objects
     from sim.segmentation import click_pixel, robot_mask
     from sim.trial import emulated_click

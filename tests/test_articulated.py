@@ -186,7 +186,7 @@ def test_a_lid_faces_up_and_its_trial_ends_by_name():
     model = objects.model(lid_box())
     lid = model.parts[0]
     np.testing.assert_allclose(lid.normal_O, [0, 0, 1.0], atol=1e-6)
-    outcome = run_trial(model, 0, 0, TrialConfig())
+    outcome = run_trial(model, 0, 0, config=TrialConfig())
     assert outcome.result.reason, outcome
     assert outcome.result.max_force < 60.0
     if outcome.result.estimate is not None:  # it got hold of the lid: the estimate is the hinge
@@ -236,9 +236,9 @@ def test_sapien_pose_of_a_half_turn_about_a_diagonal_axis():
 
 
 def test_the_arm_is_read_with_the_same_urdf_reader(tmp_path):
-    """pipeline.motion reads the arm with yourdfpy: a joint without <axis> turns about x (the URDF default) and a
-    continuous joint has no limits; the kinematics agree with a hand-composed chain."""
-    from pipeline.motion import ArmKinematics
+    """pipeline.control.motion reads the arm with yourdfpy: a joint without <axis> turns about x (the URDF default)
+    and a continuous joint has no limits; the kinematics agree with a hand-composed chain."""
+    from pipeline.control.motion import ArmKinematics
 
     arm = """<robot name="arm"><link name="base"/><link name="l1"/><link name="l2"/>
       <joint name="j1" type="continuous"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/></joint>
@@ -288,7 +288,7 @@ def test_the_clicks_span_a_named_handle_and_the_stance_reaches_both_ends(cupboar
     """The emulated operator clicks anywhere along a handle; the stance search checks the reach from its ends (a
     wide drawer's handle end sits 10 cm nearer the edge of the arm's workspace than its middle: bench.open_external
     found drawers stopping at 65-86 % from stances checked only at the handle's middle)."""
-    from pipeline.motion import ArmKinematics
+    from pipeline.control.motion import ArmKinematics
     from sim.placement import PRISMATIC_SLACK, reachable_fraction, reachable_placement
     from sim.trial import TOOL_OFFSET
 
@@ -343,18 +343,18 @@ def test_a_long_bar_standing_far_out_of_its_door_is_segmented_with_its_door(tmp_
     looks again in a wider ring (it refused the MuJoCo kitchen's slide cabinet: "no flat part front"). Not yet: a
     click within ~7 cm of the floor on the bar's lower end, where the floor fills most of either ring (the floor is
     taken for the front, and the region refused as background)."""
-    from pipeline.motion import ArmKinematics
-    from pipeline.segment import segment
+    from pipeline.control.motion import ArmKinematics
+    from pipeline.perception.segment import segment
     from sim.placement import reachable_placement
     from sim.segmentation import click_pixel, part_mask, robot_mask
     from sim.trial import TOOL_OFFSET
-    from sim.world import World, WorldConfig
+    from sim.world import World
 
     path = tmp_path / "slider.urdf"
     path.write_text(SLIDER)
     model = load_urdf(path)
     stance = reachable_placement(model, 0, ArmKinematics(tool_offset=TOOL_OFFSET))
-    world = World(model, WorldConfig(T_world_object=stance.T_world_object, pedestal=stance.pedestal))
+    world = World(model, stance.world_config())
     frame = world.read_camera()
     truth = part_mask(world, frame, 0)
     points, along, (lo, hi) = model.parts[0].click_span_O()

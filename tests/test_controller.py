@@ -9,8 +9,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.controller import ControllerConfig, Failure, TrialState
-from pipeline.prior import AffordancePrior, heuristic_prior, surface_normal
+from pipeline.control.controller import ControllerConfig, Failure, TrialState
+from pipeline.perception.prior import AffordancePrior, heuristic_prior, surface_normal
 from sim import objects
 from sim.trial import TrialConfig, run_trial
 

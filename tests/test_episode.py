@@ -1,4 +1,4 @@
-"""Episodes (pipeline.episode): recorded as trials run, lost by no crash, replayed to the same estimates."""
+"""Episodes (pipeline.recording.episode): recorded as trials run, lost by no crash, replayed to the same estimates."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from pipeline import screw
-from pipeline.episode import (
+from pipeline.estimation.estimator import ArticulationEstimator
+from pipeline.recording.episode import (
     EpisodeWriter,
     EstimatorJournal,
     list_episodes,
@@ -22,7 +23,6 @@ from pipeline.episode import (
     read_episode,
     replay,
 )
-from pipeline.estimator import ArticulationEstimator
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -98,7 +98,7 @@ def test_a_recorded_trial_replays_to_the_same_estimates(tmp_path):
     from sim import objects
     from sim.trial import TrialConfig, run_trial
 
-    outcome = run_trial(objects.ambiguous_cabinet(), 2, 0, TrialConfig(runs_dir=tmp_path))
+    outcome = run_trial(objects.ambiguous_cabinet(), 2, 0, config=TrialConfig(runs_dir=tmp_path))
     (info,) = list_episodes(tmp_path)
     assert info.outcome == ("succeeded" if outcome.success else "failed") and outcome.success
     ep = read_episode(info.path)
@@ -118,7 +118,7 @@ def test_killing_the_process_mid_trial_loses_at_most_the_last_event(tmp_path):
     replays to the estimates the controller had made."""
     code = (
         "from pathlib import Path; from sim import objects; from sim.trial import TrialConfig, run_trial; "
-        f"run_trial(objects.ambiguous_cabinet(), 0, 1, TrialConfig(runs_dir=Path({str(tmp_path)!r})))"
+        f"run_trial(objects.ambiguous_cabinet(), 0, 1, config=TrialConfig(runs_dir=Path({str(tmp_path)!r})))"
     )
     process = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)  # fmt: skip

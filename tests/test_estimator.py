@@ -5,7 +5,7 @@ import pytest
 
 from bench import synthetic
 from pipeline import screw
-from pipeline.estimator import ArticulationEstimator
+from pipeline.estimation.estimator import ArticulationEstimator
 
 JOINTS = {j.name: j for j in synthetic.cabinet_joints()}
 
@@ -216,7 +216,7 @@ def test_bad_constructor_arguments():
 def test_closed_form_f_critical_matches_scipy():
     from scipy.stats import f
 
-    from pipeline.estimator import _f_critical
+    from pipeline.estimation.estimator import _f_critical
 
     for dof in (1, 3, 10, 100, 5000):
         for alpha in (0.05, 0.01, 1e-4):

@@ -4,7 +4,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from pipeline import factors, screw
+from pipeline import screw
+from pipeline.estimation import factors
 
 RNG = np.random.default_rng(0)
 

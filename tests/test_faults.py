@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.controller import ControllerConfig, Failure, TrialState
+from pipeline.control.controller import ControllerConfig, Failure, TrialState
 from sim.faults import FaultConfig
 
 
@@ -14,7 +14,7 @@ def _cabinet_trial(door: int, seed: int, faults: FaultConfig, runs_dir=None):
     from sim import objects
     from sim.trial import TrialConfig, run_trial
 
-    return run_trial(objects.ambiguous_cabinet(), door, seed, TrialConfig(faults=faults, runs_dir=runs_dir))
+    return run_trial(objects.ambiguous_cabinet(), door, seed, config=TrialConfig(faults=faults, runs_dir=runs_dir))
 
 
 def test_fault_and_controller_settings_refuse_nonsense():
@@ -42,7 +42,7 @@ def test_a_slipping_grip_is_regrasped_and_the_part_still_opens(door, tmp_path):
     """A grip that gives way above 12 N (the pull regulates up to 20 N): the hinged door slips at its stop, the
     sliding door on its first, blocked pull. Each slip is detected, the slid measurements are dropped from the
     estimate (the episode records the rollback), the hand takes hold again and the part opens, the axis right."""
-    from pipeline.episode import list_episodes, read_episode, replay
+    from pipeline.recording.episode import list_episodes, read_episode, replay
 
     outcome = _cabinet_trial(door, 0, FaultConfig(grasp_hold_force=12.0), tmp_path)
     r = outcome.result

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.factors import AFFORDANCE_THETA
-from pipeline.flow import (
+from pipeline.estimation.factors import AFFORDANCE_THETA
+from pipeline.perception.flow import (
     FlowNet,
     FlowNetConfig,
     FlowPredictor,
@@ -140,9 +140,10 @@ def test_the_scene_cut_draws_half_its_points_on_the_part():
 
 
 def test_the_trainer_keeps_the_step_with_the_lowest_validation_nll(tmp_path):
-    """pipeline.flow_train on a tiny rendered-like dataset: the weights it writes are those of the evaluation with
-    the lowest validation NLL, their metadata says which step, and the curves are written where asked."""
-    from pipeline import flow_train
+    """pipeline.perception.flow_train on a tiny rendered-like dataset: the weights it writes are those of the
+    evaluation with the lowest validation NLL, their metadata says which step, and the curves are written where
+    asked."""
+    from pipeline.perception import flow_train
 
     rng = np.random.default_rng(1)
     data = tmp_path / "data"
@@ -205,9 +206,9 @@ def test_the_network_learns_a_hinge_from_points():
 
 @pytest.mark.slow
 def test_the_committed_weights_predict_the_flow_of_objects_they_never_saw():
-    """The weights in pipeline/weights/flow.pt (trained by pipeline.flow_train) on fresh instances of a seen family
-    and on a family held out of training: the predicted flow points along the true flow."""
-    from pipeline.flow import WEIGHTS
+    """The weights in pipeline/perception/weights/flow.pt (trained by pipeline.perception.flow_train) on fresh
+    instances of a seen family and on a family held out of training: the predicted flow points along the true flow."""
+    from pipeline.perception.flow import WEIGHTS
     from sim import objects
     from sim.flow_data import FlowDataConfig, render_views
 
@@ -236,7 +237,7 @@ def test_the_committed_weights_predict_the_flow_of_objects_they_never_saw():
 
 @pytest.mark.slow
 def test_a_click_can_take_its_prior_from_the_network():
-    from pipeline.click import ClickConfig, interpret_click
+    from pipeline.perception.click import ClickConfig, interpret_click
     from pipeline.robot_interface import backproject
     from sim.segmentation import click_pixel, robot_mask
     from sim.trial import emulated_click
@@ -270,7 +271,7 @@ def test_a_click_can_take_its_prior_from_the_network():
 def test_mirroring_a_hinged_door_gives_the_flow_of_the_mirrored_hinge():
     """augment(mirror=1): a door hinged at x = -0.3 about +z becomes one hinged at x = +0.3 about -z -- its flow is
     that joint's flow, not just reflected arrows -- and every sample is mirrored."""
-    from pipeline.flow_train import augment
+    from pipeline.perception.flow_train import augment
 
     rng = np.random.default_rng(0)
     door = np.column_stack([rng.uniform(-0.3, 0.3, 200), np.zeros(200), rng.uniform(0, 0.8, 200)])

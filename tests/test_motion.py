@@ -5,7 +5,7 @@ import pytest
 
 from bench import synthetic
 from pipeline import screw
-from pipeline.motion import (
+from pipeline.control.motion import (
     ArmKinematics,
     DifferentialIK,
     IKConfig,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pipeline.segment import GeometricSegmenter, SegmentationError, segment
+from pipeline.perception.segment import GeometricSegmenter, SegmentationError, segment
 
 K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
 

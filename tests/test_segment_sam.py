@@ -58,7 +58,7 @@ def tiny_sam():
 
 
 def test_sam_backend_returns_an_image_sized_mask_or_a_clear_refusal(tiny_sam):
-    from pipeline.segment import SamSegmenter, SegmentationError
+    from pipeline.perception.segment import SamSegmenter, SegmentationError
 
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
@@ -77,7 +77,7 @@ def test_sam_backend_returns_an_image_sized_mask_or_a_clear_refusal(tiny_sam):
 
 
 def test_sam_backend_names_a_missing_or_broken_checkpoint(tmp_path):
-    from pipeline.segment import SamSegmenter
+    from pipeline.perception.segment import SamSegmenter
 
     with pytest.raises(FileNotFoundError, match="missing.pth"):
         SamSegmenter(checkpoint=tmp_path / "missing.pth")

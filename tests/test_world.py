@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pipeline import screw
-from pipeline.motion import DifferentialIK, grasp_frame
+from pipeline.control.motion import DifferentialIK, grasp_frame
 from pipeline.robot_interface import backproject
 
 sapien = pytest.importorskip("sapien")

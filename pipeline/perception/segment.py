@@ -5,8 +5,9 @@ operator's click: the door or drawer front and the handle on it. Backends:
 
 - :class:`GeometricSegmenter` (the default; no learned weights): the part's front is the plane around the click
   (fitted by the surface each pixel covers, so that a front seen at a grazing angle still outweighs a face seen
-  square-on beside it; in a wider ring where a long bar standing far out of its door fills the narrow one). Its pixels are the ones on that plane, facing the same way, in the component that holds
-  most of the click's neighbourhood, bounded by depth and colour edges; the gaps around a door (a few millimetres:
+  square-on beside it; in a wider ring where a long bar standing far out of its door fills the narrow one). Its
+  pixels are the ones on that plane, facing the same way, in the component that holds most of the click's
+  neighbourhood, bounded by depth and colour edges; the gaps around a door (a few millimetres:
   two or three pixels at a metre) are such edges, a one-pixel morphological opening cuts whatever thin bridge is
   left across them, and a gap the image shows only in stretches (seen at a grazing angle it projects to less than
   a pixel) is continued straight across the region. The handles are what stands out of the plane, toward the
@@ -24,6 +25,7 @@ Frames: pixel (u, v) = (column, row); camera points in the OpenCV optical frame 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -97,9 +99,33 @@ class SegmentConfig:
 
 
 class Segmenter(Protocol):
+    """A click segmenter: (H, W) bool mask of the part under the click, or SegmentationError with the reason."""
+
     def __call__(
         self, rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, click_uv: tuple[float, float]
     ) -> np.ndarray: ...
+
+
+def _geometric(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None) -> Segmenter:
+    return GeometricSegmenter(config, exclude)
+
+
+def _sam(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None) -> Segmenter:
+    return SamSegmenter(checkpoint, config=config)  # SAM sees the robot as it sees everything: no exclude
+
+
+SEGMENTERS: dict[str, Callable[..., Segmenter]] = {  # adding a segmenter is adding a line here
+    "geometric": _geometric,
+    "sam": _sam,
+}
+"""Click segmenters by name; each factory takes (config, exclude, checkpoint) as keywords and uses what it needs."""
+
+
+def make_segmenter(name: str, **options) -> Segmenter:
+    """The segmenter ``name`` (:data:`SEGMENTERS`) built with ``options`` (config, exclude, checkpoint)."""
+    if name not in SEGMENTERS:
+        raise ValueError(f"unknown segmenter {name!r}; known: {sorted(SEGMENTERS)}")
+    return SEGMENTERS[name](**options)
 
 
 def segment(

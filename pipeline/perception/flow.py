@@ -23,8 +23,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from pipeline.factors import AFFORDANCE_THETA
-from pipeline.prior import plane_normal
+from pipeline.estimation.factors import AFFORDANCE_THETA
+from pipeline.perception.prior import plane_normal
 
 
 @dataclass(frozen=True)
@@ -198,7 +198,7 @@ def load_weights(path: Path) -> TrainedWeights:
     """Read a weights file; a missing, corrupted or mismatched file raises ValueError naming it and what is wrong."""
     path = Path(path)
     if not path.exists():
-        raise ValueError(f"flow network weights not found: {path} (train them: see pipeline/flow_train.py)")
+        raise ValueError(f"flow network weights not found: {path} (train them: see pipeline/perception/flow_train.py)")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 -- torch raises many kinds on a damaged file
@@ -228,8 +228,8 @@ PROUD_HEIGHT = 0.015
 
 def proud_of_plane(points: np.ndarray, height: float = PROUD_HEIGHT) -> np.ndarray:
     """(M,) bool: the points (M, 3) [m], M >= 3, that lie more than ``height`` [m] from the plane of the bulk of them
-    (pipeline.prior.plane_normal, offset to the median point): a handle or knob on a panel. One-sided, toward the
-    viewer, the click's handle finder (pipeline.click) does the same."""
+    (pipeline.perception.prior.plane_normal, offset to the median point): a handle or knob on a panel. One-sided,
+    toward the viewer, the click's handle finder (pipeline.perception.click) does the same."""
     d = points @ plane_normal(points)
     return np.abs(d - np.median(d)) > height
 

@@ -1,8 +1,9 @@
-"""Train the articulation-flow network (pipeline.flow) on the rendered dataset (sim.flow_data), reproducibly from a
-seed, on the CPU (or a GPU when there is one). The weights committed in pipeline/weights/flow.pt came from:
+"""Train the articulation-flow network (pipeline.perception.flow) on the rendered dataset (sim.flow_data), reproducibly
+from a seed, on the CPU (or a GPU when there is one). The weights committed in pipeline/perception/weights/flow.pt came
+from:
 
     .venv/bin/python -m sim.flow_data --out data/flow
-    .venv/bin/python -m pipeline.flow_train --data data/flow
+    .venv/bin/python -m pipeline.perception.flow_train --data data/flow
 
 and carry the exact command, the data's config and the final metrics inside (``FlowPredictor(...).meta``).
 Writes the weights, the loss curves (bench/results/flow_training.png) and their numbers (flow_training.json).
@@ -24,7 +25,7 @@ import torch
 import tyro
 from tqdm import tqdm
 
-from pipeline.flow import WEIGHTS, FlowNet, FlowNetConfig, flow_cosine, gaussian_nll, save_weights
+from pipeline.perception.flow import WEIGHTS, FlowNet, FlowNetConfig, flow_cosine, gaussian_nll, save_weights
 
 RESULTS = Path(__file__).resolve().parent.parent / "bench" / "results"
 
@@ -172,7 +173,7 @@ def _save(args: Args, model: FlowNet, history: dict, best: int, improved: bool, 
     (a run cut short still leaves its best state). ``best`` indexes the history."""
     config_file = args.data / "config.txt"
     meta = {
-        "command": "python -m pipeline.flow_train " + " ".join(sys.argv[1:]),
+        "command": "python -m pipeline.perception.flow_train " + " ".join(sys.argv[1:]),
         "data_config": config_file.read_text() if config_file.exists() else "?",
         "train_args": {k: str(v) for k, v in asdict(args).items()},
         "steps": history["step"][best],
@@ -207,8 +208,10 @@ def _save(args: Args, model: FlowNet, history: dict, best: int, improved: bool, 
     ax2.set_ylabel("flow cosine similarity")
     ax2.set_ylim(-0.1, 1.0)
     ax2.legend()
-    fig.suptitle(f"flow network training ({history['step'][-1]} steps, {seconds / 60:.0f} min; "
-                 f"kept step {history['step'][best]})")
+    fig.suptitle(
+        f"flow network training ({history['step'][-1]} steps, {seconds / 60:.0f} min; "
+        f"kept step {history['step'][best]})"
+    )
     fig.tight_layout()
     fig.savefig(args.results / "flow_training.png", dpi=90)
     plt.close(fig)

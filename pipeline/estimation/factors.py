@@ -30,6 +30,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import P, V, W
 
+from pipeline import screw
+
 AFFORDANCE_THETA = 0.05
 """The articulation step of the flow labels (DESIGN.md): f = exp(hat(xi) 0.05) p - p with unit xi."""
 
@@ -47,7 +49,7 @@ real joints seen in an axis-aligned frame (a drawer along -x, a hinge along -z).
 class ScrewModel(abc.ABC):
     """A joint-type hypothesis: the variables that parametrise ``xi`` and the map from them to ``xi``."""
 
-    joint_type: str
+    joint_type: screw.JointType
     keys: tuple[int, ...]
 
     @abc.abstractmethod

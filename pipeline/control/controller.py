@@ -2,19 +2,36 @@
 approach the clicked grasp point, grasp, pull along the current estimate, learn from force and kinematics online,
 open to the limit, close again.
 
-States::
+States (:data:`pipeline.control.states.TRANSITIONS`; the controller refuses a change of state not listed)::
 
-    APPROACH -> GRASP -> PULL --(held at the force threshold without moving)--> one-sided force factor,
-                          |       back to the grasp pose, re-solve, pull along the new estimate (bounded tries)
-                          +--(moving)--> a kinematic measurement every 2 mm / 0.5 deg, re-solve, follow it
-                          +--(the arm can follow a revolute part no further)--> REGRASP: let go, take hold
-                          |       of the handle again turned about the axis, pull on (bounded re-grasps)
-                          +--(configured range reached, or no progress at the threshold: the joint limit)
-                          v
-                        [HOLD open until request_close(), when configured]
-                        CLOSE (re-grasping the same way) -> RELEASE -> SUCCEEDED
-    any state --> FAILED(reason): no motion after the allowed force factors, IK infeasible, force limit, timeout,
-                  or the operator's request_stop() (the arm halts and holds where it is, still grasping)
+    APPROACH -> GRASP: at the grasp pose
+    GRASP    -> PULL: the fingers hold the handle
+    PULL     -> REGRASP: the arm can follow a revolute part no further, or the fingers slipped
+    REGRASP  -> PULL: holding the handle again, turned about the axis
+    PULL     -> HOLD: opened, when configured to hold open
+    HOLD     -> PULL: request_close()
+    PULL     -> CLOSE: opened: the range, the joint's stop or the workspace edge
+    CLOSE    -> REGRASP: as while pulling
+    REGRASP  -> CLOSE: as while pulling
+    PULL     -> RELEASE: opened, when not configured to close
+    CLOSE    -> RELEASE: closed
+    RELEASE  -> SUCCEEDED: the fingers open and the hand backs away
+    APPROACH -> FAILED: a Failure
+    GRASP    -> FAILED: a Failure
+    PULL     -> FAILED: a Failure
+    REGRASP  -> FAILED: a Failure
+    HOLD     -> FAILED: a Failure
+    CLOSE    -> FAILED: a Failure
+    RELEASE  -> FAILED: a Failure
+
+PULL and CLOSE are admittance motions (:meth:`OpeningController._admittance`) that end on an event
+(:mod:`pipeline.control.events`) as an :class:`~pipeline.control.states.Outcome`: opening, a blocked pull before
+the part moved becomes a one-sided force factor, the hand returns to the grasp pose and pulls along the re-solved
+estimate (bounded tries); once moving, a kinematic measurement every 2 mm / 0.5 deg re-solves the estimate the pull
+follows; a slip or, on a revolute part, the workspace edge leads to REGRASP; the configured range, the joint's stop
+(no progress at the threshold) or the workspace edge ends the opening. Any state may end in FAILED with a
+:class:`~pipeline.control.states.Failure`: no motion after the allowed force factors, IK infeasible, force limit,
+timeout, lost sensors, or the operator's request_stop() (the arm halts and holds where it is, still grasping).
 
 Motion is an admittance controller around the estimate. The commanded hand pose moves at the opening speed along
 the estimated screw at the hand (feed-forward), and yields to the measured wrist wrench everywhere else: a force
@@ -40,16 +57,21 @@ from __future__ import annotations
 import enum
 import math
 import time
-from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from pipeline import screw
-from pipeline.episode import EstimatorJournal, Sink
-from pipeline.estimator import ArticulationEstimate, EstimatorConfig
-from pipeline.motion import (
+from pipeline.control.admittance import admittance_command
+from pipeline.control.events import (
+    BlockedDetector,
+    Sample,
+    SlipDetector,
+    StallDetector,
+    WorkspaceEdgeDetector,
+)
+from pipeline.control.motion import (
     ArmKinematics,
     DifferentialIK,
     IKConfig,
@@ -59,35 +81,13 @@ from pipeline.motion import (
     pose_error,
     pre_grasp_pose,
 )
-from pipeline.prior import AffordancePrior
+from pipeline.control.states import Failure, Outcome, TrialState, allowed
+from pipeline.estimation.estimator import ArticulationEstimate, EstimatorConfig
+from pipeline.estimation.journal import EstimatorJournal, Sink
+from pipeline.perception.prior import AffordancePrior
 from pipeline.robot_interface import RobotInterface
 
-
-class TrialState(enum.Enum):
-    APPROACH = "approach"
-    GRASP = "grasp"
-    PULL = "pull"
-    REGRASP = "regrasp"
-    HOLD = "hold"
-    CLOSE = "close"
-    RELEASE = "release"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-
-
-class Failure(enum.Enum):
-    """Named ways a trial fails."""
-
-    GRASP_FAILED = "grasp failed: no handle between the fingers at the grasp point"
-    REGRASP_FAILED = "re-grasp failed: the handle was not where the estimate put it"
-    NO_MOTION = "no motion after the allowed force factors"
-    IK_INFEASIBLE = "IK infeasible"
-    FORCE_LIMIT = "the wrist force reached the trip level below the configured maximum"
-    TIMEOUT = "timeout"
-    STOPPED = "stopped by the operator: the arm holds where it stopped"
-    SLIPPED = "the grasp kept slipping: the part needs more force than the grip holds"
-    SENSOR_LOST = "the joint readings stopped arriving"
-    CLICK_REFUSED = "the click selected no part (the segmenter's reason follows)"
+__all__ = ["ControllerConfig", "Failure", "OpeningController", "Outcome", "StepRecord", "TrialResult", "TrialState"]
 
 
 @dataclass(frozen=True)
@@ -231,7 +231,7 @@ class StepRecord:
     """(6,) xi = (v, omega) in the grasp frame B."""
     twist_std: np.ndarray
     """(6,) one-sigma std of xi's components (3 sigma is the bound the app draws)."""
-    joint_type: str
+    joint_type: screw.JointType
     axis_direction_world: np.ndarray
     """(3,) rotation axis or sliding direction."""
     axis_point_world: np.ndarray
@@ -276,29 +276,29 @@ class TrialResult:
     """Joint readings that did not arrive (NaN) and were skipped."""
 
 
-class _TrialTimeoutError(Exception):
-    pass
+class _TrialEndedError(Exception):
+    """Ends the trial from wherever it is (a motion's step callback, a sensor read): the one way stop, timeout, the
+    force trip and lost sensors travel to :meth:`OpeningController._run`."""
+
+    def __init__(self, failure: Failure) -> None:
+        super().__init__(failure.value)
+        self.failure = failure
 
 
-class _ForceLimitError(Exception):
-    pass
-
-
-class _StoppedError(Exception):
-    pass
-
-
-class _SensorLostError(Exception):
-    pass
+class SlipRecovery(enum.Enum):
+    RESUMED = "resumed"
+    """Holding the handle again where the part was before the slip."""
+    STOPPED = "stopped"
+    """Slipped again where the last slip left the part: it goes no further."""
 
 
 class OpeningController:
     """Runs one trial on ``robot``. ``T_world_grasp`` (4, 4) is the grasp frame at the clicked handle (tool z along
     the approach); ``prior`` the vision's affordance prediction, or None for kinematics and force alone.
     ``observer(record)`` is called after every estimate update. ``recorder(event, **fields)`` (an episode's
-    :meth:`pipeline.episode.EpisodeWriter.write`) gets every estimator input and solve, the state changes and the
-    result as they happen; hand it a :class:`pipeline.episode.RecordingRobot` as ``robot`` to record the robot's
-    measurements and commands too."""
+    :meth:`pipeline.recording.episode.EpisodeWriter.write`) gets every estimator input and solve, the state changes and
+    the result as they happen; hand it a :class:`pipeline.recording.episode.RecordingRobot` as ``robot`` to record the
+    robot's measurements and commands too."""
 
     def __init__(
         self,
@@ -306,6 +306,7 @@ class OpeningController:
         kinematics: ArmKinematics,
         T_world_grasp: np.ndarray,
         prior: AffordancePrior | None,
+        *,
         config: ControllerConfig | None = None,
         observer: Callable[[StepRecord], None] | None = None,
         recorder: Sink | None = None,
@@ -351,6 +352,9 @@ class OpeningController:
     @state.setter
     def state(self, value: TrialState) -> None:
         if value != self._state:
+            if self._state is not None and not allowed(self._state, value):
+                raise RuntimeError(f"the controller went {self._state.name} -> {value.name}, which is not in "
+                                   "pipeline.control.states.TRANSITIONS: a bug in the controller")  # fmt: skip
             self._record("state", t=self._now, state=value)
         self._state = value
 
@@ -372,9 +376,19 @@ class OpeningController:
     def run(self) -> TrialResult:
         """Run the trial to its end (SUCCEEDED or FAILED) and return what happened."""
         result = self._run()
-        self._record("result", t=self._now, state=result.state, reason=result.reason, failure=result.failure,
-                     force_factors=result.force_factors, max_force=result.max_force, duration=result.duration,
-                     time_to_open=result.time_to_open, opened_theta=result.opened_theta, regrasps=result.regrasps)
+        self._record(
+            "result",
+            t=self._now,
+            state=result.state,
+            reason=result.reason,
+            failure=result.failure,
+            force_factors=result.force_factors,
+            max_force=result.max_force,
+            duration=result.duration,
+            time_to_open=result.time_to_open,
+            opened_theta=result.opened_theta,
+            regrasps=result.regrasps,
+        )
         return result
 
     def _run(self) -> TrialResult:
@@ -400,7 +414,7 @@ class OpeningController:
             self.state = TrialState.PULL
             t_grasped = self._now
             estimate = self._solve(0.0)
-            outcome, q_cmd, estimate = self._open(q_cmd, T_world_base, estimate)
+            outcome, q_cmd, estimate = self._follow(q_cmd, T_world_base, estimate, closing=False)
             time_to_open = self._now - t_grasped
             opened_theta = self._theta_along(estimate, self._T_world_first())
             if isinstance(outcome, Failure):
@@ -411,71 +425,55 @@ class OpeningController:
             if c.close_after_opening or self._close_requested:
                 self.state = TrialState.CLOSE
                 self._regrasps = 0
-                while True:
-                    closed, q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing=True)
-                    if closed == "slip":
-                        recovered, q_cmd, estimate = self._recover_slip(q_cmd, T_world_base)
-                        if isinstance(recovered, Failure):
-                            self._relax()
-                            return self._finish(recovered, estimate, time_to_open, opened_theta)
-                        if recovered == "stopped":  # slipped twice at one place: it closes no further
-                            break
-                        continue
-                    if closed != "workspace":
-                        break
-                    regrasped, q_cmd = self._regrasp(q_cmd, estimate, closing=True)
-                    if isinstance(regrasped, Failure):
-                        self._relax()
-                        return self._finish(regrasped, estimate, time_to_open, opened_theta)
-                    if not regrasped:
-                        break
+                closed, q_cmd, estimate = self._follow(q_cmd, T_world_base, estimate, closing=True)
+                if closed in (Failure.SLIPPED, Failure.REGRASP_FAILED):
+                    self._relax()
+                    return self._finish(closed, estimate, time_to_open, opened_theta)
             self.state = TrialState.RELEASE
             self.robot.open_gripper()
-            outcome += self._retreat(q_cmd)
+            reason = outcome.value + self._retreat(q_cmd)
             self.state = TrialState.SUCCEEDED
             return TrialResult(
-                TrialState.SUCCEEDED, outcome, None, estimate, self.log, self._force_factors, self._max_force,
+                TrialState.SUCCEEDED, reason, None, estimate, self.log, self._force_factors, self._max_force,
                 self._now, time_to_open, opened_theta, self._regrasps_total, self._slips, self._dropped,
             )  # fmt: skip
-        except MotionError as err:
-            self._relax()
-            return self._finish(Failure.IK_INFEASIBLE, estimate, time_to_open, opened_theta, detail=str(err))
-        except _ForceLimitError:
-            self._relax()
-            return self._finish(Failure.FORCE_LIMIT, estimate, time_to_open, opened_theta)
-        except _TrialTimeoutError:
-            self._relax()
-            return self._finish(Failure.TIMEOUT, estimate, time_to_open, opened_theta)
-        except _SensorLostError:
-            self._relax()
-            return self._finish(Failure.SENSOR_LOST, estimate, time_to_open, opened_theta)
-        except _StoppedError:
-            q = self._latest_joints()
-            if q is not None:
-                self.robot.command_joints(q)  # halt here; the grasp (if any) holds
-            self.robot.step()
-            return self._finish(Failure.STOPPED, estimate, time_to_open, opened_theta)
+        except (MotionError, _TrialEndedError) as err:
+            failure = err.failure if isinstance(err, _TrialEndedError) else Failure.IK_INFEASIBLE
+            if failure is Failure.STOPPED:  # halt here; the grasp (if any) holds
+                q = self._latest_joints()
+                if q is not None:
+                    self.robot.command_joints(q)
+                self.robot.step()
+            else:
+                self._relax()
+            detail = str(err) if isinstance(err, MotionError) else ""
+            return self._finish(failure, estimate, time_to_open, opened_theta, detail=detail)
 
-    def _open(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate):
-        """Pull; on a blocked pull add a force factor, return to the grasp pose and pull again.
-        Returns (a Failure or how opening ended, q_cmd, estimate)."""
+    def _follow(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate, closing: bool):
+        """Open (or close) the part to the end: admittance motions, a slip re-grasped, the workspace edge
+        re-grasped on a revolute part, and, opening, a blocked pull turned into a force factor and pulled again.
+        Returns (how it ended: an Outcome or a Failure, q_cmd, estimate). Closing, every outcome but a slip or the
+        workspace edge ends the motion (so does a hand on the estimated axis, which has nothing to follow back)."""
         c = self.config
         while True:
-            outcome, q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing=False)
-            if outcome == "slip":
+            outcome, q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing)
+            if outcome is Outcome.SLIP:
                 recovered, q_cmd, estimate = self._recover_slip(q_cmd, T_world_base)
                 if isinstance(recovered, Failure):
                     return recovered, q_cmd, estimate
-                if recovered == "stopped" and self._moved:  # slipped twice at one place after moving: the limit
-                    return "limit (slipped there twice)", q_cmd, estimate
+                if recovered is SlipRecovery.STOPPED and closing:  # slipped twice at one place: it closes no further
+                    return Outcome.CLOSED, q_cmd, estimate
+                if recovered is SlipRecovery.STOPPED and self._moved:  # ... opening, after moving: the limit
+                    return Outcome.LIMIT_SLIPPED, q_cmd, estimate
                 continue
-            if outcome == "workspace":
-                regrasped, q_cmd = self._regrasp(q_cmd, estimate, closing=False)
+            if outcome is Outcome.WORKSPACE:
+                regrasped, q_cmd = self._regrasp(q_cmd, estimate, closing=closing)
                 if isinstance(regrasped, Failure):
                     return regrasped, q_cmd, estimate
                 if regrasped:
                     continue
-            if outcome != "blocked":
+                return outcome, q_cmd, estimate
+            if outcome is not Outcome.BLOCKED:
                 return outcome, q_cmd, estimate
             if self._force_factors >= c.max_force_factors:
                 return Failure.NO_MOTION, q_cmd, estimate
@@ -486,9 +484,8 @@ class OpeningController:
 
     def _admittance(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate, closing: bool):
         """Move along the estimate (opening, or back toward theta = 0 when ``closing``) under admittance control
-        until something ends the motion. Returns (outcome, q_cmd, estimate); outcome is "blocked" (opening, held
-        at the threshold before the part moved), "range", "limit" (no progress at the threshold), "workspace",
-        "closed", "close requested" (opening ended by request_close), or a Failure."""
+        (:func:`pipeline.control.admittance.admittance_command`) until an event ends the motion. Returns (an Outcome
+        or Failure.NO_MOTION, q_cmd, estimate)."""
         c, dt = self.config, self.robot.dt
         sign = -1.0 if closing else 1.0
         speed = self._slip_speed * (c.closing_speed if closing else c.opening_speed)
@@ -496,16 +493,21 @@ class OpeningController:
         T_cmd = self.kin.T_world_ee(q_cmd)
         T_last_measured = self._T_world_first()
         moving = closing or self._moved
-        held_for, window_start, window_p = 0.0, self._now, T_last_measured[:3, 3].copy()
-        forces: list[np.ndarray] = []
-        speed_scale, pinned_for, pinned_force = 1.0, 0.0, 0.0
-        window_resistance: list[float] = []
-        recent: deque[tuple[float, float]] = deque()  # (robot time, |F|) over the last slip_window: the slip check
-        phase_start, dropped_for, probe_again_at = self._now, 0.0, 0.0
+        slip = SlipDetector(self._now, window=c.slip_window, min_force=c.slip_min_force, drop=c.slip_drop,
+                            holdoff=c.probe_holdoff)  # fmt: skip
+        blocked = BlockedDetector(threshold=self._force_threshold, fraction=c.blocked_fraction, time=c.blocked_time)
+        stall = StallDetector(self._now, T_last_measured[:3, 3], time=c.stall_time, distance=c.stall_distance,
+                              pull_force=self._pull_force)  # fmt: skip
+        edge = WorkspaceEdgeDetector(
+            self.kin.lower, self.kin.upper, margin=self.ik.config.limit_margin + 0.005,
+            min_speed_scale=c.min_speed_scale, pinned_time=c.pinned_time, threshold=self._force_threshold,
+            max_tracking_error=c.max_tracking_error,
+        )  # fmt: skip
+        speed_scale, dropped_for = 1.0, 0.0
         self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
             if self._close_requested and not closing:
-                return "close requested", q_cmd, estimate
+                return Outcome.CLOSE_REQUESTED, q_cmd, estimate
             wrench = self._read_wrench()
             force = wrench[:3]
             force_norm = float(np.linalg.norm(force))
@@ -518,24 +520,18 @@ class OpeningController:
                 T_now, dropped_for = self._last_pose, dropped_for + dt
                 self._dropped += 1
                 if dropped_for > c.max_dropped_time:
-                    raise _SensorLostError()
-            # a slip? The force fell from its peak to a fraction of it within slip_window (after the phase's own
-            # start-up transient); then a probe across the estimated motion tells a free hand from a held part
-            if self._now - phase_start > c.slip_window:
-                recent.append((self._now, force_norm))
-                while self._now - recent[0][0] > c.slip_window:
-                    recent.popleft()
-                peak_t, peak = max(recent, key=lambda tf: tf[1])
-                if (peak >= c.slip_min_force and all(f < c.slip_drop * peak for _, f in list(recent)[-3:])
-                        and self._now >= probe_again_at):  # fmt: skip
-                    free, q_cmd = self._probe(q_cmd, T_cmd, estimate)
-                    if free:
-                        self._slip_peak, self._slip_time = peak, peak_t
-                        return "slip", q_cmd, estimate
-                    recent, probe_again_at = deque(), self._now + c.probe_holdoff  # held: the pull's own force swings
-                    window_start, window_p = self._now, T_now[:3, 3].copy()
-                    continue
+                    raise _TrialEndedError(Failure.SENSOR_LOST)
             p_now = T_now[:3, 3]
+            # a slip? Then a probe across the estimated motion tells a free hand from a held part
+            event = slip.update(Sample(self._now, dt, force, p_now, moving))
+            if event is not None:
+                free, q_cmd = self._probe(q_cmd, T_cmd, estimate)
+                if free:
+                    self._slip_peak, self._slip_time = event.peak, event.t_peak
+                    return Outcome.SLIP, q_cmd, estimate
+                slip.held(self._now)
+                stall.restart(self._now, T_now[:3, 3])
+                continue
             T_first = T_now @ self._T_ee_first  # the first grasp frame, where the part has carried it
             p_first = T_first[:3, 3]
             # a kinematic measurement every measure_distance / measure_angle of motion, then re-solve
@@ -551,42 +547,29 @@ class OpeningController:
                 moving = self._moved = True
             # the estimated motion at the hand, per unit of theta, oriented to open (or close)
             xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
-            v_hand = xi_world[:3] + np.cross(xi_world[3:], p_now)
+            v_hand = screw.point_velocity(xi_world, p_now)
             v_norm = float(np.linalg.norm(v_hand))
             if v_norm < 1e-6:  # the hand sits on the estimated axis: nothing to follow
                 return Failure.NO_MOTION, q_cmd, estimate
-            direction = sign * v_hand / v_norm
-            theta_now = self._theta_along(estimate, T_first)
-            if not closing and theta_now >= self._range(estimate):
-                return "range", q_cmd, estimate
+            if not closing and self._theta_along(estimate, T_first) >= self._range(estimate):
+                return Outcome.RANGE, q_cmd, estimate
             if closing and np.linalg.norm(p_first - p_base) < c.closed_distance:
-                return "closed", q_cmd, estimate
-            # speed along the motion, regulated on the resistance; admittance across it and in rotation
-            resistance = -float(force @ direction)
-            across = force + resistance * direction
-            span = self._force_threshold - self._pull_force
-            s = speed_scale * speed * float(np.clip((self._force_threshold - resistance) / span, -1.0, 1.0))
-            v_cmd = s * direction + c.compliance * across
-            omega_cmd = s / v_norm * sign * xi_world[3:] + c.rot_compliance * wrench[3:]
-            # blocked (before motion) or at the limit (after): held near the threshold without progress
-            if resistance > c.blocked_fraction * self._force_threshold:
-                held_for += dt
-                forces.append(force)
-            else:
-                held_for, forces = 0.0, []
-            if not moving and held_for >= c.blocked_time:
-                self._blocked_force = np.mean(forces[-int(0.1 / dt) - 1 :], axis=0)
-                return "blocked", q_cmd, estimate
-            if self._now - window_start >= c.stall_time:
-                progressed = np.linalg.norm(p_now - window_p) >= c.stall_distance
-                if moving and not progressed:  # stall_time without getting anywhere
-                    if closing:
-                        return "closed", q_cmd, estimate
-                    # pulled against: the part's limit; without resistance: the arm cannot go on
-                    resisted = np.mean(window_resistance) >= self._pull_force
-                    return ("limit" if resisted else "workspace"), q_cmd, estimate
-                window_start, window_p, window_resistance = self._now, p_now.copy(), []
-            window_resistance.append(resistance)
+                return Outcome.CLOSED, q_cmd, estimate
+            command = admittance_command(
+                sign * v_hand / v_norm, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed,
+                threshold=self._force_threshold, pull_force=self._pull_force, compliance=c.compliance,
+                rot_compliance=c.rot_compliance,
+            )  # fmt: skip
+            sample = Sample(self._now, dt, force, p_now, moving, resistance=command.resistance)
+            if (event := blocked.update(sample)) is not None:
+                self._blocked_force = event.force
+                return Outcome.BLOCKED, q_cmd, estimate
+            if (event := stall.update(sample)) is not None:
+                if closing:
+                    return Outcome.CLOSED, q_cmd, estimate
+                # pulled against: the part's limit; without resistance: the arm cannot go on
+                return (Outcome.LIMIT if event.resisted else Outcome.WORKSPACE), q_cmd, estimate
+            v_cmd, omega_cmd = command.velocity, command.angular_velocity
             T_cmd[:3, 3] += v_cmd * dt
             T_cmd[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, omega_cmd], dt)[:3, :3] @ T_cmd[:3, :3]
             q_dot, _ = self.ik.step(q_cmd, T_cmd, np.concatenate([v_cmd, omega_cmd]))
@@ -594,28 +577,21 @@ class OpeningController:
             # near a wrist singularity a slow hand needs fast joints, which lag and shake the grasp: slow down
             joint_speed = float(np.abs(q_dot).max())
             speed_scale = min(1.0, c.max_joint_speed / max(joint_speed, 1e-9), speed_scale * 1.05)
-            if moving and speed_scale < c.min_speed_scale:  # crawling: a singularity, the edge of the workspace
-                return "workspace", q_cmd, estimate
-            # a joint pinned at its limit while force builds: the hand can no longer follow, it pulls against the stop
-            # (pinned alone is not enough: the redundant arm often carries on around it)
-            margin = self.ik.config.limit_margin + 0.005
-            pinned = np.any((q_cmd <= self.kin.lower + margin) | (q_cmd >= self.kin.upper - margin))
-            pinned_for = pinned_for + dt if pinned else 0.0
-            pinned_force = max(pinned_force, force_norm) if pinned else 0.0
-            if moving and pinned_for >= c.pinned_time and pinned_force > self._force_threshold:
-                return "workspace", q_cmd, estimate
-            if np.linalg.norm(self.kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]) > c.max_tracking_error:
-                return "workspace", q_cmd, estimate
+            tracking = float(np.linalg.norm(self.kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]))
+            sample = replace(sample, speed_scale=speed_scale, q_cmd=q_cmd, tracking_error=tracking)
+            if (event := edge.update(sample)) is not None:
+                self._record("workspace_edge", t=self._now, detail=event.detail)
+                return Outcome.WORKSPACE, q_cmd, estimate
             self.robot.command_joints(q_cmd, q_dot)
             self._step()
 
     def _recover_slip(self, q_cmd: np.ndarray, T_world_base: np.ndarray):
-        """The fingers came off the handle (:meth:`_admittance` returned "slip"). The kinematic measurements since
+        """The fingers came off the handle (:meth:`_admittance` returned Outcome.SLIP). The kinematic measurements since
         the force reached its pre-slip level are the hand sliding, not the part moving: the estimator is rebuilt
         without them. The part is where the last measurement before them put it; the hand takes hold of the
         handle there again, and from now on the pull stops advancing below the force the grip gave way at.
-        Returns (True; "stopped" when it slipped where the last slip left the part, which therefore goes no
-        further; or a Failure, q_cmd, estimate)."""
+        Returns (SlipRecovery.RESUMED; STOPPED when it slipped where the last slip left the part, which therefore
+        goes no further; or a Failure -- q_cmd, estimate)."""
         c = self.config
         self._slips += 1
         peak, t_peak = self._slip_peak, self._slip_time
@@ -653,7 +629,7 @@ class OpeningController:
         q_cmd = move_to_pose(self.robot, self.ik, q_cmd, T_target, c.approach_time, on_step=self._tick)
         if not self._take_hold(q_cmd, T_first_kept, resumed):
             return Failure.REGRASP_FAILED, q_cmd, estimate
-        return ("stopped" if again else True), q_cmd, estimate
+        return (SlipRecovery.STOPPED if again else SlipRecovery.RESUMED), q_cmd, estimate
 
     def _probe(self, q_cmd: np.ndarray, T_cmd: np.ndarray, estimate: ArticulationEstimate):
         """Is the hand still holding the part? The articulation model says a held handle cannot move across the
@@ -662,7 +638,7 @@ class OpeningController:
         c, dt = self.config, self.robot.dt
         p = T_cmd[:3, 3]
         xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
-        motion = xi_world[:3] + np.cross(xi_world[3:], p)
+        motion = screw.point_velocity(xi_world, p)
         motion = motion / max(np.linalg.norm(motion), 1e-9)
         across = np.array([0.0, 0.0, 1.0]) - motion[2] * motion
         if np.linalg.norm(across) < 0.3:  # a vertical motion: probe along the hand's approach axis instead
@@ -710,7 +686,7 @@ class OpeningController:
         norm = float(np.linalg.norm(self._last_wrench[:3]))
         self._max_force = max(self._max_force, norm)
         if norm > self.config.force_trip * self.config.max_force:
-            raise _ForceLimitError()
+            raise _TrialEndedError(Failure.FORCE_LIMIT)
         return self._last_wrench
 
     def _regrasp(self, q_cmd: np.ndarray, estimate: ArticulationEstimate, closing: bool):
@@ -794,7 +770,7 @@ class OpeningController:
                 return value
             self._dropped += 1
             if waited >= self.config.max_dropped_time:
-                raise _SensorLostError()
+                raise _TrialEndedError(Failure.SENSOR_LOST)
             self._step()
             waited += self.robot.dt
 
@@ -850,8 +826,8 @@ class OpeningController:
     @staticmethod
     def _theta_along(estimate: ArticulationEstimate, T_world_ee: np.ndarray) -> float:
         """[rad or m] configuration of the hand pose along the estimated screw (least squares on the log)."""
-        log_BA = screw.log(screw.inverse_transform(estimate.T_world_base) @ T_world_ee)
-        return float(log_BA @ estimate.twist / (estimate.twist @ estimate.twist))
+        log_B_A = screw.log(screw.inverse_transform(estimate.T_world_base) @ T_world_ee)
+        return screw.project_theta(log_B_A, estimate.twist)
 
     def _preview(self) -> None:
         """Before the arm moves: what vision alone predicts, solved at the planned grasp frame, for observers (the
@@ -893,9 +869,9 @@ class OpeningController:
     def _tick(self) -> None:
         self._now += self.robot.dt
         if self._stop_requested:
-            raise _StoppedError()
+            raise _TrialEndedError(Failure.STOPPED)
         if self._now - self._held > self.config.timeout:
-            raise _TrialTimeoutError()
+            raise _TrialEndedError(Failure.TIMEOUT)
 
     def _finish(self, failure: Failure, estimate=None, time_to_open=None, opened_theta=None, detail: str = ""):
         self.state = TrialState.FAILED

@@ -329,7 +329,7 @@ def screw_step(
     (fed forward). Returns (the next joint command (dof,), the target (4, 4))."""
     target = T_world_base @ screw.exp(twist, theta)
     twist_world = screw.adjoint(T_world_base) @ np.asarray(twist, float) * theta_rate  # (v, omega), world
-    v_origin = twist_world[:3] + np.cross(twist_world[3:], target[:3, 3])  # velocity of the target's origin
+    v_origin = screw.point_velocity(twist_world, target[:3, 3])  # velocity of the target's origin
     q_dot, _ = ik.step(q, target, np.concatenate([v_origin, twist_world[3:]]))
     return q + q_dot * ik.config.dt, target
 

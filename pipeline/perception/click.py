@@ -15,9 +15,16 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.prior import AffordancePrior, heuristic_prior, network_prior, surface_normal
-from pipeline.robot_interface import RGBDFrame, backproject
-from pipeline.segment import SegmentationError, SegmentConfig, check_inputs, segment
+from pipeline.perception.prior import (
+    AffordancePrior,
+    PartView,
+    PriorOptions,
+    check_prior_name,
+    part_prior,
+    surface_normal,
+)
+from pipeline.perception.segment import GeometricSegmenter, SegmentationError, SegmentConfig, Segmenter, check_inputs
+from pipeline.robot_interface import RGBDFrame, backproject, pixel_point
 
 
 @dataclass(frozen=True)
@@ -33,19 +40,20 @@ class ClickConfig:
     segment: SegmentConfig | None = None
     """The click segmenter's settings (None: its defaults)."""
     prior: str = "heuristic"
-    """"heuristic" (the drawer-like pull along the front's normal) or "network" (pipeline.flow's prediction on the
-    scene around the part, with its learned std)."""
+    """The visual prior by name (pipeline.perception.prior.PRIORS): "heuristic" (the drawer-like pull along the front's
+    normal) or "network" (pipeline.perception.flow's prediction on the scene around the part, with its learned std)."""
     weights: Path | None = None
-    """The flow network's weights file for the "network" prior (None: the committed pipeline/weights/flow.pt)."""
-    network_min_std: float = 0.02
-    """[m] floor on the network's per-point std in the prior. The hundreds of per-point factors of one prediction
-    share its errors (a hinge on the wrong edge is wrong at every point), so their stds -- 2.5 mm at the least --
-    would make one picture outweigh the arm's measurements of how the part really moves: a confidently wrong hinge
-    on a drawer jams the pull. The heuristic prior's is 2-5 cm."""
+    """The flow network's weights file for the "network" prior (None: the committed
+    pipeline/perception/weights/flow.pt)."""
+    network_min_std: float = PriorOptions.network_min_std
+    """[m] floor on the network's per-point std in the prior
+    (pipeline.perception.prior.PriorOptions.network_min_std)."""
 
     def __post_init__(self) -> None:
-        if self.prior not in ("heuristic", "network"):
-            raise ValueError(f"ClickConfig.prior must be 'heuristic' or 'network', got {self.prior!r}")
+        try:
+            check_prior_name(self.prior)
+        except ValueError as err:
+            raise ValueError(f"ClickConfig.prior: {err}") from None
         if self.prior_points < 1:
             raise ValueError(f"ClickConfig.prior_points must be >= 1, got {self.prior_points}")
         for name in ("handle_proud", "max_handle_distance"):
@@ -82,16 +90,19 @@ def interpret_click(
     exclude: np.ndarray | None = None,
     toward_world: np.ndarray | None = None,
     predictor=None,
+    segmenter: Segmenter | None = None,
 ) -> ClickedPart:
     """Segment the part under ``click_uv`` in ``frame``, find the grasp point on its handle and build the prior.
 
     ``exclude`` (H, W) bool marks pixels that are not the scene (the robot's own); ``toward_world`` (3,) [m] is
     where the part's front faces (default: the robot's base, the world origin); ``predictor`` the flow network
-    for ``config.prior == "network"`` (default: the committed weights). Raises SegmentationError (with a reason for
-    the operator) when the click selects no part."""
+    for ``config.prior == "network"`` (default: the committed weights); ``segmenter`` the click segmenter
+    (pipeline.perception.segment.Segmenter; default: the geometric one with ``config.segment`` and ``exclude``). Raises
+    SegmentationError (with a reason for the operator) when the click selects no part."""
     config = config if config is not None else ClickConfig()
     check_inputs(frame.rgb, frame.depth, frame.intrinsics, click_uv)
-    mask = segment(frame.rgb, frame.depth, frame.intrinsics, click_uv, config.segment, exclude=exclude)
+    segmenter = segmenter if segmenter is not None else GeometricSegmenter(config.segment, exclude)
+    mask = np.asarray(segmenter(frame.rgb, frame.depth, frame.intrinsics, click_uv), dtype=bool)
     points = backproject(frame, mask)
     if len(points) < 20:
         raise SegmentationError(f"the clicked part shows only {len(points)} pixels with depth: nothing to grasp")
@@ -102,7 +113,7 @@ def interpret_click(
     front = np.median(height)
     handle = points[height - front > config.handle_proud]
     u, v = int(round(click_uv[0])), int(round(click_uv[1]))
-    clicked = _clicked_point(frame, u, v)
+    clicked = pixel_point(frame, u, v)
     on_handle = clicked is not None and (clicked - np.median(points, axis=0)) @ normal - front > config.handle_proud
     if on_handle:
         grasp = clicked
@@ -120,43 +131,6 @@ def interpret_click(
                 f"the nearest handle is {100 * distance[nearest]:.0f} cm from the click: click on the handle"
             )
         grasp = handle[nearest]
-    if config.prior == "network":
-        prior = network_part_prior(frame, mask, rng, config, exclude, predictor)
-    elif config.prior == "heuristic":
-        prior = heuristic_prior(points, normal).subsample(config.prior_points, rng)
-    else:
-        raise ValueError(f"ClickConfig.prior must be 'heuristic' or 'network', got {config.prior!r}")
+    options = PriorOptions(config.prior_points, config.weights, config.network_min_std, predictor)
+    prior = part_prior(config.prior, PartView(frame, mask, points, normal, exclude), rng, options)
     return ClickedPart((float(click_uv[0]), float(click_uv[1])), mask, points, normal, grasp, bool(on_handle), prior)
-
-
-def _clicked_point(frame: RGBDFrame, u: int, v: int) -> np.ndarray | None:
-    """(3,) [m] the world point at pixel (u, v), or None on a depth hole."""
-    if not (0 <= v < frame.depth.shape[0] and 0 <= u < frame.depth.shape[1]):
-        return None
-    z = float(frame.depth[v, u])
-    if not np.isfinite(z) or z <= 0:
-        return None
-    K, T = frame.intrinsics, frame.T_world_camera
-    point_camera = np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
-    return T[:3, :3] @ point_camera + T[:3, 3]
-
-
-def network_part_prior(
-    frame: RGBDFrame,
-    part_mask: np.ndarray,
-    rng: np.random.Generator,
-    config: ClickConfig,
-    exclude: np.ndarray | None = None,
-    predictor=None,
-) -> AffordancePrior:
-    """The flow network's prior on the part ``part_mask`` (H, W) bool marks in ``frame``: the scene cut around it
-    (pipeline.flow.scene_points; ``exclude`` (H, W) bool pixels left out, the robot's own), the prediction with its
-    std floored at ``config.network_min_std``, ``config.prior_points`` of its points. ``predictor`` defaults to
-    ``config.weights`` (or the committed weights)."""
-    from pipeline.flow import FlowPredictor, scene_points  # torch: loaded only when the network is asked for
-
-    if predictor is None:
-        predictor = FlowPredictor() if config.weights is None else FlowPredictor(config.weights)
-    seen = frame.depth > 0 if exclude is None else (frame.depth > 0) & ~exclude
-    cut, on_part = scene_points(backproject(frame, seen), part_mask[seen], rng)
-    return network_prior(predictor, cut, on_part, config.network_min_std).subsample(config.prior_points, rng)

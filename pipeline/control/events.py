@@ -1,0 +1,172 @@
+"""What ends an admittance motion, detected from the stream of control-step samples.
+
+Each detector is a small object with ``update(sample) -> Event | None``, fed one :class:`Sample` per control step
+by :meth:`pipeline.control.controller.OpeningController._admittance` and tested alone on recorded samples
+(tests/test_control.py):
+
+- :class:`SlipDetector`: the wrist force fell from its peak to a fraction of it within a short window -- the
+  fingers may have come off the handle (a probe across the motion then tells a free hand from a held part);
+- :class:`BlockedDetector`: before the part moved, the pull held near the force threshold without motion;
+- :class:`StallDetector`: once moving, no progress over a window -- against resistance (the joint's stop) or
+  without it (the arm cannot go on);
+- :class:`WorkspaceEdgeDetector`: the arm at the edge of its workspace -- crawling at a singularity, a joint
+  pinned at its stop while the force builds, or the hand lagging its command.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One control step as the detectors see it."""
+
+    t: float
+    """[s] robot time."""
+    dt: float
+    """[s] control period."""
+    force: np.ndarray
+    """(3,) [N] the wrist force, world frame."""
+    p_hand: np.ndarray
+    """(3,) [m] the hand's position, world frame."""
+    moving: bool
+    """The part has moved since the grasp (always, closing)."""
+    resistance: float = 0.0
+    """[N] the force against the estimated motion."""
+    speed_scale: float = 1.0
+    """The pull's speed as a share of its set speed, slowed so that no joint moves faster than its limit."""
+    q_cmd: np.ndarray | None = None
+    """(dof,) [rad] the commanded joints after this step."""
+    tracking_error: float = 0.0
+    """[m] how far the commanded joints' hand lags the admittance command."""
+
+    @property
+    def force_norm(self) -> float:
+        return float(np.linalg.norm(self.force))
+
+
+class EventKind(enum.Enum):
+    SLIP_SUSPECTED = "slip suspected"
+    BLOCKED = "blocked"
+    STALLED = "stalled"
+    WORKSPACE_EDGE = "workspace edge"
+
+
+@dataclass(frozen=True)
+class Event:
+    kind: EventKind
+    t: float
+    """[s] when it was detected."""
+    force: np.ndarray | None = None
+    """BLOCKED: (3,) [N] the mean wrist force over the last 0.1 s of the blocked pull."""
+    peak: float = 0.0
+    """SLIP_SUSPECTED: [N] the force peak it fell from ..."""
+    t_peak: float = 0.0
+    """... at this robot time [s]."""
+    resisted: bool = False
+    """STALLED: the mean resistance over the window reached the pull force (the joint's stop)."""
+    detail: str = ""
+    """WORKSPACE_EDGE: which sign of the edge."""
+
+
+class SlipDetector:
+    """The force fell, within ``window`` [s], from a peak of at least ``min_force`` [N] to below ``drop`` of it
+    (the last three samples), once ``window`` has passed since ``t_start`` (a motion's own start-up transient)."""
+
+    def __init__(self, t_start: float, *, window: float, min_force: float, drop: float, holdoff: float) -> None:
+        self.t_start, self.window, self.min_force, self.drop, self.holdoff = t_start, window, min_force, drop, holdoff
+        self._recent: deque[tuple[float, float]] = deque()  # (t, |F|) over the last window
+        self._quiet_until = 0.0
+
+    def update(self, sample: Sample) -> Event | None:
+        if sample.t - self.t_start <= self.window:
+            return None
+        self._recent.append((sample.t, sample.force_norm))
+        while sample.t - self._recent[0][0] > self.window:
+            self._recent.popleft()
+        t_peak, peak = max(self._recent, key=lambda tf: tf[1])
+        if (peak >= self.min_force and all(f < self.drop * peak for _, f in list(self._recent)[-3:])
+                and sample.t >= self._quiet_until):  # fmt: skip
+            return Event(EventKind.SLIP_SUSPECTED, sample.t, peak=peak, t_peak=t_peak)
+        return None
+
+    def held(self, t: float) -> None:
+        """A probe found the part held at ``t`` [s]: forget the force history, and look again only after
+        ``holdoff`` [s] (the pull's own force swings meanwhile)."""
+        self._recent, self._quiet_until = deque(), t + self.holdoff
+
+
+class BlockedDetector:
+    """Before the part moved: resistance above ``fraction`` of ``threshold`` [N] for ``time`` [s]."""
+
+    def __init__(self, *, threshold: float, fraction: float, time: float) -> None:
+        self.threshold, self.fraction, self.time = threshold, fraction, time
+        self._held_for = 0.0
+        self._forces: list[np.ndarray] = []
+
+    def update(self, sample: Sample) -> Event | None:
+        if sample.resistance > self.fraction * self.threshold:
+            self._held_for += sample.dt
+            self._forces.append(sample.force)
+        else:
+            self._held_for, self._forces = 0.0, []
+        if not sample.moving and self._held_for >= self.time:
+            force = np.mean(self._forces[-int(0.1 / sample.dt) - 1 :], axis=0)
+            return Event(EventKind.BLOCKED, sample.t, force=force)
+        return None
+
+
+class StallDetector:
+    """Once moving: the hand got less than ``distance`` [m] further over ``time`` [s]; ``resisted`` when the mean
+    resistance over that window reached ``pull_force`` [N]. The first window starts at ``t_start`` from
+    ``p_start`` (3,) [m]."""
+
+    def __init__(self, t_start: float, p_start: np.ndarray, *, time: float, distance: float, pull_force: float):
+        self.time, self.distance, self.pull_force = time, distance, pull_force
+        self._start, self._p = t_start, np.array(p_start, dtype=float)
+        self._resistance: list[float] = []
+
+    def update(self, sample: Sample) -> Event | None:
+        if sample.t - self._start >= self.time:
+            progressed = np.linalg.norm(sample.p_hand - self._p) >= self.distance
+            if sample.moving and not progressed:
+                resisted = bool(np.mean(self._resistance) >= self.pull_force) if self._resistance else False
+                return Event(EventKind.STALLED, sample.t, resisted=resisted)
+            self._start, self._p, self._resistance = sample.t, sample.p_hand.copy(), []
+        self._resistance.append(sample.resistance)
+        return None
+
+    def restart(self, t: float, p_hand: np.ndarray) -> None:
+        """Start the window again at ``t`` [s] from ``p_hand`` (3,) [m] (after a probe moved the hand)."""
+        self._start, self._p = t, np.array(p_hand, dtype=float)
+
+
+class WorkspaceEdgeDetector:
+    """Once moving: the speed scale below ``min_speed_scale`` (a singularity); a joint within ``margin`` [rad] of
+    its limits (``lower``, ``upper`` (dof,)) for ``pinned_time`` [s] while the force passed ``threshold`` [N]; or the
+    commanded hand ``max_tracking_error`` [m] off the admittance command."""
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, *, margin: float, min_speed_scale: float,
+                 pinned_time: float, threshold: float, max_tracking_error: float) -> None:  # fmt: skip
+        self.lower, self.upper, self.margin = np.asarray(lower), np.asarray(upper), margin
+        self.min_speed_scale, self.pinned_time, self.threshold = min_speed_scale, pinned_time, threshold
+        self.max_tracking_error = max_tracking_error
+        self._pinned_for, self._pinned_force = 0.0, 0.0
+
+    def update(self, sample: Sample) -> Event | None:
+        if sample.moving and sample.speed_scale < self.min_speed_scale:
+            return Event(EventKind.WORKSPACE_EDGE, sample.t, detail="crawling: a singularity")
+        q = sample.q_cmd
+        pinned = bool(np.any((q <= self.lower + self.margin) | (q >= self.upper - self.margin)))
+        self._pinned_for = self._pinned_for + sample.dt if pinned else 0.0
+        self._pinned_force = max(self._pinned_force, sample.force_norm) if pinned else 0.0
+        if sample.moving and self._pinned_for >= self.pinned_time and self._pinned_force > self.threshold:
+            return Event(EventKind.WORKSPACE_EDGE, sample.t, detail="a joint pinned at its limit under force")
+        if sample.tracking_error > self.max_tracking_error:
+            return Event(EventKind.WORKSPACE_EDGE, sample.t, detail=f"the hand lags by {sample.tracking_error:.3f} m")
+        return None

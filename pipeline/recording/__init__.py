@@ -1,0 +1,1 @@
+"""Recording: episodes written as trials run, read back and replayed (:mod:`.episode`)."""

@@ -1,0 +1,167 @@
+"""The controller's parts alone: the state diagram against the code that follows it, each event detector on a
+stream of samples shaped like the ones a trial measures, and the admittance law as the pure function it is."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline import screw
+from pipeline.control import controller
+from pipeline.control.admittance import admittance_command
+from pipeline.control.events import (
+    BlockedDetector,
+    EventKind,
+    Sample,
+    SlipDetector,
+    StallDetector,
+    WorkspaceEdgeDetector,
+)
+from pipeline.control.states import TRANSITIONS, TrialState, allowed, diagram
+
+DT = 1 / 240
+
+
+def samples(forces, p=None, moving=True, dt=DT, **fields):
+    """One Sample per force magnitude (along -x: against a pull along +x), the hand at ``p`` (K, 3) or still."""
+    p = np.zeros((len(forces), 3)) if p is None else np.asarray(p)
+    return [Sample(k * dt, dt, np.array([-f, 0.0, 0.0]), p[k], moving, resistance=f, **fields)
+            for k, f in enumerate(forces)]  # fmt: skip
+
+
+def first_event(detector, stream):
+    for sample in stream:
+        event = detector.update(sample)
+        if event is not None:
+            return event
+    return None
+
+
+# ------------------------------------------------------------------------------------------------ the diagram
+def test_the_docstring_shows_the_transition_table_the_controller_enforces():
+    assert diagram() in controller.__doc__
+    terminal = {TrialState.SUCCEEDED, TrialState.FAILED}
+    for state in TrialState:
+        if state not in terminal:
+            assert allowed(state, TrialState.FAILED), f"{state.name} cannot fail"
+    assert [a for a, b, _ in TRANSITIONS if b is TrialState.SUCCEEDED] == [TrialState.RELEASE]
+    assert not any(a in terminal for a, _, _ in TRANSITIONS), "nothing leaves a terminal state"
+
+
+def test_a_transition_not_in_the_table_is_refused():
+    from pipeline.control.motion import ArmKinematics
+
+    trial = controller.OpeningController(None, ArmKinematics(), np.eye(4), None)
+    assert trial.state is TrialState.APPROACH
+    trial.state = TrialState.GRASP  # in the table
+    with pytest.raises(RuntimeError, match="GRASP -> SUCCEEDED"):
+        trial.state = TrialState.SUCCEEDED
+
+
+# ------------------------------------------------------------------------------------------------ events
+SLIP = {"window": 0.15, "min_force": 4.0, "drop": 0.25, "holdoff": 1.0}
+
+
+def test_a_slip_is_a_force_falling_from_its_peak_within_the_window():
+    # the pull builds to 15 N over 0.5 s, then the fingers come off: 15 -> 1 N in 20 ms
+    build = list(np.linspace(0.0, 15.0, 120))
+    fall = list(np.linspace(15.0, 1.0, 5)) + [1.0] * 20
+    event = first_event(SlipDetector(0.0, **SLIP), samples(build + fall))
+    assert event is not None and event.kind is EventKind.SLIP_SUSPECTED
+    assert event.peak == pytest.approx(15.0) and event.t_peak == pytest.approx(119 * DT)
+    assert event.t <= (120 + 10) * DT  # seen within a few steps of the fall
+
+
+def test_a_force_easing_off_slowly_or_staying_low_is_no_slip():
+    easing = list(np.linspace(15.0, 1.0, 240))  # a part that gives way over a second
+    assert first_event(SlipDetector(0.0, **SLIP), samples(easing)) is None
+    low = [3.0] * 50 + [0.2] * 50  # below slip_min_force: a grip does not slip there
+    assert first_event(SlipDetector(0.0, **SLIP), samples(low)) is None
+
+
+def test_after_a_probe_found_the_part_held_the_slip_detector_waits():
+    stream = samples(list(np.linspace(0.0, 15.0, 120)) + [1.0] * 400)
+    detector = SlipDetector(0.0, **SLIP)
+    event = first_event(detector, stream)
+    detector.held(event.t)
+    later = [s for s in stream if s.t > event.t]
+    again = first_event(detector, later)
+    assert again is None  # the force history was dropped: no peak to fall from any more
+
+
+def test_the_start_up_transient_is_not_a_slip():
+    transient = [12.0] * 5 + [1.0] * 20  # within slip_window of the motion's start
+    assert first_event(SlipDetector(0.0, **SLIP), samples(transient)) is None
+
+
+def test_a_pull_held_at_the_threshold_without_moving_is_blocked():
+    detector = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
+    stream = samples([10.0] * 24 + [18.0] * 100, moving=False)
+    event = first_event(detector, stream)
+    assert event is not None and event.kind is EventKind.BLOCKED
+    assert event.t == pytest.approx((24 + 0.3 / DT - 1) * DT, abs=2 * DT)
+    np.testing.assert_allclose(event.force, [-18.0, 0.0, 0.0])  # the mean over the last 0.1 s
+    # the same force once the part moves is the joint's stop, for the stall detector: not blocked
+    moving = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
+    assert first_event(moving, samples([18.0] * 200, moving=True)) is None
+    # and a force dipping below the fraction starts the count again
+    dips = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
+    assert first_event(dips, samples(([18.0] * 60 + [10.0]) * 3, moving=False)) is None
+
+
+def test_no_progress_against_resistance_is_the_stop_and_without_it_the_workspace_edge():
+    still = np.zeros((240, 3))
+    stop = first_event(StallDetector(0.0, np.zeros(3), time=0.5, distance=0.002, pull_force=10.0),
+                       samples([15.0] * 240, still))  # fmt: skip
+    assert stop is not None and stop.kind is EventKind.STALLED and stop.resisted
+    edge = first_event(StallDetector(0.0, np.zeros(3), time=0.5, distance=0.002, pull_force=10.0),
+                       samples([2.0] * 240, still))  # fmt: skip
+    assert edge is not None and not edge.resisted
+    # 6 cm/s of progress: no stall
+    p = np.outer(np.arange(480) * DT * 0.06, [1.0, 0.0, 0.0])
+    going = StallDetector(0.0, np.zeros(3), time=0.5, distance=0.002, pull_force=10.0)
+    assert first_event(going, samples([15.0] * 480, p)) is None
+
+
+def test_the_workspace_edge_crawling_pinned_or_lagging():
+    lower, upper = -np.ones(7), np.ones(7)
+    options = {"margin": 0.025, "min_speed_scale": 0.2, "pinned_time": 0.2, "threshold": 20.0,
+               "max_tracking_error": 0.03}  # fmt: skip
+    free = np.zeros(7)
+    crawl = WorkspaceEdgeDetector(lower, upper, **options)
+    assert crawl.update(samples([5.0], speed_scale=0.1, q_cmd=free)[0]).detail.startswith("crawling")
+    pinned_q = free.copy()
+    pinned_q[3] = 0.99
+    pinned = WorkspaceEdgeDetector(lower, upper, **options)
+    event = first_event(pinned, samples([25.0] * 100, q_cmd=pinned_q))
+    assert event is not None and "pinned" in event.detail and event.t >= 0.2 - 2 * DT
+    weak = WorkspaceEdgeDetector(lower, upper, **options)  # pinned, but the force stays below the threshold
+    assert first_event(weak, samples([5.0] * 100, q_cmd=pinned_q)) is None
+    lag = WorkspaceEdgeDetector(lower, upper, **options)
+    assert "lags" in lag.update(samples([5.0], q_cmd=free, tracking_error=0.05)[0]).detail
+    fine = WorkspaceEdgeDetector(lower, upper, **options)
+    assert first_event(fine, samples([5.0] * 100, q_cmd=free, tracking_error=0.01)) is None
+
+
+# ------------------------------------------------------------------------------------------------ the law
+def test_the_pull_regulates_its_speed_on_the_resistance_and_yields_across():
+    door = screw.twist_from_joint("revolute", np.array([0.0, 0.0, 1.0]), np.array([0.0, -0.5, 0.0]))
+    hand = np.zeros(3)
+    v = screw.point_velocity(door, hand)  # the door's free edge, 0.5 m from the hinge: along +x
+    direction, speed = v / np.linalg.norm(v), np.linalg.norm(v)
+    options = {"speed": 0.06, "threshold": 20.0, "pull_force": 10.0, "compliance": 0.01, "rot_compliance": 0.05}
+
+    def along(resistance, across=0.0):
+        wrench = np.r_[-resistance * direction + across * np.array([0.0, 1.0, 0.0]), 0.0, 0.0, 0.0]
+        return admittance_command(direction, speed, door[3:], wrench, **options)
+
+    assert along(0.0).velocity @ direction == pytest.approx(0.06)  # below pull_force: full speed
+    assert along(10.0).velocity @ direction == pytest.approx(0.06)
+    assert along(15.0).velocity @ direction == pytest.approx(0.03)  # halfway to the threshold: half speed
+    assert along(20.0).velocity @ direction == pytest.approx(0.0, abs=1e-12)  # held at the threshold
+    assert along(30.0).velocity @ direction == pytest.approx(-0.06)  # above it: backs off
+    assert along(15.0).resistance == pytest.approx(15.0)
+    # a force across the motion moves the hand with it; the rotation follows the door at the hand's speed
+    command = along(0.0, across=5.0)
+    assert command.velocity[1] == pytest.approx(0.05)
+    np.testing.assert_allclose(command.angular_velocity, 0.06 / speed * door[3:])
