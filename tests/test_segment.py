@@ -159,7 +159,7 @@ def test_a_cabinet_turned_about_the_vertical_is_segmented_door_by_door(degrees):
     the simulator's mask (the cabinet as it stands: 0.96)."""
     T_world_object = _turned_about_the_vertical(WorldConfig().T_world_object, degrees)
     try:
-        world = World(objects.ambiguous_cabinet(0.6, 0.6), WorldConfig(T_world_object=T_world_object))
+        world = World(objects.ambiguous_cabinet(), WorldConfig(T_world_object=T_world_object))
     except RuntimeError as err:
         pytest.skip(str(err))
     frame = world.read_camera()
