@@ -623,10 +623,10 @@ def _protruding_handle(links: dict[str, Link], part_links, T_O_part: dict[str, n
     small = ~body & (extents <= HANDLE_MAX_EXTENT)
     best = None
     for d in np.vstack([np.eye(3), -np.eye(3)]):
-        front = max(float((meshes[i].reshape(-1, 3) @ d).max()) for i in np.flatnonzero(body))
+        heights = [t.reshape(-1, 3) @ d for t in meshes]  # along d, per mesh
+        front = max(float(heights[i].max()) for i in np.flatnonzero(body))
         out = [i for i in np.flatnonzero(small)
-               if (meshes[i].reshape(-1, 3) @ d).min() >= front - 0.01
-               and (meshes[i].reshape(-1, 3) @ d).max() >= front + HANDLE_OUT]  # fmt: skip
+               if heights[i].min() >= front - 0.01 and heights[i].max() >= front + HANDLE_OUT]  # fmt: skip
         if out and (best is None or areas[out].sum() > areas[best[1]].sum()):
             best = (d, out)
     if best is None:

@@ -67,10 +67,7 @@ class TrialConfig:
     """Faults the world injects (sim.faults)."""
 
     def __post_init__(self) -> None:
-        try:
-            check_prior_name(self.prior)
-        except ValueError as err:
-            raise ValueError(f"TrialConfig.prior: {err}") from None
+        check_prior_name(self.prior, "TrialConfig.prior")
         if self.segmenter not in (*SEGMENTERS, "ground_truth"):
             raise ValueError(f"TrialConfig.segmenter must be one of {[*SEGMENTERS, 'ground_truth']}, got "
                              f"{self.segmenter!r}")  # fmt: skip

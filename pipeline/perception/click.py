@@ -50,10 +50,7 @@ class ClickConfig:
     (pipeline.perception.prior.PriorOptions.network_min_std)."""
 
     def __post_init__(self) -> None:
-        try:
-            check_prior_name(self.prior)
-        except ValueError as err:
-            raise ValueError(f"ClickConfig.prior: {err}") from None
+        check_prior_name(self.prior, "ClickConfig.prior")
         if self.prior_points < 1:
             raise ValueError(f"ClickConfig.prior_points must be >= 1, got {self.prior_points}")
         for name in ("handle_proud", "max_handle_distance"):

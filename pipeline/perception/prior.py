@@ -174,10 +174,11 @@ def register_prior(name: str, maker: PriorMaker) -> None:
     PRIORS[name] = maker
 
 
-def check_prior_name(name: str) -> str:
-    """``name`` if it is a registered prior; else ValueError naming the known ones."""
+def check_prior_name(name: str, field: str = "prior") -> str:
+    """``name`` if it is a registered prior; else ValueError naming ``field`` (say "ClickConfig.prior") and the
+    known ones."""
     if name not in PRIORS:
-        raise ValueError(f"unknown prior {name!r}; known: {sorted(PRIORS)}")
+        raise ValueError(f"{field}: unknown prior {name!r}; known: {sorted(PRIORS)}")
     return name
 
 

@@ -172,7 +172,6 @@ class GeometricSegmenter:
         points = _backproject_image(depth, K)
         normals = _normals(points, valid, c.normal_step, c.depth_edge)
         p_click = points[seed_uv[1], seed_uv[0]]
-        plane, ring = None, c.neighbourhood
         for ring in (c.neighbourhood, c.wide_neighbourhood):
             plane = self._fit_plane(points, normals, valid & ~exclude, K, seed_uv, p_click, ring)
             if plane is not None:
