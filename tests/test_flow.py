@@ -255,7 +255,7 @@ def test_a_click_can_take_its_prior_from_the_network():
     assert np.linalg.norm(prior.points_world - clicked.points_world.mean(axis=0), axis=1).max() < 0.5
     assert np.linalg.norm(prior.flow_world, axis=1).mean() > 1e-3
     assert prior.std_world.min() >= ClickConfig().network_min_std  # the floor one prediction's weight is held to
-    with pytest.raises(ValueError, match="heuristic' or 'network'"):
+    with pytest.raises(ValueError, match="unknown prior 'magic'; known: .*'heuristic'.*'network'"):
         interpret_click(frame, uv, rng, ClickConfig(prior="magic"), exclude=robot_mask(world, frame))
     # the ground-truth-mask ablation builds the same kind of prior on the simulator's mask of the part
     from sim.segmentation import part_mask
