@@ -27,6 +27,8 @@ RESULTS = Path(__file__).parent / "results"
 PRIOR_TEXT = {
     "heuristic": "Heuristic drawer-like prior (pull along the surface normal at the click)",
     "network": "Flow-network prior (pipeline.perception.flow: predicted flow and std on the clicked part)",
+    "adversarial": "Adversarial prior (sim.adversarial: the true twist made wrong -- reversed, hinge on the other side, "
+    "the other joint type, a slide turned -- with the network's smallest std, 2 cm)",
 }
 HELDOUT_SEED_START = 50_000
 """Held-out objects are random_object(seed) from here on: seeds the controller was never tuned on (1000-1023)."""
@@ -48,7 +50,7 @@ class Args:
     """Parallel simulation processes."""
     quick: bool = False
     """3 trials per door and 6 held-out objects."""
-    prior: Literal["heuristic", "network"] | None = None
+    prior: Literal["heuristic", "network", "adversarial"] | None = None
     """The vision prior (sim.trial.TrialConfig.prior); None: TrialConfig's default."""
 
     def trial_config(self):
@@ -104,6 +106,8 @@ def run_one(job: tuple) -> dict:
         "max_force": r.max_force,
         "force_limit": 0.0,
         "wall_s": time.perf_counter() - start,
+        **{f"band_{stage}_covered": None if band is None else band.covered for stage, band in outcome.bands.items()},
+        **{f"band_{stage}_halfwidth": None if band is None else band.halfwidth for stage, band in outcome.bands.items()},
     }
 
 
@@ -199,6 +203,7 @@ def main(args: Args) -> dict:
         ],
         "axis_error_deg_median": _median([r["axis_error_deg"] for r in rows if r["success"]]),
         "axis_error_deg_p90": _percentile([r["axis_error_deg"] for r in rows if r["success"]], 90),
+        **calibration(rows),
         "max_force_n": max(forces) if forces else None,
         "max_force_limit_n": max_force_limit,
         "prior": config.prior,
@@ -208,6 +213,21 @@ def main(args: Args) -> dict:
     plot = estimate_plot(RESULTS / f"{name}_estimate.png", config)
     _write_markdown(RESULTS / f"{name}.md", rows, summary, plot, args, skipped)
     return summary
+
+
+def calibration(rows: list[dict]) -> dict:
+    """coverage_3sigma_<stage>: the share of trials (that reached the stage) whose 3-sigma band held every component
+    of the true twist in B; band_halfwidth_median_<stage>: the median of the band's largest half-width; and how many
+    trials each share is of (sim.trial.BAND_STAGES)."""
+    from sim.trial import BAND_STAGES
+
+    out = {}
+    for stage in BAND_STAGES:
+        covered = [r[f"band_{stage}_covered"] for r in rows if r.get(f"band_{stage}_covered") is not None]
+        out[f"coverage_3sigma_{stage}"] = float(np.mean(covered)) if covered else None
+        out[f"band_halfwidth_median_{stage}"] = _median([r.get(f"band_{stage}_halfwidth") for r in rows])
+        out[f"coverage_trials_{stage}"] = len(covered)
+    return out
 
 
 def _plain(value):
@@ -252,6 +272,22 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
             f"{fmt(_median([r['regrasps'] for r in g]), '.0f')} | "
             f"{fmt(_median([r['axis_error_deg'] for r in ok]))} |"
         )
+    lines += [
+        "",
+        "Calibration: the share of trials whose 3-sigma band holds every component of the true twist in B (the "
+        "estimator's normalisation), and the median of the band's largest half-width, at the vision-only estimate, "
+        "after 1 deg or 5 mm of motion along the estimate, and at the end (target >= 0.95 each).",
+        "",
+        "| set | prior: covered | prior: half-width | 1 deg / 5 mm: covered | half-width | end: covered | half-width |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key in sorted(groups):
+        cal = calibration(groups[key])
+        cells = []
+        for stage in ("prior", "1deg", "end"):
+            n, share = cal[f"coverage_trials_{stage}"], cal[f"coverage_3sigma_{stage}"]
+            cells += [f"{fmt(share)} of {n}" if n else "-", fmt(cal[f"band_halfwidth_median_{stage}"], ".3f")]
+        lines.append(f"| {key} | " + " | ".join(cells) + " |")
     lines += [
         "",
         f"Held-out objects skipped as out of the fixed-base arm's reach (best stance follows < "

@@ -12,7 +12,7 @@ the app. The simulator's own mask is an ablation (TrialConfig.segmenter = "groun
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,7 @@ from pipeline.perception.segment import SEGMENTERS, SegmentationError, Segmenter
 from pipeline.recording.episode import EpisodeWriter, RecordingRobot, new_episode_path
 from pipeline.robot_interface import RobotDecorator, RobotInterface
 from sim import articulated, objects
+from sim.adversarial import ADVERSARIAL, adversarial_prior, wrong_for
 from sim.faults import FaultConfig
 from sim.placement import Placement, reachable_placement
 from sim.segmentation import GroundTruthSegmenter, click_pixel, part_mask, robot_mask
@@ -56,7 +57,8 @@ class TrialConfig:
     the ambiguous cabinet, which keeps the world's default layout."""
     prior: str = "heuristic"
     """The visual prior by name (pipeline.perception.prior.PRIORS): "heuristic" (drawer-like pull along the front's
-    normal) or "network" (pipeline.perception.flow)."""
+    normal) or "network" (pipeline.perception.flow); for the benches also "adversarial" (sim.adversarial: the truth
+    made deliberately wrong, confidently)."""
     segmenter: str = "geometric"
     """The click segmenter by name (pipeline.perception.segment.SEGMENTERS; "geometric", the default), or
     "ground_truth" (the simulator's mask, for ablations)."""
@@ -67,7 +69,8 @@ class TrialConfig:
     """Faults the world injects (sim.faults)."""
 
     def __post_init__(self) -> None:
-        check_prior_name(self.prior, "TrialConfig.prior")
+        if self.prior != ADVERSARIAL:
+            check_prior_name(self.prior, "TrialConfig.prior")
         if self.segmenter not in (*SEGMENTERS, "ground_truth"):
             raise ValueError(f"TrialConfig.segmenter must be one of {[*SEGMENTERS, 'ground_truth']}, got "
                              f"{self.segmenter!r}")  # fmt: skip
@@ -97,6 +100,48 @@ class TrialOutcome:
     click_iou: float = float("nan")
     """IoU of the clicked part's mask (the click segmenter's) with the simulator's mask; nan if the click was
     refused, 1 with the ground-truth segmenter."""
+    true_twist_B: np.ndarray | None = None
+    """(6,) the part's true twist (v, omega) in the trial's grasp frame B, normalised as the estimator's (|omega| = 1
+    revolute, |v| = 1 prismatic), opening positive; None without an estimate."""
+    bands: dict[str, Band | None] = field(default_factory=dict)
+    """The estimate's 3-sigma band against the truth at each of :data:`BAND_STAGES` (None: the trial never got
+    there)."""
+
+
+@dataclass(frozen=True)
+class Band:
+    """One estimate's 3-sigma band checked against the true twist."""
+
+    covered: bool
+    """Every component of the true twist lies within the estimate's +-3 sigma."""
+    halfwidth: float
+    """[1] the band's largest half-width, 3 sigma of the widest component (a band made wide to cover shows here)."""
+
+
+BAND_STAGES = ("prior", "1deg", "end")
+"""Where a trial's band is checked: the vision-only estimate (before the arm pulls), the first estimate after 1 deg
+or 5 mm of motion along the estimate (its own theta), and the last estimate."""
+FIRST_MOTION = {"revolute": np.radians(1.0), "prismatic": 0.005}
+"""[rad or m] the motion along the estimate after which the "1deg" band is read."""
+
+
+def band_of(record: StepRecord, true_twist_B: np.ndarray, k: float = 3.0) -> Band:
+    """Whether ``record``'s twist lies within ``k`` sigma of ``true_twist_B`` (6,) in every component, and how wide
+    its band is. A component the estimate's type fixes (omega = 0 for prismatic) has sigma 0: it covers only an
+    equal truth."""
+    error = np.abs(np.asarray(record.twist) - true_twist_B)
+    covered = bool(np.all(error <= k * np.asarray(record.twist_std) + 1e-9))
+    return Band(covered, float(k * np.max(record.twist_std)))
+
+
+def bands(log: list[StepRecord], true_twist_B: np.ndarray) -> dict[str, Band | None]:
+    """The band at each of :data:`BAND_STAGES` over a trial's estimate ``log``."""
+    if not log:
+        return {stage: None for stage in BAND_STAGES}
+    moved = next((r for r in log if r.kinematic_measurements > 0 and abs(r.theta) >= FIRST_MOTION[r.joint_type]),
+                 None)  # fmt: skip
+    return {"prior": band_of(log[0], true_twist_B), "1deg": None if moved is None else band_of(moved, true_twist_B),
+            "end": band_of(log[-1], true_twist_B)}  # fmt: skip
 
 
 def emulated_click(world: World, index: int, rng: np.random.Generator, margin: float = 0.01) -> np.ndarray:
@@ -227,13 +272,19 @@ def run_trial(
             stance = reachable_placement(model, index, ArmKinematics(tool_offset=TOOL_OFFSET))
         world_config = stance.world_config(world_config)
     world = World(model, world_config)
-    click = ClickConfig(prior_points=config.prior_points, prior=config.prior)
+    adversarial = config.prior == ADVERSARIAL  # the click's mask and points as for any prior, then the wrong flow
+    click = ClickConfig(prior_points=config.prior_points, prior="heuristic" if adversarial else config.prior)
     runner = TrialRunner(world, runs_dir=config.runs_dir, observer=observer, click=click, segmenter=config.segmenter)
     try:
         frame, click_world = click_in_view(world, index, rng, config.click_margin)
         accepted = runner.accept(frame, click_pixel(frame, click_world), rng)
     except SegmentationError as err:
         return score(ScoringRobot(world), index, seed, refused(str(err)))
+    if adversarial:
+        clicked = accepted.clicked
+        wrong = adversarial_prior(model.parts[index], world.config.T_world_object, clicked.prior.points_world,
+                                  clicked.grasp_world, wrong_for(model.parts[index], seed), click.network_min_std)  # fmt: skip
+        accepted = replace(accepted, clicked=replace(clicked, prior=wrong))
     start = {"object": model.name, "part": model.parts[index].name, "index": index, "seed": seed,
              "click_world": click_world, "T_world_grasp": accepted.T_world_grasp, "config": config,
              "stance": stance}  # fmt: skip
@@ -344,7 +395,7 @@ def score(scoring: ScoringRobot, index: int, seed: int, result: TrialResult) -> 
     world = scoring.world
     part = world.model.parts[index]
     fraction = float(scoring.max_joint_positions[index]) / part.limits[1]
-    axis_error = float("nan")
+    axis_error, xi_true = float("nan"), None
     if result.estimate is not None:
         xi_true = part.twist_in(screw.inverse_transform(result.estimate.T_world_base) @ world.config.T_world_object)
         R = result.estimate.T_world_base[:3, :3]
@@ -364,6 +415,8 @@ def score(scoring: ScoringRobot, index: int, seed: int, result: TrialResult) -> 
         true_joint_type=part.joint_type,
         joint_type_correct=result.estimate is not None and result.estimate.joint_type == part.joint_type,
         axis_error_deg=axis_error,
+        true_twist_B=xi_true,
+        bands=bands(result.log, xi_true) if xi_true is not None else {stage: None for stage in BAND_STAGES},
     )
 
 

@@ -99,14 +99,63 @@ def test_a_pull_held_at_the_threshold_without_moving_is_blocked():
     stream = samples([10.0] * 24 + [18.0] * 100, moving=False)
     event = first_event(detector, stream)
     assert event is not None and event.kind is EventKind.BLOCKED
-    assert event.t == pytest.approx((24 + 0.3 / DT - 1) * DT, abs=2 * DT)
-    np.testing.assert_allclose(event.force, [-18.0, 0.0, 0.0])  # the mean over the last 0.1 s
+    assert 24 * DT + 0.2 <= event.t <= 24 * DT + 0.3 + 2 * DT  # once the last 0.3 s average above 16 N
+    assert 16.0 < -event.force[0] <= 18.0 and not event.force[1:].any()  # the mean force over them
     # the same force once the part moves is the joint's stop, for the stall detector: not blocked
     moving = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
     assert first_event(moving, samples([18.0] * 200, moving=True)) is None
-    # and a force dipping below the fraction starts the count again
-    dips = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
-    assert first_event(dips, samples(([18.0] * 60 + [10.0]) * 3, moving=False)) is None
+    # a force that drops off for a while is not blocked ...
+    drops = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
+    assert first_event(drops, samples(([18.0] * 40 + [5.0] * 40) * 3, moving=False)) is None
+    # ... but the pull swinging at a stiff stop (10-34 N, three times a second) is: the dips do not reset it
+    k = np.arange(240)
+    swinging = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
+    assert first_event(swinging, samples(22.0 + 12.0 * np.sin(2 * np.pi * 3.0 * k * DT), moving=False)) is not None
+
+
+def test_a_force_across_the_pull_counts_toward_blocked():
+    # a part held every way: the reaction is mostly across the pull (resistance 4 N, the whole force 19 N)
+    across = [Sample(k * DT, DT, np.array([-4.0, 0.0, 18.6]), np.zeros(3), False, resistance=4.0) for k in range(200)]
+    event = first_event(BlockedDetector(threshold=20.0, fraction=0.8, time=0.3), across)
+    assert event is not None and event.kind is EventKind.BLOCKED
+    np.testing.assert_allclose(event.force, [-4.0, 0.0, 18.6])  # the whole reaction, for the force factor
+
+
+def _estimate(v_B, cov_v_B, T_world_base=None):
+    from pipeline.estimation.estimator import ArticulationEstimate
+
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = cov_v_B
+    T = np.eye(4) if T_world_base is None else T_world_base
+    return ArticulationEstimate(np.r_[v_B, 0.0, 0.0, 0.0], np.sqrt(np.diag(cov)), cov, "prismatic",
+                                T[:3, :3] @ v_B, T[:3, 3], np.zeros(0), T)  # fmt: skip
+
+
+def test_after_a_blocked_pull_the_next_is_the_likeliest_direction_not_refused():
+    from pipeline.control.explore import direction_distance, next_pull_direction
+
+    # the estimate says -y, confidently in z, less so in x: the paper's sliding door
+    est = _estimate(np.array([0.0, -1.0, 0.0]), np.diag([0.3, 1e-4, 0.01]) ** 2)
+    assert next_pull_direction(est, []) == pytest.approx([0.0, -1.0, 0.0])  # nothing refused: follow it
+    first = next_pull_direction(est, [np.array([0.0, -1.0, 0.0])])
+    assert abs(first[0]) == pytest.approx(1.0)  # across the widest std (x), not z
+    second = next_pull_direction(est, [np.array([0.0, -1.0, 0.0]), first])
+    assert second == pytest.approx(-first)  # then x the other way
+    # swinging round through the wide x to the reverse (pi / 0.3) is likelier than a quarter turn to z (pi/2 / 0.01)
+    third = next_pull_direction(est, [np.array([0.0, -1.0, 0.0]), first, second])
+    assert third == pytest.approx([0.0, 1.0, 0.0])
+    confident = _estimate(np.array([0.0, -1.0, 0.0]), np.diag([0.02, 1e-4, 0.02]) ** 2)  # as narrow every way
+    assert direction_distance(confident, np.array([0.0, 1.0, 0.0])) > direction_distance(
+        confident, np.array([0.0, 0.0, 1.0])
+    )  # ... while for a confident estimate the reverse comes after every quarter turn
+    refused = [np.array([0.0, -1.0, 0.0]), first, second, third]
+    assert abs(next_pull_direction(est, refused)[2]) == pytest.approx(1.0)
+    assert next_pull_direction(est, [*refused, np.array([0.0, 0, 1.0]), np.array([0.0, 0, -1.0])]) is None
+    # directions come back in the world frame: B turned 90 degrees about z
+    T = np.eye(4)
+    T[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    turned = _estimate(np.array([0.0, -1.0, 0.0]), np.diag([0.3, 1e-4, 0.01]) ** 2, T)
+    assert next_pull_direction(turned, []) == pytest.approx([1.0, 0.0, 0.0])
 
 
 def test_no_progress_against_resistance_is_the_stop_and_without_it_the_workspace_edge():

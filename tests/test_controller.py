@@ -56,6 +56,24 @@ def test_three_sigma_shrinks_as_measurements_arrive(cabinet_trials):
         assert np.linalg.norm(late.twist_std) < 0.5 * np.linalg.norm(early.twist_std), (door, early, late)
 
 
+@pytest.mark.parametrize("door", [1, 3])
+def test_a_confidently_reversed_prior_is_corrected_by_force_and_kinematics(door):
+    """The paper's claim: the prior says the door opens into the cabinet (or the slide runs the other way), with
+    the network's smallest std. Blocked pulls become force factors, the arm tries the next likeliest direction, and
+    once the part gives, kinematics find the truth."""
+    from sim.adversarial import wrong_for
+
+    cabinet = objects.ambiguous_cabinet()
+    assert wrong_for(cabinet.parts[door], 0) == "reversed"
+    outcome = run_trial(cabinet, door, seed=0, config=TrialConfig(prior="adversarial"))
+    result = outcome.result
+    first = result.log[0]
+    assert outcome.true_twist_B is not None and first.twist @ outcome.true_twist_B < -0.5  # vision: backwards
+    assert outcome.opened_fraction >= 0.9, result.reason
+    assert result.force_factors >= 1 and outcome.axis_error_deg < 3.0
+    assert result.max_force <= ControllerConfig().max_force
+
+
 def test_locked_door_fails_by_name_within_the_force_limit():
     cabinet = objects.ambiguous_cabinet()
     locked = dataclasses.replace(cabinet.parts[0], limits=(0.0, 1e-4))

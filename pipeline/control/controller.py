@@ -26,8 +26,10 @@ States (:data:`pipeline.control.states.TRANSITIONS`; the controller refuses a ch
 
 PULL and CLOSE are admittance motions (:meth:`OpeningController._admittance`) that end on an event
 (:mod:`pipeline.control.events`) as an :class:`~pipeline.control.states.Outcome`: opening, a blocked pull before
-the part moved becomes a one-sided force factor, the hand returns to the grasp pose and pulls along the re-solved
-estimate (bounded tries); once moving, a kinematic measurement every 2 mm / 0.5 deg re-solves the estimate the pull
+the part moved (the whole wrist force held near the threshold) becomes a one-sided force factor, the hand returns to
+the grasp pose and pulls along the re-solved estimate -- or, if that is within ``explore_cone`` of a pull already
+refused, along the likeliest direction the estimate's covariance still allows (:mod:`pipeline.control.explore`),
+until the part moves (bounded tries); once moving, a kinematic measurement every 2 mm / 0.5 deg re-solves the estimate the pull
 follows; a slip or, on a revolute part, the workspace edge leads to REGRASP; the configured range, the joint's stop
 (no progress at the threshold) or the workspace edge ends the opening. Any state may end in FAILED with a
 :class:`~pipeline.control.states.Failure`: no motion after the allowed force factors, IK infeasible, force limit,
@@ -64,6 +66,7 @@ import numpy as np
 
 from pipeline import screw
 from pipeline.control.admittance import admittance_command
+from pipeline.control.explore import next_pull_direction
 from pipeline.control.events import (
     BlockedDetector,
     Sample,
@@ -125,9 +128,20 @@ class ControllerConfig:
     rot_compliance: float = 0.05
     """[rad/s per N m] admittance of the commanded hand orientation to the wrist torque."""
     blocked_time: float = 0.3
-    """[s] held near the threshold this long without moving: blocked."""
+    """[s] the wrist force held near the threshold this long before the part moved: blocked."""
     blocked_fraction: float = 0.8
-    """'Near the threshold' is above this fraction of it."""
+    """'Near the threshold' is above this fraction of it (the whole force, not only its part against the pull: a
+    part held every way pushes back across the pull too)."""
+    explore_cone: float = 45.0
+    """[deg] after a blocked pull, the next pull is at least this far from every pull the part did not follow
+    (pipeline.control.explore)."""
+    early_stop: tuple[float, float] = (math.radians(10.0), 0.03)
+    """[rad, m] (revolute, prismatic) a stop against the pull before the part opened this far along the estimate is
+    the estimate pulling the wrong way, not the joint's end: it becomes a force factor where the hand is, and the
+    pull goes on along the re-solved estimate (bounded by max_force_factors)."""
+    max_held_probes: int = 3
+    """Before the part moved, this many suspected slips in a row that a probe found held (the force swinging at
+    a part that gives nowhere) end the pull as blocked."""
     moved_distance: float = 0.005
     """[m] the grasp point moved this far from the grasp pose: the part is opening."""
     stall_time: float = 0.5
@@ -342,6 +356,8 @@ class OpeningController:
         self._last_pose: np.ndarray | None = None
         self._measured: list[tuple[float, float, np.ndarray]] = []  # per kinematic measurement: (t, |F|, T_first)
         self._slip_peak = self._slip_time = 0.0
+        self._blocked_directions: list[np.ndarray] = []  # (3,) world: the pulls the part did not follow
+        self._blocked_force = self._blocked_direction = np.zeros(3)  # the last blocked pull's (set by _admittance)
         self._slip_pose: np.ndarray | None = None  # where the last slip left the part (the first grasp frame)
         self._slip_speed = 1.0  # the pull's speed, scaled down by each slip
 
@@ -455,8 +471,13 @@ class OpeningController:
         Returns (how it ended: an Outcome or a Failure, q_cmd, estimate). Closing, every outcome but a slip or the
         workspace edge ends the motion (so does a hand on the estimated axis, which has nothing to follow back)."""
         c = self.config
+        guide = None  # after a blocked pull: a pull along another direction, until the part moves (a solve)
         while True:
-            outcome, q_cmd, estimate = self._admittance(q_cmd, T_world_base, estimate, closing)
+            outcome, q_cmd, followed = self._admittance(
+                q_cmd, T_world_base, guide if guide is not None else estimate, closing
+            )
+            if followed is not guide:  # solved meanwhile: the estimate leads again
+                estimate, guide = followed, None
             if outcome is Outcome.SLIP:
                 recovered, q_cmd, estimate = self._recover_slip(q_cmd, T_world_base)
                 if isinstance(recovered, Failure):
@@ -473,14 +494,30 @@ class OpeningController:
                 if regrasped:
                     continue
                 return outcome, q_cmd, estimate
+            early = not closing and outcome is Outcome.LIMIT and self._opened(estimate) < self._early_stop(estimate)
+            if early and self._force_factors < c.max_force_factors:
+                # stopped soon after it started: the pull, not the joint, is wrong -- learn where the hand is
+                contact = self._last_pose @ self._T_ee_first
+                self.estimator.add_force(self._blocked_force, contact_point_world=contact[:3, 3], one_sided=True)
+                self._force_factors += 1
+                self._record("early_stop", t=self._now, opened=self._opened(estimate))
+                estimate = self._solve(float(np.linalg.norm(self._blocked_force)))
+                continue
             if outcome is not Outcome.BLOCKED:
                 return outcome, q_cmd, estimate
             if self._force_factors >= c.max_force_factors:
                 return Failure.NO_MOTION, q_cmd, estimate
+            # the whole reaction force is the force factor; the next pull is the likeliest one not yet refused
             self.estimator.add_force(self._blocked_force, contact_point_world=T_world_base[:3, 3], one_sided=True)
             self._force_factors += 1
+            self._blocked_directions.append(self._blocked_direction)
             estimate = self._solve(float(np.linalg.norm(self._blocked_force)))
             q_cmd = self._return_to(q_cmd, T_world_base)
+            direction = next_pull_direction(estimate, self._blocked_directions, c.explore_cone)
+            if direction is None:
+                return Failure.NO_MOTION, q_cmd, estimate
+            guide = _prismatic_guide(estimate, direction)
+            self._record("explore", t=self._now, direction=direction, follows_estimate=guide is None)
 
     def _admittance(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate, closing: bool):
         """Move along the estimate (opening, or back toward theta = 0 when ``closing``) under admittance control
@@ -504,6 +541,7 @@ class OpeningController:
             max_tracking_error=c.max_tracking_error,
         )  # fmt: skip
         speed_scale, dropped_for = 1.0, 0.0
+        held_probes, strongest, direction = 0, np.zeros(3), np.zeros(3)  # the largest force, the last pull direction
         self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
             if self._close_requested and not closing:
@@ -511,6 +549,8 @@ class OpeningController:
             wrench = self._read_wrench()
             force = wrench[:3]
             force_norm = float(np.linalg.norm(force))
+            if force_norm > np.linalg.norm(strongest):
+                strongest = force.copy()
             reading = self.robot.read_T_world_ee()
             fresh = bool(np.all(np.isfinite(reading)))
             if fresh:
@@ -531,6 +571,10 @@ class OpeningController:
                     return Outcome.SLIP, q_cmd, estimate
                 slip.held(self._now)
                 stall.restart(self._now, T_now[:3, 3])
+                held_probes += 1
+                if not moving and held_probes >= c.max_held_probes:  # the force swings at a part giving nowhere
+                    self._blocked_force, self._blocked_direction = strongest, direction
+                    return Outcome.BLOCKED, q_cmd, estimate
                 continue
             T_first = T_now @ self._T_ee_first  # the first grasp frame, where the part has carried it
             p_first = T_first[:3, 3]
@@ -555,16 +599,18 @@ class OpeningController:
                 return Outcome.RANGE, q_cmd, estimate
             if closing and np.linalg.norm(p_first - p_base) < c.closed_distance:
                 return Outcome.CLOSED, q_cmd, estimate
+            direction = sign * v_hand / v_norm
             command = admittance_command(
-                sign * v_hand / v_norm, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed,
+                direction, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed,
                 threshold=self._force_threshold, pull_force=self._pull_force, compliance=c.compliance,
                 rot_compliance=c.rot_compliance,
             )  # fmt: skip
             sample = Sample(self._now, dt, force, p_now, moving, resistance=command.resistance)
             if (event := blocked.update(sample)) is not None:
-                self._blocked_force = event.force
+                self._blocked_force, self._blocked_direction = event.force, direction
                 return Outcome.BLOCKED, q_cmd, estimate
             if (event := stall.update(sample)) is not None:
+                self._blocked_force, self._blocked_direction = force, direction  # for an early stop's force factor
                 if closing:
                     return Outcome.CLOSED, q_cmd, estimate
                 # pulled against: the part's limit; without resistance: the arm cannot go on
@@ -820,6 +866,13 @@ class OpeningController:
         self.robot.step()
 
     # ------------------------------------------------------------------------------------------------ helpers
+    def _opened(self, estimate: ArticulationEstimate) -> float:
+        """[rad or m] how far the hand is along ``estimate`` from the grasp."""
+        return self._theta_along(estimate, self._last_pose @ self._T_ee_first)
+
+    def _early_stop(self, estimate: ArticulationEstimate) -> float:
+        return self.config.early_stop[0] if estimate.joint_type == "revolute" else self.config.early_stop[1]
+
     def _range(self, estimate: ArticulationEstimate) -> float:
         return self.config.revolute_range if estimate.joint_type == "revolute" else self.config.prismatic_range
 
@@ -880,3 +933,15 @@ class OpeningController:
             TrialState.FAILED, reason, failure, estimate, self.log, self._force_factors, self._max_force, self._now,
             time_to_open, opened_theta, self._regrasps_total, self._slips, self._dropped,
         )  # fmt: skip
+
+
+def _prismatic_guide(estimate: ArticulationEstimate, direction_world: np.ndarray) -> ArticulationEstimate | None:
+    """A pull along ``direction_world`` (3,) unit from the grasp, as an estimate the admittance loop can follow (a
+    prismatic twist in the estimate's frame B); None when that is the estimate's own motion at the grasp."""
+    R_world_B = estimate.T_world_base[:3, :3]
+    v = estimate.twist[:3]
+    if np.linalg.norm(v) > 1e-9 and float(R_world_B @ v @ direction_world) / np.linalg.norm(v) > 1.0 - 1e-9:
+        return None
+    twist = np.r_[R_world_B.T @ direction_world, 0.0, 0.0, 0.0]
+    return replace(estimate, twist=twist, joint_type="prismatic", axis_direction_world=np.asarray(direction_world),
+                   axis_point_world=estimate.T_world_base[:3, 3].copy())  # fmt: skip

@@ -63,7 +63,7 @@ class Event:
     t: float
     """[s] when it was detected."""
     force: np.ndarray | None = None
-    """BLOCKED: (3,) [N] the mean wrist force over the last 0.1 s of the blocked pull."""
+    """BLOCKED: (3,) [N] the mean wrist force over the blocked pull's last ``time``."""
     peak: float = 0.0
     """SLIP_SUSPECTED: [N] the force peak it fell from ..."""
     t_peak: float = 0.0
@@ -102,22 +102,35 @@ class SlipDetector:
 
 
 class BlockedDetector:
-    """Before the part moved: resistance above ``fraction`` of ``threshold`` [N] for ``time`` [s]."""
+    """Before the part moved: the wrist force, averaged over the last ``time`` [s], above ``fraction`` of
+    ``threshold`` [N], the hand still meanwhile. The whole force counts, not only its part against the pull: a part that gives no way pushes
+    back across the pull as well, and all of that reaction is what the force factor learns from. The average, not
+    every sample: against a stiff stop the regulated pull swings (10-34 N three times a second, measured on a door
+    pushed shut), and a dip must not start the count again."""
 
-    def __init__(self, *, threshold: float, fraction: float, time: float) -> None:
-        self.threshold, self.fraction, self.time = threshold, fraction, time
-        self._held_for = 0.0
-        self._forces: list[np.ndarray] = []
+    def __init__(self, *, threshold: float, fraction: float, time: float, still: float = 0.002) -> None:
+        """``still`` [m]: the hand moved less than this over the window (a part giving way slowly under a pull
+        that its own constraint steers is not blocked)."""
+        self.threshold, self.fraction, self.time, self.still = threshold, fraction, time, still
+        self._window: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # (dt, force, hand) over `time`
+        self._span = 0.0
 
     def update(self, sample: Sample) -> Event | None:
-        if sample.resistance > self.fraction * self.threshold:
-            self._held_for += sample.dt
-            self._forces.append(sample.force)
-        else:
-            self._held_for, self._forces = 0.0, []
-        if not sample.moving and self._held_for >= self.time:
-            force = np.mean(self._forces[-int(0.1 / sample.dt) - 1 :], axis=0)
-            return Event(EventKind.BLOCKED, sample.t, force=force)
+        if sample.moving:
+            self._window.clear()
+            self._span = 0.0
+            return None
+        self._window.append((sample.dt, sample.force, sample.p_hand))
+        self._span += sample.dt
+        while self._span - self._window[0][0] >= self.time - 1e-9:  # keep just `time` of samples
+            self._span -= self._window.popleft()[0]
+        if self._span < self.time - 1e-9:
+            return None
+        forces = np.array([f for _, f, _ in self._window])
+        hand = np.array([p for _, _, p in self._window])
+        still = float(np.linalg.norm(hand - hand[-1], axis=1).max()) < self.still
+        if still and float(np.linalg.norm(forces, axis=1).mean()) > self.fraction * self.threshold:
+            return Event(EventKind.BLOCKED, sample.t, force=forces.mean(axis=0))
         return None
 
 
