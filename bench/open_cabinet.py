@@ -158,7 +158,9 @@ def estimate_plot(path: Path, config, door: int = 3, seed: int = 0) -> dict:
 def main(args: Args) -> dict:
     per_door, heldout = (3, 6) if args.quick else (args.trials_per_door, args.heldout)
     config = args.trial_config()
-    name = f"open_cabinet_{config.prior}" + ("_quick" if args.quick else "")  # a quick run never overwrites
+    partial = args.quick or (per_door, heldout) != (Args.trials_per_door, Args.heldout)
+    suffix = "_quick" if args.quick else (f"_partial_{per_door}x4_{heldout}" if partial else "")
+    name = f"open_cabinet_{config.prior}{suffix}"  # a quick or partial run never overwrites the full run's results
     jobs = [("cabinet", door, seed, None, config) for door in range(4) for seed in range(per_door)]
     start = time.perf_counter()
     skipped = []
