@@ -108,6 +108,7 @@ def run_one(job: tuple) -> dict:
         "wall_s": time.perf_counter() - start,
         **{f"band_{stage}_covered": None if band is None else band.covered for stage, band in outcome.bands.items()},
         **{f"band_{stage}_halfwidth": None if band is None else band.halfwidth for stage, band in outcome.bands.items()},
+        **{f"band_{stage}_z": None if band is None else band.z for stage, band in outcome.bands.items()},
     }
 
 

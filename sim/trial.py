@@ -116,6 +116,9 @@ class Band:
     """Every component of the true twist lies within the estimate's +-3 sigma."""
     halfwidth: float
     """[1] the band's largest half-width, 3 sigma of the widest component (a band made wide to cover shows here)."""
+    z: float
+    """The largest error over std among the components (inf where a component the estimate fixes is wrong): the
+    band covers at k sigma when z <= k, so how much wider it had to be shows too."""
 
 
 BAND_STAGES = ("prior", "1deg", "end")
@@ -130,8 +133,10 @@ def band_of(record: StepRecord, true_twist_B: np.ndarray, k: float = 3.0) -> Ban
     its band is. A component the estimate's type fixes (omega = 0 for prismatic) has sigma 0: it covers only an
     equal truth."""
     error = np.abs(np.asarray(record.twist) - true_twist_B)
-    covered = bool(np.all(error <= k * np.asarray(record.twist_std) + 1e-9))
-    return Band(covered, float(k * np.max(record.twist_std)))
+    std = np.asarray(record.twist_std)
+    covered = bool(np.all(error <= k * std + 1e-9))
+    z = np.where(std > 0, error / np.where(std > 0, std, 1.0), np.where(error <= 1e-9, 0.0, np.inf))
+    return Band(covered, float(k * np.max(std)), float(np.max(z)))
 
 
 def bands(log: list[StepRecord], true_twist_B: np.ndarray) -> dict[str, Band | None]:

@@ -74,3 +74,5 @@ def test_a_band_covers_the_truth_only_within_three_sigma():
     assert not band_of(Record, np.array([0.35, 0.94, 0.0, 0, 0, 0])).covered  # x off by 3.5 sigma
     assert not band_of(Record, np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.1])).covered  # revolute truth: omega fixed at 0
     assert band_of(Record, np.zeros(6)).halfwidth == pytest.approx(0.3)
+    assert band_of(Record, np.array([0.35, 1.0, 0.0, 0, 0, 0])).z == pytest.approx(3.5)
+    assert band_of(Record, np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.1])).z == np.inf
