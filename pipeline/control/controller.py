@@ -153,7 +153,7 @@ class ControllerConfig:
     measure_angle: float = math.radians(0.5)
     """[rad] ... or this much rotation of the hand."""
     max_force_factors: int = 6
-    """Blocked pulls allowed before the trial fails with NO_MOTION."""
+    """Force factors (blocked pulls and early stops) allowed before the trial fails with NO_MOTION."""
     max_joint_speed: float = 0.5
     """[rad/s] the hand slows down so that no joint moves faster than this (a wrist near a singularity would
     otherwise spin fast, lag its command and shake the grasp)."""
