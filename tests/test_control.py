@@ -221,8 +221,8 @@ def test_the_pull_regulates_its_speed_on_the_resistance_and_yields_across():
 def test_the_blocked_detector_on_a_recorded_blocked_pull(tmp_path):
     """A real episode: the heuristic's drawer-like pull on the sliding door is blocked before the door slides. Fed
     the episode's recorded wrist and hand samples (every 8th control step) up to the force factor the controller
-    added, the detector fires on its own, with the force the controller recorded; fed them only up to 0.4 s
-    before, it does not."""
+    added, from the grasp on, the detector fires on its own where the controller's did, with the force the
+    controller recorded."""
     from pipeline.recording.episode import read_episode
     from sim import objects
     from sim.trial import TrialConfig, run_trial
@@ -230,24 +230,17 @@ def test_the_blocked_detector_on_a_recorded_blocked_pull(tmp_path):
     run_trial(objects.ambiguous_cabinet(), 3, seed=0, config=TrialConfig(runs_dir=tmp_path))
     (path,) = tmp_path.glob("*.jsonl")
     events = read_episode(path).events
-    pulling = next(i for i, e in enumerate(events) if e["event"] == "state" and e["state"] == "pull")
+    grasped = next(i for i, e in enumerate(events) if e["event"] == "state" and e["state"] == "grasp")
     blocked_at = next(i for i, e in enumerate(events) if e["event"] == "force")
-    recorded = [e for e in events[pulling:blocked_at] if e["event"] == "sample" and e["wrench"] is not None]
-    assert len(recorded) > 10
+    recorded = [e for e in events[grasped:blocked_at] if e["event"] == "sample" and e["wrench"] is not None]
+    assert len(recorded) >= 5
     dt = recorded[1]["t"] - recorded[0]["t"]
-
-    def feed(upto_t):
-        detector = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
-        for e in recorded:
-            if e["t"] > upto_t:
-                break
-            sample = Sample(e["t"], dt, np.array(e["wrench"][:3]), np.array(e["p"]), False)
-            if (event := detector.update(sample)) is not None:
-                return event
-        return None
-
-    event = feed(recorded[-1]["t"])
-    assert event is not None and event.t >= recorded[-1]["t"] - 0.1
+    detector = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
+    event = None
+    for e in recorded:  # from the grasp (the hand holding still, little force) to the pull the door did not follow
+        event = detector.update(Sample(e["t"], dt, np.array(e["wrench"][:3]), np.array(e["p"]), False))
+        if event is not None:
+            break
+    assert event is not None and event.t >= recorded[-1]["t"] - 0.1  # it fires where the controller's did
     factor = np.array(events[blocked_at]["force"])
-    assert np.linalg.norm(event.force - factor) < 0.15 * np.linalg.norm(factor)
-    assert feed(recorded[-1]["t"] - 0.4) is None
+    assert np.linalg.norm(event.force - factor) < 0.15 * np.linalg.norm(factor)  # with the force it recorded
