@@ -27,8 +27,8 @@ RESULTS = Path(__file__).parent / "results"
 PRIOR_TEXT = {
     "heuristic": "Heuristic drawer-like prior (pull along the surface normal at the click)",
     "network": "Flow-network prior (pipeline.perception.flow: predicted flow and std on the clicked part)",
-    "adversarial": "Adversarial prior (sim.adversarial: the true twist made wrong -- reversed, hinge on the other side, "
-    "the other joint type, a slide turned -- with the network's smallest std, 2 cm)",
+    "adversarial": "Adversarial prior (sim.adversarial: the true twist made wrong -- reversed, hinge on the other "
+    "side, the other joint type, a slide turned -- with the network's smallest std, 2 cm)",
 }
 HELDOUT_SEED_START = 50_000
 """Held-out objects are random_object(seed) from here on: seeds the controller was never tuned on (1000-1023)."""
@@ -106,9 +106,7 @@ def run_one(job: tuple) -> dict:
         "max_force": r.max_force,
         "force_limit": 0.0,
         "wall_s": time.perf_counter() - start,
-        **{f"band_{stage}_covered": None if band is None else band.covered for stage, band in outcome.bands.items()},
-        **{f"band_{stage}_halfwidth": None if band is None else band.halfwidth for stage, band in outcome.bands.items()},
-        **{f"band_{stage}_z": None if band is None else band.z for stage, band in outcome.bands.items()},
+        **_band_fields(outcome.bands),
     }
 
 
@@ -216,6 +214,15 @@ def main(args: Args) -> dict:
     plot = estimate_plot(RESULTS / f"{name}_estimate.png", config)
     _write_markdown(RESULTS / f"{name}.md", rows, summary, plot, args, skipped)
     return summary
+
+
+def _band_fields(bands: dict) -> dict:
+    """A trial's bands (sim.trial.TrialOutcome.bands) as row fields band_<stage>_{covered, halfwidth, z}."""
+    out = {}
+    for stage, band in bands.items():
+        for name in ("covered", "halfwidth", "z"):
+            out[f"band_{stage}_{name}"] = None if band is None else getattr(band, name)
+    return out
 
 
 def calibration(rows: list[dict]) -> dict:

@@ -57,8 +57,8 @@ class TrialConfig:
     the ambiguous cabinet, which keeps the world's default layout."""
     prior: str = "heuristic"
     """The visual prior by name (pipeline.perception.prior.PRIORS): "heuristic" (drawer-like pull along the front's
-    normal) or "network" (pipeline.perception.flow); for the benches also "adversarial" (sim.adversarial: the truth
-    made deliberately wrong, confidently)."""
+    normal) or "network" (pipeline.perception.flow); for the benches also "adversarial" (sim.adversarial: the
+    truth made deliberately wrong, confidently)."""
     segmenter: str = "geometric"
     """The click segmenter by name (pipeline.perception.segment.SEGMENTERS; "geometric", the default), or
     "ground_truth" (the simulator's mask, for ablations)."""
@@ -286,9 +286,9 @@ def run_trial(
     except SegmentationError as err:
         return score(ScoringRobot(world), index, seed, refused(str(err)))
     if adversarial:
-        clicked = accepted.clicked
-        wrong = adversarial_prior(model.parts[index], world.config.T_world_object, clicked.prior.points_world,
-                                  clicked.grasp_world, wrong_for(model.parts[index], seed), click.network_min_std)  # fmt: skip
+        clicked, part = accepted.clicked, model.parts[index]
+        wrong = adversarial_prior(part, world.config.T_world_object, clicked.prior.points_world, clicked.grasp_world,
+                                  wrong_for(part, seed), click.network_min_std)  # fmt: skip
         accepted = replace(accepted, clicked=replace(clicked, prior=wrong))
     start = {"object": model.name, "part": model.parts[index].name, "index": index, "seed": seed,
              "click_world": click_world, "T_world_grasp": accepted.T_world_grasp, "config": config,

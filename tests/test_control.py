@@ -227,12 +227,15 @@ def test_the_blocked_detector_on_a_recorded_blocked_pull(tmp_path):
     from sim import objects
     from sim.trial import TrialConfig, run_trial
 
-    run_trial(objects.ambiguous_cabinet(), 3, seed=0, config=TrialConfig(runs_dir=tmp_path))
+    run_trial(objects.ambiguous_cabinet(), 3, seed=0, config=TrialConfig(prior="heuristic", runs_dir=tmp_path))
     (path,) = tmp_path.glob("*.jsonl")
     events = read_episode(path).events
     grasped = next(i for i, e in enumerate(events) if e["event"] == "state" and e["state"] == "grasp")
     blocked_at = next(i for i, e in enumerate(events) if e["event"] == "force")
     recorded = [e for e in events[grasped:blocked_at] if e["event"] == "sample" and e["wrench"] is not None]
+    after = next(e for e in events[blocked_at:] if e["event"] == "sample")  # the controller's window ends here
+    before_t = recorded[-1]["t"]
+    recorded.append(after)
     assert len(recorded) >= 5
     dt = recorded[1]["t"] - recorded[0]["t"]
     detector = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
@@ -241,6 +244,6 @@ def test_the_blocked_detector_on_a_recorded_blocked_pull(tmp_path):
         event = detector.update(Sample(e["t"], dt, np.array(e["wrench"][:3]), np.array(e["p"]), False))
         if event is not None:
             break
-    assert event is not None and event.t >= recorded[-1]["t"] - 0.1  # it fires where the controller's did
+    assert event is not None and event.t >= before_t - 0.1  # it fires where the controller's did
     factor = np.array(events[blocked_at]["force"])
     assert np.linalg.norm(event.force - factor) < 0.15 * np.linalg.norm(factor)  # with the force it recorded

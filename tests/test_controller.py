@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def cabinet_trials():
     cabinet = objects.ambiguous_cabinet()
-    return {door: run_trial(cabinet, door, seed=3) for door in range(4)}
+    return {door: run_trial(cabinet, door, seed=3, config=TrialConfig(prior="heuristic")) for door in range(4)}
 
 
 @pytest.mark.parametrize("door", range(4))

@@ -25,13 +25,14 @@ States (:data:`pipeline.control.states.TRANSITIONS`; the controller refuses a ch
     RELEASE  -> FAILED: a Failure
 
 PULL and CLOSE are admittance motions (:meth:`OpeningController._admittance`) that end on an event
-(:mod:`pipeline.control.events`) as an :class:`~pipeline.control.states.Outcome`: opening, a blocked pull before
-the part moved (the whole wrist force held near the threshold) becomes a one-sided force factor, the hand returns to
-the grasp pose and pulls along the re-solved estimate -- or, if that is within ``explore_cone`` of a pull already
+(:mod:`pipeline.control.events`) as an :class:`~pipeline.control.states.Outcome`. Opening, a blocked pull before the
+part moved (the whole wrist force held near the threshold) becomes a one-sided force factor; the hand returns to the
+grasp pose and pulls along the re-solved estimate -- or, if that is within ``explore_cone`` of a pull already
 refused, along the likeliest direction the estimate's covariance still allows (:mod:`pipeline.control.explore`),
-until the part moves (bounded tries); once moving, a kinematic measurement every 2 mm / 0.5 deg re-solves the estimate the pull
-follows; a slip or, on a revolute part, the workspace edge leads to REGRASP; the configured range, the joint's stop
-(no progress at the threshold) or the workspace edge ends the opening. Any state may end in FAILED with a
+until the part moves (bounded tries). Once moving, a kinematic measurement every 2 mm / 0.5 deg re-solves the
+estimate the pull follows; a stop soon after the start is a force factor too (``early_stop``); a slip or, on a
+revolute part, the workspace edge leads to REGRASP; the configured range, the joint's stop (no progress at the
+threshold) or the workspace edge ends the opening. Any state may end in FAILED with a
 :class:`~pipeline.control.states.Failure`: no motion after the allowed force factors, IK infeasible, force limit,
 timeout, lost sensors, or the operator's request_stop() (the arm halts and holds where it is, still grasping).
 
@@ -66,7 +67,6 @@ import numpy as np
 
 from pipeline import screw
 from pipeline.control.admittance import admittance_command
-from pipeline.control.explore import next_pull_direction
 from pipeline.control.events import (
     BlockedDetector,
     Sample,
@@ -74,6 +74,7 @@ from pipeline.control.events import (
     StallDetector,
     WorkspaceEdgeDetector,
 )
+from pipeline.control.explore import next_pull_direction
 from pipeline.control.motion import (
     ArmKinematics,
     DifferentialIK,

@@ -103,10 +103,10 @@ class SlipDetector:
 
 class BlockedDetector:
     """Before the part moved: the wrist force, averaged over the last ``time`` [s], above ``fraction`` of
-    ``threshold`` [N], the hand still meanwhile. The whole force counts, not only its part against the pull: a part that gives no way pushes
-    back across the pull as well, and all of that reaction is what the force factor learns from. The average, not
-    every sample: against a stiff stop the regulated pull swings (10-34 N three times a second, measured on a door
-    pushed shut), and a dip must not start the count again."""
+    ``threshold`` [N], the hand still meanwhile. The whole force counts, not only its part against the pull: a part
+    that gives no way pushes back across the pull as well, and all of that reaction is what the force factor learns
+    from. The average, not every sample: against a stiff stop the regulated pull swings (10-34 N three times a
+    second, measured on a door pushed shut), and a dip must not start the count again."""
 
     def __init__(self, *, threshold: float, fraction: float, time: float, still: float = 0.002) -> None:
         """``still`` [m]: the hand moved less than this over the window (a part giving way slowly under a pull
