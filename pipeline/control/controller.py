@@ -498,21 +498,16 @@ class OpeningController:
             early = not closing and outcome is Outcome.LIMIT and self._opened(estimate) < self._early_stop(estimate)
             if early and self._force_factors < c.max_force_factors:
                 # stopped soon after it started: the pull, not the joint, is wrong -- learn where the hand is
-                contact = self._last_pose @ self._T_ee_first
-                self.estimator.add_force(self._blocked_force, contact_point_world=contact[:3, 3], one_sided=True)
-                self._force_factors += 1
                 self._record("early_stop", t=self._now, opened=self._opened(estimate))
-                estimate = self._solve(float(np.linalg.norm(self._blocked_force)))
+                estimate = self._add_force_factor((self._last_pose @ self._T_ee_first)[:3, 3])
                 continue
             if outcome is not Outcome.BLOCKED:
                 return outcome, q_cmd, estimate
             if self._force_factors >= c.max_force_factors:
                 return Failure.NO_MOTION, q_cmd, estimate
             # the whole reaction force is the force factor; the next pull is the likeliest one not yet refused
-            self.estimator.add_force(self._blocked_force, contact_point_world=T_world_base[:3, 3], one_sided=True)
-            self._force_factors += 1
             self._blocked_directions.append(self._blocked_direction)
-            estimate = self._solve(float(np.linalg.norm(self._blocked_force)))
+            estimate = self._add_force_factor(T_world_base[:3, 3])
             q_cmd = self._return_to(q_cmd, T_world_base)
             direction = next_pull_direction(estimate, self._blocked_directions, c.explore_cone)
             if direction is None:
@@ -867,6 +862,13 @@ class OpeningController:
         self.robot.step()
 
     # ------------------------------------------------------------------------------------------------ helpers
+    def _add_force_factor(self, contact_world: np.ndarray) -> ArticulationEstimate:
+        """The last blocked pull's whole reaction force as a one-sided force factor at ``contact_world`` (3,) [m];
+        returns the re-solved estimate."""
+        self.estimator.add_force(self._blocked_force, contact_point_world=contact_world, one_sided=True)
+        self._force_factors += 1
+        return self._solve(float(np.linalg.norm(self._blocked_force)))
+
     def _opened(self, estimate: ArticulationEstimate) -> float:
         """[rad or m] how far the hand is along ``estimate`` from the grasp."""
         return self._theta_along(estimate, self._last_pose @ self._T_ee_first)
