@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from bench import results_name
+
 RESULTS = Path(__file__).parent / "results"
 
 
@@ -40,6 +42,8 @@ class Args:
     """The cabinet door each trial opens (3: the sliding door, the one vision alone gets wrong)."""
     trials: int = 3
     """Trials per client count (the latency is the median over all of them)."""
+    quick: bool = False
+    """One trial per client count; writes app_quick.md, never the full run's app.md and screenshot."""
 
 
 def _log(*args) -> None:
@@ -47,16 +51,20 @@ def _log(*args) -> None:
 
 
 class _Meter:
-    """Process CPU and frames pushed over an interval."""
+    """Process CPU, frames pushed and robot time over an interval."""
 
     def __init__(self, app) -> None:
         self.app = app
         self.wall, self.cpu, self.frames = time.monotonic(), time.process_time(), app.frames_pushed
+        self.robot_time = app.session.world.time
 
-    def read(self) -> tuple[float, float]:
-        """(cpu [% of one core], stream [frames per second])."""
+    def read(self) -> dict:
+        """cpu [% of one core], fps [frames pushed per wall second], real_time [robot seconds per wall second: the
+        session streams stream_fps per robot second, so fps is at most stream_fps times this]."""
         wall = time.monotonic() - self.wall
-        return 100 * (time.process_time() - self.cpu) / wall, (self.app.frames_pushed - self.frames) / wall
+        return {"cpu": 100 * (time.process_time() - self.cpu) / wall,
+                "fps": (self.app.frames_pushed - self.frames) / wall,
+                "real_time": (self.app.session.world.time - self.robot_time) / wall}  # fmt: skip
 
 
 class _StreamClient:
@@ -94,8 +102,7 @@ def _scripted_trial(app, door: int) -> dict:
     app.session.wait_idle(60)
     meter = _Meter(app)
     summary = app.session.run_click(handle=door)
-    cpu, fps = meter.read()
-    return {"opened": int(summary.success), "cpu": cpu, "fps": fps, "latency": float("nan")}
+    return {"opened": int(summary.success), **meter.read(), "latency": float("nan")}
 
 
 def _browser_trial(app, page, client, door: int) -> dict:
@@ -118,9 +125,9 @@ def _browser_trial(app, page, client, door: int) -> dict:
     page.wait_for_function("document.querySelector('#ajar-joint')?.textContent !== '-'", timeout=30_000)
     latency = time.monotonic() - clicked
     wait_until(lambda: app.session._trials > before and not app.session.busy, 240, "the trial to end")
-    cpu, fps = meter.read()
+    figures = meter.read()
     summary = app.session.last_summary
-    return {"opened": int(summary.success and summary.part_index == door), "cpu": cpu, "fps": fps, "latency": latency}
+    return {"opened": int(summary.success and summary.part_index == door), **figures, "latency": latency}
 
 
 def main(args: Args) -> dict:
@@ -135,13 +142,14 @@ def main(args: Args) -> dict:
     app = OperatorApp(server, SessionConfig(scene=SceneChoice("cabinet", 0, args.door)))
     app.session.wait_idle(60)
     url = f"http://127.0.0.1:{server.get_port()}"
+    trials = 1 if args.quick else args.trials
     rows = []
     try:
         for clients in (0, 1, 3):
             streams = [_StreamClient(server.get_port()) for _ in range(clients)]
             # (viser lists a client only once it sends something; these only listen)
             wait_until(lambda c=streams: all(s.messages > 0 for s in c), 30, f"{clients} stream clients to receive")
-            for _ in range(args.trials):
+            for _ in range(trials):
                 received = [(c.messages, c.bytes) for c in streams]
                 start = time.monotonic()
                 row = _scripted_trial(app, args.door)
@@ -165,13 +173,14 @@ def main(args: Args) -> dict:
             page.locator("#ajar-status").wait_for(timeout=30_000)
             wait_until(lambda: operator.camera.image_height > 0, 30, "the browser's camera")
             page.wait_for_timeout(3000)
-            for _ in range(args.trials):
+            for _ in range(trials):
                 row = _browser_trial(app, page, operator, args.door)
                 row["client"], row["clients"], row["kb_per_s"] = "chromium", 1, float("nan")
                 rows.append(row)
                 _log(row)
             RESULTS.mkdir(exist_ok=True)
-            page.screenshot(path=str(RESULTS / "app_screenshot.png"))
+            if not args.quick:
+                page.screenshot(path=str(RESULTS / "app_screenshot.png"))
             browser.close()
     finally:
         app.shutdown()
@@ -194,27 +203,33 @@ def main(args: Args) -> dict:
         "cpu_1_client": median("cpu", "stream", 1),
         "cpu_3_clients": median("cpu", "stream", 3),
         "cpu_chromium_same_cpu": median("cpu", "chromium", 1),
+        "real_time_0_clients": median("real_time", "stream", 0),
+        "real_time_3_clients": median("real_time", "stream", 3),
+        "real_time_chromium_same_cpu": median("real_time", "chromium", 1),
     }
     lines = [
         "# bench.app: the operator app's latency, stream rate and CPU",
         "",
-        f"Door {args.door} of the ambiguous cabinet, {args.trials} trials per row kind, this 2-core CPU. Stream",
+        f"Door {args.door} of the ambiguous cabinet, {trials} trials per row kind, this 2-core CPU. Stream",
         "clients receive all a browser receives and render nothing (a browser on another machine); the Chromium rows",
         "are a real browser (SwiftShader WebGL) on the same two cores as the server, clicking the handle on the camera",
-        "image. CPU: the server process, % of one core, during the trial. Command: `.venv/bin/python -m bench.app`.",
+        "image. CPU: the server process, % of one core, during the trial. Real time: robot seconds simulated per wall",
+        "second (the session streams 15 frames per robot second, so the stream rate is at most 15 times this).",
+        f"Command: `.venv/bin/python -m bench.app{' --quick' if args.quick else ''}`.",
         "",
-        "| client | clients | opened | click to first estimate [s] | stream [fps] | received per client [kB/s] |"
-        " server CPU [%] |",
-        "|---|---|---|---|---|---|---|",
+        "| client | clients | opened | click to first estimate [s] | stream [fps] | real time | received per client"
+        " [kB/s] | server CPU [%] |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         latency = "-" if np.isnan(r["latency"]) else f"{r['latency']:.2f}"
         kb = "-" if np.isnan(r["kb_per_s"]) else f"{r['kb_per_s']:.0f}"
         lines.append(
-            f"| {r['client']} | {r['clients']} | {r['opened']} | {latency} | {r['fps']:.1f} | {kb} | {r['cpu']:.0f} |"
+            f"| {r['client']} | {r['clients']} | {r['opened']} | {latency} | {r['fps']:.1f} | {r['real_time']:.2f} "
+            f"| {kb} | {r['cpu']:.0f} |"
         )
     lines += ["", "Summary: `" + json.dumps(summary) + "`", ""]
-    (RESULTS / "app.md").write_text("\n".join(lines))
+    (RESULTS / f"{results_name('app', args.quick)}.md").write_text("\n".join(lines))
     print("\n".join(lines))
     print(json.dumps(summary))
     return summary

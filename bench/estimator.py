@@ -25,7 +25,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from bench import synthetic
+from bench import results_name, synthetic
 from pipeline import screw
 from pipeline.estimation import factors
 from pipeline.estimation.estimator import ArticulationEstimator
@@ -256,7 +256,7 @@ def main(args: Args) -> None:
     log(f"prismatic reported revolute, by motion [mm] (of {trials}): {hg['prismatic_as_revolute']}")
     log(f"3 measurements: revolute {np.mean(hg['three_rev']):.4f}, prismatic {np.mean(hg['three_pri']):.4f}")
     RESULTS.mkdir(exist_ok=True)
-    plot(hg, RESULTS / "estimator_hand_guiding.png")
+    plot(hg, RESULTS / f"{results_name('estimator_hand_guiding', args.quick)}.png")
     last_bin = list(update.values())[-1]
     summary = {
         "solve_ms_median_n200": solve[200]["median"],
@@ -277,7 +277,7 @@ def main(args: Args) -> None:
         "trials": trials,
         "quick": args.quick,
     }
-    write_table(solve, update, rev_mean, pri_mean, hg, summary, RESULTS / "estimator.md")
+    write_table(solve, update, rev_mean, pri_mean, hg, summary, RESULTS / f"{results_name('estimator', args.quick)}.md")
     print(json.dumps(summary))
 
 

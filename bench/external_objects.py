@@ -111,8 +111,9 @@ def external_objects(
     """Generate (scene-synthesizer) or locate (installed MJCF packages) the outside test set under out_dir.
 
     out_dir is a cache: a second call with the same arguments and package versions reuses what is there (its
-    ``manifest.json``). ``quick`` makes one object of each scene-synthesizer kind instead of 22 objects; ``seed``
-    varies them; ``density`` [kg/m^3] sets the recomputed scene-synthesizer inertials (None: the file's own).
+    ``manifest.json``), and a quick call takes its objects from a full set already there. ``quick`` makes one
+    object of each scene-synthesizer kind instead of 22 objects; ``seed`` varies them; ``density`` [kg/m^3] sets the
+    recomputed scene-synthesizer inertials (None: the file's own).
     Raises RuntimeError naming the pip extra to install when a source package is missing.
     """
     out_dir = Path(out_dir)
@@ -121,6 +122,11 @@ def external_objects(
     cached = _read_manifest(out_dir, key)
     if cached is not None:
         return cached
+    if quick:  # a full set already there holds the quick one (the first object of each kind, the same seeds)
+        full = _read_manifest(out_dir, {**key, "quick": False})
+        if full is not None:
+            firsts = {f"ssynth_{kind}_00" for kind in SYNTH_COUNTS}
+            return [obj for obj in full if not obj.name.startswith("ssynth_") or obj.name in firsts]
     for sub in ("scene-synthesizer", "mjcf"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
     jobs: list[Callable[[], ExternalObject | None]] = [

@@ -34,6 +34,8 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
+from bench import results_name
+
 RESULTS = Path(__file__).parent / "results"
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -108,13 +110,14 @@ def main(args: Args) -> dict:
     from pipeline.recording.episode import list_episodes, read_episode, replay
 
     n_trials, n_kills = (4, 2) if args.quick else (args.trials, args.kills)
+    name = results_name("faults", args.quick)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ajar-faults-") as tmp:
         jobs = [(k % 4, k // 4, args.hold_force, tmp) for k in range(n_trials)]
         with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
             rows = list(tqdm(pool.imap(slip_trial, jobs), total=len(jobs), desc="slip trials", file=sys.stderr))
         RESULTS.mkdir(exist_ok=True)  # raw rows as soon as there are some: a later failure must not lose them
-        (RESULTS / "faults_rows.json").write_text(json.dumps({"slip": rows}, indent=1, default=str))
+        (RESULTS / f"{name}_rows.json").write_text(json.dumps({"slip": rows}, indent=1, default=str))
         runs_dir = Path(tmp) / "server-runs"
         rng = np.random.default_rng(0)
         kills = []
@@ -134,7 +137,7 @@ def main(args: Args) -> dict:
                 kill["replay_reproduced"] = replay(ep).reproduced
     wall = time.perf_counter() - start
     RESULTS.mkdir(exist_ok=True)  # raw rows first: a report that fails to render must not lose the run
-    (RESULTS / "faults_rows.json").write_text(json.dumps({"slip": rows, "kills": kills}, indent=1, default=str))
+    (RESULTS / f"{name}_rows.json").write_text(json.dumps({"slip": rows, "kills": kills}, indent=1, default=str))
     limit = rows[0]["force_limit"]
     max_force = max(r["max_force"] for r in rows)
     summary = {
@@ -184,7 +187,7 @@ def _write_markdown(rows: list[dict], kills: list[dict], summary: dict, args: Ar
             f"{k.get('events', '-')} | {k.get('replay_reproduced', '-')} |"
         )
     lines += ["", "Summary:", "", "```json", json.dumps(summary, indent=1), "```", ""]
-    (RESULTS / "faults.md").write_text("\n".join(lines))
+    (RESULTS / f"{results_name('faults', args.quick)}.md").write_text("\n".join(lines))
 
 
 if __name__ == "__main__":

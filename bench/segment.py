@@ -20,6 +20,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
+from bench import results_name
 from pipeline.perception.segment import SegmentationError, segment
 from sim import objects
 from sim.placement import natural_placement
@@ -153,7 +154,7 @@ def _write(rows: list[dict], summary: dict, args: Args) -> None:
               for r in rows if r["refused"]] or ["- none"]  # fmt: skip
     lines += [""] + [f"![{r['scene']} {r['part']}]({name}) IoU {r['iou']:.3f}" for name, r in names]
     lines += ["", "```json", json.dumps(summary, indent=1), "```", ""]
-    (RESULTS / "segment.md").write_text("\n".join(lines))
+    (RESULTS / f"{results_name('segment', args.quick)}.md").write_text("\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from bench import results_name
 from pipeline.control.motion import DifferentialIK
 from sim.oracle import open_with_true_twist
 from sim.world import World
@@ -131,7 +132,7 @@ def main(args: Args) -> None:
         "![camera](sim_camera.png)",
         "",
     ]
-    (RESULTS / "sim.md").write_text("\n".join(lines))
+    (RESULTS / f"{results_name('sim', args.quick)}.md").write_text("\n".join(lines))
     print(json.dumps(summary))
 
 
