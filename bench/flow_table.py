@@ -50,9 +50,7 @@ from pipeline.perception.flow import WEIGHTS, FlowPredictor, flow_cosine, gaussi
 from pipeline.robot_interface import backproject
 from sim import objects
 from sim.articulated import ArticulatedModel
-from sim.flow_data import FlowDataConfig, _look_at, aim_camera, object_scene, part_flow
-from sim.placement import natural_placement
-from sim.world import World, sapien_pose
+from sim.flow_data import FlowDataConfig, aim_at_part, aim_camera, object_scene, part_flow
 
 RESULTS = Path(__file__).parent / "results"
 SEED_START = 80_000
@@ -112,49 +110,15 @@ class _Oracle:
         return flow, np.full_like(flow, 0.005)
 
 
-def part_scene(spec: objects.ObjectSpec | ArticulatedModel, index: int) -> World:
-    """``spec`` at part ``index``'s natural stance (sim.placement: its outward face toward the robot, the grasp
-    point 0.7 m ahead) with the robot moved out of the camera's picture; sim.flow_data.object_scene for any part."""
-    import sapien
-
-    model = objects.model(spec) if isinstance(spec, objects.ObjectSpec) else spec
-    if not 0 <= index < len(model.parts):
-        raise IndexError(f"{model.name}: part {index} asked for, the model has parts 0..{len(model.parts) - 1}")
-    world = World(model, natural_placement(model, index).world_config())
-    world.robot.set_root_pose(sapien.Pose([0.0, 0.0, -20.0]))
-    return world
-
-
-def aim_at_part(world: World, index: int, distance: float, azimuth: float, elevation: float) -> None:
-    """Put the camera ``distance`` [m] from part ``index``'s grasp point, ``azimuth`` [rad] about the vertical from
-    straight in front of the part's outward face and ``elevation`` [rad] above it, looking at the grasp point
-    (sim.flow_data.aim_camera for any part: "in front" is the face's normal, not O's +x, which an outside model's
-    file need not point out of its front; a face looking up or down, a lid, is seen from O's +x)."""
-    T_world_O = world.config.T_world_object
-    part = world.model.parts[index]
-    handle = (T_world_O @ np.r_[part.grasp_O, 1.0])[:3]
-    normal = T_world_O[:3, :3] @ part.normal_O
-    if np.hypot(normal[0], normal[1]) >= 0.7:
-        front = np.arctan2(normal[1], normal[0])
-    else:
-        front = np.arctan2(T_world_O[1, 0], T_world_O[0, 0])
-    heading = front + azimuth
-    eye = handle + distance * np.array(
-        [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
-    )
-    world._camera.set_entity_pose(sapien_pose(_look_at(eye, handle)))
-
-
 class _Scene:
     """One object in SAPIEN with the camera on its part ``index``, the robot out of the way.
 
-    A procedural spec's part 0 is set up exactly as before (sim.flow_data.object_scene and aim_camera: the
-    procedural table's numbers stay comparable); any other part, or a loaded model, through part_scene and
-    aim_at_part."""
+    A procedural spec's part 0 is aimed at as before (sim.flow_data.aim_camera: the procedural table's numbers stay
+    comparable); any other part, or a loaded model, by sim.flow_data.aim_at_part."""
 
     def __init__(self, spec: objects.ObjectSpec | ArticulatedModel, rng: np.random.Generator, index: int = 0) -> None:
         legacy = isinstance(spec, objects.ObjectSpec) and index == 0
-        self.world = object_scene(spec) if legacy else part_scene(spec, index)
+        self.world = object_scene(spec, index)
         self.index = index
         self.part = self.world.model.parts[index]
         self.link = self.world.part_links[index]

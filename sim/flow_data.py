@@ -91,13 +91,15 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return T
 
 
-def object_scene(spec: objects.ObjectSpec | ArticulatedModel) -> World:
-    """``spec`` at its natural stance (sim.placement) with the robot moved out of the camera's picture."""
+def object_scene(spec: objects.ObjectSpec | ArticulatedModel, index: int = 0) -> World:
+    """``spec`` at part ``index``'s natural stance (sim.placement: its outward face toward the robot, the grasp point
+    0.7 m ahead) with the robot moved out of the camera's picture."""
     import sapien
 
     model = objects.model(spec) if isinstance(spec, objects.ObjectSpec) else spec
-    stance = natural_placement(model, 0)
-    world = World(model, stance.world_config())
+    if not 0 <= index < len(model.parts):
+        raise IndexError(f"{model.name}: part {index} asked for, the model has parts 0..{len(model.parts) - 1}")
+    world = World(model, natural_placement(model, index).world_config())
     world.robot.set_root_pose(sapien.Pose([0.0, 0.0, -20.0]))
     return world
 
@@ -113,6 +115,26 @@ def aim_camera(world: World, distance: float, azimuth: float, elevation: float, 
         [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
     )
     world._camera.set_entity_pose(sapien_pose(_look_at(eye, handle + np.asarray(target_offset))))
+
+
+def aim_at_part(world: World, index: int, distance: float, azimuth: float, elevation: float) -> None:
+    """Put the camera ``distance`` [m] from part ``index``'s grasp point, ``azimuth`` [rad] about the vertical from
+    straight in front of the part's outward face and ``elevation`` [rad] above it, looking at the grasp point
+    (aim_camera for any part: "in front" is the face's normal, not O's +x, which an outside model's
+    file need not point out of its front; a face looking up or down, a lid, is seen from O's +x)."""
+    T_world_O = world.config.T_world_object
+    part = world.model.parts[index]
+    handle = (T_world_O @ np.r_[part.grasp_O, 1.0])[:3]
+    normal = T_world_O[:3, :3] @ part.normal_O
+    if np.hypot(normal[0], normal[1]) >= 0.7:
+        front = np.arctan2(normal[1], normal[0])
+    else:
+        front = np.arctan2(T_world_O[1, 0], T_world_O[0, 0])
+    heading = front + azimuth
+    eye = handle + distance * np.array(
+        [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
+    )
+    world._camera.set_entity_pose(sapien_pose(_look_at(eye, handle)))
 
 
 def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.random.Generator):
