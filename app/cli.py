@@ -24,6 +24,7 @@ from pathlib import Path
 
 import tyro
 
+from pipeline.perception.prior import DEFAULT_PRIOR
 from sim import objects
 
 
@@ -41,8 +42,9 @@ class Open:
     """Varies the click on the handle, the sensor noise and, for procedural objects, the object itself."""
     every: int = 5
     """Print every this many estimate updates (1: all)."""
-    prior: str = "heuristic"
-    """The visual prior: "heuristic" or "network" (the flow network, pipeline/perception/weights/flow.pt)."""
+    prior: str = DEFAULT_PRIOR
+    """The visual prior: "network" (the default: the flow network, pipeline/perception/weights/flow.pt) or
+    "heuristic" (a drawer-like pull along the clicked front's normal)."""
     runs_dir: Path | None = Path("runs")
     """Record the trial as an episode here (None: not recorded)."""
     urdf: Path | None = None

@@ -49,6 +49,7 @@ from app.session import (
 )
 from pipeline.control.controller import StepRecord
 from pipeline.perception.click import ClickConfig
+from pipeline.perception.prior import DEFAULT_PRIOR
 from pipeline.perception.segment import SegmentationError
 from pipeline.recording.episode import list_episodes, read_episode, replay
 from pipeline.robot_interface import project
@@ -85,9 +86,9 @@ class Args:
     """Hold the part open after opening until Close is pressed (default: close at once, as the paper's trials)."""
     stream_fps: float = 15.0
     """[Hz] camera frames streamed per second."""
-    prior: str = "heuristic"
-    """The visual prior: "heuristic" (a drawer-like pull along the clicked front's normal) or "network" (the
-    articulation-flow network, pipeline/perception/weights/flow.pt)."""
+    prior: str = DEFAULT_PRIOR
+    """The visual prior: "network" (the default: the articulation-flow network, pipeline/perception/weights/flow.pt)
+    or "heuristic" (a drawer-like pull along the clicked front's normal)."""
     runs_dir: Path = Path("runs")
     """Every trial is recorded here as an episode file (pipeline.recording.episode); the panel lists them."""
     weights: Path | None = None

@@ -28,7 +28,7 @@ from pipeline.control.controller import (
 )
 from pipeline.control.motion import ArmKinematics, grasp_frame
 from pipeline.perception.click import ClickConfig, ClickedPart, interpret_click
-from pipeline.perception.prior import AffordancePrior, check_prior_name
+from pipeline.perception.prior import DEFAULT_PRIOR, AffordancePrior, check_prior_name
 from pipeline.perception.segment import SEGMENTERS, SegmentationError, Segmenter, make_segmenter
 from pipeline.recording.episode import EpisodeWriter, RecordingRobot, new_episode_path
 from pipeline.robot_interface import RobotDecorator, RobotInterface
@@ -55,10 +55,10 @@ class TrialConfig:
     place_robot: bool | None = None
     """Stand the robot where it can reach the whole motion (sim.placement); None: for procedural objects, not for
     the ambiguous cabinet, which keeps the world's default layout."""
-    prior: str = "heuristic"
-    """The visual prior by name (pipeline.perception.prior.PRIORS): "heuristic" (drawer-like pull along the front's
-    normal) or "network" (pipeline.perception.flow); for the benches also "adversarial" (sim.adversarial: the
-    truth made deliberately wrong, confidently)."""
+    prior: str = DEFAULT_PRIOR
+    """The visual prior by name (pipeline.perception.prior.PRIORS): "network" (the default: pipeline.perception.flow)
+    or "heuristic" (drawer-like pull along the front's normal); for the benches also "adversarial" (sim.adversarial:
+    the truth made deliberately wrong, confidently)."""
     segmenter: str = "geometric"
     """The click segmenter by name (pipeline.perception.segment.SEGMENTERS; "geometric", the default), or
     "ground_truth" (the simulator's mask, for ablations)."""
@@ -226,7 +226,7 @@ def camera_prior(
     click_world: np.ndarray,
     max_points: int = 500,
     segmenter: str = "geometric",
-    prior: str = "heuristic",
+    prior: str = DEFAULT_PRIOR,
     frame=None,
 ) -> tuple[AffordancePrior, np.ndarray, float]:
     """The visual prior ``prior`` (pipeline.perception.prior.PRIORS) on the part the click selects in one camera frame,

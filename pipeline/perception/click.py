@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.perception.prior import (
+    DEFAULT_PRIOR,
     AffordancePrior,
     PartView,
     PriorOptions,
@@ -39,9 +40,10 @@ class ClickConfig:
     """[m] a click on the front grasps the nearest handle point only within this distance of the click."""
     segment: SegmentConfig | None = None
     """The click segmenter's settings (None: its defaults)."""
-    prior: str = "heuristic"
-    """The visual prior by name (pipeline.perception.prior.PRIORS): "heuristic" (the drawer-like pull along the front's
-    normal) or "network" (pipeline.perception.flow's prediction on the scene around the part, with its learned std)."""
+    prior: str = DEFAULT_PRIOR
+    """The visual prior by name (pipeline.perception.prior.PRIORS): "network" (the default: pipeline.perception.flow's
+    prediction on the scene around the part, with its learned std) or "heuristic" (the drawer-like pull along the
+    front's normal)."""
     weights: Path | None = None
     """The flow network's weights file for the "network" prior (None: the committed
     pipeline/perception/weights/flow.pt)."""

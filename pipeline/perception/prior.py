@@ -165,6 +165,12 @@ PRIORS: dict[str, PriorMaker] = {  # adding a prior is adding a line here
 """Visual priors by name: "heuristic" (the drawer-like pull along the front's normal), "network"
 (pipeline.perception.flow's prediction on the scene around the part, with its learned std)."""
 
+DEFAULT_PRIOR = "network"
+"""The prior a click runs unless told otherwise (ClickConfig, sim.trial.TrialConfig, app.server, app.cli): the
+learned flow network. It became the default once ``bench.open_cabinet --prior network`` opened every cabinet door
+>= 0.95, the held-out families >= 0.9 and at least as often as the heuristic, and a confidently wrong prior
+(``--prior adversarial``) >= 0.9 per door, all within the force limit (README, "The visual prior")."""
+
 
 def register_prior(name: str, maker: PriorMaker) -> None:
     """Make ``maker`` available as prior ``name`` (from outside pipeline/: a benchmark's prior built on the
