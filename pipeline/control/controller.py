@@ -69,6 +69,7 @@ from pipeline import screw
 from pipeline.control.admittance import admittance_command
 from pipeline.control.events import (
     BlockedDetector,
+    Event,
     Sample,
     SlipDetector,
     StallDetector,
@@ -300,6 +301,24 @@ class _TrialEndedError(Exception):
         self.failure = failure
 
 
+@dataclass(frozen=True)
+class _MotionEnd:
+    """How one admittance motion ended (:meth:`OpeningController._admittance`), with what the motion learned."""
+
+    outcome: Outcome | Failure
+    q_cmd: np.ndarray
+    """(7,) [rad] the commanded joints where it ended."""
+    estimate: ArticulationEstimate
+    """The estimate the motion followed last (a solve during it replaces the one it started with)."""
+    force: np.ndarray | None = None
+    """BLOCKED and LIMIT: (3,) [N] world, the force the part pushed back with -- blocked, the mean over the blocked
+    window (or the strongest while probes found it held); at a limit, the force when the hand stalled."""
+    direction: np.ndarray | None = None
+    """BLOCKED and LIMIT: (3,) world, the pull's last direction (the one the part did not follow)."""
+    slip: Event | None = None
+    """SLIP: the slip detector's event (the force peak it fell from, and when)."""
+
+
 class SlipRecovery(enum.Enum):
     RESUMED = "resumed"
     """Holding the handle again where the part was before the slip."""
@@ -356,9 +375,7 @@ class OpeningController:
         self._last_wrench = np.zeros(6)
         self._last_pose: np.ndarray | None = None
         self._measured: list[tuple[float, float, np.ndarray]] = []  # per kinematic measurement: (t, |F|, T_first)
-        self._slip_peak = self._slip_time = 0.0
         self._blocked_directions: list[np.ndarray] = []  # (3,) world: the pulls the part did not follow
-        self._blocked_force = self._blocked_direction = np.zeros(3)  # the last blocked pull's (set by _admittance)
         self._slip_pose: np.ndarray | None = None  # where the last slip left the part (the first grasp frame)
         self._slip_speed = 1.0  # the pull's speed, scaled down by each slip
 
@@ -474,13 +491,12 @@ class OpeningController:
         c = self.config
         guide = None  # after a blocked pull: a pull along another direction, until the part moves (a solve)
         while True:
-            outcome, q_cmd, followed = self._admittance(
-                q_cmd, T_world_base, guide if guide is not None else estimate, closing
-            )
+            end = self._admittance(q_cmd, T_world_base, guide if guide is not None else estimate, closing)
+            outcome, q_cmd, followed = end.outcome, end.q_cmd, end.estimate
             if followed is not guide:  # solved meanwhile: the estimate leads again
                 estimate, guide = followed, None
             if outcome is Outcome.SLIP:
-                recovered, q_cmd, estimate = self._recover_slip(q_cmd, T_world_base)
+                recovered, q_cmd, estimate = self._recover_slip(q_cmd, T_world_base, end.slip)
                 if isinstance(recovered, Failure):
                     return recovered, q_cmd, estimate
                 if recovered is SlipRecovery.STOPPED and closing:  # slipped twice at one place: it closes no further
@@ -499,15 +515,15 @@ class OpeningController:
             if early and self._force_factors < c.max_force_factors:
                 # stopped soon after it started: the pull, not the joint, is wrong -- learn where the hand is
                 self._record("early_stop", t=self._now, opened=self._opened(estimate))
-                estimate = self._add_force_factor((self._last_pose @ self._T_ee_first)[:3, 3])
+                estimate = self._add_force_factor(end.force, (self._last_pose @ self._T_ee_first)[:3, 3])
                 continue
             if outcome is not Outcome.BLOCKED:
                 return outcome, q_cmd, estimate
             if self._force_factors >= c.max_force_factors:
                 return Failure.NO_MOTION, q_cmd, estimate
             # the whole reaction force is the force factor; the next pull is the likeliest one not yet refused
-            self._blocked_directions.append(self._blocked_direction)
-            estimate = self._add_force_factor(T_world_base[:3, 3])
+            self._blocked_directions.append(end.direction)
+            estimate = self._add_force_factor(end.force, T_world_base[:3, 3])
             q_cmd = self._return_to(q_cmd, T_world_base)
             direction = next_pull_direction(estimate, self._blocked_directions, c.explore_cone)
             if direction is None:
@@ -517,8 +533,8 @@ class OpeningController:
 
     def _admittance(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate, closing: bool):
         """Move along the estimate (opening, or back toward theta = 0 when ``closing``) under admittance control
-        (:func:`pipeline.control.admittance.admittance_command`) until an event ends the motion. Returns (an Outcome
-        or Failure.NO_MOTION, q_cmd, estimate)."""
+        (:func:`pipeline.control.admittance.admittance_command`) until an event ends the motion. Returns how it
+        ended (:class:`_MotionEnd`: an Outcome or Failure.NO_MOTION, with what it learned)."""
         c, dt = self.config, self.robot.dt
         sign = -1.0 if closing else 1.0
         speed = self._slip_speed * (c.closing_speed if closing else c.opening_speed)
@@ -541,7 +557,7 @@ class OpeningController:
         self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
         while True:
             if self._close_requested and not closing:
-                return Outcome.CLOSE_REQUESTED, q_cmd, estimate
+                return _MotionEnd(Outcome.CLOSE_REQUESTED, q_cmd, estimate)
             wrench = self._read_wrench()
             force = wrench[:3]
             force_norm = float(np.linalg.norm(force))
@@ -563,14 +579,12 @@ class OpeningController:
             if event is not None:
                 free, q_cmd = self._probe(q_cmd, T_cmd, estimate)
                 if free:
-                    self._slip_peak, self._slip_time = event.peak, event.t_peak
-                    return Outcome.SLIP, q_cmd, estimate
+                    return _MotionEnd(Outcome.SLIP, q_cmd, estimate, slip=event)
                 slip.held(self._now)
                 stall.restart(self._now, T_now[:3, 3])
                 held_probes += 1
                 if not moving and held_probes >= c.max_held_probes:  # the force swings at a part giving nowhere
-                    self._blocked_force, self._blocked_direction = strongest, direction
-                    return Outcome.BLOCKED, q_cmd, estimate
+                    return _MotionEnd(Outcome.BLOCKED, q_cmd, estimate, force=strongest, direction=direction)
                 continue
             T_first = T_now @ self._T_ee_first  # the first grasp frame, where the part has carried it
             p_first = T_first[:3, 3]
@@ -590,11 +604,11 @@ class OpeningController:
             v_hand = screw.point_velocity(xi_world, p_now)
             v_norm = float(np.linalg.norm(v_hand))
             if v_norm < 1e-6:  # the hand sits on the estimated axis: nothing to follow
-                return Failure.NO_MOTION, q_cmd, estimate
+                return _MotionEnd(Failure.NO_MOTION, q_cmd, estimate)
             if not closing and self._theta_along(estimate, T_first) >= self._range(estimate):
-                return Outcome.RANGE, q_cmd, estimate
+                return _MotionEnd(Outcome.RANGE, q_cmd, estimate)
             if closing and np.linalg.norm(p_first - p_base) < c.closed_distance:
-                return Outcome.CLOSED, q_cmd, estimate
+                return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
             direction = sign * v_hand / v_norm
             command = admittance_command(
                 direction, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed,
@@ -603,14 +617,14 @@ class OpeningController:
             )  # fmt: skip
             sample = Sample(self._now, dt, force, p_now, moving, resistance=command.resistance)
             if (event := blocked.update(sample)) is not None:
-                self._blocked_force, self._blocked_direction = event.force, direction
-                return Outcome.BLOCKED, q_cmd, estimate
+                return _MotionEnd(Outcome.BLOCKED, q_cmd, estimate, force=event.force, direction=direction)
             if (event := stall.update(sample)) is not None:
-                self._blocked_force, self._blocked_direction = force, direction  # for an early stop's force factor
                 if closing:
-                    return Outcome.CLOSED, q_cmd, estimate
-                # pulled against: the part's limit; without resistance: the arm cannot go on
-                return (Outcome.LIMIT if event.resisted else Outcome.WORKSPACE), q_cmd, estimate
+                    return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
+                # pulled against: the part's limit; without resistance: the arm cannot go on (the force and the
+                # direction: an early stop's force factor)
+                outcome = Outcome.LIMIT if event.resisted else Outcome.WORKSPACE
+                return _MotionEnd(outcome, q_cmd, estimate, force=force, direction=direction)
             v_cmd, omega_cmd = command.velocity, command.angular_velocity
             T_cmd[:3, 3] += v_cmd * dt
             T_cmd[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, omega_cmd], dt)[:3, :3] @ T_cmd[:3, :3]
@@ -623,11 +637,11 @@ class OpeningController:
             sample = replace(sample, speed_scale=speed_scale, q_cmd=q_cmd, tracking_error=tracking)
             if (event := edge.update(sample)) is not None:
                 self._record("workspace_edge", t=self._now, detail=event.detail)
-                return Outcome.WORKSPACE, q_cmd, estimate
+                return _MotionEnd(Outcome.WORKSPACE, q_cmd, estimate)
             self.robot.command_joints(q_cmd, q_dot)
             self._step()
 
-    def _recover_slip(self, q_cmd: np.ndarray, T_world_base: np.ndarray):
+    def _recover_slip(self, q_cmd: np.ndarray, T_world_base: np.ndarray, slip: Event):
         """The fingers came off the handle (:meth:`_admittance` returned Outcome.SLIP). The kinematic measurements since
         the force reached its pre-slip level are the hand sliding, not the part moving: the estimator is rebuilt
         without them. The part is where the last measurement before them put it; the hand takes hold of the
@@ -636,7 +650,7 @@ class OpeningController:
         goes no further; or a Failure -- q_cmd, estimate)."""
         c = self.config
         self._slips += 1
-        peak, t_peak = self._slip_peak, self._slip_time
+        peak, t_peak = slip.peak, slip.t_peak
         keep = len(self._measured)
         while keep > 0 and self._measured[keep - 1][0] > t_peak:  # after the fall: the hand came free
             keep -= 1
@@ -862,12 +876,12 @@ class OpeningController:
         self.robot.step()
 
     # ------------------------------------------------------------------------------------------------ helpers
-    def _add_force_factor(self, contact_world: np.ndarray) -> ArticulationEstimate:
-        """The last blocked pull's whole reaction force as a one-sided force factor at ``contact_world`` (3,) [m];
+    def _add_force_factor(self, force: np.ndarray, contact_world: np.ndarray) -> ArticulationEstimate:
+        """A pull's whole reaction ``force`` (3,) [N] world as a one-sided force factor at ``contact_world`` (3,) [m];
         returns the re-solved estimate."""
-        self.estimator.add_force(self._blocked_force, contact_point_world=contact_world, one_sided=True)
+        self.estimator.add_force(force, contact_point_world=contact_world, one_sided=True)
         self._force_factors += 1
-        return self._solve(float(np.linalg.norm(self._blocked_force)))
+        return self._solve(float(np.linalg.norm(force)))
 
     def _opened(self, estimate: ArticulationEstimate) -> float:
         """[rad or m] how far the hand is along ``estimate`` from the grasp."""

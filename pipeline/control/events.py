@@ -112,25 +112,29 @@ class BlockedDetector:
         """``still`` [m]: the hand moved less than this over the window (a part giving way slowly under a pull
         that its own constraint steers is not blocked)."""
         self.threshold, self.fraction, self.time, self.still = threshold, fraction, time, still
-        self._window: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # (dt, force, hand) over `time`
-        self._span = 0.0
+        self._window: deque[tuple[float, float, np.ndarray, np.ndarray]] = deque()  # (dt, |F|, F, hand) over `time`
+        self._span, self._norm_sum, self._force_sum = 0.0, 0.0, np.zeros(3)  # running sums over the window
 
     def update(self, sample: Sample) -> Event | None:
         if sample.moving:
             self._window.clear()
-            self._span = 0.0
+            self._span, self._norm_sum, self._force_sum = 0.0, 0.0, np.zeros(3)
             return None
-        self._window.append((sample.dt, sample.force, sample.p_hand))
+        norm = sample.force_norm
+        self._window.append((sample.dt, norm, sample.force, sample.p_hand))
         self._span += sample.dt
+        self._norm_sum += norm
+        self._force_sum = self._force_sum + sample.force
         while self._span - self._window[0][0] >= self.time - 1e-9:  # keep just `time` of samples
-            self._span -= self._window.popleft()[0]
-        if self._span < self.time - 1e-9:
+            dt, old_norm, old_force, _ = self._window.popleft()
+            self._span -= dt
+            self._norm_sum -= old_norm
+            self._force_sum = self._force_sum - old_force
+        if self._span < self.time - 1e-9 or self._norm_sum / len(self._window) <= self.fraction * self.threshold:
             return None
-        forces = np.array([f for _, f, _ in self._window])
-        hand = np.array([p for _, _, p in self._window])
-        still = float(np.linalg.norm(hand - hand[-1], axis=1).max()) < self.still
-        if still and float(np.linalg.norm(forces, axis=1).mean()) > self.fraction * self.threshold:
-            return Event(EventKind.BLOCKED, sample.t, force=forces.mean(axis=0))
+        hand = np.array([p for *_, p in self._window])  # only under a strong pull: is the hand still?
+        if float(np.linalg.norm(hand - hand[-1], axis=1).max()) < self.still:
+            return Event(EventKind.BLOCKED, sample.t, force=self._force_sum / len(self._window))
         return None
 
 
