@@ -3,6 +3,8 @@ stream of samples shaped like the ones a trial measures, and the admittance law 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -111,6 +113,26 @@ def test_a_pull_held_at_the_threshold_without_moving_is_blocked():
     k = np.arange(240)
     swinging = BlockedDetector(threshold=20.0, fraction=0.8, time=0.3)
     assert first_event(swinging, samples(22.0 + 12.0 * np.sin(2 * np.pi * 3.0 * k * DT), moving=False)) is not None
+
+
+def test_a_jammed_grasp_swinging_the_hand_is_blocked_after_the_hold_and_a_spike_at_once():
+    """Measured on an outside cabinet: a hinge prior near-right but too near the handle jammed the grasp; the force
+    swung 17-46 N across the door at 3 Hz and the hand +-2 mm with it -- never still, never 5 mm from the grasp."""
+    k = np.arange(2400)
+    t = k * DT
+    force = 30.0 + 12.0 * np.sin(2 * np.pi * 3.0 * t)
+    swing = np.c_[np.zeros_like(t), 0.002 * np.sin(2 * np.pi * 3.0 * t), np.zeros_like(t)]
+    stream = samples(force, swing, moving=False)
+    assert first_event(BlockedDetector(threshold=20.0, fraction=0.8, time=0.3), stream) is None  # the old rule
+    event = first_event(BlockedDetector(threshold=20.0, fraction=0.8, time=0.3, hold=2.0), stream)
+    assert event is not None and 2.3 - 2 * DT <= event.t <= 2.3 + 2 * DT  # the window filled at 0.3 s, then 2 s
+    assert -event.force[0] == pytest.approx(30.0, abs=1.5)  # the mean reaction over the window
+    spiked = first_event(BlockedDetector(threshold=20.0, fraction=0.8, time=0.3, hold=2.0, spike=40.0), stream)
+    assert spiked is not None and spiked.t < 0.1 and -spiked.force[0] >= 40.0  # the first swing past 40 N
+    # a part giving way slowly under the same force gets 5 mm from the grasp (moving) before the hold is up
+    creep = np.c_[0.008 * t, np.zeros((len(t), 2))]  # 8 mm/s: 2.4 mm over a window, not still
+    slow = [replace(x, moving=bool(np.linalg.norm(x.p_hand) > 0.005)) for x in samples([25.0] * 2400, creep)]
+    assert first_event(BlockedDetector(threshold=20.0, fraction=0.8, time=0.3, hold=2.0), slow) is None
 
 
 def test_a_force_across_the_pull_counts_toward_blocked():

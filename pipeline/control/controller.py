@@ -134,6 +134,12 @@ class ControllerConfig:
     blocked_fraction: float = 0.8
     """'Near the threshold' is above this fraction of it (the whole force, not only its part against the pull: a
     part held every way pushes back across the pull too)."""
+    blocked_hold: float = 2.0
+    """[s] the force near the threshold this long before the part moved is a blocked pull even with the hand not
+    still (a jammed grasp swinging it; pipeline.control.events.BlockedDetector)."""
+    blocked_spike: float = 40.0
+    """[N] one wrist force sample this large before the part moved is a blocked pull at once (below the trip,
+    force_trip * max_force)."""
     explore_cone: float = 45.0
     """[deg] after a blocked pull, the next pull is at least this far from every pull the part did not follow
     (pipeline.control.explore)."""
@@ -229,6 +235,11 @@ class ControllerConfig:
             )
         if not 0 < self.force_trip <= 1:
             raise ValueError(f"ControllerConfig.force_trip must be in (0, 1], got {self.force_trip}")
+        if not self.force_threshold < self.blocked_spike < self.force_trip * self.max_force:
+            raise ValueError(
+                f"ControllerConfig.blocked_spike must lie between force_threshold ({self.force_threshold} N) and the "
+                f"trip ({self.force_trip} * {self.max_force} N), got {self.blocked_spike}"
+            )
         for name in ("opening_speed", "closing_speed", "approach_time", "timeout", "measure_distance", "slip_window"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ControllerConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -544,7 +555,8 @@ class OpeningController:
         moving = closing or self._moved
         slip = SlipDetector(self._now, window=c.slip_window, min_force=c.slip_min_force, drop=c.slip_drop,
                             holdoff=c.probe_holdoff)  # fmt: skip
-        blocked = BlockedDetector(threshold=self._force_threshold, fraction=c.blocked_fraction, time=c.blocked_time)
+        blocked = BlockedDetector(threshold=self._force_threshold, fraction=c.blocked_fraction, time=c.blocked_time,
+                                  hold=c.blocked_hold, spike=c.blocked_spike)  # fmt: skip
         stall = StallDetector(self._now, T_last_measured[:3, 3], time=c.stall_time, distance=c.stall_distance,
                               pull_force=self._pull_force)  # fmt: skip
         edge = WorkspaceEdgeDetector(

@@ -16,6 +16,7 @@ by :meth:`pipeline.control.controller.OpeningController._admittance` and tested 
 from __future__ import annotations
 
 import enum
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -106,12 +107,20 @@ class BlockedDetector:
     ``threshold`` [N], the hand still meanwhile. The whole force counts, not only its part against the pull: a part
     that gives no way pushes back across the pull as well, and all of that reaction is what the force factor learns
     from. The average, not every sample: against a stiff stop the regulated pull swings (10-34 N three times a
-    second, measured on a door pushed shut), and a dip must not start the count again."""
+    second, measured on a door pushed shut), and a dip must not start the count again.
 
-    def __init__(self, *, threshold: float, fraction: float, time: float, still: float = 0.002) -> None:
+    Two more ways a pull is blocked, the hand still or not: the average stays high for ``hold`` [s] while the part
+    has not moved (a grasp jammed by a wrong axis swings the hand +-2 mm at 3 Hz, never still, never 5 mm from the
+    grasp: measured on an outside cabinet, where it went on until the timeout), or one sample reaches ``spike`` [N]
+    (the force climbing to the trip faster than the average can tell)."""
+
+    def __init__(self, *, threshold: float, fraction: float, time: float, still: float = 0.002,
+                 hold: float = math.inf, spike: float = math.inf) -> None:  # fmt: skip
         """``still`` [m]: the hand moved less than this over the window (a part giving way slowly under a pull
-        that its own constraint steers is not blocked)."""
+        that its own constraint steers is not blocked: it gets ``moving`` before ``hold`` has passed)."""
         self.threshold, self.fraction, self.time, self.still = threshold, fraction, time, still
+        self.hold, self.spike = hold, spike
+        self._high_since: float | None = None  # [s] since when the window's average has been high
         self._window: deque[tuple[float, float, np.ndarray, np.ndarray]] = deque()  # (dt, |F|, F, hand) over `time`
         self._span, self._norm_sum, self._force_sum = 0.0, 0.0, np.zeros(3)  # running sums over the window
 
@@ -119,8 +128,11 @@ class BlockedDetector:
         if sample.moving:
             self._window.clear()
             self._span, self._norm_sum, self._force_sum = 0.0, 0.0, np.zeros(3)
+            self._high_since = None
             return None
         norm = sample.force_norm
+        if norm >= self.spike:
+            return Event(EventKind.BLOCKED, sample.t, force=np.array(sample.force, dtype=float))
         self._window.append((sample.dt, norm, sample.force, sample.p_hand))
         self._span += sample.dt
         self._norm_sum += norm
@@ -130,10 +142,15 @@ class BlockedDetector:
             self._span -= dt
             self._norm_sum -= old_norm
             self._force_sum = self._force_sum - old_force
-        if self._span < self.time - 1e-9 or self._norm_sum / len(self._window) <= self.fraction * self.threshold:
+        if self._span < self.time - 1e-9:
             return None
+        if self._norm_sum / len(self._window) <= self.fraction * self.threshold:
+            self._high_since = None
+            return None
+        self._high_since = sample.t if self._high_since is None else self._high_since
         hand = np.array([p for *_, p in self._window])  # only under a strong pull: is the hand still?
-        if float(np.linalg.norm(hand - hand[-1], axis=1).max()) < self.still:
+        still = float(np.linalg.norm(hand - hand[-1], axis=1).max()) < self.still
+        if still or sample.t - self._high_since >= self.hold - 1e-9:
             return Event(EventKind.BLOCKED, sample.t, force=self._force_sum / len(self._window))
         return None
 
