@@ -260,8 +260,10 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
         return "-" if v is None else format(v, spec)
 
     lines = [
-        "# Closed-loop opening (`python -m bench.open_cabinet --prior " + summary["prior"]
-        + (" --quick" if args.quick else "") + "`)",
+        "# Closed-loop opening (`python -m bench.open_cabinet --prior "
+        + summary["prior"]
+        + (" --quick" if args.quick else "")
+        + "`)",
         "",
         PRIOR_TEXT[summary["prior"]] + "; success = opened >= 90 % of the range. Paper: 15 of 20 real trials (75 %).",
         "",
