@@ -125,8 +125,9 @@ def external_objects(
     if quick:  # a full set already there holds the quick one (the first object of each kind, the same seeds)
         full = _read_manifest(out_dir, {**key, "quick": False})
         if full is not None:
-            firsts = {f"ssynth_{kind}_00" for kind in SYNTH_COUNTS}
-            return [obj for obj in full if not obj.name.startswith("ssynth_") or obj.name in firsts]
+            synth_full = {_synth_name(kind, k) for kind, k, _ in _synth_plan(False, seed)}
+            synth_quick = {_synth_name(kind, k) for kind, k, _ in _synth_plan(True, seed)}
+            return [obj for obj in full if obj.name not in synth_full or obj.name in synth_quick]
     for sub in ("scene-synthesizer", "mjcf"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
     jobs: list[Callable[[], ExternalObject | None]] = [
@@ -168,10 +169,14 @@ def _synth_plan(quick: bool, seed: int) -> list[tuple[str, int, int]]:
     ]
 
 
+def _synth_name(kind: str, index: int) -> str:
+    return f"ssynth_{kind}_{index:02d}"
+
+
 def _synth_object(kind: str, index: int, seed: int, root: Path, density: float | None) -> ExternalObject | None:
     import scene_synthesizer as synth
 
-    name = f"ssynth_{kind}_{index:02d}"
+    name = _synth_name(kind, index)
     folder = root / name
     tmp = folder / "_tmp"  # scene-synthesizer writes its procedural meshes to /tmp unless told; keep them here
     tmp.mkdir(parents=True, exist_ok=True)

@@ -157,12 +157,12 @@ def main(args: Args) -> dict:
         "restart_exit_code": restart.returncode,
         "wall_s": wall,
     }
-    _write_markdown(rows, kills, summary, args)
+    _write_markdown(rows, kills, summary, args, name)
     print(json.dumps(summary))
     return summary
 
 
-def _write_markdown(rows: list[dict], kills: list[dict], summary: dict, args: Args) -> None:
+def _write_markdown(rows: list[dict], kills: list[dict], summary: dict, args: Args, name: str) -> None:
     lines = [
         "# bench.faults: a slipping grip, and episodes across a killed server",
         "",
@@ -187,7 +187,7 @@ def _write_markdown(rows: list[dict], kills: list[dict], summary: dict, args: Ar
             f"{k.get('events', '-')} | {k.get('replay_reproduced', '-')} |"
         )
     lines += ["", "Summary:", "", "```json", json.dumps(summary, indent=1), "```", ""]
-    (RESULTS / f"{results_name('faults', args.quick)}.md").write_text("\n".join(lines))
+    (RESULTS / f"{name}.md").write_text("\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -292,7 +292,7 @@ def _procedural(args: Args, predictor) -> dict:
     families = sorted(objects.FAMILIES)
     n = 8 if args.quick else args.objects
     rng = np.random.default_rng(0)
-    rows, quality, hinge = [], {"seen": [], "unseen": []}, []
+    rows, hinge = [], []
     per_family: dict[str, list[dict]] = {family: [] for family in families}
     for k in tqdm(range(n), desc="objects", file=sys.stderr):
         family = families[k % len(families)]
@@ -303,7 +303,6 @@ def _procedural(args: Args, predictor) -> dict:
         points, on_part, true_flow = scene.observe()
         flow, std = predictor.predict(points, on_part)
         q = _flow_quality(on_part, flow, std, true_flow)
-        quality["unseen" if family in heldout else "seen"].append((q["cosine"], q["nll"]))
         per_family[family].append(q)
         if spec.parts[0].joint_type == "revolute":  # is the hinge on the right side? The flow grows away from it
             hinge.append((family, _hinge_corr(on_part, flow, true_flow)))
@@ -318,13 +317,16 @@ def _procedural(args: Args, predictor) -> dict:
     name = results_name("flow_table_oracle" if args.oracle else "flow_table", args.quick)
     (RESULTS / f"{name}_rows.json").write_text(json.dumps(rows, indent=1))
 
+    def split_mean(key: str, unseen: bool) -> float:
+        return _mean([q[key] for family, qs in per_family.items() if (family in heldout) == unseen for q in qs])
+
     summary = {
         "objects": n,
         **_summary_rates(rows),
-        "cosine_seen": float(np.mean([q[0] for q in quality["seen"]])) if quality["seen"] else float("nan"),
-        "cosine_unseen": float(np.mean([q[0] for q in quality["unseen"]])) if quality["unseen"] else float("nan"),
-        "nll_seen": float(np.mean([q[1] for q in quality["seen"]])) if quality["seen"] else float("nan"),
-        "nll_unseen": float(np.mean([q[1] for q in quality["unseen"]])) if quality["unseen"] else float("nan"),
+        "cosine_seen": split_mean("cosine", unseen=False),
+        "cosine_unseen": split_mean("cosine", unseen=True),
+        "nll_seen": split_mean("nll", unseen=False),
+        "nll_unseen": split_mean("nll", unseen=True),
         "hinge_side_right": float(np.mean([c > HINGE_SIDE_CORR for _, c in hinge])) if hinge else float("nan"),
         "cosine_per_family": {f: _mean([q["cosine"] for q in qs]) for f, qs in per_family.items()},
         "nll_per_family": {f: _mean([q["nll"] for q in qs]) for f, qs in per_family.items()},

@@ -111,10 +111,7 @@ def aim_camera(world: World, distance: float, azimuth: float, elevation: float, 
     T_world_O = world.config.T_world_object
     handle = (T_world_O @ np.r_[world.model.parts[0].handle_center_O, 1.0])[:3]
     heading = np.arctan2(T_world_O[1, 0], T_world_O[0, 0]) + azimuth  # the object's front faces +x of O
-    eye = handle + distance * np.array(
-        [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
-    )
-    world._camera.set_entity_pose(sapien_pose(_look_at(eye, handle + np.asarray(target_offset))))
+    _place_camera(world, handle, heading, distance, elevation, handle + np.asarray(target_offset))
 
 
 def aim_at_part(world: World, index: int, distance: float, azimuth: float, elevation: float) -> None:
@@ -130,11 +127,17 @@ def aim_at_part(world: World, index: int, distance: float, azimuth: float, eleva
         front = np.arctan2(normal[1], normal[0])
     else:
         front = np.arctan2(T_world_O[1, 0], T_world_O[0, 0])
-    heading = front + azimuth
-    eye = handle + distance * np.array(
+    _place_camera(world, handle, front + azimuth, distance, elevation, handle)
+
+
+def _place_camera(world: World, around: np.ndarray, heading: float, distance: float, elevation: float,
+                  target: np.ndarray) -> None:  # fmt: skip
+    """The camera ``distance`` [m] from ``around`` (3,) at ``heading`` [rad] about the vertical and ``elevation``
+    [rad] above it, looking at ``target`` (3,)."""
+    eye = around + distance * np.array(
         [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
     )
-    world._camera.set_entity_pose(sapien_pose(_look_at(eye, handle)))
+    world._camera.set_entity_pose(sapien_pose(_look_at(eye, target)))
 
 
 def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.random.Generator):

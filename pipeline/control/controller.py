@@ -323,9 +323,10 @@ class _MotionEnd:
     """The estimate the motion followed last (a solve during it replaces the one it started with)."""
     force: np.ndarray | None = None
     """BLOCKED and LIMIT: (3,) [N] world, the force the part pushed back with -- blocked, the mean over the blocked
-    window (or the strongest while probes found it held); at a limit, the force when the hand stalled."""
+    window (or the strongest while probes found it held); at a limit, the force when the hand stalled (an early
+    stop's force factor)."""
     direction: np.ndarray | None = None
-    """BLOCKED and LIMIT: (3,) world, the pull's last direction (the one the part did not follow)."""
+    """BLOCKED: (3,) world, the pull's last direction (the one the part did not follow)."""
     slip: Event | None = None
     """SLIP: the slip detector's event (the force peak it fell from, and when)."""
 
@@ -633,10 +634,9 @@ class OpeningController:
             if (event := stall.update(sample)) is not None:
                 if closing:
                     return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
-                # pulled against: the part's limit; without resistance: the arm cannot go on (the force and the
-                # direction: an early stop's force factor)
+                # pulled against: the part's limit; without resistance: the arm cannot go on
                 outcome = Outcome.LIMIT if event.resisted else Outcome.WORKSPACE
-                return _MotionEnd(outcome, q_cmd, estimate, force=force, direction=direction)
+                return _MotionEnd(outcome, q_cmd, estimate, force=force)
             v_cmd, omega_cmd = command.velocity, command.angular_velocity
             T_cmd[:3, 3] += v_cmd * dt
             T_cmd[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, omega_cmd], dt)[:3, :3] @ T_cmd[:3, :3]
