@@ -1,22 +1,32 @@
-"""Training data for the articulation-flow network (pipeline.perception.flow): point clouds of procedural objects
-rendered by the RGB-D camera from randomised viewpoints and part states -- the scene around the part as the camera sees
-it: the part, its base and the floor -- with a mask channel (articulated part vs the rest) and the ground-truth flow of
-every point (DESIGN.md's label convention, :data:`pipeline.estimation.factors.AFFORDANCE_THETA`):
+"""Training data for the articulation-flow network (pipeline.perception.flow): point clouds rendered by the RGB-D
+camera from randomised viewpoints and part states -- the scene around the part as the camera sees it: the part, its
+base and the floor -- with a mask channel (articulated part vs the rest) and the ground-truth flow of every point
+(DESIGN.md's label convention, :data:`pipeline.estimation.factors.AFFORDANCE_THETA`):
 
     f_i = exp(xi^ * 0.05) p_i - p_i,   |omega| = 1 (revolute) or |v| = 1 (prismatic), in the opening direction
 
 zero on the base. Points and flow are in the world frame (z up), as the robot sees them.
 
-Splits: whole families held out (``heldout_families``: never trained on, the "unseen" test), and within the seen
-families a fraction of the object instances (all their views) held out as the "seen" test and another as the
-validation split the trainer picks its step on. Everything follows
-from the seed; the result is cached as one .npz per split under the cache directory.
+Three kinds of object:
 
-    .venv/bin/python -m sim.flow_data --out data/flow      # about 22 minutes on this 2-core CPU
+- the procedural families (sim.objects.FAMILIES), part 0 of each;
+- look-alike cabinets (sim.objects.lookalike_cabinet): four identical fronts whose motions are drawn at random, every
+  door rendered -- what a door looks like says nothing there of how it moves, so the network learns to hedge;
+- outside models no one here wrote (bench.external_objects), every part: scene-synthesizer objects of other seeds
+  than the benchmarks' to train on, and the benchmarks' own set (seed 0) as the seen-source test.
+
+Splits: whole families (``heldout_families``) and whole outside sources (``outside_heldout_sources``: Meta-World
+and the Franka kitchen) held out as the "unseen" test; within the seen families a fraction of the object instances
+(all their views) held out as the "seen" test and another as the validation split the trainer picks its step on.
+Everything follows from the seed; each object's views are cached under ``out``/chunks (a killed run resumes), the
+splits as one .npz each.
+
+    .venv/bin/python -m sim.flow_data --out data/flow      # 376 objects, about 9 minutes on this 2-core CPU
 """
 
 from __future__ import annotations
 
+import hashlib
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -70,6 +80,19 @@ class FlowDataConfig:
     seed: int = 0
     seed_start: int = 70_000
     """Objects are random_object(seed_start + k): not the benchmarks' seeds (50000+, 60000+)."""
+    lookalike_objects: int = 40
+    """Look-alike cabinets (sim.objects.lookalike_cabinet: identical fronts, each door's motion drawn at random),
+    split by instance like a seen family; every door is rendered."""
+    lookalike_seed_start: int = 80_000
+    lookalike_views_per_door: int = 3
+    outside_train_seeds: tuple[int, ...] = (1, 2, 3)
+    """scene-synthesizer seeds whose objects are trained on (bench.external_objects; a tenth of them validate)."""
+    outside_test_seed: int = 0
+    """The benchmarks' scene-synthesizer seed: its objects are the seen-source test, never trained on."""
+    outside_heldout_sources: tuple[str, ...] = ("metaworld", "gymnasium-robotics kitchen")
+    """Outside sources never trained on (the unseen test), rendered once."""
+    outside_views_per_part: int = 5
+    """Views of each part of an outside object (0 with no training seeds: no outside objects at all)."""
 
 
 def part_flow(world: World, index: int, points_world: np.ndarray) -> np.ndarray:
@@ -140,21 +163,31 @@ def _place_camera(world: World, around: np.ndarray, heading: float, distance: fl
     world._camera.set_entity_pose(sapien_pose(_look_at(eye, target)))
 
 
-def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.random.Generator):
-    """Yield (points (N, 3) float32, mask (N,) bool, flow (N, 3) float32) views of ``spec``'s part 0."""
-    world = object_scene(spec)
-    part = world.model.parts[0]
-    part_ids = world.built.part_segmentation_ids[0]
+def render_views(spec: objects.ObjectSpec | ArticulatedModel, config: FlowDataConfig, rng: np.random.Generator,
+                 index: int = 0, views: int | None = None, world: World | None = None):  # fmt: skip
+    """Yield (points (N, 3) float32, mask (N,) bool, flow (N, 3) float32) views of ``spec``'s part ``index``
+    (``views`` of them, default config.views_per_object), the other parts closed. A procedural spec's part 0 is
+    framed by aim_camera as the data always was, any other part by aim_at_part; ``world`` reuses a scene of
+    ``spec`` already built (object_scene)."""
+    world = object_scene(spec) if world is None else world
+    part = world.model.parts[index]
+    part_ids = world.built.part_segmentation_ids[index]
+    legacy = isinstance(spec, objects.ObjectSpec) and index == 0
+    views = config.views_per_object if views is None else views
     made, tries = 0, 0
-    while made < config.views_per_object and tries < 4 * config.views_per_object:
+    while made < views and tries < 4 * views:
         tries += 1
         closed = rng.uniform() < config.closed_fraction
-        q = 0.0 if closed else rng.uniform(0.0, config.max_open) * part.limits[1]
-        world.set_part_positions(np.array([q]))
+        opening = np.zeros(len(world.model.parts))
+        opening[index] = 0.0 if closed else rng.uniform(0.0, config.max_open) * part.limits[1]
+        world.set_part_positions(opening)
         azimuth = np.radians(rng.uniform(*config.camera_azimuth))
         elevation = np.radians(rng.uniform(*config.camera_elevation))
         distance = rng.uniform(*config.camera_distance)
-        aim_camera(world, distance, azimuth, elevation, rng.normal(0.0, 0.05, 3))
+        if legacy:
+            aim_camera(world, distance, azimuth, elevation, rng.normal(0.0, 0.05, 3))
+        else:
+            aim_at_part(world, index, distance, azimuth, elevation)
         frame = world.read_camera()
         on_part_px = np.isin(frame.segmentation, part_ids)
         if on_part_px.sum() < config.min_part_points:
@@ -165,60 +198,195 @@ def render_views(spec: objects.ObjectSpec, config: FlowDataConfig, rng: np.rando
                                        config.neighbourhood, config.part_share, config.proud_share)  # fmt: skip
         if on_part.sum() < config.min_part_points:
             continue
-        flow = np.where(on_part[:, None], part_flow(world, 0, points), 0.0)
+        flow = np.where(on_part[:, None], part_flow(world, index, points), 0.0)
         made += 1
         yield points.astype(np.float32), on_part, flow.astype(np.float32)
 
 
-def generate(config: FlowDataConfig, out: Path) -> dict[str, Path]:
-    """Render the dataset into ``out``/{train,val,test_seen,test_unseen}.npz (skipped when already there with the
-    same config). Returns the split files."""
-    out.mkdir(parents=True, exist_ok=True)
-    files = {split: out / f"{split}.npz" for split in ("train", "val", "test_seen", "test_unseen")}
-    stamp = out / "config.txt"
-    if all(f.exists() for f in files.values()) and stamp.exists() and stamp.read_text() == repr(asdict(config)):
-        return files
-    rng = np.random.default_rng(config.seed)
+SPLITS = ("train", "val", "test_seen", "test_unseen")
+
+
+@dataclass(frozen=True)
+class _Job:
+    """One object to render: its family (the label per-family figures group by), its split and how to build it."""
+
+    family: str
+    split: str
+    seed: int
+    """The object's seed (procedural and look-alike objects are drawn from it) and its views' random stream."""
+    kind: str
+    """"procedural", "lookalike" or "outside"."""
+    path: str = ""
+    """An outside model's file."""
+    closed: tuple[tuple[str, float], ...] = ()
+    """An outside model's closed joint values (bench.external_objects)."""
+    joints: tuple[str, ...] = ()
+    """An outside model's parts to render, by joint name."""
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind}-{self.family}-{self.seed}".replace(" ", "_").replace("/", "_")
+
+
+def _instance_split(k: int, n: int, config: FlowDataConfig) -> str:
+    n_test = int(round(config.test_fraction * n))
+    n_val = int(round(config.val_fraction * n))
+    return "test_seen" if k < n_test else ("val" if k < n_test + n_val else "train")
+
+
+def _jobs(config: FlowDataConfig, outside: dict[int, list]) -> list[_Job]:
+    """Every object of the dataset with its split. ``outside``: scene-synthesizer seed -> its outside objects
+    (bench.external_objects.ExternalObject; the MJCF ones come with every seed, and are taken from the test seed)."""
     families = sorted(objects.FAMILIES)
     jobs = []
     for family in families:
-        n_test = int(round(config.test_fraction * config.objects_per_family))
-        n_val = int(round(config.val_fraction * config.objects_per_family))
         for k in range(config.objects_per_family):
-            seed = config.seed_start + 1000 * families.index(family) + k
-            if family in config.heldout_families:
+            held_out = family in config.heldout_families
+            split = "test_unseen" if held_out else _instance_split(k, config.objects_per_family, config)
+            jobs.append(_Job(family, split, config.seed_start + 1000 * families.index(family) + k, "procedural"))
+    for k in range(config.lookalike_objects):
+        jobs.append(_Job(objects.LOOKALIKE, _instance_split(k, config.lookalike_objects, config),
+                         config.lookalike_seed_start + k, "lookalike"))  # fmt: skip
+    for seed, found in sorted(outside.items()):
+        for k, obj in enumerate(found):
+            if obj.source in config.outside_heldout_sources:
+                if seed != config.outside_test_seed:
+                    continue  # the same files come with every seed: rendered once, from the test seed
                 split = "test_unseen"
+            elif seed == config.outside_test_seed:
+                split = "test_seen"  # the benchmarks' own outside objects: a seen source, never trained on
             else:
-                split = "test_seen" if k < n_test else ("val" if k < n_test + n_val else "train")
-            jobs.append((family, seed, split))
-    samples: dict[str, list] = {split: [] for split in files}
-    for family, seed, split in tqdm(jobs, desc="rendering objects", file=sys.stderr):
-        spec = objects.random_object(seed, family)
-        for points, mask, flow in render_views(spec, config, rng):
-            samples[split].append((points, mask, flow, families.index(family), seed))
-    for split, rows in samples.items():
+                split = "val" if k % round(1 / config.val_fraction) == 0 else "train"
+            family = f"{obj.source}: {obj.name.rstrip('0123456789').rstrip('_')}"
+            jobs.append(_Job(family, split, 100_000 * (seed + 1) + k, "outside", str(obj.path),
+                             tuple((p.joint, float(p.closed)) for p in obj.parts),
+                             tuple(p.joint for p in obj.parts)))  # fmt: skip
+    return jobs
+
+
+_LAST_SCENE: list[World] = []
+"""The last job's scene, kept alive until the next one is built: SAPIEN tears its renderer down with the last scene
+and building it again costs about 6 s per object on this CPU (measured: 7.9 s a cupboard's 12 views from cold, 1.5 s
+warm)."""
+
+
+def _render_job(job: _Job, config: FlowDataConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Every view of one job's object: (points, mask, flow) per view (render_views), every part of a multi-part
+    object in turn."""
+    rng = np.random.default_rng([config.seed, job.seed])
+    if job.kind == "procedural":
+        spec = objects.random_object(job.seed, job.family)
+        world = _keep(object_scene(spec))
+        return list(render_views(spec, config, rng, world=world))
+    if job.kind == "lookalike":
+        spec = objects.lookalike_cabinet(job.seed)
+        world = _keep(object_scene(spec))
+        return [view for i in range(len(spec.parts))
+                for view in render_views(spec, config, rng, i, config.lookalike_views_per_door, world)]  # fmt: skip
+    from sim.articulated import load_model
+
+    model = load_model(Path(job.path), closed=dict(job.closed))
+    world = _keep(object_scene(model))
+    views = config.outside_views_per_part
+    return [v for joint in job.joints for v in render_views(model, config, rng, model.part_index(joint), views, world)]
+
+
+def _keep(world: World) -> World:
+    _LAST_SCENE[:] = [world]
+    return world
+
+
+def _render_chunk(job: _Job, config: FlowDataConfig, chunk: Path) -> Path:
+    """Render one job into ``chunk`` (.npz) unless it is there already (a killed run resumes); returns it."""
+    if not chunk.exists():
+        views = _render_job(job, config)
+        tmp = chunk.with_suffix(".tmp.npz")
         np.savez_compressed(
-            files[split],
-            points=np.stack([r[0] for r in rows]),
-            mask=np.stack([r[1] for r in rows]),
-            flow=np.stack([r[2] for r in rows]),
-            family=np.array([r[3] for r in rows], dtype=np.int16),
-            instance=np.array([r[4] for r in rows], dtype=np.int32),
-            family_names=np.array(families),
+            tmp,
+            points=np.array([v[0] for v in views], dtype=np.float32).reshape(-1, config.points, 3),
+            mask=np.array([v[1] for v in views], dtype=bool).reshape(-1, config.points),
+            flow=np.array([v[2] for v in views], dtype=np.float32).reshape(-1, config.points, 3),
+        )
+        tmp.rename(chunk)
+    return chunk
+
+
+def _outside_sets(config: FlowDataConfig, objects_dir: Path) -> dict[int, list]:
+    """scene-synthesizer seed -> the outside objects generated with it (bench.external_objects): the test seed in
+    ``objects_dir`` (where the benchmarks keep theirs), every other one in ``objects_dir``-seed<k>."""
+    from bench.external_objects import external_objects
+
+    found = {}
+    for seed in (config.outside_test_seed, *config.outside_train_seeds):
+        where = objects_dir.with_name(f"{objects_dir.name}-seed{seed}")
+        where = objects_dir if seed == config.outside_test_seed else where
+        found[seed] = external_objects(where, seed=seed)
+    return found
+
+
+def generate(config: FlowDataConfig, out: Path, objects_dir: Path = Path("data/external"),
+             workers: int = 1) -> dict[str, Path]:  # fmt: skip
+    """Render the dataset into ``out``/{train,val,test_seen,test_unseen}.npz (skipped when already there with the
+    same config), one object per job on ``workers`` processes, each object's views cached under ``out``/chunks so
+    a run cut short resumes. Outside models are generated under ``objects_dir`` (bench.external_objects).
+    Returns the split files."""
+    import multiprocessing
+
+    out.mkdir(parents=True, exist_ok=True)
+    files = {split: out / f"{split}.npz" for split in SPLITS}
+    stamp = out / "config.txt"
+    if all(f.exists() for f in files.values()) and stamp.exists() and stamp.read_text() == repr(asdict(config)):
+        return files
+    outside = _outside_sets(config, objects_dir) if config.outside_views_per_part > 0 else {}
+    jobs = _jobs(config, outside)
+    chunks = out / "chunks" / hashlib.sha1(repr(asdict(config)).encode()).hexdigest()[:12]
+    chunks.mkdir(parents=True, exist_ok=True)
+    paths = [chunks / f"{job.name}.npz" for job in jobs]
+    todo = [(job, config, path) for job, path in zip(jobs, paths, strict=True) if not path.exists()]
+    progress = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="rendering objects", file=sys.stderr)
+    if workers > 1:
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            for _ in pool.imap_unordered(_render_chunk_star, todo):
+                progress.update(1)
+    else:
+        for task in todo:
+            _render_chunk(*task)
+            progress.update(1)
+    progress.close()
+    names = sorted({job.family for job in jobs})
+    for split, path in files.items():
+        rows = [(job, np.load(chunk)) for job, chunk in zip(jobs, paths, strict=True) if job.split == split]
+        np.savez_compressed(
+            path,
+            points=np.concatenate([r["points"] for _, r in rows]),
+            mask=np.concatenate([r["mask"] for _, r in rows]),
+            flow=np.concatenate([r["flow"] for _, r in rows]),
+            family=np.concatenate([np.full(len(r["points"]), names.index(job.family), np.int16) for job, r in rows]),
+            instance=np.concatenate([np.full(len(r["points"]), job.seed, np.int32) for job, r in rows]),
+            family_names=np.array(names),
         )
     stamp.write_text(repr(asdict(config)))
     return files
+
+
+def _render_chunk_star(task) -> Path:
+    return _render_chunk(*task)
 
 
 @dataclass
 class Args:
     out: Path = Path("data/flow")
     """Cache directory (not committed)."""
+    objects_dir: Path = Path("data/external")
+    """Where the outside models are generated (bench.external_objects): the test seed here, the training seeds in
+    <this>-seed<k>."""
+    workers: int = 2
+    """Processes rendering objects in parallel."""
     config: FlowDataConfig = FlowDataConfig()
 
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    for split, path in generate(args.config, args.out).items():
+    for split, path in generate(args.config, args.out, args.objects_dir, args.workers).items():
         with np.load(path) as data:
             print(f"{split}: {len(data['points'])} samples -> {path}")

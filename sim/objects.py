@@ -63,13 +63,28 @@ class ObjectSpec:
     part_colors: list[tuple[float, float, float]] = field(default_factory=list)
 
 
-def ambiguous_cabinet(width: float = 0.6, height: float = 0.6, depth: float = 0.45, gap: float = 0.004) -> ObjectSpec:
+CABINET_MOTIONS = ("left", "right", "drawer", "slide")
+"""The paper's cabinet: how each door moves, top left, top right, bottom left, bottom right."""
+
+
+def ambiguous_cabinet(
+    width: float = 0.6,
+    height: float = 0.6,
+    depth: float = 0.45,
+    gap: float = 0.004,
+    motions: tuple[str, str, str, str] = CABINET_MOTIONS,
+    name: str | None = None,
+) -> ObjectSpec:
     """The paper's first figure: four closed doors that look alike, with identical centred handles.
 
-    Index 0 top left, hinged on its left edge; 1 top right, hinged on its right edge; 2 bottom left, a drawer;
-    3 bottom right, a door sliding sideways (toward the middle, in front of the left half's frame).
-    "Left" is the opener's left (-y). Sizes [m].
+    By default index 0 top left, hinged on its left edge; 1 top right, hinged on its right edge; 2 bottom left, a
+    drawer; 3 bottom right, a door sliding sideways (toward the middle, in front of the left half's frame).
+    ``motions`` gives each door's motion in that order instead: hinged "left" or "right" (on that edge of the door),
+    "drawer" (pulled out) or "slide" (toward the middle, on an outer track). "Left" is the opener's left (-y).
+    Sizes [m].
     """
+    if len(motions) != 4 or not set(motions) <= {"left", "right", "drawer", "slide"}:
+        raise ValueError(f"motions: four of 'left', 'right', 'drawer', 'slide' (one per door), got {motions!r}")
     wall = 0.02
     door_w, door_h, door_t = width / 2 - gap, height / 2 - gap, 0.018
     half = (door_t / 2, door_w / 2, door_h / 2)
@@ -83,26 +98,39 @@ def ambiguous_cabinet(width: float = 0.6, height: float = 0.6, depth: float = 0.
         ((-depth / 2, 0.0, height / 2), (depth / 2, wall / 2, wall / 2)),  # middle cross
     ]
     parts = []
-    for index, (name, joint, axis, point, limits) in enumerate(
-        [
-            # the free edge swings out toward +x: about -z for a left hinge, +z for a right one
-            ("top left, hinged left", "revolute", (0, 0, -1.0), (0.0, -width / 2, 0.0), (0.0, np.pi / 2)),
-            ("top right, hinged right", "revolute", (0, 0, 1.0), (0.0, width / 2, 0.0), (0.0, np.pi / 2)),
-            ("bottom left, drawer", "prismatic", (1.0, 0, 0), (0.0, 0.0, 0.0), (0.0, 0.3)),
-            ("bottom right, sliding", "prismatic", (0, -1.0, 0), (0.0, 0.0, 0.0), (0.0, 0.3)),
-        ]
-    ):
+    for index, motion in enumerate(motions):
         left, top = index in (0, 2), index < 2
         y = -width / 4 if left else width / 4
         z = 3 * height / 4 if top else height / 4
-        x = door_t / 2 + (door_t + 0.002 if index == 3 else 0.0)  # the sliding door runs on an outer track
+        x = door_t / 2 + (door_t + 0.002 if motion == "slide" else 0.0)  # a sliding door runs on an outer track
         panel = ((x, y, z), half)
         handle = ((x + door_t / 2 + handle_half[0], y, z), handle_half)
-        if joint == "revolute":  # hinge on the door's outer vertical edge, in the door's plane
-            edge = -1 if index == 0 else 1
-            point = (x, y + edge * door_w / 2, z)
-        parts.append(PartSpec(name, joint, axis, point, limits, panel, handle))
-    return ObjectSpec(CABINET_NAME, base, parts)
+        where = f"{'top' if top else 'bottom'} {'left' if left else 'right'}"
+        if motion in ("left", "right"):  # hinge on the door's vertical edge, in the door's plane
+            # the free edge swings out toward +x: about -z for a left hinge, +z for a right one
+            edge = -1 if motion == "left" else 1
+            parts.append(PartSpec(f"{where}, hinged {motion}", "revolute", (0, 0, float(edge)),
+                                  (x, y + edge * door_w / 2, z), (0.0, np.pi / 2), panel, handle))  # fmt: skip
+        else:
+            axis = (1.0, 0, 0) if motion == "drawer" else (0, 1.0 if left else -1.0, 0)
+            label = "drawer" if motion == "drawer" else "sliding"
+            parts.append(PartSpec(f"{where}, {label}", "prismatic", axis, (0.0, 0.0, 0.0), (0.0, 0.3), panel, handle))
+    return ObjectSpec(CABINET_NAME if name is None else name, base, parts)
+
+
+LOOKALIKE = "look-alike cabinet"
+"""The training family of cabinets like the paper's: four identical fronts, each door's motion drawn at random."""
+
+
+def lookalike_cabinet(seed: int) -> ObjectSpec:
+    """A cabinet drawn like :func:`ambiguous_cabinet` (identical fronts and centred handles) with each door's
+    motion drawn at random from hinged left, hinged right, drawer and sliding, and a random size and colour: what
+    the doors look like says nothing of how they move, so a network trained on these learns to hedge on them."""
+    rng = np.random.default_rng(seed)
+    motions = tuple(str(m) for m in rng.choice(CABINET_MOTIONS, 4))
+    width, height, depth = float(rng.uniform(0.5, 0.8)), float(rng.uniform(0.5, 0.8)), float(rng.uniform(0.35, 0.5))
+    spec = ambiguous_cabinet(width, height, depth, motions=motions, name=LOOKALIKE)
+    return replace(spec, color=tuple(float(c) for c in rng.uniform(0.25, 0.9, 3)))
 
 
 # ------------------------------------------------------------------------------------------------ families

@@ -288,3 +288,38 @@ def test_mirroring_a_hinged_door_gives_the_flow_of_the_mirrored_hinge():
         np.testing.assert_allclose(flow2[b], hinge_flow(x2[b, :, :3], 0.3, -1.0), atol=1e-6)
     kept, _ = augment(x, flow, rng, rotate_deg=0.0, jitter=0.0, mirror=0.0)
     np.testing.assert_allclose(kept, x)
+
+
+def test_the_data_holds_out_whole_families_and_sources_and_never_trains_on_the_benchmarks_objects():
+    """sim.flow_data's split plan (no rendering): held-out procedural families and outside sources only in the
+    unseen test, the benchmarks' scene-synthesizer seed only in the seen test, look-alike cabinets split by
+    instance, and every job with its own random stream."""
+    from types import SimpleNamespace
+
+    from sim.flow_data import FlowDataConfig, _jobs
+
+    def outside(source, name):
+        part = SimpleNamespace(joint=f"{name}_joint", closed=0.0)
+        return SimpleNamespace(source=source, name=name, path=f"/x/{name}.urdf", parts=(part,))
+
+    config = FlowDataConfig(objects_per_family=10, lookalike_objects=10, outside_train_seeds=(1, 2))
+    kitchen = outside("gymnasium-robotics kitchen", "kitchen_microwave")
+    sets = {
+        seed: [outside("scene-synthesizer", f"ssynth_base_cabinet_{k:02d}") for k in range(10)] + [kitchen]
+        for seed in (0, 1, 2)
+    }
+    jobs = _jobs(config, sets)
+    by_split = {split: [j for j in jobs if j.split == split] for split in ("train", "val", "test_seen", "test_unseen")}
+    assert {j.family for j in by_split["test_unseen"]} == {
+        "microwave",
+        "wall flap",
+        "gymnasium-robotics kitchen: kitchen_microwave",
+    }
+    trained = by_split["train"] + by_split["val"]
+    assert not {j.family for j in trained} & {"microwave", "wall flap"}
+    assert all(j.seed // 100_000 in (2, 3) for j in trained if j.kind == "outside")  # seeds 1 and 2, never 0
+    assert {j.seed // 100_000 for j in by_split["test_seen"] if j.kind == "outside"} == {1}  # seed 0: the benchmarks'
+    assert sum(j.kind == "outside" and "kitchen" in j.family for j in jobs) == 1  # the same file is rendered once
+    lookalike = [j for j in jobs if j.kind == "lookalike"]
+    assert {j.split for j in lookalike} == {"train", "val", "test_seen"}
+    assert len({(j.kind, j.seed) for j in jobs}) == len(jobs) and len({j.name for j in jobs}) == len(jobs)

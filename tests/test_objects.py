@@ -47,6 +47,26 @@ def test_cabinet_parts_look_alike_but_move_differently():
         np.testing.assert_allclose(part.normal_O, [1.0, 0, 0], atol=1e-9)  # the front faces +x of O
 
 
+def test_look_alike_cabinets_hide_how_their_doors_move():
+    """The training family for hedging: every door of a look-alike cabinet has the same panel and handle, the
+    motions behind them vary from cabinet to cabinet, and each motion opens outward or along the front."""
+    motions = set()
+    for seed in range(12):
+        spec = objects.lookalike_cabinet(seed)
+        assert spec.name == objects.LOOKALIKE
+        assert len({tuple(p.panel[1]) for p in spec.parts}) == 1 and len({tuple(p.handle[1]) for p in spec.parts}) == 1
+        for door, part in enumerate(spec.parts):  # the handle sits centred on its door
+            np.testing.assert_allclose(part.handle[0][1:], part.panel[0][1:], atol=1e-12)
+            motions.add((door, part.name.split(", ")[1]))
+        for part in objects.model(spec).parts:
+            v = screw.point_velocity(part.twist_O(), part.grasp_O[None])[0]
+            assert v[0] >= -1e-9 and np.linalg.norm(v) > 1e-3
+    assert len(motions) >= 12  # most (door, motion) pairs occur: where a door is says little of how it moves
+    assert objects.lookalike_cabinet(3) == objects.lookalike_cabinet(3)
+    with pytest.raises(ValueError, match="four of 'left', 'right', 'drawer', 'slide'"):
+        objects.ambiguous_cabinet(motions=("left", "left", "up", "drawer"))
+
+
 def test_the_loaded_ground_truth_is_what_the_generator_meant():
     spec = objects.ambiguous_cabinet()
     model = objects.model(spec)
