@@ -22,6 +22,8 @@ from pipeline.recording.episode import EpisodeInfo
 from sim import objects
 
 TWIST_NAMES = ("v_x", "v_y", "v_z", "ω_x", "ω_y", "ω_z")
+SEED_MAX = 1_000_000
+"""The largest seed the panel takes (the server refuses any other, app.gate)."""
 STATUS_FIELDS = ("role", "scene", "state", "joint", "axis", "theta", "force", "factors", "solve", "outcome", "message")
 
 
@@ -94,7 +96,7 @@ class Panels:
         self.status = gui.add_html(self._status_html({}))
         with gui.add_folder("Controls"):
             self.scene = gui.add_dropdown("Scene", tuple(self.options), initial_value=next(iter(self.options)))
-            self.seed = gui.add_number("Seed", 0, min=0, max=1_000_000, step=1)
+            self.seed = gui.add_number("Seed", 0, min=0, max=SEED_MAX, step=1)
             self.reset = gui.add_button("Reset", hint="Load the scene afresh: the object closed, the arm parked")
             self.click_target = gui.add_button("Click the scene's handle", hint="A scripted click on its handle")
             self.stop = gui.add_button("Stop", color="red", hint="The arm halts at once and holds")
@@ -139,6 +141,17 @@ class Panels:
         self._fields: dict[str, str] = {}
         self.episode_paths: dict[str, object] = {}
         """Episode dropdown label -> its file."""
+
+    def register(self, gate) -> None:
+        """Tell the gate (app.gate.GuiGate) what each control accepts: whatever a page sends, only these values of
+        these controls reach the app."""
+        for button in (self.reset, self.click_target, self.stop, self.close, self.take, self.replay):
+            gate.button(button)
+        for dropdown in (self.scene, self.episode_pick):
+            gate.choice(dropdown)
+        gate.integer(self.seed, 0, SEED_MAX)
+        gate.checkbox(self.hold)
+        gate.checkbox(self.auto)
 
     # ------------------------------------------------------------------------------------------------ status
     def set_status(self, **fields: str) -> None:

@@ -9,10 +9,15 @@ prediction, the wrist force -- to every connected browser.
     .venv/bin/python -m app.server --urdf my_cabinet.urdf [--joint door_hinge]   # a model of your own
     .venv/bin/python -m app.server --objects data/external  # every URDF / MJCF model under a folder in the picker
 
-One browser is the operator (the first to connect, or whoever presses Take control); the others watch the same
-trial, and their clicks are refused with a note. A browser that disconnects mid-trial changes nothing for the
-trial. The headless mode calls exactly what a browser click calls (``Session.click`` with the pixel, or with the
-handle's pixel where the camera sees it) and exits with the outcome: 0 when the part opened >= 90 % of its range,
+One browser is the operator: one that opened the operator URL the app prints at start (it carries the operator token,
+random per start or set by --token). Any other browser watches the same trial: its clicks and controls are refused
+with a note, Stop aside. Opening the operator URL, or pressing Take control in a browser that opened it, makes that
+browser the operator and tells the previous one; when the operator leaves, no one operates until a browser with the
+token comes. The app listens on 127.0.0.1 unless --host says otherwise. A browser that disconnects mid-trial
+changes nothing for the trial.
+
+The headless mode calls exactly what a browser click calls (``Session.click`` with the pixel, or with the handle's
+pixel where the camera sees it) and exits with the outcome: 0 when the part opened >= 90 % of its range,
 1 when it did not, 2 when the click or the arguments were refused.
 
 Threads: viser's (callbacks), the session's (SAPIEN, the controller; app.session), and this app's pusher, which
@@ -23,15 +28,18 @@ slow browser never slows the robot.
 from __future__ import annotations
 
 import logging
+import secrets
 import sys
 import threading
 import time
+import urllib.parse
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import tyro
 
+from app.gate import GuiGate
 from app.kiosk import AutoDemo
 from app.panels import Panels, Series
 from app.scene_view import SceneView, ViewConfig, image_click_to_pixel, nearest_point_on_ray
@@ -72,8 +80,12 @@ class Args:
     left), 1 top right (hinged right), 2 drawer, 3 sliding."""
     seed: int = 0
     """Draws the procedural object and the sensor noise."""
-    host: str = "0.0.0.0"
+    host: str = "127.0.0.1"
+    """The address to listen on: 127.0.0.1 (this machine only) by default; 0.0.0.0 opens the port to the network
+    (anyone who reaches it watches; the operator token still decides who operates)."""
     port: int = 8080
+    token: str | None = None
+    """The operator token (default: a random one per start, printed in the operator URL)."""
     kiosk: bool = False
     """Start in auto-demo mode."""
     headless: bool = False
@@ -168,11 +180,19 @@ class OperatorApp(Listener):
     """The browser side: a Session's listener that draws into a viser server and turns GUI events into commands."""
 
     def __init__(self, server, session_config: SessionConfig, view_config: ViewConfig | None = None,
-                 extra_scenes: list[SceneChoice] = ()) -> None:  # fmt: skip
-        """``extra_scenes``: outside models' parts the scene picker lists beside the cabinet and the families."""
+                 extra_scenes: list[SceneChoice] = (), token: str | None = None) -> None:  # fmt: skip
+        """``extra_scenes``: outside models' parts the scene picker lists beside the cabinet and the families;
+        ``token``: the operator token (default: a random one; :meth:`operator_url` carries it)."""
+        if token is not None and (
+            len(token) < 8 or not token.isascii() or not token.replace("-", "").replace("_", "").isalnum()
+        ):
+            raise ValueError("--token: at least 8 characters of letters, digits, '-' and '_'")
+        self.token = token if token is not None else secrets.token_urlsafe(16)
         self.server = server
+        self.gate = GuiGate(server)  # before any control: only typed values of known controls reach the app
         self.view = SceneView(server, view_config)
         self.panels = Panels(server, extra_scenes)
+        self.panels.register(self.gate)
         self.series = Series()
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -318,30 +338,60 @@ class OperatorApp(Listener):
             self._last_plots = now
 
     # ------------------------------------------------------------------------------------------------ clients
+    def operator_url(self, host: str = "127.0.0.1") -> str:
+        """The page address that makes a browser the operator: viser's page told to open its websocket with the
+        token (the page's own query string does not reach the server; the websocket's does)."""
+        port = self.server.get_port()
+        websocket = f"ws://{host}:{port}/?token={self.token}"
+        return f"http://{host}:{port}/?websocket={urllib.parse.quote(websocket, safe='')}"
+
+    def has_token(self, client) -> bool:
+        """Whether ``client``'s websocket was opened with the operator token."""
+        connection = self.server._websock_server._live_connections.get(client.client_id)
+        if connection is None or connection.request is None:
+            return False
+        query = urllib.parse.parse_qs(urllib.parse.urlsplit(connection.request.path).query)
+        given = query.get("token", [""])[0]
+        return secrets.compare_digest(given.encode(), self.token.encode())
+
     def _on_connect(self, client) -> None:
-        if self._operator is None:
-            self._operator = client.client_id
         position, look_at = self.view.default_view()
         client.camera.position, client.camera.look_at = position, look_at
         client.camera.up_direction = (0.0, 0.0, 1.0)
-        role = "the operator" if self._operator == client.client_id else "watching (press Take control to operate)"
-        client.add_notification("Ajar", f"You are {role}.", auto_close_seconds=5.0)
+        if self.has_token(client):
+            self._grant(client)
+        else:
+            client.add_notification("Ajar", "You are watching: open the operator URL to operate.",
+                                    auto_close_seconds=5.0)  # fmt: skip
+        self._show_role()
+
+    def _grant(self, client) -> None:
+        """Make ``client`` the operator; the previous one is told."""
+        previous, self._operator = self._operator, client.client_id
+        if previous is not None and previous != client.client_id:
+            other = self.server.get_clients().get(previous)
+            if other is not None:
+                other.add_notification("Control taken", f"Client {client.client_id} is the operator now; you are "
+                                       "watching.", auto_close_seconds=8.0, color="yellow")  # fmt: skip
+        client.add_notification("Ajar", "You are the operator.", auto_close_seconds=4.0)
         self._show_role()
 
     def _on_disconnect(self, client) -> None:
         if self._operator == client.client_id:
-            remaining = sorted(self.server.get_clients())
-            self._operator = remaining[0] if remaining else None
+            self._operator = None  # no one operates until a browser with the token comes
         self._show_role()
 
     def _show_role(self) -> None:
         watchers = max(0, len(self.server.get_clients()) - (self._operator is not None))
-        self.panels.set_status(role=f"operator: client {self._operator}, {watchers} watching")
+        operator = "none" if self._operator is None else f"client {self._operator}"
+        self.panels.set_status(role=f"operator: {operator}, {watchers} watching")
 
     def _is_operator(self, client) -> bool:
+        """True for the operator's browser (and for calls from the app itself, ``client`` None); a watcher is told
+        why its command was refused."""
         if client is None or client.client_id == self._operator:
             return True
-        client.add_notification("Watching", "Another browser is operating; press Take control to operate.",
+        client.add_notification("Watching", "Only the operator acts here: open the operator URL to operate.",
                                 auto_close_seconds=4.0, color="yellow")  # fmt: skip
         return False
 
@@ -360,11 +410,10 @@ class OperatorApp(Listener):
                 self._report(self.session.click_handle(None, self._trial_config()), event.client)
 
         @p.stop.on_click
-        def _(event) -> None:
-            if self._is_operator(event.client):
-                self.demo.stop()
-                if not self.session.stop():
-                    event.client.add_notification("Stop", "No trial is running.", auto_close_seconds=3.0)
+        def _(event) -> None:  # anyone's Stop counts: a watcher may see what the operator does not
+            self.demo.stop()
+            if not self.session.stop():
+                event.client.add_notification("Stop", "No trial is running.", auto_close_seconds=3.0)
 
         @p.close.on_click
         def _(event) -> None:
@@ -382,6 +431,8 @@ class OperatorApp(Listener):
 
         @p.replay.on_click
         def _(event) -> None:
+            if not self._is_operator(event.client):
+                return
             path = p.episode_paths.get(p.episode_pick.value)
             if path is None:
                 event.client.add_notification("Replay", "No episode chosen.", auto_close_seconds=3.0)
@@ -391,9 +442,12 @@ class OperatorApp(Listener):
 
         @p.take.on_click
         def _(event) -> None:
-            self._operator = event.client.client_id
-            event.client.add_notification("Ajar", "You are the operator.", auto_close_seconds=3.0)
-            self._show_role()
+            if self.has_token(event.client):
+                self._grant(event.client)
+            else:
+                event.client.add_notification("Take control", "Refused: only a browser that opened the operator "
+                                              "URL (printed by the app at start) may operate.",
+                                              auto_close_seconds=6.0, color="red")  # fmt: skip
 
     def refresh_episodes(self) -> None:
         runs_dir = self.session.config.runs_dir
@@ -523,12 +577,19 @@ def main(args: Args) -> int:
         print(err, file=sys.stderr)
         return 2
     server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
-    server.gui.configure_theme(titlebar_content=None, control_width="large")
-    app = OperatorApp(server, config, extra_scenes=extra)
+    server.gui.configure_theme(titlebar_content=None, control_width="large", show_share_button=False)
+    try:
+        app = OperatorApp(server, config, extra_scenes=extra, token=args.token)
+    except ValueError as err:
+        server.stop()
+        print(err, file=sys.stderr)
+        return 2
     if args.kiosk:
         app.panels.auto.value = True
         app.demo.start()
-    print(f"Ajar operator app: open http://localhost:{server.get_port()} in a browser (Ctrl+C to quit)", flush=True)
+    shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+    print(f"Ajar operator app (Ctrl+C to quit)\n  operate: {app.operator_url(shown)}\n"
+          f"  watch:   http://{shown}:{server.get_port()}", flush=True)  # fmt: skip
     try:
         while True:
             time.sleep(1.0)

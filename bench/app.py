@@ -141,7 +141,7 @@ def main(args: Args) -> dict:
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     app = OperatorApp(server, SessionConfig(scene=SceneChoice("cabinet", 0, args.door)))
     app.session.wait_idle(60)
-    url = f"http://127.0.0.1:{server.get_port()}"
+    url = app.operator_url()  # the page that operates (the token in its websocket address)
     trials = 1 if args.quick else args.trials
     rows = []
     try:

@@ -46,18 +46,22 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
     from sim.trial import emulated_click
 
     ARTIFACTS.mkdir(exist_ok=True)
-    url = f"http://127.0.0.1:{app.server.get_port()}"
     door = 3
     with sync_playwright() as pw:
         browser = launch_chromium(pw)
+        watcher = browser.new_page(viewport=VIEWPORT)  # the first to connect, without the token: it only watches
+        watcher.goto(f"http://127.0.0.1:{app.server.get_port()}")
+        wait_until(lambda: len(app.server.get_clients()) == 1, 30, "the watcher's browser to connect")
+        watcher_client = next(iter(app.server.get_clients().values()))
         operator = browser.new_page(viewport=VIEWPORT)
-        operator.goto(url)
-        wait_until(lambda: len(app.server.get_clients()) == 1, 30, "the operator's browser to connect")
-        operator_client = next(iter(app.server.get_clients().values()))
-        watcher = browser.new_page(viewport=VIEWPORT)
-        watcher.goto(url)
-        wait_until(lambda: len(app.server.get_clients()) == 2, 30, "the watcher's browser to connect")
-        watcher_client = next(c for i, c in app.server.get_clients().items() if i != operator_client.client_id)
+        operator.goto(app.operator_url())
+        wait_until(lambda: len(app.server.get_clients()) == 2, 30, "the operator's browser to connect")
+        operator_client = next(c for i, c in app.server.get_clients().items() if i != watcher_client.client_id)
+        assert app._operator == operator_client.client_id and not app.has_token(watcher_client)
+        # a watcher's Take control is refused: it has no token
+        watcher.get_by_role("button", name="Take control").click()
+        watcher.wait_for_timeout(1000)
+        assert app._operator == operator_client.client_id
         operator.locator("#ajar-status").wait_for(timeout=30_000)
         wait_until(lambda: operator_client.camera.image_height > 0 and app.snapshot is not None, 30, "the first frame")
         operator.wait_for_timeout(3000)  # the image texture reaches the page
@@ -94,6 +98,7 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         assert "kinematic" in operator.locator("#ajar-factors").inner_text()
         operator.screenshot(path=str(ARTIFACTS / "browser_after_trial.png"))
         browser.close()
+    assert app.gate.rejected == 0, app.gate.last_rejection  # all a real page sent passed the gate (app.gate)
 
     # the trial was recorded: the panel lists it, and its estimates replay
     wait_until(lambda: "succeeded" in app.panels.episodes.content, 10, "the episode list to show the trial")

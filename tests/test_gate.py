@@ -1,0 +1,155 @@
+"""app.gate: what a page sends through viser's websocket reaches the app only as a typed value of a known control.
+The crafted updates of the safety issue go through a real server and a real websocket, so an upgrade of viser that
+lets them through again fails here."""
+
+import asyncio
+import time
+
+import msgspec
+import pytest
+import viser
+import websockets
+
+from app.browser import free_port
+from app.gate import GuiGate
+from app.panels import SEED_MAX, Panels
+
+CAMERA = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (1.0, 1.0, 1.0), "fov": 1.0,
+          "near": 0.01, "far": 100.0, "image_height": 480, "image_width": 640, "look_at": (0.0, 0.0, 0.0),
+          "up_direction": (0.0, 0.0, 1.0)}  # fmt: skip
+"""What a page sends first: viser counts a client connected from its first camera message."""
+
+
+@pytest.fixture()
+def served():
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    gate = GuiGate(server)
+    panels = Panels(server)
+    panels.register(gate)
+    pressed = []
+    panels.stop.on_click(lambda event: pressed.append("stop"))
+    try:
+        yield server, gate, panels, pressed
+    finally:
+        server.stop()
+
+
+def _send(port: int, messages: list[dict]) -> None:
+    """Connect as a page would (viser counts a client connected at its first camera message), send ``messages``
+    (msgpack, as viser's client does), then hang up."""
+
+    async def run() -> None:
+        url = f"ws://127.0.0.1:{port}"
+        async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:
+            for message in [CAMERA, *messages]:
+                await ws.send(msgspec.msgpack.encode(message))
+            await asyncio.sleep(0.3)
+
+    asyncio.run(run())
+
+
+def _update(handle, **updates) -> dict:
+    return {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": updates}
+
+
+def _wait(condition, seconds: float = 5.0) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if condition():
+            return True
+        time.sleep(0.02)
+    return condition()
+
+
+def test_every_control_the_panel_shows_has_a_rule(served):
+    server, gate, _, _ = served
+    assert gate.registered() == set(server.gui._gui_input_handle_from_uuid)
+
+
+def test_crafted_updates_are_dropped_and_the_controls_keep_working(served):
+    server, gate, panels, pressed = served
+    crafted = [
+        _update(panels.stop, update_cb=[]),  # would remove Stop's callback for everyone
+        _update(panels.stop, removed=True),  # would kill the control
+        _update(panels.hold, value=True, removed=True),  # a value with another attribute riding along
+        _update(panels.seed, value=-1),
+        _update(panels.seed, value=2**63 - 1),
+        _update(panels.seed, value=2.5),
+        _update(panels.seed, value=float("nan")),
+        _update(panels.seed, value="7"),
+        _update(panels.hold, value=1),  # not a bool
+        _update(panels.scene, value="x" * 4000),
+        _update(panels.scene, value="no such scene"),
+        _update(panels.episode_pick, value="../../etc/passwd"),
+        _update(panels.stop, value=False),
+        {"type": "GuiUpdateMessage", "uuid": "not-a-control", "updates": {"value": True}},
+        {
+            "type": "FileTransferStartUpload",
+            "source_component_uuid": panels.seed._impl.uuid,
+            "transfer_uuid": "t",
+            "filename": "x",
+            "mime_type": "text/plain",
+            "part_count": 0,
+            "size_bytes": 0,
+        },  # fmt: skip
+        {"type": "ShareUrlRequest"},
+    ]
+    _send(server.get_port(), crafted)
+    assert _wait(lambda: gate.rejected == len(crafted)), (gate.rejected, gate.last_rejection)
+    assert panels.seed.value == 0 and panels.hold.value is False and panels.scene.value == next(iter(panels.options))
+    stop_state = panels.stop._impl
+    assert not stop_state.removed and len(stop_state.update_cb) == 1
+    # the page's own updates still pass: a seed in range, a checkbox, a button press
+    scene = list(panels.options)[3]
+    _send(server.get_port(), [_update(panels.seed, value=SEED_MAX), _update(panels.hold, value=True),
+                              _update(panels.scene, value=scene), _update(panels.stop, value=True)])  # fmt: skip
+    assert _wait(lambda: pressed == ["stop"] and panels.seed.value == SEED_MAX), (
+        pressed,
+        panels.seed.value,
+        gate.last_rejection,
+    )
+    assert panels.hold.value is True and panels.scene.value == scene
+    assert gate.rejected == len(crafted)
+
+
+@pytest.mark.slow
+def test_only_the_token_operates_and_anyone_may_stop(tmp_path):
+    """The operator is the page whose websocket carries the token; a page without it watches, cannot Take control,
+    and its Stop still reaches the session; when the operator leaves, no one operates."""
+    from app.server import OperatorApp
+    from app.session import SessionConfig
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    app = OperatorApp(server, SessionConfig(runs_dir=tmp_path, real_time=False), token="s3cret-token")
+    stops = []
+    real_stop = app.session.stop
+    app.session.stop = lambda: stops.append(1) or real_stop()
+    port = server.get_port()
+    assert "token%3Ds3cret-token" in app.operator_url()
+
+    async def run() -> None:
+        proto = [f"viser-v{viser.__version__}"]
+        async with websockets.connect(f"ws://127.0.0.1:{port}/?token=wrong-token", subprotocols=proto) as watcher:
+            await watcher.send(msgspec.msgpack.encode(CAMERA))
+            await asyncio.sleep(0.5)
+            assert app._operator is None  # a wrong token watches
+            async with websockets.connect(f"ws://127.0.0.1:{port}/?token=s3cret-token", subprotocols=proto) as op:
+                await op.send(msgspec.msgpack.encode(CAMERA))
+                await asyncio.sleep(0.5)
+                operator = app._operator
+                assert operator is not None
+                await watcher.send(msgspec.msgpack.encode(_update(app.panels.take, value=True)))
+                await watcher.send(msgspec.msgpack.encode(_update(app.panels.stop, value=True)))
+                await asyncio.sleep(0.5)
+                assert app._operator == operator  # Take control without the token: refused
+                assert stops == [1]  # the watcher's Stop reached the session
+            await asyncio.sleep(0.5)
+            assert app._operator is None  # the operator left: no one operates, control is not handed on
+
+    try:
+        asyncio.run(run())
+    finally:
+        app.shutdown()
+        server.stop()
+    with pytest.raises(ValueError, match="at least 8 characters"):
+        OperatorApp.__init__(object.__new__(OperatorApp), server, SessionConfig(), token="short")
