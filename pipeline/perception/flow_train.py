@@ -88,15 +88,18 @@ def augment(
     return x.astype(np.float32), np.einsum("bij,bnj->bni", R, flow).astype(np.float32)
 
 
-def evaluate(model: FlowNet, split: dict[str, np.ndarray], batch: int, device, limit: int = 160) -> dict[str, float]:
-    """NLL and flow cosine similarity on the part points of (up to ``limit``) samples of a split."""
+def evaluate(model: FlowNet, split: dict[str, np.ndarray], batch: int, device, limit: int = 240) -> dict[str, float]:
+    """NLL and flow cosine similarity on the part points of (up to ``limit``) samples of a split, spread evenly over
+    it (a split is stored object by object, family by family: its first samples would be one family)."""
     model.eval()
     n = min(limit, len(split["points"]))
+    chosen = np.unique(np.linspace(0, len(split["points"]) - 1, n).round().astype(int))
     nll, cos, count = 0.0, 0.0, 0
     with torch.no_grad():
-        for i in range(0, n, batch):
-            x = torch.from_numpy(centred(split["points"][i : i + batch], split["mask"][i : i + batch])).to(device)
-            target = torch.from_numpy(split["flow"][i : i + batch]).to(device)
+        for i in range(0, len(chosen), batch):
+            index = chosen[i : i + batch]
+            x = torch.from_numpy(centred(split["points"][index], split["mask"][index])).to(device)
+            target = torch.from_numpy(split["flow"][index]).to(device)
             mask = x[..., 3] > 0.5
             flow, log_std = model(x)
             k = len(x)
