@@ -8,7 +8,7 @@ import logging
 import threading
 import time
 
-from app.session import CABINET, BusyError, SceneChoice, Session
+from app.session import CABINET, BusyError, SceneChoice, Session, StoppedError
 
 log = logging.getLogger("ajar.kiosk")
 
@@ -58,6 +58,8 @@ class AutoDemo:
                 log.info("auto-demo door %d: %.0f %% opened", door, 100 * summary.opened_fraction)
             except BusyError:
                 pass  # an operator's trial was running: try again after it
+            except StoppedError:
+                log.info("auto-demo stopped on door %d", door)
             except Exception:  # noqa: BLE001 -- the kiosk carries on with the next door
                 log.exception("auto-demo trial on door %d failed", door)
             door_index += 1

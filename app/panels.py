@@ -22,6 +22,8 @@ from pipeline.recording.episode import EpisodeInfo
 from sim import objects
 
 TWIST_NAMES = ("v_x", "v_y", "v_z", "ω_x", "ω_y", "ω_z")
+STOP_KEY = "space"
+"""The key that presses Stop in every browser (viser's command hotkeys)."""
 SEED_MAX = 1_000_000
 """The largest seed the panel takes (the server refuses any other, app.gate)."""
 STATUS_FIELDS = ("role", "scene", "state", "joint", "axis", "theta", "force", "factors", "solve", "outcome", "message")
@@ -99,11 +101,14 @@ class Panels:
             self.seed = gui.add_number("Seed", 0, min=0, max=SEED_MAX, step=1)
             self.reset = gui.add_button("Reset", hint="Load the scene afresh: the object closed, the arm parked")
             self.click_target = gui.add_button("Click the scene's handle", hint="A scripted click on its handle")
-            self.stop = gui.add_button("Stop", color="red", hint="The arm halts at once and holds")
+            self.stop = gui.add_button("Stop (space)", color="red", hint="The arm halts at once and holds; the "
+                                       "space bar does the same, from any browser")  # fmt: skip
             self.close = gui.add_button("Close", hint="End the opening and close the part")
             self.hold = gui.add_checkbox("Hold open until Close", False)
             self.auto = gui.add_checkbox("Auto-demo (kiosk)", False, hint="Opens the four doors in turn, forever")
             self.take = gui.add_button("Take control", hint="Become the operator; the others watch")
+        self.stop_key = gui.add_command("Stop the arm", description="The arm halts at once and holds",
+                                        hotkey=STOP_KEY)  # fmt: skip
         x = np.zeros(1)
         with gui.add_folder("Estimate ξ (3σ band)"):
             self.twist_plots = [

@@ -409,11 +409,8 @@ class OperatorApp(Listener):
             if self._is_operator(event.client):
                 self._report(self.session.click_handle(None, self._trial_config()), event.client)
 
-        @p.stop.on_click
-        def _(event) -> None:  # anyone's Stop counts: a watcher may see what the operator does not
-            self.demo.stop()
-            if not self.session.stop():
-                event.client.add_notification("Stop", "No trial is running.", auto_close_seconds=3.0)
+        p.stop.on_click(lambda event: self._stop(event.client))
+        p.stop_key.on_trigger(lambda event: self._stop(event.client))
 
         @p.close.on_click
         def _(event) -> None:
@@ -448,6 +445,13 @@ class OperatorApp(Listener):
                 event.client.add_notification("Take control", "Refused: only a browser that opened the operator "
                                               "URL (printed by the app at start) may operate.",
                                               auto_close_seconds=6.0, color="red")  # fmt: skip
+
+    def _stop(self, client) -> None:
+        """Stop from any browser (the button or the space bar): anyone's Stop counts, a watcher may see what the
+        operator does not. The kiosk leaves its loop too."""
+        self.demo.stop()
+        if not self.session.stop() and client is not None:
+            client.add_notification("Stop", "Nothing was moving; the arm holds.", auto_close_seconds=3.0)
 
     def refresh_episodes(self) -> None:
         runs_dir = self.session.config.runs_dir

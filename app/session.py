@@ -54,6 +54,10 @@ class BusyError(RuntimeError):
     """A command the session cannot take now (a trial is running); the message says what to do."""
 
 
+class StoppedError(RuntimeError):
+    """The command was cancelled or cut short by Stop (the arm holds where it was)."""
+
+
 MODEL = "model"
 """SceneChoice.object of an outside model file (SceneChoice.path)."""
 
@@ -232,6 +236,8 @@ class Session:
         self._trials = 0
         self._trial_ended_at = -math.inf
         self._errors, self._last_error = 0, None  # commands that raised (a trial that crashed ends run_click)
+        self._stopped_at = -math.inf  # wall time of the last Stop: commands queued before it are cancelled
+        self._halted = False  # a Stop holds the arm until the next command queued after it
         self._thread = threading.Thread(target=self._main, name="ajar-session", daemon=True)
         self._thread.start()
         self.reset(self.config.scene)
@@ -265,16 +271,31 @@ class Session:
             scene.check()
         except ValueError as err:
             return _failed(err)
-        self.stop()
+        controller = self._controller
+        if controller is not None:
+            controller.request_stop()  # the trial ends; the reset queued after it runs next
         return self._queue("reset", (scene,))
 
     def stop(self) -> bool:
-        """Halt a running trial at once: the arm holds where it is. Returns whether a trial was running."""
+        """Halt whatever the cell does, at once: a running trial (its controller stops the arm and holds), the
+        segmentation of a click (its trial does not start), the park (the arm holds where it is), and every command
+        still queued (their Futures raise StoppedError). The arm holds until a command queued after this one.
+        Returns whether anything was running or queued."""
+        self._stopped_at = time.monotonic()
+        self._halted = True
         controller = self._controller  # read once: the session's thread may clear it meanwhile
-        if controller is None:
-            return False
-        controller.request_stop()
-        return True
+        if controller is not None:
+            controller.request_stop()
+        cancelled = 0
+        while True:
+            try:
+                command = self._commands.get_nowait()
+            except queue.Empty:
+                break
+            cancelled += 1
+            if not command.future.done():
+                command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
+        return controller is not None or cancelled > 0 or self._state != "idle"
 
     def close(self) -> bool:
         """End the opening where it is (or the hold) and close the part. Returns whether a trial was running."""
@@ -286,9 +307,12 @@ class Session:
 
     @property
     def state(self) -> str:
-        """'idle', 'loading', 'parking', 'segmenting', or the running trial's state."""
+        """'idle', 'stopped' (after a Stop, until the next command), 'loading', 'parking', 'segmenting', or the
+        running trial's state."""
         controller = self._controller
-        return controller.state.value if controller is not None else self._state
+        if controller is not None:
+            return controller.state.value
+        return "stopped" if self._halted and self._state == "idle" else self._state
 
     @property
     def busy(self) -> bool:
@@ -361,6 +385,11 @@ class Session:
                 time.sleep(1.0)
 
     def _execute(self, command: _Command) -> None:
+        if command.queued_at <= self._stopped_at:  # queued before a Stop that missed it in the queue
+            if not command.future.done():
+                command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
+            return
+        self._halted = False  # a command after the Stop: the cell moves again
         try:
             if command.kind == "reset":
                 command.future.set_result(self._load(*command.args))
@@ -373,7 +402,7 @@ class Session:
             self._last_error = err
             if not command.future.done():
                 command.future.set_exception(err)
-            if not isinstance(err, (SegmentationError, BusyError)):
+            if not isinstance(err, (SegmentationError, BusyError, StoppedError)):
                 log.exception("command %s failed", command.kind)
             self._publish("on_message", f"{command.kind}: {err}", True)
         finally:
@@ -428,10 +457,14 @@ class Session:
         runner = TrialRunner(world, robot=self.robot, runs_dir=self.config.runs_dir, click=self.config.click,
                              observer=lambda record: self._publish("on_estimate", record))  # fmt: skip
         accepted = runner.accept(frame, (u, v), self._rng)
+        if self._halted:
+            raise StoppedError("Stop pressed while the click was segmented: no trial started")
         config = trial_config if trial_config is not None else self.config.controller
 
         def on_start(controller: OpeningController) -> None:
             self._controller = controller
+            if self._halted:  # Stop came between the segmentation and the controller
+                controller.request_stop()
             command.future.set_result(accepted)
             self._publish("on_click", accepted)
 
@@ -461,17 +494,21 @@ class Session:
             f"{100 * summary.opened_fraction:.0f} % of its range",
             result.state is TrialState.FAILED,
         )
-        if result.failure is not Failure.STOPPED:
+        if result.failure is not Failure.STOPPED and not self._halted:
             self._park()
 
     def _park(self) -> None:
-        """Let go and bring the arm back to its parked posture (joint space; the sim ignores robot-object contact)."""
+        """Let go and bring the arm back to its parked posture (joint space; the sim ignores robot-object contact).
+        A Stop meanwhile ends it where the arm is, holding there (the park is the session's own motion)."""
         self._state = "parking"
         robot = self.robot
         robot.open_gripper()
         q_start = robot.read_joints()
         n = max(1, int(round(self.config.park_time / robot.dt)))
         for i in range(1, n + 1):
+            if self._halted:
+                robot.command_joints(robot.read_joints())
+                return
             a = 0.5 - 0.5 * math.cos(math.pi * i / n)
             robot.command_joints(q_start + a * (Q_READY - q_start))
             robot.step()

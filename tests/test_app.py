@@ -144,6 +144,52 @@ def test_stop_halts_the_arm_where_it_is_and_a_click_meanwhile_is_refused(session
     session.reset().result(timeout=60)
 
 
+def _wait_state(session, state: str, seconds: float = 60.0) -> None:
+    deadline = time.monotonic() + seconds
+    while session.state != state and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert session.state == state
+
+
+def _held(world, seconds: float = 0.5) -> float:
+    """[rad] how far the arm moved over ``seconds`` of the session stepping it."""
+    q_before = world.robot.get_qpos().copy()
+    time.sleep(seconds)
+    return float(np.abs(world.robot.get_qpos() - q_before).max())
+
+
+@pytest.mark.slow
+def test_stop_during_segmentation_and_park_holds_the_arm_and_cancels_what_is_queued(session):
+    from app.session import StoppedError
+    from sim.world import Q_READY
+
+    session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
+    assert session.wait_idle(60)
+    trials = session._trials
+    # during the click's segmentation (and prior inference): no trial starts, the parked arm stays
+    future = session.click_handle(2)
+    _wait_state(session, "segmenting")
+    queued = session.reset()  # queued behind the click
+    assert session.stop()
+    with pytest.raises(StoppedError, match="segmented"):
+        future.result(timeout=30)
+    with pytest.raises(StoppedError, match="cancelled"):
+        queued.result(timeout=5)
+    assert session.wait_idle(30) and session.state == "stopped" and session._trials == trials
+    assert _held(session.world) < 2e-3
+    # during the park after a trial: the arm halts where it is, short of its parked posture, and holds
+    session.click_handle(2).result(timeout=30)
+    _wait_state(session, "parking", 180)
+    assert session.stop()
+    assert session.wait_idle(30) and session.state == "stopped"
+    world = session.world
+    assert np.abs(world.read_joints() - Q_READY).max() > 0.05, "stopped before the arm was parked"
+    assert _held(world) < 2e-3
+    # the next command moves the cell again
+    session.reset().result(timeout=60)
+    assert session.wait_idle(60) and session.state == "idle"
+
+
 @pytest.mark.slow
 def test_hold_open_waits_for_close(session):
     session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)

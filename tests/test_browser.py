@@ -128,3 +128,29 @@ def test_a_click_on_the_point_cloud_selects_the_pixel_it_shows(app):
     assert accepted.part_index == door
     app.session.stop()
     assert app.session.wait_idle(60)
+
+
+def test_the_space_bar_stops_the_arm_from_a_watching_browser(app):
+    """Stop is on a key in every browser, the watchers' too (viser's command hotkey: a path no role check refuses)."""
+    from playwright.sync_api import sync_playwright
+
+    from app.browser import VIEWPORT, launch_chromium
+
+    stops = []
+    real_stop = app.session.stop
+    app.session.stop = lambda: stops.append(1) or real_stop()
+    try:
+        with sync_playwright() as pw:
+            browser = launch_chromium(pw)
+            watcher = browser.new_page(viewport=VIEWPORT)
+            watcher.goto(f"http://127.0.0.1:{app.server.get_port()}")
+            watcher.locator("#ajar-status").wait_for(timeout=30_000)
+            watcher.wait_for_timeout(1000)
+            watcher.mouse.click(VIEWPORT["width"] // 3, VIEWPORT["height"] // 2)  # focus the page, not an input
+            watcher.keyboard.press("Space")
+            wait_until(lambda: stops == [1], 10, "the space bar's Stop to reach the session")
+            browser.close()
+    finally:
+        app.session.stop = real_stop
+    assert app.session.state in ("stopped", "idle")
+    app.session.reset().result(timeout=60)
