@@ -180,9 +180,11 @@ class OperatorApp(Listener):
     """The browser side: a Session's listener that draws into a viser server and turns GUI events into commands."""
 
     def __init__(self, server, session_config: SessionConfig, view_config: ViewConfig | None = None,
-                 extra_scenes: list[SceneChoice] = (), token: str | None = None) -> None:  # fmt: skip
+                 extra_scenes: list[SceneChoice] = (), token: str | None = None,
+                 hold_grace: float = 30.0) -> None:  # fmt: skip
         """``extra_scenes``: outside models' parts the scene picker lists beside the cabinet and the families;
-        ``token``: the operator token (default: a random one; :meth:`operator_url` carries it)."""
+        ``token``: the operator token (default: a random one; :meth:`operator_url` carries it); ``hold_grace`` [s]:
+        how long a part held open waits for an operator who left."""
         if token is not None and (
             len(token) < 8 or not token.isascii() or not token.replace("-", "").replace("_", "").isalnum()
         ):
@@ -199,6 +201,9 @@ class OperatorApp(Listener):
         self._pending: dict[str, object] = {}
         self._records: list[StepRecord] = []
         self._operator: int | None = None
+        self._operator_gone_since = time.monotonic()  # (no operator yet)
+        self.hold_grace = hold_grace
+        """[s] a part held open is closed once no operator has been connected for this long."""
         self.frames_pushed = 0
         """Camera frames sent to the browsers (the stream rate is their count over time)."""
         self.click_times: list[tuple[float, float | None]] = []
@@ -270,6 +275,7 @@ class OperatorApp(Listener):
         while self._running:
             self._wake.wait(timeout=0.2)
             self._wake.clear()
+            self._end_abandoned_hold()
             with self._lock:
                 pending, self._pending = self._pending, {}
                 records, self._records = self._records, []
@@ -379,7 +385,18 @@ class OperatorApp(Listener):
     def _on_disconnect(self, client) -> None:
         if self._operator == client.client_id:
             self._operator = None  # no one operates until a browser with the token comes
+            self._operator_gone_since = time.monotonic()
         self._show_role()
+
+    def _end_abandoned_hold(self) -> None:
+        """A part held open with no operator for ``hold_grace`` seconds is closed (and let go): no one is there to
+        press Close."""
+        if self._operator is not None or self.session.state != "hold":
+            return
+        if time.monotonic() - self._operator_gone_since >= self.hold_grace:
+            if self.session.close():
+                log.warning("the operator left %.0f s ago: closing the part held open", self.hold_grace)
+                self.panels.set_status(message=f"no operator for {self.hold_grace:.0f} s: closing the part")
 
     def _show_role(self) -> None:
         watchers = max(0, len(self.server.get_clients()) - (self._operator is not None))

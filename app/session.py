@@ -125,11 +125,15 @@ class SessionConfig:
     controller: ControllerConfig = ControllerConfig()
     runs_dir: Path | None = Path("runs")
     """Every trial is recorded here as an episode (pipeline.recording.episode); None: not recorded."""
+    watchdog: float = 10.0
+    """[s] the session's thread silent this long (no physics step, no command finished) is reported, and a running
+    trial is told to stop (it does at its next step)."""
 
     def __post_init__(self) -> None:
         checks = {"stream_fps": self.stream_fps > 0, "stream_scale": 0 < self.stream_scale <= 1,
                   "depth_period": self.depth_period > 0, "park_time": self.park_time > 0,
-                  "encoder_noise": self.encoder_noise >= 0, "wrench_noise": self.wrench_noise >= 0}  # fmt: skip
+                  "encoder_noise": self.encoder_noise >= 0, "wrench_noise": self.wrench_noise >= 0,
+                  "watchdog": self.watchdog > 0}  # fmt: skip
         for name, ok in checks.items():
             value = getattr(self, name)
             if not (ok and math.isfinite(value)):
@@ -238,8 +242,13 @@ class Session:
         self._errors, self._last_error = 0, None  # commands that raised (a trial that crashed ends run_click)
         self._stopped_at = -math.inf  # wall time of the last Stop: commands queued before it are cancelled
         self._halted = False  # a Stop holds the arm until the next command queued after it
+        self._beat = time.monotonic()  # the session's thread's heartbeat: each physics step and command
+        self.stalls = 0
+        """Times the watchdog found the session's thread silent for SessionConfig.watchdog seconds."""
         self._thread = threading.Thread(target=self._main, name="ajar-session", daemon=True)
         self._thread.start()
+        self._watchdog = threading.Thread(target=self._watch, name="ajar-session-watchdog", daemon=True)
+        self._watchdog.start()
         self.reset(self.config.scene)
 
     # ------------------------------------------------------------------------------------------------ commands
@@ -363,9 +372,28 @@ class Session:
         return command.future
 
     # ------------------------------------------------------------------------------------------------ the thread
+    def _watch(self) -> None:
+        """The watchdog: report a session thread that has gone silent, and tell a running trial to stop."""
+        reported = False
+        while self._running:
+            time.sleep(min(0.5, self.config.watchdog / 4))
+            silent = time.monotonic() - self._beat
+            if silent < self.config.watchdog:
+                reported = False
+                continue
+            if not reported:
+                reported = True
+                self.stalls += 1
+                log.error("the session's thread has been silent for %.1f s (state %s)", silent, self.state)
+                self._publish("on_message", f"the robot's thread is not responding ({silent:.0f} s): stopping", True)
+            controller = self._controller
+            if controller is not None:
+                controller.request_stop()
+
     def _main(self) -> None:
         self._wall_start, self._sim_start = time.monotonic(), 0.0
         while self._running:
+            self._beat = time.monotonic()
             try:
                 command = self._commands.get_nowait()
             except queue.Empty:
@@ -518,6 +546,7 @@ class Session:
     # ------------------------------------------------------------------------------------------------ publishing
     def _after_step(self) -> None:
         """Called by the world after every physics step (on this thread): stream frames, pace to real time."""
+        self._beat = time.monotonic()
         world = self.world
         period = 1.0 / self.config.stream_fps
         if world.time - self._last_frame_time < period - 1e-9:

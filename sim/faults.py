@@ -11,6 +11,10 @@ that the controller must survive or end cleanly on:
   returns NaN for them, as a driver that missed a packet would report "no reading".
 - **a locked part**: ``locked`` -- it does not move at all (a child lock, a key).
 - **a part that opens part way**: ``open_limit`` -- it stops at this fraction of its range (something behind it).
+- **a lost wrist sensor**: ``wrench_lost`` -- once the hand holds a handle, every wrist reading is NaN (a cable off).
+- **a bump**: ``bump_force`` -- from robot time ``bump_at``, for ``bump_duration``, the wrist reads this force on top
+  of the grasp's (the arm brushed something: in this simulation the arm does not collide with the object, so a
+  contact outside the grasp can only come this way).
 
 Everything is drawn from the world's seed, so a faulty trial repeats exactly.
 """
@@ -45,6 +49,14 @@ class FaultConfig:
     """The part stops at this fraction of its range (None: its full range)."""
     part: int | None = None
     """The part ``locked`` and ``open_limit`` apply to (None: every part)."""
+    wrench_lost: bool = False
+    """Every wrist reading while the hand holds a handle is NaN."""
+    bump_force: float = 0.0
+    """[N] a force along the world's -x on the wrist from ``bump_at`` for ``bump_duration`` (0: none)."""
+    bump_at: float = 0.0
+    """[s] robot time the bump starts."""
+    bump_duration: float = 0.2
+    """[s] how long the bump lasts."""
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float) -> None:
@@ -62,6 +74,15 @@ class FaultConfig:
             raise ValueError(f"FaultConfig.drop_rate must be in [0, 1), got {self.drop_rate}")
         if self.open_limit is not None and not 0.0 < self.open_limit <= 1.0:
             raise ValueError(f"FaultConfig.open_limit must be in (0, 1], got {self.open_limit}")
+        if not (math.isfinite(self.bump_force) and self.bump_force >= 0):
+            raise ValueError(f"FaultConfig.bump_force must be >= 0 [N], got {self.bump_force}")
+        positive("bump_duration", self.bump_duration)
+
+    def bump(self, time: float) -> np.ndarray:
+        """(3,) [N] world: the bump's force on the wrist at robot ``time`` [s]."""
+        if self.bump_force > 0 and self.bump_at <= time < self.bump_at + self.bump_duration:
+            return np.array([-self.bump_force, 0.0, 0.0])
+        return np.zeros(3)
 
 
 class FaultState:

@@ -323,6 +323,9 @@ class World(RobotInterface):
         noise = self.faults.noise(self.config.wrench_noise, 0.1)
         if noise > 0:
             wrench = wrench + self.rng.normal(0.0, noise, 6)
+        wrench[:3] += self.faults.config.bump(self.time)
+        if self.faults.config.wrench_lost and self._grasp is not None:
+            wrench[:] = np.nan
         return wrench
 
     def read_camera(self, segmentation: bool = True, scale: float = 1.0) -> RGBDFrame:

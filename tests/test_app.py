@@ -304,3 +304,39 @@ def test_nan_depth_is_a_hole_not_a_crash():
     speckled[rng.uniform(size=speckled.shape) < 0.1] = np.nan
     with pytest.raises(SegmentationError, match="pixels"):
         interpret_click(replace(frame, depth=speckled), uv2, rng, exclude=exclude)
+
+
+@pytest.mark.slow
+def test_the_watchdog_reports_a_silent_session_thread():
+    """A listener that blocks the session's thread for 3 s (a hung driver call would look the same): the watchdog,
+    set to 1 s, reports it once, from its own thread; the session then carries on."""
+    from app.session import Listener
+
+    class Hang(Listener):
+        def __init__(self) -> None:
+            self.armed, self.hung, self.messages = False, False, []
+
+        def on_snapshot(self, snapshot) -> None:
+            if self.armed and not self.hung:
+                self.hung = True
+                time.sleep(3.0)
+
+        def on_message(self, text: str, error: bool) -> None:
+            self.messages.append((text, error))
+
+    hang = Hang()
+    with Session(SessionConfig(real_time=True, watchdog=1.0, runs_dir=None), [hang]) as s:
+        assert s.wait_idle(60)
+        time.sleep(1.5)
+        before, hang.armed = s.stalls, True  # (loading the scene may take longer than 1 s itself)
+        deadline = time.monotonic() + 60
+        while not (hang.hung and s.stalls > before) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.5)
+        assert s.stalls == before + 1
+        assert any(error and "not responding" in text for text, error in hang.messages)
+        t = s.world.time
+        time.sleep(0.5)
+        assert s.world.time > t  # it carries on
+    with pytest.raises(ValueError, match="watchdog"):
+        SessionConfig(watchdog=0.0)

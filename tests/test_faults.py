@@ -89,3 +89,63 @@ def test_a_part_that_opens_part_way_ends_at_its_stop_and_closes_again():
     assert 0.35 < outcome.opened_fraction < 0.42, outcome.opened_fraction
     assert not outcome.success
     assert outcome.closed_to < 0.02
+
+
+@pytest.mark.slow
+def test_a_lost_wrist_sensor_ends_the_trial_instead_of_reusing_its_last_reading():
+    """The wrist sensor reads NaN from the grasp on: the trial fails with SENSOR_LOST within the dropout timeout
+    (it used to pull on with the last reading forever), the hand let go."""
+    outcome = _cabinet_trial(2, 0, FaultConfig(wrench_lost=True))
+    r = outcome.result
+    assert r.failure is Failure.SENSOR_LOST and "wrist force" in r.reason, r.reason
+    assert r.dropped_readings >= 1 and outcome.opened_fraction < 0.1  # 0.25 s of pulling on the last reading
+
+
+@pytest.mark.slow
+def test_a_bump_during_the_approach_trips_the_force_limit_and_the_arm_lets_go():
+    """80 N on the wrist 0.3 s into the approach, long before the hand holds anything: the force limit holds in
+    that phase too (it used to be read only while pulling)."""
+    c = ControllerConfig()
+    outcome = _cabinet_trial(2, 0, FaultConfig(bump_force=80.0, bump_at=0.3))
+    r = outcome.result
+    assert r.failure is Failure.FORCE_LIMIT, r.reason
+    assert r.duration < 1.0 and c.force_trip * c.max_force < r.max_force < 85.0
+    assert outcome.opened_fraction < 0.02
+
+
+@pytest.mark.slow
+def test_an_error_inside_the_trial_relaxes_the_arm_and_lets_go():
+    """A recorder that cannot write (a full disk) raises mid-pull: the error reaches the caller, and before it
+    does the arm holds where it is and the gripper opens."""
+    import numpy as np
+
+    from pipeline.control.controller import OpeningController
+    from pipeline.control.motion import ArmKinematics
+    from pipeline.perception.click import ClickConfig
+    from sim import objects
+    from sim.segmentation import click_pixel
+    from sim.trial import TrialRunner, click_in_view
+    from sim.world import TOOL_OFFSET, World
+
+    world = World(objects.model(objects.ambiguous_cabinet()))
+    rng = np.random.default_rng(0)
+    frame, click_world = click_in_view(world, 2, rng, 0.0)
+    accepted = TrialRunner(world, click=ClickConfig(prior="heuristic")).accept(
+        frame, click_pixel(frame, click_world), rng
+    )
+    written = []
+
+    def recorder(event: str, **fields) -> None:
+        written.append(event)
+        if event == "kinematic":
+            raise OSError(28, "No space left on device")
+
+    controller = OpeningController(world, ArmKinematics(tool_offset=TOOL_OFFSET), accepted.T_world_grasp,
+                                   accepted.clicked.prior, recorder=recorder)  # fmt: skip
+    with pytest.raises(OSError, match="No space left"):
+        controller.run()
+    assert not world.grasping, "the hand let go"
+    q = world.read_joints()
+    for _ in range(200):
+        world.step()
+    assert np.abs(world.read_joints() - q).max() < 5e-3, "the arm holds where it was"

@@ -153,3 +153,44 @@ def test_only_the_token_operates_and_anyone_may_stop(tmp_path):
         server.stop()
     with pytest.raises(ValueError, match="at least 8 characters"):
         OperatorApp.__init__(object.__new__(OperatorApp), server, SessionConfig(), token="short")
+
+
+@pytest.mark.slow
+def test_a_part_held_open_is_closed_once_the_operator_has_been_gone_a_while(tmp_path):
+    from dataclasses import replace
+
+    from app.server import OperatorApp
+    from app.session import SceneChoice, SessionConfig
+    from pipeline.control.controller import ControllerConfig, TrialState
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    config = SessionConfig(scene=SceneChoice("cabinet", 0, 2), runs_dir=tmp_path, real_time=False)
+    app = OperatorApp(server, config, token="s3cret-token", hold_grace=1.0)
+    port = server.get_port()
+
+    async def run() -> None:
+        proto = [f"viser-v{viser.__version__}"]
+        async with websockets.connect(f"ws://127.0.0.1:{port}/?token=s3cret-token", subprotocols=proto) as op:
+            await op.send(msgspec.msgpack.encode(CAMERA))
+            await asyncio.sleep(0.5)
+            assert app._operator is not None
+            assert app.session.wait_idle(60)
+            app.session.click_handle(2, replace(ControllerConfig(), hold_open=True)).result(timeout=60)
+            deadline = time.monotonic() + 120
+            while app.session.state != "hold" and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            assert app.session.state == "hold"
+            await asyncio.sleep(2.0)
+            assert app.session.state == "hold"  # the operator is there: the hold waits for Close
+        left = time.monotonic()
+        while app.session.busy and time.monotonic() - left < 120:
+            await asyncio.sleep(0.05)
+
+    try:
+        asyncio.run(run())
+        summary = app.session.last_summary
+        assert summary is not None and summary.result.state is TrialState.SUCCEEDED, summary
+        assert app.session.world.part_joint_positions()[2] < 0.05, "the drawer was closed"
+    finally:
+        app.shutdown()
+        server.stop()

@@ -34,7 +34,9 @@ estimate the pull follows; a stop soon after the start is a force factor too (``
 revolute part, the workspace edge leads to REGRASP; the configured range, the joint's stop (no progress at the
 threshold) or the workspace edge ends the opening. Any state may end in FAILED with a
 :class:`~pipeline.control.states.Failure`: no motion after the allowed force factors, IK infeasible, force limit,
-timeout, lost sensors, or the operator's request_stop() (the arm halts and holds where it is, still grasping).
+timeout, lost sensors, or the operator's request_stop() (the arm halts and holds where it is, still grasping). The
+force limit and the sensor dropout timeouts hold in every state, the approach and the hold included; an unexpected
+error relaxes the arm and lets go before it is raised on.
 
 Motion is an admittance controller around the estimate. The commanded hand pose moves at the opening speed along
 the estimated screw at the hand (feed-forward), and yields to the measured wrist wrench everywhere else: a force
@@ -58,6 +60,7 @@ wrong sign (DESIGN.md, the sliding door).
 from __future__ import annotations
 
 import enum
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -93,6 +96,8 @@ from pipeline.perception.prior import AffordancePrior
 from pipeline.robot_interface import RobotInterface
 
 __all__ = ["ControllerConfig", "Failure", "OpeningController", "Outcome", "StepRecord", "TrialResult", "TrialState"]
+
+log = logging.getLogger("ajar.controller")
 
 
 @dataclass(frozen=True)
@@ -217,7 +222,7 @@ class ControllerConfig:
     probe_holdoff: float = 1.0
     """[s] after a probe found the part held, no other for this long (the pull's own force swings meanwhile)."""
     max_dropped_time: float = 0.25
-    """[s] joint readings missing this long in a row: the trial fails with SENSOR_LOST."""
+    """[s] joint or wrist-force readings missing this long in a row: the trial fails with SENSOR_LOST."""
     timeout: float = 90.0
     """[s] of robot time for the whole trial."""
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -300,16 +305,16 @@ class TrialResult:
     slips: int = 0
     """Slips detected (each re-grasped, or the last one ended the trial)."""
     dropped_readings: int = 0
-    """Joint readings that did not arrive (NaN) and were skipped."""
+    """Joint and wrist-force readings that did not arrive (NaN) and were skipped."""
 
 
 class _TrialEndedError(Exception):
     """Ends the trial from wherever it is (a motion's step callback, a sensor read): the one way stop, timeout, the
     force trip and lost sensors travel to :meth:`OpeningController._run`."""
 
-    def __init__(self, failure: Failure) -> None:
-        super().__init__(failure.value)
-        self.failure = failure
+    def __init__(self, failure: Failure, detail: str = "") -> None:
+        super().__init__(failure.value + (f": {detail}" if detail else ""))
+        self.failure, self.detail = failure, detail
 
 
 @dataclass(frozen=True)
@@ -382,9 +387,11 @@ class OpeningController:
         # lowered by slips:
         self._force_threshold, self._pull_force = self.config.force_threshold, self.config.pull_force
         self._slips = 0
-        self._dropped = 0  # joint readings that did not arrive
+        self._dropped = 0  # joint and wrench readings that did not arrive
         self._last_joints: np.ndarray | None = None
         self._last_wrench = np.zeros(6)
+        self._wrench_time = -np.inf  # [s] robot time of the last wrench read (the force limit holds every step)
+        self._wrench_ok_time = 0.0  # [s] robot time of the last wrench reading that arrived
         self._last_pose: np.ndarray | None = None
         self._measured: list[tuple[float, float, np.ndarray]] = []  # per kinematic measurement: (t, |F|, T_first)
         self._blocked_directions: list[np.ndarray] = []  # (3,) world: the pulls the part did not follow
@@ -420,8 +427,16 @@ class OpeningController:
 
     # ------------------------------------------------------------------------------------------------ run
     def run(self) -> TrialResult:
-        """Run the trial to its end (SUCCEEDED or FAILED) and return what happened."""
-        result = self._run()
+        """Run the trial to its end (SUCCEEDED or FAILED) and return what happened. Whatever goes wrong inside -- a
+        solver error, a recorder that cannot write -- the arm relaxes and lets go before the error goes on."""
+        try:
+            result = self._run()
+        except BaseException:
+            try:
+                self._relax()
+            except Exception:  # noqa: BLE001 -- the first error is the one to report
+                log.exception("relaxing the arm after an error failed too")
+            raise
         self._record(
             "result",
             t=self._now,
@@ -492,7 +507,7 @@ class OpeningController:
                 self.robot.step()
             else:
                 self._relax()
-            detail = str(err) if isinstance(err, MotionError) else ""
+            detail = str(err) if isinstance(err, MotionError) else err.detail
             return self._finish(failure, estimate, time_to_open, opened_theta, detail=detail)
 
     def _follow(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate, closing: bool):
@@ -585,7 +600,7 @@ class OpeningController:
                 T_now, dropped_for = self._last_pose, dropped_for + dt
                 self._dropped += 1
                 if dropped_for > c.max_dropped_time:
-                    raise _TrialEndedError(Failure.SENSOR_LOST)
+                    raise _TrialEndedError(Failure.SENSOR_LOST, "the joints")
             p_now = T_now[:3, 3]
             # a slip? Then a probe across the estimated motion tells a free hand from a held part
             event = slip.update(Sample(self._now, dt, force, p_now, moving))
@@ -746,11 +761,18 @@ class OpeningController:
         return free, q_cmd
 
     def _read_wrench(self) -> np.ndarray:
-        """(6,) the wrist wrench (the last one for a reading that did not arrive). Keeps the largest force, and
-        trips at force_trip of max_force: the spike still rising must stay below the maximum."""
+        """(6,) the wrist wrench (the last one for a reading that did not arrive, for up to max_dropped_time: then
+        the trial fails with SENSOR_LOST). Keeps the largest force, and trips at force_trip of max_force: the spike
+        still rising must stay below the maximum."""
         reading = self.robot.read_wrench()
+        self._wrench_time = self._now
         if np.all(np.isfinite(reading)):
             self._last_wrench = reading
+            self._wrench_ok_time = self._now
+        else:
+            self._dropped += 1
+            if self._now - self._wrench_ok_time > self.config.max_dropped_time:
+                raise _TrialEndedError(Failure.SENSOR_LOST, "the wrist force")
         norm = float(np.linalg.norm(self._last_wrench[:3]))
         self._max_force = max(self._max_force, norm)
         if norm > self.config.force_trip * self.config.max_force:
@@ -838,7 +860,7 @@ class OpeningController:
                 return value
             self._dropped += 1
             if waited >= self.config.max_dropped_time:
-                raise _TrialEndedError(Failure.SENSOR_LOST)
+                raise _TrialEndedError(Failure.SENSOR_LOST, "the joints")
             self._step()
             waited += self.robot.dt
 
@@ -949,11 +971,15 @@ class OpeningController:
         self._tick()
 
     def _tick(self) -> None:
+        """After every control step of every phase: Stop, the timeout, and the force limit (a phase that does not
+        read the wrist force itself -- the approach, a return, a re-grasp's moves, the hold -- has it read here)."""
         self._now += self.robot.dt
         if self._stop_requested:
             raise _TrialEndedError(Failure.STOPPED)
         if self._now - self._held > self.config.timeout:
             raise _TrialEndedError(Failure.TIMEOUT)
+        if self._now - self._wrench_time > 1.5 * self.robot.dt:
+            self._read_wrench()
 
     def _finish(self, failure: Failure, estimate=None, time_to_open=None, opened_theta=None, detail: str = ""):
         self.state = TrialState.FAILED

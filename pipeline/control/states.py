@@ -32,7 +32,7 @@ class Failure(enum.Enum):
     TIMEOUT = "timeout"
     STOPPED = "stopped by the operator: the arm holds where it stopped"
     SLIPPED = "the grasp kept slipping: the part needs more force than the grip holds"
-    SENSOR_LOST = "the joint readings stopped arriving"
+    SENSOR_LOST = "a sensor's readings stopped arriving"
     CLICK_REFUSED = "the click selected no part (the segmenter's reason follows)"
 
 
