@@ -8,11 +8,11 @@ zero-byte file upload aimed at any control's id replaces its value with an uploa
 every control's id, so any page can send these.
 
 :class:`GuiGate` takes viser's GUI-update handler off the websocket and puts its own in front: a control the app
-registered here (:meth:`GuiGate.button`, :meth:`checkbox`, :meth:`integer`, :meth:`choice`) accepts an update that
-names ``value`` and nothing else, with a value of the control's type and range; every other update -- another
-attribute, a wrong type or range, a control never registered -- is dropped, logged and counted, and the control
-keeps its state. File uploads, button holds, form messages and share-tunnel requests are dropped whole: the app has
-none of those controls, and its page is not to be published.
+registered here (:meth:`GuiGate.button`, :meth:`checkbox`, :meth:`integer`, :meth:`choice`) accepts an update that names
+``value`` and nothing else, with a value of the control's type and range, from the operator's browser (Stop and Take
+control: from any); every other update -- another attribute, a wrong type or range, a watcher's, a control never
+registered -- is dropped, logged and counted, and the control keeps its state. File uploads, button holds, form messages
+and share-tunnel requests are dropped whole: the app has none of those controls, and its page is not to be published.
 
 The gate replaces viser's handler by its bound method; an upgrade that renames it fails loudly at start
 (``unregister_handler`` finds nothing to remove), and tests/test_gate.py sends the crafted updates through a real
@@ -55,6 +55,8 @@ class Rule:
     high: int = 0
     choices: Callable[[], Collection[str]] | None = None
     """The options now (a dropdown's may change)."""
+    anyone: bool = False
+    """Any browser may use it (Stop, Take control); otherwise only the operator's (``GuiGate.is_operator``)."""
 
     def accepts(self, value) -> bool:
         if self.kind == "button":
@@ -73,8 +75,11 @@ class Rule:
 class GuiGate:
     """Installed on a viser server before any client connects; the app then registers each control it reads."""
 
-    def __init__(self, server) -> None:
+    def __init__(self, server, is_operator: Callable[[int], bool] | None = None) -> None:
+        """``is_operator(client_id)``: whether that browser may use the controls not marked ``anyone`` (default:
+        every browser may)."""
         self._gui = server.gui
+        self.is_operator = is_operator if is_operator is not None else (lambda client_id: True)
         self._rules: dict[str, Rule] = {}
         self._lock = threading.Lock()
         self.rejected = 0
@@ -89,8 +94,8 @@ class GuiGate:
             interface.register_handler(message_cls, self._drop)
 
     # ------------------------------------------------------------------------------------------------ rules
-    def button(self, handle) -> None:
-        self._rules[handle._impl.uuid] = Rule("button")
+    def button(self, handle, anyone: bool = False) -> None:
+        self._rules[handle._impl.uuid] = Rule("button", anyone=anyone)
 
     def checkbox(self, handle) -> None:
         self._rules[handle._impl.uuid] = Rule("bool")
@@ -106,11 +111,13 @@ class GuiGate:
         return set(self._rules)
 
     # ------------------------------------------------------------------------------------------------ handlers
-    def accepts(self, uuid: str, updates) -> str | None:
+    def accepts(self, uuid: str, updates, client_id: int | None = None) -> str | None:
         """None when the update may reach the control, else why not."""
         rule = self._rules.get(uuid)
         if rule is None:
             return "not a control the app reads"
+        if not rule.anyone and client_id is not None and not self.is_operator(client_id):
+            return "only the operator may change it"
         if not isinstance(updates, dict) or set(updates) != {"value"}:
             names = sorted(map(str, updates)) if isinstance(updates, dict) else type(updates).__name__
             return f"only 'value' may change, not {names}"
@@ -119,7 +126,7 @@ class GuiGate:
         return None
 
     async def _handle_update(self, client_id, message: _messages.GuiUpdateMessage) -> None:
-        reason = self.accepts(message.uuid, message.updates)
+        reason = self.accepts(message.uuid, message.updates, client_id)
         if reason is not None:
             self._reject(client_id, f"GUI update to {message.uuid}: {reason}")
             return

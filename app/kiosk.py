@@ -7,10 +7,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 
 from app.session import CABINET, BusyError, SceneChoice, Session, StoppedError
 
 log = logging.getLogger("ajar.kiosk")
+MAX_RESULTS = 200
+"""Demo trials whose summaries the kiosk keeps (it runs forever)."""
 
 
 class AutoDemo:
@@ -23,8 +26,8 @@ class AutoDemo:
         self.doors = doors
         self.trials = 0
         """Trials the demo has started."""
-        self.results: list[tuple[int, object]] = []
-        """(door, TrialSummary) of each finished demo trial."""
+        self.results: deque[tuple[int, object]] = deque(maxlen=MAX_RESULTS)
+        """(door, TrialSummary) of the last MAX_RESULTS finished demo trials."""
         self._enabled = threading.Event()
         self._thread: threading.Thread | None = None
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import html
 import threading
 import time
+from collections import deque
 
 import numpy as np
 import viser
@@ -40,8 +41,15 @@ def scene_options(extra: list[SceneChoice] = ()) -> dict[str, SceneChoice]:
     return options
 
 
+MAX_ESTIMATES = 2000
+"""Estimates a trial's plots keep (the newest; a 90 s trial solves a few hundred times)."""
+MAX_FORCE_SAMPLES = 3000
+"""Wrist-force samples the plot keeps (200 s of the 15 Hz stream)."""
+
+
 class Series:
-    """The trial's time series for the plots (thread-safe)."""
+    """The trial's time series for the plots (thread-safe), bounded: the newest MAX_ESTIMATES estimates and
+    MAX_FORCE_SAMPLES force samples."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -49,8 +57,8 @@ class Series:
 
     def clear(self) -> None:
         with self._lock:
-            self.t, self.twist, self.std, self.theta = [], [], [], []
-            self.force_t, self.force = [], []
+            self.t, self.twist, self.std, self.theta = (deque(maxlen=MAX_ESTIMATES) for _ in range(4))
+            self.force_t, self.force = deque(maxlen=MAX_FORCE_SAMPLES), deque(maxlen=MAX_FORCE_SAMPLES)
             self.t0: float | None = None
             self.changed = True
 
@@ -79,10 +87,11 @@ class Series:
     def arrays(self):
         with self._lock:
             self.changed = False
-            t = np.asarray(self.t, dtype=np.float64)
-            twist = np.asarray(self.twist, dtype=np.float64).reshape(-1, 6)
-            std = np.asarray(self.std, dtype=np.float64).reshape(-1, 6)
-            return t, twist, std, np.asarray(self.theta), np.asarray(self.force_t), np.asarray(self.force)
+            t = np.asarray(list(self.t), dtype=np.float64)
+            twist = np.asarray(list(self.twist), dtype=np.float64).reshape(-1, 6)
+            std = np.asarray(list(self.std), dtype=np.float64).reshape(-1, 6)
+            return (t, twist, std, np.asarray(list(self.theta)), np.asarray(list(self.force_t)),
+                    np.asarray(list(self.force)))  # fmt: skip
 
 
 class Panels:
@@ -150,8 +159,10 @@ class Panels:
     def register(self, gate) -> None:
         """Tell the gate (app.gate.GuiGate) what each control accepts: whatever a page sends, only these values of
         these controls reach the app."""
-        for button in (self.reset, self.click_target, self.stop, self.close, self.take, self.replay):
+        for button in (self.reset, self.click_target, self.close, self.replay):
             gate.button(button)
+        gate.button(self.stop, anyone=True)  # anyone may stop the arm
+        gate.button(self.take, anyone=True)  # the token decides (app.server)
         for dropdown in (self.scene, self.episode_pick):
             gate.choice(dropdown)
         gate.integer(self.seed, 0, SEED_MAX)

@@ -27,7 +27,9 @@ slow browser never slows the robot.
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import math
 import secrets
 import sys
 import threading
@@ -59,13 +61,17 @@ from pipeline.control.controller import StepRecord
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.prior import DEFAULT_PRIOR
 from pipeline.perception.segment import SegmentationError
-from pipeline.recording.episode import list_episodes, read_episode, replay
+from pipeline.recording.episode import EpisodeIndex, read_episode, replay
 from pipeline.robot_interface import project
 from sim import objects
 from sim.articulated import ArticulatedModel
 from sim.world import WorldConfig
 
 log = logging.getLogger("ajar.server")
+MAX_CLIENTS = 16
+"""Browsers connected at once; the next is told so and closed."""
+DEBOUNCE = 0.3
+"""[s] a browser's repeat of the same command within this is dropped (Stop excepted)."""
 
 
 @dataclass
@@ -103,6 +109,8 @@ class Args:
     or "heuristic" (a drawer-like pull along the clicked front's normal)."""
     runs_dir: Path = Path("runs")
     """Every trial is recorded here as an episode file (pipeline.recording.episode); the panel lists them."""
+    runs_keep: int | None = None
+    """Keep at most this many episodes in runs_dir (the oldest are deleted after each trial); default: all."""
     weights: Path | None = None
     """The flow network's weights for --prior network (default: the committed pipeline/perception/weights/flow.pt)."""
     urdf: Path | None = None
@@ -172,6 +180,7 @@ def session_config(args: Args, model: SceneChoice | None = None, **overrides) ->
         click=ClickConfig(prior=args.prior, weights=args.weights),
         controller=replace(SessionConfig().controller, hold_open=args.hold_open),
         runs_dir=args.runs_dir,
+        runs_keep=args.runs_keep,
         **overrides,
     )
 
@@ -191,7 +200,8 @@ class OperatorApp(Listener):
             raise ValueError("--token: at least 8 characters of letters, digits, '-' and '_'")
         self.token = token if token is not None else secrets.token_urlsafe(16)
         self.server = server
-        self.gate = GuiGate(server)  # before any control: only typed values of known controls reach the app
+        # before any control: only typed values of known controls, and the operator's, reach the app
+        self.gate = GuiGate(server, is_operator=lambda client_id: client_id == self._operator)
         self.view = SceneView(server, view_config)
         self.panels = Panels(server, extra_scenes)
         self.panels.register(self.gate)
@@ -201,6 +211,8 @@ class OperatorApp(Listener):
         self._pending: dict[str, object] = {}
         self._records: list[StepRecord] = []
         self._operator: int | None = None
+        self._last_command: dict[tuple[int, str], float] = {}  # (client, command) -> when it was last given
+        self._replaying = threading.Lock()  # one replay at a time
         self._operator_gone_since = time.monotonic()  # (no operator yet)
         self.hold_grace = hold_grace
         """[s] a part held open is closed once no operator has been connected for this long."""
@@ -225,6 +237,8 @@ class OperatorApp(Listener):
                 self.panels.scene.value = label
                 self.panels.seed.value = scene.seed
                 break
+        runs_dir = session_config.runs_dir
+        self._episodes = EpisodeIndex(runs_dir) if runs_dir is not None else None
         self.session = Session(session_config, [self])
         self.demo = AutoDemo(self.session)
         self.refresh_episodes()
@@ -361,6 +375,11 @@ class OperatorApp(Listener):
         return secrets.compare_digest(given.encode(), self.token.encode())
 
     def _on_connect(self, client) -> None:
+        if len(self.server.get_clients()) > MAX_CLIENTS:
+            client.add_notification("Ajar", f"Too many browsers ({MAX_CLIENTS} at most): this one is closed.",
+                                    color="red")  # fmt: skip
+            self._disconnect(client)
+            return
         position, look_at = self.view.default_view()
         client.camera.position, client.camera.look_at = position, look_at
         client.camera.up_direction = (0.0, 0.0, 1.0)
@@ -370,6 +389,14 @@ class OperatorApp(Listener):
             client.add_notification("Ajar", "You are watching: open the operator URL to operate.",
                                     auto_close_seconds=5.0)  # fmt: skip
         self._show_role()
+
+    def _disconnect(self, client) -> None:
+        """Close ``client``'s websocket (on viser's event loop)."""
+        server = self.server._websock_server
+        connection = server._live_connections.get(client.client_id)
+        loop = getattr(server, "_background_event_loop", None)
+        if connection is not None and loop is not None:
+            asyncio.run_coroutine_threadsafe(connection.close(), loop)
 
     def _grant(self, client) -> None:
         """Make ``client`` the operator; the previous one is told."""
@@ -418,12 +445,12 @@ class OperatorApp(Listener):
 
         @p.reset.on_click
         def _(event) -> None:
-            if self._is_operator(event.client):
+            if self._is_operator(event.client) and self._debounced(event.client, "reset"):
                 self.reset_to_panel()
 
         @p.click_target.on_click
         def _(event) -> None:
-            if self._is_operator(event.client):
+            if self._is_operator(event.client) and self._debounced(event.client, "click"):
                 self._report(self.session.click_handle(None, self._trial_config()), event.client)
 
         p.stop.on_click(lambda event: self._stop(event.client))
@@ -445,14 +472,24 @@ class OperatorApp(Listener):
 
         @p.replay.on_click
         def _(event) -> None:
-            if not self._is_operator(event.client):
+            if not self._is_operator(event.client) or not self._debounced(event.client, "replay"):
                 return
             path = p.episode_paths.get(p.episode_pick.value)
             if path is None:
                 event.client.add_notification("Replay", "No episode chosen.", auto_close_seconds=3.0)
                 return
+            if not self._replaying.acquire(blocking=False):
+                event.client.add_notification("Replay", "A replay is running; wait for it.", auto_close_seconds=3.0)
+                return
             p.show_replay(f"replaying {path.name} ...")
-            threading.Thread(target=self.replay_episode, args=(path,), name="ajar-replay", daemon=True).start()
+
+            def run() -> None:
+                try:
+                    self.replay_episode(path)
+                finally:
+                    self._replaying.release()
+
+            threading.Thread(target=run, name="ajar-replay", daemon=True).start()
 
         @p.take.on_click
         def _(event) -> None:
@@ -463,6 +500,20 @@ class OperatorApp(Listener):
                                               "URL (printed by the app at start) may operate.",
                                               auto_close_seconds=6.0, color="red")  # fmt: skip
 
+    def _debounced(self, client, command: str) -> bool:
+        """False (and the command is dropped) when ``client`` gave the same command less than DEBOUNCE seconds ago:
+        a flood of presses or clicks is one command. Stop is never debounced."""
+        if client is None:
+            return True
+        now, key = time.monotonic(), (client.client_id, command)
+        with self._lock:
+            if now - self._last_command.get(key, -math.inf) < DEBOUNCE:
+                return False
+            if len(self._last_command) > 4 * MAX_CLIENTS:
+                self._last_command.clear()
+            self._last_command[key] = now
+        return True
+
     def _stop(self, client) -> None:
         """Stop from any browser (the button or the space bar): anyone's Stop counts, a watcher may see what the
         operator does not. The kiosk leaves its loop too."""
@@ -471,8 +522,9 @@ class OperatorApp(Listener):
             client.add_notification("Stop", "Nothing was moving; the arm holds.", auto_close_seconds=3.0)
 
     def refresh_episodes(self) -> None:
-        runs_dir = self.session.config.runs_dir
-        self.panels.show_episodes(list_episodes(runs_dir) if runs_dir is not None and runs_dir.exists() else [])
+        """The panel's episode list (only the files that changed are read again: app start-up and each trial's end
+        stay cheap with thousands of episodes, and a bad file is a line saying so)."""
+        self.panels.show_episodes(self._episodes.list() if self._episodes is not None else [])
 
     def replay_episode(self, path: Path) -> str:
         """Re-run the estimator on a recorded episode; returns the verdict (also shown in the panel)."""
@@ -497,7 +549,7 @@ class OperatorApp(Listener):
 
     def _on_scene_click(self, event) -> None:
         """A click in the 3-D view: on the camera image, or on the point cloud (projected into the camera)."""
-        if not self._is_operator(event.client):
+        if not self._is_operator(event.client) or not self._debounced(event.client, "click"):
             return
         clicked_at = time.monotonic()
         uv = self.pixel_of_ray(np.asarray(event.ray_origin), np.asarray(event.ray_direction))

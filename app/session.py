@@ -36,6 +36,7 @@ from pipeline.control.controller import (
 from pipeline.control.motion import ArmKinematics
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.segment import SegmentationError
+from pipeline.recording.episode import prune_episodes
 from pipeline.robot_interface import RGBDFrame, RobotDecorator
 from sim import articulated, objects
 from sim.articulated import ArticulatedModel
@@ -125,6 +126,8 @@ class SessionConfig:
     controller: ControllerConfig = ControllerConfig()
     runs_dir: Path | None = Path("runs")
     """Every trial is recorded here as an episode (pipeline.recording.episode); None: not recorded."""
+    runs_keep: int | None = None
+    """Keep at most this many episodes under ``runs_dir`` (the oldest are deleted after each trial); None: all."""
     watchdog: float = 10.0
     """[s] the session's thread silent this long (no physics step, no command finished) is reported, and a running
     trial is told to stop (it does at its next step)."""
@@ -133,10 +136,11 @@ class SessionConfig:
         checks = {"stream_fps": self.stream_fps > 0, "stream_scale": 0 < self.stream_scale <= 1,
                   "depth_period": self.depth_period > 0, "park_time": self.park_time > 0,
                   "encoder_noise": self.encoder_noise >= 0, "wrench_noise": self.wrench_noise >= 0,
-                  "watchdog": self.watchdog > 0}  # fmt: skip
+                  "watchdog": self.watchdog > 0,
+                  "runs_keep": self.runs_keep is None or self.runs_keep >= 1}  # fmt: skip
         for name, ok in checks.items():
             value = getattr(self, name)
-            if not (ok and math.isfinite(value)):
+            if not (ok and (value is None or math.isfinite(value))):
                 raise ValueError(f"SessionConfig.{name} = {value} is out of range (see its docstring)")
 
 
@@ -228,6 +232,8 @@ class Session:
         self.listeners: list[Listener] = list(listeners or [])
         self.kinematics = ArmKinematics(tool_offset=TOOL_OFFSET)
         self._commands: queue.Queue[_Command] = queue.Queue()
+        self._queue_lock = threading.Lock()
+        self._pending: dict[str, _Command] = {}  # "reset", "click": the one queued command of that kind not started
         self._controller: OpeningController | None = None
         self._state = "idle"
         self._placements: dict[tuple[str, int], object] = {}
@@ -263,14 +269,14 @@ class Session:
             return _failed(SegmentationError(f"the click ({u}, {v}) is not a finite pixel"))
         if self._controller is not None:
             return _failed(BusyError(_BUSY))
-        return self._queue("click", (u, v, trial_config))
+        return self._queue_click("click", (u, v, trial_config))
 
     def click_handle(self, index: int | None = None, trial_config: ControllerConfig | None = None) -> Future:
         """A scripted click on the handle of part ``index`` (default: the scene's door) where the camera sees it
         now; then exactly the path of :meth:`click`."""
         if self._controller is not None:
             return _failed(BusyError(_BUSY))
-        return self._queue("click_handle", (index, trial_config))
+        return self._queue_click("click_handle", (index, trial_config))
 
     def reset(self, scene: SceneChoice | None = None) -> Future:
         """Load ``scene`` (default: the current one) afresh: the object closed, the arm parked. A running trial is
@@ -283,7 +289,12 @@ class Session:
         controller = self._controller
         if controller is not None:
             controller.request_stop()  # the trial ends; the reset queued after it runs next
-        return self._queue("reset", (scene,))
+        with self._queue_lock:
+            pending = self._pending.get("reset")
+            if pending is not None:  # one pending reset: a newer one replaces its scene (the same Future)
+                pending.args = (scene,)
+                return pending.future
+            return self._queue("reset", (scene,))
 
     def stop(self) -> bool:
         """Halt whatever the cell does, at once: a running trial (its controller stops the arm and holds), the
@@ -302,6 +313,10 @@ class Session:
             except queue.Empty:
                 break
             cancelled += 1
+            with self._queue_lock:
+                for key, pending in list(self._pending.items()):
+                    if pending is command:
+                        del self._pending[key]
             if not command.future.done():
                 command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
         return controller is not None or cancelled > 0 or self._state != "idle"
@@ -364,10 +379,22 @@ class Session:
     def __exit__(self, *exc) -> None:
         self.shutdown()
 
-    def _queue(self, kind: str, args: tuple) -> Future:
+    def _queue_click(self, kind: str, args: tuple) -> Future:
+        """At most one click waits at a time: another while one is pending is refused (BusyError)."""
+        with self._queue_lock:
+            if "click" in self._pending:
+                return _failed(BusyError("a click is already waiting to be segmented; wait for it"))
+            return self._queue(kind, args, pending="click")
+
+    def _queue(self, kind: str, args: tuple, pending: str | None = None) -> Future:
+        """Put a command on the queue; ``pending`` names its kind among the commands that wait one at a time
+        (callers hold _queue_lock)."""
         if not self._running:
             raise RuntimeError("the session has shut down")
         command = _Command(kind, args)
+        key = pending if pending is not None else ("reset" if kind == "reset" else None)
+        if key is not None:
+            self._pending[key] = command
         self._commands.put(command)
         return command.future
 
@@ -413,6 +440,10 @@ class Session:
                 time.sleep(1.0)
 
     def _execute(self, command: _Command) -> None:
+        with self._queue_lock:  # it starts: the next one of its kind may queue
+            for key, pending in list(self._pending.items()):
+                if pending is command:
+                    del self._pending[key]
         if command.queued_at <= self._stopped_at:  # queued before a Stop that missed it in the queue
             if not command.future.done():
                 command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
@@ -515,6 +546,8 @@ class Session:
                                    wall_s)  # fmt: skip
         self.last_summary = summary
         self._trials += 1
+        if self.config.runs_keep is not None and self.config.runs_dir is not None:
+            prune_episodes(self.config.runs_dir, self.config.runs_keep)
         self._publish("on_trial_end", summary)
         self._publish(
             "on_message",

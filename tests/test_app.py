@@ -191,6 +191,32 @@ def test_stop_during_segmentation_and_park_holds_the_arm_and_cancels_what_is_que
 
 
 @pytest.mark.slow
+def test_floods_of_clicks_and_resets_queue_one_command_each(session):
+    """1000 malformed clicks are refused at once; of 1000 good clicks one waits and the rest are refused; 1000
+    resets are one pending reset (the last scene asked for wins)."""
+    assert session.wait_idle(60)
+    bad = [(float("nan"), 1.0), (float("inf"), 2.0), ("x", 3.0), (None, None), (1e308 * 10, 0.0)]
+    futures = [session.click(*bad[k % len(bad)]) for k in range(1000)]
+    assert all(f.done() and isinstance(f.exception(), SegmentationError) for f in futures)
+    assert session._commands.qsize() == 0
+    session.stop()  # (the resets below queue behind nothing)
+    resets = [session.reset(SceneChoice("cabinet", 0, k % 4)) for k in range(1000)]
+    assert session._commands.qsize() <= 1 and len({id(f) for f in resets}) <= 2
+    assert resets[-1].result(timeout=60).door == 3
+    assert session.wait_idle(60)
+    first = session.click(320.0, 240.0)
+    refused = [session.click(320.0, 240.0) for _ in range(999)]
+    assert sum(isinstance(f.exception(timeout=1), BusyError) for f in refused if f.done()) >= 990
+    session.stop()
+    try:
+        first.result(timeout=30)
+    except Exception:  # noqa: BLE001 -- stopped or refused: either way it was the only one
+        pass
+    assert session.wait_idle(60)
+    session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
+
+
+@pytest.mark.slow
 def test_hold_open_waits_for_close(session):
     session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
     config = replace(ControllerConfig(), hold_open=True)

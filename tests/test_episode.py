@@ -57,8 +57,39 @@ def test_damaged_and_foreign_files_say_which_file(tmp_path):
     foreign.write_text('{"hello": 1}\n')
     with pytest.raises(ValueError, match="b.episode.jsonl is not an Ajar episode"):
         read_episode(foreign)
+    not_object = tmp_path / "c.episode.jsonl"
+    not_object.write_text("[1, 2]\n")  # JSON, but not an object
+    (tmp_path / "d.episode.jsonl").symlink_to(tmp_path / "gone")  # a dangling link
+    (tmp_path / "e.episode.jsonl").write_bytes(b"\xff\xfe\x00")  # not text
     listed = {i.path.name: i.outcome for i in list_episodes(tmp_path)}
-    assert listed == {"a.episode.jsonl": "damaged", "b.episode.jsonl": "damaged"}
+    assert listed == {f"{name}.episode.jsonl": "unreadable" for name in "abcde"}
+
+
+def test_the_episode_index_reads_a_file_once_and_prune_keeps_the_newest(tmp_path, monkeypatch):
+    import os
+
+    from pipeline.recording import episode as episode_module
+    from pipeline.recording.episode import EpisodeIndex, prune_episodes
+
+    for k in range(5):
+        with EpisodeWriter(tmp_path / f"{k}.episode.jsonl", label=f"trial {k}") as writer:
+            writer.write("end", success=k % 2 == 0, reason="r")
+        os.utime(tmp_path / f"{k}.episode.jsonl", (1000 + k, 1000 + k))
+    index = EpisodeIndex(tmp_path)
+    assert [i.outcome for i in index.list()] == ["succeeded", "failed", "succeeded", "failed", "succeeded"][::-1]
+    reads = []
+    real = episode_module.read_episode
+    monkeypatch.setattr(episode_module, "read_episode", lambda path: reads.append(path) or real(path))
+    assert len(index.list()) == 5 and reads == []  # nothing changed: nothing read
+    with open(tmp_path / "3.episode.jsonl", "a") as f:
+        f.write('{"event": "note"}\n')
+    assert len(index.list()) == 5 and [p.name for p in reads] == ["3.episode.jsonl"]
+    (tmp_path / "1.episode.jsonl").unlink()
+    assert len(index.list()) == 4
+    assert prune_episodes(tmp_path, keep=2) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["3.episode.jsonl", "4.episode.jsonl"]
+    with pytest.raises(ValueError, match="keep"):
+        prune_episodes(tmp_path, keep=-1)
 
 
 def test_a_rollback_is_the_estimator_as_it_was_before_the_dropped_measurements():

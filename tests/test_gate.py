@@ -140,9 +140,16 @@ def test_only_the_token_operates_and_anyone_may_stop(tmp_path):
                 assert operator is not None
                 await watcher.send(msgspec.msgpack.encode(_update(app.panels.take, value=True)))
                 await watcher.send(msgspec.msgpack.encode(_update(app.panels.stop, value=True)))
+                await watcher.send(msgspec.msgpack.encode(_update(app.panels.seed, value=7)))
+                await watcher.send(msgspec.msgpack.encode(_update(app.panels.hold, value=True)))
                 await asyncio.sleep(0.5)
                 assert app._operator == operator  # Take control without the token: refused
                 assert stops == [1]  # the watcher's Stop reached the session
+                assert app.panels.seed.value == 0 and app.panels.hold.value is False  # a watcher changes nothing
+                assert "only the operator" in app.gate.last_rejection
+                await op.send(msgspec.msgpack.encode(_update(app.panels.seed, value=7)))
+                await asyncio.sleep(0.5)
+                assert app.panels.seed.value == 7  # the operator's own change passes
             await asyncio.sleep(0.5)
             assert app._operator is None  # the operator left: no one operates, control is not handed on
 

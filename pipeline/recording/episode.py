@@ -153,7 +153,10 @@ def read_episode(path: Path) -> Episode:
         if not line.strip():
             continue
         try:
-            events.append(json.loads(line))
+            event = json.loads(line)
+            if not isinstance(event, dict):
+                raise json.JSONDecodeError(f"an event is a JSON object, not {type(event).__name__}", line, 0)
+            events.append(event)
         except json.JSONDecodeError as err:
             if number >= len(lines) - 1 and not text.endswith("\n"):  # the last line, cut off mid-write
                 torn = True
@@ -175,26 +178,82 @@ class EpisodeInfo:
     """[s since the epoch]"""
     label: str
     outcome: str
-    """"succeeded", "failed", or "interrupted" (no end event: the process stopped mid-trial)."""
+    """"succeeded", "failed", "interrupted" (no end event: the process stopped mid-trial) or "unreadable" (not a
+    readable episode: ``reason`` says why)."""
     reason: str
     events: int
 
 
-def list_episodes(runs_dir: Path) -> list[EpisodeInfo]:
-    """The episodes under ``runs_dir``, newest first. A damaged file is listed as such, not skipped."""
-    infos = []
-    for path in Path(runs_dir).glob(f"*{EPISODE_SUFFIX}"):
-        try:
-            ep = read_episode(path)
-        except ValueError as err:
-            infos.append(EpisodeInfo(path, path.stat().st_mtime, path.name, "damaged", str(err), 0))
-            continue
+def episode_info(path: Path) -> EpisodeInfo:
+    """One episode's listing line; any file that is not a readable episode (damaged, not an episode, a dangling
+    link, unreadable) is an "unreadable" line saying why -- never an error."""
+    try:
+        ep = read_episode(path)
         end = ep.end
         outcome = "interrupted" if end is None else ("succeeded" if end.get("success") else "failed")
         reason = "" if end is None else str(end.get("reason", ""))
-        infos.append(EpisodeInfo(path, ep.start["wall"], str(ep.start.get("label", path.name)), outcome, reason,
-                                 len(ep.events)))  # fmt: skip
-    return sorted(infos, key=lambda i: i.started, reverse=True)
+        return EpisodeInfo(path, float(ep.start["wall"]), str(ep.start.get("label", path.name)), outcome, reason,
+                           len(ep.events))  # fmt: skip
+    except (ValueError, KeyError, TypeError, AttributeError) as err:
+        try:
+            started = path.stat().st_mtime
+        except OSError:
+            started = 0.0
+        return EpisodeInfo(path, started, path.name, "unreadable", f"{type(err).__name__}: {err}", 0)
+
+
+def list_episodes(runs_dir: Path) -> list[EpisodeInfo]:
+    """The episodes under ``runs_dir``, newest first. A file that cannot be read is listed as "unreadable" with the
+    reason, not skipped (:func:`episode_info`); reads every file (:class:`EpisodeIndex` reads each once)."""
+    return sorted((episode_info(path) for path in Path(runs_dir).glob(f"*{EPISODE_SUFFIX}")),
+                  key=lambda i: i.started, reverse=True)  # fmt: skip
+
+
+class EpisodeIndex:
+    """The episode listing of a runs directory, kept up to date cheaply: a file is read again only when its size or
+    modification time changed, so listing 5000 episodes after each trial reads one file."""
+
+    def __init__(self, runs_dir: Path) -> None:
+        self.runs_dir = Path(runs_dir)
+        self._infos: dict[Path, tuple[tuple[int, int], EpisodeInfo]] = {}
+
+    def list(self) -> list[EpisodeInfo]:
+        """Newest first (as :func:`list_episodes`)."""
+        if not self.runs_dir.is_dir():
+            self._infos.clear()
+            return []
+        seen = {}
+        for path in self.runs_dir.glob(f"*{EPISODE_SUFFIX}"):
+            try:
+                stat = path.stat()
+                key = (stat.st_mtime_ns, stat.st_size)
+            except OSError:  # a dangling link, a file removed meanwhile
+                key = (-1, -1)
+            cached = self._infos.get(path)
+            seen[path] = cached if cached is not None and cached[0] == key else (key, episode_info(path))
+        self._infos = seen
+        return sorted((info for _, info in seen.values()), key=lambda i: i.started, reverse=True)
+
+
+def prune_episodes(runs_dir: Path, keep: int) -> int:
+    """Delete the oldest episode files (by modification time) beyond the newest ``keep``; returns how many went."""
+    if keep < 0:
+        raise ValueError(f"keep must be >= 0 episodes, got {keep}")
+    paths = []
+    for path in Path(runs_dir).glob(f"*{EPISODE_SUFFIX}"):
+        try:
+            paths.append((path.lstat().st_mtime, path))
+        except OSError:
+            continue
+    paths.sort(reverse=True)
+    removed = 0
+    for _, path in paths[keep:]:
+        try:
+            path.unlink()
+            removed += 1
+        except OSError as err:
+            log.warning("could not remove old episode %s: %s", path, err)
+    return removed
 
 
 @dataclass(frozen=True)
