@@ -148,7 +148,10 @@ def _median(values) -> float | None:
 def main(args: Args) -> dict:
     priors = ("heuristic",) if args.quick else args.priors
     seeds = 1 if args.quick else args.seeds
-    name = "open_external" + ("_quick" if args.quick else "")
+    partial = (args.seeds, tuple(args.priors), args.max_parts_per_object) != (
+        Args.seeds, Args.priors, Args.max_parts_per_object)  # fmt: skip
+    suffix = f"_partial_{'+'.join(args.priors)}_{args.seeds}seeds" if partial and not args.quick else ""
+    name = "open_external" + ("_quick" if args.quick else suffix)  # a quick or partial run keeps the full one
     start = time.perf_counter()
     parts = part_jobs(args)
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
