@@ -247,8 +247,8 @@ def test_the_auto_demo_opens_the_doors_in_turn_resetting_between_trials():
             time.sleep(0.1)
         demo.stop()
         assert kiosk_session.wait_idle(120)
-    assert [door for door, _ in demo.results[:2]] == [2, 3]
-    for door, summary in demo.results[:2]:
+    assert [door for door, _ in list(demo.results)[:2]] == [2, 3]
+    for door, summary in list(demo.results)[:2]:
         assert summary.part_index == door and summary.success, summary.result.reason
 
 
