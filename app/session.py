@@ -516,11 +516,13 @@ class Session:
         runner = TrialRunner(world, robot=self.robot, runs_dir=self.config.runs_dir, click=self.config.click,
                              observer=lambda record: self._publish("on_estimate", record))  # fmt: skip
         accepted = runner.accept(frame, (u, v), self._rng)
+        self._beat = time.monotonic()  # the segmentation and the prior took their time: the thread is alive
         if self._halted:
             raise StoppedError("Stop pressed while the click was segmented: no trial started")
         config = trial_config if trial_config is not None else self.config.controller
 
         def on_start(controller: OpeningController) -> None:
+            self._beat = time.monotonic()  # the watchdog measures a trial's silence from its start
             self._controller = controller
             if self._halted:  # Stop came between the segmentation and the controller
                 controller.request_stop()
