@@ -365,9 +365,13 @@ class OperatorApp(Listener):
         websocket = f"ws://{host}:{port}/?token={self.token}"
         return f"http://{host}:{port}/?websocket={urllib.parse.quote(websocket, safe='')}"
 
+    def _connection(self, client):
+        """``client``'s websocket connection (viser keeps it privately), or None once it is gone."""
+        return self.server._websock_server._live_connections.get(client.client_id)
+
     def has_token(self, client) -> bool:
         """Whether ``client``'s websocket was opened with the operator token."""
-        connection = self.server._websock_server._live_connections.get(client.client_id)
+        connection = self._connection(client)
         if connection is None or connection.request is None:
             return False
         query = urllib.parse.parse_qs(urllib.parse.urlsplit(connection.request.path).query)
@@ -392,9 +396,8 @@ class OperatorApp(Listener):
 
     def _disconnect(self, client) -> None:
         """Close ``client``'s websocket (on viser's event loop)."""
-        server = self.server._websock_server
-        connection = server._live_connections.get(client.client_id)
-        loop = getattr(server, "_background_event_loop", None)
+        connection = self._connection(client)
+        loop = getattr(self.server._websock_server, "_background_event_loop", None)
         if connection is not None and loop is not None:
             asyncio.run_coroutine_threadsafe(connection.close(), loop)
 

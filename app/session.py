@@ -313,10 +313,7 @@ class Session:
             except queue.Empty:
                 break
             cancelled += 1
-            with self._queue_lock:
-                for key, pending in list(self._pending.items()):
-                    if pending is command:
-                        del self._pending[key]
+            self._unpend(command)
             if not command.future.done():
                 command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
         return controller is not None or cancelled > 0 or self._state != "idle"
@@ -379,6 +376,13 @@ class Session:
     def __exit__(self, *exc) -> None:
         self.shutdown()
 
+    def _unpend(self, command: _Command) -> None:
+        """``command`` left the queue (started or cancelled): it no longer holds its kind's one pending place."""
+        with self._queue_lock:
+            for key, pending in list(self._pending.items()):
+                if pending is command:
+                    del self._pending[key]
+
     def _queue_click(self, kind: str, args: tuple) -> Future:
         """At most one click waits at a time: another while one is pending is refused (BusyError)."""
         with self._queue_lock:
@@ -440,10 +444,7 @@ class Session:
                 time.sleep(1.0)
 
     def _execute(self, command: _Command) -> None:
-        with self._queue_lock:  # it starts: the next one of its kind may queue
-            for key, pending in list(self._pending.items()):
-                if pending is command:
-                    del self._pending[key]
+        self._unpend(command)  # it starts: the next one of its kind may queue
         if command.queued_at <= self._stopped_at:  # queued before a Stop that missed it in the queue
             if not command.future.done():
                 command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
