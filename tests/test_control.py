@@ -81,14 +81,35 @@ def test_a_force_easing_off_slowly_or_staying_low_is_no_slip():
     assert first_event(SlipDetector(0.0, **SLIP), samples(low)) is None
 
 
-def test_after_a_probe_found_the_part_held_the_slip_detector_waits():
+def test_after_a_probe_found_the_part_held_the_slip_detector_waits_then_looks_once_more():
+    # the probe says held, but the force never comes back: at the holdoff's end the same slip is suspected again
     stream = samples(list(np.linspace(0.0, 15.0, 120)) + [1.0] * 400)
     detector = SlipDetector(0.0, **SLIP)
     event = first_event(detector, stream)
-    detector.held(event.t)
+    detector.held(event.t, event)
     later = [s for s in stream if s.t > event.t]
     again = first_event(detector, later)
-    assert again is None  # the force history was dropped: no peak to fall from any more
+    assert again is not None and again.t == pytest.approx(event.t + SLIP["holdoff"], abs=2 * DT)
+    assert (again.peak, again.t_peak) == (event.peak, event.t_peak)  # the rollback goes back to the first fall
+    detector.held(again.t, again)  # found held twice: that peak is not looked at a third time
+    assert first_event(detector, [s for s in stream if s.t > again.t]) is None
+
+
+def test_fingers_that_come_off_during_the_holdoff_are_a_slip_at_its_end():
+    # held at the probe; the pull loads the grip to 12 N again and the fingers come off 0.3 s later (12 -> 0.5 N)
+    stream = samples(list(np.linspace(0.0, 15.0, 120)) + [1.0] * 4 + [12.0] * 70 + [0.5] * 400)
+    detector = SlipDetector(0.0, **SLIP)
+    event = first_event(detector, stream)
+    detector.held(event.t, event)
+    again = first_event(detector, [s for s in stream if s.t > event.t])
+    assert again is not None and again.t == pytest.approx(event.t + SLIP["holdoff"], abs=2 * DT)
+    assert again.peak == pytest.approx(12.0) and again.t_peak > event.t  # the fall during the holdoff
+    # a pull that keeps carrying load through the holdoff is no slip
+    steady = samples(list(np.linspace(0.0, 15.0, 120)) + [1.0] * 4 + [12.0] * 400)
+    detector = SlipDetector(0.0, **SLIP)
+    event = first_event(detector, steady)
+    detector.held(event.t, event)
+    assert first_event(detector, [s for s in steady if s.t > event.t]) is None
 
 
 def test_the_start_up_transient_is_not_a_slip():

@@ -63,7 +63,7 @@ def test_noise_bursts_and_lost_joint_readings_are_ridden_out():
     outcome = _cabinet_trial(2, 0, FaultConfig(noise_burst_rate=1.0, drop_rate=0.05))
     r = outcome.result
     assert outcome.success and r.state is TrialState.SUCCEEDED, r.reason
-    assert r.dropped_readings > 100
+    assert r.dropped_readings > 50  # 5 % of some 2000 joint readings were lost, and each was seen
     assert outcome.axis_error_deg < 5.0
 
 

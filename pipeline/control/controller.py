@@ -608,7 +608,7 @@ class OpeningController:
                 free, q_cmd = self._probe(q_cmd, T_cmd, estimate)
                 if free:
                     return _MotionEnd(Outcome.SLIP, q_cmd, estimate, slip=event)
-                slip.held(self._now)
+                slip.held(self._now, event)
                 stall.restart(self._now, T_now[:3, 3])
                 held_probes += 1
                 if not moving and held_probes >= c.max_held_probes:  # the force swings at a part giving nowhere

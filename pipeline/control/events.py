@@ -77,29 +77,56 @@ class Event:
 
 class SlipDetector:
     """The force fell, within ``window`` [s], from a peak of at least ``min_force`` [N] to below ``drop`` of it
-    (the last three samples), once ``window`` has passed since ``t_start`` (a motion's own start-up transient)."""
+    (the last three samples), once ``window`` has passed since ``t_start`` (a motion's own start-up transient).
+
+    After a probe found the part held (:meth:`held`) the detector is quiet for ``holdoff`` [s] (the pull's own
+    force swings meanwhile), but it keeps the force's peak over that time, the suspected peak included. If, at the
+    holdoff's end, the force is below ``drop`` of that peak (the peak after the force came back, if it did), it
+    suspects a slip at once: the fingers may have come off during the holdoff, or the probe was wrong. Measured on the cabinet's hinged door with a 12 N grip: the
+    probe found the grip holding, the fingers slid off 0.35 s later (12.5 -> 0.6 N in one step), and the hand then
+    followed its estimate through free air for 11 s with no force left to fall from."""
 
     def __init__(self, t_start: float, *, window: float, min_force: float, drop: float, holdoff: float) -> None:
         self.t_start, self.window, self.min_force, self.drop, self.holdoff = t_start, window, min_force, drop, holdoff
         self._recent: deque[tuple[float, float]] = deque()  # (t, |F|) over the last window
         self._quiet_until = 0.0
+        self._held_peak: tuple[float, float] | None = None  # (t, |F|) the peak since a probe found the part held
+        self._last_held: float | None = None  # t_peak of the last suspicion a probe found held
+        self._reloaded = False  # since then the force came back (the peak kept is the one after the verdict)
 
     def update(self, sample: Sample) -> Event | None:
         if sample.t - self.t_start <= self.window:
             return None
-        self._recent.append((sample.t, sample.force_norm))
+        force = sample.force_norm
+        self._recent.append((sample.t, force))
         while sample.t - self._recent[0][0] > self.window:
             self._recent.popleft()
+        last = [f for _, f in list(self._recent)[-3:]]
+        if sample.t < self._quiet_until:
+            if self._held_peak is not None:
+                if not self._reloaded and force >= self.drop * self._held_peak[1]:  # the grip carries load again:
+                    self._reloaded, self._held_peak = True, (sample.t, force)  # a fall is from the peak after it
+                elif force >= self._held_peak[1]:
+                    self._held_peak = (sample.t, force)
+            return None
+        if self._held_peak is not None:  # the holdoff is over: did the force fall meanwhile?
+            (t_peak, peak), self._held_peak = self._held_peak, None
+            if peak >= self.min_force and all(f < self.drop * peak for f in last):
+                return Event(EventKind.SLIP_SUSPECTED, sample.t, peak=peak, t_peak=t_peak)
         t_peak, peak = max(self._recent, key=lambda tf: tf[1])
-        if (peak >= self.min_force and all(f < self.drop * peak for _, f in list(self._recent)[-3:])
-                and sample.t >= self._quiet_until):  # fmt: skip
+        if peak >= self.min_force and all(f < self.drop * peak for f in last):
             return Event(EventKind.SLIP_SUSPECTED, sample.t, peak=peak, t_peak=t_peak)
         return None
 
-    def held(self, t: float) -> None:
-        """A probe found the part held at ``t`` [s]: forget the force history, and look again only after
-        ``holdoff`` [s] (the pull's own force swings meanwhile)."""
+    def held(self, t: float, suspected: Event | None = None) -> None:
+        """A probe found the part held at ``t`` [s] after the slip ``suspected``: forget the force history and
+        stay quiet for ``holdoff`` [s], keeping the peak meanwhile. A suspicion found held twice (the same peak) is
+        not looked at again; a new peak is."""
         self._recent, self._quiet_until = deque(), t + self.holdoff
+        again = suspected is not None and suspected.t_peak == self._last_held
+        self._held_peak = (suspected.t_peak, suspected.peak) if suspected is not None and not again else (t, 0.0)
+        self._reloaded = self._held_peak[1] == 0.0
+        self._last_held = None if suspected is None else suspected.t_peak
 
 
 class BlockedDetector:
