@@ -129,8 +129,10 @@ class SessionConfig:
     runs_keep: int | None = None
     """Keep at most this many episodes under ``runs_dir`` (the oldest are deleted after each trial); None: all."""
     watchdog: float = 10.0
-    """[s] the session's thread silent this long (no physics step, no command finished) is reported, and a running
-    trial is told to stop (it does at its next step)."""
+    """[s] the session's thread silent this long (no physics step, no command finished) is reported; when paced
+    to the wall clock (``real_time``) a running trial is also told to stop (it does at its next step). Unpaced
+    (headless runs, tests, benchmarks), the simulation waits for the thread: a silence there is a slow machine, not
+    an arm moving unwatched -- in CI a headless trial was stopped this way 10 s into its approach."""
 
     def __post_init__(self) -> None:
         checks = {"stream_fps": self.stream_fps > 0, "stream_scale": 0 < self.stream_scale <= 1,
@@ -404,7 +406,8 @@ class Session:
 
     # ------------------------------------------------------------------------------------------------ the thread
     def _watch(self) -> None:
-        """The watchdog: report a session thread that has gone silent, and tell a running trial to stop."""
+        """The watchdog: report a session thread that has gone silent; paced to the wall clock, tell a running trial
+        to stop."""
         reported = False
         while self._running:
             time.sleep(min(0.5, self.config.watchdog / 4))
@@ -416,9 +419,10 @@ class Session:
                 reported = True
                 self.stalls += 1
                 log.error("the session's thread has been silent for %.1f s (state %s)", silent, self.state)
-                self._publish("on_message", f"the robot's thread is not responding ({silent:.0f} s): stopping", True)
+                stopping = ": stopping" if self.config.real_time and self._controller is not None else ""
+                self._publish("on_message", f"the robot's thread is not responding ({silent:.0f} s){stopping}", True)
             controller = self._controller
-            if controller is not None:
+            if controller is not None and self.config.real_time:
                 controller.request_stop()
 
     def _main(self) -> None:
@@ -510,6 +514,8 @@ class Session:
         started = time.monotonic()
         if world.grasping or np.abs(world.read_joints() - Q_READY).max() > 0.05:
             self._park()  # a stopped trial left the arm where it was: free the view first
+            if self._halted:
+                raise StoppedError("Stop pressed during the park: the click was dropped")
         self._state = "segmenting"
         frame = world.read_camera()
         if command.kind == "click_handle":
