@@ -13,8 +13,9 @@ One browser is the operator: one that opened the operator URL the app prints at 
 random per start or set by --token). Any other browser watches the same trial: its clicks and controls are refused
 with a note, Stop aside. Opening the operator URL, or pressing Take control in a browser that opened it, makes that
 browser the operator and tells the previous one; when the operator leaves, no one operates until a browser with the
-token comes. The app listens on 127.0.0.1 unless --host says otherwise. A browser that disconnects mid-trial
-changes nothing for the trial.
+token comes. The app listens on 127.0.0.1 unless --host says otherwise, and opens its websocket only to pages it
+served itself (app.origin; --allow-origin admits a proxy's). A browser that disconnects mid-trial changes nothing
+for the trial.
 
 The headless mode calls exactly what a browser click calls (``Session.click`` with the pixel, or with the handle's
 pixel where the camera sees it) and exits with the outcome: 0 when the part opened >= 90 % of its range,
@@ -43,6 +44,7 @@ import tyro
 
 from app.gate import GuiGate
 from app.kiosk import AutoDemo
+from app.origin import OriginGuard
 from app.panels import Panels, Series
 from app.scene_view import SceneView, ViewConfig, image_click_to_pixel, nearest_point_on_ray
 from app.session import (
@@ -92,6 +94,9 @@ class Args:
     port: int = 8080
     token: str | None = None
     """The operator token (default: a random one per start, printed in the operator URL)."""
+    allow_origin: tuple[str, ...] = ()
+    """Web origins (scheme://host[:port]) besides the app's own whose pages may open its websocket: a reverse
+    proxy's, say. Any other page's handshake is refused (app.origin)."""
     kiosk: bool = False
     """Start in auto-demo mode."""
     headless: bool = False
@@ -644,15 +649,14 @@ def main(args: Args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     if args.headless:
         return run_headless(args)
-    import viser
-
     try:
         model, extra = model_scene(args)
         config = session_config(args, model)
+        guard = OriginGuard(args.host, allow=args.allow_origin)
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
-    server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
+    server = guard.serve(args.port, verbose=False)
     server.gui.configure_theme(titlebar_content=None, control_width="large", show_share_button=False)
     try:
         app = OperatorApp(server, config, extra_scenes=extra, token=args.token)

@@ -131,14 +131,14 @@ def _browser_trial(app, page, client, door: int) -> dict:
 
 
 def main(args: Args) -> dict:
-    import viser
     from playwright.sync_api import sync_playwright
 
     from app.browser import VIEWPORT, free_port, launch_chromium, wait_until
+    from app.origin import OriginGuard
     from app.server import OperatorApp
     from app.session import SceneChoice, SessionConfig
 
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
     app = OperatorApp(server, SessionConfig(scene=SceneChoice("cabinet", 0, args.door)))
     app.session.wait_idle(60)
     url = app.operator_url()  # the page that operates (the token in its websocket address)

@@ -76,11 +76,10 @@ def test_the_drawn_axis_is_the_estimated_hinge_and_its_spread_grows_with_the_cov
 
 
 def test_the_light_robot_update_poses_the_joints_as_viser_urdf_does():
-    import viser
-
+    from app.origin import OriginGuard
     from app.scene_view import RobotView
 
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
     try:
         robot = RobotView(server)
         q = np.array([0.3, -0.5, 1.1, -1.4, 0.7, 1.2, -2.0])

@@ -25,12 +25,11 @@ def app(tmp_path_factory):
     if not Path(CHROMIUM).exists() or shutil.which("chromium") is None:
         pytest.skip("Debian's chromium is not installed (bash scripts/setup.sh installs it)")
     pytest.importorskip("playwright")
-    import viser
-
+    from app.origin import OriginGuard
     from app.server import OperatorApp
     from app.session import SessionConfig
 
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
     app = OperatorApp(server, SessionConfig(runs_dir=tmp_path_factory.mktemp("runs")))
     assert app.session.wait_idle(60)
     yield app

@@ -12,6 +12,7 @@ import websockets
 
 from app.browser import free_port
 from app.gate import GuiGate
+from app.origin import OriginGuard
 from app.panels import SEED_MAX, Panels
 
 CAMERA = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (1.0, 1.0, 1.0), "fov": 1.0,
@@ -22,7 +23,7 @@ CAMERA = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position
 
 @pytest.fixture()
 def served():
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
     gate = GuiGate(server)
     panels = Panels(server)
     panels.register(gate)
@@ -119,7 +120,7 @@ def test_only_the_token_operates_and_anyone_may_stop(tmp_path):
     from app.server import OperatorApp
     from app.session import SessionConfig
 
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
     app = OperatorApp(server, SessionConfig(runs_dir=tmp_path, real_time=False), token="s3cret-token")
     stops = []
     real_stop = app.session.stop
@@ -170,7 +171,7 @@ def test_a_part_held_open_is_closed_once_the_operator_has_been_gone_a_while(tmp_
     from app.session import SceneChoice, SessionConfig
     from pipeline.control.controller import ControllerConfig, TrialState
 
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
     config = SessionConfig(scene=SceneChoice("cabinet", 0, 2), runs_dir=tmp_path, real_time=False)
     app = OperatorApp(server, config, token="s3cret-token", hold_grace=1.0)
     port = server.get_port()

@@ -1,0 +1,115 @@
+"""Who may open the app's websocket: a page the app itself served, under a name the server answers to.
+
+Any web page a person has open can make their browser connect to ``ws://127.0.0.1:8080`` (browsers do not apply
+the same-origin policy to websockets); it sends the page's own ``Origin`` with the handshake. Without a check such a
+page watches the camera and, had it the token, drives the arm. And a page on a domain that resolves to 127.0.0.1
+(DNS rebinding) is, to the browser, same-origin with it.
+
+:class:`OriginGuard` refuses a websocket handshake (HTTP 403, logged and counted) unless
+
+- its ``Host`` header names the server by a name it answers to: for a server bound to one address, that address,
+  ``localhost``, ``127.0.0.1`` or ``[::1]`` (with any port); bound to every address (``0.0.0.0``, ``::``), any
+  name -- such a server is meant to be reached from elsewhere;
+- and its ``Origin`` is absent (a program, not a browser page: viser's Python clients, the benches) or is the
+  server's own (``http(s)://`` + that ``Host``), or is one named in ``allow`` (a reverse proxy's origin, say).
+
+It wraps the handshake hook of the ``websockets`` server viser starts (viser 1.1 passes its static file server as
+``process_request`` and offers no hook of its own); :meth:`OriginGuard.serve` patches ``websockets.asyncio.server.
+serve`` for the moment viser calls it and puts it back. tests/test_origin.py connects with foreign origins to a real
+server, so an upgrade that bypasses the wrap fails there.
+"""
+
+from __future__ import annotations
+
+import http
+import logging
+import threading
+from collections.abc import Sequence
+from urllib.parse import urlsplit
+
+import websockets.asyncio.server as ws_server
+
+log = logging.getLogger("ajar.origin")
+
+LOCAL_NAMES = ("localhost", "127.0.0.1", "[::1]", "::1")
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+_PATCH_LOCK = threading.Lock()  # one viser server starts at a time while serve() is patched
+
+
+def _host_name(host_header: str) -> str:
+    """'127.0.0.1:8080' -> '127.0.0.1'; '[::1]:8080' -> '[::1]' (lower case)."""
+    host = host_header.strip().lower()
+    if host.startswith("["):
+        return host[: host.find("]") + 1] if "]" in host else host
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+class OriginGuard:
+    """Checks websocket handshakes for the server bound to ``bind_host``; ``allow`` adds origins (exact strings,
+    say ``https://robot.example.org``) that may connect too."""
+
+    def __init__(self, bind_host: str, allow: Sequence[str] = ()) -> None:
+        for origin in allow:
+            parts = urlsplit(origin)
+            if parts.scheme not in ("http", "https") or not parts.netloc or parts.path not in ("", "/"):
+                raise ValueError(f"--allow-origin {origin!r} is not an origin: write scheme://host[:port], no path")
+        self.bind_host = bind_host
+        self.allow = tuple(o.rstrip("/").lower() for o in allow)
+        self.refused = 0
+        """Handshakes refused so far."""
+        self.last_refusal = ""
+        self._lock = threading.Lock()
+
+    def names(self) -> tuple[str, ...] | None:
+        """The host names a Host header may carry; None: any (a server bound to every address)."""
+        if self.bind_host in WILDCARD_HOSTS:
+            return None
+        return (*LOCAL_NAMES, self.bind_host.lower())
+
+    def check(self, host_header: str | None, origin: str | None) -> str | None:
+        """Why the handshake with these headers is refused; None: it may connect."""
+        if not host_header:
+            return "no Host header"
+        names = self.names()
+        if names is not None and _host_name(host_header) not in names:
+            return f"Host {host_header!r} is not a name this server answers to"
+        if origin is None:
+            return None  # not a browser page
+        origin = origin.strip().rstrip("/").lower()
+        if origin in self.allow:
+            return None
+        if origin in (f"http://{host_header.strip().lower()}", f"https://{host_header.strip().lower()}"):
+            return None
+        return f"Origin {origin!r} is not this server's ({host_header}); start with --allow-origin to admit it"
+
+    def serve(self, port: int, **viser_kwargs):
+        """A ``viser.ViserServer`` on ``bind_host``:``port`` whose websocket handshakes pass this guard."""
+        import viser
+
+        original = ws_server.serve
+        guard = self
+
+        def serve(handler, *args, process_request=None, **kwargs):
+            return original(handler, *args, process_request=guard._wrap(process_request), **kwargs)
+
+        with _PATCH_LOCK:
+            ws_server.serve = serve
+            try:
+                server = viser.ViserServer(host=self.bind_host, port=port, **viser_kwargs)
+            finally:
+                ws_server.serve = original
+        return server
+
+    def _wrap(self, process_request):
+        def guarded(connection, request):
+            if request.headers.get("Upgrade", "").lower() == "websocket":
+                reason = self.check(request.headers.get("Host"), request.headers.get("Origin"))
+                if reason is not None:
+                    with self._lock:
+                        self.refused += 1
+                        self.last_refusal = reason
+                    log.warning("websocket handshake refused: %s", reason)
+                    return connection.respond(http.HTTPStatus.FORBIDDEN, f"refused: {reason}\n")
+            return None if process_request is None else process_request(connection, request)
+
+        return guarded
