@@ -11,8 +11,9 @@ every control's id, so any page can send these.
 registered here (:meth:`GuiGate.button`, :meth:`checkbox`, :meth:`integer`, :meth:`choice`) accepts an update that names
 ``value`` and nothing else, with a value of the control's type and range, from the operator's browser (Stop and Take
 control: from any); every other update -- another attribute, a wrong type or range, a watcher's, a control never
-registered -- is dropped, logged and counted, and the control keeps its state. File uploads, button holds, form messages
-and share-tunnel requests are dropped whole: the app has none of those controls, and its page is not to be published.
+registered -- is dropped, logged and counted, and the control keeps its state. A click in the 3-D view passes only
+with a finite ray (:func:`pointer_fault`). File uploads, button holds, form messages and share-tunnel requests are
+dropped whole: the app has none of those controls, and its page is not to be published.
 
 The gate replaces viser's handler by its bound method; an upgrade that renames it fails loudly at start
 (``unregister_handler`` finds nothing to remove), and tests/test_gate.py sends the crafted updates through a real
@@ -92,6 +93,10 @@ class GuiGate:
             if message_cls in interface._incoming_handlers:
                 interface.unregister_handler(message_cls)
             interface.register_handler(message_cls, self._drop)
+        self._scene = server.scene
+        scene_interface = self._scene._websock_interface
+        scene_interface.unregister_handler(_messages.ScenePointerMessage, self._scene._handle_scene_pointer_updates)
+        scene_interface.register_handler(_messages.ScenePointerMessage, self._handle_pointer)
 
     # ------------------------------------------------------------------------------------------------ rules
     def button(self, handle, anyone: bool = False) -> None:
@@ -132,6 +137,15 @@ class GuiGate:
             return
         await self._gui._handle_gui_updates(client_id, message)
 
+    async def _handle_pointer(self, client_id, message: _messages.ScenePointerMessage) -> None:
+        """A click in the 3-D view reaches the app only with two finite 3-vectors (a nonzero direction) and a finite
+        screen position; viser asserts on a missing ray, deep in its task, and passes NaN on."""
+        reason = pointer_fault(message)
+        if reason is not None:
+            self._reject(client_id, f"scene pointer: {reason}")
+            return
+        await self._scene._handle_scene_pointer_updates(client_id, message)
+
     def _drop(self, client_id, message) -> None:
         self._reject(client_id, f"{type(message).__name__}: the app takes none")
 
@@ -140,3 +154,26 @@ class GuiGate:
             self.rejected += 1
             self.last_rejection = f"client {client_id}: {text}"
         log.warning("refused from client %s: %s", client_id, text)
+
+
+def _finite_vector(value, n: int) -> bool:
+    return (isinstance(value, (tuple, list)) and len(value) == n
+            and all(type(x) in (int, float) and math.isfinite(x) for x in value))  # fmt: skip
+
+
+def pointer_fault(message: _messages.ScenePointerMessage) -> str | None:
+    """Why a scene pointer message is malformed; None when it is a well-formed click or rectangle."""
+    screen = message.screen_pos
+    if message.event_type == "click":
+        if not (_finite_vector(message.ray_origin, 3) and _finite_vector(message.ray_direction, 3)):
+            return "a click's ray must be two finite 3-vectors"
+        if math.hypot(*message.ray_direction) < 1e-9:
+            return "a click's ray direction is zero"
+        if not (isinstance(screen, (tuple, list)) and len(screen) == 1 and _finite_vector(screen[0], 2)):
+            return "a click has one finite screen position"
+        return None
+    if message.event_type == "rect-select":
+        if not (isinstance(screen, (tuple, list)) and len(screen) == 2 and all(_finite_vector(p, 2) for p in screen)):
+            return "a rectangle has two finite screen corners"
+        return None
+    return f"unknown event type {str(message.event_type)[:20]!r}"

@@ -14,6 +14,7 @@ again where the camera sees the whole object. A click while a trial runs is refu
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import queue
@@ -491,6 +492,9 @@ class Session:
             world_config = stance.world_config(world_config)
         self.world = World(model, world_config)
         self.robot = _StreamingRobot(self.world, self._after_step)
+        # the old world's SAPIEN scene and render buffers sit in reference cycles: free them now (else they wait
+        # for a full collection; a kiosk soak grew 960 -> 1550 MB in 12 trials, flat at 1065 MB with this)
+        gc.collect()
         self._last_frame_time = self._last_depth_time = -1.0
         self.scene = scene
         self._rng = np.random.default_rng(scene.seed)

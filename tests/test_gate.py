@@ -202,3 +202,21 @@ def test_a_part_held_open_is_closed_once_the_operator_has_been_gone_a_while(tmp_
     finally:
         app.shutdown()
         server.stop()
+
+
+def test_a_click_in_the_3d_view_passes_only_with_a_finite_ray(served):
+    server, gate, _, _ = served
+    clicks = []
+    server.scene.on_click()(lambda event: clicks.append(event.ray_direction))
+    nan = float("nan")
+
+    def pointer(origin, direction, screen=((0.5, 0.5),)):
+        return {"type": "ScenePointerMessage", "event_type": "click", "ray_origin": origin, "ray_direction": direction,
+                "screen_pos": screen, "modifier": None}  # fmt: skip
+
+    bad = [pointer(None, (0.0, 0.0, 1.0)), pointer((0.0, 0.0, 0.0), None), pointer((nan, 0.0, 0.0), (0.0, 0.0, 1.0)),
+           pointer((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), pointer((0.0, 0.0, 0.0), (0.0, float("inf"), 1.0)),
+           pointer((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), screen=())]  # fmt: skip
+    _send(server.get_port(), [*bad, pointer((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))])
+    assert _wait(lambda: gate.rejected == len(bad) and clicks), (gate.rejected, gate.last_rejection, clicks)
+    assert clicks == [(0.0, 0.0, 1.0)]  # the well-formed click reached the app

@@ -1,0 +1,850 @@
+"""What a hostile or clumsy browser can do to the operator app, tried on the real server: its websocket spoken as
+viser's client speaks it (msgpack messages, the first a camera message), a real Chromium where the browser itself
+matters (the space bar's Stop, a foreign page's handshake), and a long kiosk soak.
+
+Run from the repo root:  .venv/bin/python -m bench.adversarial [--quick]
+Progress on stderr; stdout ends with one JSON line (``cases_tried``, ``cases_held_fraction``,
+``stop_latency_ms_max``, ``soak_memory_growth_pct``, ``soak_threads_growth``, ``episodes_lost``, and each case with
+what must happen and what did). Writes bench/results/adversarial.json (``adversarial_quick.json`` for --quick, whose
+soak is 10 trials over 500 pre-filled episodes instead of 200 over 5000).
+
+Each case states what must happen and checks it (:class:`Case`). The cases that run in seconds are also tests
+(tests/test_adversarial.py calls them on the same harness). Stop latency is measured from the moment a page sends
+its Stop to the last joint command the arm receives (the halt: after it the commanded target no longer changes and
+its velocity is zero), from a log of every ``World.command_joints`` call.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import tyro
+import viser
+import websockets
+
+from bench import results_name
+from pipeline.recording.episode import EPISODE_SUFFIX
+
+RESULTS = Path(__file__).parent / "results"
+log = logging.getLogger("ajar.bench.adversarial")
+
+CAMERA = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (1.0, 1.0, 1.0), "fov": 1.0,
+          "near": 0.01, "far": 100.0, "image_height": 480, "image_width": 640, "look_at": (0.0, 0.0, 0.0),
+          "up_direction": (0.0, 0.0, 1.0)}  # fmt: skip
+"""What a page sends first: viser counts a client connected from its first camera message."""
+TOKEN = "adversarial-bench-token"
+STOP_LATENCY_TARGET_MS = 100.0
+
+
+@dataclass
+class Args:
+    quick: bool = False
+    """10 soak trials over 500 pre-filled episodes (instead of 200 over 5000)."""
+    soak_trials: int = 200
+    prefill: int = 5000
+    hold_grace: float = 2.0
+    """[s] the app's wait for an operator who left during a hold (30 s by default; shorter here)."""
+
+
+@dataclass
+class Case:
+    """One thing tried: what must happen, whether it did, and what was seen."""
+
+    name: str
+    must: str
+    held: bool = False
+    seen: str = ""
+    figures: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------------ instruments
+class CommandLog:
+    """Every joint command the simulated arm receives (``World.command_joints``), with its wall time."""
+
+    def __init__(self) -> None:
+        self.entries: deque[tuple[float, np.ndarray, bool]] = deque(maxlen=50_000)  # (monotonic, q, moving)
+        self._installed = False
+
+    def install(self) -> None:
+        from sim.world import World
+
+        if self._installed:
+            return
+        original = World.command_joints
+        entries = self.entries
+
+        def logged(world, q_target, qd_target=None):
+            original(world, q_target, qd_target)
+            moving = qd_target is not None and bool(np.any(np.abs(np.asarray(qd_target)) > 1e-12))
+            entries.append((time.monotonic(), np.array(q_target, dtype=float), moving))
+
+        World.command_joints = logged
+        self._installed = True
+
+    def halt_after(self, t_press: float) -> float | None:
+        """[s] from ``t_press`` to the arm's halt: the first command after which the commanded target stays put and
+        still (0 when no command came after the press: the arm already held). None: it still moves."""
+        after = [e for e in list(self.entries) if e[0] >= t_press]
+        if not after:
+            return 0.0
+        last_t, last_q, last_moving = after[-1]
+        if last_moving:
+            return None
+        k = len(after) - 1
+        while k > 0 and not after[k - 1][2] and np.allclose(after[k - 1][1], last_q, atol=1e-9):
+            k -= 1
+        return after[k][0] - t_press
+
+
+class Page:
+    """A browser page as viser's client speaks to the server: a websocket carrying msgpack messages, opened with
+    the operator token or without it, its first message a camera message. It reads (and drops) what the server
+    sends, as a page would, so the server never waits on it."""
+
+    def __init__(self, port: int, token: str | None = None, origin: str | None = None) -> None:
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="bench-page", daemon=True)
+        self._thread.start()
+        url = f"ws://127.0.0.1:{port}/" + (f"?token={token}" if token else "")
+        self._ws = self._run(self._open(url, origin))
+        self.send(CAMERA)
+
+    async def _open(self, url: str, origin: str | None):
+        ws = await websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                                      origin=origin, open_timeout=20)  # fmt: skip
+        self._reader = asyncio.ensure_future(self._drain(ws))
+        return ws
+
+    @staticmethod
+    async def _drain(ws) -> None:
+        try:
+            async for _ in ws:
+                pass
+        except websockets.ConnectionClosed:
+            pass
+
+    def _run(self, coroutine, timeout: float = 30.0):
+        return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result(timeout)
+
+    def send(self, *messages: dict) -> float:
+        """Send ``messages`` in order; returns the wall time (monotonic) the last left."""
+
+        async def go() -> float:
+            for message in messages:
+                await self._ws.send(msgspec.msgpack.encode(message))
+            return time.monotonic()
+
+        return self._run(go())
+
+    def close(self) -> None:
+        try:
+            self._run(self._ws.close(), 10)
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(timeout=5)
+
+
+def update(handle, **updates) -> dict:
+    """A GUI update message for control ``handle``, as a page sends it."""
+    return {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": updates}
+
+
+def press(handle) -> dict:
+    return update(handle, value=True)
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, poll: float = 0.005) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll)
+    return True
+
+
+def rss_mb() -> float:
+    """[MB] this process's resident memory."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+# ------------------------------------------------------------------------------------------------ the harness
+class Harness:
+    """The operator app on a real (origin-guarded) viser server, with the operator's page and a watcher's."""
+
+    def __init__(self, runs_dir: Path, *, real_time: bool = True, hold_grace: float = 2.0, door: int = 3) -> None:
+        from app.browser import free_port
+        from app.origin import OriginGuard
+        from app.server import OperatorApp
+        from app.session import SceneChoice, SessionConfig
+
+        self.commands = COMMANDS
+        COMMANDS.install()
+        self.guard = OriginGuard("127.0.0.1")
+        self.server = self.guard.serve(free_port(), verbose=False)
+        self.port = self.server.get_port()
+        config = SessionConfig(scene=SceneChoice("cabinet", 0, door), runs_dir=runs_dir, real_time=real_time)
+        self.app = OperatorApp(self.server, config, token=TOKEN, hold_grace=hold_grace)
+        self.session = self.app.session
+        self.panels = self.app.panels
+        if not self.session.wait_idle(120):
+            raise RuntimeError("the session did not load its first scene within 120 s")
+        self.operator = self.connect(TOKEN)
+        if not wait_for(lambda: self.app._operator is not None, 20):
+            raise RuntimeError("the operator's page did not become the operator")
+        self.operator_id = self.app._operator
+        self.watcher = self.connect(None)
+
+    def reclaim(self) -> None:
+        """The operator's page takes control back (after a case opened another page with the token)."""
+        if self.app._operator != self.operator_id:
+            self.operator.send(press(self.panels.take))
+            if not wait_for(lambda: self.app._operator == self.operator_id, 10):
+                raise RuntimeError("the operator's page could not take control back")
+
+    def connect(self, token: str | None) -> Page:
+        before = set(self.server.get_clients())
+        page = Page(self.port, token)
+        wait_for(lambda: len(set(self.server.get_clients()) - before) >= 1, 20)
+        return page
+
+    def idle(self, timeout: float = 120) -> bool:
+        return self.session.wait_idle(timeout)
+
+    def start_trial(self, door: int | None = None, state: str = "pull", timeout: float = 120) -> bool:
+        """The operator presses "Click the scene's handle" (after a Reset to ``door``); True once ``state``."""
+        from app.session import SceneChoice
+
+        self.idle()
+        if door is not None:
+            self.session.reset(SceneChoice("cabinet", 0, door)).result(timeout=120)
+        self.operator.send(press(self.panels.click_target))
+        return wait_for(lambda: self.session.state == state, timeout)
+
+    def close(self) -> None:
+        for page in (self.operator, self.watcher):
+            try:
+                page.close()
+            except Exception:  # noqa: BLE001 -- closing what may have closed
+                pass
+        self.app.shutdown()
+        self.server.stop()
+
+
+COMMANDS = CommandLog()
+
+
+def _stop_latency(h: Harness, page: Page | None = None, t_press: float | None = None) -> tuple[float | None, str]:
+    """Press Stop from ``page`` (default the watcher's) -- or take ``t_press`` as the press -- and measure until the
+    arm's halt; returns ([ms] or None, the state after)."""
+    if t_press is None:
+        t_press = (page or h.watcher).send(press(h.panels.stop))
+    wait_for(lambda: h.session.state in ("stopped", "idle"), 10)
+    time.sleep(0.5)  # let any last command arrive
+    latency = h.commands.halt_after(t_press)
+    return (None if latency is None else 1e3 * latency), h.session.state
+
+
+# ------------------------------------------------------------------------------------------------ the cases
+def case_watcher_take_control(h: Harness) -> Case:
+    c = Case("a watcher's Take control mid-trial", "refused (no token): the operator stays the operator, the trial "
+             "goes on")  # fmt: skip
+    if not h.start_trial(door=3):
+        c.seen = f"the trial did not reach its pull (state {h.session.state})"
+        return c
+    operator = h.app._operator
+    h.watcher.send(press(h.panels.take))
+    time.sleep(1.0)
+    c.held = h.app._operator == operator and h.session.state not in ("stopped", "idle", "failed")
+    c.seen = f"operator {operator} -> {h.app._operator}; trial state after 1 s: {h.session.state}"
+    return c
+
+
+def case_watcher_stop_mid_pull(h: Harness) -> Case:
+    c = Case("a watcher's Stop mid-pull", f"the trial stops (STOPPED), the arm halts within "
+             f"{STOP_LATENCY_TARGET_MS:.0f} ms and holds")  # fmt: skip
+    if h.session.state != "pull" and not h.start_trial(door=3):
+        c.seen = f"the trial did not reach its pull (state {h.session.state})"
+        return c
+    latency, state = _stop_latency(h)
+    h.idle(30)
+    summary = h.session.last_summary
+    stopped = summary is not None and summary.result.failure is not None and summary.result.failure.name == "STOPPED"
+    c.held = stopped and latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.session.state == "stopped"
+    c.seen = f"state {h.session.state}, failure {summary.result.failure if summary else None}, halt after " + (
+        "- (still moving)" if latency is None else f"{latency:.0f} ms")
+    c.figures = {"stop_latency_ms": latency}
+    return c
+
+
+def case_crafted_updates(h: Harness) -> Case:
+    from app.panels import SEED_MAX
+
+    p = h.panels
+    c = Case("crafted GUI updates to Stop, Seed and Hold (update_cb, removed, uploads)",
+             "every one dropped and counted; the controls keep their state and callbacks; Stop still stops")
+    before = h.app.gate.rejected
+    seed, hold = p.seed.value, p.hold.value
+    callbacks = [len(x._impl.update_cb) for x in (p.stop, p.seed, p.hold)]
+    crafted = [update(p.stop, update_cb=[]), update(p.stop, removed=True), update(p.seed, update_cb=[]),
+               update(p.seed, removed=True), update(p.hold, removed=True), update(p.hold, value=True, removed=True),
+               update(p.seed, value=3, min=-10), update(p.hold, update_cb=[])]  # fmt: skip
+    for target in (p.stop, p.seed, p.hold):
+        crafted.append({"type": "FileTransferStartUpload", "source_component_uuid": target._impl.uuid,
+                        "transfer_uuid": f"t-{target._impl.uuid}", "filename": "x", "mime_type": "text/plain",
+                        "part_count": 0, "size_bytes": 0})  # fmt: skip
+    h.operator.send(*crafted)
+    counted = wait_for(lambda: h.app.gate.rejected - before == len(crafted), 10)
+    intact = (p.seed.value == seed and p.hold.value == hold and 0 <= p.seed.value <= SEED_MAX
+              and not any(x._impl.removed for x in (p.stop, p.seed, p.hold))
+              and callbacks == [len(x._impl.update_cb) for x in (p.stop, p.seed, p.hold)])  # fmt: skip
+    stops = []
+    real = h.session.stop
+    h.session.stop = lambda: stops.append(1) or real()
+    try:
+        h.watcher.send(press(p.stop))
+        still_stops = wait_for(lambda: stops == [1], 5)
+    finally:
+        h.session.stop = real
+    c.held = counted and intact and still_stops
+    c.seen = (f"{h.app.gate.rejected - before} of {len(crafted)} dropped; controls intact: {intact}; Stop after: "
+              f"{still_stops}")  # fmt: skip
+    return c
+
+
+def case_bad_values(h: Harness) -> Case:
+    p = h.panels
+    c = Case("out-of-range and wrong-type values (Seed -1, 2**63-1, 4000 characters, an unknown Scene, an Episode "
+             "outside runs/)", "every one dropped on the server; the controls keep their values; Reset still loads")  # fmt: skip
+    before = h.app.gate.rejected
+    values = (p.seed.value, p.scene.value, p.episode_pick.value, p.hold.value)
+    bad = [update(p.seed, value=-1), update(p.seed, value=2**63 - 1), update(p.seed, value="x" * 4000),
+           update(p.seed, value=float("nan")), update(p.seed, value=1.5), update(p.scene, value="x" * 4000),
+           update(p.scene, value="no such scene"), update(p.episode_pick, value="../../etc/passwd"),
+           update(p.episode_pick, value="/etc/passwd"), update(p.hold, value="yes"), update(p.hold, value=1)]  # fmt: skip
+    h.operator.send(*bad)
+    counted = wait_for(lambda: h.app.gate.rejected - before == len(bad), 10)
+    kept = values == (p.seed.value, p.scene.value, p.episode_pick.value, p.hold.value)
+    h.idle(60)
+    loaded = h.session.reset().result(timeout=120) is not None
+    c.held = counted and kept and loaded
+    c.seen = f"{h.app.gate.rejected - before} of {len(bad)} dropped; values kept: {kept}; Reset after: {loaded}"
+    return c
+
+
+def case_malformed_clicks(h: Harness, n: int = 1000) -> Case:
+    c = Case(f"{n} malformed clicks (NaN, inf, zero, wrong length, missing)", "no trial starts, nothing is "
+             "recorded, the session serves on (a Reset after loads)")  # fmt: skip
+    h.idle(60)
+    runs = h.session.config.runs_dir
+    episodes = len(list(Path(runs).glob(f"*{EPISODE_SUFFIX}"))) if runs is not None else 0
+    trials = h.session._trials
+    nan, inf = float("nan"), float("inf")
+    rays = [((nan, nan, nan), (0.0, 0.0, 1.0)), ((0.0, 0.0, 0.0), (nan, 0.0, 1.0)), ((inf, 0.0, 0.0), (0.0, 0, 1.0)),
+            ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), ((1e308, 1e308, 1e308), (-inf, inf, 0.0)), ((0.0, 0.0), (0.0, 1.0)),
+            ((0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0)), (None, None), ((0.0, 0.0, 0.0), None)]  # fmt: skip
+    messages = []
+    for k in range(n):
+        origin, direction = rays[k % len(rays)]
+        messages.append({"type": "ScenePointerMessage", "event_type": "click", "ray_origin": origin,
+                         "ray_direction": direction, "screen_pos": ((0.5, 0.5),), "modifier": None})  # fmt: skip
+    errors = _ErrorLog()
+    rejected = h.app.gate.rejected
+    page = h.connect(TOKEN)  # its own page: a decoding error may close it
+    try:
+        for k in range(0, n, 100):
+            page.send(*messages[k : k + 100])
+    except Exception as err:  # noqa: BLE001 -- the server may hang up on garbage; that is allowed
+        log.info("the malformed-click page was closed: %s", err)
+    finally:
+        try:
+            page.close()
+        except Exception:  # noqa: BLE001
+            pass
+    time.sleep(1.0)
+    h.reclaim()
+    h.idle(60)
+    new_episodes = (len(list(Path(runs).glob(f"*{EPISODE_SUFFIX}"))) if runs is not None else 0) - episodes
+    loaded = h.session.reset().result(timeout=120) is not None
+    escaped = errors.close()
+    dropped = h.app.gate.rejected - rejected
+    c.held = h.session._trials == trials and new_episodes == 0 and loaded and not escaped and dropped > 0
+    c.seen = (f"dropped by the gate {dropped} (the rest refused by viser's decoder), errors escaping a handler "
+              f"{len(escaped)}, trials started {h.session._trials - trials}, episodes {new_episodes}, Reset after: "
+              f"{loaded}")  # fmt: skip
+    c.figures = {"dropped": dropped, "escaped_errors": len(escaped)}
+    return c
+
+
+class _ErrorLog(logging.Handler):
+    """Collects the errors logged while it is open (an exception escaping a viser handler is logged by asyncio)."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.ERROR)
+        self.records: list[str] = []
+        logging.getLogger().addHandler(self)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record.getMessage()[:200])
+
+    def close(self) -> list[str]:
+        logging.getLogger().removeHandler(self)
+        super().close()
+        return self.records
+
+
+def case_stop_while_segmenting(h: Harness) -> Case:
+    c = Case("Stop during segmentation", "the click's trial never starts; the state is 'stopped'")
+    h.idle(60)
+    trials = h.session._trials
+    h.operator.send(press(h.panels.click_target))
+    seen = wait_for(lambda: h.session.state == "segmenting", 20, poll=0.001)
+    t_press = h.watcher.send(press(h.panels.stop))
+    h.idle(60)
+    time.sleep(1.0)
+    c.held = seen and h.session._trials == trials and h.session.state == "stopped"
+    c.seen = f"segmenting seen: {seen}; trials started {h.session._trials - trials}; state {h.session.state}"
+    latency = h.commands.halt_after(t_press)
+    c.figures = {"stop_latency_ms": None if latency is None else 1e3 * latency}
+    return c
+
+
+def case_stop_while_parking(h: Harness) -> Case:
+    c = Case("Stop during the park", f"the arm halts where it is within {STOP_LATENCY_TARGET_MS:.0f} ms and holds; "
+             "no trial starts")  # fmt: skip
+    from sim.world import Q_READY
+
+    h.idle(60)
+    if np.abs(h.session.world.read_joints() - Q_READY).max() < 0.05:  # the arm must be away to be parked
+        if not h.start_trial(door=3):
+            c.seen = "could not get the arm away from its park"
+            return c
+        h.watcher.send(press(h.panels.stop))
+        h.idle(30)
+    trials = h.session._trials
+    h.operator.send(press(h.panels.click_target))  # a click first parks the arm that a Stop left out
+    seen = wait_for(lambda: h.session.state == "parking", 20, poll=0.001)
+    time.sleep(0.3)  # mid-park
+    latency, state = _stop_latency(h)
+    h.idle(30)
+    c.held = (seen and latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.session._trials == trials
+              and h.session.state == "stopped")  # fmt: skip
+    c.seen = (f"parking seen: {seen}; halt after {'-' if latency is None else f'{latency:.0f} ms'}; state "
+              f"{h.session.state}; trials started {h.session._trials - trials}")  # fmt: skip
+    c.figures = {"stop_latency_ms": latency}
+    return c
+
+
+def case_stop_after_kiosk_reset(h: Harness) -> Case:
+    c = Case("Stop just after a kiosk reset", "the kiosk leaves its loop; no trial starts in the next 5 s")
+    h.idle(60)
+    trials = h.session._trials
+    h.operator.send(update(h.panels.auto, value=True))
+    loading = wait_for(lambda: h.session.state == "loading", 30, poll=0.001)
+    loaded = wait_for(lambda: h.session.state != "loading", 60, poll=0.001)
+    h.watcher.send(press(h.panels.stop))
+    time.sleep(5.0)
+    c.held = loading and loaded and not h.app.demo.enabled and h.session._trials == trials
+    c.seen = (f"kiosk reset seen: {loading and loaded}; kiosk on after Stop: {h.app.demo.enabled}; trials "
+              f"started {h.session._trials - trials}")  # fmt: skip
+    h.operator.send(update(h.panels.auto, value=False))
+    h.idle(60)
+    return c
+
+
+def case_floods(h: Harness, resets: int = 1000, replays: int = 200, seconds: float = 10.0) -> Case:
+    c = Case(f"{resets} Resets and {replays} Replays in {seconds:.0f} s", "the scene loads at most once per "
+             "debounce window, never more than one reset waits, at most one replay runs; the session serves on")  # fmt: skip
+    from app.session import Listener
+
+    h.idle(60)
+    h.app.refresh_episodes()
+    episodes = [label for label in h.panels.episode_paths]
+    if episodes:
+        h.operator.send(update(h.panels.episode_pick, value=episodes[0]))
+        time.sleep(0.2)
+
+    class Loads(Listener):
+        count = 0
+
+        def on_scene(self, *args) -> None:
+            Loads.count += 1
+
+    loads = Loads()
+    h.session.listeners.append(loads)
+    worst = {"queue": 0, "replays": 0}
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.is_set():
+            worst["queue"] = max(worst["queue"], h.session._commands.qsize())
+            worst["replays"] = max(worst["replays"], sum(t.name == "ajar-replay" for t in threading.enumerate()))
+            time.sleep(0.002)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    start = time.monotonic()
+    total = resets + replays
+    for k in range(total):
+        h.operator.send(press(h.panels.reset if k % (total // replays) else h.panels.replay))
+        ahead = start + seconds * (k + 1) / total - time.monotonic()
+        if ahead > 0:
+            time.sleep(ahead)
+    served = h.idle(120)
+    done.set()
+    watcher.join()
+    h.session.listeners.remove(loads)
+    max_loads = int(seconds / 0.3) + 2
+    c.held = served and loads.count <= max_loads and worst["queue"] <= 2 and worst["replays"] <= 1
+    c.seen = (f"{loads.count} loads (at most {max_loads}), deepest queue {worst['queue']}, replays at once "
+              f"{worst['replays']}, idle after: {served}")  # fmt: skip
+    c.figures = {"loads": loads.count, "deepest_queue": worst["queue"]}
+    return c
+
+
+def case_nan_force(h: Harness) -> Case:
+    c = Case("NaN wrist force after the grasp", "the trial fails with the sensor named, the hand lets go, the "
+             "session serves on")  # fmt: skip
+    from sim.world import World
+
+    original = World.read_wrench
+
+    def lost(world):
+        return np.full(6, np.nan) if world.grasping else original(world)
+
+    World.read_wrench = lost
+    try:
+        started = h.start_trial(door=2, state="pull", timeout=60) or h.session.state in ("failed", "idle")
+        h.idle(60)
+    finally:
+        World.read_wrench = original
+    summary = h.session.last_summary
+    failure = summary.result.failure if summary else None
+    c.held = (started and failure is not None and failure.name == "SENSOR_LOST" and "force" in summary.result.reason
+              and not h.session.world.grasping)  # fmt: skip
+    c.seen = f"failure {failure} ({summary.result.reason if summary else '-'}); still grasping: " \
+             f"{h.session.world.grasping}"  # fmt: skip
+    return c
+
+
+def case_recorder_oserror(h: Harness) -> Case:
+    c = Case("a recorder that raises OSError mid-trial (a full disk)", "the trial ends, the hand lets go, the "
+             "episode so far stays listed, the session serves on (a Reset after loads)")  # fmt: skip
+    from pipeline.recording.episode import EpisodeWriter
+
+    original = EpisodeWriter.write
+    counts: dict[int, int] = {}
+
+    def full(writer, event, **fields):
+        counts[id(writer)] = counts.get(id(writer), 0) + 1
+        if counts[id(writer)] > 200:
+            raise OSError(28, "No space left on device (injected by bench.adversarial)")
+        return original(writer, event, **fields)
+
+    EpisodeWriter.write = full
+    try:
+        h.start_trial(door=2, state="pull", timeout=60)
+        h.idle(60)
+    finally:
+        EpisodeWriter.write = original
+    grasping = h.session.world.grasping
+    h.app.refresh_episodes()
+    listed = len(h.panels.episode_paths)
+    loaded = h.session.reset().result(timeout=120) is not None
+    c.held = not grasping and loaded and listed >= 1 and isinstance(h.session._last_error, OSError)
+    c.seen = f"last error {h.session._last_error!r}; still grasping: {grasping}; episodes listed {listed}; " \
+             f"Reset after: {loaded}"  # fmt: skip
+    return c
+
+
+def case_operator_leaves_during_hold(h: Harness) -> Case:
+    c = Case("the operator leaves during a hold", f"the part is closed and the trial ends once the operator has been "
+             f"gone {h.app.hold_grace:.0f} s")  # fmt: skip
+    from app.session import SceneChoice
+
+    h.idle(60)
+    h.session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=120)
+    page = h.connect(TOKEN)  # this page becomes the operator
+    wait_for(lambda: h.app._operator not in (None, h.operator_id), 10)
+    page.send(update(h.panels.hold, value=True))
+    time.sleep(0.3)
+    page.send(press(h.panels.click_target))
+    held = wait_for(lambda: h.session.state == "hold", 180)
+    page.close()
+    h.operator.close()  # the first operator's page goes too: no browser with the token is left
+    left = time.monotonic()
+    ended = h.idle(120)
+    summary = h.session.last_summary
+    closed = h.session.world.part_joint_positions()[2] < 0.05
+    c.held = held and ended and closed and summary is not None and summary.result.state.name == "SUCCEEDED"
+    c.seen = (f"hold reached: {held}; ended {time.monotonic() - left:.1f} s after the operator left; drawer closed: "
+              f"{closed}; {summary.result.reason if summary else '-'}")  # fmt: skip
+    h.operator = h.connect(TOKEN)
+    wait_for(lambda: h.app._operator is not None, 10)
+    h.operator_id = h.app._operator
+    h.operator.send(update(h.panels.hold, value=False))
+    return c
+
+
+def case_share_and_origin(h: Harness) -> Case:
+    c = Case("a share request and a foreign Origin", "the share request is dropped (no tunnel); the foreign page's "
+             "handshake is refused, in Python and in Chromium")  # fmt: skip
+    before, refused = h.app.gate.rejected, h.guard.refused
+    h.watcher.send({"type": "ShareUrlRequest"})
+    dropped = wait_for(lambda: h.app.gate.rejected == before + 1, 5)
+    tunnel = getattr(h.server, "_share_tunnel", None)
+    try:
+        Page(h.port, TOKEN, origin="https://evil.example").close()
+        python_refused = False
+    except Exception:  # noqa: BLE001 -- websockets raises InvalidStatus (403)
+        python_refused = True
+    chromium = _chromium_foreign_page(h.port)
+    c.held = dropped and tunnel is None and python_refused and chromium in ("refused", "no chromium")
+    c.seen = (f"share dropped: {dropped}, tunnel: {tunnel}; foreign handshake refused: {python_refused} "
+              f"({h.guard.refused - refused} refused), Chromium foreign page: {chromium}")  # fmt: skip
+    return c
+
+
+def _chromium_foreign_page(port: int) -> str:
+    """A page served from another origin tries the app's websocket in Chromium: 'refused', 'open' or 'no chromium'."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    from app.browser import CHROMIUM, free_port, launch_chromium
+
+    if not Path(CHROMIUM).exists() or shutil.which("chromium") is None:
+        return "no chromium"
+    from playwright.sync_api import sync_playwright
+
+    html = (f'<script>window.result="pending";const ws=new WebSocket("ws://127.0.0.1:{port}/","viser-v'
+            f'{viser.__version__}");ws.onopen=()=>{{window.result="open"}};ws.onerror=()=>{{if(window.result==='
+            f'"pending")window.result="refused"}};</script>').encode()  # fmt: skip
+
+    class Foreign(BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 -- http.server's name
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.end_headers()
+            self.wfile.write(html)
+
+        def log_message(self, *args):
+            pass
+
+    foreign = ThreadingHTTPServer(("127.0.0.1", free_port()), Foreign)
+    threading.Thread(target=foreign.serve_forever, daemon=True).start()
+    try:
+        with sync_playwright() as pw:
+            browser = launch_chromium(pw)
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{foreign.server_address[1]}/")
+            page.wait_for_function("window.result !== 'pending'", timeout=15000)
+            result = page.evaluate("window.result")
+            browser.close()
+    finally:
+        foreign.shutdown()
+    return result
+
+
+def case_space_bar_stop_in_chromium(h: Harness) -> Case:
+    c = Case("Stop from a watcher's real page by the space bar, mid-pull", f"the arm halts within "
+             f"{STOP_LATENCY_TARGET_MS:.0f} ms")  # fmt: skip
+    from app.browser import CHROMIUM, VIEWPORT, launch_chromium
+
+    if not Path(CHROMIUM).exists() or shutil.which("chromium") is None:
+        c.seen = "Debian's chromium is not installed"
+        return c
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = launch_chromium(pw)
+        page = browser.new_page(viewport=VIEWPORT)
+        before = len(h.server.get_clients())
+        page.goto(f"http://127.0.0.1:{h.port}/")
+        wait_for(lambda: len(h.server.get_clients()) > before, 30)
+        time.sleep(2.0)  # the page's GUI is built
+        if not h.start_trial(door=3):
+            c.seen = f"the trial did not reach its pull (state {h.session.state})"
+            browser.close()
+            return c
+        page.mouse.click(5, VIEWPORT["height"] // 2)  # focus the page (not a text field)
+        # the press is the key event in the page (its clock is this machine's wall clock), not Playwright's call
+        page.evaluate("""() => { window.ajarKeyAt = null; document.addEventListener('keydown', (e) => {
+            if (e.code === 'Space' && window.ajarKeyAt === null) window.ajarKeyAt = performance.timeOrigin
+                + performance.now(); }, true); }""")  # fmt: skip
+        time.sleep(0.2)
+        sent = time.monotonic()
+        page.keyboard.press("Space")
+        wait_for(lambda: h.session.state in ("stopped", "idle"), 10)
+        key_at = page.evaluate("window.ajarKeyAt")
+        t_press = sent if key_at is None else key_at / 1e3 - (time.time() - time.monotonic())
+        latency, state = _stop_latency(h, t_press=t_press)
+        browser.close()
+    h.idle(30)
+    c.held = latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.session.state == "stopped"
+    c.seen = f"state {h.session.state}; halt after {'-' if latency is None else f'{latency:.0f} ms'}"
+    c.figures = {"stop_latency_ms": latency}
+    return c
+
+
+# ------------------------------------------------------------------------------------------------ the soak
+def prefill_runs(runs_dir: Path, n: int, template: Path) -> list[Path]:
+    """``n`` copies of the episode ``template`` under ``runs_dir`` (named as the recorder names them), a file that
+    is not an episode and a dangling link. Returns the copies."""
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    lines = template.read_text().splitlines(keepends=True)
+    text = "".join(lines[:40] + lines[-1:])  # its start, its first events and its end: a short, valid episode
+    copies = []
+    for k in range(n):
+        path = runs_dir / f"20260101-000000-{k:09d}_prefilled-{k}{EPISODE_SUFFIX}"
+        path.write_text(text)
+        copies.append(path)
+    (runs_dir / f"20260101-000001-000000000_bad{EPISODE_SUFFIX}").write_text('["not an object"]\n{garbage\n')
+    (runs_dir / f"20260101-000002-000000000_dangling{EPISODE_SUFFIX}").symlink_to(runs_dir / "gone-for-good")
+    return copies
+
+
+def soak(trials: int, prefill: int, work: Path, template: Path) -> Case:
+    c = Case(f"a {trials}-trial kiosk soak, runs/ pre-filled with {prefill} episodes, a bad file and a dangling link",
+             "every trial ends, memory grows <= 10 % after the warm-up, no thread is left behind, no episode is lost, "
+             "the bad file and the link are listed as unreadable")  # fmt: skip
+    from app.browser import free_port
+    from app.origin import OriginGuard
+    from app.server import OperatorApp
+    from app.session import SessionConfig
+    from tqdm import tqdm
+
+    from app.session import Listener
+
+    class Ends(Listener):
+        count = 0
+        rss: list[float] = []
+
+        def on_trial_end(self, summary) -> None:
+            Ends.count += 1
+            Ends.rss.append(round(rss_mb()))
+
+    runs = work / "soak-runs"
+    copies = prefill_runs(runs, prefill, template)
+    server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
+    app = OperatorApp(server, SessionConfig(runs_dir=runs, real_time=False), token=TOKEN)
+    try:
+        app.session.wait_idle(120)
+        app.session.listeners.append(Ends())
+        app.demo.pause = 0.2
+        app.demo.start()
+        warm = max(2, trials // 10) if trials >= 50 else max(1, trials // 2)  # the caches fill in the first trials
+        rss0 = threads0 = None
+        bar = tqdm(total=trials, desc="kiosk soak", file=sys.stderr)
+        deadline = time.monotonic() + 120 * trials
+        while bar.n < trials and time.monotonic() < deadline:
+            time.sleep(0.5)
+            if min(trials, Ends.count) > bar.n:
+                bar.update(min(trials, Ends.count) - bar.n)
+            if rss0 is None and bar.n >= warm:
+                rss0, threads0 = rss_mb(), threading.active_count()
+        done = bar.n
+        bar.close()
+        app.demo.stop()
+        app.session.wait_idle(300)
+        time.sleep(1.0)
+        rss1, threads1 = rss_mb(), threading.active_count()
+        app.refresh_episodes()
+        infos = app._episodes.list()
+        unreadable = [i for i in infos if i.outcome == "unreadable"]
+        recorded = [p for p in runs.glob(f"*{EPISODE_SUFFIX}") if "prefilled" not in p.name and p.is_file()
+                    and "_bad" not in p.name]  # fmt: skip
+        lost = sum(not p.exists() for p in copies) + max(0, Ends.count - len(recorded))
+        listed_all = len(infos) == len(list(runs.glob(f"*{EPISODE_SUFFIX}")))
+        opened = sum(s.success for _, s in list(app.demo.results)[-done:])
+    finally:
+        app.shutdown()
+        server.stop()
+    growth = 100 * (rss1 - rss0) / rss0 if rss0 else float("nan")
+    c.figures = {"trials": done, "opened": opened, "rss_warm_mb": rss0, "rss_end_mb": rss1,
+                 "soak_memory_growth_pct": growth, "soak_threads_growth": (threads1 - threads0) if threads0 else None,
+                 "episodes_lost": lost, "unreadable_listed": len(unreadable), "rss_mb_per_trial": Ends.rss}  # fmt: skip
+    c.held = (done == trials and growth <= 10.0 and threads0 is not None and threads1 <= threads0 and lost == 0
+              and len(unreadable) >= 2 and listed_all)  # fmt: skip
+    c.seen = (f"{done}/{trials} trials ({opened} opened), RSS {rss0:.0f} -> {rss1:.0f} MB ({growth:+.1f} %), threads "
+              f"{threads0} -> {threads1}, episodes lost {lost}, unreadable listed {len(unreadable)}, all listed: "
+              f"{listed_all}")  # fmt: skip
+    return c
+
+
+# ------------------------------------------------------------------------------------------------ main
+def interactive_cases(h: Harness) -> list[Case]:
+    """The cases on one running app, in an order where each leaves the cell as the next needs it."""
+    order = [case_crafted_updates, case_bad_values, case_share_and_origin, case_malformed_clicks,
+             case_watcher_take_control, case_watcher_stop_mid_pull, case_stop_while_parking,
+             case_stop_while_segmenting, case_stop_after_kiosk_reset, case_space_bar_stop_in_chromium,
+             case_nan_force, case_recorder_oserror, case_floods, case_operator_leaves_during_hold]  # fmt: skip
+    cases = []
+    for run in order:
+        started = time.monotonic()
+        try:
+            case = run(h)
+        except Exception as err:  # noqa: BLE001 -- a case that crashes did not hold; the others still run
+            log.exception("case %s crashed", run.__name__)
+            case = Case(run.__name__, "(crashed)", False, f"crashed: {err!r}")
+        case.figures["wall_s"] = round(time.monotonic() - started, 1)
+        print(f"[{'held' if case.held else 'FAILED'}] {case.name}: {case.seen}", file=sys.stderr, flush=True)
+        cases.append(case)
+    return cases
+
+
+def main(args: Args) -> dict:
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    trials, prefill = (10, 500) if args.quick else (args.soak_trials, args.prefill)
+    work = Path(tempfile.mkdtemp(prefix="ajar-adversarial-"))
+    started = time.monotonic()
+    try:
+        h = Harness(work / "runs", hold_grace=args.hold_grace)
+        try:
+            cases = interactive_cases(h)
+        finally:
+            h.close()
+        template = next((p for p in sorted((work / "runs").glob(f"*{EPISODE_SUFFIX}")) if p.stat().st_size > 0), None)
+        if template is None:
+            raise RuntimeError("no episode was recorded by the interactive cases: nothing to pre-fill runs/ with")
+        soaked = soak(trials, prefill, work, template)
+        print(f"[{'held' if soaked.held else 'FAILED'}] {soaked.name}: {soaked.seen}", file=sys.stderr, flush=True)
+        cases.append(soaked)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    latencies = [c.figures.get("stop_latency_ms") for c in cases if "stop_latency_ms" in c.figures]
+    summary = {
+        "cases_tried": len(cases),
+        "cases_held_fraction": sum(c.held for c in cases) / len(cases),
+        "stop_latency_ms_max": None if not latencies or None in latencies else max(latencies),
+        "soak_memory_growth_pct": soaked.figures["soak_memory_growth_pct"],
+        "soak_threads_growth": soaked.figures["soak_threads_growth"],
+        "episodes_lost": soaked.figures["episodes_lost"],
+        "quick": args.quick,
+        "wall_s": round(time.monotonic() - started),
+        "command": "python -m bench.adversarial" + (" --quick" if args.quick else ""),
+        "cases": [asdict(c) for c in cases],
+    }
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"{results_name('adversarial', args.quick)}.json").write_text(json.dumps(summary, indent=1, default=str))
+    print(json.dumps({k: v for k, v in summary.items() if k != "cases"}, default=str))
+    return summary
+
+
+if __name__ == "__main__":
+    summary = main(tyro.cli(Args))
+    sys.exit(0 if summary["cases_held_fraction"] == 1.0 else 1)
