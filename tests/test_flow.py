@@ -13,6 +13,7 @@ from pipeline.perception.flow import (
     FlowNet,
     FlowNetConfig,
     FlowPredictor,
+    cached_predictor,
     farthest_point_sample,
     flow_cosine,
     gaussian_nll,
@@ -32,6 +33,30 @@ def test_farthest_point_sampling_spreads_over_the_cloud():
     xyz = torch.tensor(np.vstack([cluster, outliers]), dtype=torch.float32)[None]
     chosen = set(farthest_point_sample(xyz, 4)[0].tolist())
     assert {200, 201, 202} <= chosen, "the three far points are among the first four picked"
+
+
+def test_one_cloud_samples_in_numpy_as_a_batch_does_in_torch():
+    rng = np.random.default_rng(1)
+    clouds = torch.tensor(rng.normal(0.0, 0.3, (3, 500, 3)), dtype=torch.float32)
+    batch = farthest_point_sample(clouds, 64)  # torch (B > 1)
+    for k in range(3):
+        assert torch.equal(farthest_point_sample(clouds[k : k + 1], 64)[0], batch[k])  # numpy (B = 1)
+
+
+def test_the_cached_predictor_reads_the_weights_again_only_when_they_change(tmp_path):
+    path = tmp_path / "flow.pt"
+    save_weights(path, FlowNet(SMALL), {"command": "first"})
+    first = cached_predictor(path)
+    assert cached_predictor(path) is first
+    save_weights(path.with_suffix(".new"), FlowNet(SMALL), {"command": "second, a longer command line"})
+    path.with_suffix(".new").replace(path)
+    second = cached_predictor(path)
+    assert second is not first and second.meta["command"].startswith("second")
+    path.write_bytes(path.read_bytes()[:1000])  # damaged while the app runs: refused at the next use
+    with pytest.raises(ValueError, match="flow.pt"):
+        cached_predictor(path)
+    with pytest.raises(ValueError, match="not found"):
+        cached_predictor(tmp_path / "missing.pt")
 
 
 def test_the_likelihood_is_the_gaussian_one():

@@ -16,6 +16,7 @@ propagation levels (inverse-distance interpolation of the 3 nearest) back to eve
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -46,11 +47,21 @@ class FlowNetConfig:
     the floor keeps the network from claiming sub-millimetre certainty on shapes it has never seen."""
 
 
+ONE_CLOUD_IN_NUMPY = True
+"""Farthest-point sampling of a single cloud runs in numpy (bench.flow_speed turns this off to time the torch loop)."""
+
+
 def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
     """(B, m) indices of ``m`` points of ``xyz`` (B, N, 3), each the farthest from those before (the first: the
-    point farthest from the centroid, so the result does not depend on the points' order)."""
+    point farthest from the centroid, so the result does not depend on the points' order).
+
+    One cloud at a time (inference) runs the loop in numpy: its per-step overhead is a third of torch's, and the
+    loop is ``m`` small steps (128 of 1024 points: 3.7-7 ms against 7-10 ms in torch, measured on this 2-core CPU
+    under load); a training batch stays in torch, which is faster there."""
     b, n, _ = xyz.shape
     m = min(m, n)
+    if b == 1 and xyz.device.type == "cpu" and ONE_CLOUD_IN_NUMPY:
+        return torch.from_numpy(_farthest_point_sample_np(xyz.detach().numpy(), m))
     index = torch.empty(b, m, dtype=torch.long, device=xyz.device)
     distance = torch.full((b, n), float("inf"), device=xyz.device)
     farthest = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1).argmax(1)
@@ -59,6 +70,21 @@ def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
         index[:, i] = farthest
         d = ((xyz - xyz[batch, farthest][:, None, :]) ** 2).sum(-1)
         distance = torch.minimum(distance, d)
+        farthest = distance.argmax(1)
+    return index
+
+
+def _farthest_point_sample_np(xyz: np.ndarray, m: int) -> np.ndarray:
+    """:func:`farthest_point_sample` in numpy: (B, N, 3) -> (B, m) int64."""
+    b, n, _ = xyz.shape
+    index = np.empty((b, m), dtype=np.int64)
+    distance = np.full((b, n), np.inf, dtype=xyz.dtype)
+    farthest = ((xyz - xyz.mean(1, keepdims=True)) ** 2).sum(-1).argmax(1)
+    rows = np.arange(b)
+    for i in range(m):
+        index[:, i] = farthest
+        diff = xyz - xyz[rows, farthest][:, None, :]
+        np.minimum(distance, np.einsum("bnc,bnc->bn", diff, diff), out=distance)
         farthest = distance.argmax(1)
     return index
 
@@ -268,10 +294,38 @@ def scene_points(
     return points_world[keep], on_part[keep]
 
 
+_PREDICTORS: dict[Path, tuple[tuple[int, int], FlowPredictor]] = {}
+_PREDICTORS_LOCK = threading.Lock()
+
+
+def cached_predictor(weights: Path = WEIGHTS) -> FlowPredictor:
+    """The :class:`FlowPredictor` for the weights file ``weights``, loaded once and again only when the file
+    changes (its modification time or size): a click need not re-read the weights, and a file damaged meanwhile
+    is read -- and refused -- at the next click."""
+    path = Path(weights).resolve()
+    try:
+        stat = path.stat()
+    except OSError:
+        return FlowPredictor(path)  # raises the loader's ValueError naming the file
+    key = (stat.st_mtime_ns, stat.st_size)
+    with _PREDICTORS_LOCK:
+        cached = _PREDICTORS.get(path)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+    predictor = FlowPredictor(path)  # raises on a damaged file: nothing cached
+    with _PREDICTORS_LOCK:
+        _PREDICTORS[path] = (key, predictor)
+    return predictor
+
+
 class FlowPredictor:
     """The trained network on numpy arrays: ``predict(points_world, mask) -> (flow_world, std_world)``."""
 
-    def __init__(self, weights: Path | TrainedWeights = WEIGHTS, threads: int | None = None) -> None:
+    def __init__(self, weights: Path | TrainedWeights = WEIGHTS, threads: int | None = 1) -> None:
+        """``threads``: torch's intra-op threads for the whole process (None: leave torch's setting). One by
+        default: the network is small, and on this 2-core CPU two threads that share it with the simulator, the
+        renderer or another process wait on each other -- a prediction took 313 ms with two threads against 40 ms
+        with one, measured side by side under load."""
         w = weights if isinstance(weights, TrainedWeights) else load_weights(weights)
         self.meta = w.meta
         self.model = FlowNet(w.config)
@@ -293,6 +347,6 @@ class FlowPredictor:
             raise ValueError("points_world has non-finite entries")
         centre = points_world[mask].mean(axis=0)
         x = np.concatenate([points_world - centre, mask[:, None]], axis=1).astype(np.float32)
-        with torch.no_grad():
+        with torch.inference_mode():
             flow, log_std = self.model(torch.from_numpy(x)[None])
         return flow[0].numpy().astype(np.float64), np.exp(log_std[0].numpy().astype(np.float64))

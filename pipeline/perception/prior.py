@@ -147,11 +147,11 @@ def heuristic_part_prior(view: PartView, rng: np.random.Generator, options: Prio
 def network_part_prior(view: PartView, rng: np.random.Generator, options: PriorOptions) -> AffordancePrior:
     """The flow network's prior: the scene cut around the part (pipeline.perception.flow.scene_points; the ``exclude``d
     pixels left out), the prediction with its std floored at ``options.network_min_std``, subsampled."""
-    from pipeline.perception.flow import FlowPredictor, scene_points  # torch: loaded only when the network is asked for
+    from pipeline.perception.flow import WEIGHTS, cached_predictor, scene_points  # torch: only when asked for
 
     predictor = options.predictor
     if predictor is None:
-        predictor = FlowPredictor() if options.weights is None else FlowPredictor(options.weights)
+        predictor = cached_predictor(WEIGHTS if options.weights is None else options.weights)
     frame = view.frame
     seen = frame.depth > 0 if view.exclude is None else (frame.depth > 0) & ~view.exclude
     cut, on_part = scene_points(backproject(frame, seen), view.mask[seen], rng)
