@@ -6,7 +6,8 @@ Run from the repo root:  .venv/bin/python -m bench.adversarial [--quick]
 Progress on stderr; stdout ends with one JSON line (``cases_tried``, ``cases_held_fraction``,
 ``stop_latency_ms_max``, ``soak_memory_growth_pct``, ``soak_threads_growth``, ``episodes_lost``, and each case with
 what must happen and what did). Writes bench/results/adversarial.json (``adversarial_quick.json`` for --quick, whose
-soak is 10 trials over 500 pre-filled episodes instead of 200 over 5000).
+soak is 10 trials over 500 pre-filled episodes instead of 200 over 5000; a run with other soak sizes writes
+``adversarial_partial_<trials>trials_<episodes>episodes.json``). The full soak takes about 95 min on this 2-core CPU.
 
 Each case states what must happen and checks it (:class:`Case`). The cases that run in seconds are also tests
 (tests/test_adversarial.py calls them on the same harness). Stop latency is measured from the moment a page sends
@@ -19,7 +20,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import os
 import shutil
 import sys
 import tempfile
@@ -288,7 +288,8 @@ def case_watcher_stop_mid_pull(h: Harness) -> Case:
     stopped = summary is not None and summary.result.failure is not None and summary.result.failure.name == "STOPPED"
     c.held = stopped and latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.session.state == "stopped"
     c.seen = f"state {h.session.state}, failure {summary.result.failure if summary else None}, halt after " + (
-        "- (still moving)" if latency is None else f"{latency:.0f} ms")
+        "- (still moving)" if latency is None else f"{latency:.0f} ms"
+    )
     c.figures = {"stop_latency_ms": latency}
     return c
 
@@ -297,8 +298,10 @@ def case_crafted_updates(h: Harness) -> Case:
     from app.panels import SEED_MAX
 
     p = h.panels
-    c = Case("crafted GUI updates to Stop, Seed and Hold (update_cb, removed, uploads)",
-             "every one dropped and counted; the controls keep their state and callbacks; Stop still stops")
+    c = Case(
+        "crafted GUI updates to Stop, Seed and Hold (update_cb, removed, uploads)",
+        "every one dropped and counted; the controls keep their state and callbacks; Stop still stops",
+    )
     before = h.app.gate.rejected
     seed, hold = p.seed.value, p.hold.value
     callbacks = [len(x._impl.update_cb) for x in (p.stop, p.seed, p.hold)]
@@ -331,13 +334,15 @@ def case_crafted_updates(h: Harness) -> Case:
 def case_bad_values(h: Harness) -> Case:
     p = h.panels
     c = Case("out-of-range and wrong-type values (Seed -1, 2**63-1, 4000 characters, an unknown Scene, an Episode "
-             "outside runs/)", "every one dropped on the server; the controls keep their values; Reset still loads")  # fmt: skip
+             "outside runs/)",
+             "every one dropped on the server; the controls keep their values; Reset still loads")  # fmt: skip
     before = h.app.gate.rejected
     values = (p.seed.value, p.scene.value, p.episode_pick.value, p.hold.value)
     bad = [update(p.seed, value=-1), update(p.seed, value=2**63 - 1), update(p.seed, value="x" * 4000),
            update(p.seed, value=float("nan")), update(p.seed, value=1.5), update(p.scene, value="x" * 4000),
            update(p.scene, value="no such scene"), update(p.episode_pick, value="../../etc/passwd"),
-           update(p.episode_pick, value="/etc/passwd"), update(p.hold, value="yes"), update(p.hold, value=1)]  # fmt: skip
+           update(p.episode_pick, value="/etc/passwd"), update(p.hold, value="yes"),
+           update(p.hold, value=1)]  # fmt: skip
     h.operator.send(*bad)
     counted = wait_for(lambda: h.app.gate.rejected - before == len(bad), 10)
     kept = values == (p.seed.value, p.scene.value, p.episode_pick.value, p.hold.value)
@@ -470,7 +475,8 @@ def case_stop_after_kiosk_reset(h: Harness) -> Case:
 
 def case_floods(h: Harness, resets: int = 1000, replays: int = 200, seconds: float = 10.0) -> Case:
     c = Case(f"{resets} Resets and {replays} Replays in {seconds:.0f} s", "the scene loads at most once per "
-             "debounce window, never more than one reset waits, at most one replay runs; the session serves on")  # fmt: skip
+             "debounce window, never more than one reset waits, at most one replay runs; the session serves "
+             "on")  # fmt: skip
     from app.session import Listener
 
     h.idle(60)
@@ -722,13 +728,12 @@ def soak(trials: int, prefill: int, work: Path, template: Path) -> Case:
     c = Case(f"a {trials}-trial kiosk soak, runs/ pre-filled with {prefill} episodes, a bad file and a dangling link",
              "every trial ends, memory grows <= 10 % after the warm-up, no thread is left behind, no episode is lost, "
              "the bad file and the link are listed as unreadable")  # fmt: skip
+    from tqdm import tqdm
+
     from app.browser import free_port
     from app.origin import OriginGuard
     from app.server import OperatorApp
-    from app.session import SessionConfig
-    from tqdm import tqdm
-
-    from app.session import Listener
+    from app.session import Listener, SessionConfig
 
     class Ends(Listener):
         count = 0
@@ -836,11 +841,15 @@ def main(args: Args) -> dict:
         "episodes_lost": soaked.figures["episodes_lost"],
         "quick": args.quick,
         "wall_s": round(time.monotonic() - started),
-        "command": "python -m bench.adversarial" + (" --quick" if args.quick else ""),
+        "command": "python -m bench.adversarial"
+        + (" --quick" if args.quick else f" --soak-trials {trials} --prefill {prefill}"),
         "cases": [asdict(c) for c in cases],
     }
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"{results_name('adversarial', args.quick)}.json").write_text(json.dumps(summary, indent=1, default=str))
+    name = results_name("adversarial", args.quick)
+    if not args.quick and (trials, prefill) != (Args.soak_trials, Args.prefill):  # a partial run: its own name
+        name = f"adversarial_partial_{trials}trials_{prefill}episodes"
+    (RESULTS / f"{name}.json").write_text(json.dumps(summary, indent=1, default=str))
     print(json.dumps({k: v for k, v in summary.items() if k != "cases"}, default=str))
     return summary
 

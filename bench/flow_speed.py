@@ -81,15 +81,15 @@ def main(args: Args) -> dict:
     times: dict[str, list[float]] = {v: [] for v in variants}
     solve_ms: list[float] = []
     rng = np.random.default_rng(0)
-    for name, points, on_part in clouds:  # warm every variant once
+    for _, points, on_part in clouds:  # warm every variant once
         for threads, torch_fps in variants.values():
             _time_predict(predictor, points, on_part, threads, torch_fps)
     for _ in tqdm(range(rounds), desc="rounds", file=sys.stderr):
-        for name, points, on_part in clouds:
+        for _, points, on_part in clouds:
             for variant, (threads, torch_fps) in variants.items():
                 times[variant].append(_time_predict(predictor, points, on_part, threads, torch_fps))
     torch.set_num_threads(1)
-    for name, points, on_part in clouds:
+    for _, points, on_part in clouds:
         flow, std = predictor.predict(points, on_part)
         grasp = points[on_part][np.argmax(np.linalg.norm(flow[on_part], axis=1))]
         _, ms = _direction("factor1000", (points, on_part, flow, std), grasp, rng)

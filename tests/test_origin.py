@@ -41,7 +41,7 @@ def test_the_rules():
 def _handshake(port: int, host: str, origin: str | None) -> int:
     """The HTTP status a websocket handshake with these headers gets."""
     key = base64.b64encode(os.urandom(16)).decode()
-    lines = [f"GET / HTTP/1.1", f"Host: {host}", "Upgrade: websocket", "Connection: Upgrade",
+    lines = ["GET / HTTP/1.1", f"Host: {host}", "Upgrade: websocket", "Connection: Upgrade",
              f"Sec-WebSocket-Key: {key}", "Sec-WebSocket-Version: 13",
              f"Sec-WebSocket-Protocol: viser-v{viser.__version__}"]  # fmt: skip
     if origin is not None:

@@ -82,9 +82,10 @@ class SlipDetector:
     After a probe found the part held (:meth:`held`) the detector is quiet for ``holdoff`` [s] (the pull's own
     force swings meanwhile), but it keeps the force's peak over that time, the suspected peak included. If, at the
     holdoff's end, the force is below ``drop`` of that peak (the peak after the force came back, if it did), it
-    suspects a slip at once: the fingers may have come off during the holdoff, or the probe was wrong. Measured on the cabinet's hinged door with a 12 N grip: the
-    probe found the grip holding, the fingers slid off 0.35 s later (12.5 -> 0.6 N in one step), and the hand then
-    followed its estimate through free air for 11 s with no force left to fall from."""
+    suspects a slip at once: the fingers may have come off during the holdoff, or the probe was wrong. Measured on
+    the cabinet's hinged door with a 12 N grip: the probe found the grip holding, the fingers slid off 0.35 s later
+    (12.5 -> 0.6 N in one step), and the hand then followed its estimate through free air for 11 s with no force
+    left to fall from."""
 
     def __init__(self, t_start: float, *, window: float, min_force: float, drop: float, holdoff: float) -> None:
         self.t_start, self.window, self.min_force, self.drop, self.holdoff = t_start, window, min_force, drop, holdoff
