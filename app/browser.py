@@ -52,3 +52,38 @@ def screen_point(view, camera, uv: tuple[float, float]) -> tuple[float, float]:
     f = 0.5 * camera.image_height / np.tan(0.5 * camera.fov)
     x_screen = 0.5 * camera.image_width + f * p_camera[0] / p_camera[2]
     return x_screen, 0.5 * camera.image_height + f * p_camera[1] / p_camera[2]
+
+
+def foreign_page_result(browser, port: int) -> str:
+    """A page served from another origin (a local HTTP server on another port) tries the app's websocket on
+    ``port`` in ``browser`` (a Playwright browser): "refused" or "open"."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    import viser
+
+    html = (f'<script>window.result="pending";const ws=new WebSocket("ws://127.0.0.1:{port}/","viser-v'
+            f'{viser.__version__}");ws.onopen=()=>{{window.result="open"}};ws.onerror=()=>{{if(window.result==='
+            f'"pending")window.result="refused"}};</script>').encode()  # fmt: skip
+
+    class Foreign(BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 -- http.server's name
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.end_headers()
+            self.wfile.write(html)
+
+        def log_message(self, *args):
+            pass
+
+    foreign = ThreadingHTTPServer(("127.0.0.1", free_port()), Foreign)
+    threading.Thread(target=foreign.serve_forever, daemon=True).start()
+    try:
+        page = browser.new_page()
+        page.goto(f"http://127.0.0.1:{foreign.server_address[1]}/")
+        page.wait_for_function("window.result !== 'pending'", timeout=15000)
+        result = page.evaluate("window.result")
+        page.close()
+        return result
+    finally:
+        foreign.shutdown()

@@ -629,41 +629,18 @@ def case_share_and_origin(h: Harness) -> Case:
 
 def _chromium_foreign_page(port: int) -> str:
     """A page served from another origin tries the app's websocket in Chromium: 'refused', 'open' or 'no chromium'."""
-    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-
-    from app.browser import CHROMIUM, free_port, launch_chromium
+    from app.browser import CHROMIUM, foreign_page_result, launch_chromium
 
     if not Path(CHROMIUM).exists() or shutil.which("chromium") is None:
         return "no chromium"
     from playwright.sync_api import sync_playwright
 
-    html = (f'<script>window.result="pending";const ws=new WebSocket("ws://127.0.0.1:{port}/","viser-v'
-            f'{viser.__version__}");ws.onopen=()=>{{window.result="open"}};ws.onerror=()=>{{if(window.result==='
-            f'"pending")window.result="refused"}};</script>').encode()  # fmt: skip
-
-    class Foreign(BaseHTTPRequestHandler):
-        def do_GET(self):  # noqa: N802 -- http.server's name
-            self.send_response(200)
-            self.send_header("Content-Type", "text/html")
-            self.end_headers()
-            self.wfile.write(html)
-
-        def log_message(self, *args):
-            pass
-
-    foreign = ThreadingHTTPServer(("127.0.0.1", free_port()), Foreign)
-    threading.Thread(target=foreign.serve_forever, daemon=True).start()
-    try:
-        with sync_playwright() as pw:
-            browser = launch_chromium(pw)
-            page = browser.new_page()
-            page.goto(f"http://127.0.0.1:{foreign.server_address[1]}/")
-            page.wait_for_function("window.result !== 'pending'", timeout=15000)
-            result = page.evaluate("window.result")
+    with sync_playwright() as pw:
+        browser = launch_chromium(pw)
+        try:
+            return foreign_page_result(browser, port)
+        finally:
             browser.close()
-    finally:
-        foreign.shutdown()
-    return result
 
 
 def case_space_bar_stop_in_chromium(h: Harness) -> Case:

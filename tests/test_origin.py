@@ -6,8 +6,6 @@ import base64
 import os
 import shutil
 import socket
-import threading
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
@@ -88,39 +86,14 @@ def test_a_foreign_page_in_chromium_cannot_open_the_websocket(guarded, tmp_path)
     pytest.importorskip("playwright")
     from playwright.sync_api import sync_playwright
 
-    from app.browser import launch_chromium
+    from app.browser import foreign_page_result, launch_chromium
 
     guard, server, port = guarded
-    page_html = f"""<html><body><script>
-      window.result = "pending";
-      const ws = new WebSocket("ws://127.0.0.1:{port}/", "viser-v{viser.__version__}");
-      ws.onopen = () => {{ window.result = "open"; }};
-      ws.onerror = () => {{ if (window.result === "pending") window.result = "refused"; }};
-    </script></body></html>""".encode()
-
-    class Page(BaseHTTPRequestHandler):
-        def do_GET(self):  # noqa: N802 -- http.server's name
-            self.send_response(200)
-            self.send_header("Content-Type", "text/html")
-            self.end_headers()
-            self.wfile.write(page_html)
-
-        def log_message(self, *args):
-            pass
-
-    foreign = ThreadingHTTPServer(("127.0.0.1", free_port()), Page)
-    threading.Thread(target=foreign.serve_forever, daemon=True).start()
-    try:
-        with sync_playwright() as pw:
-            browser = launch_chromium(pw)
-            page = browser.new_page()
-            page.goto(f"http://127.0.0.1:{foreign.server_address[1]}/")
-            page.wait_for_function("window.result !== 'pending'", timeout=15000)
-            assert page.evaluate("window.result") == "refused"
-            own = browser.new_page()  # the app's own page still connects
-            own.goto(f"http://127.0.0.1:{port}/")
-            wait_until(lambda: len(server.get_clients()) == 1, 30, "the app's own page to connect")
-            browser.close()
-    finally:
-        foreign.shutdown()
+    with sync_playwright() as pw:
+        browser = launch_chromium(pw)
+        assert foreign_page_result(browser, port) == "refused"
+        own = browser.new_page()  # the app's own page still connects
+        own.goto(f"http://127.0.0.1:{port}/")
+        wait_until(lambda: len(server.get_clients()) == 1, 30, "the app's own page to connect")
+        browser.close()
     assert guard.refused >= 1 and "Origin" in guard.last_refusal
