@@ -66,7 +66,7 @@ class Series:
         with self._lock:
             self.t.append(record.time)
             self.twist.append(record.twist)
-            self.std.append(record.twist_std)
+            self.std.append(record.band_std)
             self.theta.append(record.theta)
             self.changed = True
 

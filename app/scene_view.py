@@ -67,7 +67,7 @@ def axis_lines(record: StepRecord, length: float, sigma: float = 3.0) -> tuple[n
     along each of the covariance's three largest principal directions, both ways (the 3-sigma bounds)."""
     T = record.T_world_base
     grasp = T[:3, 3]
-    values, vectors = np.linalg.eigh(0.5 * (record.twist_covariance + record.twist_covariance.T))
+    values, vectors = np.linalg.eigh(0.5 * (record.band_covariance + record.band_covariance.T))
     twists = [record.twist]
     for i in np.argsort(values)[::-1][:3]:
         step = sigma * np.sqrt(max(values[i], 0.0)) * vectors[:, i]

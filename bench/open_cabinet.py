@@ -52,11 +52,15 @@ class Args:
     """3 trials per door and 6 held-out objects."""
     prior: Literal["heuristic", "network", "adversarial"] | None = None
     """The vision prior (sim.trial.TrialConfig.prior); None: TrialConfig's default."""
+    runs_dir: Path | None = None
+    """Record every trial as an episode here (pipeline.recording.episode; its end event holds the true twist), to
+    study the estimator offline; None: not recorded."""
 
     def trial_config(self):
         from sim.trial import TrialConfig
 
-        return TrialConfig() if self.prior is None else replace(TrialConfig(), prior=self.prior)
+        config = TrialConfig() if self.prior is None else replace(TrialConfig(), prior=self.prior)
+        return config if self.runs_dir is None else replace(config, runs_dir=self.runs_dir)
 
 
 def find_stance(seed: int):
@@ -107,6 +111,7 @@ def run_one(job: tuple) -> dict:
         "force_limit": 0.0,
         "wall_s": time.perf_counter() - start,
         **_band_fields(outcome.bands),
+        **_band_fields(outcome.marginal_bands, "marginal_"),
     }
 
 
@@ -124,7 +129,7 @@ def estimate_plot(path: Path, config, door: int = 3, seed: int = 0) -> dict:
     log = outcome.result.log
     t = np.array([r.time for r in log])
     xi = np.array([r.twist for r in log])
-    std = np.array([r.twist_std for r in log])
+    std = np.array([r.band_std for r in log])
     fig, axes = plt.subplots(4, 2, figsize=(11, 9), sharex=True)
     names = ["v_x", "v_y", "v_z", "omega_x", "omega_y", "omega_z"]
     for i, name in enumerate(names):
@@ -216,19 +221,21 @@ def main(args: Args) -> dict:
     return summary
 
 
-def _band_fields(bands: dict) -> dict:
-    """A trial's bands (sim.trial.TrialOutcome.bands) as row fields band_<stage>_{covered, halfwidth, z}."""
+def _band_fields(bands: dict, prefix: str = "") -> dict:
+    """A trial's bands (sim.trial.TrialOutcome.bands or .marginal_bands) as row fields
+    <prefix>band_<stage>_{covered, halfwidth, z}."""
     out = {}
     for stage, band in bands.items():
         for name in ("covered", "halfwidth", "z"):
-            out[f"band_{stage}_{name}"] = None if band is None else getattr(band, name)
+            out[f"{prefix}band_{stage}_{name}"] = None if band is None else getattr(band, name)
     return out
 
 
 def calibration(rows: list[dict]) -> dict:
     """coverage_3sigma_<stage>: the share of trials (that reached the stage) whose 3-sigma band held every component
-    of the true twist in B; band_halfwidth_median_<stage>: the median of the band's largest half-width; and how many
-    trials each share is of (sim.trial.BAND_STAGES)."""
+    of the true twist in B; band_halfwidth_median_<stage>: the median of the band's largest half-width; how many
+    trials each share is of (sim.trial.BAND_STAGES); and marginal_*: the same for the factor graph's own marginal,
+    before calibration (pipeline.estimation.band)."""
     from sim.trial import BAND_STAGES
 
     out = {}
@@ -237,6 +244,11 @@ def calibration(rows: list[dict]) -> dict:
         out[f"coverage_3sigma_{stage}"] = float(np.mean(covered)) if covered else None
         out[f"band_halfwidth_median_{stage}"] = _median([r.get(f"band_{stage}_halfwidth") for r in rows])
         out[f"coverage_trials_{stage}"] = len(covered)
+        marginal = [
+            r[f"marginal_band_{stage}_covered"] for r in rows if r.get(f"marginal_band_{stage}_covered") is not None
+        ]
+        out[f"marginal_coverage_3sigma_{stage}"] = float(np.mean(marginal)) if marginal else None
+        out[f"marginal_halfwidth_median_{stage}"] = _median([r.get(f"marginal_band_{stage}_halfwidth") for r in rows])
     return out
 
 

@@ -104,8 +104,10 @@ class TrialOutcome:
     """(6,) the part's true twist (v, omega) in the trial's grasp frame B, normalised as the estimator's (|omega| = 1
     revolute, |v| = 1 prismatic), opening positive; None without an estimate."""
     bands: dict[str, Band | None] = field(default_factory=dict)
-    """The estimate's 3-sigma band against the truth at each of :data:`BAND_STAGES` (None: the trial never got
-    there)."""
+    """The estimate's calibrated 3-sigma band (StepRecord.band_std) against the truth at each of
+    :data:`BAND_STAGES` (None: the trial never got there)."""
+    marginal_bands: dict[str, Band | None] = field(default_factory=dict)
+    """The same with the factor graph's own marginal (StepRecord.twist_std), to show what the calibration adds."""
 
 
 @dataclass(frozen=True)
@@ -128,25 +130,25 @@ FIRST_MOTION = {"revolute": np.radians(1.0), "prismatic": 0.005}
 """[rad or m] the motion along the estimate after which the "1deg" band is read."""
 
 
-def band_of(record: StepRecord, true_twist_B: np.ndarray, k: float = 3.0) -> Band:
+def band_of(record: StepRecord, true_twist_B: np.ndarray, k: float = 3.0, marginal: bool = False) -> Band:
     """Whether ``record``'s twist lies within ``k`` sigma of ``true_twist_B`` (6,) in every component, and how wide
-    its band is. A component the estimate's type fixes (omega = 0 for prismatic) has sigma 0: it covers only an
-    equal truth."""
+    its band is: the calibrated band, or with ``marginal`` the graph's marginal. A component the std leaves at 0
+    (omega = 0 in a prismatic marginal) covers only an equal truth."""
     error = np.abs(np.asarray(record.twist) - true_twist_B)
-    std = np.asarray(record.twist_std)
+    std = np.asarray(record.twist_std if marginal else record.band_std)
     covered = bool(np.all(error <= k * std + 1e-9))
     z = np.where(std > 0, error / np.where(std > 0, std, 1.0), np.where(error <= 1e-9, 0.0, np.inf))
     return Band(covered, float(k * np.max(std)), float(np.max(z)))
 
 
-def bands(log: list[StepRecord], true_twist_B: np.ndarray) -> dict[str, Band | None]:
-    """The band at each of :data:`BAND_STAGES` over a trial's estimate ``log``."""
+def bands(log: list[StepRecord], true_twist_B: np.ndarray, marginal: bool = False) -> dict[str, Band | None]:
+    """The band (see band_of) at each of :data:`BAND_STAGES` over a trial's estimate ``log``."""
     if not log:
         return {stage: None for stage in BAND_STAGES}
     moved = next((r for r in log if r.kinematic_measurements > 0 and abs(r.theta) >= FIRST_MOTION[r.joint_type]),
                  None)  # fmt: skip
-    return {"prior": band_of(log[0], true_twist_B), "1deg": None if moved is None else band_of(moved, true_twist_B),
-            "end": band_of(log[-1], true_twist_B)}  # fmt: skip
+    records = {"prior": log[0], "1deg": moved, "end": log[-1]}
+    return {stage: None if r is None else band_of(r, true_twist_B, marginal=marginal) for stage, r in records.items()}
 
 
 def emulated_click(world: World, index: int, rng: np.random.Generator, margin: float = 0.01) -> np.ndarray:
@@ -389,7 +391,8 @@ class TrialRunner:
                    "joint_type": result.estimate.joint_type if result.estimate else None}  # fmt: skip
             if outcome is not None:
                 end.update(success=outcome.success, opened=outcome.opened_fraction,
-                           axis_error_deg=outcome.axis_error_deg, true_joint_type=outcome.true_joint_type)  # fmt: skip
+                           axis_error_deg=outcome.axis_error_deg, true_joint_type=outcome.true_joint_type,
+                           true_twist_B=outcome.true_twist_B)  # fmt: skip
             episode.write("end", **end)
         return result, outcome
 
@@ -422,6 +425,7 @@ def score(scoring: ScoringRobot, index: int, seed: int, result: TrialResult) -> 
         axis_error_deg=axis_error,
         true_twist_B=xi_true,
         bands=bands(result.log, xi_true) if xi_true is not None else {stage: None for stage in BAND_STAGES},
+        marginal_bands=bands(result.log, xi_true, marginal=True) if xi_true is not None else {},
     )
 
 
@@ -430,9 +434,9 @@ def log_lines(log: list[StepRecord]) -> list[str]:
     lines = [f"{'t [s]':>7} {'state':>6} {'type':>9} {'theta':>7} {'|F| N':>6} {'nF':>2} {'nK':>4}  axis (3 sigma)"]
     for r in log:
         if r.joint_type == "revolute":
-            axis, std = r.axis_direction_world, r.twist_std[3:]
+            axis, std = r.axis_direction_world, r.band_std[3:]
         else:
-            axis, std = r.axis_direction_world, r.twist_std[:3]
+            axis, std = r.axis_direction_world, r.band_std[:3]
         axis_text = " ".join(f"{a:+.3f}" for a in axis) + "  (" + " ".join(f"{3 * s:.3f}" for s in std) + ")"
         lines.append(
             f"{r.time:7.2f} {r.state.value:>6} {r.joint_type:>9} {r.theta:7.3f} {r.force:6.1f} "

@@ -68,7 +68,8 @@ def test_a_band_covers_the_truth_only_within_three_sigma():
 
     class Record:
         twist = np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
-        twist_std = np.array([0.1, 0.01, 0.1, 0.0, 0.0, 0.0])
+        band_std = np.array([0.1, 0.01, 0.1, 0.0, 0.0, 0.0])
+        twist_std = 0.1 * band_std  # the marginal, narrower: read only with marginal=True
 
     assert band_of(Record, np.array([0.25, 1.0, -0.25, 0, 0, 0])).covered  # within 0.3 on x and z
     assert not band_of(Record, np.array([0.35, 0.94, 0.0, 0, 0, 0])).covered  # x off by 3.5 sigma
@@ -76,3 +77,4 @@ def test_a_band_covers_the_truth_only_within_three_sigma():
     assert band_of(Record, np.zeros(6)).halfwidth == pytest.approx(0.3)
     assert band_of(Record, np.array([0.35, 1.0, 0.0, 0, 0, 0])).z == pytest.approx(3.5)
     assert band_of(Record, np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.1])).z == np.inf
+    assert not band_of(Record, np.array([0.25, 1.0, -0.25, 0, 0, 0]), marginal=True).covered

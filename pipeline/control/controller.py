@@ -262,7 +262,7 @@ class StepRecord:
     twist: np.ndarray
     """(6,) xi = (v, omega) in the grasp frame B."""
     twist_std: np.ndarray
-    """(6,) one-sigma std of xi's components (3 sigma is the bound the app draws)."""
+    """(6,) one-sigma marginal std of xi's components, the factor graph's (see band_std for the bound drawn)."""
     joint_type: screw.JointType
     axis_direction_world: np.ndarray
     """(3,) rotation axis or sliding direction."""
@@ -280,6 +280,16 @@ class StepRecord:
     """(4, 4) the grasp frame B the twist is expressed in."""
     twist_covariance: np.ndarray
     """(6, 6) marginal covariance of the twist (v, omega)."""
+    band_covariance: np.ndarray | None = None
+    """(6, 6) the calibrated band about the twist (ArticulationEstimate.band_covariance); None: the marginal."""
+    band_std: np.ndarray | None = None
+    """(6,) one-sigma std of the calibrated band: 3 of it is the bound the app draws; None: from band_covariance."""
+
+    def __post_init__(self) -> None:
+        if self.band_covariance is None:
+            object.__setattr__(self, "band_covariance", np.asarray(self.twist_covariance))
+        if self.band_std is None:
+            object.__setattr__(self, "band_std", np.sqrt(np.clip(np.diag(self.band_covariance), 0, None)))
 
 
 @dataclass(frozen=True)
@@ -960,6 +970,7 @@ class OpeningController:
             solve_ms=solve_ms,
             T_world_base=estimate.T_world_base.copy(),
             twist_covariance=estimate.twist_covariance.copy(),
+            band_covariance=estimate.band_covariance.copy(),
         )
         self.log.append(record)
         if self.observer is not None:

@@ -17,7 +17,9 @@ own covariance:
   is pulled sideways next. The estimate reversed comes last, at pi over the widest std.
 
 At the grasp point the hand's velocity under a twist (v, omega) in B is v itself (B's origin is the grasp), so the
-direction's covariance is the v block of the twist covariance, projected onto the directions' tangent plane.
+direction's covariance is the v block of the twist covariance, projected onto the directions' tangent plane. It is
+the factor graph's marginal (``twist_covariance``), not the calibrated band the operator sees: the ranking is the
+estimate's own view of which way it may be wrong.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ import numpy as np
 from gtsam.symbol_shorthand import A, B, C, Q
 
 from pipeline import screw
-from pipeline.estimation import factors
+from pipeline.estimation import band, factors
 
 _FLOW_SCALE = C(0)  # log of the common scale of the predicted flow magnitudes, Vector1
 
@@ -89,6 +89,24 @@ class EstimatorConfig:
     """A paused hypothesis still runs its incremental update at every this many solves."""
     max_iterations: int = 30
     """Levenberg-Marquardt iterations per batch solve and start (from the starts given, 1-5 are typical)."""
+    band_effective_points: float = 5.0
+    """[1] independent points one flow prediction counts as in the calibrated band (pipeline.estimation.band): its
+    N points' information there is scaled by this / N. The estimate itself counts every point."""
+    band_direction_floor: float = 0.005
+    """[rad] std the calibrated band adds to the axis or sliding direction: what the rigid-grasp, ideal-joint model
+    misses (the end of successful trials: 0.05-0.4 deg axis errors)."""
+    band_point_floor: float = 0.003
+    """[m] std the calibrated band adds to a revolute axis point, per axis."""
+    band_kinematic_std_factor: float = 10.0
+    """When the band weighs the joint types, a kinematic residual's std is this many times the graph's: the grasp
+    is compliant, and a hand pulled along a wrong estimate turns against the part by about 1 deg a measurement
+    (measured at the first degree of motion of the cabinet's drawer), where the graph allows 0.1 deg."""
+    band_force_sigma: float = 0.1
+    """[sine of an angle] std of the force residual when the band weighs the joint types (friction turns the
+    reaction force by several degrees; the graph's ``force_sigma`` is nearly hard by design)."""
+    band_min_weight: float = 1e-6
+    """The losing hypothesis enters the band only above this posterior weight (below it its marginals are not
+    computed: the decided case costs nothing extra)."""
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -117,6 +135,17 @@ class ArticulationEstimate:
     """(4, 4) the grasp frame B at theta = 0 the twist is expressed in."""
     hypothesis_costs: dict[str, float] = field(default_factory=dict)
     """Chi-square cost of the best solution under each joint-type hypothesis."""
+    band_covariance: np.ndarray | None = None
+    """(6, 6) the calibrated band's covariance about ``twist`` (pipeline.estimation.band): the marginal widened for
+    correlated flow points, model error and the other joint type. The 3 sigma the operator sees. None: the
+    marginal (``twist_covariance``)."""
+    band_std: np.ndarray | None = field(init=False, default=None)
+    """(6,) one-sigma std of the calibrated band, per component."""
+
+    def __post_init__(self) -> None:
+        if self.band_covariance is None:
+            object.__setattr__(self, "band_covariance", np.asarray(self.twist_covariance))
+        object.__setattr__(self, "band_std", np.sqrt(np.clip(np.diag(self.band_covariance), 0, None)))
 
     def velocity_world(self, points_world: np.ndarray) -> np.ndarray:
         """Unit direction (M, 3) of the opening motion at world points (M, 3); zero on a revolute axis."""
@@ -175,6 +204,7 @@ class _Hypothesis:
         self.screw_values = gtsam.Values()  # the screw variables and the flow scale at the current solution
         self.xi: np.ndarray | None = None  # (6,) GTSAM order
         self.kinematic_cost_cache: tuple[np.ndarray, int, float] | None = None  # (xi, K, cost), see _profile_cost
+        self.band_cache: tuple | None = None  # (state key, xi, calibrated covariance) as a rival, see _band
 
     def project(self, xi: np.ndarray) -> np.ndarray | None:
         """Nearest twist (GTSAM order) this hypothesis can represent, or None if it has no such part."""
@@ -290,7 +320,13 @@ class _Hypothesis:
 
     def covariance(self) -> np.ndarray:
         """(6, 6) marginal covariance of xi in GTSAM order at the current solution: the joint marginal of the
-        screw variables pushed through d xi / d variables (rank 4 for revolute, 2 for prismatic).
+        screw variables pushed through d xi / d variables (rank 4 for revolute, 2 for prismatic)."""
+        cov, J = self.screw_marginal()
+        return J @ cov @ J.T
+
+    def screw_marginal(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joint marginal covariance (n, n) of the screw variables (tangent coordinates, key order) and
+        d xi / d variables (6, n), GTSAM order.
 
         If GTSAM finds the system too ill-conditioned to factorise (a direction only the weak priors fix, next
         to a nearly hard force factor), the marginals are taken with a unit prior on each screw variable added:
@@ -302,13 +338,35 @@ class _Hypothesis:
             if self.isam is not None:
                 cov = self.isam.jointMarginalCovariance(keys).fullMatrix()
             else:
-                cov = gtsam.Marginals(self.graph, self.solution()).jointMarginalCovariance(keys).fullMatrix()
+                cov = gtsam.Marginals(self._solved_graph(), self.solution()).jointMarginalCovariance(keys).fullMatrix()
         except RuntimeError:
-            graph = gtsam.NonlinearFactorGraph(self.graph)
+            graph = self._solved_graph()
             for key, Jk in zip(self.model.keys, self.model.twist(self.screw_values)[1], strict=True):
                 graph.add(_unit_prior(key, self.screw_values, Jk.shape[1]))
             cov = gtsam.Marginals(graph, self.solution()).jointMarginalCovariance(keys).fullMatrix()
-        return J @ np.asarray(cov) @ J.T
+        return np.asarray(cov), J
+
+    def _solved_graph(self) -> gtsam.NonlinearFactorGraph:
+        """The factors the current solution was solved with: all but the pending ones (a paused hypothesis has
+        measurements its solution has not taken in yet), as a copy."""
+        solved = self.graph.size() - self.pending_graph.size()
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(solved):
+            graph.add(self.graph.at(i))
+        return graph
+
+    def vision_information(self, affordances: list[factors.AffordanceData]) -> tuple[list[np.ndarray], list[float]]:
+        """Per affordance factor, its information J^T J (n + 1, n + 1) on the screw variables and the log flow
+        scale at the current solution, and its chi-square cost."""
+        xi, J_model = self.model.twist(self.screw_values)
+        scale = self.flow_scale()
+        info, cost = [], []
+        for data in affordances:
+            r, J = data.residual_and_jacobian(xi, scale, np.hstack(J_model))
+            J[:, -1] *= scale  # d scale / d log scale, as in factors.affordance_factor
+            info.append(J.T @ J)
+            cost.append(float(r @ r))
+        return info, cost
 
 
 def _relinearize_thresholds(config: EstimatorConfig) -> gtsam.ISAM2ThresholdMap:
@@ -671,22 +729,9 @@ class ArticulationEstimator:
         return chosen, costs
 
     def _make_estimate(self, hyp: _Hypothesis, costs: dict[str, float]) -> ArticulationEstimate:
-        order = [3, 4, 5, 0, 1, 2]  # GTSAM [omega; v] -> (v, omega)
-        cov = hyp.covariance()[np.ix_(order, order)]
-        xi = screw.from_gtsam_order(hyp.xi)
-        if hyp.joint_type == "prismatic":
-            xi[3:] = 0.0
-            scale = float(np.linalg.norm(xi[:3]))
-        else:
-            scale = float(np.linalg.norm(xi[3:]))
-        xi_n = xi / scale  # the constraints hold to ~1e-4; make the label convention exact
-        theta = hyp.theta() * scale
-        cov = cov / scale**2
-        # Vision (the flow points the opening way) and one-sided forces fix the sign of the twist; kinematics
-        # alone leave it free, and positive theta is then the observed motion.
-        fixed_sign = self._affordances or any(f.one_sided for f in self._forces)
-        if not fixed_sign and theta.size and theta.mean() < 0:
-            xi_n, theta = -xi_n, -theta
+        xi_n, theta, scale = self._normalised(hyp)
+        cov_screw, J = hyp.screw_marginal()
+        cov = _paper_order(J @ cov_screw @ J.T) / scale**2
         joint = screw.joint_from_twist(xi_n, threshold=0.0) if hyp.joint_type == "revolute" else None
         R, t = self.T_world_base[:3, :3], self.T_world_base[:3, 3]
         if joint is not None:
@@ -703,7 +748,87 @@ class ArticulationEstimator:
             theta=theta,
             T_world_base=self.T_world_base.copy(),
             hypothesis_costs=costs,
+            band_covariance=self._band(hyp, xi_n, scale, cov_screw, J, costs),
         )
+
+    def _normalised(self, hyp: _Hypothesis) -> tuple[np.ndarray, np.ndarray, float]:
+        """The hypothesis' twist (6,) in the paper's order with the label convention made exact (|omega| = 1, or
+        omega = 0 and |v| = 1), its theta_k (K,) in those units, and the scale divided out."""
+        xi = screw.from_gtsam_order(hyp.xi)
+        if hyp.joint_type == "prismatic":
+            xi[3:] = 0.0
+            scale = float(np.linalg.norm(xi[:3]))
+        else:
+            scale = float(np.linalg.norm(xi[3:]))
+        xi_n = xi / scale  # the constraints hold to ~1e-4
+        theta = hyp.theta() * scale
+        # Vision (the flow points the opening way) and one-sided forces fix the sign of the twist; kinematics
+        # alone leave it free, and positive theta is then the observed motion.
+        fixed_sign = self._affordances or any(f.one_sided for f in self._forces)
+        if not fixed_sign and theta.size and theta.mean() < 0:
+            xi_n, theta = -xi_n, -theta
+        return xi_n, theta, scale
+
+    def _band(self, hyp: _Hypothesis, xi_n: np.ndarray, scale: float, cov_screw: np.ndarray, J: np.ndarray,
+              costs: dict[str, float]) -> np.ndarray:  # fmt: skip
+        """(6, 6) the calibrated band about ``xi_n`` (pipeline.estimation.band): the chosen hypothesis' marginal
+        with the vision counted as ``band_effective_points`` per prediction and the model-error floor added,
+        mixed with the other hypothesis by their posterior weights."""
+        c = self.config
+        alphas = [min(1.0, c.band_effective_points / len(d.points_B)) for d in self._affordances]
+        own = self._calibrated(hyp, cov_screw, J, alphas) / scale**2
+        other = self._hypotheses["prismatic" if hyp.joint_type == "revolute" else "revolute"]
+        if other.xi is None or other.joint_type not in costs:
+            return own
+        weight = band.posterior_weight(self._band_cost(other, costs, alphas), self._band_cost(hyp, costs, alphas))
+        if weight < c.band_min_weight:
+            return own
+        key = (other.xi.tobytes(), other.graph.size() - other.pending_graph.size(), len(self._affordances))
+        if other.band_cache is None or other.band_cache[0] != key:  # a paused rival stays as it was: no new marginals
+            xi_other, _, scale_other = self._normalised(other)
+            other.band_cache = (
+                key,
+                xi_other,
+                self._calibrated(other, *other.screw_marginal(), alphas) / scale_other**2,
+            )
+        _, xi_other, cov_other = other.band_cache
+        if not self._affordances and not any(f.one_sided for f in self._forces) and xi_other @ xi_n < 0:
+            xi_other = -xi_other  # no sign is observed: compare like with like
+        return band.mixture(xi_n, own, [(weight, xi_other, cov_other)])
+
+    def _calibrated(self, hyp: _Hypothesis, cov_screw: np.ndarray, J: np.ndarray, alphas: list[float]) -> np.ndarray:
+        """(6, 6) one hypothesis' band before normalisation, paper order: its screw marginal with each vision
+        factor's information scaled by its alpha, plus the floor, mapped to the twist."""
+        c = self.config
+        if self._affordances:
+            info, _ = hyp.vision_information(self._affordances)
+            cov_screw = band.deflated_marginal(cov_screw, info, alphas, 1.0 / c.flow_log_scale_sigma**2)
+        dims = [2 if chr(gtsam.Symbol(k).chr()) in "wv" else 3 for k in hyp.model.keys]
+        cov_screw = cov_screw + band.floor_covariance(dims, c.band_direction_floor, c.band_point_floor)
+        return _paper_order(J @ cov_screw @ J.T)
+
+    def _band_cost(self, hyp: _Hypothesis, costs: dict[str, float], alphas: list[float]) -> float:
+        """The hypothesis' chi-square cost as the band weighs it, at the hypothesis' own solution: each
+        prediction's flow residuals and the flow-scale prior (the prediction's own nuisance) counted by alpha, the
+        kinematic residuals with ``band_kinematic_std_factor`` times their std, the forces with ``band_force_sigma``.
+        """
+        c = self.config
+        scale = hyp.flow_scale()
+        vision = sum(
+            a * float(np.sum(d.residual(hyp.xi, scale)[0] ** 2)) for a, d in zip(alphas, self._affordances, strict=True)
+        )
+        scale_prior = min(alphas, default=1.0) * (math.log(scale) / c.flow_log_scale_sigma) ** 2
+        force = sum(
+            factors.force_residual(hyp.xi, f.direction_B, f.contact_B, f.one_sided)[0] ** 2 for f in self._forces
+        )
+        kinematic = costs[hyp.joint_type] - self._vision_force_cost(hyp.xi, hyp)
+        return vision + scale_prior + force / c.band_force_sigma**2 + kinematic / c.band_kinematic_std_factor**2
+
+
+def _paper_order(cov_gtsam: np.ndarray) -> np.ndarray:
+    """(6, 6) a twist covariance in GTSAM order [omega; v] reordered to the paper's (v, omega)."""
+    order = [3, 4, 5, 0, 1, 2]
+    return cov_gtsam[np.ix_(order, order)]
 
 
 def _f_critical(significance: float, dof: int) -> float:

@@ -65,6 +65,7 @@ class EstimatorJournal:
             t=t,
             twist=estimate.twist,
             covariance=estimate.twist_covariance,
+            band_covariance=estimate.band_covariance,
             joint_type=estimate.joint_type,
             theta=float(estimate.theta[-1]) if len(estimate.theta) else 0.0,
         )

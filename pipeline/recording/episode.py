@@ -11,7 +11,8 @@ is the wall-clock time [s since the epoch], ``"t"`` the robot time [s] since the
     affordance   the vision prior it was given: points, flow, std (N, 3) [m], world frame
     force        a force factor: force (3,) [N], contact point (3,) [m], one_sided
     kinematic    a kinematic measurement: T_world_ee (4, 4) (in the first grasp frame, as the estimator gets it)
-    solve        a solve's result: twist (6,), covariance (6, 6), joint type, theta
+    solve        a solve's result: twist (6,), covariance (6, 6) (the graph's marginal), band_covariance (6, 6)
+                 (the calibrated band, pipeline.estimation.band), joint type, theta
     rollback     the estimator was rebuilt from its inputs, keeping the first ``keep_kinematic`` measurements
                  (the controller found the grasp had slipped: the measurements after the slip are not the part's)
     sample       the robot, every few control periods: measured joints q (7,) [rad], commanded q_cmd (7,), the

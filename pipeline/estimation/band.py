@@ -1,0 +1,103 @@
+"""The calibrated band: the twist's 3-sigma bounds the operator sees, widened for what the factor graph's noise
+models leave out.
+
+The graph's marginal covariance is exact for its own model: independent errors on every flow point and every
+kinematic measurement, an ideal joint, a rigid grasp, and one joint type known. Measured on closed-loop trials
+(``python -m bench.open_cabinet``; README, "Calibration") that marginal held the true twist within 3 sigma in
+10-45 % of the trials, with the truth 4-20 sigma away at the median. Three things it leaves out, and what the
+band does about each:
+
+1. **One prediction's points are not independent.** The network reads the part once; its hundreds of points
+   share that reading, so a wrong guess is wrong at every point together. The band counts each prediction as
+   ``band_effective_points`` independent points: its information in the screw marginal is scaled by
+   ``band_effective_points / N`` (:func:`deflated_marginal`). The estimate itself is unchanged.
+2. **The model is not the world.** The hand is not rigidly fixed to the part (the fingers give under a 10-40 N
+   pull) and a simulated joint is not ideal, so the axis the kinematics converge to differs from the nominal one
+   by a few tenths of a degree and millimetres, however many measurements come in. A floor covariance on the
+   screw variables (``band_direction_floor`` [rad] on the axis or sliding direction, ``band_point_floor`` [m] on
+   the axis point) keeps the band from shrinking below that (:func:`floor_covariance`).
+3. **The joint type is a decision.** A revolute twist (|omega| = 1) and a prismatic one (omega = 0, |v| = 1) are
+   far apart; the chosen hypothesis' marginal says nothing about the other. The band is the moment-matched
+   mixture of both hypotheses around the chosen twist, each weighted by its posterior probability
+   ``exp(-cost / 2)`` with the vision's cost counted as in item 1 (:func:`mixture`). While vision alone cannot tell
+   a hinge from a slide the band is wide; once the arm has moved, the kinematics decide and it narrows.
+
+The settings are pipeline.estimation.estimator.EstimatorConfig's ``band_*`` fields, fitted on 30 closed-loop trials
+(the ambiguous cabinet's seeds 0-4, held-out objects 50001-50013). All functions here are pure numpy; the estimator
+calls them with its hypotheses' matrices.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def _schur(info: np.ndarray, n: int) -> np.ndarray:
+    """The information (n, n) on the first n variables of ``info`` (n + 1, n + 1) with the last one marginalised."""
+    a, b, c = info[:n, :n], info[:n, n:], info[n:, n:]
+    return a - b @ np.linalg.solve(c, b.T)
+
+
+def _inverse_psd(matrix: np.ndarray, floor: float = 1e-15) -> np.ndarray:
+    """Inverse of a symmetric positive semi-definite matrix, eigenvalues clipped below at ``floor`` x the largest."""
+    values, vectors = np.linalg.eigh(0.5 * (matrix + matrix.T))
+    values = np.maximum(values, floor * max(float(values[-1]), 1e-300))
+    return (vectors / values) @ vectors.T
+
+
+def deflated_marginal(
+    cov_screw: np.ndarray, vision_info: list[np.ndarray], alphas: list[float], scale_prior_info: float
+) -> np.ndarray:
+    """The screw variables' marginal covariance (n, n) with each vision factor's information scaled by its alpha.
+
+    ``cov_screw`` (n, n) is the graph's marginal of the n screw variables. ``vision_info[i]`` (n + 1, n + 1) is
+    vision factor i's information J^T J on the screw variables and, last, the log flow scale, which only the
+    vision factors and its prior (information ``scale_prior_info``) touch. So the scale marginalises out of the
+    vision part alone, and the screw information is that of the rest plus the vision's Schur complement:
+    swapping the complement of sum(V_i) for that of sum(alpha_i V_i) is exact for the linearised graph."""
+    n = cov_screw.shape[0]
+    if not vision_info:
+        return cov_screw
+    prior = np.zeros((n + 1, n + 1))
+    prior[n, n] = scale_prior_info
+    full = sum(vision_info) + prior
+    scaled = sum(a * v for a, v in zip(alphas, vision_info, strict=True)) + prior
+    info = _inverse_psd(cov_screw) - _schur(full, n) + _schur(scaled, n)
+    values = np.linalg.eigvalsh(0.5 * (info + info.T))
+    if not (np.all(np.isfinite(values)) and values[0] > 1e-12 * max(values[-1], 0.0)):
+        # The vision's information was taken at another linearisation point than the marginal and exceeds it: fall
+        # back on the bound the exact swap always meets (info >= alpha x the marginal's information).
+        return cov_screw / min(alphas)
+    return _inverse_psd(info)
+
+
+def floor_covariance(dims: list[int], direction_floor: float, point_floor: float) -> np.ndarray:
+    """Block-diagonal floor on the screw variables, ``dims`` their tangent dimensions in key order: 2 (a Unit3: a
+    direction, std ``direction_floor`` [rad]) or 3 (a Point3: the axis point, std ``point_floor`` [m])."""
+    diag = np.concatenate([np.full(d, direction_floor if d == 2 else point_floor) ** 2 for d in dims])
+    return np.diag(diag)
+
+
+def posterior_weight(cost: float, rival_cost: float) -> float:
+    """The posterior probability of a hypothesis against its rival from their chi-square costs (equal priors):
+    1 / (1 + exp((cost - rival_cost) / 2))."""
+    return 1.0 / (1.0 + math.exp(min((cost - rival_cost) / 2.0, 700.0)))
+
+
+def mixture(
+    xi_chosen: np.ndarray, cov_chosen: np.ndarray, others: list[tuple[float, np.ndarray, np.ndarray]]
+) -> np.ndarray:
+    """(6, 6) second moment about ``xi_chosen`` (6,) of a mixture: the chosen hypothesis' Gaussian (covariance
+    ``cov_chosen`` (6, 6)) and, for each (weight, xi (6,), covariance (6, 6)) in ``others``, another's; the chosen
+    one's weight is 1 - the others'. Centred on the reported twist, it covers a rival with 3 sigma when the
+    rival's weight is above 1/9."""
+    w_chosen = 1.0 - sum(w for w, _, _ in others)
+    if not -1e-9 <= w_chosen <= 1.0 + 1e-9:
+        raise ValueError(f"mixture weights must sum to at most 1; the others' sum to {1.0 - w_chosen}")
+    out = max(w_chosen, 0.0) * cov_chosen
+    for w, xi, cov in others:
+        d = np.asarray(xi) - xi_chosen
+        out = out + w * (cov + np.outer(d, d))
+    return 0.5 * (out + out.T)
