@@ -41,8 +41,17 @@ def _schur(info: np.ndarray, n: int) -> np.ndarray:
 
 
 def _inverse_psd(matrix: np.ndarray, floor: float = 1e-15) -> np.ndarray:
-    """Inverse of a symmetric positive semi-definite matrix, eigenvalues clipped below at ``floor`` x the largest."""
-    values, vectors = np.linalg.eigh(0.5 * (matrix + matrix.T))
+    """Inverse of a symmetric positive semi-definite matrix, eigenvalues clipped below at ``floor`` x the largest
+    (Cholesky when it is well conditioned, the common case)."""
+    sym = 0.5 * (matrix + matrix.T)
+    try:
+        inv_L = np.linalg.inv(np.linalg.cholesky(sym))
+        out = inv_L.T @ inv_L
+        if np.all(np.isfinite(out)):
+            return out
+    except np.linalg.LinAlgError:
+        pass
+    values, vectors = np.linalg.eigh(sym)
     values = np.maximum(values, floor * max(float(values[-1]), 1e-300))
     return (vectors / values) @ vectors.T
 
@@ -65,12 +74,16 @@ def deflated_marginal(
     full = sum(vision_info) + prior
     scaled = sum(a * v for a, v in zip(alphas, vision_info, strict=True)) + prior
     info = _inverse_psd(cov_screw) - _schur(full, n) + _schur(scaled, n)
-    values = np.linalg.eigvalsh(0.5 * (info + info.T))
-    if not (np.all(np.isfinite(values)) and values[0] > 1e-12 * max(values[-1], 0.0)):
-        # The vision's information was taken at another linearisation point than the marginal and exceeds it: fall
-        # back on the bound the exact swap always meets (info >= alpha x the marginal's information).
-        return cov_screw / min(alphas)
-    return _inverse_psd(info)
+    try:
+        inv_L = np.linalg.inv(np.linalg.cholesky(0.5 * (info + info.T)))
+        out = inv_L.T @ inv_L
+        if np.all(np.isfinite(out)):
+            return out
+    except np.linalg.LinAlgError:
+        pass
+    # The vision's information, taken at another linearisation point than the marginal, exceeds it: fall back on
+    # the bound the exact swap always meets (info >= alpha x the marginal's information).
+    return cov_screw / min(alphas)
 
 
 def floor_covariance(dims: list[int], direction_floor: float, point_floor: float) -> np.ndarray:

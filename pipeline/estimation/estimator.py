@@ -104,6 +104,9 @@ class EstimatorConfig:
     band_force_sigma: float = 0.1
     """[sine of an angle] std of the force residual when the band weighs the joint types (friction turns the
     reaction force by several degrees; the graph's ``force_sigma`` is nearly hard by design)."""
+    band_rival_tolerance: float = 1e-3
+    """The rival hypothesis' band is recomputed when its twist moved this much (GTSAM order), its factors doubled or
+    a prediction came in; else the last one is used (a rival's marginals cost as much as the estimate's)."""
     band_min_weight: float = 1e-6
     """The losing hypothesis enters the band only above this posterior weight (below it its marginals are not
     computed: the decided case costs nothing extra)."""
@@ -204,7 +207,8 @@ class _Hypothesis:
         self.screw_values = gtsam.Values()  # the screw variables and the flow scale at the current solution
         self.xi: np.ndarray | None = None  # (6,) GTSAM order
         self.kinematic_cost_cache: tuple[np.ndarray, int, float] | None = None  # (xi, K, cost), see _profile_cost
-        self.band_cache: tuple | None = None  # (state key, xi, calibrated covariance) as a rival, see _band
+        self.band_cache: tuple | None = None  # its band as the rival, see ArticulationEstimator._band
+        self.vision_force_cache: tuple | None = None  # see ArticulationEstimator._vision_force_parts
 
     def project(self, xi: np.ndarray) -> np.ndarray | None:
         """Nearest twist (GTSAM order) this hypothesis can represent, or None if it has no such part."""
@@ -355,18 +359,21 @@ class _Hypothesis:
             graph.add(self.graph.at(i))
         return graph
 
-    def vision_information(self, affordances: list[factors.AffordanceData]) -> tuple[list[np.ndarray], list[float]]:
+    def vision_information(self, affordances: list[factors.AffordanceData]) -> list[np.ndarray]:
         """Per affordance factor, its information J^T J (n + 1, n + 1) on the screw variables and the log flow
-        scale at the current solution, and its chi-square cost."""
-        xi, J_model = self.model.twist(self.screw_values)
-        scale = self.flow_scale()
-        info, cost = [], []
+        scale: at the factor's latest linearisation in this graph (the one its marginals were taken at), else at
+        the current solution."""
+        out = []
         for data in affordances:
-            r, J = data.residual_and_jacobian(xi, scale, np.hstack(J_model))
-            J[:, -1] *= scale  # d scale / d log scale, as in factors.affordance_factor
-            info.append(J.T @ J)
-            cost.append(float(r @ r))
-        return info, cost
+            info = data.information(self.joint_type)
+            if info is None:
+                xi, J_model = self.model.twist(self.screw_values)
+                scale = self.flow_scale()
+                _, J = data.residual_and_jacobian(xi, scale, np.hstack(J_model))
+                J[:, -1] *= scale  # d scale / d log scale, as in factors.affordance_factor
+                info = J.T @ J
+            out.append(info)
+        return out
 
 
 def _relinearize_thresholds(config: EstimatorConfig) -> gtsam.ISAM2ThresholdMap:
@@ -673,15 +680,21 @@ class ArticulationEstimator:
         return self._kinematic_cost(xi) + self._vision_force_cost(xi, hyp)
 
     def _vision_force_cost(self, xi: np.ndarray, hyp: _Hypothesis) -> float:
-        cost = 0.0
-        if self._affordances:
-            scale = hyp.flow_scale()
-            cost += (math.log(scale) / self.config.flow_log_scale_sigma) ** 2
-            cost += sum(float(np.sum(d.residual(xi, scale)[0] ** 2)) for d in self._affordances)
-        for f in self._forces:
-            s, _ = factors.force_residual(xi, f.direction_B, f.contact_B, f.one_sided)
-            cost += (s / self.config.force_sigma) ** 2
-        return cost
+        vision, scale_prior, force = self._vision_force_parts(xi, hyp)
+        return sum(vision) + scale_prior + force / self.config.force_sigma**2
+
+    def _vision_force_parts(self, xi: np.ndarray, hyp: _Hypothesis) -> tuple[list[float], float, float]:
+        """At ``xi`` (GTSAM order): each prediction's chi-square, the flow-scale prior's, and the sum of the squared
+        force residuals (sines, unweighted). The last call's are kept per hypothesis (the band reads them again)."""
+        scale = hyp.flow_scale()
+        key = (xi.tobytes(), scale, len(self._affordances), len(self._forces))
+        if hyp.vision_force_cache is not None and hyp.vision_force_cache[0] == key:
+            return hyp.vision_force_cache[1]
+        vision = [float(np.sum(d.residual(xi, scale)[0] ** 2)) for d in self._affordances]
+        scale_prior = (math.log(scale) / self.config.flow_log_scale_sigma) ** 2 if self._affordances else 0.0
+        force = sum(factors.force_residual(xi, f.direction_B, f.contact_B, f.one_sided)[0] ** 2 for f in self._forces)
+        hyp.vision_force_cache = (key, (vision, scale_prior, force))
+        return vision, scale_prior, force
 
     def _kinematic_cost(self, xi: np.ndarray, start: int = 0) -> float:
         """Whitened squared articulation residuals of measurements start..K-1 at the measured poses."""
@@ -751,9 +764,10 @@ class ArticulationEstimator:
             band_covariance=self._band(hyp, xi_n, scale, cov_screw, J, costs),
         )
 
-    def _normalised(self, hyp: _Hypothesis) -> tuple[np.ndarray, np.ndarray, float]:
+    def _normalised(self, hyp: _Hypothesis, want_theta: bool = True) -> tuple[np.ndarray, np.ndarray | None, float]:
         """The hypothesis' twist (6,) in the paper's order with the label convention made exact (|omega| = 1, or
-        omega = 0 and |v| = 1), its theta_k (K,) in those units, and the scale divided out."""
+        omega = 0 and |v| = 1), its theta_k (K,) in those units (None if not ``want_theta`` and the sign is fixed
+        without it: theta needs all variables), and the scale divided out."""
         xi = screw.from_gtsam_order(hyp.xi)
         if hyp.joint_type == "prismatic":
             xi[3:] = 0.0
@@ -761,10 +775,12 @@ class ArticulationEstimator:
         else:
             scale = float(np.linalg.norm(xi[3:]))
         xi_n = xi / scale  # the constraints hold to ~1e-4
-        theta = hyp.theta() * scale
         # Vision (the flow points the opening way) and one-sided forces fix the sign of the twist; kinematics
         # alone leave it free, and positive theta is then the observed motion.
         fixed_sign = self._affordances or any(f.one_sided for f in self._forces)
+        if fixed_sign and not want_theta:
+            return xi_n, None, scale
+        theta = hyp.theta() * scale
         if not fixed_sign and theta.size and theta.mean() < 0:
             xi_n, theta = -xi_n, -theta
         return xi_n, theta, scale
@@ -783,15 +799,14 @@ class ArticulationEstimator:
         weight = band.posterior_weight(self._band_cost(other, costs, alphas), self._band_cost(hyp, costs, alphas))
         if weight < c.band_min_weight:
             return own
-        key = (other.xi.tobytes(), other.graph.size() - other.pending_graph.size(), len(self._affordances))
-        if other.band_cache is None or other.band_cache[0] != key:  # a paused rival stays as it was: no new marginals
-            xi_other, _, scale_other = self._normalised(other)
-            other.band_cache = (
-                key,
-                xi_other,
-                self._calibrated(other, *other.screw_marginal(), alphas) / scale_other**2,
-            )
-        _, xi_other, cov_other = other.band_cache
+        solved = other.graph.size() - other.pending_graph.size()
+        cache = other.band_cache  # (xi GTSAM order, solved factors, predictions, xi normalised, covariance)
+        if (cache is None or np.abs(cache[0] - other.xi).max() > c.band_rival_tolerance or solved > 2 * cache[1]
+                or cache[2] != len(self._affordances)):  # fmt: skip
+            xi_other, _, scale_other = self._normalised(other, want_theta=False)
+            cov_other = self._calibrated(other, *other.screw_marginal(), alphas) / scale_other**2
+            other.band_cache = (other.xi.copy(), solved, len(self._affordances), xi_other, cov_other)
+        xi_other, cov_other = other.band_cache[3:]
         if not self._affordances and not any(f.one_sided for f in self._forces) and xi_other @ xi_n < 0:
             xi_other = -xi_other  # no sign is observed: compare like with like
         return band.mixture(xi_n, own, [(weight, xi_other, cov_other)])
@@ -801,7 +816,7 @@ class ArticulationEstimator:
         factor's information scaled by its alpha, plus the floor, mapped to the twist."""
         c = self.config
         if self._affordances:
-            info, _ = hyp.vision_information(self._affordances)
+            info = hyp.vision_information(self._affordances)
             cov_screw = band.deflated_marginal(cov_screw, info, alphas, 1.0 / c.flow_log_scale_sigma**2)
         dims = [2 if chr(gtsam.Symbol(k).chr()) in "wv" else 3 for k in hyp.model.keys]
         cov_screw = cov_screw + band.floor_covariance(dims, c.band_direction_floor, c.band_point_floor)
@@ -813,16 +828,14 @@ class ArticulationEstimator:
         kinematic residuals with ``band_kinematic_std_factor`` times their std, the forces with ``band_force_sigma``.
         """
         c = self.config
-        scale = hyp.flow_scale()
-        vision = sum(
-            a * float(np.sum(d.residual(hyp.xi, scale)[0] ** 2)) for a, d in zip(alphas, self._affordances, strict=True)
+        vision, scale_prior, force = self._vision_force_parts(hyp.xi, hyp)
+        kinematic = costs[hyp.joint_type] - (sum(vision) + scale_prior + force / c.force_sigma**2)
+        return (
+            sum(a * v for a, v in zip(alphas, vision, strict=True))
+            + min(alphas, default=1.0) * scale_prior
+            + force / c.band_force_sigma**2
+            + kinematic / c.band_kinematic_std_factor**2
         )
-        scale_prior = min(alphas, default=1.0) * (math.log(scale) / c.flow_log_scale_sigma) ** 2
-        force = sum(
-            factors.force_residual(hyp.xi, f.direction_B, f.contact_B, f.one_sided)[0] ** 2 for f in self._forces
-        )
-        kinematic = costs[hyp.joint_type] - self._vision_force_cost(hyp.xi, hyp)
-        return vision + scale_prior + force / c.band_force_sigma**2 + kinematic / c.band_kinematic_std_factor**2
 
 
 def _paper_order(cov_gtsam: np.ndarray) -> np.ndarray:

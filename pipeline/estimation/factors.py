@@ -289,6 +289,15 @@ class AffordanceData:
         J *= self.inv_std_world[:, :, None]
         return r, J.reshape(3 * n, width)
 
+    def keep_information(self, hypothesis: str, information: np.ndarray) -> None:
+        """Keep the information J^T J (m + 1, m + 1) of this prediction's factor in ``hypothesis``' graph at its
+        latest linearisation, the one that hypothesis' marginals were taken at (read by the calibrated band)."""
+        self.__dict__.setdefault("_information", {})[hypothesis] = information
+
+    def information(self, hypothesis: str) -> np.ndarray | None:
+        """The information kept by :meth:`keep_information`, or None before the factor was first linearised."""
+        return self.__dict__.get("_information", {}).get(hypothesis)
+
     def _jacobian_buffer(self, width: int) -> np.ndarray:
         """A reused (N, 3, width) buffer: at N = 1000 a fresh Jacobian is larger than glibc's mmap threshold,
         and allocating it anew for every linearisation page-faults it in each time (measured: 3x slower)."""
@@ -326,6 +335,7 @@ def affordance_factor(model: ScrewModel, key_log_scale: int, data: AffordanceDat
         r, J = data.residual_and_jacobian(xi, scale, np.hstack(J_model))
         J[:, -1] *= scale  # d scale / d log scale
         R, out[:-1], out[-1] = _square_root(J, r)
+        data.keep_information(model.joint_type, R.T @ R)
         col = 0
         for i, width in enumerate(dims):
             block = np.zeros((m + 1, width))
