@@ -91,3 +91,24 @@ def test_a_confident_wrong_prior_is_not_covered_by_the_marginal_but_by_the_band(
     assert last.joint_type == "prismatic"
     assert _covers(last, drawer.twist_B, last.band_std)
     assert 3 * last.band_std.max() < 0.05  # decided: the hinge no longer widens it
+
+
+def test_a_hinge_seen_on_the_wrong_side_is_inside_the_band_until_the_motion_shows_the_side():
+    """Vision shows the right-hinged door's flow; the truth is its mirror, the left-hinged door (the same motion
+    at the handle, turning the other way). The band's mirrored-hinge component holds the truth, the marginal does
+    not; after 10 deg of the true motion the estimate has the right side and its band is narrow."""
+    rng = np.random.default_rng(4)
+    left, right = JOINTS["left-hinged door"], JOINTS["right-hinged door"]
+    pts = synthetic.panel_points(left.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.3, 500, rng)
+    est = ArticulationEstimator(left.T_world_base)
+    est.add_affordance(pts, right.flow(pts) + rng.normal(0, 0.001, pts.shape), np.full(pts.shape, 0.01))
+    first = est.solve()
+    assert first.joint_type == "revolute" and first.twist[3:] @ left.twist_B[3:] < -0.9  # the wrong side
+    assert not _covers(first, left.twist_B, first.twist_std)
+    assert _covers(first, left.twist_B, first.band_std)
+    for T in left.measurements(np.linspace(0, np.deg2rad(10), 21), rng):
+        est.add_kinematic(T)
+        last = est.solve()
+    assert last.twist[3:] @ left.twist_B[3:] > 0.99
+    assert _covers(last, left.twist_B, last.band_std)
+    assert 3 * last.band_std.max() < 0.05

@@ -16,11 +16,14 @@ band does about each:
    by a few tenths of a degree and millimetres, however many measurements come in. A floor covariance on the
    screw variables (``band_direction_floor`` [rad] on the axis or sliding direction, ``band_point_floor`` [m] on
    the axis point) keeps the band from shrinking below that (:func:`floor_covariance`).
-3. **The joint type is a decision.** A revolute twist (|omega| = 1) and a prismatic one (omega = 0, |v| = 1) are
-   far apart; the chosen hypothesis' marginal says nothing about the other. The band is the moment-matched
-   mixture of both hypotheses around the chosen twist, each weighted by its posterior probability
-   ``exp(-cost / 2)`` with the vision's cost counted as in item 1 (:func:`mixture`). While vision alone cannot tell
-   a hinge from a slide the band is wide; once the arm has moved, the kinematics decide and it narrows.
+3. **The joint type and the hinge's side are decisions.** A revolute twist (|omega| = 1) and a prismatic one
+   (omega = 0, |v| = 1) are far apart, and so are a hinge and its mirror on the other side of the handle
+   (``(v, -omega)``: the same motion at the grasp, turning the other way). The chosen hypothesis' marginal says
+   nothing about either. The band is the moment-matched mixture of the chosen twist, the other joint type and the
+   mirrored hinge about the chosen twist (:func:`mixture`). Each alternative is weighted by its posterior
+   probability against the chosen one, ``exp(-cost / 2)`` with the evidence counted as the band counts it (the
+   two weights scaled down together should they sum above 1). While vision alone cannot tell a hinge from a slide
+   the band is wide; once the arm has moved, the kinematics decide and it narrows.
 
 The settings are pipeline.estimation.estimator.EstimatorConfig's ``band_*`` fields, fitted on 30 closed-loop trials
 (the ambiguous cabinet's seeds 0-4, held-out objects 50001-50013). All functions here are pure numpy; the estimator

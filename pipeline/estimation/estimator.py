@@ -209,6 +209,7 @@ class _Hypothesis:
         self.kinematic_cost_cache: tuple[np.ndarray, int, float] | None = None  # (xi, K, cost), see _profile_cost
         self.band_cache: tuple | None = None  # its band as the rival, see ArticulationEstimator._band
         self.vision_force_cache: tuple | None = None  # see ArticulationEstimator._vision_force_parts
+        self.mirror_ruled_out: tuple[int, int] | None = None  # (predictions, forces) when the mirror fell out
 
     def project(self, xi: np.ndarray) -> np.ndarray | None:
         """Nearest twist (GTSAM order) this hypothesis can represent, or None if it has no such part."""
@@ -789,27 +790,54 @@ class ArticulationEstimator:
               costs: dict[str, float]) -> np.ndarray:  # fmt: skip
         """(6, 6) the calibrated band about ``xi_n`` (pipeline.estimation.band): the chosen hypothesis' marginal
         with the vision counted as ``band_effective_points`` per prediction and the model-error floor added,
-        mixed with the other hypothesis by their posterior weights."""
+        mixed with the other joint type and the mirrored hinge by their posterior weights."""
         c = self.config
         alphas = [min(1.0, c.band_effective_points / len(d.points_B)) for d in self._affordances]
         own = self._calibrated(hyp, cov_screw, J, alphas) / scale**2
         other = self._hypotheses["prismatic" if hyp.joint_type == "revolute" else "revolute"]
         if other.xi is None or other.joint_type not in costs:
             return own
-        weight = band.posterior_weight(self._band_cost(other, costs, alphas), self._band_cost(hyp, costs, alphas))
-        if weight < c.band_min_weight:
+        revolute = hyp if hyp.joint_type == "revolute" else other
+        cost = self._band_cost(hyp, costs, alphas)
+        weights = [band.posterior_weight(self._band_cost(other, costs, alphas), cost)]
+        mirror = self._mirrored_hinge(revolute)  # GTSAM order, or None when ruled out
+        if mirror is not None:
+            weights.append(band.posterior_weight(self._band_cost_at(mirror, revolute, alphas), cost))
+            if weights[1] < c.band_min_weight:
+                revolute.mirror_ruled_out = (len(self._affordances), len(self._forces))  # kinematics only lower it
+        if max(weights) < c.band_min_weight:
             return own
+        total = sum(weights)
+        weights = [w / max(total, 1.0) for w in weights]  # each against the chosen; together at most 1
+        xi_other, cov_other = self._rival_band(other, alphas)
+        if not self._affordances and not any(f.one_sided for f in self._forces) and xi_other @ xi_n < 0:
+            xi_other = -xi_other  # no sign is observed: compare like with like
+        others = [(weights[0], xi_other, cov_other)]
+        if mirror is not None and weights[1] >= c.band_min_weight:
+            xi_r, cov_r = (xi_n, own) if revolute is hyp else (xi_other, cov_other)
+            others.append((weights[1], np.concatenate([xi_r[:3], -xi_r[3:]]), cov_r))  # (v, omega) -> (v, -omega)
+        return band.mixture(xi_n, own, others)
+
+    def _rival_band(self, other: _Hypothesis, alphas: list[float]) -> tuple[np.ndarray, np.ndarray]:
+        """The rival hypothesis' normalised twist (6,) and calibrated covariance (6, 6), recomputed only when its
+        twist moved ``band_rival_tolerance``, its factors doubled or a prediction came in (a rival's marginals
+        cost as much as the estimate's)."""
         solved = other.graph.size() - other.pending_graph.size()
         cache = other.band_cache  # (xi GTSAM order, solved factors, predictions, xi normalised, covariance)
-        if (cache is None or np.abs(cache[0] - other.xi).max() > c.band_rival_tolerance or solved > 2 * cache[1]
-                or cache[2] != len(self._affordances)):  # fmt: skip
+        if (cache is None or np.abs(cache[0] - other.xi).max() > self.config.band_rival_tolerance
+                or solved > 2 * cache[1] or cache[2] != len(self._affordances)):  # fmt: skip
             xi_other, _, scale_other = self._normalised(other, want_theta=False)
             cov_other = self._calibrated(other, *other.screw_marginal(), alphas) / scale_other**2
             other.band_cache = (other.xi.copy(), solved, len(self._affordances), xi_other, cov_other)
-        xi_other, cov_other = other.band_cache[3:]
-        if not self._affordances and not any(f.one_sided for f in self._forces) and xi_other @ xi_n < 0:
-            xi_other = -xi_other  # no sign is observed: compare like with like
-        return band.mixture(xi_n, own, [(weight, xi_other, cov_other)])
+        return other.band_cache[3], other.band_cache[4]
+
+    def _mirrored_hinge(self, revolute: _Hypothesis) -> np.ndarray | None:
+        """The revolute hypothesis' hinge mirrored through the grasp, GTSAM order [-omega; v]: the same velocity at
+        the grasp, turning the other way (a centred handle's other side). None when a solve since the last
+        prediction or force found its weight negligible: more kinematics only lower it further."""
+        if revolute.xi is None or revolute.mirror_ruled_out == (len(self._affordances), len(self._forces)):
+            return None
+        return np.concatenate([-revolute.xi[:3], revolute.xi[3:]])
 
     def _calibrated(self, hyp: _Hypothesis, cov_screw: np.ndarray, J: np.ndarray, alphas: list[float]) -> np.ndarray:
         """(6, 6) one hypothesis' band before normalisation, paper order: its screw marginal with each vision
@@ -823,13 +851,21 @@ class ArticulationEstimator:
         return _paper_order(J @ cov_screw @ J.T)
 
     def _band_cost(self, hyp: _Hypothesis, costs: dict[str, float], alphas: list[float]) -> float:
-        """The hypothesis' chi-square cost as the band weighs it, at the hypothesis' own solution: each
-        prediction's flow residuals and the flow-scale prior (the prediction's own nuisance) counted by alpha, the
-        kinematic residuals with ``band_kinematic_std_factor`` times their std, the forces with ``band_force_sigma``.
-        """
-        c = self.config
+        """The hypothesis' chi-square cost as the band weighs it, at its own solution (see _band_cost_at; its
+        kinematic part is the one the profile cost already summed)."""
         vision, scale_prior, force = self._vision_force_parts(hyp.xi, hyp)
-        kinematic = costs[hyp.joint_type] - (sum(vision) + scale_prior + force / c.force_sigma**2)
+        kinematic = costs[hyp.joint_type] - (sum(vision) + scale_prior + force / self.config.force_sigma**2)
+        return self._band_cost_at(hyp.xi, hyp, alphas, kinematic)
+
+    def _band_cost_at(self, xi: np.ndarray, hyp: _Hypothesis, alphas: list[float], kinematic: float | None = None
+                      ) -> float:  # fmt: skip
+        """The chi-square cost of any twist ``xi`` (GTSAM order, ``hyp``'s flow scale) as the band weighs it: each
+        prediction's flow residuals and the flow-scale prior (the prediction's own nuisance) counted by alpha, the
+        kinematic residuals (``kinematic``: their graph cost, else summed here) with ``band_kinematic_std_factor``
+        times their std, the forces with ``band_force_sigma``."""
+        c = self.config
+        vision, scale_prior, force = self._vision_force_parts(xi, hyp)
+        kinematic = self._kinematic_cost(xi) if kinematic is None else kinematic
         return (
             sum(a * v for a, v in zip(alphas, vision, strict=True))
             + min(alphas, default=1.0) * scale_prior
