@@ -210,6 +210,7 @@ class _Hypothesis:
         self.band_cache: tuple | None = None  # its band as the rival, see ArticulationEstimator._band
         self.vision_force_cache: tuple | None = None  # see ArticulationEstimator._vision_force_parts
         self.mirror_ruled_out: tuple[int, int] | None = None  # (predictions, forces) when the mirror fell out
+        self.mirror_cost_cache: tuple[np.ndarray, int, float] | None = None  # see _mirror_kinematic_cost
 
     def project(self, xi: np.ndarray) -> np.ndarray | None:
         """Nearest twist (GTSAM order) this hypothesis can represent, or None if it has no such part."""
@@ -802,7 +803,8 @@ class ArticulationEstimator:
         weights = [band.posterior_weight(self._band_cost(other, costs, alphas), cost)]
         mirror = self._mirrored_hinge(revolute)  # GTSAM order, or None when ruled out
         if mirror is not None:
-            weights.append(band.posterior_weight(self._band_cost_at(mirror, revolute, alphas), cost))
+            kinematic = self._mirror_kinematic_cost(mirror, revolute)
+            weights.append(band.posterior_weight(self._band_cost_at(mirror, revolute, alphas, kinematic), cost))
             if weights[1] < c.band_min_weight:
                 revolute.mirror_ruled_out = (len(self._affordances), len(self._forces))  # kinematics only lower it
         if max(weights) < c.band_min_weight:
@@ -849,6 +851,19 @@ class ArticulationEstimator:
         dims = [2 if chr(gtsam.Symbol(k).chr()) in "wv" else 3 for k in hyp.model.keys]
         cov_screw = cov_screw + band.floor_covariance(dims, c.band_direction_floor, c.band_point_floor)
         return _paper_order(J @ cov_screw @ J.T)
+
+    def _mirror_kinematic_cost(self, mirror: np.ndarray, revolute: _Hypothesis) -> float:
+        """The kinematic cost of the mirrored hinge ``mirror`` (GTSAM order), summed incrementally as the profile
+        cost is: while the mirror stays within ``band_rival_tolerance`` of the one summed for, only the newest
+        measurements are added."""
+        cached = revolute.mirror_cost_cache
+        if cached is not None and np.abs(cached[0] - mirror).max() < self.config.band_rival_tolerance:
+            xi_ref, start, cost = cached
+        else:
+            xi_ref, start, cost = mirror.copy(), 0, 0.0
+        cost += self._kinematic_cost(mirror, start)
+        revolute.mirror_cost_cache = (xi_ref, self.num_kinematic, cost)
+        return cost
 
     def _band_cost(self, hyp: _Hypothesis, costs: dict[str, float], alphas: list[float]) -> float:
         """The hypothesis' chi-square cost as the band weighs it, at its own solution (see _band_cost_at; its
