@@ -70,16 +70,22 @@ def _covers(estimate, truth, std) -> bool:
     return bool(np.all(np.abs(estimate.twist - truth) <= 3 * std + 1e-9))
 
 
+def _lied_to(truth, liar, seed: int):
+    """An estimator on ``truth``'s grasp given ``liar``'s flow on 500 panel points with a 1 cm std, and its rng."""
+    rng = np.random.default_rng(seed)
+    pts = synthetic.panel_points(truth.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.3, 500, rng)
+    est = ArticulationEstimator(truth.T_world_base)
+    est.add_affordance(pts, liar.flow(pts) + rng.normal(0, 0.001, pts.shape), np.full(pts.shape, 0.01))
+    return est, rng
+
+
 def test_a_confident_wrong_prior_is_not_covered_by_the_marginal_but_by_the_band():
     """Vision shows a hinge's flow on 500 points with a small std; the truth is a drawer. The graph's marginal
     counts the 500 points as independent and excludes the drawer; the band, counting the prediction as a few
     points and mixing in the prismatic hypothesis, holds it. After 5 cm of the drawer's true motion both the
     estimate and its band are right, and the band is narrow again."""
-    rng = np.random.default_rng(2)
-    drawer, hinge = JOINTS["drawer"], JOINTS["left-hinged door"]
-    pts = synthetic.panel_points(drawer.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.3, 500, rng)
-    est = ArticulationEstimator(drawer.T_world_base)
-    est.add_affordance(pts, hinge.flow(pts) + rng.normal(0, 0.001, pts.shape), np.full(pts.shape, 0.01))
+    drawer = JOINTS["drawer"]
+    est, rng = _lied_to(drawer, JOINTS["left-hinged door"], seed=2)
     first = est.solve()
     assert first.joint_type == "revolute"
     assert not _covers(first, drawer.twist_B, first.twist_std)
@@ -97,11 +103,8 @@ def test_a_hinge_seen_on_the_wrong_side_is_inside_the_band_until_the_motion_show
     """Vision shows the right-hinged door's flow; the truth is its mirror, the left-hinged door (the same motion
     at the handle, turning the other way). The band's mirrored-hinge component holds the truth, the marginal does
     not; after 10 deg of the true motion the estimate has the right side and its band is narrow."""
-    rng = np.random.default_rng(4)
-    left, right = JOINTS["left-hinged door"], JOINTS["right-hinged door"]
-    pts = synthetic.panel_points(left.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.3, 500, rng)
-    est = ArticulationEstimator(left.T_world_base)
-    est.add_affordance(pts, right.flow(pts) + rng.normal(0, 0.001, pts.shape), np.full(pts.shape, 0.01))
+    left = JOINTS["left-hinged door"]
+    est, rng = _lied_to(left, JOINTS["right-hinged door"], seed=4)
     first = est.solve()
     assert first.joint_type == "revolute" and first.twist[3:] @ left.twist_B[3:] < -0.9  # the wrong side
     assert not _covers(first, left.twist_B, first.twist_std)
