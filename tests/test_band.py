@@ -115,3 +115,57 @@ def test_a_hinge_seen_on_the_wrong_side_is_inside_the_band_until_the_motion_show
     assert last.twist[3:] @ left.twist_B[3:] > 0.99
     assert _covers(last, left.twist_B, last.band_std)
     assert 3 * last.band_std.max() < 0.05
+
+
+def test_the_slack_angle_falls_with_the_travel_and_is_capped():
+    assert band.slack_angle(0.0, 5e-4, 0.3) == 0.0  # no motion: no kinematics to doubt
+    assert band.slack_angle(0.005, 5e-4, 0.3) == pytest.approx(0.1)
+    assert band.slack_angle(0.1, 5e-4, 0.3) == pytest.approx(0.005)
+    assert band.slack_angle(1e-4, 5e-4, 0.3) == 0.3
+
+
+def test_a_likely_rival_does_not_shrink_the_chosen_twists_own_spread():
+    """A rival at weight 0.9 that agrees with the chosen twist in v_z: the chosen one's own v_z spread stays."""
+    xi = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # a slide
+    rival = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 1.0])  # a hinge with the same motion at the grasp
+    own = np.diag([1e-4, 1e-4, 0.01, 0, 0, 0])
+    mixed = band.mixture(xi, own, [(0.9, rival, np.eye(6) * 1e-6)])
+    assert mixed[2, 2] >= own[2, 2]
+    assert mixed[5, 5] == pytest.approx(0.9 * (1 + 1e-6))
+
+
+def test_a_slide_read_from_a_drifting_hand_stays_inside_the_band():
+    """The sliding door: vision says "slide" but tilted 10 deg, and the hand moves 6 mm while wandering 0.7 mm
+    sideways (the compliant grasp, as measured on the cabinet). The estimate keeps most of the vision's tilt (6 mm
+    of kinematics do not yet overrule 500 points); the band's grasp-slack term (band_grasp_slack / travel: the
+    kinematics cannot tell the direction better than that yet) holds the truth, and without it the band does not.
+    (The rival hypotheses are left out, band_min_weight near 1, so the chosen slide's own spread is tested.)"""
+    from dataclasses import replace
+
+    from pipeline.estimation.estimator import EstimatorConfig
+
+    truth = JOINTS["sliding door"]
+    v = truth.twist_B[:3]
+    side = np.cross(v, [0.0, 0.0, 1.0]) if abs(v[2]) < 0.9 else np.cross(v, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    tilted = synthetic.SyntheticJoint(truth.T_world_base, np.r_[np.cos(0.17) * v + np.sin(0.17) * side, 0, 0, 0])
+    thetas = np.linspace(0.0, 0.006, 25)  # at the control rate
+    drift = 0.0007 * (thetas / thetas[-1]) ** 0.5  # [m] sideways, in B, growing fast then settling
+    results = {}
+    for slack in (EstimatorConfig().band_grasp_slack, 1e-9):
+        config = replace(EstimatorConfig(), band_grasp_slack=slack, band_min_weight=0.999)
+        est = ArticulationEstimator(truth.T_world_base, config)
+        rng = np.random.default_rng(6)
+        pts = synthetic.panel_points(truth.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.3, 500, rng)
+        est.add_affordance(pts, tilted.flow(pts) + rng.normal(0, 0.001, pts.shape), np.full(pts.shape, 0.005))
+        est.solve()
+        for th, d in zip(thetas, drift, strict=True):
+            T = truth.T_world_ee(th)
+            T[:3, 3] += truth.T_world_base[:3, :3] @ (d * np.cross(side, v))
+            est.add_kinematic(T)
+            last = est.solve()
+        results[slack] = last
+    with_slack, without = results.values()
+    assert with_slack.joint_type == "prismatic"
+    assert _covers(with_slack, truth.twist_B, with_slack.band_std)
+    assert not _covers(without, truth.twist_B, without.band_std)

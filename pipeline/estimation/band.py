@@ -15,15 +15,19 @@ band does about each:
    pull) and a simulated joint is not ideal, so the axis the kinematics converge to differs from the nominal one
    by a few tenths of a degree and millimetres, however many measurements come in. A floor covariance on the
    screw variables (``band_direction_floor`` [rad] on the axis or sliding direction, ``band_point_floor`` [m] on
-   the axis point) keeps the band from shrinking below that (:func:`floor_covariance`).
+   the axis point) keeps the band from shrinking below that (:func:`floor_covariance`). Early in the motion the
+   same compliance matters more: the hand drifts about a millimetre sideways off the part's path whatever the
+   distance travelled, so after 5 mm its direction is up to 0.1 rad off. The direction floor grows by
+   ``band_grasp_slack / travel`` (:func:`slack_angle`).
 3. **The joint type and the hinge's side are decisions.** A revolute twist (|omega| = 1) and a prismatic one
    (omega = 0, |v| = 1) are far apart, and so are a hinge and its mirror on the other side of the handle
    (``(v, -omega)``: the same motion at the grasp, turning the other way). The chosen hypothesis' marginal says
-   nothing about either. The band is the moment-matched mixture of the chosen twist, the other joint type and the
-   mirrored hinge about the chosen twist (:func:`mixture`). Each alternative is weighted by its posterior
-   probability against the chosen one, ``exp(-cost / 2)`` with the evidence counted as the band counts it (the
-   two weights scaled down together should they sum above 1). While vision alone cannot tell a hinge from a slide
-   the band is wide; once the arm has moved, the kinematics decide and it narrows.
+   nothing about either. The band is the mixture of the chosen twist, the other joint type and the mirrored hinge,
+   its second moment about the chosen twist with the chosen one's own spread kept in full (:func:`mixture`). Each
+   alternative is weighted by its posterior probability against the chosen one, ``exp(-cost / 2)`` with the
+   evidence counted as the band counts it (the two weights scaled down together should they sum above 1). While
+   vision alone cannot tell a hinge from a slide the band is wide; once the arm has moved, the kinematics decide
+   and it narrows.
 
 The settings are pipeline.estimation.estimator.EstimatorConfig's ``band_*`` fields, fitted on 30 closed-loop trials
 (the ambiguous cabinet's seeds 0-4, held-out objects 50001-50013). All functions here are pure numpy; the estimator
@@ -96,6 +100,15 @@ def floor_covariance(dims: list[int], direction_floor: float, point_floor: float
     return np.diag(diag)
 
 
+def slack_angle(travel: float, slack: float, cap: float) -> float:
+    """[rad] std of a direction read from a hand that moved ``travel`` [m] while drifting up to ``slack`` [m]
+    (std) sideways off the part's path: ``slack / travel``, at most ``cap``; 0 before the hand has moved (then no
+    kinematics inform the direction)."""
+    if travel <= 0.0:
+        return 0.0
+    return min(slack / travel, cap)
+
+
 def posterior_weight(cost: float, rival_cost: float) -> float:
     """The posterior probability of a hypothesis against its rival from their chi-square costs (equal priors):
     1 / (1 + exp((cost - rival_cost) / 2))."""
@@ -105,14 +118,18 @@ def posterior_weight(cost: float, rival_cost: float) -> float:
 def mixture(
     xi_chosen: np.ndarray, cov_chosen: np.ndarray, others: list[tuple[float, np.ndarray, np.ndarray]]
 ) -> np.ndarray:
-    """(6, 6) second moment about ``xi_chosen`` (6,) of a mixture: the chosen hypothesis' Gaussian (covariance
-    ``cov_chosen`` (6, 6)) and, for each (weight, xi (6,), covariance (6, 6)) in ``others``, another's; the chosen
-    one's weight is 1 - the others'. Centred on the reported twist, it covers a rival with 3 sigma when the
-    rival's weight is above 1/9."""
-    w_chosen = 1.0 - sum(w for w, _, _ in others)
-    if not -1e-9 <= w_chosen <= 1.0 + 1e-9:
-        raise ValueError(f"mixture weights must sum to at most 1; the others' sum to {1.0 - w_chosen}")
-    out = max(w_chosen, 0.0) * cov_chosen
+    """(6, 6) a bound on the second moment about ``xi_chosen`` (6,) of a mixture: the chosen hypothesis' Gaussian
+    (covariance ``cov_chosen`` (6, 6)) and, for each (weight, xi (6,), covariance (6, 6)) in ``others``, another's.
+    Centred on the reported twist, it covers a rival with 3 sigma when the rival's weight is above 1/9.
+
+    The chosen one's covariance is counted in full, not by its weight 1 - sum(w): the robot acts on the chosen
+    twist, and its own spread must not shrink because a rival is likely (measured: a sliding door's direction,
+    7 deg off after 7 mm of travel, was held by the chosen hypothesis' spread and hidden by a weight of 0.06 that
+    came from a hinge rival). The bound exceeds the mixture's second moment by sum(w) x ``cov_chosen``."""
+    total = sum(w for w, _, _ in others)
+    if not -1e-9 <= total <= 1.0 + 1e-9:
+        raise ValueError(f"mixture weights must sum to at most 1; the others' sum to {total}")
+    out = np.array(cov_chosen, dtype=float)
     for w, xi, cov in others:
         d = np.asarray(xi) - xi_chosen
         out = out + w * (cov + np.outer(d, d))

@@ -97,6 +97,14 @@ class EstimatorConfig:
     misses (the end of successful trials: 0.05-0.4 deg axis errors)."""
     band_point_floor: float = 0.003
     """[m] std the calibrated band adds to a revolute axis point, per axis."""
+    band_grasp_slack: float = 5e-4
+    """[m] std of the hand's sideways drift from the part's path: the compliant grasp lets the hand wander about
+    1 mm off it (measured on the cabinet's sliding door: the hand's travel direction is 0.02-0.14 rad off the
+    true one after 5 mm, 0.05-0.09 after 10 mm, 0.01 after 100 mm, i.e. 0.6-1.2 mm sideways at every distance).
+    The band adds ``band_grasp_slack / travel`` [rad] to the direction once the hand has moved (capped at
+    ``band_slack_cap``): kinematics cannot tell the direction better than that, however many there are."""
+    band_slack_cap: float = 0.3
+    """[rad] the grasp-slack term's std at the smallest travel (below 1.7 mm at the default slack)."""
     band_kinematic_std_factor: float = 10.0
     """When the band weighs the joint types, a kinematic residual's std is this many times the graph's: the grasp
     is compliant, and a hand pulled along a wrong estimate turns against the part by about 1 deg a measurement
@@ -849,8 +857,18 @@ class ArticulationEstimator:
             info = hyp.vision_information(self._affordances)
             cov_screw = band.deflated_marginal(cov_screw, info, alphas, 1.0 / c.flow_log_scale_sigma**2)
         dims = [2 if chr(gtsam.Symbol(k).chr()) in "wv" else 3 for k in hyp.model.keys]
-        cov_screw = cov_screw + band.floor_covariance(dims, c.band_direction_floor, c.band_point_floor)
+        direction_floor = math.hypot(
+            c.band_direction_floor, band.slack_angle(self._travel(), c.band_grasp_slack, c.band_slack_cap)
+        )
+        cov_screw = cov_screw + band.floor_covariance(dims, direction_floor, c.band_point_floor)
         return _paper_order(J @ cov_screw @ J.T)
+
+    def _travel(self) -> float:
+        """[m] the hand's largest distance from the grasp frame B over the kinematic measurements (0 before any)."""
+        if self.num_kinematic == 0:
+            return 0.0
+        t = self._T_base_ee[: self.num_kinematic, :3, 3]
+        return float(np.sqrt(np.max(np.sum(t**2, axis=1))))
 
     def _mirror_kinematic_cost(self, mirror: np.ndarray, revolute: _Hypothesis) -> float:
         """The kinematic cost of the mirrored hinge ``mirror`` (GTSAM order), summed incrementally as the profile
