@@ -5,6 +5,9 @@
     .venv/bin/python -m app.cli open --urdf my_cabinet.urdf --joint door_hinge   # a model of your own (or --mjcf)
     .venv/bin/python -m app.cli episodes                            # the recorded trials under runs/
     .venv/bin/python -m app.cli replay runs/<file>.episode.jsonl    # re-run the estimator on one
+    .venv/bin/python -m app.cli export runs/<file>.episode.jsonl --mcap out.mcap   # for Foxglove / Rerun
+
+The same commands are the ``ajar`` console script (``ajar open --door 3``), installed with the project.
 
 ``open`` prints the per-step estimate log (every ``--every``-th update) and the outcome, and ends its stdout with
 one JSON line (success, opened, joint_type, true_joint_type, axis_error_deg, max_force, force_factors, reason, ...);
@@ -72,11 +75,24 @@ class Replay:
     """An episode file (runs/*.episode.jsonl)."""
 
 
-def main(command: Open | Episodes | Replay) -> int:
+@dataclass
+class Export:
+    """Write a recorded episode as MCAP with ROS 2 messages (joint states, wrist wrench, tf, the estimate and its
+    covariance, the vision's point cloud), for Foxglove or Rerun."""
+
+    episode: tyro.conf.Positional[Path]
+    """An episode file (runs/*.episode.jsonl)."""
+    mcap: Path | None = None
+    """The MCAP file to write (default: beside the episode, named <episode>.mcap)."""
+
+
+def main(command: Open | Episodes | Replay | Export) -> int:
     if isinstance(command, Episodes):
         return list_runs(command)
     if isinstance(command, Replay):
         return replay_one(command)
+    if isinstance(command, Export):
+        return export_one(command)
     return open_one(command)
 
 
@@ -175,5 +191,29 @@ def replay_one(command: Replay) -> int:
     return 0 if report.reproduced else 1
 
 
+def export_one(command: Export) -> int:
+    from pipeline.recording.episode import EPISODE_SUFFIX
+    from pipeline.recording.mcap_export import export_mcap
+
+    name = command.episode.name.removesuffix(EPISODE_SUFFIX).removesuffix(".jsonl")
+    out = command.mcap if command.mcap is not None else command.episode.with_name(name + ".mcap")
+    try:
+        summary = export_mcap(command.episode, out)
+    except (ValueError, OSError) as err:
+        print(err, file=sys.stderr)
+        return 2
+    counts = ", ".join(f"{topic} {n}" for topic, n in sorted(summary.messages.items()))
+    print(f"{out}: {sum(summary.messages.values())} messages over {summary.duration_s:.1f} s ({counts})")
+    return 0
+
+
+COMMANDS = {"open": Open, "episodes": Episodes, "replay": Replay, "export": Export}
+
+
+def entry() -> None:
+    """The ``ajar`` console script: ``ajar open|episodes|replay ...`` is ``python -m app.cli ...``."""
+    sys.exit(main(tyro.extras.subcommand_cli_from_dict(COMMANDS, prog="ajar")))
+
+
 if __name__ == "__main__":
-    sys.exit(main(tyro.extras.subcommand_cli_from_dict({"open": Open, "episodes": Episodes, "replay": Replay})))
+    entry()

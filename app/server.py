@@ -681,5 +681,10 @@ def main(args: Args) -> int:
     return 0
 
 
+def entry() -> None:
+    """The ``ajar-app`` console script: ``ajar-app [--help]`` is ``python -m app.server``."""
+    sys.exit(main(tyro.cli(Args, prog="ajar-app")))
+
+
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    entry()

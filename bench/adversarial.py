@@ -5,7 +5,7 @@ matters (the space bar's Stop, a foreign page's handshake), and a long kiosk soa
 Run from the repo root:  .venv/bin/python -m bench.adversarial [--quick]
 Progress on stderr; stdout ends with one JSON line (``cases_tried``, ``cases_held_fraction``,
 ``stop_latency_ms_max``, ``soak_memory_growth_pct``, ``soak_threads_growth``, ``episodes_lost``, and each case with
-what must happen and what did). Writes bench/results/adversarial.json (``adversarial_quick.json`` for --quick, whose
+what must happen and what did). Writes bench/results/adversarial.json (``quick/adversarial.json`` for --quick, whose
 soak is 10 trials over 500 pre-filled episodes instead of 200 over 5000; a run with other soak sizes writes
 ``adversarial_partial_<trials>trials_<episodes>episodes.json``). The full soak takes about 95 min on this 2-core CPU.
 

@@ -43,7 +43,7 @@ class Args:
     trials: int = 3
     """Trials per client count (the latency is the median over all of them)."""
     quick: bool = False
-    """One trial per client count; writes app_quick.md, never the full run's app.md and screenshot."""
+    """One trial per client count; writes quick/app.md, never the full run's app.md and screenshot."""
 
 
 def _log(*args) -> None:

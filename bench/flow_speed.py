@@ -3,7 +3,7 @@ the estimator's solve of 1000 of its per-point factors -- what ``bench.flow_tabl
 the ways of running it side by side in one process, so the comparison holds on a machine whose load varies.
 
 Run from the repo root:  .venv/bin/python -m bench.flow_speed [--quick]
-Progress on stderr; stdout ends with one JSON line. Writes bench/results/flow_speed.json (``_quick`` for --quick).
+Progress on stderr; stdout ends with one JSON line. Writes bench/results/flow_speed.json (``quick/`` for --quick).
 
 The inputs are real: the point clouds bench.flow_table cuts from SAPIEN renders of held-out procedural objects and
 of the ambiguous cabinet's doors. Variants, interleaved round by round:

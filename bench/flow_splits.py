@@ -11,7 +11,7 @@ views.
 
     .venv/bin/python -m bench.flow_splits [--weights a.pt b.pt] [--quick]     # about a minute per weights file
 
-Writes bench/results/flow_splits.{md,json} (``_quick`` for a quick run).
+Writes bench/results/flow_splits.{md,json} (under ``quick/`` for a quick run).
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ be built or that the camera barely sees is skipped with its reason.
 Run from the repo root:  .venv/bin/python -m bench.flow_table [--quick] [--source external]
 Progress on stderr; stdout ends with one JSON line. Writes bench/results/flow_table.md and flow_table_rows.json
 (``--source external``: flow_table_external.*; ``--oracle``: *_oracle.*, the true flow in place of the network's --
-the protocol's own ceiling; ``--quick``: *_quick.*).
+the protocol's own ceiling; ``--quick``: under quick/).
 """
 
 from __future__ import annotations

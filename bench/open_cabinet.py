@@ -12,7 +12,6 @@ Trials run in parallel worker processes (--workers), each its own simulation.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -22,6 +21,8 @@ from typing import Literal
 import numpy as np
 import tyro
 from tqdm import tqdm
+
+from bench import results_name
 
 RESULTS = Path(__file__).parent / "results"
 PRIOR_TEXT = {
@@ -55,6 +56,9 @@ class Args:
     runs_dir: Path | None = None
     """Record every trial as an episode here (pipeline.recording.episode; its end event holds the true twist), to
     study the estimator offline; None: not recorded."""
+    ray: str | None = None
+    """Run the trials on Ray (sim.pool): "local" starts a Ray cluster here, an address (HOST:PORT, auto) joins one;
+    None: a local process pool. The same trials and figures either way; --workers 0 on a cluster: one per CPU."""
 
     def trial_config(self):
         from sim.trial import TrialConfig
@@ -159,46 +163,41 @@ def estimate_plot(path: Path, config, door: int = 3, seed: int = 0) -> dict:
     return {"door": door, "seed": seed, "opened": outcome.opened_fraction, "updates": len(log)}
 
 
-def main(args: Args) -> dict:
-    per_door, heldout = (3, 6) if args.quick else (args.trials_per_door, args.heldout)
-    config = args.trial_config()
-    partial = args.quick or (per_door, heldout) != (Args.trials_per_door, Args.heldout)
-    suffix = "_quick" if args.quick else (f"_partial_{per_door}x4_{heldout}" if partial else "")
-    name = f"open_cabinet_{config.prior}{suffix}"  # a quick or partial run never overwrites the full run's results
+def sweep(per_door: int, heldout: int, config, pool) -> tuple[list[dict], list[dict]]:
+    """Run ``per_door`` trials on each cabinet door and ``heldout`` held-out objects (the first seeds from
+    HELDOUT_SEED_START whose stance reaches FEASIBLE_REACH) on ``pool`` (sim.pool.WorkerPool). Returns the result
+    rows, in job order, and the held-out seeds skipped as out of reach."""
     jobs = [("cabinet", door, seed, None, config) for door in range(4) for seed in range(per_door)]
-    start = time.perf_counter()
     skipped = []
-    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-        # held-out objects in seed order, until `heldout` of them are within the arm's reach (a chunk at a time:
-        # Pool.imap would queue every seed at once)
-        feasible: list[tuple] = []
-        next_seed = HELDOUT_SEED_START
-        with tqdm(total=heldout, desc="held-out stances", file=sys.stderr) as bar:
-            while len(feasible) < heldout:
-                chunk = range(next_seed, next_seed + 2 * args.workers)
-                next_seed += len(chunk)
-                for seed, family, part, stance in pool.map(find_stance, chunk):
-                    if stance.reachable_fraction < FEASIBLE_REACH:
-                        skipped.append(
-                            {"seed": seed, "family": family, "part": part, "reach": stance.reachable_fraction}
-                        )
-                    elif len(feasible) < heldout:
-                        feasible.append(("heldout", 0, seed, stance, config))
-                        bar.update()
-        jobs += feasible
-        rows = list(tqdm(pool.imap(run_one, jobs), total=len(jobs), desc="trials", file=sys.stderr))
-    wall = time.perf_counter() - start
-    RESULTS.mkdir(exist_ok=True)  # the raw rows first: a report that fails to render must not lose the run
-    (RESULTS / f"{name}_rows.json").write_text(json.dumps({"rows": rows, "skipped": skipped}, default=_plain))
+    # held-out objects in seed order, until `heldout` of them are within the arm's reach (a chunk at a time:
+    # imap would queue every seed at once)
+    feasible: list[tuple] = []
+    next_seed = HELDOUT_SEED_START
+    with tqdm(total=heldout, desc="held-out stances", file=sys.stderr) as bar:
+        while len(feasible) < heldout:
+            chunk = range(next_seed, next_seed + 2 * pool.workers)
+            next_seed += len(chunk)
+            for seed, family, part, stance in pool.map(find_stance, chunk):
+                if stance.reachable_fraction < FEASIBLE_REACH:
+                    skipped.append({"seed": seed, "family": family, "part": part, "reach": stance.reachable_fraction})
+                elif len(feasible) < heldout:
+                    feasible.append(("heldout", 0, seed, stance, config))
+                    bar.update()
+    jobs += feasible
+    rows = list(tqdm(pool.imap(run_one, jobs), total=len(jobs), desc="trials", file=sys.stderr))
+    return rows, skipped
+
+
+def figures(rows: list[dict], skipped: list[dict], prior: str) -> dict:
+    """The bench's figures from its rows: success per set and door, times, forces, calibration (no wall times)."""
+    from pipeline.control.controller import ControllerConfig
+
     cabinet = [r for r in rows if r["kind"] == "cabinet"]
     held = [r for r in rows if r["kind"] == "heldout"]
     per_door_success = [float(np.mean([r["success"] for r in cabinet if r["index"] == d])) for d in range(4)]
-    from pipeline.control.controller import ControllerConfig
-
-    max_force_limit = ControllerConfig().max_force
     forces = [r["max_force"] for r in rows if r["max_force"] is not None]
-    summary = {
-        "cabinet_success_rate": float(np.mean([r["success"] for r in cabinet])),
+    return {
+        "cabinet_success_rate": float(np.mean([r["success"] for r in cabinet])) if cabinet else None,
         "per_door_success": per_door_success,
         "heldout_success_rate": float(np.mean([r["success"] for r in held])) if held else None,
         "trials": len(rows),
@@ -211,10 +210,27 @@ def main(args: Args) -> dict:
         "axis_error_deg_p90": _percentile([r["axis_error_deg"] for r in rows if r["success"]], 90),
         **calibration(rows),
         "max_force_n": max(forces) if forces else None,
-        "max_force_limit_n": max_force_limit,
-        "prior": config.prior,
-        "wall_s": wall,
+        "max_force_limit_n": ControllerConfig().max_force,
+        "prior": prior,
     }
+
+
+def main(args: Args) -> dict:
+    from sim.pool import worker_pool
+
+    per_door, heldout = (3, 6) if args.quick else (args.trials_per_door, args.heldout)
+    config = args.trial_config()
+    partial = args.quick or (per_door, heldout) != (Args.trials_per_door, Args.heldout)
+    suffix = f"_partial_{per_door}x4_{heldout}" if partial and not args.quick else ""
+    name = results_name(f"open_cabinet_{config.prior}{suffix}", args.quick)  # a quick or partial run keeps the full
+    start = time.perf_counter()
+    with worker_pool(args.workers, args.ray) as pool:
+        rows, skipped = sweep(per_door, heldout, config, pool)
+        ray_workers = pool.ray_workers
+    wall = time.perf_counter() - start
+    RESULTS.mkdir(exist_ok=True)  # the raw rows first: a report that fails to render must not lose the run
+    (RESULTS / f"{name}_rows.json").write_text(json.dumps({"rows": rows, "skipped": skipped}, default=_plain))
+    summary = {**figures(rows, skipped, config.prior), "wall_s": wall, "ray_workers": ray_workers}
     RESULTS.mkdir(exist_ok=True)
     plot = estimate_plot(RESULTS / f"{name}_estimate.png", config)
     _write_markdown(RESULTS / f"{name}.md", rows, summary, plot, args, skipped)

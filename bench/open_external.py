@@ -10,13 +10,12 @@ Success = opened >= 90 % of the range. A crash (an exception out of a trial) is 
 Run from the repo root:  .venv/bin/python -m bench.open_external [--quick]
 Needs the outside sources: pip install -e '.[objects]'. Progress on stderr; stdout ends with one JSON line.
 Writes bench/results/open_external.md (+ _rows.json) and open_external.png (one camera frame per source with the
-final estimate drawn); a --quick run writes open_external_quick.* instead.
+final estimate drawn); a --quick run writes quick/open_external.* instead.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing
 import sys
 import time
 import traceback
@@ -26,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import tyro
 from tqdm import tqdm
+
+from bench import results_name
 
 RESULTS = Path(__file__).parent / "results"
 FEASIBLE_REACH = 0.9
@@ -46,6 +47,9 @@ class Args:
     """Where the outside models are generated (a cache, not committed)."""
     max_parts_per_object: int = 3
     """At most this many parts of one object (a kitchen island's ten drawers would outweigh every other model)."""
+    ray: str | None = None
+    """Run on Ray (sim.pool): "local" starts a Ray cluster here, an address (HOST:PORT, auto) joins one; None: a
+    local process pool. Every node needs this checkout and its data/external at the driver's path."""
 
 
 def part_jobs(args: Args) -> list[tuple]:
@@ -146,15 +150,18 @@ def _median(values) -> float | None:
 
 
 def main(args: Args) -> dict:
+    from sim.pool import worker_pool
+
     priors = ("heuristic",) if args.quick else args.priors
     seeds = 1 if args.quick else args.seeds
     partial = (args.seeds, tuple(args.priors), args.max_parts_per_object) != (
         Args.seeds, Args.priors, Args.max_parts_per_object)  # fmt: skip
     suffix = f"_partial_{'+'.join(args.priors)}_{args.seeds}seeds" if partial and not args.quick else ""
-    name = "open_external" + ("_quick" if args.quick else suffix)  # a quick or partial run keeps the full one
+    name = results_name("open_external" + suffix, args.quick)  # a quick or partial run keeps the full one
     start = time.perf_counter()
     parts = part_jobs(args)
-    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+    with worker_pool(args.workers, args.ray) as pool:
+        ray_workers = pool.ray_workers
         stances = list(tqdm(pool.imap(find_stance, parts), total=len(parts), desc="stances", file=sys.stderr))
         crashed = [s for s in stances if s[5] is None]
         skipped = [s for s in stances if s[5] is not None and s[5].reachable_fraction < FEASIBLE_REACH]
@@ -199,6 +206,7 @@ def main(args: Args) -> dict:
         "click_iou_per_source": {s: _median([r.get("click_iou") for r in rows if r["source"] == s]) for s in sources},
         "clicks_refused": sum(r.get("failure") == "CLICK_REFUSED" for r in rows),
         "wall_s": wall,
+        "ray_workers": ray_workers,
     }
     _picture(RESULTS / f"{name}.png", pictures)
     _write_markdown(RESULTS / f"{name}.md", rows, summary, skipped_rows, crash_rows, args, name)

@@ -325,12 +325,12 @@ def _outside_sets(config: FlowDataConfig, objects_dir: Path) -> dict[int, list]:
 
 
 def generate(config: FlowDataConfig, out: Path, objects_dir: Path = Path("data/external"),
-             workers: int = 1) -> dict[str, Path]:  # fmt: skip
+             workers: int = 1, ray: str | None = None) -> dict[str, Path]:  # fmt: skip
     """Render the dataset into ``out``/{train,val,test_seen,test_unseen}.npz (skipped when already there with the
-    same config), one object per job on ``workers`` processes, each object's views cached under ``out``/chunks so
-    a run cut short resumes. Outside models are generated under ``objects_dir`` (bench.external_objects).
-    Returns the split files."""
-    import multiprocessing
+    same config), one object per job on ``workers`` processes (or, with ``ray``, Ray workers: sim.pool), each
+    object's views cached under ``out``/chunks so a run cut short resumes. Outside models are generated under
+    ``objects_dir`` (bench.external_objects). Returns the split files."""
+    from sim.pool import worker_pool
 
     out.mkdir(parents=True, exist_ok=True)
     files = {split: out / f"{split}.npz" for split in SPLITS}
@@ -344,8 +344,8 @@ def generate(config: FlowDataConfig, out: Path, objects_dir: Path = Path("data/e
     paths = [chunks / f"{job.name}.npz" for job in jobs]
     todo = [(job, config, path) for job, path in zip(jobs, paths, strict=True) if not path.exists()]
     progress = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="rendering objects", file=sys.stderr)
-    if workers > 1:
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+    if workers > 1 or ray is not None:
+        with worker_pool(workers, ray) as pool:
             for _ in pool.imap_unordered(_render_chunk_star, todo):
                 progress.update(1)
     else:
@@ -382,11 +382,13 @@ class Args:
     <this>-seed<k>."""
     workers: int = 2
     """Processes rendering objects in parallel."""
+    ray: str | None = None
+    """Render on Ray (sim.pool): "local" starts a Ray cluster here, an address (HOST:PORT, auto) joins one."""
     config: FlowDataConfig = FlowDataConfig()
 
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    for split, path in generate(args.config, args.out, args.objects_dir, args.workers).items():
+    for split, path in generate(args.config, args.out, args.objects_dir, args.workers, args.ray).items():
         with np.load(path) as data:
             print(f"{split}: {len(data['points'])} samples -> {path}")

@@ -3,9 +3,7 @@ operator app, spoken to over its websocket (the slow ones -- trials, the soak --
 
 import pytest
 
-pytest.importorskip("sapien")
-
-from bench import adversarial as adv  # noqa: E402
+from bench import adversarial as adv
 
 
 @pytest.fixture(scope="module")

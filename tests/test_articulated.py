@@ -109,7 +109,6 @@ def test_scale_multiplies_every_length(cupboard):
 
 
 def test_sapien_builds_the_file_as_read(cupboard):
-    pytest.importorskip("sapien")
     from sim.world import World, WorldConfig
 
     T_world_O = screw.exp(np.r_[0, 0, 0, 0, 0, 1.0], 2.5)
@@ -179,7 +178,6 @@ def test_a_lid_faces_up_and_its_trial_ends_by_name():
     """The lid's front faces up: the grasp approaches from above (the near-vertical approach that once raised
     'T_world_grasp has a rotation block that is not orthonormal'), and the trial ends with a result, not a
     traceback."""
-    pytest.importorskip("sapien")
     from sim import objects
     from sim.trial import TrialConfig, run_trial
 
@@ -227,7 +225,6 @@ def test_an_mjcf_goes_through_the_same_loader_with_its_ranges_in_radians(tmp_pat
 def test_sapien_pose_of_a_half_turn_about_a_diagonal_axis():
     """sim.world.sapien_pose lets SAPIEN convert the matrix: the hand-written quaternion it replaced returned a
     wrong one for 180 deg about (1, -1, 0)/sqrt 2, where the off-diagonal differences are exactly zero."""
-    pytest.importorskip("sapien")
     from sim.world import sapien_pose
 
     T = screw.exp(np.r_[0, 0, 0, np.array([1.0, -1.0, 0.0]) / np.sqrt(2)], np.pi)

@@ -23,8 +23,7 @@ def app(tmp_path_factory):
     from app.browser import CHROMIUM
 
     if not Path(CHROMIUM).exists() or shutil.which("chromium") is None:
-        pytest.skip("Debian's chromium is not installed (bash scripts/setup.sh installs it)")
-    pytest.importorskip("playwright")
+        pytest.fail("Debian's chromium is missing: bash scripts/setup.sh installs it (or deselect: -m 'not browser')")
     from app.origin import OriginGuard
     from app.server import OperatorApp
     from app.session import SessionConfig

@@ -7,8 +7,6 @@ import pytest
 from pipeline import screw
 from pipeline.estimation import factors
 
-RNG = np.random.default_rng(0)
-
 
 def numeric_jacobian(f, x0: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """d f / d x for a vector argument, central differences."""
@@ -25,15 +23,15 @@ def numeric_pose_jacobian(f, T: gtsam.Pose3, eps: float = 1e-6) -> np.ndarray:
     return numeric_jacobian(lambda d: f(T.compose(gtsam.Pose3.Expmap(d))), np.zeros(6), eps)
 
 
-def random_pose() -> gtsam.Pose3:
-    return gtsam.Pose3.Expmap(RNG.normal(size=6))
+def random_pose(rng: np.random.Generator) -> gtsam.Pose3:
+    return gtsam.Pose3.Expmap(rng.normal(size=6))
 
 
-def test_affordance_jacobian_matches_finite_differences():
-    T_world_B = random_pose().matrix()
-    pts = RNG.normal(size=(7, 3))
-    data = factors.AffordanceData.from_world(T_world_B, pts, RNG.normal(size=(7, 3)), RNG.uniform(0.01, 0.1, (7, 3)))
-    xi, scale = RNG.normal(size=6), 0.7
+def test_affordance_jacobian_matches_finite_differences(rng):
+    T_world_B = random_pose(rng).matrix()
+    pts = rng.normal(size=(7, 3))
+    data = factors.AffordanceData.from_world(T_world_B, pts, rng.normal(size=(7, 3)), rng.uniform(0.01, 0.1, (7, 3)))
+    xi, scale = rng.normal(size=6), 0.7
     _, J, J_scale = data.residual(xi, scale, want_jacobian=True)
     J = J.copy()
     np.testing.assert_allclose(J, numeric_jacobian(lambda x: data.residual(x, scale)[0], xi), rtol=1e-5, atol=1e-5)
@@ -41,11 +39,11 @@ def test_affordance_jacobian_matches_finite_differences():
     np.testing.assert_allclose(J_scale, J_num, rtol=1e-5, atol=1e-5)
 
 
-def test_affordance_residual_is_zero_for_the_label_flow():
+def test_affordance_residual_is_zero_for_the_label_flow(rng):
     """Flow labels made by the DESIGN.md convention are fitted exactly by the true twist."""
-    T_world_B = random_pose().matrix()
+    T_world_B = random_pose(rng).matrix()
     xi = screw.twist_from_joint("revolute", [0, 0, 1.0], [0.3, -0.2, 0.0])
-    pts_B = RNG.normal(size=(20, 3))
+    pts_B = rng.normal(size=(20, 3))
     pts_B_moved = (screw.exp(xi, 0.05)[:3, :3] @ pts_B.T).T + screw.exp(xi, 0.05)[:3, 3]
     R, t = T_world_B[:3, :3], T_world_B[:3, 3]
     data = factors.AffordanceData.from_world(
@@ -56,12 +54,12 @@ def test_affordance_residual_is_zero_for_the_label_flow():
 
 
 @pytest.mark.parametrize("one_sided", [False, True])
-def test_force_jacobian_matches_finite_differences(one_sided):
-    direction = RNG.normal(size=3)
+def test_force_jacobian_matches_finite_differences(rng, one_sided):
+    direction = rng.normal(size=3)
     direction /= np.linalg.norm(direction)
-    contact = RNG.normal(size=3)
+    contact = rng.normal(size=3)
     for _ in range(5):
-        xi = RNG.normal(size=6)
+        xi = rng.normal(size=6)
         s, J = factors.force_residual(xi, direction, contact, one_sided)
         J_num = numeric_jacobian(lambda x: np.array([factors.force_residual(x, direction, contact, one_sided)[0]]), xi)
         np.testing.assert_allclose(J, J_num, rtol=1e-5, atol=1e-6)
@@ -88,9 +86,9 @@ def test_force_residual_uses_the_contact_velocity_of_a_hinge():
     assert factors.force_residual(xi, np.array([0, 1.0, 0]), np.zeros(3))[0] == pytest.approx(0.0, abs=1e-12)
 
 
-def test_articulation_jacobians_match_finite_differences():
-    xi, theta = RNG.normal(size=6), 0.7
-    T_A, T_B = random_pose(), random_pose()
+def test_articulation_jacobians_match_finite_differences(rng):
+    xi, theta = rng.normal(size=6), 0.7
+    T_A, T_B = random_pose(rng), random_pose(rng)
     _, H = factors.articulation_residual(xi, theta, T_A, T_B)
     np.testing.assert_allclose(
         H[0], numeric_jacobian(lambda x: factors.articulation_residual(x, theta, T_A, T_B)[0], xi), atol=1e-5
@@ -105,18 +103,18 @@ def test_articulation_jacobians_match_finite_differences():
     )
 
 
-def test_articulation_residual_vanishes_on_the_model():
+def test_articulation_residual_vanishes_on_the_model(rng):
     xi = screw.twist_from_joint("revolute", [1.0, 0, 0], [0, 0.4, 0.1])
-    T_B = random_pose()
+    T_B = random_pose(rng)
     T_A = T_B.compose(gtsam.Pose3(screw.exp(xi, 0.9)))
     r, _ = factors.articulation_residual(screw.to_gtsam_order(xi), 0.9, T_A, T_B)
     assert np.abs(r).max() < 1e-10
 
 
 @pytest.mark.parametrize("model", [factors.RevoluteModel(), factors.PrismaticModel()], ids=lambda m: m.joint_type)
-def test_screw_model_jacobians_match_finite_differences(model):
+def test_screw_model_jacobians_match_finite_differences(rng, model):
     values = gtsam.Values()
-    assert model.insert(values, RNG.normal(size=6))
+    assert model.insert(values, rng.normal(size=6))
     xi, J = model.twist(values)
     for key, J_key in zip(model.keys, J, strict=True):
         dim = J_key.shape[1]
@@ -132,9 +130,9 @@ def test_screw_model_jacobians_match_finite_differences(model):
 
 
 @pytest.mark.parametrize("model", [factors.RevoluteModel(), factors.PrismaticModel()], ids=lambda m: m.joint_type)
-def test_screw_models_satisfy_their_constraints(model):
+def test_screw_models_satisfy_their_constraints(rng, model):
     values = gtsam.Values()
-    model.insert(values, RNG.normal(size=6))
+    model.insert(values, rng.normal(size=6))
     xi, _ = model.twist(values)
     w, v = xi[:3], xi[3:]
     if model.joint_type == "revolute":
@@ -143,12 +141,12 @@ def test_screw_models_satisfy_their_constraints(model):
         assert not w.any() and np.linalg.norm(v) == pytest.approx(1.0)
 
 
-def test_screw_factor_chains_the_model_jacobian():
+def test_screw_factor_chains_the_model_jacobian(rng):
     """A CustomFactor's linearisation equals (d r / d xi)(d xi / d variables), whitened."""
     model = factors.RevoluteModel()
     values = gtsam.Values()
-    model.insert(values, RNG.normal(size=6))
-    T_A, T_B = random_pose(), random_pose()
+    model.insert(values, rng.normal(size=6))
+    T_A, T_B = random_pose(rng), random_pose(rng)
     Q, A, B = gtsam.symbol("q", 0), gtsam.symbol("a", 0), gtsam.symbol("b", 0)
     values.insert(Q, np.array([0.3]))
     values.insert(A, T_A)
@@ -164,26 +162,26 @@ def test_screw_factor_chains_the_model_jacobian():
 
 
 @pytest.mark.parametrize("model", [factors.RevoluteModel(), factors.PrismaticModel()], ids=lambda m: m.joint_type)
-def test_screw_model_project_matches_its_variables(model):
+def test_screw_model_project_matches_its_variables(rng, model):
     """project() in numpy and the variables insert() creates describe the same twist."""
     for _ in range(5):
-        xi = RNG.normal(size=6)
+        xi = rng.normal(size=6)
         values = gtsam.Values()
         assert model.insert(values, xi)
         np.testing.assert_allclose(model.twist(values)[0], model.project(xi), atol=1e-12)
 
 
 @pytest.mark.parametrize("model", [factors.RevoluteModel(), factors.PrismaticModel()], ids=lambda m: m.joint_type)
-def test_compressed_affordance_factor_has_the_full_factors_error_and_normal_equations(model):
+def test_compressed_affordance_factor_has_the_full_factors_error_and_normal_equations(rng, model):
     """The (m + 1)-row factor handed to GTSAM carries exactly |r|^2, J^T J and J^T r of the 3N-row residual."""
-    T_world_B = random_pose().matrix()
+    T_world_B = random_pose(rng).matrix()
     n = 50
     data = factors.AffordanceData.from_world(
-        T_world_B, RNG.normal(size=(n, 3)), 0.05 * RNG.normal(size=(n, 3)), RNG.uniform(0.01, 0.1, (n, 3))
+        T_world_B, rng.normal(size=(n, 3)), 0.05 * rng.normal(size=(n, 3)), rng.uniform(0.01, 0.1, (n, 3))
     )
     key_scale = gtsam.symbol("c", 0)
     values = gtsam.Values()
-    model.insert(values, RNG.normal(size=6))
+    model.insert(values, rng.normal(size=6))
     values.insert(key_scale, np.array([0.2]))
     fac = factors.affordance_factor(model, key_scale, data)
     xi, J_model = model.twist(values)

@@ -6,10 +6,10 @@ import warnings
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
-mujoco = pytest.importorskip("mujoco")
 import sim.mjcf  # noqa: E402
 from sim.mjcf import MIN_MASS, MjcfError, mjcf_to_urdf  # noqa: E402
 
@@ -236,11 +236,12 @@ def _sapien_scene():
         found = sorted(glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"))
         if found:
             os.environ["VK_ICD_FILENAMES"] = found[0]
-    sapien = pytest.importorskip("sapien")
+    import sapien
+
     try:
         return sapien.Scene()
     except RuntimeError as err:
-        pytest.skip(f"SAPIEN has no Vulkan device: {err}")
+        pytest.fail(f"SAPIEN has no Vulkan device ({err}): bash scripts/setup.sh installs Mesa's lavapipe")
 
 
 @pytest.fixture(scope="module")

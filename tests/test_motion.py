@@ -22,7 +22,6 @@ TOOL = np.eye(4)
 TOOL[2, 3] = 0.126  # [m] flange + a simple two-finger gripper
 Q_READY = np.array([0, 0.6, 0, -1.4, 0, 1.1, 0.0])
 HANDLE = np.array([0.85, 0.0, 0.5])  # [m] in the robot base frame
-RNG = np.random.default_rng(0)
 
 
 @pytest.fixture(scope="module")
@@ -30,14 +29,15 @@ def kin():
     return ArmKinematics(tool_offset=TOOL)
 
 
-def test_forward_kinematics_matches_pybullet():
-    pb = pytest.importorskip("pybullet")
+def test_forward_kinematics_matches_pybullet(rng):
+    import pybullet as pb
+
     kin = ArmKinematics()  # link 7 frame, as pybullet reports it
     client = pb.connect(pb.DIRECT)
     try:
         robot = pb.loadURDF(str(default_iiwa_urdf()), useFixedBase=True, physicsClientId=client)
         for _ in range(10):
-            q = RNG.uniform(kin.lower, kin.upper)
+            q = rng.uniform(kin.lower, kin.upper)
             for i in range(7):
                 pb.resetJointState(robot, i, q[i], physicsClientId=client)
             state = pb.getLinkState(robot, 6, computeForwardKinematics=True, physicsClientId=client)
@@ -49,9 +49,9 @@ def test_forward_kinematics_matches_pybullet():
         pb.disconnect(client)
 
 
-def test_jacobian_matches_finite_differences(kin):
+def test_jacobian_matches_finite_differences(rng, kin):
     for _ in range(5):
-        q = RNG.uniform(kin.lower, kin.upper)
+        q = rng.uniform(kin.lower, kin.upper)
         J = kin.jacobian(q)
         T0 = kin.T_world_ee(q)
         eps = 1e-6

@@ -17,11 +17,12 @@ LAVAPIPE = sorted(glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"))  # Mesa's 
 def sapien_ok():
     if "VK_ICD_FILENAMES" not in os.environ and LAVAPIPE:
         os.environ["VK_ICD_FILENAMES"] = LAVAPIPE[0]
-    sapien = pytest.importorskip("sapien")
+    import sapien
+
     try:
         sapien.Scene()
     except RuntimeError as err:
-        pytest.skip(f"no Vulkan device for SAPIEN: {err}")
+        pytest.fail(f"no Vulkan device for SAPIEN ({err}): bash scripts/setup.sh installs Mesa's lavapipe")
 
 
 def _matrix(pose) -> np.ndarray:

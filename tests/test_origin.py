@@ -82,8 +82,7 @@ def test_the_guard_leaves_other_servers_alone(guarded):
 @pytest.mark.slow
 def test_a_foreign_page_in_chromium_cannot_open_the_websocket(guarded, tmp_path):
     if not Path(CHROMIUM).exists() or shutil.which("chromium") is None:
-        pytest.skip("Debian's chromium is not installed (bash scripts/setup.sh installs it)")
-    pytest.importorskip("playwright")
+        pytest.fail("Debian's chromium is missing: bash scripts/setup.sh installs it (or deselect: -m 'not browser')")
     from playwright.sync_api import sync_playwright
 
     from app.browser import foreign_page_result, launch_chromium

@@ -7,32 +7,30 @@ from scipy.spatial.transform import Rotation
 
 from pipeline import screw
 
-RNG = np.random.default_rng(1)
 
-
-def random_twists(n: int) -> np.ndarray:
-    xi = RNG.normal(size=(n, 6))
-    xi[:, 3:] *= RNG.uniform(0, 3.0, (n, 1)) / np.linalg.norm(xi[:, 3:], axis=1, keepdims=True)  # |omega| < 3
+def random_twists(rng: np.random.Generator, n: int) -> np.ndarray:
+    xi = rng.normal(size=(n, 6))
+    xi[:, 3:] *= rng.uniform(0, 3.0, (n, 1)) / np.linalg.norm(xi[:, 3:], axis=1, keepdims=True)  # |omega| < 3
     return xi
 
 
-def test_hat_vee_roundtrip_and_cross_product():
-    xi = RNG.normal(size=6)
+def test_hat_vee_roundtrip_and_cross_product(rng):
+    xi = rng.normal(size=6)
     assert np.allclose(screw.vee(screw.hat(xi)), xi)
-    w, p = RNG.normal(size=3), RNG.normal(size=3)
+    w, p = rng.normal(size=3), rng.normal(size=3)
     assert np.allclose(screw.hat3(w) @ p, np.cross(w, p))
 
 
-def test_exp_matches_the_matrix_exponential():
-    for xi in random_twists(50):
-        theta = RNG.uniform(-2, 2)
+def test_exp_matches_the_matrix_exponential(rng):
+    for xi in random_twists(rng, 50):
+        theta = rng.uniform(-2, 2)
         np.testing.assert_allclose(screw.exp(xi, theta), expm(screw.hat(xi) * theta), atol=1e-10)
 
 
-def test_exp_matches_the_papers_closed_form_for_unit_omega():
-    w = RNG.normal(size=3)
+def test_exp_matches_the_papers_closed_form_for_unit_omega(rng):
+    w = rng.normal(size=3)
     w /= np.linalg.norm(w)
-    v, theta = RNG.normal(size=3), 0.8
+    v, theta = rng.normal(size=3), 0.8
     R = Rotation.from_rotvec(w * theta).as_matrix()  # independent rotation implementation
     t = (np.eye(3) - R) @ np.cross(w, v) + np.outer(w, w) @ v * theta
     T = screw.exp(np.concatenate([v, w]), theta)
@@ -40,8 +38,8 @@ def test_exp_matches_the_papers_closed_form_for_unit_omega():
     np.testing.assert_allclose(T[:3, 3], t, atol=1e-12)
 
 
-def test_log_inverts_exp_including_tiny_and_near_pi_rotations():
-    xis = random_twists(50)
+def test_log_inverts_exp_including_tiny_and_near_pi_rotations(rng):
+    xis = random_twists(rng, 50)
     xis[0, 3:] = 0.0  # pure translation
     xis[1, 3:] = [1e-9, 0, 0]
     xis[2, 3:] = [0, 0, np.pi - 1e-7]

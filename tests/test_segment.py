@@ -111,7 +111,6 @@ def test_malformed_images_are_value_errors():
 
 
 # ------------------------------------------------------------------------------------------------ simulated camera
-sapien = pytest.importorskip("sapien")
 from sim import objects  # noqa: E402
 from sim.segmentation import GroundTruthSegmenter, click_pixel, part_mask, robot_mask  # noqa: E402
 from sim.trial import emulated_click  # noqa: E402
@@ -120,10 +119,7 @@ from sim.world import World, WorldConfig  # noqa: E402
 
 @pytest.fixture(scope="module")
 def cabinet_view():
-    try:
-        world = World(objects.ambiguous_cabinet())
-    except RuntimeError as err:
-        pytest.skip(str(err))
+    world = World(objects.ambiguous_cabinet())
     return world, world.read_camera()
 
 
@@ -158,10 +154,7 @@ def test_a_cabinet_turned_about_the_vertical_is_segmented_door_by_door(degrees):
     handle's faces are a pixel or two wide. Clicks along each handle still select that door, IoU >= 0.85 against
     the simulator's mask (the cabinet as it stands: 0.96)."""
     T_world_object = _turned_about_the_vertical(WorldConfig().T_world_object, degrees)
-    try:
-        world = World(objects.ambiguous_cabinet(), WorldConfig(T_world_object=T_world_object))
-    except RuntimeError as err:
-        pytest.skip(str(err))
+    world = World(objects.ambiguous_cabinet(), WorldConfig(T_world_object=T_world_object))
     frame = world.read_camera()
     exclude = robot_mask(world, frame)
     rng = np.random.default_rng(0)

@@ -6,8 +6,6 @@ import pytest
 from pipeline import screw
 from pipeline.control.motion import DifferentialIK, grasp_frame
 from pipeline.robot_interface import backproject
-
-sapien = pytest.importorskip("sapien")
 from sim.articulated import distance_to_triangles  # noqa: E402
 from sim.oracle import open_with_true_twist  # noqa: E402
 from sim.world import World  # noqa: E402
@@ -15,10 +13,7 @@ from sim.world import World  # noqa: E402
 
 @pytest.fixture(scope="module")
 def world():
-    try:
-        return World()
-    except RuntimeError as err:
-        pytest.skip(str(err))
+    return World()
 
 
 @pytest.mark.slow

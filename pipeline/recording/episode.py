@@ -16,7 +16,8 @@ is the wall-clock time [s since the epoch], ``"t"`` the robot time [s] since the
     rollback     the estimator was rebuilt from its inputs, keeping the first ``keep_kinematic`` measurements
                  (the controller found the grasp had slipped: the measurements after the slip are not the part's)
     sample       the robot, every few control periods: measured joints q (7,) [rad], commanded q_cmd (7,), the
-                 wrist wrench (6,), the hand position (3,) [m]
+                 wrist wrench (6,) in the world frame, the hand position p (3,) [m] and its rotation R_world_ee
+                 (3, 3) (episodes before 2026-12-18 lack R_world_ee)
     gripper      closed (held: bool) or opened
     state        the controller's state changed
     slip         the controller detected a slip (why, and where it re-grasps)
@@ -315,7 +316,7 @@ class RecordingRobot(RobotDecorator):
         super().__init__(robot)
         self._sink, self.sample_every = sink, sample_every
         self._steps = 0
-        self._q = self._q_cmd = self._wrench = self._p = None
+        self._q = self._q_cmd = self._wrench = self._p = self._R = None
 
     def command_joints(self, q_target: np.ndarray, qd_target: np.ndarray | None = None) -> None:
         self.robot.command_joints(q_target, qd_target)
@@ -325,7 +326,8 @@ class RecordingRobot(RobotDecorator):
         self.robot.step()
         self._steps += 1
         if self._steps % self.sample_every == 0:
-            self._sink("sample", t=self._time(), q=self._q, q_cmd=self._q_cmd, wrench=self._wrench, p=self._p)
+            self._sink("sample", t=self._time(), q=self._q, q_cmd=self._q_cmd, wrench=self._wrench, p=self._p,
+                       R_world_ee=self._R)  # fmt: skip
 
     def read_joints(self) -> np.ndarray:
         self._q = self.robot.read_joints()
@@ -333,7 +335,7 @@ class RecordingRobot(RobotDecorator):
 
     def read_T_world_ee(self) -> np.ndarray:
         T = self.robot.read_T_world_ee()
-        self._p = T[:3, 3].copy()
+        self._p, self._R = T[:3, 3].copy(), T[:3, :3].copy()
         return T
 
     def read_wrench(self) -> np.ndarray:
