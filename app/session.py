@@ -116,7 +116,8 @@ class SessionConfig:
     depth_period: float = 1.0
     """[s] a stream frame carries depth (for the point cloud) this often; the others are colour only (cheaper)."""
     real_time: bool = True
-    """Pace the simulation to the wall clock (False: as fast as it goes -- tests, benchmarks)."""
+    """Pace the simulation to the wall clock (False: trials as fast as they go -- tests, benchmarks; an idle
+    session, holding the arm, still streams at about real time rather than spin a core)."""
     park_time: float = 1.5
     """[s] the arm returns to its parked posture (out of the camera's view of the object) over this long."""
     encoder_noise: float = 2e-4
@@ -447,6 +448,8 @@ class Session:
             except Exception:  # noqa: BLE001 -- keep serving; a broken world is replaced by the next Reset
                 log.exception("the idle simulation step failed")
                 time.sleep(1.0)
+            if not self.config.real_time:  # unpaced: nothing waits on an idle world, so give the CPU back
+                time.sleep(1.0 / self.config.stream_fps)
 
     def _execute(self, command: _Command) -> None:
         self._unpend(command)  # it starts: the next one of its kind may queue

@@ -150,8 +150,10 @@ def _wait_state(session, state: str, seconds: float = 60.0) -> None:
     assert session.state == state
 
 
-def _held(world, seconds: float = 0.5) -> float:
-    """[rad] how far the arm moved over ``seconds`` of the session stepping it."""
+def _held(world, seconds: float = 0.5, settle: float = 0.5) -> float:
+    """[rad] how far the arm moved over ``seconds`` of the session stepping it, after ``settle`` seconds to come to
+    rest (an idle unpaced session steps at about real time: a stopped arm is still braking right after the Stop)."""
+    time.sleep(settle)
     q_before = world.robot.get_qpos().copy()
     time.sleep(seconds)
     return float(np.abs(world.robot.get_qpos() - q_before).max())
