@@ -50,8 +50,8 @@ from pipeline.robot_interface import RobotDecorator, RobotInterface
 log = logging.getLogger("ajar.episode")
 EPISODE_SUFFIX = ".episode.jsonl"
 FORMAT = "ajar-episode/1"
-
-"""``sink(event: str, **fields)``: where recorded events go (an :meth:`EpisodeWriter.write`)."""
+# A Sink (pipeline.estimation.journal) is ``sink(event: str, **fields)``: where recorded events go, e.g. an
+# EpisodeWriter.write.
 
 
 def _jsonable(value):
