@@ -18,7 +18,7 @@ from pipeline import screw
 from pipeline.recording.episode import EpisodeWriter, read_episode
 from pipeline.recording.mcap_export import IIWA_JOINT_NAMES, export_mcap
 
-RNG = np.random.default_rng(7)
+_DRAW = np.random.default_rng(7)  # draws the constants below once, at import: no test draws from it
 T_WORLD_BASE = np.eye(4)
 T_WORLD_BASE[:3, :3] = Rotation.from_euler("zyx", [0.4, -0.2, 0.1]).as_matrix()
 T_WORLD_BASE[:3, 3] = [0.7, 0.15, 0.25]
@@ -27,11 +27,11 @@ AXIS_POINT_B[:] = np.cross(AXIS_B, [0.3, 0.0, 0.0])  # a point on the axis, perp
 SLIDE_B = np.array([1.0, 0.0, 0.0])  # prismatic, preview stream
 COVARIANCE = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]) * 1e-3  # (v, omega) order
 COVARIANCE[0, 5] = COVARIANCE[5, 0] = 7e-4
-Q = [RNG.uniform(-1, 1, 7) for _ in range(3)]
+Q = [_DRAW.uniform(-1, 1, 7) for _ in range(3)]
 WRENCH = np.array([1.5, -2.5, 3.5, 0.1, -0.2, 0.3])
 R_WORLD_HAND = Rotation.from_euler("xyz", [0.3, -0.5, 1.2]).as_matrix()  # the second sample's hand rotation
 P_HAND = np.array([0.6, 0.1, 0.3])
-POINTS, FLOW, STD = RNG.uniform(0, 1, (5, 3)), RNG.normal(0, 0.01, (5, 3)), np.full((5, 3), 0.002)
+POINTS, FLOW, STD = _DRAW.uniform(0, 1, (5, 3)), _DRAW.normal(0, 0.01, (5, 3)), np.full((5, 3), 0.002)
 STD[2, 1] = np.nan  # recorded as null
 
 

@@ -453,6 +453,7 @@ class ArticulationEstimator:
         self._T_world_ee: list[np.ndarray] = []
         self._log_B_A = np.zeros((0, 6))  # (K, 6) Log(T_B^-1 T_A,k), GTSAM order
         self._T_base_ee = np.zeros((0, 4, 4))  # T_B^-1 T_A,k, first K rows in use
+        self._travel = 0.0  # [m] the hand's largest distance from the grasp frame B so far (the band's slack term)
         self._needs_batch = True  # vision or force arrived: re-solve both hypotheses from several guesses
         self._check_basin = False  # K reached a power of two: re-solve a hypothesis the kinematics' guess beats
         self._estimate: ArticulationEstimate | None = None
@@ -545,6 +546,7 @@ class ArticulationEstimator:
         if k == len(self._T_base_ee):  # grow the (K, 4, 4) buffer of T_B^-1 T_A,k geometrically
             self._T_base_ee = np.concatenate([self._T_base_ee, np.zeros((max(k, 8), 4, 4))])
         self._T_base_ee[k] = T_base_ee
+        self._travel = max(self._travel, float(np.linalg.norm(T_base_ee[:3, 3])))
         if k + 1 >= 2 and (k + 1) & k == 0:  # K reached a power of two: check the basin at the next solve
             self._check_basin = True
 
@@ -858,17 +860,10 @@ class ArticulationEstimator:
             cov_screw = band.deflated_marginal(cov_screw, info, alphas, 1.0 / c.flow_log_scale_sigma**2)
         dims = [2 if chr(gtsam.Symbol(k).chr()) in "wv" else 3 for k in hyp.model.keys]
         direction_floor = math.hypot(
-            c.band_direction_floor, band.slack_angle(self._travel(), c.band_grasp_slack, c.band_slack_cap)
+            c.band_direction_floor, band.slack_angle(self._travel, c.band_grasp_slack, c.band_slack_cap)
         )
         cov_screw = cov_screw + band.floor_covariance(dims, direction_floor, c.band_point_floor)
         return _paper_order(J @ cov_screw @ J.T)
-
-    def _travel(self) -> float:
-        """[m] the hand's largest distance from the grasp frame B over the kinematic measurements (0 before any)."""
-        if self.num_kinematic == 0:
-            return 0.0
-        t = self._T_base_ee[: self.num_kinematic, :3, 3]
-        return float(np.sqrt(np.max(np.sum(t**2, axis=1))))
 
     def _mirror_kinematic_cost(self, mirror: np.ndarray, revolute: _Hypothesis) -> float:
         """The kinematic cost of the mirrored hinge ``mirror`` (GTSAM order), summed incrementally as the profile
