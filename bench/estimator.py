@@ -1,8 +1,8 @@
 """Estimator benchmark: solve latency beside the paper's table, online update latency, hand-guiding replica.
 
 Run from the repo root:  .venv/bin/python -m bench.estimator [--quick]
-Progress goes to stderr; stdout ends with one JSON line of headline figures. A plot and a Markdown table are
-written to bench/results/.
+Progress goes to stderr; stdout ends with one JSON line of headline figures. A plot, a Markdown table and the
+headline figures as JSON are written to bench/results/ (estimator_hand_guiding.png, estimator.md, estimator.json).
 
 Hand-guiding replica (paper section "Hand Guiding Experiments"): synthetic revolute joints (grasp 0.2-0.6 m from
 a hinge of any orientation) and prismatic joints of any direction, a kinematic measurement every 0.1 deg or 1 mm
@@ -28,7 +28,7 @@ from tqdm import tqdm
 from bench import results_name, synthetic
 from pipeline import screw
 from pipeline.estimation import factors
-from pipeline.estimation.estimator import ArticulationEstimator
+from pipeline.estimation.estimator import ArticulationEstimator, EstimatorConfig
 
 RESULTS = Path(__file__).parent / "results"
 PAPER_SOLVE_S = {200: (0.03, 0.35), 500: (0.11, 0.82), 1000: (0.22, 1.55)}  # average, worst (paper's table)
@@ -146,6 +146,38 @@ def bench_update(k_max: int, n_joints: int, rng) -> dict:
     return bins
 
 
+def bench_batch(k: int, repeats: int, rng) -> dict:
+    """solve() after K kinematic measurements added at once (no vision, no force: one batch solve of both
+    hypotheses), per joint type over ``repeats`` random joints: the numpy batch (the default), GTSAM's optimizer on
+    the whole graph (``numpy_batch=False``, the reference) and, for the same measurements, the incremental build
+    (a solve after each measurement, iSAM2) -- its total against the one batch solve."""
+    out = {}
+    for joint_type in ("revolute", "prismatic"):
+        times = {"numpy": [], "gtsam": [], "incremental": []}
+        for _ in tqdm(range(repeats), desc=f"batch K={k} {joint_type}", file=sys.stderr, leave=False):
+            joint = synthetic.random_revolute(rng) if joint_type == "revolute" else synthetic.random_prismatic(rng)
+            step = np.deg2rad(0.1) if joint_type == "revolute" else 1e-3
+            measurements = joint.measurements(step * np.arange(k), rng)
+            for name, numpy_batch in (("numpy", True), ("gtsam", False)):
+                est = ArticulationEstimator(joint.T_world_base, config=EstimatorConfig(numpy_batch=numpy_batch))
+                for T in measurements:
+                    est.add_kinematic(T)
+                t0 = time.perf_counter()
+                est.solve()
+                times[name].append(time.perf_counter() - t0)
+            est = ArticulationEstimator(joint.T_world_base)
+            total = 0.0
+            for T in measurements:
+                t0 = time.perf_counter()
+                est.add_kinematic(T)
+                est.solve()
+                total += time.perf_counter() - t0
+            times["incremental"].append(total)
+        medians = {name: float(np.median(v) * 1e3) for name, v in times.items()}
+        out[joint_type] = {**medians, "incremental_over_batch": medians["incremental"] / medians["numpy"]}
+    return out
+
+
 def similarity(joint: synthetic.SyntheticJoint, estimate) -> float:
     span = REVOLUTE_RANGE if joint.joint_type == "revolute" else PRISMATIC_RANGE
     contacts = joint.contact_points_B(np.linspace(0, span, 91))
@@ -247,6 +279,9 @@ def main(args: Args) -> None:
     log(f"LM on the vision graph, N=1000, stacked vs per-point factors [ms]: {baseline}")
     update = bench_update(k_max, update_joints, rng)
     log(f"online update: {update}")
+    # its own draws, so that the hand-guiding trials after it are those of earlier runs
+    batch = bench_batch(100, 5 if args.quick else 20, np.random.default_rng(args.seed + 1))
+    log(f"batch solve at K=100 [ms, medians]: {batch}")
     hg = bench_hand_guiding(trials, rng)
     rev_mean = {c: float(np.mean(v)) for c, v in hg["revolute"].items()}
     pri_mean = {c: float(np.mean(v)) for c, v in hg["prismatic"].items()}
@@ -268,6 +303,14 @@ def main(args: Args) -> None:
         "lm_ms_per_point_n1000": baseline["per_point"],
         "update_ms_median_k200": last_bin["median"],
         "update_ms_max_k200": last_bin["max"],
+        "batch_ms_median_k100_revolute": batch["revolute"]["numpy"],
+        "batch_ms_median_k100_prismatic": batch["prismatic"]["numpy"],
+        "batch_ms_median_k100_revolute_gtsam": batch["revolute"]["gtsam"],
+        "batch_ms_median_k100_prismatic_gtsam": batch["prismatic"]["gtsam"],
+        "incremental_build_ms_median_k100_revolute": batch["revolute"]["incremental"],
+        "incremental_build_ms_median_k100_prismatic": batch["prismatic"]["incremental"],
+        "incremental_over_batch_k100_revolute": batch["revolute"]["incremental_over_batch"],
+        "incremental_over_batch_k100_prismatic": batch["prismatic"]["incremental_over_batch"],
         "tangent_sim_0p5deg": rev_mean[0.5],
         "tangent_sim_1deg": rev_mean[1.0],
         "tangent_sim_3meas_revolute": float(np.mean(hg["three_rev"])),
@@ -277,11 +320,13 @@ def main(args: Args) -> None:
         "trials": trials,
         "quick": args.quick,
     }
-    write_table(solve, update, rev_mean, pri_mean, hg, summary, RESULTS / f"{results_name('estimator', args.quick)}.md")
+    name = results_name("estimator", args.quick)
+    write_table(solve, update, batch, rev_mean, pri_mean, hg, summary, RESULTS / f"{name}.md")
+    (RESULTS / f"{name}.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary))
 
 
-def write_table(solve, update, rev_mean, pri_mean, hg, summary, path: Path) -> None:
+def write_table(solve, update, batch, rev_mean, pri_mean, hg, summary, path: Path) -> None:
     lines = [
         "# Estimator benchmark",
         "",
@@ -310,6 +355,22 @@ def write_table(solve, update, rev_mean, pri_mean, hg, summary, path: Path) -> N
     ]
     lines += [f"| {k} | {v['median']:.2f} | {v['max']:.2f} |" for k, v in update.items()]
     lines += [
+        "",
+        "## Batch solve: K = 100 kinematic measurements added at once, one solve() (no vision, no force)",
+        "",
+        "| joint | numpy batch ms | GTSAM batch ms | incremental build ms (100 solves) | incremental / batch |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {name} | {b['numpy']:.2f} | {b['gtsam']:.1f} | {b['incremental']:.1f} | {b['incremental_over_batch']:.1f} |"
+        for name, b in batch.items()
+    ]
+    lines += [
+        "",
+        "Medians over random joints (measurements every 0.1 deg or 1 mm with 0.3 mm / 0.1 deg noise). The numpy batch "
+        "(pipeline.estimation.batch, the default) and GTSAM's optimizer on the whole graph "
+        "(`EstimatorConfig(numpy_batch=False)`) give the same estimates to 1e-6 (tests/test_batch.py); the incremental "
+        "build adds the same measurements one by one with a solve after each (iSAM2).",
         "",
         f"## Hand-guiding replica ({summary['trials']} revolute + {summary['trials']} prismatic trials)",
         "",

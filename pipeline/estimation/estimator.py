@@ -22,12 +22,15 @@ linear fits to the flow, a rank-1 fit to the kinematics, each also moved onto th
 vision or force arrives, when iSAM2 reports an ill-conditioned system, and when the number of kinematic
 measurements reaches a power of two and the kinematic fit beats the current solution -- so a wrong vision prior
 cannot trap the incremental solver in the wrong basin. A clearly losing hypothesis pauses its incremental
-updates and catches up every few solves (see ArticulationEstimator._is_paused).
+updates and catches up every few solves (see ArticulationEstimator._is_paused). From a dozen measurements on, a
+batch solve runs the same Levenberg-Marquardt in numpy with each measurement's variables eliminated
+(pipeline.estimation.batch; GTSAM's optimizer stays the reference, EstimatorConfig.numpy_batch).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gtsam
@@ -35,9 +38,10 @@ import numpy as np
 from gtsam.symbol_shorthand import A, B, C, Q
 
 from pipeline import screw
-from pipeline.estimation import band, factors
+from pipeline.estimation import band, batch, factors
 
 _FLOW_SCALE = C(0)  # log of the common scale of the predicted flow magnitudes, Vector1
+_LAMBDA_UPPER_BOUND = 1e10  # Levenberg-Marquardt's damping may grow this far before a start gives up
 
 
 @dataclass(frozen=True)
@@ -89,6 +93,14 @@ class EstimatorConfig:
     """A paused hypothesis still runs its incremental update at every this many solves."""
     max_iterations: int = 30
     """Levenberg-Marquardt iterations per batch solve and start (from the starts given, 1-5 are typical)."""
+    numpy_batch: bool = True
+    """Batch solves with at least ``numpy_batch_min_measurements`` kinematic measurements run GTSAM's
+    Levenberg-Marquardt in numpy with the K kinematic blocks eliminated (pipeline.estimation.batch; measured 8-13x
+    faster at K = 100, the same solution to 1e-6); False: GTSAM's optimizer on the whole graph always, the
+    reference the tests compare it to."""
+    numpy_batch_min_measurements: int = 12
+    """Below this many kinematic measurements GTSAM's optimizer is faster (its cost grows with K, the numpy
+    solver's fixed overhead does not: measured equal near K = 10, 2.8x apart at K = 16 in the numpy's favour)."""
     band_effective_points: float = 5.0
     """[1] independent points one flow prediction counts as in the calibrated band (pipeline.estimation.band): its
     N points' information there is scaled by this / N. The estimate itself counts every point."""
@@ -205,13 +217,20 @@ class _Hypothesis:
         self.joint_type = model.joint_type
         self.config = config
         self.graph = gtsam.NonlinearFactorGraph()
-        for fac in model.prior_factors(config.gauge_prior_sigma):
-            self.graph.add(fac)
+        self.screw_graph = gtsam.NonlinearFactorGraph()  # the factors on the screw variables and C(0) only
+        self.num_block_factors = 0  # the others: the kinematic blocks' factors, 3 per measurement
+        self._screw_keys = set(model.keys) | {_FLOW_SCALE}
+        self._flow_scale_in_graph = False
         self.pending_graph = gtsam.NonlinearFactorGraph()
         self.pending_values = gtsam.Values()
+        self.add(model.prior_factors(config.gauge_prior_sigma))
+        self.pending_graph = gtsam.NonlinearFactorGraph()
         self.isam: gtsam.ISAM2 | None = None  # built lazily from the batch solution
-        self._solution = gtsam.Values()  # all variables; after iSAM2 updates only read on demand (solution())
+        # all variables; after iSAM2 updates only read on demand (solution()); None after a numpy batch, whose
+        # solution (self._batch) is turned into Values only when asked for
+        self._solution: gtsam.Values | None = gtsam.Values()
         self._solution_stale = False
+        self._batch: tuple[batch.BatchProblem, batch.BatchState] | None = None  # the numpy batch's solution
         self.screw_values = gtsam.Values()  # the screw variables and the flow scale at the current solution
         self.xi: np.ndarray | None = None  # (6,) GTSAM order
         self.kinematic_cost_cache: tuple[np.ndarray, int, float] | None = None  # (xi, K, cost), see _profile_cost
@@ -228,11 +247,22 @@ class _Hypothesis:
         for fac in factor_list:
             self.graph.add(fac)
             self.pending_graph.add(fac)
+            keys = set(fac.keys())
+            if keys <= self._screw_keys:
+                self.screw_graph.add(fac)
+                self._flow_scale_in_graph |= _FLOW_SCALE in keys
+            else:
+                self.num_block_factors += 1
         if new_values is not None:
             self.pending_values.insert(new_values)
 
     def batch_solve(
-        self, candidates: list[tuple[np.ndarray, float]], base_values: gtsam.Values, thetas_for, rival_error=None
+        self,
+        candidates: list[tuple[np.ndarray, float]],
+        base_values: Callable[[], gtsam.Values],
+        thetas_for: Callable[[np.ndarray], np.ndarray],
+        rival_error: float | None = None,
+        kinematics: batch.KinematicData | None = None,
     ) -> float:
         """LM from each candidate (xi in GTSAM order, log flow scale) on the whole graph; keep the lowest error
         and return it (GTSAM error, chi^2 / 2).
@@ -241,9 +271,56 @@ class _Hypothesis:
         is stopped, since it can no longer win by the margin model selection asks (a hinge fitted to a slide
         otherwise crawls toward an infinitely far axis for dozens of iterations). iSAM2 is (re)built from the
         solution at the next incremental update, so a batch no kinematic measurement follows costs no iSAM2 work.
+
+        ``base_values()`` gives the A(k), B(k) (and C(0)) starting values for GTSAM's optimizer. With
+        ``kinematics`` (the K measurements behind the graph's kinematic blocks) and ``config.numpy_batch``, the
+        same Levenberg-Marquardt runs in numpy with the blocks eliminated (pipeline.estimation.batch), when the
+        graph holds nothing else than those blocks and factors on the screw variables.
         """
+        if self._numpy_batch_applies(kinematics):
+            best_error, best = self._numpy_batch(candidates, thetas_for, rival_error, kinematics)
+            self._solution, self._batch = None, best
+            screw = best[1].screw
+        else:
+            best_error, best = self._gtsam_batch(candidates, base_values(), thetas_for, rival_error)
+            self._solution, self._batch = best, None
+            screw = best
+        self.isam = None
+        self.pending_graph = gtsam.NonlinearFactorGraph()
+        self.pending_values = gtsam.Values()
+        self._solution_stale = False
+        self._set_screw(lambda key: _value_of(screw, key))
+        return best_error
+
+    def _numpy_batch_applies(self, kinematics: batch.KinematicData | None) -> bool:
+        """True if the graph is exactly the screw factors and the kinematic blocks of ``kinematics``."""
+        return (
+            self.config.numpy_batch
+            and kinematics is not None
+            and kinematics.size >= self.config.numpy_batch_min_measurements
+            and self.num_block_factors == 3 * kinematics.size
+            and self.screw_graph.size() + self.num_block_factors == self.graph.size()
+        )
+
+    def _run_lm(self, optimizer, rival_error: float | None) -> float:
+        """Iterate a Levenberg-Marquardt optimizer (GTSAM's or batch.LevenbergMarquardt) until a step gains
+        less than 1 unit of chi^2 or 0.1 %, it has lost to ``rival_error`` (see batch_solve) or it ran
+        ``max_iterations``; returns its final error."""
+        error = optimizer.error()
+        for iteration in range(self.config.max_iterations):
+            try:
+                optimizer.iterate()
+            except ValueError:  # GTSAM: "Unit3::localCoordinates derivative at antipode" -- a step that
+                break  # flips an axis onto its opposite; this start ends where it was (its last values)
+            gain, error = error - optimizer.error(), optimizer.error()
+            if gain < max(0.5, 1e-3 * error) or (rival_error is not None and iteration >= 2 and error > rival_error):
+                break
+        return error
+
+    def _gtsam_batch(self, candidates, base_values: gtsam.Values, thetas_for, rival_error):
+        """batch_solve with GTSAM's optimizer on the whole graph: (best error, its Values)."""
         params = gtsam.LevenbergMarquardtParams()
-        params.setlambdaUpperBound(1e10)
+        params.setlambdaUpperBound(_LAMBDA_UPPER_BOUND)
         params.setDiagonalDamping(True)
         best_error, best = math.inf, None
         for xi0, log_scale in candidates:
@@ -254,26 +331,29 @@ class _Hypothesis:
             for k, th in enumerate(thetas_for(xi0)):
                 values.insert(Q(k), np.array([th]))
             optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
-            error = optimizer.error()
-            for iteration in range(self.config.max_iterations):
-                try:
-                    optimizer.iterate()
-                except ValueError:  # GTSAM: "Unit3::localCoordinates derivative at antipode" -- a step that
-                    break  # flips an axis onto its opposite; this start ends where it was (its last values)
-                gain, error = error - optimizer.error(), optimizer.error()
-                # converged: a step gains less than 1 unit of chi^2 or 0.1 %
-                if gain < max(0.5, 1e-3 * error) or (
-                    rival_error is not None and iteration >= 2 and error > rival_error
-                ):
-                    break
+            error = self._run_lm(optimizer, rival_error)
             if error < best_error:
                 best_error, best = error, optimizer.values()
-        self.isam = None
-        self.pending_graph = gtsam.NonlinearFactorGraph()
-        self.pending_values = gtsam.Values()
-        self._solution, self._solution_stale = best, False
-        self._set_screw(lambda key: _value_of(best, key))
-        return best_error
+        return best_error, best
+
+    def _numpy_batch(self, candidates, thetas_for, rival_error, kinematics: batch.KinematicData):
+        """batch_solve with batch.LevenbergMarquardt: (best error, (its problem, its state))."""
+        keys = list(self.model.keys) + ([_FLOW_SCALE] if self._flow_scale_in_graph else [])
+        problem = batch.BatchProblem(self.model, gtsam.NonlinearFactorGraph(self.screw_graph), keys, kinematics)
+        params = batch.LMParams(lambda_upper_bound=_LAMBDA_UPPER_BOUND)
+        T_world_B = np.broadcast_to(kinematics.T_world_B, kinematics.T_world_A.shape)
+        best_error, best = math.inf, None
+        for xi0, log_scale in candidates:
+            screw = gtsam.Values()
+            self.model.insert(screw, xi0)
+            if self._flow_scale_in_graph:
+                screw.insert(_FLOW_SCALE, np.array([log_scale]))
+            start = batch.BatchState(screw, np.asarray(thetas_for(xi0), float), kinematics.T_world_A, T_world_B)
+            optimizer = batch.LevenbergMarquardt(problem, start, params)
+            error = self._run_lm(optimizer, rival_error)
+            if error < best_error:
+                best_error, best = error, (problem, optimizer.values())
+        return best_error, best
 
     def incremental_update(self) -> None:
         """Push pending factors to iSAM2; one more Gauss-Newton step if the screw still moved."""
@@ -282,13 +362,14 @@ class _Hypothesis:
             isam_params.setRelinearizeThreshold(_relinearize_thresholds(self.config))
             isam_params.relinearizeSkip = self.config.relinearize_skip
             self.isam = gtsam.ISAM2(isam_params)
-            values = gtsam.Values(self._solution)
+            values = gtsam.Values(self.solution())
             values.insert(self.pending_values)
             self.isam.update(self.graph, values)
         else:
             self.isam.update(self.pending_graph, self.pending_values)
         self.pending_graph = gtsam.NonlinearFactorGraph()
         self.pending_values = gtsam.Values()
+        self._batch = None
         previous = self.xi
         self._read_screw_from_isam()
         if previous is not None and np.linalg.norm(self.xi - previous) > 1e-3:
@@ -311,7 +392,8 @@ class _Hypothesis:
 
     def _has_flow_scale(self) -> bool:
         return (
-            self._solution.exists(_FLOW_SCALE)
+            (self._solution is not None and self._solution.exists(_FLOW_SCALE))
+            or (self._batch is not None and self._batch[1].screw.exists(_FLOW_SCALE))
             or self.pending_values.exists(_FLOW_SCALE)
             or (self.isam is not None and self.isam.valueExists(_FLOW_SCALE))
         )
@@ -320,10 +402,18 @@ class _Hypothesis:
         """All variables at the current solution."""
         if self._solution_stale:
             self._solution, self._solution_stale = self.isam.calculateEstimate(), False
+        if self._solution is None:  # the numpy batch's solution, as Values at last
+            state = self._batch[1]
+            K = len(state.theta)
+            self._solution = state.to_values(
+                [A(k) for k in range(K)], [B(k) for k in range(K)], [Q(k) for k in range(K)]
+            )
         return self._solution
 
     def theta(self) -> np.ndarray:
         """(K,) configurations theta_k at the current solution."""
+        if not self._solution_stale and self._batch is not None:
+            return self._batch[1].theta.copy()
         return np.asarray(gtsam.utilities.extractVectors(self.solution(), "q")).reshape(-1)
 
     def flow_scale(self) -> float:
@@ -348,6 +438,10 @@ class _Hypothesis:
         """
         keys = gtsam.KeyVector(list(self.model.keys))
         J = np.hstack(self.model.twist(self.screw_values)[1])
+        if self.isam is None and self._batch is not None:
+            cov = self._batch[0].screw_marginal(self._batch[1])
+            if cov is not None:
+                return cov, J
         try:
             if self.isam is not None:
                 cov = self.isam.jointMarginalCovariance(keys).fullMatrix()
@@ -555,23 +649,23 @@ class ArticulationEstimator:
         """Optimise both joint-type hypotheses and return the selected estimate with its marginals."""
         if not self._affordances and not self._T_world_ee:
             raise RuntimeError("nothing to estimate from: call add_affordance or add_kinematic before solve")
-        batch = list(self._hypotheses) if self._needs_batch else []
-        if self._check_basin and not batch:
-            batch = [name for name, hyp in self._hypotheses.items() if self._kinematic_guess_is_better(hyp)]
+        to_batch = list(self._hypotheses) if self._needs_batch else []
+        if self._check_basin and not to_batch:
+            to_batch = [name for name, hyp in self._hypotheses.items() if self._kinematic_guess_is_better(hyp)]
         self._check_basin = False
         for name, hyp in self._hypotheses.items():
-            if name in batch or hyp.pending_graph.size() == 0 or self._is_paused(name):
+            if name in to_batch or hyp.pending_graph.size() == 0 or self._is_paused(name):
                 continue
             try:
                 hyp.incremental_update()
             except RuntimeError:  # iSAM2 found the system ill-conditioned: Levenberg-Marquardt is damped
-                batch.append(name)
-        if batch:
-            base, shared = self._base_values(), self._shared_guesses()
+                to_batch.append(name)
+        if to_batch:
+            base, shared, kinematics = self._base_values_once(), self._shared_guesses(), self._kinematic_data()
             rival = None
-            for name in sorted(batch, key=lambda n: n != "prismatic"):  # the simpler model first
+            for name in sorted(to_batch, key=lambda n: n != "prismatic"):  # the simpler model first
                 hyp = self._hypotheses[name]
-                error = hyp.batch_solve(self._candidates(hyp, shared), base, self._thetas_for, rival)
+                error = hyp.batch_solve(self._candidates(hyp, shared), base, self._thetas_for, rival, kinematics)
                 rival = error if name == "prismatic" else None
         self._needs_batch = False
         chosen, costs = self._choose()
@@ -580,7 +674,12 @@ class ArticulationEstimator:
             try:
                 hyp.incremental_update()
             except RuntimeError:
-                hyp.batch_solve(self._candidates(hyp, self._shared_guesses()), self._base_values(), self._thetas_for)
+                hyp.batch_solve(
+                    self._candidates(hyp, self._shared_guesses()),
+                    self._base_values,
+                    self._thetas_for,
+                    kinematics=self._kinematic_data(),
+                )
             chosen, costs = self._choose()
         self._estimate = self._make_estimate(self._hypotheses[chosen], costs)
         return self._estimate
@@ -618,6 +717,29 @@ class ArticulationEstimator:
             return False
         self._skipped_updates[name] = skipped + 1
         return True
+
+    def _base_values_once(self) -> Callable[[], gtsam.Values]:
+        """_base_values, built at the first call only (a numpy batch needs none; both hypotheses share one)."""
+        cache: list[gtsam.Values] = []
+
+        def values() -> gtsam.Values:
+            if not cache:
+                cache.append(self._base_values())
+            return cache[0]
+
+        return values
+
+    def _kinematic_data(self) -> batch.KinematicData:
+        """The kinematic measurements and the noise of their factors, for the numpy batch."""
+        c = self.config
+        sigmas = lambda rot, trans: np.array([rot] * 3 + [trans] * 3)  # noqa: E731  GTSAM order
+        return batch.KinematicData(
+            T_world_A=np.array(self._T_world_ee, dtype=np.float64).reshape(-1, 4, 4),
+            T_world_B=self.T_world_base,
+            sigma_A=sigmas(c.kinematic_sigma_rot, c.kinematic_sigma_trans),
+            sigma_B=sigmas(c.grasp_sigma_rot, c.grasp_sigma_trans),
+            sigma_articulation=sigmas(c.articulation_sigma_rot, c.articulation_sigma_trans),
+        )
 
     def _base_values(self) -> gtsam.Values:
         values = gtsam.Values()
