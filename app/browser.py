@@ -87,3 +87,66 @@ def foreign_page_result(browser, port: int) -> str:
         return result
     finally:
         foreign.shutdown()
+
+
+_LAYOUT_JS = """([corners, samples]) => {
+  const canvases = [...document.querySelectorAll('canvas')];
+  const gl = canvases.reduce((a, c) => (c.width * c.height > (a ? a.width * a.height : -1) ? c : a), null);
+  const r = gl.getBoundingClientRect();
+  const W = window.innerWidth, H = window.innerHeight;
+  // the image's screen rectangle, clipped to the 3-D canvas and the window
+  const xs = corners.map(p => p[0]), ys = corners.map(p => p[1]);
+  const x0 = Math.max(Math.min(...xs), r.left, 0), x1 = Math.min(Math.max(...xs), r.right, W);
+  const y0 = Math.max(Math.min(...ys), r.top, 0), y1 = Math.min(Math.max(...ys), r.bottom, H);
+  const area = Math.max(x1 - x0, 0) * Math.max(y1 - y0, 0);
+  let covered = 0, total = 0;
+  const covers = {};
+  for (let i = 0; i < samples; i++) for (let j = 0; j < samples; j++) {
+    if (area <= 0) break;
+    const x = x0 + (i + 0.5) * (x1 - x0) / samples, y = y0 + (j + 0.5) * (y1 - y0) / samples;
+    total += 1;
+    const top = document.elementFromPoint(x, y);
+    if (top !== gl) {
+      covered += 1;
+      const name = top ? top.tagName.toLowerCase() + (top.className && typeof top.className === 'string' ? '.' + top.className.split(' ')[0] : '') : 'none';
+      covers[name] = (covers[name] || 0) + 1;
+    }
+  }
+  // the plots: each uPlot chart whole inside the window and on top at its centre and corners
+  const plots = [...document.querySelectorAll('.uplot')].filter(p => p.offsetParent !== null).map(p => {
+    const q = p.getBoundingClientRect();
+    const inside = q.width > 0 && q.height > 0 && q.left >= 0 && q.top >= 0 && q.right <= W && q.bottom <= H;
+    // (12 px in from the corners: a scroll bar may overlay the panel's edge)
+    const points = [[q.left + q.width / 2, q.top + q.height / 2], [q.left + 12, q.top + 12], [q.right - 12, q.bottom - 12]];
+    const onTop = points.every(([x, y]) => p.contains(document.elementFromPoint(x, y)));
+    const title = p.querySelector('.u-title');
+    return {title: title ? title.textContent : '', inside: inside && onTop, rect: [q.left, q.top, q.width, q.height]};
+  });
+  return {viewport: [W, H], canvas: [r.left, r.top, r.width, r.height], image: [x0, y0, x1 - x0, y1 - y0],
+          image_fraction: area / (W * H), occluded_fraction: total ? covered / total : 1, covers, plots,
+          stream_age_s: window.ajarStreamAge === undefined ? null : window.ajarStreamAge};
+}"""
+
+
+def view_layout(page, view, camera, samples: int = 40) -> dict:
+    """Where things are in a browser showing the app (``page``: Playwright's; ``view``: app.scene_view.SceneView;
+    ``camera``: that browser's viser camera), measured in the page:
+
+    - ``camera_view_fraction``: the share of the window the camera image covers (its corners projected through the
+      browser's camera -- the projection a click on the image is tested with -- clipped to the 3-D canvas);
+    - ``camera_view_occluded_fraction``: the share of ``samples`` x ``samples`` points over the image where another
+      element is on top of the 3-D canvas (the page's own hit test);
+    - ``plots``: each visible uPlot chart, whether it is whole in the window and on top; ``plots_in_view``: 1 when the
+      twist, force and theta plots all are;
+    - ``covers``: what covers it, element (tag.class) -> samples;
+    - ``stream_age_s``: the stream's age the page shows (static/ajar.js), s.
+    """
+    w, h = view.image_size_px
+    corners = [screen_point(view, camera, uv) for uv in ((0, 0), (w, 0), (w, h), (0, h))]
+    out = page.evaluate(_LAYOUT_JS, [[list(map(float, c)) for c in corners], samples])
+    titles = [p["title"] for p in out["plots"] if p["inside"]]
+    wanted = ("ξ: v", "ξ: ω", "wrist force", "θ")
+    out["camera_view_fraction"] = out.pop("image_fraction")
+    out["camera_view_occluded_fraction"] = out.pop("occluded_fraction")
+    out["plots_in_view"] = int(all(any(t.startswith(w_) for t in titles) for w_ in wanted))
+    return out

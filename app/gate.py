@@ -108,9 +108,9 @@ class GuiGate:
     def integer(self, handle, low: int, high: int) -> None:
         self._rules[handle._impl.uuid] = Rule("int", low, high)
 
-    def choice(self, handle) -> None:
-        """A dropdown: its value must be one of its options at the time the update arrives."""
-        self._rules[handle._impl.uuid] = Rule("choice", choices=lambda: handle.options)
+    def choice(self, handle, anyone: bool = False) -> None:
+        """A dropdown or a button group: its value must be one of its options at the time the update arrives."""
+        self._rules[handle._impl.uuid] = Rule("choice", choices=lambda: handle.options, anyone=anyone)
 
     def registered(self) -> set[str]:
         return set(self._rules)

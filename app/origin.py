@@ -58,6 +58,8 @@ class OriginGuard:
         self.refused = 0
         """Handshakes refused so far."""
         self.last_refusal = ""
+        self.site = None
+        """What answers the server's plain HTTP requests before viser (set by serve: app.web.StaticSite)."""
         self._lock = threading.Lock()
 
     def names(self) -> tuple[str, ...] | None:
@@ -82,12 +84,16 @@ class OriginGuard:
             return None
         return f"Origin {origin!r} is not this server's ({host_header}); start with --allow-origin to admit it"
 
-    def serve(self, port: int, **viser_kwargs):
-        """A ``viser.ViserServer`` on ``bind_host``:``port`` whose websocket handshakes pass this guard."""
+    def serve(self, port: int, site=None, **viser_kwargs):
+        """A ``viser.ViserServer`` on ``bind_host``:``port`` whose websocket handshakes pass this guard and whose
+        pages are ``site``'s where it has them (default: the app's, app.web.StaticSite), else viser's."""
         import viser
+
+        from app.web import StaticSite
 
         original = ws_server.serve
         guard = self
+        self.site = site if site is not None else StaticSite()
 
         def serve(handler, *args, process_request=None, **kwargs):
             return original(handler, *args, process_request=guard._wrap(process_request), **kwargs)
@@ -110,6 +116,11 @@ class OriginGuard:
                         self.last_refusal = reason
                     log.warning("websocket handshake refused: %s", reason)
                     return connection.respond(http.HTTPStatus.FORBIDDEN, f"refused: {reason}\n")
+                return None if process_request is None else process_request(connection, request)
+            site = self.site
+            answer = None if site is None else site.respond(request.path, request.headers.get("Accept-Encoding", ""))
+            if answer is not None:
+                return answer
             return None if process_request is None else process_request(connection, request)
 
         return guarded

@@ -1,17 +1,21 @@
-"""The operator's side panel (viser GUI): status, controls, and the estimation plots -- each twist component over
-time with its 3-sigma band (the paper's estimation figure), the wrist force and the configuration theta.
+"""The operator's side panel (viser GUI), docked right of the view: the state banner (a large coloured state and one
+line saying what the robot is doing, for an operator or a kiosk visitor), Stop, Close and the view toggle, then tabs --
+Trial (the twist components over time with their 3-sigma bands, the paper's estimation figure; the wrist force
+against its limit; the configuration theta; all on the trial's time axis), Scene and Episodes.
 
-The status block is HTML with one element id per field (``ajar-state``, ``ajar-joint``, ...) so a browser test finds
-them by id (viser's text labels are not linked to their inputs). Called from the app's pusher thread and viser's
-callback threads; the series are guarded by a lock.
+The banner and the status table are HTML with an element id per field (``ajar-phase``, ``ajar-joint``, ...) so a
+browser test finds them by id (viser's text labels are not linked to their inputs); their look is static/ajar.css.
+Called from the app's pusher thread and viser's callback threads; the series are guarded by a lock.
 """
 
 from __future__ import annotations
 
 import html
+import math
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 import viser
@@ -23,11 +27,21 @@ from pipeline.recording.episode import EpisodeInfo
 from sim import objects
 
 TWIST_NAMES = ("v_x", "v_y", "v_z", "ω_x", "ω_y", "ω_z")
+TWIST_PLOTS = (("ξ: v in the grasp frame B, x y z [m per unit θ] ± 3σ", TWIST_NAMES[:3]),
+               ("ξ: ω in the grasp frame B, x y z [rad per unit θ] ± 3σ", TWIST_NAMES[3:]))  # fmt: skip
+AXIS_COLOURS = ("220,50,50", "30,160,60", "40,90,230")
+"""x, y, z as RGB triples (for rgba())."""
+PLOT_HEIGHT = 88
+"""[px] each plot's height: the four of them and the banner fit a 850 px high window."""
+VIEW_MODES = ("Camera", "3-D")
+VIEW_KEY = "C"
+"""The key that switches a browser between the robot's camera view and the free 3-D view."""
 STOP_KEY = "space"
 """The key that presses Stop in every browser (viser's command hotkeys)."""
 SEED_MAX = 1_000_000
 """The largest seed the panel takes (the server refuses any other, app.gate)."""
 STATUS_FIELDS = ("role", "scene", "state", "joint", "axis", "theta", "force", "factors", "solve", "outcome", "message")
+"""The numbers under the plots (ids ajar-<name>; the state banner's is ajar-phase)."""
 
 
 def scene_options(extra: list[SceneChoice] = ()) -> dict[str, SceneChoice]:
@@ -78,6 +92,11 @@ class Series:
             self.force.append(force)
             self.changed = True
 
+    def end(self) -> None:
+        """The trial ended: the force series stops growing (the plots keep the trial until the next click)."""
+        with self._lock:
+            self.t0 = None
+
     def start(self, time: float) -> None:
         """A trial started at robot time ``time`` [s] (the force series is relative to it)."""
         self.clear()
@@ -94,67 +113,138 @@ class Series:
                     np.asarray(list(self.force)))  # fmt: skip
 
 
-class Panels:
-    """The GUI elements. Callbacks are attached by the app (app.server)."""
+@dataclass(frozen=True)
+class Phase:
+    """What the state banner says: a short state, its colour class (static/ajar.css), and one line for a person
+    who has never seen the robot."""
 
-    def __init__(self, server: viser.ViserServer, extra_scenes: list[SceneChoice] = ()) -> None:
+    label: str
+    tone: str
+    """"idle", "busy", "moving", "learning", "done" or "failed"."""
+    line: str
+
+
+FORCE_FACTOR_SHOWN = 4.0
+"""[s] robot time the banner says "blocked -> force factor" after a force factor joins the graph."""
+
+
+def describe_phase(state: str, record: StepRecord | None = None, since_force_factor: float = math.inf,
+                   summary=None) -> Phase:  # fmt: skip
+    """The banner for the session's ``state`` (Session.state); ``record``: the trial's newest estimate (None before
+    the first); ``since_force_factor`` [s]: robot time since the newest force factor; ``summary``: the ended trial's
+    TrialSummary, for its outcome."""
+    joint = None if record is None else ("hinge" if record.joint_type == "revolute" else "slide")
+    guess = f"its estimate: a {joint}" if joint else "vision predicts how it moves"
+    if state == "pull" and since_force_factor < FORCE_FACTOR_SHOWN:
+        return Phase("blocked → force factor", "learning",
+                     f"The part did not move that way: the robot learns from the push back -- now it guesses a {joint}"
+                     if joint else "The part did not move that way: the robot learns from the push back.")  # fmt: skip
+    table = {
+        "idle": Phase("idle", "idle", "Click a handle on the camera image: the robot opens what you clicked."),
+        "stopped": Phase("stopped", "failed", "Stopped by the operator: the arm holds where it is."),
+        "loading": Phase("loading", "busy", "Loading the scene: the object closed, the arm parked."),
+        "parking": Phase("parking", "busy", "The arm goes back to its parked pose."),
+        "segmenting": Phase("segmenting", "busy", "Finding the clicked part and predicting from vision how it moves."),
+        "approach": Phase("approaching", "moving", f"The arm reaches for the handle (pink dot); {guess}."),
+        "grasp": Phase("grasping", "moving", "The fingers close on the handle."),
+        "pull": Phase("pulling", "moving", f"Pulling, and re-estimating from the hand's motion; {guess}."),
+        "regrasp": Phase("slip → re-grasp", "learning", "The handle slipped out of the hand: it takes hold again where "
+                         "the estimate puts the handle."),
+        "hold": Phase("holding open", "done", "Held open: press Close to close it."),
+        "close": Phase("closing", "moving", "Closing it again along the estimate."),
+        "release": Phase("letting go", "moving", "The fingers open and the arm backs off."),
+        "succeeded": Phase("done", "done", f"Opened{'' if joint is None else ' -- it was a ' + joint}."),
+        "failed": Phase("failed", "failed", "The trial failed."),
+    }
+    phase = table.get(state, Phase(state, "busy", ""))
+    if summary is not None and state in ("succeeded", "failed", "idle", "parking"):
+        r = summary.result
+        ok = summary.success
+        kind = "" if r.estimate is None else f" as a {'hinge' if r.estimate.joint_type == 'revolute' else 'slide'}"
+        phase = Phase("done" if ok else "failed", "done" if ok else "failed",
+                      f"{summary.part_name}: opened {100 * summary.opened_fraction:.0f} % of its range{kind}"
+                      + ("" if ok else f" -- {r.reason}") + ".")  # fmt: skip
+    return phase
+
+
+class Panels:
+    """The GUI elements. Callbacks are attached by the app (app.server).
+
+    Layout (docked to the right of the 3-D view, which shows the camera by default): the state banner, Stop, Close
+    and the view toggle, always in view; below them three tabs -- Trial (the plots and the numbers), Scene (what to
+    load, the demo, taking control) and Episodes."""
+
+    def __init__(self, server: viser.ViserServer, extra_scenes: list[SceneChoice] = (), kiosk: bool = False,
+                 max_force: float = 60.0) -> None:  # fmt: skip
         gui = server.gui
+        self.kiosk = kiosk
+        self.max_force = max_force
+        """[N] the wrist-force limit the force plot shows."""
         self.options = scene_options(extra_scenes)
-        gui.add_markdown(
-            "**Ajar** -- click a handle on the camera image (or on the point cloud) to open it. "
-            "The blue line is the estimated hinge (green: sliding direction), thin lines its 3σ bounds."
-        )
-        self.status = gui.add_html(self._status_html({}))
-        with gui.add_folder("Controls"):
+        self.banner = gui.add_html(self._banner_html(describe_phase("idle"), None))
+        self.age = gui.add_html('<div id="ajar-age" class="ajar-age">stream: -</div>')  # static/ajar.js fills it
+        self.stop = gui.add_button("Stop (space)", color="red", hint="The arm halts at once and holds; the "
+                                   "space bar does the same, from any browser")  # fmt: skip
+        self.close = gui.add_button("Close", hint="End the opening and close the part")
+        self.view_mode = gui.add_button_group("View (C)", VIEW_MODES)
+        self.stop_key = gui.add_command("Stop the arm", description="The arm halts at once and holds",
+                                        hotkey=STOP_KEY)  # fmt: skip
+        self.view_key = gui.add_command("Camera / 3-D view", description="Switch this browser between the robot's "
+                                        "camera and the free 3-D view", hotkey=VIEW_KEY)  # fmt: skip
+        x = np.zeros(1)
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Trial"):
+            self.twist_plots = [self._twist_plot(gui, part, names, x) for part, names in TWIST_PLOTS]
+            self.force_plot = gui.add_uplot(
+                (x, x, x),
+                (uplot.Series(label="t [s]"), uplot.Series(label="|F| [N]", stroke="#f0a000", width=2),
+                 uplot.Series(label="limit", stroke="#d03030", dash=(6, 4), width=1)),
+                scales={"x": uplot.Scale(time=False)}, title="wrist force [N] and its limit", height=PLOT_HEIGHT,
+                legend=uplot.Legend(show=False),
+            )  # fmt: skip
+            self.theta_plot = gui.add_uplot(
+                (x, x), (uplot.Series(label="t [s]"), uplot.Series(label="θ", stroke="#20a060", width=2)),
+                scales={"x": uplot.Scale(time=False)}, title="θ [rad (hinge) or m (slide)]", height=PLOT_HEIGHT,
+                legend=uplot.Legend(show=False),
+            )  # fmt: skip
+            self.status = gui.add_html(self._status_html({}))
+        with tabs.add_tab("Scene"):
             self.scene = gui.add_dropdown("Scene", tuple(self.options), initial_value=next(iter(self.options)))
             self.seed = gui.add_number("Seed", 0, min=0, max=SEED_MAX, step=1)
             self.reset = gui.add_button("Reset", hint="Load the scene afresh: the object closed, the arm parked")
             self.click_target = gui.add_button("Click the scene's handle", hint="A scripted click on its handle")
-            self.stop = gui.add_button("Stop (space)", color="red", hint="The arm halts at once and holds; the "
-                                       "space bar does the same, from any browser")  # fmt: skip
-            self.close = gui.add_button("Close", hint="End the opening and close the part")
             self.hold = gui.add_checkbox("Hold open until Close", False)
-            self.auto = gui.add_checkbox("Auto-demo (kiosk)", False, hint="Opens the four doors in turn, forever")
+            self.auto = gui.add_checkbox("Auto-demo (kiosk)", kiosk, hint="Opens the four doors in turn, forever")
             self.take = gui.add_button("Take control", hint="Become the operator; the others watch")
-        self.stop_key = gui.add_command("Stop the arm", description="The arm halts at once and holds",
-                                        hotkey=STOP_KEY)  # fmt: skip
-        x = np.zeros(1)
-        with gui.add_folder("Estimate ξ (3σ band)"):
-            self.twist_plots = [
-                gui.add_uplot(
-                    (x, x, x, x),
-                    (
-                        uplot.Series(label="t [s]"),
-                        uplot.Series(label="-3σ", stroke="rgba(80,120,255,0.3)"),
-                        uplot.Series(label=name, stroke="#1e6eff", width=2),
-                        uplot.Series(label="+3σ", stroke="rgba(80,120,255,0.3)"),
-                    ),
-                    bands=(uplot.Band(series=(3, 1), fill="rgba(80,120,255,0.15)"),),
-                    scales={"x": uplot.Scale(time=False)},
-                    legend=uplot.Legend(show=False),
-                    title=name,
-                    aspect=2.5,
-                )
-                for name in TWIST_NAMES
-            ]
-        with gui.add_folder("Wrist force and θ"):
-            self.force_plot = gui.add_uplot(
-                (x, x), (uplot.Series(label="t [s]"), uplot.Series(label="|F| [N]", stroke="#f0a000", width=2)),
-                scales={"x": uplot.Scale(time=False)}, title="wrist force [N]", aspect=2.5,
-            )  # fmt: skip
-            self.theta_plot = gui.add_uplot(
-                (x, x), (uplot.Series(label="t [s]"), uplot.Series(label="θ", stroke="#20a060", width=2)),
-                scales={"x": uplot.Scale(time=False)}, title="θ [rad or m]", aspect=2.5,
-            )  # fmt: skip
-        with gui.add_folder("Episodes", expand_by_default=False):
+            gui.add_markdown(
+                "Click a handle on the camera image (or, in the 3-D view, on the point cloud) to open it. On the "
+                "image: the clicked part (pink outline), the predicted flow (arrows, green sure, red unsure), the "
+                "grasp point, the estimated hinge (blue) or slide (green) with its 3σ bounds (thin)."
+            )
+        with tabs.add_tab("Episodes"):
             self.episodes = gui.add_html(self._episodes_html([]))
             self.episode_pick = gui.add_dropdown("Episode", ("-",), initial_value="-")
             self.replay = gui.add_button("Replay estimator", hint="Re-run the estimator on the episode's recorded "
                                          "measurements and compare with its recorded estimates")  # fmt: skip
             self.replay_result = gui.add_html('<div id="ajar-replay"></div>')
         self._fields: dict[str, str] = {}
+        self._phase: Phase | None = None
+        self._banner_sent = 0.0
         self.episode_paths: dict[str, object] = {}
         """Episode dropdown label -> its file."""
+
+    @staticmethod
+    def _twist_plot(gui, part: str, names: tuple[str, ...], x: np.ndarray):
+        series, bands = [uplot.Series(label="t [s]")], []
+        for i, (name, colour) in enumerate(zip(names, AXIS_COLOURS, strict=True)):
+            series += [uplot.Series(label=f"{name} -3σ", stroke=f"rgba({colour},0.35)", width=1),
+                       uplot.Series(label=name, stroke=f"rgb({colour})", width=2),
+                       uplot.Series(label=f"{name} +3σ", stroke=f"rgba({colour},0.35)", width=1)]  # fmt: skip
+            bands.append(uplot.Band(series=(3 * i + 3, 3 * i + 1), fill=f"rgba({colour},0.12)"))
+        return gui.add_uplot(
+            tuple(x for _ in series), tuple(series), bands=tuple(bands), scales={"x": uplot.Scale(time=False)},
+            legend=uplot.Legend(show=False), title=part, height=PLOT_HEIGHT,
+        )  # fmt: skip
 
     def register(self, gate) -> None:
         """Tell the gate (app.gate.GuiGate) what each control accepts: whatever a page sends, only these values of
@@ -165,6 +255,7 @@ class Panels:
         gate.button(self.take, anyone=True)  # the token decides (app.server)
         for dropdown in (self.scene, self.episode_pick):
             gate.choice(dropdown)
+        gate.choice(self.view_mode, anyone=True)  # each browser picks its own view
         gate.integer(self.seed, 0, SEED_MAX)
         gate.checkbox(self.hold)
         gate.checkbox(self.auto)
@@ -175,14 +266,30 @@ class Panels:
         self._fields.update({k: str(v) for k, v in fields.items()})
         self.status.content = self._status_html(self._fields)
 
+    def show_phase(self, phase: Phase, frame_time: float | None, min_period: float = 0.2) -> None:
+        """The banner: ``phase`` at once when it changed, else at most every ``min_period`` [s] (it carries
+        ``frame_time``, the wall time [s since the epoch] of the newest camera frame, for the stream's age)."""
+        now = time.monotonic()
+        if phase == self._phase and now - self._banner_sent < min_period:
+            return
+        self._phase, self._banner_sent = phase, now
+        self.banner.content = self._banner_html(phase, frame_time)
+
+    def _banner_html(self, phase: Phase, frame_time: float | None) -> str:
+        frame = "" if frame_time is None else f' data-frame="{frame_time:.3f}"'
+        kiosk = " ajar-kiosk" if self.kiosk else ""
+        return (f'<div id="ajar-banner" class="ajar-banner ajar-{phase.tone}{kiosk}"{frame}>'
+                f'<div id="ajar-phase" class="ajar-phase">{html.escape(phase.label)}</div>'
+                f'<div id="ajar-line" class="ajar-line">{html.escape(phase.line)}</div></div>')  # fmt: skip
+
     @staticmethod
     def _status_html(fields: dict[str, str]) -> str:
         rows = "".join(
-            f'<tr><td style="opacity:0.6;padding-right:8px">{name}</td>'
+            f'<tr><td class="ajar-key">{name}</td>'
             f'<td id="ajar-{name}">{html.escape(fields.get(name, "-"))}</td></tr>'
             for name in STATUS_FIELDS
         )
-        return f'<table id="ajar-status" style="font-size:0.85em;font-family:monospace">{rows}</table>'
+        return f'<table id="ajar-status" class="ajar-status">{rows}</table>'
 
     def show_record(self, record: StepRecord) -> None:
         axis = record.axis_direction_world  # rotation axis, or sliding direction
@@ -225,10 +332,19 @@ class Panels:
 
     # ------------------------------------------------------------------------------------------------ plots
     def show_series(self, series: Series) -> None:
+        """Every plot on one time axis: [0, the trial's latest time] [s since the click]."""
         t, twist, std, theta, force_t, force = series.arrays()
+        t_end = max(t[-1] if len(t) else 0.0, force_t[-1] if len(force_t) else 0.0, 1.0)
+        x_scale = {"x": uplot.Scale(time=False, auto=False, range=(0.0, float(t_end)))}
         if len(t) >= 2:
-            for i, plot in enumerate(self.twist_plots):
-                plot.data = (t, twist[:, i] - 3 * std[:, i], twist[:, i], twist[:, i] + 3 * std[:, i])
+            for k, plot in enumerate(self.twist_plots):
+                data = [t]
+                for i in range(3 * k, 3 * k + 3):
+                    data += [twist[:, i] - 3 * std[:, i], twist[:, i], twist[:, i] + 3 * std[:, i]]
+                plot.data = tuple(data)
+                plot.scales = x_scale
             self.theta_plot.data = (t, theta)
+            self.theta_plot.scales = x_scale
         if len(force_t) >= 2:
-            self.force_plot.data = (force_t, force)
+            self.force_plot.data = (force_t, force, np.full(len(force_t), self.max_force))
+            self.force_plot.scales = x_scale

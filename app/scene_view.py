@@ -29,11 +29,10 @@ from sim.articulated import ArticulatedModel
 class ViewConfig:
     """Where things are drawn."""
 
-    image_width: float = 0.8
-    """[m] width of the clickable camera image in the scene."""
-    image_offset_camera: tuple[float, float, float] = (-0.78, 0.0, -0.3)
-    """[m] the image's centre in the camera's optical frame: beside and behind the camera, facing the same way,
-    so a viewer behind the camera sees the feed on the left and the scene it shows on the right."""
+    lens_distance: float = 0.1
+    """[m] the camera image is a plane this far in front of the robot's camera, filling its field of view: seen from
+    the camera (the browser's camera view) it is the feed, flat and whole, and hides the 3-D scene behind it; in the
+    free 3-D view it is a small picture at the camera frustum."""
     cloud_stride: int = 5
     """[px] the point cloud keeps every this-many-th pixel in each direction."""
     flow_arrows: int = 150
@@ -176,6 +175,8 @@ class SceneView:
         self.T_world_camera = np.eye(4)
         self.image_size_m = (1.0, 0.75)
         self.image_size_px = (640, 480)
+        self.intrinsics_stream = np.array([[480.0, 0, 320], [0, 480, 240], [0, 0, 1]])
+        self.stream_size_px = (640, 480)
         self.cloud_world = np.zeros((0, 3), dtype=np.float32)
 
     # ------------------------------------------------------------------------------------------------ per scene
@@ -215,16 +216,22 @@ class SceneView:
         c = self.config
         h, w = frame.rgb.shape[:2]
         K = frame.intrinsics
+        d = c.lens_distance
         self.image_size_px = click_size_px
-        self.image_size_m = (c.image_width, c.image_width * h / w)
-        offset = np.eye(4)
-        offset[:3, 3] = c.image_offset_camera
+        self.image_size_m = (d * w / K[0, 0], d * h / K[1, 1])  # the pinhole's image at distance d
+        offset = np.eye(4)  # the plane's centre: the principal point's offset from the image centre, at depth d
+        offset[:3, 3] = (d * (w / 2 - K[0, 2]) / K[0, 0], d * (h / 2 - K[1, 2]) / K[1, 1], d)
         self.T_world_camera = frame.T_world_camera
         self.T_world_image = frame.T_world_camera @ offset
+        self.intrinsics_stream = np.asarray(K, dtype=np.float64)
+        self.stream_size_px = (w, h)
         fov = 2 * np.arctan2(h / 2, K[1, 1])
+        # the frustum marks the camera in the free view; drawn behind the eye, or its lines (which meet at its apex)
+        # would fill a browser's camera view
+        frustum_at = frame.T_world_camera[:3, 3] - 0.08 * frame.T_world_camera[:3, 2]
         self.server.scene.add_camera_frustum(
             "/camera", fov=float(fov), aspect=w / h, scale=0.04, color=(90, 90, 90),
-            wxyz=wxyz(frame.T_world_camera[:3, :3]), position=frame.T_world_camera[:3, 3],
+            wxyz=wxyz(frame.T_world_camera[:3, :3]), position=frustum_at,
         )  # fmt: skip
         self._image = self.server.scene.add_image(
             "/camera_image", frame.rgb, self.image_size_m[0], self.image_size_m[1], format="jpeg",
@@ -233,11 +240,26 @@ class SceneView:
         )  # fmt: skip
 
     def default_view(self) -> tuple[np.ndarray, np.ndarray]:
-        """(position, look_at) (3,) [m] of a viewer camera that shows the image and the scene side by side."""
+        """(position, look_at) (3,) [m] of the free 3-D view: behind and above the robot's camera, looking at the
+        scene it shows, the robot and the object in view."""
         T = self.T_world_camera
-        behind = T[:3, :3] @ np.array([-0.4, -0.1, -1.15]) + T[:3, 3]
-        ahead = T[:3, :3] @ np.array([-0.25, 0.05, 1.0]) + T[:3, 3]
+        behind = T[:3, :3] @ np.array([-0.5, -0.45, -1.2]) + T[:3, 3]
+        ahead = T[:3, :3] @ np.array([0.0, 0.05, 1.0]) + T[:3, 3]
         return behind, ahead
+
+    def camera_view(self, canvas_px: tuple[int, int], margin_px: float = 12.0
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:  # fmt: skip
+        """(position, look_at, up (3,), vertical fov [rad]) of a browser camera at the robot's camera that shows the
+        whole camera image as large as a canvas of ``canvas_px`` (width, height) allows, ``margin_px`` clear at its
+        sides (the side panel's resize grip overlaps the canvas' edge): its height fills the canvas when the canvas
+        is wider than the image, else its width less the margins."""
+        T = self.T_world_camera
+        K, (w, h) = self.intrinsics_stream, self.stream_size_px
+        width, height = max(float(canvas_px[0]), 1.0), max(float(canvas_px[1]), 1.0)
+        half_v = max(K[1, 2], h - K[1, 2]) / K[1, 1]  # tangents of the image's half extents, about the axis
+        half_u = max(K[0, 2], w - K[0, 2]) / K[0, 0] * width / max(width - 2 * margin_px, 1.0)
+        fov = 2 * np.arctan(max(half_v, half_u * height / width))
+        return T[:3, 3].copy(), T[:3, 3] + T[:3, 2], -T[:3, 1], float(fov)
 
     # ------------------------------------------------------------------------------------------------ per frame
     def show_image(self, rgb: np.ndarray) -> None:

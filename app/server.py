@@ -41,11 +41,13 @@ from pathlib import Path
 
 import numpy as np
 import tyro
+import viser.transforms as vtf
 
 from app.gate import GuiGate
 from app.kiosk import AutoDemo
 from app.origin import OriginGuard
-from app.panels import Panels, Series
+from app.overlay import ImageOverlay
+from app.panels import VIEW_MODES, Panels, Series, describe_phase
 from app.scene_view import SceneView, ViewConfig, image_click_to_pixel, nearest_point_on_ray
 from app.session import (
     CABINET,
@@ -70,6 +72,10 @@ from sim.articulated import ArticulatedModel
 from sim.world import WorldConfig
 
 log = logging.getLogger("ajar.server")
+PANEL_WIDTH = 380
+"""[px] the side panel, docked right of the view (the camera image takes the rest)."""
+FREE_VIEW_FOV = math.radians(55)
+"""The free 3-D view's vertical field of view."""
 MAX_CLIENTS = 16
 """Browsers connected at once; the next is told so and closed."""
 DEBOUNCE = 0.3
@@ -195,10 +201,10 @@ class OperatorApp(Listener):
 
     def __init__(self, server, session_config: SessionConfig, view_config: ViewConfig | None = None,
                  extra_scenes: list[SceneChoice] = (), token: str | None = None,
-                 hold_grace: float = 30.0) -> None:  # fmt: skip
+                 hold_grace: float = 30.0, kiosk: bool = False) -> None:  # fmt: skip
         """``extra_scenes``: outside models' parts the scene picker lists beside the cabinet and the families;
         ``token``: the operator token (default: a random one; :meth:`operator_url` carries it); ``hold_grace`` [s]:
-        how long a part held open waits for an operator who left."""
+        how long a part held open waits for an operator who left; ``kiosk``: the banner sized for visitors."""
         if token is not None and (
             len(token) < 8 or not token.isascii() or not token.replace("-", "").replace("_", "").isalnum()
         ):
@@ -207,10 +213,19 @@ class OperatorApp(Listener):
         self.server = server
         # before any control: only typed values of known controls, and the operator's, reach the app
         self.gate = GuiGate(server, is_operator=lambda client_id: client_id == self._operator)
+        server.gui.configure_theme(titlebar_content=None, control_width="large", show_share_button=False)
+        server.gui.main_panel.dock_right()  # beside the view, not over it: the camera image is never covered
+        server.gui.main_panel.set_width(PANEL_WIDTH)
         self.view = SceneView(server, view_config)
-        self.panels = Panels(server, extra_scenes)
+        self.overlay = ImageOverlay()
+        self.panels = Panels(server, extra_scenes, kiosk=kiosk, max_force=session_config.controller.max_force)
         self.panels.register(self.gate)
         self.series = Series()
+        self.views: dict[int, str] = {}
+        """Per browser (client id): "Camera" (the robot's camera, the default) or "3-D" (the free view)."""
+        self._summary: TrialSummary | None = None  # the ended trial the banner reports, until the next click
+        self._force_factors = 0  # the trial's force factors so far, and the robot time the newest joined
+        self._force_factor_at = -math.inf
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._pending: dict[str, object] = {}
@@ -230,6 +245,7 @@ class OperatorApp(Listener):
         self.snapshot: Snapshot | None = None
         self._last_record: StepRecord | None = None  # the newest estimate not yet drawn
         self._estimate_shown: float | None = None  # wall time the estimate was last drawn (None: none this trial)
+        self._shown_record: StepRecord | None = None  # the estimate drawn last
         self.depth_frame = None  # the latest stream frame with depth: the point cloud a click ray may hit
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
@@ -308,22 +324,33 @@ class OperatorApp(Listener):
         if "scene" in pending:
             scene, model, world_config = pending["scene"]
             view.show_scene(model, world_config.T_world_object, world_config.pedestal)
+            self.overlay.clear()
+            self._summary = None
             self.series.clear()
             panels.set_status(scene=scene.label(), state="idle", joint="-", axis="-", theta="-", factors="-",
                               solve="-", outcome="-")  # fmt: skip
         if "click" in pending:
             accepted: ClickAccepted = pending["click"]
             view.show_click(accepted.clicked.grasp_world, accepted.clicked.prior)
-            self._last_record, self._estimate_shown = None, None
+            if self.depth_frame is not None:
+                self.overlay.set_click(self.depth_frame, self.snapshot.scale, accepted.clicked.mask,
+                                       accepted.clicked.grasp_world, accepted.clicked.prior)  # fmt: skip
+            self._last_record, self._estimate_shown, self._shown_record = None, None, None
+            self._summary, self._force_factors, self._force_factor_at = None, 0, -math.inf
             part = "?" if accepted.part_index is None else str(accepted.part_index)
             panels.set_status(outcome=f"part {part} clicked: opening", message="")
         if records:
+            if records[-1].force_factors > self._force_factors and self.snapshot is not None:
+                self._force_factors, self._force_factor_at = records[-1].force_factors, self.snapshot.time
             self._last_record = records[-1]
             if self._estimate_shown is None:  # the first estimate of a trial at once (the click's latency)
                 self._estimate_shown = 0.0
         now = time.monotonic()
         if self._last_record is not None and now - self._estimate_shown > 0.2:  # then at most 5 Hz
             view.show_estimate(self._last_record)
+            if self.depth_frame is not None:
+                self.overlay.set_estimate(self.depth_frame, self._last_record)
+            self._shown_record = self._last_record
             panels.show_record(self._last_record)
             self._last_record, self._estimate_shown = None, now
             if self.click_times and self.click_times[-1][1] is None:
@@ -336,16 +363,23 @@ class OperatorApp(Listener):
                 if not view.has_camera:
                     h, w = frame.rgb.shape[:2]
                     view.show_camera(frame, (int(round(w / snapshot.scale)), int(round(h / snapshot.scale))))
+                    for client in self.server.get_clients().values():  # the camera view needs the camera
+                        self.apply_view(client)
                 view.show_cloud(frame)
-            view.show_image(snapshot.rgb)
+            view.show_image(self.overlay.draw(snapshot.rgb))
             view.show_state(snapshot.q, snapshot.part_q)
             T_world_ee = self.session.kinematics.T_world_ee(snapshot.q)
             view.show_force(T_world_ee, snapshot.wrench)
             self.series.add_force(snapshot.time, float(np.linalg.norm(snapshot.wrench[:3])))
             panels.set_status(state=snapshot.state, force=f"{np.linalg.norm(snapshot.wrench[:3]):.1f} N")
+            phase = describe_phase(snapshot.state, self._shown_record if self.overlay.active else None,
+                                   snapshot.time - self._force_factor_at, self._summary)  # fmt: skip
+            panels.show_phase(phase, time.time())
             self.frames_pushed += 1
         if "trial_end" in pending:
             summary: TrialSummary = pending["trial_end"]
+            self._summary = summary
+            self.series.end()
             r = summary.result
             panels.set_status(
                 outcome=f"{summary.part_name}: {r.state.value} ({r.reason}); opened "
@@ -389,9 +423,9 @@ class OperatorApp(Listener):
                                     color="red")  # fmt: skip
             self._disconnect(client)
             return
-        position, look_at = self.view.default_view()
-        client.camera.position, client.camera.look_at = position, look_at
-        client.camera.up_direction = (0.0, 0.0, 1.0)
+        self.views[client.client_id] = VIEW_MODES[0]
+        client.camera.on_update(lambda camera, c=client: self._on_camera(c))
+        self.apply_view(client)
         if self.has_token(client):
             self._grant(client)
         else:
@@ -418,10 +452,50 @@ class OperatorApp(Listener):
         self._show_role()
 
     def _on_disconnect(self, client) -> None:
+        self.views.pop(client.client_id, None)
         if self._operator == client.client_id:
             self._operator = None  # no one operates until a browser with the token comes
             self._operator_gone_since = time.monotonic()
         self._show_role()
+
+    # ------------------------------------------------------------------------------------------------ views
+    def set_view(self, client, mode: str) -> None:
+        """Show ``client`` (a browser) the robot's camera ("Camera") or the free 3-D view ("3-D")."""
+        if mode not in VIEW_MODES:
+            raise ValueError(f"view {mode!r}: expected one of {VIEW_MODES}")
+        self.views[client.client_id] = mode
+        self.apply_view(client)
+
+    def apply_view(self, client) -> None:
+        """Pose ``client``'s camera for its view: at the robot's camera, its field of view fitted so the whole image
+        fills the canvas (the camera view), or behind the robot (the 3-D view). Waits for the browser's first camera
+        report (its canvas size) and the scene's first frame (the robot's camera)."""
+        camera = client.camera
+        if camera.image_height <= 0 or not self.view.has_camera:
+            return
+        if self.views.get(client.client_id, VIEW_MODES[0]) == VIEW_MODES[0]:
+            position, look_at, up, fov = self.view.camera_view((camera.image_width, camera.image_height))
+        else:
+            (position, look_at), up, fov = self.view.default_view(), np.array([0.0, 0.0, 1.0]), FREE_VIEW_FOV
+        camera.up_direction = up
+        camera.position = position
+        camera.look_at = look_at
+        camera.fov = fov
+
+    def _on_camera(self, client) -> None:
+        """A browser reported its camera. The camera view is held: a new canvas shape refits its field of view, and
+        a drag of the mouse (or a late report of an older pose) is undone -- the free 3-D view is the toggle's."""
+        if self.views.get(client.client_id) != VIEW_MODES[0] or not self.view.has_camera:
+            return
+        camera = client.camera
+        if camera.image_height <= 0:
+            return
+        position, look_at, _, fov = self.view.camera_view((camera.image_width, camera.image_height))
+        looking = (look_at - position) / np.linalg.norm(look_at - position)
+        actual = vtf.SO3(camera.wxyz).as_matrix()[:, 2]
+        moved = np.linalg.norm(camera.position - position) > 1e-4 or np.linalg.norm(actual - looking) > 1e-4
+        if moved or abs(camera.fov - fov) > 1e-4:
+            self.apply_view(client)
 
     def _end_abandoned_hold(self) -> None:
         """A part held open with no operator for ``hold_grace`` seconds is closed (and let go): no one is there to
@@ -463,6 +537,17 @@ class OperatorApp(Listener):
 
         p.stop.on_click(lambda event: self._stop(event.client))
         p.stop_key.on_trigger(lambda event: self._stop(event.client))
+
+        @p.view_mode.on_click
+        def _(event) -> None:
+            if event.client is not None:
+                self.set_view(event.client, event.target.value)
+
+        @p.view_key.on_trigger
+        def _(event) -> None:
+            if event.client is not None:
+                current = self.views.get(event.client.client_id, VIEW_MODES[0])
+                self.set_view(event.client, VIEW_MODES[1] if current == VIEW_MODES[0] else VIEW_MODES[0])
 
         @p.close.on_click
         def _(event) -> None:
@@ -657,9 +742,8 @@ def main(args: Args) -> int:
         print(err, file=sys.stderr)
         return 2
     server = guard.serve(args.port, verbose=False)
-    server.gui.configure_theme(titlebar_content=None, control_width="large", show_share_button=False)
     try:
-        app = OperatorApp(server, config, extra_scenes=extra, token=args.token)
+        app = OperatorApp(server, config, extra_scenes=extra, token=args.token, kiosk=args.kiosk)
     except ValueError as err:
         server.stop()
         print(err, file=sys.stderr)

@@ -39,7 +39,7 @@ def app(tmp_path_factory):
 def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_the_estimate(app):
     from playwright.sync_api import sync_playwright
 
-    from app.browser import VIEWPORT, launch_chromium, screen_point
+    from app.browser import VIEWPORT, launch_chromium, screen_point, view_layout
     from sim.segmentation import click_pixel
     from sim.trial import emulated_click
 
@@ -59,6 +59,7 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         wait_until(lambda: app._operator == operator_client.client_id, 30, "the operator's browser to be granted")
         assert not app.has_token(watcher_client)
         # a watcher's Take control is refused: it has no token
+        watcher.get_by_role("tab", name="Scene").click()  # (the tab with the scene's controls)
         watcher.get_by_role("button", name="Take control").click()
         watcher.wait_for_timeout(1000)
         assert app._operator == operator_client.client_id
@@ -83,6 +84,11 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         watcher.close()  # a watcher leaves mid-trial
         operator.wait_for_timeout(3000)
         operator.screenshot(path=str(ARTIFACTS / "browser_mid_trial.png"))
+        # during the trial the plots are in view without scrolling, the camera image is large and nothing covers it
+        layout = view_layout(operator, app.view, operator_client.camera)
+        assert layout["plots_in_view"] == 1, layout["plots"]
+        assert layout["camera_view_fraction"] >= 0.3 and layout["camera_view_occluded_fraction"] <= 0.02, layout
+        assert operator.locator("#ajar-phase").inner_text().lower() in ("pulling", "blocked → force factor")
         wait_until(lambda: app.session.last_summary is not None, 180, "the trial to end")
         summary = app.session.last_summary
         assert summary.part_index == door
@@ -95,6 +101,10 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
             timeout=20_000,
         )
         assert operator.locator("#ajar-joint").inner_text() == "prismatic"
+        assert operator.locator("#ajar-phase").inner_text().lower() == "done"
+        force_samples = len(app.panels.force_plot.data[0])
+        operator.wait_for_timeout(2000)
+        assert len(app.panels.force_plot.data[0]) == force_samples  # the ended trial's force plot stops growing
         assert "kinematic" in operator.locator("#ajar-factors").inner_text()
         operator.screenshot(path=str(ARTIFACTS / "browser_after_trial.png"))
         browser.close()

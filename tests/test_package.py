@@ -43,6 +43,7 @@ def test_the_wheel_installs_with_its_weights_and_scripts_and_predicts_flow(tmp_p
         names = set(zf.namelist())
         entry_points = next(zf.read(n).decode() for n in names if n.endswith(".dist-info/entry_points.txt"))
     assert "pipeline/perception/weights/flow.pt" in names
+    assert {"static/ajar.css", "static/ajar.js", "static/ajar.svg"} <= names  # the app's web assets
     assert "ajar = app.cli:entry" in entry_points and "ajar-app = app.server:entry" in entry_points
 
     venv = tmp_path / "venv"
@@ -65,6 +66,8 @@ def test_the_wheel_installs_with_its_weights_and_scripts_and_predicts_flow(tmp_p
         "mask = (box[:, 0] == 0.2) & (box[:, 2] > 0.3)\n"
         "flow, std = f.FlowPredictor().predict(box, mask)\n"
         "assert flow.shape == std.shape == (800, 3) and np.isfinite(flow).all() and (std > 0).all()\n"
+        "from app.web import StaticSite\n"
+        "assert b'ajar.css' in StaticSite().respond('/').body  # the installed app finds its web assets\n"
         "print('predicted', float(np.linalg.norm(flow[mask], axis=1).mean()))\n"
     )
     ran = _run([str(python), "-c", probe], cwd=tmp_path)
