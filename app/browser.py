@@ -89,6 +89,20 @@ def foreign_page_result(browser, port: int) -> str:
         foreign.shutdown()
 
 
+def wait_for_camera_view(app, client, size: tuple[int, int], timeout: float = 30.0) -> None:
+    """Wait until ``client`` (a viser client of ``app``, an app.server.OperatorApp) reports the canvas of a window of
+    ``size`` (width, height) -- the side panel docked beside it -- and shows the camera view fitted to it."""
+
+    def fitted() -> bool:
+        camera = client.camera
+        if camera.image_height != size[1] or camera.image_width >= size[0] or not app.view.has_camera:
+            return False
+        _, _, _, fov = app.view.camera_view((camera.image_width, camera.image_height))
+        return abs(camera.fov - fov) < 1e-6 and np.allclose(camera.position, app.view.T_world_camera[:3, 3])
+
+    wait_until(fitted, timeout, f"the camera view to fit a {size[0]} x {size[1]} window")
+
+
 _LAYOUT_JS = """([corners, samples]) => {
   const canvases = [...document.querySelectorAll('canvas')];
   const gl = canvases.reduce((a, c) => (c.width * c.height > (a ? a.width * a.height : -1) ? c : a), null);

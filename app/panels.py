@@ -129,10 +129,17 @@ FORCE_FACTOR_SHOWN = 4.0
 
 
 def describe_phase(state: str, record: StepRecord | None = None, since_force_factor: float = math.inf,
-                   summary=None) -> Phase:  # fmt: skip
+                   summary=None, door: str | None = None) -> Phase:  # fmt: skip
     """The banner for the session's ``state`` (Session.state); ``record``: the trial's newest estimate (None before
     the first); ``since_force_factor`` [s]: robot time since the newest force factor; ``summary``: the ended trial's
-    TrialSummary, for its outcome."""
+    TrialSummary, for its outcome; ``door``: the kiosk's "door 2 of 4, ..." that leads each line."""
+    phase = _phase(state, record, since_force_factor, summary)
+    if door is None or phase.tone == "idle":
+        return phase
+    return Phase(phase.label, phase.tone, f"{door}: {phase.line}")
+
+
+def _phase(state: str, record: StepRecord | None, since_force_factor: float, summary) -> Phase:
     joint = None if record is None else ("hinge" if record.joint_type == "revolute" else "slide")
     guess = f"its estimate: a {joint}" if joint else "vision predicts how it moves"
     if state == "pull" and since_force_factor < FORCE_FACTOR_SHOWN:

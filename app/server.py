@@ -51,6 +51,7 @@ from app.panels import VIEW_MODES, Panels, Series, describe_phase
 from app.scene_view import SceneView, ViewConfig, image_click_to_pixel, nearest_point_on_ray
 from app.session import (
     CABINET,
+    DOOR_NAMES,
     BusyError,
     ClickAccepted,
     Listener,
@@ -240,6 +241,8 @@ class OperatorApp(Listener):
         """Camera frames sent to the browsers (the stream rate is their count over time)."""
         self.click_times: list[tuple[float, float | None]] = []
         """Per click: (wall time of the browser's click event, wall time of the first estimate shown, or None)."""
+        self.click_stages_ms: list[dict[str, float]] = []
+        """Per accepted click: the wall time [ms] of its stages (ClickedPart.timings_ms: segment, prior)."""
         self._running = True
         self._last_plots = 0.0
         self.snapshot: Snapshot | None = None
@@ -285,6 +288,7 @@ class OperatorApp(Listener):
 
     def on_click(self, accepted: ClickAccepted) -> None:
         self.series.start(self.snapshot.time if self.snapshot is not None else 0.0)
+        self.click_stages_ms.append(dict(accepted.clicked.timings_ms))
         self._put("click", accepted)
 
     def on_estimate(self, record: StepRecord) -> None:
@@ -373,7 +377,7 @@ class OperatorApp(Listener):
             self.series.add_force(snapshot.time, float(np.linalg.norm(snapshot.wrench[:3])))
             panels.set_status(state=snapshot.state, force=f"{np.linalg.norm(snapshot.wrench[:3]):.1f} N")
             phase = describe_phase(snapshot.state, self._shown_record if self.overlay.active else None,
-                                   snapshot.time - self._force_factor_at, self._summary)  # fmt: skip
+                                   snapshot.time - self._force_factor_at, self._summary, self._kiosk_door())  # fmt: skip
             panels.show_phase(phase, time.time())
             self.frames_pushed += 1
         if "trial_end" in pending:
@@ -457,6 +461,14 @@ class OperatorApp(Listener):
             self._operator = None  # no one operates until a browser with the token comes
             self._operator_gone_since = time.monotonic()
         self._show_role()
+
+    def _kiosk_door(self) -> str | None:
+        """The auto-demo's door, as the banner leads with it ("Door 2 of 4, top right, hinged right"); None when
+        the demo is off or the scene is not the cabinet."""
+        scene = self.session.scene
+        if not self.demo.enabled or scene.object != CABINET:
+            return None
+        return f"Door {scene.door + 1} of {len(DOOR_NAMES)}, {DOOR_NAMES[scene.door]}"
 
     # ------------------------------------------------------------------------------------------------ views
     def set_view(self, client, mode: str) -> None:

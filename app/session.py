@@ -259,6 +259,10 @@ class Session:
         self._thread.start()
         self._watchdog = threading.Thread(target=self._watch, name="ajar-session-watchdog", daemon=True)
         self._watchdog.start()
+        self.warmed_up = threading.Event()
+        """Set once the visual prior is ready: the flow network loaded and run once (its first call costs ~1.5 s of
+        torch set-up, which the operator's first click would otherwise wait for)."""
+        threading.Thread(target=self._warm_up, name="ajar-warm-up", daemon=True).start()
         self.reset(self.config.scene)
 
     # ------------------------------------------------------------------------------------------------ commands
@@ -426,6 +430,19 @@ class Session:
             controller = self._controller
             if controller is not None and self.config.real_time:
                 controller.request_stop()
+
+    def _warm_up(self) -> None:
+        try:
+            if self.config.click.prior == "network":
+                from pipeline.perception.flow import WEIGHTS, cached_predictor
+
+                weights = WEIGHTS if self.config.click.weights is None else self.config.click.weights
+                points = np.random.default_rng(0).uniform(-0.3, 0.3, (1200, 3))
+                cached_predictor(weights).predict(points, points[:, 0] > 0.1)
+        except Exception:  # noqa: BLE001 -- a bad weights file is refused, with its reason, at the click
+            log.exception("warming up the visual prior failed")
+        finally:
+            self.warmed_up.set()
 
     def _main(self) -> None:
         self._wall_start, self._sim_start = time.monotonic(), 0.0

@@ -13,9 +13,14 @@ Two kinds of client, because this machine has two cores and no GPU:
 - stream_fps: camera frames the server sent per second of wall time during a trial.
 - cpu_*: this process's CPU time over wall time during a trial [% of one core] (browsers are other processes).
 - opened: 1 when every trial (browser clicks included) opened the door >= 90 % of its range.
+- the operator view, in Chromium at 1400 x 850 and 1920 x 1080 during a trial (app.browser.view_layout):
+  camera_view_fraction (the share of the window the camera image covers), camera_view_occluded_fraction (the share
+  of it another element covers, by the page's hit test), plots_in_view (1 when the twist, force and theta plots are
+  whole in the window and on top, no scrolling), and the stream's age the page shows.
 
-Run from the repo root:  .venv/bin/python -m bench.app [--door 3] [--trials 3]
-Progress on stderr; stdout ends with one JSON line. Writes bench/results/app.md and app_screenshot.png.
+Run from the repo root:  .venv/bin/python -m bench.app [--door 3] [--trials 3] [--quick]
+Progress on stderr; stdout ends with one JSON line. Writes bench/results/app.md and a screenshot per window size
+(app_1400x850.png, app_1920x1080.png) during a trial; --quick writes them under bench/results/quick/.
 """
 
 from __future__ import annotations
@@ -105,8 +110,14 @@ def _scripted_trial(app, door: int) -> dict:
     return {"opened": int(summary.success), **meter.read(), "latency": float("nan")}
 
 
-def _browser_trial(app, page, client, door: int) -> dict:
-    from app.browser import screen_point, wait_until
+VIEWPORTS = ((1400, 850), (1920, 1080))
+"""Browser windows the operator view is measured in (width, height) [CSS px]."""
+
+
+def _browser_trial(app, page, client, door: int, screenshot: Path | None = None) -> dict:
+    """One trial from a click in the browser; with ``screenshot``, the view is measured (and saved there) while the
+    part is being pulled."""
+    from app.browser import screen_point, view_layout, wait_until
     from app.session import SceneChoice
     from sim.segmentation import click_pixel
     from sim.trial import emulated_click
@@ -119,21 +130,32 @@ def _browser_trial(app, page, client, door: int) -> dict:
     uv = click_pixel(app.depth_frame, emulated_click(app.session.world, door, np.random.default_rng(0)))
     uv = (uv[0] / snapshot.scale, uv[1] / snapshot.scale)
     before = app.session._trials
+    clicks_before = len(app.click_stages_ms)
     meter = _Meter(app)
     clicked = time.monotonic()
     page.mouse.click(*screen_point(app.view, client.camera, uv))
     page.wait_for_function("document.querySelector('#ajar-joint')?.textContent !== '-'", timeout=30_000)
     latency = time.monotonic() - clicked
+    stages = app.click_stages_ms[clicks_before] if len(app.click_stages_ms) > clicks_before else {}
+    layout = {}
+    if screenshot is not None:
+        wait_until(lambda: app.session.state == "pull", 60, "the pull")
+        page.wait_for_timeout(4000)  # the estimate and the plots a few seconds into the pull
+        layout = view_layout(page, app.view, client.camera)
+        screenshot.parent.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(screenshot))
     wait_until(lambda: app.session._trials > before and not app.session.busy, 240, "the trial to end")
     figures = meter.read()
     summary = app.session.last_summary
-    return {"opened": int(summary.success and summary.part_index == door), **figures, "latency": latency}
+    return {"opened": int(summary.success and summary.part_index == door), **figures, "latency": latency,
+            "layout": layout, "prior_s": stages.get("prior", float("nan")) / 1e3,
+            "segment_s": stages.get("segment", float("nan")) / 1e3}  # fmt: skip
 
 
 def main(args: Args) -> dict:
     from playwright.sync_api import sync_playwright
 
-    from app.browser import VIEWPORT, free_port, launch_chromium, wait_until
+    from app.browser import free_port, launch_chromium, wait_for_camera_view, wait_until
     from app.origin import OriginGuard
     from app.server import OperatorApp
     from app.session import SceneChoice, SessionConfig
@@ -164,23 +186,29 @@ def main(args: Args) -> dict:
                 _log(row)
             for c in streams:
                 c.close()
+        views = {}
         with sync_playwright() as pw:
             browser = launch_chromium(pw)
-            page = browser.new_page(viewport=VIEWPORT)
-            page.goto(url)
-            wait_until(lambda: len(server.get_clients()) == 1, 30, "the browser to connect")
-            operator = next(iter(server.get_clients().values()))
-            page.locator("#ajar-status").wait_for(timeout=30_000)
-            wait_until(lambda: operator.camera.image_height > 0, 30, "the browser's camera")
-            page.wait_for_timeout(3000)
-            for _ in range(trials):
-                row = _browser_trial(app, page, operator, args.door)
-                row["client"], row["clients"], row["kb_per_s"] = "chromium", 1, float("nan")
-                rows.append(row)
-                _log(row)
-            RESULTS.mkdir(exist_ok=True)
-            if not args.quick:
-                page.screenshot(path=str(RESULTS / "app_screenshot.png"))
+            for size in VIEWPORTS:
+                name = f"{size[0]}x{size[1]}"
+                before = set(server.get_clients())
+                page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+                page.goto(url)
+                wait_until(lambda b=before: set(server.get_clients()) - b, 30, "the browser to connect")
+                (client_id,) = set(server.get_clients()) - before
+                operator = server.get_clients()[client_id]
+                page.locator("#ajar-banner").wait_for(timeout=30_000)
+                wait_for_camera_view(app, operator, size)
+                page.wait_for_timeout(9500)  # viser's software-WebGL warning has closed itself (static/ajar.js)
+                for k in range(trials):
+                    shot = RESULTS / f"{results_name(f'app_{name}', args.quick)}.png" if k == 0 else None
+                    row = _browser_trial(app, page, operator, args.door, shot)
+                    row["client"], row["clients"], row["kb_per_s"], row["window"] = "chromium", 1, float("nan"), name
+                    if row["layout"]:
+                        views[name] = row["layout"]
+                    rows.append(row)
+                    _log({k: v for k, v in row.items() if k != "layout"})
+                page.close()
             browser.close()
     finally:
         app.shutdown()
@@ -206,7 +234,18 @@ def main(args: Args) -> dict:
         "real_time_0_clients": median("real_time", "stream", 0),
         "real_time_3_clients": median("real_time", "stream", 3),
         "real_time_chromium_same_cpu": median("real_time", "chromium", 1),
+        "click_prior_s": float(np.median([r["prior_s"] for r in browser_rows])),
+        "click_segment_s": float(np.median([r["segment_s"] for r in browser_rows])),
+        "click_prior_share": float(np.median([r["prior_s"] / r["latency"] for r in browser_rows])),
+        "camera_view_fraction": min(v["camera_view_fraction"] for v in views.values()),
+        "camera_view_occluded_fraction": max(v["camera_view_occluded_fraction"] for v in views.values()),
+        "plots_in_view": min(v["plots_in_view"] for v in views.values()),
     }
+    for name, v in views.items():
+        summary[f"camera_view_fraction_{name}"] = v["camera_view_fraction"]
+        summary[f"camera_view_occluded_fraction_{name}"] = v["camera_view_occluded_fraction"]
+        summary[f"plots_in_view_{name}"] = v["plots_in_view"]
+        summary[f"stream_age_s_{name}"] = v["stream_age_s"]
     lines = [
         "# bench.app: the operator app's latency, stream rate and CPU",
         "",
@@ -223,11 +262,33 @@ def main(args: Args) -> dict:
     ]
     for r in rows:
         latency = "-" if np.isnan(r["latency"]) else f"{r['latency']:.2f}"
+        client = r["client"] if r["client"] != "chromium" else f"chromium {r['window']}"
         kb = "-" if np.isnan(r["kb_per_s"]) else f"{r['kb_per_s']:.0f}"
         lines.append(
-            f"| {r['client']} | {r['clients']} | {r['opened']} | {latency} | {r['fps']:.1f} | {r['real_time']:.2f} "
+            f"| {client} | {r['clients']} | {r['opened']} | {latency} | {r['fps']:.1f} | {r['real_time']:.2f} "
             f"| {kb} | {r['cpu']:.0f} |"
         )
+    lines += [
+        "",
+        f"A browser click's stages (median over the browser trials): the mask and grasp point "
+        f"{1e3 * summary['click_segment_s']:.0f} ms, the visual prior (the flow network: scene cut, sampling, "
+        f"inference) {1e3 * summary['click_prior_s']:.0f} ms -- {100 * summary['click_prior_share']:.0f} % of the "
+        f"click-to-first-estimate latency ({summary['click_to_estimate_s']:.2f} s).",
+    ]
+    lines += [
+        "",
+        "The operator view during a browser trial, a few seconds into the pull (app.browser.view_layout): the share",
+        "of the window the camera image covers, the share of the image another element covers (the page's own hit",
+        "test on a 40 x 40 grid), whether the twist, force and theta plots are whole in the window without scrolling,",
+        "and the stream's age the page showed.",
+        "",
+        "| window | camera view fraction | occluded fraction | plots in view | stream age [s] | screenshot |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, v in views.items():
+        age = "-" if v["stream_age_s"] is None else f"{v['stream_age_s']:.2f}"
+        lines.append(f"| {name} | {v['camera_view_fraction']:.3f} | {v['camera_view_occluded_fraction']:.3f} | "
+                     f"{v['plots_in_view']} | {age} | `{results_name(f'app_{name}', args.quick)}.png` |")  # fmt: skip
     lines += ["", "Summary: `" + json.dumps(summary) + "`", ""]
     (RESULTS / f"{results_name('app', args.quick)}.md").write_text("\n".join(lines))
     print("\n".join(lines))

@@ -367,3 +367,16 @@ def test_the_watchdog_reports_a_silent_session_thread():
         assert s.world.time > t  # it carries on
     with pytest.raises(ValueError, match="watchdog"):
         SessionConfig(watchdog=0.0)
+
+
+@pytest.mark.slow
+def test_the_session_warms_up_the_flow_network_before_the_first_click():
+    """Its first call costs ~1.5 s of torch set-up: a session loads and runs it at start, not at the first click."""
+    from pipeline.perception import flow
+
+    flow._PREDICTORS.clear()
+    with Session(SessionConfig(real_time=False, runs_dir=None)) as s:
+        assert s.config.click.prior == "network"
+        assert s.warmed_up.wait(60)
+        assert flow.WEIGHTS.resolve() in flow._PREDICTORS  # loaded, and run once, before anyone clicked
+        assert s.last_summary is None

@@ -61,16 +61,9 @@ def _open(app, browser, size: tuple[int, int]):
 
 
 def _settle(app, client, size) -> None:
-    """Wait for the page's canvas and camera to be what the camera view asks of this window."""
+    from app.browser import wait_for_camera_view
 
-    def fitted() -> bool:
-        camera = client.camera
-        if camera.image_height != size[1] or camera.image_width >= size[0]:  # the panel takes its share first
-            return False
-        _, _, _, fov = app.view.camera_view((camera.image_width, camera.image_height))
-        return abs(camera.fov - fov) < 1e-6 and np.allclose(camera.position, app.view.T_world_camera[:3, 3])
-
-    wait_until(fitted, 30, "the camera view to fit the canvas")
+    wait_for_camera_view(app, client, size)
 
 
 def _handle_pixel(app, door: int) -> tuple[float, float]:

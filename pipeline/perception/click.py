@@ -10,7 +10,8 @@ a pull, a lid) the hand takes hold where the click is. Frames: world = robot bas
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +80,8 @@ class ClickedPart:
     """The click itself was on the handle (else the nearest handle point, or the clicked point, was taken)."""
     prior: AffordancePrior
     """The visual prior on the part's points (ClickConfig.prior: the heuristic pull or the flow network)."""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    """[ms] wall time of each stage: "segment" (the mask and the grasp point) and "prior" (the visual prior)."""
 
 
 def interpret_click(
@@ -101,6 +104,7 @@ def interpret_click(
     config = config if config is not None else ClickConfig()
     check_inputs(frame.rgb, frame.depth, frame.intrinsics, click_uv)
     segmenter = segmenter if segmenter is not None else GeometricSegmenter(config.segment, exclude)
+    started = time.perf_counter()
     mask = np.asarray(segmenter(frame.rgb, frame.depth, frame.intrinsics, click_uv), dtype=bool)
     points = backproject(frame, mask)
     if len(points) < 20:
@@ -131,5 +135,8 @@ def interpret_click(
             )
         grasp = handle[nearest]
     options = PriorOptions(config.prior_points, config.weights, config.network_min_std, predictor)
+    segmented = time.perf_counter()
     prior = part_prior(config.prior, PartView(frame, mask, points, normal, exclude), rng, options)
-    return ClickedPart((float(click_uv[0]), float(click_uv[1])), mask, points, normal, grasp, bool(on_handle), prior)
+    timings = {"segment": 1e3 * (segmented - started), "prior": 1e3 * (time.perf_counter() - segmented)}
+    return ClickedPart((float(click_uv[0]), float(click_uv[1])), mask, points, normal, grasp, bool(on_handle), prior,
+                       timings)  # fmt: skip
