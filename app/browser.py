@@ -122,7 +122,8 @@ _LAYOUT_JS = """([corners, samples]) => {
     const top = document.elementFromPoint(x, y);
     if (top !== gl) {
       covered += 1;
-      const name = top ? top.tagName.toLowerCase() + (top.className && typeof top.className === 'string' ? '.' + top.className.split(' ')[0] : '') : 'none';
+      const cls = top && typeof top.className === 'string' && top.className ? '.' + top.className.split(' ')[0] : '';
+      const name = top ? top.tagName.toLowerCase() + cls : 'none';
       covers[name] = (covers[name] || 0) + 1;
     }
   }
@@ -131,7 +132,8 @@ _LAYOUT_JS = """([corners, samples]) => {
     const q = p.getBoundingClientRect();
     const inside = q.width > 0 && q.height > 0 && q.left >= 0 && q.top >= 0 && q.right <= W && q.bottom <= H;
     // (12 px in from the corners: a scroll bar may overlay the panel's edge)
-    const points = [[q.left + q.width / 2, q.top + q.height / 2], [q.left + 12, q.top + 12], [q.right - 12, q.bottom - 12]];
+    const points = [[q.left + q.width / 2, q.top + q.height / 2], [q.left + 12, q.top + 12],
+                    [q.right - 12, q.bottom - 12]];
     const onTop = points.every(([x, y]) => p.contains(document.elementFromPoint(x, y)));
     const title = p.querySelector('.u-title');
     return {title: title ? title.textContent : '', inside: inside && onTop, rect: [q.left, q.top, q.width, q.height]};

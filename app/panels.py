@@ -155,8 +155,11 @@ def _phase(state: str, record: StepRecord | None, since_force_factor: float, sum
         "approach": Phase("approaching", "moving", f"The arm reaches for the handle (pink dot); {guess}."),
         "grasp": Phase("grasping", "moving", "The fingers close on the handle."),
         "pull": Phase("pulling", "moving", f"Pulling, and re-estimating from the hand's motion; {guess}."),
-        "regrasp": Phase("slip → re-grasp", "learning", "The handle slipped out of the hand: it takes hold again where "
-                         "the estimate puts the handle."),
+        "regrasp": Phase(
+            "slip → re-grasp",
+            "learning",
+            "The handle slipped out of the hand: it takes hold again where the estimate puts the handle.",
+        ),
         "hold": Phase("holding open", "done", "Held open: press Close to close it."),
         "close": Phase("closing", "moving", "Closing it again along the estimate."),
         "release": Phase("letting go", "moving", "The fingers open and the arm backs off."),
@@ -292,8 +295,7 @@ class Panels:
     @staticmethod
     def _status_html(fields: dict[str, str]) -> str:
         rows = "".join(
-            f'<tr><td class="ajar-key">{name}</td>'
-            f'<td id="ajar-{name}">{html.escape(fields.get(name, "-"))}</td></tr>'
+            f'<tr><td class="ajar-key">{name}</td><td id="ajar-{name}">{html.escape(fields.get(name, "-"))}</td></tr>'
             for name in STATUS_FIELDS
         )
         return f'<table id="ajar-status" class="ajar-status">{rows}</table>'

@@ -376,8 +376,9 @@ class OperatorApp(Listener):
             view.show_force(T_world_ee, snapshot.wrench)
             self.series.add_force(snapshot.time, float(np.linalg.norm(snapshot.wrench[:3])))
             panels.set_status(state=snapshot.state, force=f"{np.linalg.norm(snapshot.wrench[:3]):.1f} N")
-            phase = describe_phase(snapshot.state, self._shown_record if self.overlay.active else None,
-                                   snapshot.time - self._force_factor_at, self._summary, self._kiosk_door())  # fmt: skip
+            record = self._shown_record if self.overlay.active else None
+            phase = describe_phase(snapshot.state, record, snapshot.time - self._force_factor_at, self._summary,
+                                   self._kiosk_door())  # fmt: skip
             panels.show_phase(phase, time.time())
             self.frames_pushed += 1
         if "trial_end" in pending:

@@ -105,6 +105,8 @@ def test_the_banner_says_each_phase_and_a_blocked_pull_teaches_a_force_factor():
     failed = SimpleNamespace(result=result, success=False, part_name="top left", opened_fraction=0.2)
     phase = describe_phase("idle", summary=failed)
     assert phase.label == "failed" and "IK infeasible" in phase.line and "20 %" in phase.line
+    kiosk = describe_phase("pull", slide, since_force_factor=1.0, door="Door 4 of 4, bottom right, sliding")
+    assert kiosk.line.startswith("Door 4 of 4, bottom right, sliding: The part did not move that way")
 
 
 def test_the_plots_keep_one_trial_and_the_force_stops_growing_when_it_ends():
@@ -130,7 +132,8 @@ def test_the_camera_view_fits_the_whole_image_in_any_canvas():
     for canvas in ((600, 1000), (1000, 1000), (1016, 850), (1536, 1080), (2500, 1000)):
         position, look_at, up, fov = view.camera_view(canvas, margin_px=12)
         assert np.allclose(position, view.T_world_camera[:3, 3])
-        assert np.allclose(look_at - position, view.T_world_camera[:3, 2]) and np.allclose(up, -view.T_world_camera[:3, 1])
+        assert np.allclose(look_at - position, view.T_world_camera[:3, 2])
+        assert np.allclose(up, -view.T_world_camera[:3, 1])
         f = 0.5 * canvas[1] / math.tan(fov / 2)  # the browser's focal length [px]
         image_w, image_h = f * W / K[0, 0], f * H / K[1, 1]  # the image's size on the canvas [px]
         assert image_h <= canvas[1] + 1e-6 and image_w <= canvas[0] - 24 + 1e-6  # whole, clear of the margins
@@ -147,7 +150,7 @@ def test_the_app_serves_its_assets_and_links_them_into_viser_page():
         page = urllib.request.urlopen(base + "/").read().decode()
         for tag in ('href="/ajar/ajar.css"', 'src="/ajar/ajar.js"', 'href="/ajar/ajar.svg"'):
             assert tag in page
-        assert "<div id=\"root\"></div>" in page  # still viser's page
+        assert '<div id="root"></div>' in page  # still viser's page
         reply = urllib.request.urlopen(base + "/ajar/ajar.css")
         assert reply.headers["Content-Type"].startswith("text/css") and b".ajar-banner" in reply.read()
         assert b"ajarStreamAge" in urllib.request.urlopen(base + "/ajar/ajar.js").read()
