@@ -484,7 +484,7 @@ class OperatorApp(Listener):
         fills the canvas (the camera view), or behind the robot (the 3-D view). Waits for the browser's first camera
         report (its canvas size) and the scene's first frame (the robot's camera)."""
         camera = client.camera
-        if camera.image_height <= 0 or not self.view.has_camera:
+        if not _has_reported(camera) or camera.image_height <= 0 or not self.view.has_camera:
             return
         if self.views.get(client.client_id, VIEW_MODES[0]) == VIEW_MODES[0]:
             position, look_at, up, fov = self.view.camera_view((camera.image_width, camera.image_height))
@@ -501,7 +501,7 @@ class OperatorApp(Listener):
         if self.views.get(client.client_id) != VIEW_MODES[0] or not self.view.has_camera:
             return
         camera = client.camera
-        if camera.image_height <= 0:
+        if not _has_reported(camera) or camera.image_height <= 0:
             return
         position, look_at, _, fov = self.view.camera_view((camera.image_width, camera.image_height))
         looking = (look_at - position) / np.linalg.norm(look_at - position)
@@ -696,6 +696,14 @@ class OperatorApp(Listener):
                     pass
 
         future.add_done_callback(done)
+
+
+def _has_reported(camera) -> bool:
+    """Whether a browser's camera has reported itself yet (viser asserts on reading one that has not)."""
+    try:
+        return camera.update_timestamp > 0
+    except AssertionError:
+        return False
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
