@@ -82,6 +82,39 @@ def test_se3_maps_match_gtsam(scale, rng):
     np.testing.assert_allclose(H_along, se3.expmap_derivative(theta[:, None] * xi), atol=1e-13)
 
 
+@pytest.mark.parametrize("scale", [1.0, 0.3, 1e-2, 1e-3, 0.0])
+def test_factored_maps_match_gtsam(scale, rng):
+    """The linearisation's shortcuts: Ad(T^-1) without the inverse, Jr(theta_k xi) in factored form (both the
+    Taylor and the closed-form branch), Jr^-1 from the ad series with the closed form on the rows above 1e-2 rad."""
+    x = rng.normal(size=(40, 6))
+    x[:, :3] *= scale
+    T = se3.expmap(x)
+    for k in range(len(x)):
+        np.testing.assert_allclose(se3.adjoint_inverse(T)[k], gtsam.Pose3(T[k]).inverse().AdjointMap(), atol=1e-13)
+    xi = rng.normal(size=6)
+    xi[:3] *= scale
+    for theta in (np.linspace(-0.3, 0.4, 30), np.linspace(-1.0, 2.0, 30)):
+        coefficients, basis = se3.right_jacobian_along(xi, theta)
+        factored = np.eye(6) + np.einsum("kj,jab->kab", coefficients, basis)
+        np.testing.assert_allclose(factored, se3.expmap_derivative(theta[:, None] * xi), atol=1e-13)
+    mixed = np.concatenate([x, 1e-3 * x])  # rows above and below the series bound in one call
+    J = se3.logmap_derivative(mixed)
+    for k in range(len(mixed)):
+        np.testing.assert_allclose(J[k], gtsam.Pose3.LogmapDerivative(gtsam.Pose3.Expmap(mixed[k])), atol=1e-11)
+
+
+def test_start_at_the_prior_means_is_the_general_path():
+    """A state whose A(k), B(k) are the priors' means (every start) takes the shortcut of zero prior residuals and
+    weight Jacobians; the same state as copies (the general path) gives the same error and system."""
+    problem, start, _, _ = problem_and_start("revolute", seed=2)
+    copy = batch.BatchState(start.screw, start.theta, start.T_world_A.copy(), start.T_world_B.copy())
+    assert problem._at_prior_means(start) and not problem._at_prior_means(copy)
+    assert problem.error(start) == pytest.approx(problem.error(copy), rel=1e-12)
+    a, b = problem.linearize(start), problem.linearize(copy)
+    for name in ("H_yy", "H_ys", "H_ss", "g_y", "g_s"):
+        assert rel(getattr(a, name), getattr(b, name)) < 1e-11, name
+
+
 def test_logmap_near_pi_matches_gtsam(rng):
     x = rng.normal(size=(5, 6))
     x[:, :3] *= (np.pi - 1e-5) / np.linalg.norm(x[:, :3], axis=1, keepdims=True)
@@ -135,6 +168,20 @@ def test_levenberg_marquardt_follows_gtsam_step_by_step(kind):
     for k in (0, len(ours.state.theta) - 1):
         np.testing.assert_allclose(ours.state.T_world_A[k], solution.atPose3(gtsam.symbol("a", k)).matrix(), atol=1e-9)
         np.testing.assert_allclose(ours.state.T_world_B[k], solution.atPose3(gtsam.symbol("b", k)).matrix(), atol=1e-9)
+
+
+@pytest.mark.parametrize("damping", [0.0, 1e-5, 1e-1, 1e3])
+def test_linearized_cost_change_without_the_hessian(damping):
+    """The cost change from the damped normal equations equals the explicit ``-(g . d + d^T H d / 2)``."""
+    problem, start, _, _ = problem_and_start("revolute", seed=5)
+    lin = problem.linearize(start)
+    diagonal = (np.diagonal(lin.H_yy, axis1=1, axis2=2).clip(1e-6), np.diag(lin.H_ss).clip(1e-6))
+    delta_y, delta_s = problem.solve(lin, damping, diagonal)
+    H_delta = (lin.H_yy @ delta_y[:, :, None])[:, :, 0] + 2.0 * (lin.H_ys @ delta_s)
+    quad = float(np.sum(delta_y * H_delta)) + delta_s @ lin.H_ss @ delta_s
+    explicit = -(np.sum(lin.g_y * delta_y) + lin.g_s @ delta_s + 0.5 * quad)
+    ours = problem.linearized_cost_change(lin, delta_y, delta_s, damping, diagonal)
+    assert ours == pytest.approx(explicit, rel=1e-9)
 
 
 @pytest.mark.parametrize("kind", ["revolute", "prismatic"])

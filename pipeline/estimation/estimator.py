@@ -38,7 +38,7 @@ import numpy as np
 from gtsam.symbol_shorthand import A, B, C, Q
 
 from pipeline import screw
-from pipeline.estimation import band, batch, factors
+from pipeline.estimation import band, batch, factors, se3
 
 _FLOW_SCALE = C(0)  # log of the common scale of the predicted flow magnitudes, Vector1
 _LAMBDA_UPPER_BOUND = 1e10  # Levenberg-Marquardt's damping may grow this far before a start gives up
@@ -843,13 +843,12 @@ class ArticulationEstimator:
                     for i, th in enumerate(theta)
                 ]
             )
-            r = screw.from_gtsam_order(r_gtsam)
-        else:
+        else:  # the batch maps of the numpy solver: Exp(-theta_k xi) on one ray, then Logmap, GTSAM order
             D = self._T_base_ee[start : self.num_kinematic]
-            r = screw.log_batch(screw.exp_batch(-screw.from_gtsam_order(np.outer(theta, xi))) @ D)  # (v, omega)
+            r_gtsam = se3.logmap(se3.expmap_along(xi, -theta, derivative=False)[0] @ D)
         sig_rot = math.sqrt(c.kinematic_sigma_rot**2 + c.grasp_sigma_rot**2 + c.articulation_sigma_rot**2)
         sig_trans = math.sqrt(c.kinematic_sigma_trans**2 + c.grasp_sigma_trans**2 + c.articulation_sigma_trans**2)
-        return float(np.sum((r[:, :3] / sig_trans) ** 2) + np.sum((r[:, 3:] / sig_rot) ** 2))
+        return float(np.sum(r_gtsam[:, 3:] ** 2) / sig_trans**2 + np.sum(r_gtsam[:, :3] ** 2) / sig_rot**2)
 
     def _prefer_revolute(self, cost_rev: float, cost_pri: float) -> bool:
         c = self.config
