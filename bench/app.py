@@ -137,6 +137,8 @@ def _browser_trial(app, page, client, door: int, screenshot: Path | None = None)
     page.wait_for_function("document.querySelector('#ajar-joint')?.textContent !== '-'", timeout=30_000)
     latency = time.monotonic() - clicked
     stages = app.click_stages_ms[clicks_before] if len(app.click_stages_ms) > clicks_before else {}
+    received, shown = app.click_times[-1] if app.click_times else (float("nan"), None)
+    server_s = (shown - received) if shown is not None else float("nan")  # the click's arrival to the push
     layout = {}
     if screenshot is not None:
         wait_until(lambda: app.session.state == "pull", 60, "the pull")
@@ -148,7 +150,7 @@ def _browser_trial(app, page, client, door: int, screenshot: Path | None = None)
     figures = meter.read()
     summary = app.session.last_summary
     return {"opened": int(summary.success and summary.part_index == door), **figures, "latency": latency,
-            "layout": layout, "prior_s": stages.get("prior", float("nan")) / 1e3,
+            "layout": layout, "prior_s": stages.get("prior", float("nan")) / 1e3, "server_s": server_s,
             "segment_s": stages.get("segment", float("nan")) / 1e3}  # fmt: skip
 
 
@@ -234,6 +236,7 @@ def main(args: Args) -> dict:
         "real_time_0_clients": median("real_time", "stream", 0),
         "real_time_3_clients": median("real_time", "stream", 3),
         "real_time_chromium_same_cpu": median("real_time", "chromium", 1),
+        "click_server_s": float(np.median([r["server_s"] for r in browser_rows])),
         "click_prior_s": float(np.median([r["prior_s"] for r in browser_rows])),
         "click_segment_s": float(np.median([r["segment_s"] for r in browser_rows])),
         "click_prior_share": float(np.median([r["prior_s"] / r["latency"] for r in browser_rows])),
@@ -270,10 +273,12 @@ def main(args: Args) -> dict:
         )
     lines += [
         "",
-        f"A browser click's stages (median over the browser trials): the mask and grasp point "
+        f"A browser click's stages (median over the browser trials): the server, from the click's arrival to the "
+        f"first estimate sent, {1e3 * summary['click_server_s']:.0f} ms, of it the mask and grasp point "
         f"{1e3 * summary['click_segment_s']:.0f} ms, the visual prior (the flow network: scene cut, sampling, "
         f"inference) {1e3 * summary['click_prior_s']:.0f} ms -- {100 * summary['click_prior_share']:.0f} % of the "
-        f"click-to-first-estimate latency ({summary['click_to_estimate_s']:.2f} s).",
+        f"click-to-first-estimate latency ({summary['click_to_estimate_s']:.2f} s); the rest is the browser's: the "
+        "click's way to the server and the estimate's to the page, in a Chromium rendering WebGL on the same CPU.",
     ]
     lines += [
         "",

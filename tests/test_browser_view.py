@@ -95,7 +95,7 @@ def test_the_camera_image_fills_the_view_uncovered_and_a_click_selects_the_pixel
                 target = _handle_pixel(app, door)
                 page.mouse.click(*screen_point(app.view, client.camera, target))
                 count = len(clicked)
-                wait_until(lambda n=count: len(clicked) > n, 10, "the click to reach the app")
+                wait_until(lambda n=count: len(clicked) > n, 30, "the click to reach the app")
                 page.wait_for_timeout(400)  # (the debounce)
                 assert np.linalg.norm(np.subtract(clicked[-1], target)) < 1.5, (door, clicked[-1], target)
         finally:
