@@ -1,6 +1,7 @@
 """What the robot believes, drawn on the camera image the operator clicks: the clicked part's outline, the predicted
 flow as arrows coloured by their std (green: certain, red: not), the grasp point, and the estimated hinge axis or
-sliding direction with its 3-sigma bounds, projected through the camera.
+sliding direction with its 3-sigma bounds, projected through the camera -- the same geometry the 3-D view draws
+(app.scene_view: flow_arrows, axis_lines; ViewConfig says how many arrows and how long).
 
 The overlay is drawn into each streamed frame on the server (OpenCV), so every browser -- the operator's, a watcher's,
 a kiosk screen -- sees the same picture, whatever it renders with. Geometry is projected once per click or estimate
@@ -16,27 +17,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from app.scene_view import GRASP_RGB, PRISMATIC_RGB, REVOLUTE_RGB, ViewConfig, axis_lines, flow_arrows
 from pipeline.control.controller import StepRecord
 from pipeline.perception.prior import AffordancePrior
 from pipeline.robot_interface import RGBDFrame, project
 
 MASK_RGB = (255, 0, 200)  # the clicked part's outline (images here are RGB)
-REVOLUTE_RGB = (30, 110, 255)
-PRISMATIC_RGB = (40, 210, 130)
 BOUND_RGB = (170, 200, 255)
-GRASP_RGB = (230, 40, 200)
-
-
-@dataclass(frozen=True)
-class OverlayConfig:
-    flow_arrows: int = 120
-    """Flow arrows drawn (a fixed random subset of the part's points)."""
-    flow_length: float = 0.05
-    """[m] length of a flow arrow in the scene, before projection."""
-    axis_length: float = 0.7
-    """[m] drawn length of a hinge axis (a sliding direction: half of it), before projection."""
-    sigma: float = 3.0
-    """The bounds drawn: the estimate moved this many standard deviations along its three widest directions."""
 
 
 @dataclass
@@ -63,8 +50,9 @@ def _segments_px(frame: RGBDFrame, segments_world: np.ndarray) -> np.ndarray:
 class ImageOverlay:
     """The current trial's drawing (thread-safe: set from the app's pusher, drawn by it too)."""
 
-    def __init__(self, config: OverlayConfig | None = None) -> None:
-        self.config = config if config is not None else OverlayConfig()
+    def __init__(self, config: ViewConfig | None = None) -> None:
+        """``config``: how many flow arrows, how long, how long an axis -- the 3-D view's (app.scene_view)."""
+        self.config = config if config is not None else ViewConfig()
         self._lock = threading.Lock()
         self._drawing: _Drawing | None = None
 
@@ -81,22 +69,16 @@ class ImageOverlay:
         """A new trial: ``frame`` the stream's RGB-D frame (its camera; stream pixels), ``scale`` stream over click
         frame size, ``mask`` (H, W) bool the clicked part in click-frame pixels, ``grasp_world`` (3,) [m], ``prior``
         the predicted flow on the part (world frame)."""
-        from app.scene_view import uncertainty_colours
-
         c = self.config
         mask = np.asarray(mask, dtype=bool)
         if mask.ndim != 2:
             raise ValueError(f"mask must be (H, W) bool, got shape {mask.shape}")
         contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         outline = [np.round(cnt.astype(np.float64) * scale).astype(np.int32) for cnt in contours]
-        n = len(prior.points_world)
-        keep = np.random.default_rng(0).choice(n, min(n, c.flow_arrows), replace=False)
-        points, flow = prior.points_world[keep], prior.flow_world[keep]
-        unit = flow / np.maximum(np.linalg.norm(flow, axis=1, keepdims=True), 1e-12)
-        starts_ends = np.stack([points, points + c.flow_length * unit], axis=1)
-        uv = project(frame, starts_ends.reshape(-1, 3)).reshape(-1, 2, 2)
+        segments, colours = flow_arrows(prior, c.flow_arrows, c.flow_length)
+        uv = project(frame, segments.reshape(-1, 3)).reshape(-1, 2, 2)
         finite = np.all(np.isfinite(uv), axis=(1, 2))
-        colours = uncertainty_colours(prior.std_world[keep])[finite]
+        colours = colours[finite]
         grasp = project(frame, np.asarray(grasp_world, dtype=np.float64).reshape(1, 3))[0]
         drawing = _Drawing(outline, uv[finite], colours, grasp if np.all(np.isfinite(grasp)) else None)
         with self._lock:
@@ -104,9 +86,7 @@ class ImageOverlay:
 
     def set_estimate(self, frame: RGBDFrame, record: StepRecord) -> None:
         """The newest joint estimate and its 3-sigma bounds (after :meth:`set_click`; ignored before)."""
-        from app.scene_view import axis_lines
-
-        mean, spread = axis_lines(record, self.config.axis_length, self.config.sigma)
+        mean, spread = axis_lines(record, self.config.axis_length)
         axis, bounds = _segments_px(frame, mean), _segments_px(frame, spread)
         revolute = record.joint_type == "revolute"
         with self._lock:

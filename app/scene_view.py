@@ -49,6 +49,13 @@ def wxyz(R: np.ndarray) -> np.ndarray:
     return vtf.SO3.from_matrix(R).wxyz
 
 
+GRASP_RGB = (230, 40, 200)
+REVOLUTE_RGB = (30, 110, 255)
+"""The estimate's colour for a hinge axis (3-D view and camera image alike)."""
+PRISMATIC_RGB = (40, 210, 130)
+"""... and for a sliding direction."""
+
+
 def uncertainty_colours(std: np.ndarray) -> np.ndarray:
     """(N, 3) uint8 colours of per-point flow std (N, 3) [m]: green for the most certain, red for the least
     (relative to this set's range; one colour when all are alike)."""
@@ -56,6 +63,17 @@ def uncertainty_colours(std: np.ndarray) -> np.ndarray:
     span = s.max() - s.min()
     a = (s - s.min()) / span if span > 1e-9 else np.full(len(s), 0.5)
     return np.stack([255 * a, 200 * (1 - a) + 40, 60 * np.ones_like(a)], axis=1).astype(np.uint8)
+
+
+def flow_arrows(prior: AffordancePrior, count: int, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """The predicted flow as arrows: (segments (A, 2, 3) [m], world frame, each ``length`` long from its point along
+    its flow; colours (A, 3) uint8 by their std, uncertainty_colours) for a fixed random subset of at most ``count``
+    of the prior's points (the same subset at every call)."""
+    n = len(prior.points_world)
+    keep = np.random.default_rng(0).choice(n, min(n, count), replace=False)
+    points, flow = prior.points_world[keep], prior.flow_world[keep]
+    unit = flow / np.maximum(np.linalg.norm(flow, axis=1, keepdims=True), 1e-12)
+    return np.stack([points, points + length * unit], axis=1), uncertainty_colours(prior.std_world[keep])
 
 
 def axis_lines(record: StepRecord, length: float, sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
@@ -311,20 +329,15 @@ class SceneView:
     # ------------------------------------------------------------------------------------------------ per trial
     def show_click(self, grasp_world: np.ndarray, prior: AffordancePrior) -> None:
         """The grasp point, and the predicted flow as arrows coloured by its std."""
-        c = self.config
-        rng = np.random.default_rng(0)
-        n = len(prior.points_world)
-        keep = rng.choice(n, min(n, c.flow_arrows), replace=False)
-        points, flow, std = prior.points_world[keep], prior.flow_world[keep], prior.std_world[keep]
-        unit = flow / np.maximum(np.linalg.norm(flow, axis=1, keepdims=True), 1e-12)
-        segments = np.stack([points, points + c.flow_length * unit], axis=1).astype(np.float32)
-        colours = np.repeat(uncertainty_colours(std)[:, None, :], 2, axis=1)
+        segments, colours = flow_arrows(prior, self.config.flow_arrows, self.config.flow_length)
+        segments = segments.astype(np.float32)
+        colours = np.repeat(colours[:, None, :], 2, axis=1)
         self.clear_trial()
         self._trial_nodes = [
             self.server.scene.add_line_segments(
                 "/flow", segments, colors=colours, thickness=2.0, thickness_units="screen"
             ),
-            self.server.scene.add_icosphere("/grasp", radius=0.012, color=(230, 40, 200), position=grasp_world),
+            self.server.scene.add_icosphere("/grasp", radius=0.012, color=GRASP_RGB, position=grasp_world),
         ]
 
     def clear_trial(self) -> None:
@@ -336,7 +349,7 @@ class SceneView:
     def show_estimate(self, record: StepRecord) -> None:
         """The current joint estimate (thick) and its 3-sigma spread (thin)."""
         mean, spread = axis_lines(record, self.config.axis_length)
-        colour = (30, 110, 255) if record.joint_type == "revolute" else (20, 190, 120)
+        colour = REVOLUTE_RGB if record.joint_type == "revolute" else PRISMATIC_RGB
         colours = np.tile(np.array(colour, dtype=np.uint8), (1, 2, 1))
         if self._estimate is None:
             scene = self.server.scene

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.browser import free_port, wait_until
+from app.browser import free_port, wait_for_camera_view, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
 
@@ -56,14 +56,8 @@ def _open(app, browser, size: tuple[int, int]):
     client = app.server.get_clients()[client_id]
     wait_until(lambda: client.camera.image_height > 0 and app.view.has_camera, 30, "the page's camera")
     page.locator("#ajar-banner").wait_for(timeout=30_000)
-    _settle(app, client, size)
-    return page, client
-
-
-def _settle(app, client, size) -> None:
-    from app.browser import wait_for_camera_view
-
     wait_for_camera_view(app, client, size)
+    return page, client
 
 
 def _handle_pixel(app, door: int) -> tuple[float, float]:
@@ -114,9 +108,9 @@ def test_the_view_toggles_to_the_free_3d_view_and_back_and_a_resize_refits_the_c
         page.mouse.click(300, 400)  # focus the 3-D view, then the key
         page.keyboard.press("c")
         wait_until(lambda: app.views[client.client_id] == "Camera", 10, "the key to switch back")
-        _settle(app, client, (1400, 850))
+        wait_for_camera_view(app, client, (1400, 850))
         page.set_viewport_size({"width": 1700, "height": 800})
-        _settle(app, client, (1700, 800))  # the new canvas shape: the field of view refitted
+        wait_for_camera_view(app, client, (1700, 800))  # the new canvas shape: the field of view refitted
         assert client.camera.image_width > 1016
     finally:
         page.close()
