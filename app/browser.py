@@ -100,7 +100,13 @@ def wait_for_camera_view(app, client, size: tuple[int, int], timeout: float = 30
         _, _, _, fov = app.view.camera_view((camera.image_width, camera.image_height))
         return abs(camera.fov - fov) < 1e-6 and np.allclose(camera.position, app.view.T_world_camera[:3, 3])
 
-    wait_until(fitted, timeout, f"the camera view to fit a {size[0]} x {size[1]} window")
+    try:
+        wait_until(fitted, timeout, f"the camera view to fit a {size[0]} x {size[1]} window")
+    except TimeoutError as err:
+        c = client.camera
+        raise TimeoutError(f"{err}: the browser reports a {c.image_width} x {c.image_height} canvas, fov {c.fov:.4f} "
+                           f"rad, camera at {np.round(c.position, 4)}; the app's view is "
+                           f"{app.views.get(client.client_id)!r}") from err  # fmt: skip
 
 
 _LAYOUT_JS = """([corners, samples]) => {
@@ -166,3 +172,32 @@ def view_layout(page, view, camera, samples: int = 40) -> dict:
     out["camera_view_occluded_fraction"] = out.pop("occluded_fraction")
     out["plots_in_view"] = int(all(any(t.startswith(w_) for t in titles) for w_ in wanted))
     return out
+
+
+DRAW_COUNTER_JS = """(() => {
+  // every WebGL draw call and every animation frame of this page, counted (installed before the page's scripts)
+  window.ajarDraws = 0; window.ajarFrames = 0;
+  for (const C of [window.WebGLRenderingContext, window.WebGL2RenderingContext]) {
+    if (!C) continue;
+    for (const m of ["drawArrays", "drawElements", "drawArraysInstanced", "drawElementsInstanced"]) {
+      const f = C.prototype[m];
+      if (f) C.prototype[m] = function (...args) { window.ajarDraws++; return f.apply(this, args); };
+    }
+  }
+  const tick = () => { window.ajarFrames++; requestAnimationFrame(tick); };
+  requestAnimationFrame(tick);
+})();"""
+"""Add to a Playwright page (``page.add_init_script``) before it loads for ``draws_per_frame``."""
+
+
+def draws_per_frame(page, seconds: float = 2.0) -> tuple[float, float]:
+    """(WebGL draw calls per frame, frames per second) of ``page`` over ``seconds``, counted by DRAW_COUNTER_JS
+    (which the page must carry). What the 3-D view draws, as a count: the frame rate is the machine's."""
+    read = "[window.ajarDraws, window.ajarFrames, performance.now()]"
+    if page.evaluate("window.ajarDraws === undefined"):
+        raise ValueError("the page has no draw counter: page.add_init_script(DRAW_COUNTER_JS) before page.goto")
+    d0, f0, t0 = page.evaluate(read)
+    page.wait_for_timeout(1000 * seconds)
+    d1, f1, t1 = page.evaluate(read)
+    frames = max(f1 - f0, 1)
+    return (d1 - d0) / frames, 1000 * (f1 - f0) / max(t1 - t0, 1e-3)

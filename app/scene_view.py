@@ -33,6 +33,10 @@ class ViewConfig:
     """[m] the camera image is a plane this far in front of the robot's camera, filling its field of view: seen from
     the camera (the browser's camera view) it is the feed, flat and whole, and hides the 3-D scene behind it; in the
     free 3-D view it is a small picture at the camera frustum."""
+    camera_view_far: float = 0.2
+    """[m] the far plane of a browser's camera view, just past the image plane: the 3-D scene behind the image is
+    culled rather than drawn and hidden. Drawn, it cost Chromium's software WebGL here 4 frames/s against 22 without
+    it (1400 x 850); a page that slow falls seconds behind the stream and its clicks reach the app late."""
     cloud_stride: int = 5
     """[px] the point cloud keeps every this-many-th pixel in each direction."""
     flow_arrows: int = 150

@@ -28,8 +28,10 @@ PREFIX = "/ajar/"
 HEAD_TAGS = (
     '<link rel="stylesheet" href="/ajar/ajar.css">'
     '<link rel="icon" type="image/svg+xml" href="/ajar/ajar.svg">'
-    '<script src="/ajar/ajar.js" defer></script>'
+    '<script src="/ajar/ajar.js"></script>'
 )
+"""Linked at the end of the head. ajar.js is a classic script, run as the page parses: before viser's module (which
+is deferred) reads the page's query string (see its pinned resolution)."""
 TYPES = {".css": "text/css; charset=utf-8", ".js": "application/javascript; charset=utf-8", ".svg": "image/svg+xml",
          ".html": "text/html; charset=utf-8", ".png": "image/png"}  # fmt: skip
 

@@ -4,6 +4,21 @@
 // sent. The age shown is now minus that stamp, on the server's clock: the offset between the two clocks is measured
 // against GET /ajar/time (half the quickest round trip taken as the one-way delay), so a browser on another machine reads the
 // same age. When the stream stalls -- the server, the network or this page -- the age keeps growing and turns red.
+//
+// It also pins the 3-D view's resolution to the screen's own (viser's fixedDpr, unless the address sets one). Left to
+// itself viser lowers the resolution while the frame rate is low -- here, in Chromium's software WebGL, to 0.87 of the
+// screen's within seconds of opening the free 3-D view, and lower with time -- which blurs the camera image the
+// operator clicks on and changes the canvas size the browser reports. This runs as the page parses, before viser
+// reads the address (app/web.py links it so).
+(function () {
+  "use strict";
+  const params = new URLSearchParams(window.location.search);
+  if (!params.has("fixedDpr")) {
+    params.set("fixedDpr", String(window.devicePixelRatio || 1));
+    history.replaceState(history.state, "", window.location.pathname + "?" + params + window.location.hash);
+  }
+})();
+
 (function () {
   "use strict";
   const STALE_S = 1.0;

@@ -47,9 +47,13 @@ def browser():
 
 
 def _open(app, browser, size: tuple[int, int]):
-    """(page, its viser client) of a new operator page of ``size`` (width, height), in the camera view."""
+    """(page, its viser client) of a new operator page of ``size`` (width, height), in the camera view, counting its
+    WebGL draw calls (app.browser.draws_per_frame)."""
+    from app.browser import DRAW_COUNTER_JS
+
     before = set(app.server.get_clients())
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    page.add_init_script(DRAW_COUNTER_JS)
     page.goto(app.operator_url())
     wait_until(lambda: set(app.server.get_clients()) - before, 30, "the page to connect")
     (client_id,) = set(app.server.get_clients()) - before
@@ -81,30 +85,48 @@ def test_the_camera_image_fills_the_view_uncovered_and_a_click_selects_the_pixel
         canvas = layout["canvas"]
         assert canvas[0] + canvas[2] <= size[0] - 300  # the panel is beside the view, not over it
 
-        clicked = []
+        clicked, arrived = [], []
         real = app.click_pixel
         app.click_pixel = lambda uv, clicked_at=None, client=None: clicked.append(uv)
+        # every scene click the browser sends, beside the app's own handler: a lost click says where it was lost
+        arrival = app.server.scene.on_click()(lambda event: arrived.append(
+            (event.client_id, app._operator, app.pixel_of_ray(np.asarray(event.ray_origin),
+                                                             np.asarray(event.ray_direction)))))  # fmt: skip
         try:
             for door in (0, 3):
                 target = _handle_pixel(app, door)
+                count = len(clicked)  # (before the click: it may reach the app before the next line)
                 page.mouse.click(*screen_point(app.view, client.camera, target))
-                count = len(clicked)
-                wait_until(lambda n=count: len(clicked) > n, 30, "the click to reach the app")
+                try:
+                    wait_until(lambda n=count: len(clicked) > n, 30, "the click to reach the app")
+                except TimeoutError as err:
+                    raise AssertionError(f"client {client.client_id}, clicks the server saw (client, operator, "
+                                         f"pixel): {arrived}") from err  # fmt: skip
                 page.wait_for_timeout(400)  # (the debounce)
                 assert np.linalg.norm(np.subtract(clicked[-1], target)) < 1.5, (door, clicked[-1], target)
         finally:
             app.click_pixel = real
+            app.server.scene.remove_click_callback(arrival)
     finally:
         page.close()
 
 
 def test_the_view_toggles_to_the_free_3d_view_and_back_and_a_resize_refits_the_camera(app, browser):
+    from app.browser import draws_per_frame
+
     page, client = _open(app, browser, (1400, 850))
     try:
+        # the camera view draws the image and what is drawn in front of it, not the scene the image hides (robot,
+        # cabinet, cloud, floor: culled by its far plane), which made every frame cost Chromium here 0.25 s
+        camera_draws, _ = draws_per_frame(page)
+        assert camera_draws <= 12, camera_draws
         page.get_by_role("button", name="3-D").click()
         free, _ = app.view.default_view()
         wait_until(lambda: np.allclose(client.camera.position, free, atol=1e-6), 10, "the free 3-D view")
         assert app.views[client.client_id] == "3-D"
+        page.wait_for_timeout(500)
+        free_draws, _ = draws_per_frame(page)
+        assert free_draws >= 20, free_draws  # the robot's links, the cabinet's parts, the cloud, the floor
         page.mouse.click(300, 400)  # focus the 3-D view, then the key
         page.keyboard.press("c")
         wait_until(lambda: app.views[client.client_id] == "Camera", 10, "the key to switch back")
@@ -122,9 +144,17 @@ def test_the_page_carries_the_apps_stylesheet_and_shows_the_streams_age(app, bro
         colour = page.evaluate("getComputedStyle(document.getElementById('ajar-banner')).backgroundColor")
         assert colour == "rgb(92, 99, 112)", colour  # .ajar-idle in static/ajar.css
         assert page.evaluate("[...document.styleSheets].some(s => (s.href || '').endsWith('/ajar/ajar.css'))")
+        # ajar.js pinned the 3-D view's resolution to the screen's before viser read the address (headless: 1)
+        assert page.evaluate("new URLSearchParams(location.search).get('fixedDpr')") == "1"
         page.wait_for_function("document.getElementById('ajar-age').textContent.startsWith('stream age')",
                                timeout=15_000)  # fmt: skip
-        age = page.evaluate("window.ajarStreamAge")
-        assert -0.5 < age < 3.0, age  # this machine's stream, both clocks the same: fresh to a few frames
+        # this machine's stream, both clocks the same: fresh to a few frames (a page just opened may start behind)
+        ages = []
+        for _ in range(50):
+            ages.append(page.evaluate("window.ajarStreamAge"))
+            if -0.5 < ages[-1] < 1.0:
+                break
+            page.wait_for_timeout(200)
+        assert -0.5 < ages[-1] < 1.0, ages
     finally:
         page.close()
