@@ -190,14 +190,19 @@ DRAW_COUNTER_JS = """(() => {
 """Add to a Playwright page (``page.add_init_script``) before it loads for ``draws_per_frame``."""
 
 
-def draws_per_frame(page, seconds: float = 2.0) -> tuple[float, float]:
-    """(WebGL draw calls per frame, frames per second) of ``page`` over ``seconds``, counted by DRAW_COUNTER_JS
-    (which the page must carry). What the 3-D view draws, as a count: the frame rate is the machine's."""
+def draws_per_frame(page, seconds: float = 2.0, min_frames: int = 5, timeout: float = 60.0) -> tuple[float, float]:
+    """(WebGL draw calls per frame, frames per second) of ``page`` over at least ``seconds`` and ``min_frames``
+    frames (TimeoutError if it draws fewer in ``timeout`` [s]), counted by DRAW_COUNTER_JS (which the page must
+    carry). What the 3-D view draws, as a count: the frame rate is the machine's."""
     read = "[window.ajarDraws, window.ajarFrames, performance.now()]"
     if page.evaluate("window.ajarDraws === undefined"):
         raise ValueError("the page has no draw counter: page.add_init_script(DRAW_COUNTER_JS) before page.goto")
     d0, f0, t0 = page.evaluate(read)
     page.wait_for_timeout(1000 * seconds)
     d1, f1, t1 = page.evaluate(read)
-    frames = max(f1 - f0, 1)
-    return (d1 - d0) / frames, 1000 * (f1 - f0) / max(t1 - t0, 1e-3)
+    while f1 - f0 < min_frames:
+        if t1 - t0 > 1000 * timeout:
+            raise TimeoutError(f"the page drew {f1 - f0} frames in {timeout} s (wanted {min_frames})")
+        page.wait_for_timeout(200)
+        d1, f1, t1 = page.evaluate(read)
+    return (d1 - d0) / (f1 - f0), 1000 * (f1 - f0) / (t1 - t0)
