@@ -33,10 +33,6 @@ class ViewConfig:
     """[m] the camera image is a plane this far in front of the robot's camera, filling its field of view: seen from
     the camera (the browser's camera view) it is the feed, flat and whole, and hides the 3-D scene behind it; in the
     free 3-D view it is a small picture at the camera frustum."""
-    camera_view_far: float = 0.2
-    """[m] the far plane of a browser's camera view, just past the image plane: the 3-D scene behind the image is
-    culled rather than drawn and hidden. Drawn, it cost Chromium's software WebGL here 4 frames/s against 22 without
-    it (1400 x 850); a page that slow falls seconds behind the stream and its clicks reach the app late."""
     cloud_stride: int = 5
     """[px] the point cloud keeps every this-many-th pixel in each direction."""
     flow_arrows: int = 150
@@ -260,6 +256,14 @@ class SceneView:
             jpeg_quality=c.jpeg_quality, wxyz=wxyz(self.T_world_image[:3, :3]), position=self.T_world_image[:3, 3],
             cast_shadow=False, receive_shadow=False,
         )  # fmt: skip
+
+    @property
+    def camera_view_far(self) -> float:
+        """[m] the far plane of a browser's camera view: twice the image plane's distance, so the 3-D scene behind the
+        image is culled rather than drawn and hidden. Drawn, it cost Chromium's software WebGL here 4 frames/s against
+        22 without it (1400 x 850); a page that slow falls seconds behind the stream and its clicks reach the app
+        late."""
+        return 2.0 * self.config.lens_distance
 
     def default_view(self) -> tuple[np.ndarray, np.ndarray]:
         """(position, look_at) (3,) [m] of the free 3-D view: behind and above the robot's camera, looking at the

@@ -76,9 +76,9 @@ log = logging.getLogger("ajar.server")
 PANEL_WIDTH = 380
 """[px] the side panel, docked right of the view (the camera image takes the rest)."""
 FREE_VIEW_FOV = math.radians(55)
-FREE_VIEW_FAR = 50.0
-"""[m] the free 3-D view's far plane (the camera view's is ViewConfig.camera_view_far)."""
 """The free 3-D view's vertical field of view."""
+FREE_VIEW_FAR = 50.0
+"""[m] the free 3-D view's far plane (the camera view's is SceneView.camera_view_far)."""
 MAX_CLIENTS = 16
 """Browsers connected at once; the next is told so and closed."""
 DEBOUNCE = 0.3
@@ -485,13 +485,13 @@ class OperatorApp(Listener):
         """Pose ``client``'s camera for its view: at the robot's camera, its field of view fitted so the whole image
         fills the canvas (the camera view), or behind the robot (the 3-D view). Waits for the browser's first camera
         report (its canvas size) and the scene's first frame (the robot's camera). The camera view's far plane is just
-        past the image (ViewConfig.camera_view_far): the scene behind it is not drawn."""
+        past the image (SceneView.camera_view_far): the scene behind it is not drawn."""
         camera = client.camera
         if not _has_reported(camera) or camera.image_height <= 0 or not self.view.has_camera:
             return
         if self.views.get(client.client_id, VIEW_MODES[0]) == VIEW_MODES[0]:
             position, look_at, up, fov = self.view.camera_view((camera.image_width, camera.image_height))
-            far = self.view.config.camera_view_far
+            far = self.view.camera_view_far
         else:
             (position, look_at), up, fov = self.view.default_view(), np.array([0.0, 0.0, 1.0]), FREE_VIEW_FOV
             far = FREE_VIEW_FAR

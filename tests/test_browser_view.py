@@ -139,6 +139,8 @@ def test_the_view_toggles_to_the_free_3d_view_and_back_and_a_resize_refits_the_c
 
 
 def test_the_page_carries_the_apps_stylesheet_and_shows_the_streams_age(app, browser):
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
     page, _ = _open(app, browser, (1400, 850))
     try:
         colour = page.evaluate("getComputedStyle(document.getElementById('ajar-banner')).backgroundColor")
@@ -149,12 +151,9 @@ def test_the_page_carries_the_apps_stylesheet_and_shows_the_streams_age(app, bro
         page.wait_for_function("document.getElementById('ajar-age').textContent.startsWith('stream age')",
                                timeout=15_000)  # fmt: skip
         # this machine's stream, both clocks the same: fresh to a few frames (a page just opened may start behind)
-        ages = []
-        for _ in range(50):
-            ages.append(page.evaluate("window.ajarStreamAge"))
-            if -0.5 < ages[-1] < 1.0:
-                break
-            page.wait_for_timeout(200)
-        assert -0.5 < ages[-1] < 1.0, ages
+        try:
+            page.wait_for_function("window.ajarStreamAge > -0.5 && window.ajarStreamAge < 1.0", timeout=10_000)
+        except PlaywrightTimeout:
+            pytest.fail(f"the stream's age stayed {page.evaluate('window.ajarStreamAge')} s (wanted -0.5 to 1)")
     finally:
         page.close()
