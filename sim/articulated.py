@@ -21,13 +21,21 @@ from the edge farthest from the axis, halfway along it; prismatic: the face's mi
 the opening motion pushes forward: its normal along the velocity of the part's far points (revolute) or along the
 slide (a drawer); when that face is a thin edge (a sliding door), the largest face across the motion facing away
 from the object's middle.
+
+Geometry: box, cylinder, sphere, mesh and ``<capsule radius length>`` (a cylinder of that radius and length along
+z capped by half spheres, as SAPIEN, Drake and PyBullet read it). yourdfpy knows no capsule: a file with capsules
+is read from a copy (:func:`_readable_copy`, cached under the temporary folder's ``ajar-urdf``) whose capsules are
+OBJ meshes and whose other mesh paths are absolute; :attr:`ArticulatedModel.urdf_path` stays the file given, whose
+capsules SAPIEN 3.0.3's URDF loader builds itself (a PhysX capsule, no mesh).
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import re
+import shutil
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -281,7 +289,10 @@ def load_urdf(
         raise ModelError(f"{path}: scale must be a positive number, got {scale}")
     try:
         ET.parse(path)  # yourdfpy's parser recovers from broken XML; say that it is broken instead
-        urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
+        readable = _readable_copy(path)
+        urdf = yourdfpy.URDF.load(str(readable), build_scene_graph=False, load_meshes=False)
+    except ModelError:
+        raise
     except Exception as err:  # noqa: BLE001 -- yourdfpy raises many kinds; all mean the file is not usable
         raise ModelError(f"{path}: not a readable URDF ({type(err).__name__}: {err})") from err
     robot = urdf.robot
@@ -477,14 +488,20 @@ def _geometry(geometry, path: Path, what: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
 
 
-def _load_mesh(filename: str, urdf_path: Path, what: str):
-    import trimesh
-
+def _find_mesh(filename: str, urdf_path: Path) -> Path | None:
+    """The file a URDF's mesh filename names: beside the URDF, absolute, or (``package://pkg/meshes/x.obj``) its
+    path less the leading folders, beside the URDF; None if none of these exists."""
     name = re.sub(r"^(package|file)://", "", filename)
     candidates = [urdf_path.parent / name, Path(name)]
     parts = Path(name).parts
-    candidates += [urdf_path.parent / Path(*parts[i:]) for i in range(1, len(parts))]  # package://pkg/meshes/x.obj
-    found = next((c for c in candidates if c.is_file()), None)
+    candidates += [urdf_path.parent / Path(*parts[i:]) for i in range(1, len(parts))]
+    return next((c for c in candidates if c.is_file()), None)
+
+
+def _load_mesh(filename: str, urdf_path: Path, what: str):
+    import trimesh
+
+    found = _find_mesh(filename, urdf_path)
     if found is None:
         raise ModelError(f"{urdf_path}: {what}: mesh file {filename!r} not found (looked beside the URDF)")
     try:
@@ -494,6 +511,62 @@ def _load_mesh(filename: str, urdf_path: Path, what: str):
     if not isinstance(loaded, trimesh.Trimesh):
         raise ModelError(f"{urdf_path}: {what}: mesh {found} holds no triangles")
     return loaded
+
+
+URDF_COPIES = "ajar-urdf"
+"""Folder under tempfile.gettempdir() holding the readable copies of URDFs with capsules (:func:`_readable_copy`)."""
+COPY_VERSION = "1"
+"""Part of a copy's cache key: bump it when what is written for the same file changes."""
+
+
+def _readable_copy(path: Path) -> Path:
+    """``path`` when yourdfpy reads every geometry in it; for a file with ``<capsule>`` elements, a copy (in a folder
+    keyed by the file's text and place) whose capsules are OBJ meshes of the same shape and whose other relative mesh
+    paths are absolute, so that it still finds them. ModelError on a capsule without a positive radius and length."""
+    from sim.meshes import capsule_mesh, obj_text
+
+    text = path.read_text()
+    if "capsule" not in text:
+        return path
+    root = ET.fromstring(text)
+    capsules = list(root.iter("capsule"))
+    if not capsules:
+        return path
+    folder = Path(tempfile.gettempdir()) / URDF_COPIES
+    folder = folder / f"{path.stem}-{file_digest(COPY_VERSION + str(path.resolve()) + chr(0) + text)}"
+    target = folder / path.name
+    if target.is_file():
+        return target
+    meshes: dict[str, str] = {}
+    for element in root.iter("mesh"):
+        found = _find_mesh(element.get("filename", ""), path)
+        if found is not None:
+            element.set("filename", str(found.resolve()))
+    for element in capsules:
+        try:
+            radius, length = float(element.get("radius", "nan")), float(element.get("length", "nan"))
+        except ValueError:
+            radius = length = float("nan")
+        if not (radius > 0 and length >= 0 and np.isfinite(radius) and np.isfinite(length)):
+            raise ModelError(f"{path}: a <capsule> needs a positive radius and a length >= 0, got {element.attrib}")
+        name = f"capsule_r{radius:.6g}_l{length:.6g}.obj"
+        meshes[name] = obj_text(*capsule_mesh(radius, length / 2))
+        element.tag = "mesh"
+        element.attrib.clear()
+        element.set("filename", str(folder / name))
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}-", dir=folder.parent))
+    try:  # written beside, then renamed: a reader in another process never sees half a copy
+        for name, obj in meshes.items():
+            (staging / name).write_text(obj)
+        (staging / path.name).write_text(ET.tostring(root, encoding="unicode"))
+        os.rename(staging, folder)
+    except OSError:
+        if not target.is_file():  # not just another process that finished first
+            raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return target
 
 
 # ------------------------------------------------------------------------------------------------ parts

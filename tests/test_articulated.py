@@ -362,3 +362,56 @@ def test_a_long_bar_standing_far_out_of_its_door_is_segmented_with_its_door(tmp_
         mask = segment(frame.rgb, frame.depth, frame.intrinsics, uv, exclude=robot_mask(world, frame))
         iou = np.count_nonzero(mask & truth) / np.count_nonzero(mask | truth)
         assert iou >= 0.7, (share, uv, iou)
+
+
+# A door whose handle is a capsule (radius 1.2 cm, 12 cm between the caps' centres, upright), hinged on a frame whose
+# post is an OBJ mesh beside the file: yourdfpy knows no <capsule>, so the loader reads a copy with the capsule as a
+# mesh (and the post's relative path made absolute); SAPIEN builds the file itself, capsule and all.
+CAPSULE_DOOR = f"""<?xml version="1.0"?>
+<robot name="capsule door">
+  <link name="frame">
+    <visual name="post"><origin xyz="-0.1 0 0.3"/><geometry><mesh filename="meshes/post.obj"/></geometry></visual>
+    <collision><origin xyz="-0.1 0 0.3"/><geometry><mesh filename="meshes/post.obj"/></geometry></collision>
+    {INERTIAL}</link>
+  <link name="door">{box_visual("panel", "0.01 0.2 0", "0.02 0.4 0.5")}
+    <visual name="handle bar"><origin xyz="0.05 0.35 0"/>
+      <geometry><capsule radius="0.012" length="0.12"/></geometry></visual>
+    <collision><origin xyz="0.05 0.35 0"/><geometry><capsule radius="0.012" length="0.12"/></geometry></collision>
+    {INERTIAL}</link>
+  <joint name="hinge" type="revolute"><parent link="frame"/><child link="door"/><origin xyz="0 0.025 0.3"/>
+    <axis xyz="0 0 1"/><limit lower="-1.5" upper="0" effort="10" velocity="1"/></joint>
+</robot>
+"""
+
+
+def test_a_capsule_handle_is_read_as_a_mesh_and_built_by_sapien(tmp_path):
+    import trimesh
+
+    from sim.world import World
+
+    (tmp_path / "meshes").mkdir()
+    trimesh.creation.box(extents=[0.2, 0.05, 0.6]).export(tmp_path / "meshes" / "post.obj")
+    path = tmp_path / "capsule_door.urdf"
+    path.write_text(CAPSULE_DOOR)
+    model = load_urdf(path)
+    assert model.urdf_path == path  # SAPIEN reads the capsule itself
+    (door,) = model.parts
+    bar = next(m for m in model.links["door"].meshes if m.name == "handle bar")
+    np.testing.assert_allclose(np.ptp(bar.vertices, axis=0), [0.024, 0.024, 0.12 + 0.024], atol=1e-6)
+    np.testing.assert_allclose(bar.vertices.mean(axis=0), [0.05, 0.35, 0.0], atol=1e-6)  # at its <origin>
+    post = model.links["frame"].meshes[0]
+    np.testing.assert_allclose(np.ptp(post.vertices, axis=0), [0.2, 0.05, 0.6], atol=1e-6)
+    assert door.named_handle  # grasped on the bar's front, halfway up
+    np.testing.assert_allclose(door.grasp_O, [0.05 + 0.012, 0.025 + 0.35, 0.3], atol=2e-3)
+    again = next(m for m in load_urdf(path).links["door"].meshes if m.name == "handle bar")  # from the cached copy
+    np.testing.assert_allclose(again.vertices, bar.vertices)
+    world = World(model)
+    shapes = [s for link in world.object.get_links() if link.get_name() == "door"
+              for s in link.get_collision_shapes()]  # fmt: skip
+    capsule = next(s for s in shapes if type(s).__name__ == "PhysxCollisionShapeCapsule")
+    assert capsule.radius == pytest.approx(0.012) and capsule.half_length == pytest.approx(0.06)
+    T = np.asarray(capsule.get_local_pose().to_transformation_matrix(), dtype=np.float64)
+    np.testing.assert_allclose(np.abs(T[:3, 0]), [0, 0, 1.0], atol=1e-6)  # PhysX's capsule axis (x) along z, as read
+    np.testing.assert_allclose(T[:3, 3], [0.05, 0.35, 0.0], atol=1e-6)
+    frame = world.read_camera(segmentation=True)
+    assert set(np.unique(frame.segmentation)) & set(world.built.part_segmentation_ids[0])  # the door is in view
