@@ -1,19 +1,25 @@
 """Articulated furniture that no one on the team wrote, generated or located when the benchmark runs.
 
-Two kinds of outside source, none of whose files is committed:
+Three kinds of outside source, none of whose files is committed:
 
 - NVIDIA's ``scene-synthesizer`` (Apache-2.0) builds base, wall and sink cabinets, a kitchen island, microwaves,
   fridges, dishwashers and ranges from a seed; each is exported as ONE object per URDF (+ OBJ meshes).
 - Installed MuJoCo packages ship MJCF furniture: the Franka kitchen of ``gymnasium-robotics`` (hinge cabinet,
   sliding cabinet, microwave; assets Apache-2.0 by Google) and ``metaworld``'s drawer, safe, windows and laptop
   (MIT). Those files are ``<mujocoinclude>`` fragments: a wrapper MJCF that includes them is written here.
+- PartNet-Mobility objects (SAPIEN's dataset; non-commercial research only), where some are found
+  (sim.partnet_mobility.locate: ``$AJAR_PARTNET_MOBILITY``, ``data/partnet-mobility``; none found: no such objects,
+  not an error). Each gets a wrapper URDF here (sim.partnet_mobility.upright_urdf): the files are y-up meshes under
+  a z-up root whose front faces -x, centred on the origin, normalised to a 2 m diagonal; the wrapper turns them
+  into the frame below and scales them to their category's real size. Parts: the joints that open a door, drawer
+  or lid (semantics.txt), not knobs, buttons or wheels.
 
 Every file's root frame: z up, the object's front (where the opener stands) toward -y, origin on the floor
-(scene-synthesizer: below the carcass centre, as it exports; MJCF: the wrapper puts the closed object's bounding box
-centre above the origin and its bottom at z = 0). The project's object frame O (``sim.objects``: +x out of the
-front) is this frame turned +90 deg about z, shifted to the front face. Each :class:`ExternalPart` names the joint
-to open, the joint value at which it is closed and fully open -- MuJoCo files often open toward negative values and
-Meta-World's laptop lid is open at 0 -- and where its handle is.
+(scene-synthesizer: below the carcass centre, as it exports; MJCF and PartNet-Mobility: the wrapper puts the closed
+object's bounding box centre above the origin and its bottom at z = 0). The project's object frame O
+(``sim.objects``: +x out of the front) is this frame turned +90 deg about z, shifted to the front face. Each
+:class:`ExternalPart` names the joint to open, the joint value at which it is closed and fully open -- MuJoCo files
+often open toward negative values and Meta-World's laptop lid is open at 0 -- and where its handle is.
 
 What the files need from a loader (measured with SAPIEN 3.0.3 and MuJoCo 3.3.0):
 
@@ -106,19 +112,31 @@ class ExternalObject:
 
 
 def external_objects(
-    out_dir: Path, quick: bool = False, seed: int = 0, density: float | None = DEFAULT_DENSITY
+    out_dir: Path,
+    quick: bool = False,
+    seed: int = 0,
+    density: float | None = DEFAULT_DENSITY,
+    partnet_roots: list[Path] | None = None,
 ) -> list[ExternalObject]:
-    """Generate (scene-synthesizer) or locate (installed MJCF packages) the outside test set under out_dir.
+    """Generate (scene-synthesizer) or locate (installed MJCF packages, PartNet-Mobility folders) the outside test
+    set under out_dir.
 
-    out_dir is a cache: a second call with the same arguments and package versions reuses what is there (its
-    ``manifest.json``), and a quick call takes its objects from a full set already there. ``quick`` makes one
-    object of each scene-synthesizer kind instead of 22 objects; ``seed`` varies them; ``density`` [kg/m^3] sets the
-    recomputed scene-synthesizer inertials (None: the file's own).
+    out_dir is a cache: a second call with the same arguments, package versions and PartNet-Mobility objects
+    reuses what is there (its ``manifest.json``), and a quick call takes its objects from a full set already there.
+    ``quick`` makes one object of each scene-synthesizer kind instead of 22 objects; ``seed`` varies them;
+    ``density`` [kg/m^3] sets the recomputed scene-synthesizer inertials (None: the file's own). ``partnet_roots``:
+    where to look for PartNet-Mobility objects (default sim.partnet_mobility.default_roots; every one found is in
+    the set, quick or not).
     Raises RuntimeError naming the pip extra to install when a source package is missing.
     """
+    from sim import partnet_mobility
+
     out_dir = Path(out_dir)
     versions = _source_versions()
+    located = partnet_mobility.locate(partnet_roots)
     key = {"cache_version": CACHE_VERSION, "quick": quick, "seed": seed, "density": density, "versions": versions}
+    if located:  # (where none are found, the key -- and a cache written before this source -- stays as it was)
+        key["partnet_mobility"] = _partnet_key(located)
     cached = _read_manifest(out_dir, key)
     if cached is not None:
         return cached
@@ -128,13 +146,14 @@ def external_objects(
             synth_full = {_synth_name(kind, k) for kind, k, _ in _synth_plan(False, seed)}
             synth_quick = {_synth_name(kind, k) for kind, k, _ in _synth_plan(True, seed)}
             return [obj for obj in full if obj.name not in synth_full or obj.name in synth_quick]
-    for sub in ("scene-synthesizer", "mjcf"):
+    for sub in ("scene-synthesizer", "mjcf", PARTNET_SOURCE):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
     jobs: list[Callable[[], ExternalObject | None]] = [
         lambda kind=kind, k=k, s=s: _synth_object(kind, k, s, out_dir / "scene-synthesizer", density)
         for kind, k, s in _synth_plan(quick, seed)
     ]
     jobs += [lambda spec=spec: _mjcf_object(spec, out_dir / "mjcf") for spec in MJCF_OBJECTS]
+    jobs += [lambda folder=folder: _partnet_object(folder, out_dir / PARTNET_SOURCE) for folder in located]
     objects = []
     for job in tqdm(jobs, desc="external objects", unit="obj", file=sys.stderr):
         obj = job()
@@ -395,8 +414,9 @@ def _corners(mesh, T: np.ndarray) -> np.ndarray:
     return box @ T[:3, :3].T + T[:3, 3]
 
 
-def _describe_urdf(path: Path) -> tuple[tuple[ExternalPart, ...], tuple]:
-    """The parts (movable joints that open something) and the closed object's bounds of a URDF."""
+def _describe_urdf(path: Path, joints: set[str] | None = None) -> tuple[tuple[ExternalPart, ...], tuple]:
+    """The parts (movable joints that open something; only those named in ``joints`` where given) and the closed
+    object's bounds of a URDF."""
     root = ET.parse(path).getroot()
     links = {link.get("name"): link for link in root.iter("link")}
     poses = _link_poses_closed(root)
@@ -405,6 +425,8 @@ def _describe_urdf(path: Path) -> tuple[tuple[ExternalPart, ...], tuple]:
         kind = joint.get("type")
         name = joint.get("name")
         if kind not in ("revolute", "prismatic") or any(w in name for w in INTERNAL_JOINT_WORDS):
+            continue
+        if joints is not None and name not in joints:
             continue
         child = joint.find("child").get("link")
         T_root_joint = poses[joint.find("parent").get("link")] @ _origin_matrix(joint)
@@ -428,7 +450,7 @@ def _describe_urdf(path: Path) -> tuple[tuple[ExternalPart, ...], tuple]:
                 kind,
                 closed,
                 opened,
-                tuple(handles),
+                tuple(dict.fromkeys(handles)),  # a name once (a PartNet-Mobility handle is several visuals)
                 _triple(center),
                 _triple(axis / np.linalg.norm(axis)),
                 _triple(T_root_joint[:3, 3]),
@@ -453,6 +475,47 @@ def _triple(v) -> tuple[float, float, float]:
 
 def _bounds(points: np.ndarray) -> tuple:
     return (_triple(points.min(axis=0)), _triple(points.max(axis=0)))
+
+
+# ------------------------------------------------------------------------------------------------ PartNet-Mobility
+PARTNET_SOURCE = "partnet-mobility"
+
+
+def _partnet_key(folders: list[Path]) -> list:
+    """What the cache depends on: each located object's id, folder, provenance commit and mobility.urdf (its
+    digest), and the wrapper's version."""
+    from sim.articulated import file_digest
+    from sim.partnet_mobility import WRAPPER_VERSION, object_id, provenance
+
+    return [WRAPPER_VERSION] + [
+        {"id": object_id(f), "folder": str(f), "commit": (provenance(f) or {}).get("commit"),
+         "urdf": file_digest((f / "mobility.urdf").read_text(errors="replace"))}
+        for f in folders
+    ]  # fmt: skip
+
+
+def _partnet_object(folder: Path, root: Path) -> ExternalObject | None:
+    """One located PartNet-Mobility object: its upright, real-size wrapper written under root, its parts the joints
+    that open something (sim.partnet_mobility.Joint.opens); None (said on stderr) if none opens or it cannot be
+    loaded."""
+    import re
+
+    from sim import partnet_mobility as pm
+
+    anno_id, category = pm.object_id(folder), pm.category(folder)
+    opening = {j.name for j in pm.movable_joints(folder) if j.opens}
+    if not opening:
+        print(f"[external_objects] PartNet-Mobility {anno_id} ({category}): nothing that opens, left out",
+              file=sys.stderr)  # fmt: skip
+        return None
+    name = f"partnet_{re.sub(r'[^a-z0-9]+', '', category.lower())}_{anno_id}"
+    try:
+        upright = pm.upright_urdf(folder, root / name / f"{name}.urdf")
+    except pm.PartNetError as error:
+        print(f"[external_objects] PartNet-Mobility {anno_id}: {error}: left out", file=sys.stderr)
+        return None
+    parts, bounds = _describe_urdf(upright.path, joints=opening)
+    return ExternalObject(PARTNET_SOURCE, name, upright.path, "urdf", pm.LICENSE, parts, bounds)
 
 
 # ------------------------------------------------------------------------------------------------ MJCF sources

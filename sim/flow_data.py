@@ -15,9 +15,10 @@ Three kinds of object:
 - outside models no one here wrote (bench.external_objects), every part: scene-synthesizer objects of other seeds
   than the benchmarks' to train on, and the benchmarks' own set (seed 0) as the seen-source test.
 
-Splits: whole families (``heldout_families``) and whole outside sources (``outside_heldout_sources``: Meta-World
-and the Franka kitchen) held out as the "unseen" test; within the seen families a fraction of the object instances
-(all their views) held out as the "seen" test and another as the validation split the trainer picks its step on.
+Splits: whole families (``heldout_families``) and whole outside sources (``outside_heldout_sources``: Meta-World,
+the Franka kitchen and PartNet-Mobility where located) held out as the "unseen" test; within the seen families a
+fraction of the object instances (all their views) held out as the "seen" test and another as the validation split
+the trainer picks its step on.
 Everything follows from the seed; each object's views are cached under ``out``/chunks (a killed run resumes), the
 splits as one .npz each.
 
@@ -89,8 +90,9 @@ class FlowDataConfig:
     """scene-synthesizer seeds whose objects are trained on (bench.external_objects; a tenth of them validate)."""
     outside_test_seed: int = 0
     """The benchmarks' scene-synthesizer seed: its objects are the seen-source test, never trained on."""
-    outside_heldout_sources: tuple[str, ...] = ("metaworld", "gymnasium-robotics kitchen")
-    """Outside sources never trained on (the unseen test), rendered once."""
+    outside_heldout_sources: tuple[str, ...] = ("metaworld", "gymnasium-robotics kitchen", "partnet-mobility")
+    """Outside sources never trained on (the unseen test), rendered once (every source whose files are the same
+    whatever the seed: PartNet-Mobility's, where located, would otherwise be trained on and tested as seen)."""
     outside_views_per_part: int = 5
     """Views of each part of an outside object (0 with no training seeds: no outside objects at all)."""
 
