@@ -28,6 +28,7 @@ from pathlib import Path
 import tyro
 
 from pipeline.perception.prior import DEFAULT_PRIOR
+from pipeline.perception.segment import DEFAULT_SEGMENTER
 from sim import objects
 
 
@@ -48,6 +49,9 @@ class Open:
     prior: str = DEFAULT_PRIOR
     """The visual prior: "network" (the default: the flow network, pipeline/perception/weights/flow.pt) or
     "heuristic" (a drawer-like pull along the clicked front's normal)."""
+    segmenter: str = DEFAULT_SEGMENTER
+    """The click segmenter: "fused" (the default: the learned one with the geometric one's edges), "network" or
+    "geometric" (pipeline.perception.segment.SEGMENTERS)."""
     runs_dir: Path | None = Path("runs")
     """Record the trial as an episode here (None: not recorded)."""
     urdf: Path | None = None
@@ -124,7 +128,7 @@ def open_one(command: Open) -> int:
 
     try:
         model, index = choose_part(command)
-        config = TrialConfig(prior=command.prior, runs_dir=command.runs_dir)
+        config = TrialConfig(prior=command.prior, runs_dir=command.runs_dir, segmenter=command.segmenter)
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2

@@ -65,7 +65,7 @@ from app.session import (
 from pipeline.control.controller import StepRecord
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.prior import DEFAULT_PRIOR
-from pipeline.perception.segment import SegmentationError
+from pipeline.perception.segment import DEFAULT_SEGMENTER, SegmentationError
 from pipeline.recording.episode import EpisodeIndex, read_episode, replay
 from pipeline.robot_interface import project
 from sim import objects
@@ -121,6 +121,9 @@ class Args:
     prior: str = DEFAULT_PRIOR
     """The visual prior: "network" (the default: the articulation-flow network, pipeline/perception/weights/flow.pt)
     or "heuristic" (a drawer-like pull along the clicked front's normal)."""
+    segmenter: str = DEFAULT_SEGMENTER
+    """The click segmenter: "fused" (the default: the learned one, pipeline/perception/weights/segment.pt, with the
+    geometric one's edges where it finds the same part), "network" or "geometric" (planes and edges)."""
     runs_dir: Path = Path("runs")
     """Every trial is recorded here as an episode file (pipeline.recording.episode); the panel lists them."""
     runs_keep: int | None = None
@@ -188,10 +191,14 @@ def session_config(args: Args, model: SceneChoice | None = None, **overrides) ->
         from pipeline.perception.flow import WEIGHTS, load_weights
 
         load_weights(args.weights if args.weights is not None else WEIGHTS)
+    if args.segmenter in ("network", "fused"):  # likewise the segmentation network's
+        from pipeline.perception.segment_net import cached_weights
+
+        cached_weights()
     return SessionConfig(
         scene=model if model is not None else SceneChoice(args.object, args.seed, args.door),
         stream_fps=args.stream_fps,
-        click=ClickConfig(prior=args.prior, weights=args.weights),
+        click=ClickConfig(prior=args.prior, weights=args.weights, segmenter=args.segmenter),
         controller=replace(SessionConfig().controller, hold_open=args.hold_open),
         runs_dir=args.runs_dir,
         runs_keep=args.runs_keep,

@@ -439,6 +439,11 @@ class Session:
                 weights = WEIGHTS if self.config.click.weights is None else self.config.click.weights
                 points = np.random.default_rng(0).uniform(-0.3, 0.3, (1200, 3))
                 cached_predictor(weights).predict(points, points[:, 0] > 0.1)
+            if self.config.click.segmenter in ("network", "fused"):  # its first call builds torch's kernels
+                from pipeline.perception.segment_net import NetworkSegmenter
+
+                rgb, depth, K = np.zeros((480, 640, 3), np.uint8), np.full((480, 640), 1.0), np.diag([615.0, 615, 1])
+                NetworkSegmenter().logits(rgb, depth, K, (320, 240))
         except Exception:  # noqa: BLE001 -- a bad weights file is refused, with its reason, at the click
             log.exception("warming up the visual prior failed")
         finally:

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pipeline import screw
@@ -29,9 +30,9 @@ from pipeline.control.controller import (
 from pipeline.control.motion import ArmKinematics, grasp_frame
 from pipeline.perception.click import ClickConfig, ClickedPart, interpret_click
 from pipeline.perception.prior import DEFAULT_PRIOR, AffordancePrior, check_prior_name
-from pipeline.perception.segment import SEGMENTERS, SegmentationError, Segmenter, make_segmenter
+from pipeline.perception.segment import DEFAULT_SEGMENTER, SEGMENTERS, SegmentationError, Segmenter, make_segmenter
 from pipeline.recording.episode import EpisodeWriter, RecordingRobot, new_episode_path
-from pipeline.robot_interface import RobotDecorator, RobotInterface
+from pipeline.robot_interface import RobotDecorator, RobotInterface, pixel_point
 from sim import articulated, objects
 from sim.adversarial import ADVERSARIAL, adversarial_prior, wrong_for
 from sim.faults import FaultConfig
@@ -59,8 +60,8 @@ class TrialConfig:
     """The visual prior by name (pipeline.perception.prior.PRIORS): "network" (the default: pipeline.perception.flow)
     or "heuristic" (drawer-like pull along the front's normal); for the benches also "adversarial" (sim.adversarial:
     the truth made deliberately wrong, confidently)."""
-    segmenter: str = "geometric"
-    """The click segmenter by name (pipeline.perception.segment.SEGMENTERS; "geometric", the default), or
+    segmenter: str = DEFAULT_SEGMENTER
+    """The click segmenter by name (pipeline.perception.segment.SEGMENTERS; DEFAULT_SEGMENTER by default), or
     "ground_truth" (the simulator's mask, for ablations)."""
     controller: ControllerConfig = ControllerConfig()
     runs_dir: Path | None = None
@@ -187,8 +188,10 @@ def visible(
 
 def visible_click(world: World, frame, index: int, rng: np.random.Generator, margin: float = 0.01) -> np.ndarray:
     """:func:`emulated_click` where the camera sees it: the seeded click if visible, else the nearest visible one
-    of the part's click points. Raises SegmentationError when the camera sees none of them (the arm or another
-    part hides the handle)."""
+    of the part's click points, else -- the grasp site hidden (a desk's sliding door seen edge-on, the arm before
+    the handle) -- the visible pixel of the part nearest the grasp site on the image, at least 3 px inside the
+    part's outline: where a person would point at the part they see. Raises SegmentationError only when the camera
+    sees no such pixel of the part."""
     click = emulated_click(world, index, rng, margin)
     part_px, robot_px = part_mask(world, frame, index), robot_mask(world, frame)
     if visible(frame, part_px, robot_px, click):
@@ -198,7 +201,14 @@ def visible_click(world: World, frame, index: int, rng: np.random.Generator, mar
     for point in candidates[np.argsort(np.linalg.norm(candidates - click, axis=1))]:
         if visible(frame, part_px, robot_px, point):
             return point
-    raise SegmentationError(f"the camera does not see where a person would grasp {world.model.parts[index].name!r}")
+    inner = cv2.erode(part_px.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    inner &= (np.asarray(frame.depth) > 0) & ~(cv2.dilate(robot_px.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+    rows, cols = np.nonzero(inner)
+    if len(rows):
+        u, v = click_pixel(frame, click)
+        nearest = int(np.argmin((cols - u) ** 2 + (rows - v) ** 2)) if np.isfinite(u + v) else 0
+        return pixel_point(frame, int(cols[nearest]), int(rows[nearest]))
+    raise SegmentationError(f"the camera does not see part {world.model.parts[index].name!r}")
 
 
 WAIT_POSTURES = (Q_READY, Q_READY + [0.9, 0, 0, 0, 0, 0, 0], Q_READY + [-0.9, 0, 0, 0, 0, 0, 0])
@@ -227,7 +237,7 @@ def camera_prior(
     rng: np.random.Generator,
     click_world: np.ndarray,
     max_points: int = 500,
-    segmenter: str = "geometric",
+    segmenter: str = DEFAULT_SEGMENTER,
     prior: str = DEFAULT_PRIOR,
     frame=None,
 ) -> tuple[AffordancePrior, np.ndarray, float]:
@@ -337,7 +347,8 @@ class ScoringRobot(RobotDecorator):
 
 class TrialRunner:
     """The one path from a click to a scored, recorded trial -- the app's session and the headless trials alike:
-    click -> mask and prior (pipeline.perception.click.interpret_click, the ``segmenter`` by name) -> grasp frame ->
+    click -> mask and prior (pipeline.perception.click.interpret_click, the ``segmenter`` by name; default the click
+    config's) -> grasp frame ->
     controller -> score against the world's ground truth, and with ``runs_dir`` record it as an episode.
 
     ``robot`` is what the controller drives (default the world; the app passes the world wrapped so that every
@@ -345,10 +356,11 @@ class TrialRunner:
 
     def __init__(self, world: World, *, robot: RobotInterface | None = None, runs_dir: Path | None = None,
                  observer: Callable[[StepRecord], None] | None = None, click: ClickConfig | None = None,
-                 segmenter: str = "geometric") -> None:  # fmt: skip
+                 segmenter: str | None = None) -> None:  # fmt: skip
         self.world, self.robot = world, (robot if robot is not None else world)
-        self.runs_dir, self.observer, self.segmenter = runs_dir, observer, segmenter
         self.click = click if click is not None else ClickConfig()
+        self.runs_dir, self.observer = runs_dir, observer
+        self.segmenter = segmenter if segmenter is not None else self.click.segmenter
 
     def accept(self, frame, click_uv: tuple[float, float], rng: np.random.Generator) -> ClickAccepted:
         """Interpret a click at ``click_uv`` [px] in ``frame`` (SegmentationError with the reason if it selects no

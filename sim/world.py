@@ -488,6 +488,21 @@ class World(RobotInterface):
         anchor = _matrix(self.part_links[index].get_entity_pose()) @ T_part_tool
         return float(np.linalg.norm(anchor[:3, 3] - self.T_world_ee_true()[:3, 3]))
 
+    def aim_camera(self, position: np.ndarray, look_at: np.ndarray) -> None:
+        """Move the camera to ``position`` (3,) [m], looking at ``look_at`` (3,) [m] in the world, z up (data
+        generation: views of an object from where a robot's camera might be)."""
+        from dataclasses import replace
+
+        position, look_at = (np.asarray(p, dtype=np.float64).reshape(3) for p in (position, look_at))
+        forward = look_at - position
+        length = np.linalg.norm(forward)
+        if length < 1e-6 or np.linalg.norm(np.cross([0.0, 0, 1], forward)) < 1e-6 * length:
+            raise ValueError(f"aim_camera: cannot look from {position} at {look_at} (the same point, or straight down)")
+        camera = replace(self.config.camera, position=tuple(position), look_at=tuple(look_at))
+        self.config = replace(self.config, camera=camera)
+        for cam in [self._camera, *self._scaled_cameras.values()]:
+            cam.set_entity_pose(sapien_pose(self._camera_entity_pose()))
+
     def _camera_entity_pose(self) -> np.ndarray:
         c = self.config.camera
         eye, target = np.array(c.position), np.array(c.look_at)

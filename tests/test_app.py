@@ -305,8 +305,9 @@ def test_a_damaged_weights_file_refuses_the_click_and_the_session_serves_on(tmp_
 def test_nan_depth_is_a_hole_not_a_crash():
     """NaN depth over door 3's handle and over the whole top half of the image: a click on that handle is refused
     with a reason, a click on door 2's handle still selects the part and builds a finite prior. NaN speckle over
-    the whole image (10 % of the pixels) fragments the part: the click is refused with a reason, not a crash."""
-    from pipeline.perception.click import interpret_click
+    the whole image (10 % of the pixels) fragments the part for the geometric segmenter: the click is refused with a
+    reason, not a crash; the default segmenter takes it or refuses it, never crashes."""
+    from pipeline.perception.click import ClickConfig, interpret_click
     from sim import objects
     from sim.segmentation import click_pixel, robot_mask
     from sim.trial import emulated_click
@@ -329,8 +330,14 @@ def test_nan_depth_is_a_hole_not_a_crash():
     assert np.all(np.isfinite(clicked.prior.flow_world))
     speckled = frame.depth.copy()
     speckled[rng.uniform(size=speckled.shape) < 0.1] = np.nan
-    with pytest.raises(SegmentationError, match="pixels"):
-        interpret_click(replace(frame, depth=speckled), uv2, rng, exclude=exclude)
+    with pytest.raises(SegmentationError, match="pixels"):  # the geometric segmenter: the front is fragmented
+        interpret_click(replace(frame, depth=speckled), uv2, rng, ClickConfig(segmenter="geometric"), exclude=exclude)
+    try:  # the default's network was trained on holed depth: it takes such a click (or refuses it with a reason)
+        speckle_click = interpret_click(replace(frame, depth=speckled), uv2, rng, exclude=exclude)
+    except SegmentationError as err:
+        assert err.reason
+    else:
+        assert np.all(np.isfinite(speckle_click.prior.flow_world)) and speckle_click.mask.any()
 
 
 @pytest.mark.slow

@@ -4,8 +4,10 @@ through :func:`interpret_click`, so a browser click and a scripted one take exac
 
 The grasp point is the clicked pixel's 3-D point when the click is on the handle (a point standing out of the
 part's front toward the robot); a click on the front beside the handle grasps the nearest handle point, as an
-operator pointing at a door means "open this"; on a part with nothing standing out of its front (a drawer without
-a pull, a lid) the hand takes hold where the click is. Frames: world = robot base; pixels (u, v) = (column, row).
+operator pointing at a door means "open this"; on a part with no handle near the click (a drawer without a pull,
+a lid, a sash) the hand takes hold of its free edge -- the points the visual prior moves furthest, nearest the click
+(:func:`free_edge_grasp`) -- or, where the prior moves every point alike (a drawer), where the click is. Frames:
+world = robot base; pixels (u, v) = (column, row).
 """
 
 from __future__ import annotations
@@ -25,7 +27,15 @@ from pipeline.perception.prior import (
     part_prior,
     surface_normal,
 )
-from pipeline.perception.segment import GeometricSegmenter, SegmentationError, SegmentConfig, Segmenter, check_inputs
+from pipeline.perception.segment import (
+    DEFAULT_SEGMENTER,
+    SegmentationError,
+    SegmentConfig,
+    Segmenter,
+    check_inputs,
+    check_segmenter_name,
+    make_segmenter,
+)
 from pipeline.robot_interface import RGBDFrame, backproject, pixel_point
 
 
@@ -38,9 +48,16 @@ class ClickConfig:
     handle_proud: float = 0.01
     """[m] a point this far out of the part's fitted front, toward the robot, is on the handle."""
     max_handle_distance: float = 0.15
-    """[m] a click on the front grasps the nearest handle point only within this distance of the click."""
+    """[m] a click on the front grasps the nearest handle point within this distance of the click; a part with no
+    handle that near is grasped at its free edge (:func:`free_edge_grasp`)."""
+    free_edge_share: float = 0.15
+    """The free edge is the share of the prior's points that the predicted opening moves furthest."""
+    segmenter: str = DEFAULT_SEGMENTER
+    """The click segmenter by name (pipeline.perception.segment.SEGMENTERS): "fused" (the default: the learned one,
+    pipeline/perception/weights/segment.pt, with the geometric one's edges where both find the same part),
+    "network" or "geometric" (planes and edges, no weights)."""
     segment: SegmentConfig | None = None
-    """The click segmenter's settings (None: its defaults)."""
+    """The geometric segmenter's settings (None: its defaults)."""
     prior: str = DEFAULT_PRIOR
     """The visual prior by name (pipeline.perception.prior.PRIORS): "network" (the default: pipeline.perception.flow's
     prediction on the scene around the part, with its learned std) or "heuristic" (the drawer-like pull along the
@@ -54,6 +71,7 @@ class ClickConfig:
 
     def __post_init__(self) -> None:
         check_prior_name(self.prior, "ClickConfig.prior")
+        check_segmenter_name(self.segmenter, "ClickConfig.segmenter")
         if self.prior_points < 1:
             raise ValueError(f"ClickConfig.prior_points must be >= 1, got {self.prior_points}")
         for name in ("handle_proud", "max_handle_distance"):
@@ -99,11 +117,12 @@ def interpret_click(
     ``exclude`` (H, W) bool marks pixels that are not the scene (the robot's own); ``toward_world`` (3,) [m] is
     where the part's front faces (default: the robot's base, the world origin); ``predictor`` the flow network
     for ``config.prior == "network"`` (default: the committed weights); ``segmenter`` the click segmenter
-    (pipeline.perception.segment.Segmenter; default: the geometric one with ``config.segment`` and ``exclude``). Raises
-    SegmentationError (with a reason for the operator) when the click selects no part."""
+    (pipeline.perception.segment.Segmenter; default: ``config.segmenter`` with ``config.segment`` and ``exclude``).
+    Raises SegmentationError (with a reason for the operator) when the click selects no part."""
     config = config if config is not None else ClickConfig()
     check_inputs(frame.rgb, frame.depth, frame.intrinsics, click_uv)
-    segmenter = segmenter if segmenter is not None else GeometricSegmenter(config.segment, exclude)
+    if segmenter is None:
+        segmenter = make_segmenter(config.segmenter, config=config.segment, exclude=exclude)
     started = time.perf_counter()
     mask = np.asarray(segmenter(frame.rgb, frame.depth, frame.intrinsics, click_uv), dtype=bool)
     points = backproject(frame, mask)
@@ -118,25 +137,34 @@ def interpret_click(
     u, v = int(round(click_uv[0])), int(round(click_uv[1]))
     clicked = pixel_point(frame, u, v)
     on_handle = clicked is not None and (clicked - np.median(points, axis=0)) @ normal - front > config.handle_proud
-    if on_handle:
-        grasp = clicked
-    elif len(handle) == 0:  # a plain front (a drawer without a pull, a lid): take hold where it was clicked
-        if clicked is None:
-            raise SegmentationError("the click is on a depth hole of a part with no handle: click on its front")
-        grasp = clicked
-    else:
-        # a click on a depth hole (say the gap around the handle) measures from the part's centre instead
-        reference = clicked if clicked is not None else np.median(points, axis=0)
+    # a click on a depth hole (say the gap around the handle) measures from the part's middle instead
+    reference = (
+        clicked if clicked is not None else points[np.argmin(np.linalg.norm(points - np.median(points, 0), axis=1))]
+    )
+    grasp = clicked if on_handle else None
+    if grasp is None and len(handle):
         distance = np.linalg.norm(handle - reference, axis=1)
-        nearest = int(np.argmin(distance))
-        if distance[nearest] > config.max_handle_distance:
-            raise SegmentationError(
-                f"the nearest handle is {100 * distance[nearest]:.0f} cm from the click: click on the handle"
-            )
-        grasp = handle[nearest]
+        if distance.min() <= config.max_handle_distance:
+            grasp = handle[int(np.argmin(distance))]
     options = PriorOptions(config.prior_points, config.weights, config.network_min_std, predictor)
     segmented = time.perf_counter()
     prior = part_prior(config.prior, PartView(frame, mask, points, normal, exclude), rng, options)
+    if grasp is None:  # no handle near the click (a plain front, a lid, a sash): its free edge, or the click
+        grasp = free_edge_grasp(prior, reference, config.free_edge_share)
     timings = {"segment": 1e3 * (segmented - started), "prior": 1e3 * (time.perf_counter() - segmented)}
     return ClickedPart((float(click_uv[0]), float(click_uv[1])), mask, points, normal, grasp, bool(on_handle), prior,
                        timings)  # fmt: skip
+
+
+def free_edge_grasp(prior: AffordancePrior, reference_world: np.ndarray, share: float = 0.15) -> np.ndarray:
+    """(3,) [m] where to take hold of a part with no handle: the point of its free edge -- the ``share`` of the
+    prior's points its predicted flow moves furthest -- nearest ``reference_world`` (3,) [m] (the click). Where the
+    prediction moves every point alike (a drawer, a slide: the furthest moves no more than 1.5 times the median),
+    the part has no free edge to prefer and the point nearest the reference is taken."""
+    if not 0 < share <= 1:
+        raise ValueError(f"free_edge_share must be in (0, 1], got {share}")
+    speed = np.linalg.norm(prior.flow_world, axis=1)
+    points = prior.points_world
+    if len(points) >= 10 and speed.max() > 1.5 * np.median(speed):
+        points = points[speed >= np.quantile(speed, 1.0 - share)]
+    return points[int(np.argmin(np.linalg.norm(points - reference_world, axis=1)))].copy()

@@ -1,9 +1,13 @@
 """Click-prompted segmentation of the part to open (DESIGN.md, step 2 of the data flow).
 
-``segment(rgb, depth, intrinsics, click_uv) -> mask`` returns the (H, W) bool mask of the articulated part under the
-operator's click: the door or drawer front and the handle on it. Backends:
+A click segmenter returns the (H, W) bool mask of the articulated part under the operator's click: the door or
+drawer front and the handle on it. Backends by name (:data:`SEGMENTERS`; :data:`DEFAULT_SEGMENTER` is the one the
+app and the trials use; docs/segmentation.md measures them on the same clicks):
 
-- :class:`GeometricSegmenter` (the default; no learned weights): the part's front is the plane around the click
+- ``"fused"`` (the default) and ``"network"``: the learned click segmenter (pipeline.perception.segment_net), alone or
+  with the geometric one giving the edges where it finds the same part.
+- ``"geometric"``, :class:`GeometricSegmenter` (no learned weights; :func:`segment` calls it): the part's front is
+  the plane around the click
   (fitted by the surface each pixel covers, so that a front seen at a grazing angle still outweighs a face seen
   square-on beside it; in a wider ring where a long bar standing far out of its door fills the narrow one). Its
   pixels are the ones on that plane, facing the same way, in the component that holds most of the click's
@@ -12,8 +16,8 @@ operator's click: the door or drawer front and the handle on it. Backends:
   left across them, and a gap the image shows only in stretches (seen at a grazing angle it projects to less than
   a pixel) is continued straight across the region. The handles are what stands out of the plane, toward the
   camera: the one under the click and the small ones the front borders.
-- :class:`SamSegmenter`: Segment Anything through the optional ``segment-anything`` package, prompted with the click,
-  when the user passes a checkpoint path.
+- ``"sam"``, :class:`SamSegmenter`: Segment Anything through the optional ``segment-anything`` package, prompted
+  with the click, when the user passes a checkpoint path.
 - The simulator's ground truth lives in ``sim`` (ablations only; never the default).
 
 Bad clicks (outside the image, on a depth hole, on the robot, on the background, on a region too small or too large
@@ -114,11 +118,36 @@ def _sam(config: SegmentConfig | None = None, exclude: np.ndarray | None = None,
     return SamSegmenter(checkpoint, config=config)  # SAM sees the robot as it sees everything: no exclude
 
 
+def _network(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None) -> Segmenter:
+    from pipeline.perception.segment_net import WEIGHTS, NetworkSegmenter
+
+    return NetworkSegmenter(checkpoint if checkpoint is not None else WEIGHTS, exclude)
+
+
+DEFAULT_SEGMENTER = "fused"
+"""The click segmenter the app, the headless trials and the benchmarks use unless told otherwise
+(bench.segment compares them on the same clicks: docs/segmentation.md)."""
+
+
+def _fused(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None) -> Segmenter:
+    from pipeline.perception.segment_net import WEIGHTS, FusedSegmenter
+
+    return FusedSegmenter(checkpoint if checkpoint is not None else WEIGHTS, exclude, config)
+
+
 SEGMENTERS: dict[str, Callable[..., Segmenter]] = {  # adding a segmenter is adding a line here
     "geometric": _geometric,
+    "network": _network,
+    "fused": _fused,
     "sam": _sam,
 }
 """Click segmenters by name; each factory takes (config, exclude, checkpoint) as keywords and uses what it needs."""
+
+
+def check_segmenter_name(name: str, what: str = "segmenter") -> None:
+    """ValueError naming the known segmenters when ``name`` is not one (``what``: how the caller calls it)."""
+    if name not in SEGMENTERS:
+        raise ValueError(f"unknown {what} {name!r}; known: {sorted(SEGMENTERS)}")
 
 
 def make_segmenter(name: str, **options) -> Segmenter:
@@ -136,7 +165,7 @@ def segment(
     config: SegmentConfig | None = None,
     exclude: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The default backend: (H, W) bool mask of the part under ``click_uv`` = (u, v) [px] in an RGB image (H, W, 3)
+    """The geometric backend: (H, W) bool mask of the part under ``click_uv`` = (u, v) [px] in an RGB image (H, W, 3)
     uint8 with its depth (H, W) [m] along the optical axis (0 or NaN: no return) and pinhole ``intrinsics`` (3, 3).
     ``exclude`` (H, W) bool marks pixels that are never a part (the robot's own body, from its model).
     Raises :class:`SegmentationError` for a bad click, ``ValueError`` for malformed images."""
@@ -156,18 +185,9 @@ class GeometricSegmenter:
         c = self.config
         rgb, depth, K, (u, v) = check_inputs(rgb, depth, intrinsics, click_uv)
         h, w = depth.shape
-        if self.exclude is not None:
-            exclude = np.asarray(self.exclude, dtype=bool)
-            if exclude.shape != (h, w):
-                raise ValueError(f"exclude has shape {exclude.shape}, the image is {(h, w)}")
-            if exclude[v, u]:
-                raise SegmentationError("the click is on the robot, not on a part")
-        else:
-            exclude = np.zeros((h, w), dtype=bool)
+        exclude = robot_pixels(self.exclude, (h, w), (u, v))
         valid = depth > 0
-        seed_uv = _nearest_valid(valid, u, v, radius=3)
-        if seed_uv is None:
-            raise SegmentationError("no depth at the click (a depth hole): click again on the part's surface")
+        seed_uv = depth_at_click(valid, u, v)
         seed_uv = _nearer_side(depth, valid & ~exclude, seed_uv, c.depth_edge)
         points = _backproject_image(depth, K)
         normals = _normals(points, valid, c.normal_step, c.depth_edge)
@@ -427,6 +447,28 @@ class SamSegmenter:
 
 
 # ------------------------------------------------------------------------------------------------ helpers
+def robot_pixels(exclude: np.ndarray | None, shape: tuple[int, int], click_uv: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool the pixels that are never a part (``exclude``; none if None), checked against the image's
+    ``shape``; SegmentationError when the click (u, v) [px] is on one of them (the robot)."""
+    if exclude is None:
+        return np.zeros(shape, dtype=bool)
+    exclude = np.asarray(exclude, dtype=bool)
+    if exclude.shape != tuple(shape):
+        raise ValueError(f"exclude has shape {exclude.shape}, the image is {tuple(shape)}")
+    if exclude[click_uv[1], click_uv[0]]:
+        raise SegmentationError("the click is on the robot, not on a part")
+    return exclude
+
+
+def depth_at_click(valid: np.ndarray, u: int, v: int) -> tuple[int, int]:
+    """(u, v) [px] of the ``valid`` (H, W) bool pixel nearest the click within 3 px; SegmentationError (a depth
+    hole) when there is none."""
+    seed = _nearest_valid(valid, u, v, radius=3)
+    if seed is None:
+        raise SegmentationError("no depth at the click (a depth hole): click again on the part's surface")
+    return seed
+
+
 def check_inputs(rgb, depth, intrinsics, click_uv):
     """Validated (rgb (H, W, 3) uint8, depth (H, W) float64 with NaN/inf/negative as 0, K (3, 3), (u, v) int)."""
     rgb = np.asarray(rgb)
