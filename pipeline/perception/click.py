@@ -5,9 +5,8 @@ through :func:`interpret_click`, so a browser click and a scripted one take exac
 The grasp point is the clicked pixel's 3-D point when the click is on the handle (a point standing out of the
 part's front toward the robot); a click on the front beside the handle grasps the nearest handle point, as an
 operator pointing at a door means "open this"; on a part with no handle near the click (a drawer without a pull,
-a lid, a sash) the hand takes hold of its free edge -- the points the visual prior moves furthest, nearest the click
-(:func:`free_edge_grasp`) -- or, where the prior moves every point alike (a drawer), where the click is. Frames:
-world = robot base; pixels (u, v) = (column, row).
+a lid, a sash) the hand takes hold where the click is (the emulated operator of the trials clicks such a part near
+its free edge: sim.articulated's grasp site). Frames: world = robot base; pixels (u, v) = (column, row).
 """
 
 from __future__ import annotations
@@ -49,9 +48,7 @@ class ClickConfig:
     """[m] a point this far out of the part's fitted front, toward the robot, is on the handle."""
     max_handle_distance: float = 0.15
     """[m] a click on the front grasps the nearest handle point within this distance of the click; a part with no
-    handle that near is grasped at its free edge (:func:`free_edge_grasp`)."""
-    free_edge_share: float = 0.15
-    """The free edge is the share of the prior's points that the predicted opening moves furthest."""
+    handle that near is grasped where it was clicked."""
     segmenter: str = DEFAULT_SEGMENTER
     """The click segmenter by name (pipeline.perception.segment.SEGMENTERS): "fused" (the default: the learned one,
     pipeline/perception/weights/segment.pt, with the geometric one's edges where both find the same part),
@@ -146,25 +143,11 @@ def interpret_click(
         distance = np.linalg.norm(handle - reference, axis=1)
         if distance.min() <= config.max_handle_distance:
             grasp = handle[int(np.argmin(distance))]
+    if grasp is None:  # no handle near the click (a plain front, a lid, a sash): take hold where it was clicked
+        grasp = reference
     options = PriorOptions(config.prior_points, config.weights, config.network_min_std, predictor)
     segmented = time.perf_counter()
     prior = part_prior(config.prior, PartView(frame, mask, points, normal, exclude), rng, options)
-    if grasp is None:  # no handle near the click (a plain front, a lid, a sash): its free edge, or the click
-        grasp = free_edge_grasp(prior, reference, config.free_edge_share)
     timings = {"segment": 1e3 * (segmented - started), "prior": 1e3 * (time.perf_counter() - segmented)}
     return ClickedPart((float(click_uv[0]), float(click_uv[1])), mask, points, normal, grasp, bool(on_handle), prior,
                        timings)  # fmt: skip
-
-
-def free_edge_grasp(prior: AffordancePrior, reference_world: np.ndarray, share: float = 0.15) -> np.ndarray:
-    """(3,) [m] where to take hold of a part with no handle: the point of its free edge -- the ``share`` of the
-    prior's points its predicted flow moves furthest -- nearest ``reference_world`` (3,) [m] (the click). Where the
-    prediction moves every point alike (a drawer, a slide: the furthest moves no more than 1.5 times the median),
-    the part has no free edge to prefer and the point nearest the reference is taken."""
-    if not 0 < share <= 1:
-        raise ValueError(f"free_edge_share must be in (0, 1], got {share}")
-    speed = np.linalg.norm(prior.flow_world, axis=1)
-    points = prior.points_world
-    if len(points) >= 10 and speed.max() > 1.5 * np.median(speed):
-        points = points[speed >= np.quantile(speed, 1.0 - share)]
-    return points[int(np.argmin(np.linalg.norm(points - reference_world, axis=1)))].copy()

@@ -237,8 +237,9 @@ def cached_weights(path: Path = WEIGHTS) -> TrainedSegmentNet:
 class NetworkSegmenterConfig:
     """How the network's logits become a mask, and which masks are parts."""
 
-    threshold: float = 0.0
-    """A pixel is on the part where its logit is above this (0: probability 0.5)."""
+    thresholds: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)
+    """A pixel is on the part where its logit is above the first of these (0: probability 0.5); where that mask is
+    too large to be a part (it ran on onto the floor or a wall), the next, surer one is tried."""
     snap: bool = True
     """Snap the mask to the image's edges (:func:`snap_to_edges`): the network's edges are upsampled from half
     resolution and soft; the image's depth, normal and colour edges are sharp."""
@@ -306,16 +307,24 @@ class NetworkSegmenter:
         rgb, depth, K, (u, v) = check_inputs(rgb, depth, intrinsics, click_uv)
         exclude = robot_pixels(self.exclude, depth.shape, (u, v))
         seed = depth_at_click((depth > 0) & ~exclude, u, v)
-        mask = (self.logits(rgb, depth, K, seed) > c.threshold) & ~exclude
-        if c.snap:
-            mask = snap_to_edges(mask, image_regions(rgb, depth, K), c.snap_vote) & ~exclude
-        count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-        start = _nearest_valid(mask, u, v, radius=c.click_radius)
-        if start is None:
-            raise SegmentationError(self._not_a_part(depth, K, seed))
-        region = _fill_holes(labels == labels[start[1], start[0]]) & ~exclude
-        self._check_size(region, depth, K)
-        return region
+        logits = self.logits(rgb, depth, K, seed)
+        regions = image_regions(rgb, depth, K) if c.snap else None
+        for k, threshold in enumerate(c.thresholds):
+            mask = (logits > threshold) & ~exclude
+            if regions is not None:
+                mask = snap_to_edges(mask, regions, c.snap_vote) & ~exclude
+            _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+            start = _nearest_valid(mask, u, v, radius=c.click_radius)
+            if start is None:
+                raise SegmentationError(self._not_a_part(depth, K, seed))
+            region = _fill_holes(labels == labels[start[1], start[0]]) & ~exclude
+            try:
+                self._check_size(region, depth, K)
+                return region
+            except SegmentationError as err:
+                if "too large" not in err.reason or k == len(c.thresholds) - 1:
+                    raise
+        raise AssertionError("unreachable: the last threshold returns or raises")
 
     def _check_size(self, region: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
         from pipeline.perception.segment import SegmentationError, _backproject_image
