@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench import QUICK_RESULTS, results_name
@@ -45,3 +47,50 @@ def test_a_quick_run_changes_no_committed_result():
     assert run.returncode == 0, run.stderr[-2000:]
     assert (QUICK_RESULTS / "estimator.md").exists() and (QUICK_RESULTS / "estimator_hand_guiding.png").exists()
     assert _tracked_results() == before
+
+
+def test_segment_front_clicks_lie_inside_the_part_and_away_from_the_handle():
+    from bench.segment import FRONT_HANDLE_GAP, FRONT_INSET, front_pixels  # bench.segment loads SAPIEN: import here
+
+    truth = np.zeros((100, 120), dtype=bool)
+    truth[20:80, 30:90] = True  # a 60 x 60 px front
+    handle = [(60.0, 50.0)]
+    clicks = front_pixels(truth, handle, 50, np.random.default_rng(0))
+    assert len(clicks) == 50
+    for u, v in clicks:
+        assert 30 + FRONT_INSET - 1 <= u <= 89 - FRONT_INSET + 1 and 20 + FRONT_INSET - 1 <= v <= 79 - FRONT_INSET + 1
+        assert np.hypot(u - 60, v - 50) >= FRONT_HANDLE_GAP
+    thin = np.zeros_like(truth)
+    thin[20:80, 30:38] = True  # 8 px wide: no pixel 6 px inside
+    assert front_pixels(thin, handle, 2, np.random.default_rng(0)) == []
+
+
+@pytest.mark.slow
+def test_quick_segment_bench_scores_outside_objects_per_source():
+    pytest.importorskip("scene_synthesizer")
+    pytest.importorskip("mujoco")
+    from pipeline.perception.segment import SEGMENTERS
+
+    before = _tracked_results()
+    command = [sys.executable, "-m", "bench.segment", "--source", "external", "--quick", "--handle-clicks", "1",
+               "--front-clicks", "1", "--segmenters", "geometric"]  # fmt: skip
+    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert list(summary["segmenters"]) == ["geometric"] and summary["top_level"] == "geometric"
+    assert summary["default"] in SEGMENTERS
+    figures = summary["segmenters"]["geometric"]
+    assert all(summary[k] == v for k, v in figures.items()), "the top level copies the default's figures"
+    assert figures["iou_median"] is None and figures["clicks"] == 0  # no own scenes with --source external
+    assert figures["clicks_external"] > 0 and figures["not_visible_external"] >= 0
+    assert figures["refused_per_source"] and set(figures["refused_per_source"]) == set(figures["iou_median_per_source"])
+    fractions = [figures["refused_fraction_external"], figures["iou_median_external"], figures["iou_p10_external"]]
+    fractions += [v for v in figures["refused_per_source"].values() if v is not None]
+    fractions += [v for v in figures["iou_median_per_source"].values() if v is not None]
+    assert all(0.0 <= f <= 1.0 for f in fractions), fractions
+    assert 0 < figures["ms_per_mask_median"] <= figures["ms_per_mask_max"]
+    text = (QUICK_RESULTS / "segment.md").read_text()
+    assert "| source | segmenter | clicks | IoU median | IoU p10 | refused |" in text
+    assert all(f"| {source} | geometric |" in text for source in figures["iou_median_per_source"])
+    assert (QUICK_RESULTS / "segment_0.png").exists()
+    assert _tracked_results() == before, "a quick run must not change the committed segment results"
