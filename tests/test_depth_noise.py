@@ -1,4 +1,4 @@
-"""pipeline.perception.depth_noise: the D435-like depth model's noise, holes and range against scenes whose answer is known."""
+"""pipeline.perception.depth_noise: the D435-like depth model's noise, holes and range on scenes with known answers."""
 
 from __future__ import annotations
 
