@@ -65,7 +65,7 @@ from app.session import (
 from pipeline.control.controller import StepRecord
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.prior import DEFAULT_PRIOR
-from pipeline.perception.segment import DEFAULT_SEGMENTER, SegmentationError
+from pipeline.perception.segment import DEFAULT_SEGMENTER, LEARNED_SEGMENTERS, SegmentationError
 from pipeline.recording.episode import EpisodeIndex, read_episode, replay
 from pipeline.robot_interface import project
 from sim import objects
@@ -191,7 +191,7 @@ def session_config(args: Args, model: SceneChoice | None = None, **overrides) ->
         from pipeline.perception.flow import WEIGHTS, load_weights
 
         load_weights(args.weights if args.weights is not None else WEIGHTS)
-    if args.segmenter in ("network", "fused"):  # likewise the segmentation network's
+    if args.segmenter in LEARNED_SEGMENTERS:  # likewise the segmentation network's
         from pipeline.perception.segment_net import cached_weights
 
         cached_weights()

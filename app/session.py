@@ -36,7 +36,7 @@ from pipeline.control.controller import (
 )
 from pipeline.control.motion import ArmKinematics
 from pipeline.perception.click import ClickConfig
-from pipeline.perception.segment import SegmentationError
+from pipeline.perception.segment import LEARNED_SEGMENTERS, SegmentationError
 from pipeline.recording.episode import prune_episodes
 from pipeline.robot_interface import RGBDFrame, RobotDecorator
 from sim import articulated, objects
@@ -439,7 +439,7 @@ class Session:
                 weights = WEIGHTS if self.config.click.weights is None else self.config.click.weights
                 points = np.random.default_rng(0).uniform(-0.3, 0.3, (1200, 3))
                 cached_predictor(weights).predict(points, points[:, 0] > 0.1)
-            if self.config.click.segmenter in ("network", "fused"):  # its first call builds torch's kernels
+            if self.config.click.segmenter in LEARNED_SEGMENTERS:  # its first call builds torch's kernels
                 from pipeline.perception.segment_net import NetworkSegmenter
 
                 rgb, depth, K = np.zeros((480, 640, 3), np.uint8), np.full((480, 640), 1.0), np.diag([615.0, 615, 1])

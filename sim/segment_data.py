@@ -15,10 +15,10 @@ Every object is rendered at a random size (a share of the objects shrunk to 0.2-
 jewellery boxes) from ``views`` camera poses: half from around the front at a distance that fits the object, half
 from the robot's own camera beside its base. Each view sets every part to closed or a random partial opening and
 the arm to a random waiting posture (it occludes, and its pixels are labelled as the robot's). Colour and depth are
-stored at the network's scale (half the camera's 640 x 480); the depth is the simulator's exact depth -- the
-RealSense-like noise (pipeline.perception.depth_noise) is drawn afresh at every training step. Labels per pixel:
-0 = nothing that moves (the object's body, the floor), k + 1 = part k, 255 = the robot. Clicks a person would make
-on each visible handle (the grasp points of sim.articulated) are stored per view.
+stored at half the camera's 640 x 480 (the network shrinks them to its own scale); the depth is the simulator's
+exact depth -- the RealSense-like noise (pipeline.perception.depth_noise) is drawn afresh at every training step.
+Labels per pixel: 0 = nothing that moves (the object's body, the floor), k + 1 = part k, 255 = the robot. Clicks a
+person would make on each visible handle (the grasp points of sim.articulated) are stored per view.
 
 Output: one shard ``<out>/<source>/<object>.npz`` per object (the cache: a shard already there is kept when the
 config is the same) and ``<out>/manifest.json``.
@@ -38,10 +38,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-LABEL_ROBOT = 255
-"""Label of the robot's pixels."""
+from pipeline.perception.segment_train import LABEL_ROBOT
+
 SCALE = 0.5
-"""The stored images are at this scale of the camera's (pipeline.perception.segment_net.SegmentNetConfig.scale)."""
+"""The stored images are at this scale of the camera's (pipeline.perception.segment_train.Args.data_scale; the
+network shrinks them further to its own, SegmentNetConfig.scale)."""
 PROCEDURAL_SEED_START = 300_000
 """Procedural objects are random_object(seed) from here (no benchmark or test uses these seeds)."""
 LOOKALIKE_SEED_START = 310_000

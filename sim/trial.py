@@ -348,8 +348,8 @@ class ScoringRobot(RobotDecorator):
 class TrialRunner:
     """The one path from a click to a scored, recorded trial -- the app's session and the headless trials alike:
     click -> mask and prior (pipeline.perception.click.interpret_click, the ``segmenter`` by name; default the click
-    config's) -> grasp frame ->
-    controller -> score against the world's ground truth, and with ``runs_dir`` record it as an episode.
+    config's) -> grasp frame -> controller -> score against the world's ground truth, and with ``runs_dir`` record
+    it as an episode.
 
     ``robot`` is what the controller drives (default the world; the app passes the world wrapped so that every
     step streams and paces); ``observer(record)`` gets every estimate update."""

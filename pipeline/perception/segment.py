@@ -127,6 +127,9 @@ def _network(config: SegmentConfig | None = None, exclude: np.ndarray | None = N
 DEFAULT_SEGMENTER = "fused"
 """The click segmenter the app, the headless trials and the benchmarks use unless told otherwise
 (bench.segment compares them on the same clicks: docs/segmentation.md)."""
+LEARNED_SEGMENTERS = ("network", "fused")
+"""The segmenters that run the network of pipeline/perception/weights/segment.pt (its file is checked, its first
+call warmed up, before the first click)."""
 
 
 def _fused(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None) -> Segmenter:
@@ -152,8 +155,7 @@ def check_segmenter_name(name: str, what: str = "segmenter") -> None:
 
 def make_segmenter(name: str, **options) -> Segmenter:
     """The segmenter ``name`` (:data:`SEGMENTERS`) built with ``options`` (config, exclude, checkpoint)."""
-    if name not in SEGMENTERS:
-        raise ValueError(f"unknown segmenter {name!r}; known: {sorted(SEGMENTERS)}")
+    check_segmenter_name(name)
     return SEGMENTERS[name](**options)
 
 
@@ -387,9 +389,7 @@ class GeometricSegmenter:
             )
         if count < c.min_pixels:
             raise SegmentationError(f"the region under the click has only {count} pixels: too small to be a part")
-        p = points[region]
-        p = p - p.mean(axis=0)
-        extent = 4.0 * np.sqrt(np.linalg.eigvalsh(p.T @ p / len(p))[-1])  # ~ full length of a uniform rectangle
+        extent = point_extent(points[region])
         if extent > c.max_extent:
             raise SegmentationError(
                 f"the region under the click is {extent:.1f} m long: too large to be a part (the floor or a wall?)"
@@ -458,6 +458,15 @@ def robot_pixels(exclude: np.ndarray | None, shape: tuple[int, int], click_uv: t
     if exclude[click_uv[1], click_uv[0]]:
         raise SegmentationError("the click is on the robot, not on a part")
     return exclude
+
+
+def point_extent(points: np.ndarray) -> float:
+    """[m] about the full length of a point set (N, 3) along its longest direction (4 sigma: the length of a
+    uniform rectangle); 0 for fewer than 3 points."""
+    if len(points) < 3:
+        return 0.0
+    p = points - points.mean(axis=0)
+    return float(4.0 * np.sqrt(max(np.linalg.eigvalsh(p.T @ p / len(p))[-1], 0.0)))
 
 
 def depth_at_click(valid: np.ndarray, u: int, v: int) -> tuple[int, int]:

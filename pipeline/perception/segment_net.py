@@ -2,8 +2,8 @@
 (sim.segment_data, pipeline.perception.segment_train). Registered as ``"network"`` in
 pipeline.perception.segment.SEGMENTERS.
 
-Input (:func:`network_input`): the frame at half resolution (``SegmentNetConfig.scale``: 320 x 240 for the
-640 x 480 camera) as 11 channels -- colour (3), depth relative to the click's [0.25 m units] (1), a valid-depth
+Input (:func:`network_input`): the frame at a quarter of its resolution (``SegmentNetConfig.scale``: 160 x 120 for
+the 640 x 480 camera) as 11 channels -- colour (3), depth relative to the click's [0.25 m units] (1), a valid-depth
 flag (1), surface normals from the depth (3), a Gaussian at the click (1) and each pixel's metric offset from the
 click across the image (x, y [m at the click's depth]; 2). The offsets give the network the click's place and the
 image's scale: a 0.1 m jewellery-box drawer and a 1 m fridge door are told apart by how far their edges lie in
@@ -11,10 +11,11 @@ metres, not in pixels. Output: one logit per pixel that it belongs to the clicke
 handle, its visible edges); a click on something that does not move (a carcass, the floor, a wall) should give no
 part at all, and is refused.
 
-:class:`NetworkSegmenter` turns the logits into the mask: upsampled to the full image, thresholded, the connected
-component at the click (the robot's own pixels removed), holes filled. The refusals and their reasons are those
-of :mod:`pipeline.perception.segment`: off the image, a depth hole, the robot, nothing that moves under the click
-(the floor, a wall, a cabinet's body), a region too large to be a part.
+:class:`NetworkSegmenter` turns the logits into the mask: upsampled to the full image, thresholded, snapped to the
+image's edge regions (:func:`snap_to_edges`), the connected component at the click (the robot's own pixels
+removed), holes filled. The refusals and their reasons are those of :mod:`pipeline.perception.segment`: off the
+image, a depth hole, the robot, nothing that moves under the click (the floor, a wall, a cabinet's body), a region
+too large to be a part.
 
 Frames: pixel (u, v) = (column, row); depth along the optical axis [m].
 """
@@ -29,6 +30,19 @@ import cv2
 import numpy as np
 import torch
 from torch import nn
+
+from pipeline.perception.segment import (
+    GeometricSegmenter,
+    SegmentationError,
+    _backproject_image,
+    _fill_holes,
+    _nearest_valid,
+    _normals,
+    check_inputs,
+    depth_at_click,
+    point_extent,
+    robot_pixels,
+)
 
 WEIGHTS = Path(__file__).resolve().parent / "weights" / "segment.pt"
 """The weights trained by this project's own code (the command that made them is stored inside)."""
@@ -123,30 +137,10 @@ def resize_frame(rgb: np.ndarray, depth: np.ndarray, scale: float) -> tuple[np.n
     return small_rgb, np.ascontiguousarray(small_depth, dtype=np.float32)
 
 
-def depth_normals(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    """(H, W, 3) float32 unit normals toward the camera from a depth image (H, W) [m] (0: none), zero where a
-    neighbour has no depth or lies across a jump of more than 5 % of the depth."""
-    h, w = depth.shape
-    z = depth.astype(np.float32)
-    x = ((np.arange(w, dtype=np.float32) - cx) / fx)[None, :] * z
-    y = ((np.arange(h, dtype=np.float32) - cy) / fy)[:, None] * z
-    p = np.stack([x, y, z], axis=-1)
-    dx = np.zeros_like(p)
-    dy = np.zeros_like(p)
-    dx[:, 1:-1] = p[:, 2:] - p[:, :-2]
-    dy[1:-1] = p[2:] - p[:-2]
-    ok = z > 0
-    ok[:, 1:-1] &= (z[:, 2:] > 0) & (z[:, :-2] > 0) & (np.abs(dx[:, 1:-1, 2]) < 0.1 * z[:, 1:-1])
-    ok[1:-1] &= (z[2:] > 0) & (z[:-2] > 0) & (np.abs(dy[1:-1, :, 2]) < 0.1 * z[1:-1])
-    ok[[0, -1]] = False
-    ok[:, [0, -1]] = False
-    n = np.cross(dx, dy)
-    norm = np.linalg.norm(n, axis=-1)
-    ok &= norm > 1e-12
-    n /= np.where(ok, norm, 1.0)[..., None]
-    n[np.einsum("hwk,hwk->hw", n, p) > 0] *= -1
-    n[~ok] = 0.0
-    return n
+def depth_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W, 3) unit normals toward the camera of a depth image (H, W) [m] (0: none) with pinhole ``K`` (3, 3):
+    the geometric segmenter's (central differences one pixel apart, zero across a jump of 5 % of the depth)."""
+    return _normals(_backproject_image(depth, K), depth > 0, 1, 0.05)
 
 
 def network_input(
@@ -156,7 +150,7 @@ def network_input(
     (H, W) [m] (0: none), pinhole ``intrinsics`` (3, 3) at that scale, ``click_uv`` (u, v) [px] at that scale. The
     click's depth is the median of the valid depths within 2 px of it (the caller has checked there are some)."""
     h, w = depth.shape
-    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    fx, fy = intrinsics[0, 0], intrinsics[1, 1]
     u, v = float(click_uv[0]), float(click_uv[1])
     ui, vi = int(round(u)), int(round(v))
     window = depth[max(0, vi - 2) : vi + 3, max(0, ui - 2) : ui + 3]
@@ -166,7 +160,7 @@ def network_input(
     x[0:3] = (rgb.astype(np.float32).transpose(2, 0, 1) / 255.0 - 0.5) / 0.25
     x[3] = np.where(valid, np.clip((depth - z_click) / config.depth_unit, -4.0, 4.0), 0.0)
     x[4] = valid
-    x[5:8] = depth_normals(depth, fx, fy, cx, cy).transpose(2, 0, 1)
+    x[5:8] = depth_normals(depth, intrinsics).transpose(2, 0, 1)
     cols = np.arange(w, dtype=np.float32) - u
     rows = np.arange(h, dtype=np.float32) - v
     g = math.sqrt(2.0) * config.click_sigma
@@ -259,8 +253,6 @@ class NetworkSegmenterConfig:
     """[m] describing a refused click: the surface under it is the plane through it within this..."""
     wall_extent: float = 1.6
     """[m] ... and when that plane runs further than this, it is the floor or a wall, not furniture."""
-    threads: int | None = None
-    """torch threads for inference (None: leave torch's setting)."""
 
 
 class NetworkSegmenter:
@@ -281,12 +273,10 @@ class NetworkSegmenter:
         """(H, W) float32 the network's logits at full resolution for validated inputs."""
         cfg = self.net.model.config
         small_rgb, small_depth = resize_frame(rgb, depth, cfg.scale)
-        K = np.array(intrinsics, dtype=np.float64)
-        K[:2] *= small_depth.shape[1] / depth.shape[1]
         s = small_depth.shape[1] / depth.shape[1]
+        K = np.array(intrinsics, dtype=np.float64)
+        K[:2] *= s
         x, (h, w) = padded(network_input(small_rgb, small_depth, K, (click_uv[0] * s, click_uv[1] * s), cfg))
-        if self.config.threads is not None:
-            torch.set_num_threads(self.config.threads)
         with torch.inference_mode():
             logits = self.net.model(torch.from_numpy(x)[None])[0, 0, :h, :w].numpy()
         return cv2.resize(logits, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_LINEAR)
@@ -294,15 +284,6 @@ class NetworkSegmenter:
     def __call__(
         self, rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, click_uv: tuple[float, float]
     ) -> np.ndarray:
-        from pipeline.perception.segment import (
-            SegmentationError,
-            _fill_holes,
-            _nearest_valid,
-            check_inputs,
-            depth_at_click,
-            robot_pixels,
-        )
-
         c = self.config
         rgb, depth, K, (u, v) = check_inputs(rgb, depth, intrinsics, click_uv)
         exclude = robot_pixels(self.exclude, depth.shape, (u, v))
@@ -327,13 +308,11 @@ class NetworkSegmenter:
         raise AssertionError("unreachable: the last threshold returns or raises")
 
     def _check_size(self, region: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
-        from pipeline.perception.segment import SegmentationError, _backproject_image
-
         c = self.config
         count = int(np.count_nonzero(region & (depth > 0)))
         if count < c.min_pixels:
             raise SegmentationError(f"the part under the click shows only {count} pixels: zoom in or click its middle")
-        extent = _extent(_backproject_image(depth, K)[region & (depth > 0)])
+        extent = point_extent(_backproject_image(depth, K)[region & (depth > 0)])
         if extent > c.max_extent:
             raise SegmentationError(
                 f"the region under the click is {extent:.1f} m long: too large to be a part (the floor or a wall?)"
@@ -344,13 +323,10 @@ class NetworkSegmenter:
     def _not_a_part(self, depth: np.ndarray, K: np.ndarray, seed: tuple[int, int]) -> str:
         """Why a click on nothing the network calls a part was refused: the floor or a wall (a plane running on
         past wall_extent through the click), or the furniture's body (a smaller surface)."""
-        from pipeline.perception.segment import _backproject_image
-
         c = self.config
         step = 2  # a coarse grid is enough to tell a wall from a cabinet's side
-        points = _backproject_image(depth[::step, ::step], np.diag([1 / step, 1 / step, 1.0]) @ K)
-        valid = depth[::step, ::step] > 0
-        normals = depth_normals(depth[::step, ::step], K[0, 0] / step, K[1, 1] / step, K[0, 2] / step, K[1, 2] / step)
+        coarse, K_coarse = depth[::step, ::step], np.diag([1 / step, 1 / step, 1.0]) @ K
+        points, valid, normals = _backproject_image(coarse, K_coarse), coarse > 0, depth_normals(coarse, K_coarse)
         u, v = seed[0] // step, seed[1] // step
         window = np.s_[max(0, v - 3) : v + 4, max(0, u - 3) : u + 4]
         n = normals[window][np.any(normals[window] != 0, axis=-1)]
@@ -361,7 +337,7 @@ class NetworkSegmenter:
         on_plane = valid & (np.abs((points - points[v, u]) @ n) < c.plane_tolerance)
         _, labels = cv2.connectedComponents(on_plane.astype(np.uint8), connectivity=4)
         plane = labels == labels[v, u]
-        if labels[v, u] > 0 and _extent(points[plane]) > c.wall_extent:
+        if labels[v, u] > 0 and point_extent(points[plane]) > c.wall_extent:
             return "the click is on the floor or a wall, not on a part that moves: click on a door, a drawer or a lid"
         return "the click is on the furniture's body, which does not move: click on a door, a drawer or a lid"
 
@@ -381,7 +357,7 @@ def image_regions(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, canny: floa
         edge |= np.pad(jump, pad)
         pad[axis] = (1, 0)
         edge |= np.pad(jump, pad)
-    n = depth_normals(depth, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    n = depth_normals(depth, K)
     for axis in (0, 1):
         a, b = np.delete(n, -1, axis), np.delete(n, 0, axis)
         crease = np.einsum("hwk,hwk->hw", a, b) < np.cos(np.radians(30.0))
@@ -407,14 +383,6 @@ def snap_to_edges(mask: np.ndarray, regions: np.ndarray, vote: tuple[float, floa
     return np.where(out < 0, mask, out > 0)
 
 
-def _extent(points: np.ndarray) -> float:
-    """[m] about the full length of a point set (N, 3) along its longest direction (4 sigma: a uniform rectangle)."""
-    if len(points) < 3:
-        return 0.0
-    p = points - points.mean(axis=0)
-    return float(4.0 * np.sqrt(max(np.linalg.eigvalsh(p.T @ p / len(p))[-1], 0.0)))
-
-
 class FusedSegmenter:
     """The network says where the clicked part can be; the geometric segmenter, where it finds a part there,
     says where exactly. Both run on every click: the geometric mask is returned when it accepts the click and lies
@@ -434,8 +402,6 @@ class FusedSegmenter:
         containment: float = 0.8,
         min_share: float = 0.15,
     ) -> None:
-        from pipeline.perception.segment import GeometricSegmenter
-
         self.network = NetworkSegmenter(weights, exclude)
         self.geometric = GeometricSegmenter(config, exclude)
         self.containment, self.min_share = containment, min_share
@@ -443,8 +409,6 @@ class FusedSegmenter:
     def __call__(
         self, rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, click_uv: tuple[float, float]
     ) -> np.ndarray:
-        from pipeline.perception.segment import SegmentationError
-
         learned = self.network(rgb, depth, intrinsics, click_uv)
         try:
             planar = self.geometric(rgb, depth, intrinsics, click_uv)

@@ -44,7 +44,7 @@ from pipeline.perception.segment_net import (
 )
 
 LABEL_ROBOT = 255
-"""The robot's label in the stored views (sim.segment_data.LABEL_ROBOT)."""
+"""The robot's pixels' label in the stored views (sim.segment_data writes them)."""
 
 
 @dataclass
