@@ -7,7 +7,7 @@ the rigid transform of the moving part A relative to the base frame B after a mo
 GTSAM stores tangent vectors of Pose3 as ``[omega; v]``. The conversion between the two orders happens in
 :func:`to_gtsam_order` / :func:`from_gtsam_order` and nowhere else.
 
-Conventions (DESIGN.md): a revolute twist has ``|omega| = 1`` and ``omega . v = 0`` (theta in rad); a prismatic
+Conventions (docs/design.md): a revolute twist has ``|omega| = 1`` and ``omega . v = 0`` (theta in rad); a prismatic
 twist has ``omega = 0`` and ``|v| = 1`` (theta in m). Twists are expressed in the grasp frame B, whose origin is
 the grasp point, so ``|v| / |omega|`` is the distance from the grasp point to a revolute axis.
 """

@@ -1,7 +1,7 @@
 """Training data for the articulation-flow network (pipeline.perception.flow): point clouds rendered by the RGB-D
 camera from randomised viewpoints and part states -- the scene around the part as the camera sees it: the part, its
 base and the floor -- with a mask channel (articulated part vs the rest) and the ground-truth flow of every point
-(DESIGN.md's label convention, :data:`pipeline.estimation.factors.AFFORDANCE_THETA`):
+(docs/design.md's label convention, :data:`pipeline.estimation.factors.AFFORDANCE_THETA`):
 
     f_i = exp(xi^ * 0.05) p_i - p_i,   |omega| = 1 (revolute) or |v| = 1 (prismatic), in the opening direction
 

@@ -120,7 +120,7 @@ def test_force_turns_a_pull_guess_into_the_sliding_door():
 
 
 def test_one_sided_force_flips_a_wrong_lateral_guess():
-    """DESIGN.md's hard case: the first lateral guess (-y) is blocked by the closed end of the door. A one-sided
+    """docs/design.md's hard case: the first lateral guess (-y) is blocked by the closed end of the door. A one-sided
     force factor says only "not toward -y" and the estimate flips to +y; a plane constraint would remove y."""
     joint, pts, flow, std = sliding_door_vision(np.random.default_rng(1), lateral=-0.15)
     est = ArticulationEstimator(joint.T_world_base)

@@ -40,7 +40,7 @@ def test_affordance_jacobian_matches_finite_differences(rng):
 
 
 def test_affordance_residual_is_zero_for_the_label_flow(rng):
-    """Flow labels made by the DESIGN.md convention are fitted exactly by the true twist."""
+    """Flow labels made by the docs/design.md convention are fitted exactly by the true twist."""
     T_world_B = random_pose(rng).matrix()
     xi = screw.twist_from_joint("revolute", [0, 0, 1.0], [0.3, -0.2, 0.0])
     pts_B = rng.normal(size=(20, 3))

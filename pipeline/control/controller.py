@@ -54,7 +54,7 @@ every later measurement is mapped through it into the first grasp frame B, and t
 
 Blocked pulls are recorded as one-sided force factors ("the part cannot move along -F"): a plane constraint would
 also forbid the opposite direction, which is the one a sliding door runs on when the first lateral guess had the
-wrong sign (DESIGN.md, the sliding door).
+wrong sign (docs/design.md, the sliding door).
 """
 
 from __future__ import annotations

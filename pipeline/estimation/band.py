@@ -3,9 +3,9 @@ models leave out.
 
 The graph's marginal covariance is exact for its own model: independent errors on every flow point and every
 kinematic measurement, an ideal joint, a rigid grasp, and one joint type known. Measured on closed-loop trials
-(``python -m bench.open_cabinet``; README, "Calibration") that marginal held the true twist within 3 sigma in
-10-45 % of the trials, with the truth 4-20 sigma away at the median. Three things it leaves out, and what the
-band does about each:
+(``python -m bench.open_cabinet``; docs/opening.md, "Is the 3-sigma band honest?") that marginal held the true
+twist within 3 sigma in 10-45 % of the trials, with the truth 4-20 sigma away at the median. Three things it leaves
+out, and what the band does about each:
 
 1. **One prediction's points are not independent.** The network reads the part once; its hundreds of points
    share that reading, so a wrong guess is wrong at every point together. The band counts each prediction as

@@ -1,5 +1,5 @@
 """From the operator's click to what a trial needs: the clicked part's pixels, a grasp point on its handle, and the
-visual prior (DESIGN.md, steps 2-3 of the data flow). The app, its headless scripted clicks and the kiosk all go
+visual prior (docs/design.md, steps 2-3 of the data flow). The app, its headless scripted clicks and the kiosk all go
 through :func:`interpret_click`, so a browser click and a scripted one take exactly the same path.
 
 The grasp point is the clicked pixel's 3-D point when the click is on the handle (a point standing out of the

@@ -1,7 +1,7 @@
 """The articulation-flow network with per-point uncertainty (paper section "Uncertainty-aware Articulation
 Prediction from Vision"): a PointNet++-style network in pure PyTorch (no custom ops) that takes a point cloud with a
 mask channel, (N, 4) = xyz + [point on the articulated part], and predicts per point the flow f (3) -- the point's
-displacement for a step of AFFORDANCE_THETA along the part's unit twist, opening (DESIGN.md's label convention) --
+displacement for a step of AFFORDANCE_THETA along the part's unit twist, opening (docs/design.md's label convention) --
 and its log-std u (3), Sigma = diag(exp(2u)). Trained with the paper's Gaussian negative log-likelihood
 (:func:`gaussian_nll`): the flow is supervised, the std learned without labels.
 

@@ -169,7 +169,7 @@ DEFAULT_PRIOR = "network"
 """The prior a click runs unless told otherwise (ClickConfig, sim.trial.TrialConfig, app.server, app.cli): the
 learned flow network. It became the default once ``bench.open_cabinet --prior network`` opened every cabinet door
 >= 0.95, the held-out families >= 0.9 and at least as often as the heuristic, and a confidently wrong prior
-(``--prior adversarial``) >= 0.9 per door, all within the force limit (README, "The visual prior")."""
+(``--prior adversarial``) >= 0.9 per door, all within the force limit (docs/flow-network.md)."""
 
 
 def register_prior(name: str, maker: PriorMaker) -> None:
