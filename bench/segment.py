@@ -11,7 +11,10 @@ ground-truth mask, every segmenter on the same clicks, on two kinds of scene:
   waiting posture is listed as not visible, not counted as a refusal. Front clicks are pixels of the part's
   ground-truth mask well inside its outline and away from the handle clicks.
 
-A click a segmenter refuses (SegmentationError) scores IoU 0: every click here is on a real part. ``--depth-noise``
+A click a segmenter refuses (SegmentationError) scores IoU 0: every handle and front click is on a real part. Each
+part's frame also gets ``--floor-clicks`` clicks on the floor and ``--body-clicks`` on the furniture's body (its
+carcass: sides, top, frame), which every segmenter should refuse (the figures ``floor_accepted_fraction`` and
+``body_accepted_fraction``: a segmenter that takes every click would otherwise score best). ``--depth-noise``
 gives the segmenters RealSense-D435-like depth (pipeline.perception.depth_noise) instead of the renderer's exact one.
 
 Run from the repo root:  .venv/bin/python -m bench.segment [--quick] [--source own|external|all] [--depth-noise]
@@ -44,7 +47,7 @@ from pipeline.robot_interface import RGBDFrame
 from sim import objects
 from sim.articulated import load_model
 from sim.placement import natural_placement
-from sim.segmentation import click_pixel, part_mask, robot_mask
+from sim.segmentation import body_mask, click_pixel, floor_mask, part_mask, robot_mask
 from sim.trial import click_in_view, emulated_click, visible_click
 from sim.world import World, WorldConfig
 
@@ -58,6 +61,11 @@ FRONT_INSET = 6.0
 """[px] a front click lies at least this far inside the part's ground-truth outline..."""
 FRONT_HANDLE_GAP = 15.0
 """[px] ... and at least this far from every handle click's pixel."""
+FLOOR_INSET = 10.0
+"""[px] a floor or body click lies at least this far from any pixel that is not floor (or body): the object's foot,
+the robot's base, a part's outline."""
+NON_PART = ("floor", "body")
+"""The clicks on what does not move: every segmenter should refuse them."""
 DEFAULT = getattr(segment_module, "DEFAULT_SEGMENTER", "geometric")
 """The segmenter the app and the trials use unless told otherwise: its figures are also the summary's top level."""
 
@@ -75,6 +83,10 @@ class Args:
     """Clicks along each handle."""
     front_clicks: int = 2
     """Clicks on each part's front, away from the handle."""
+    floor_clicks: int = 1
+    """Clicks on the floor in each part's frame: every one should be refused (``floor_accepted_fraction``)..."""
+    body_clicks: int = 1
+    """... and on the furniture's body (``body_accepted_fraction``)."""
     depth_noise: bool = False
     """Give the segmenters D435-like depth (pipeline.perception.depth_noise.d435_depth), not the exact one."""
     max_parts_per_object: int = 3
@@ -109,7 +121,8 @@ class Shot:
     truth: np.ndarray
     """(H, W) bool the part's ground-truth pixels."""
     clicks: list[tuple[str, tuple[float, float]]]
-    """("handle" or "front", (u, v) [px])."""
+    """("handle", "front", "floor" or "body", (u, v) [px]); floor and body clicks are on what does not move and
+    must be refused."""
 
 
 @dataclass
@@ -173,6 +186,28 @@ def external_clicks(
     return frame, [("handle", uv) for uv in handle] + [("front", uv) for uv in front]
 
 
+def inset_pixels(
+    region: np.ndarray, exclude: np.ndarray, truth: np.ndarray, count: int, rng: np.random.Generator
+) -> list[tuple[float, float]]:
+    """Up to ``count`` (u, v) [px] pixels of ``region`` (H, W) bool (the floor, the furniture's body), off the
+    robot's pixels ``exclude`` and the part's ``truth``, at least FLOOR_INSET from anything else: clicks a segmenter
+    must refuse ("the floor or a wall", "the furniture's body")."""
+    region = region & ~exclude & ~truth
+    inside = cv2.distanceTransform(np.pad(region.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1] >= FLOOR_INSET
+    v, u = np.nonzero(inside)
+    chosen = rng.choice(len(u), size=min(count, len(u)), replace=False) if len(u) else []
+    return [(float(u[k]), float(v[k])) for k in chosen]
+
+
+def non_part_clicks(
+    world: World, frame: RGBDFrame, exclude: np.ndarray, truth: np.ndarray, args: Args, rng: np.random.Generator
+) -> list[tuple[str, tuple[float, float]]]:
+    """``args.floor_clicks`` clicks on the floor and ``args.body_clicks`` on the furniture's body in ``frame``."""
+    floor = inset_pixels(floor_mask(world, frame), exclude, truth, args.floor_clicks, rng)
+    body = inset_pixels(body_mask(world, frame), exclude, truth, args.body_clicks, rng)
+    return [("floor", uv) for uv in floor] + [("body", uv) for uv in body]
+
+
 def _with_depth_noise(frame: RGBDFrame, seed: int) -> RGBDFrame:
     """``frame`` with D435-like depth (pipeline.perception.depth_noise), drawn from ``seed``."""
     from pipeline.perception.depth_noise import d435_depth
@@ -206,8 +241,10 @@ def own_shots(args: Args) -> Iterator[Shot]:
             points = [("handle", emulated_click(world, index, rng)) for _ in range(args.handle_clicks)]
             points += [("front", front_click(world, spec, index, rng)) for _ in range(args.front_clicks)]
             clicks = [(where, click_pixel(frame, p)) for where, p in points]
-            yield Shot("own", source, label, world.model.parts[index].name, seen, exclude,
-                       part_mask(world, frame, index), clicks)  # fmt: skip
+            truth = part_mask(world, frame, index)
+            rng_non_part = np.random.default_rng(_seed(f"{label}/{index}/floor"))  # the part clicks' draws unchanged
+            clicks += non_part_clicks(world, frame, exclude, truth, args, rng_non_part)
+            yield Shot("own", source, label, world.model.parts[index].name, seen, exclude, truth, clicks)
 
 
 def external_shots(args: Args, unscored: list[Unscored]) -> Iterator[Shot]:
@@ -236,8 +273,10 @@ def external_shots(args: Args, unscored: list[Unscored]) -> Iterator[Shot]:
             unscored.append(Unscored(obj.source, obj.name, name, err.reason, True))
             continue
         seen = _with_depth_noise(frame, _seed(f"{obj.name}/{part.joint}/depth")) if args.depth_noise else frame
-        yield Shot("external", obj.source, obj.name, name, seen, robot_mask(world, frame),
-                   part_mask(world, frame, index), clicks)  # fmt: skip
+        exclude, truth = robot_mask(world, frame), part_mask(world, frame, index)
+        rng = np.random.default_rng(_seed(f"{obj.name}/{part.joint}/floor"))
+        clicks += non_part_clicks(world, frame, exclude, truth, args, rng)
+        yield Shot("external", obj.source, obj.name, name, seen, exclude, truth, clicks)
 
 
 # ------------------------------------------------------------------------------------------------ scoring
@@ -289,8 +328,14 @@ def _refused(rows: list[dict]) -> float | None:
     return float(np.mean([bool(r["refused"]) for r in rows])) if rows else None
 
 
+def _accepted(rows: list[dict]) -> float | None:
+    return float(np.mean([not r["refused"] for r in rows])) if rows else None
+
+
 def summarise(rows: list[dict], unscored: list[Unscored]) -> dict:
     """The figures of one segmenter's ``rows`` (IoU medians, refusals, time per mask [ms])."""
+    non_part = {where: [r for r in rows if r["where"] == where] for where in NON_PART}
+    rows = [r for r in rows if r["where"] not in NON_PART]
     own = [r for r in rows if r["kind"] == "own"]
     ext = [r for r in rows if r["kind"] == "external"]
     sources = sorted({r["source"] for r in ext} | {u.source for u in unscored})
@@ -313,6 +358,8 @@ def summarise(rows: list[dict], unscored: list[Unscored]) -> dict:
         "clicks_external": len(ext),
         "not_visible_external": sum(u.not_visible for u in unscored),
         "load_failures_external": sum(not u.not_visible for u in unscored),
+        **{f"{where}_clicks": len(group) for where, group in non_part.items()},
+        **{f"{where}_accepted_fraction": _accepted(group) for where, group in non_part.items()},
         "ms_per_mask_median": _median([r["ms"] for r in rows]),
         "ms_per_mask_max": float(np.max([r["ms"] for r in rows])) if rows else None,
     }
@@ -420,6 +467,8 @@ def _part_table(rows: list[dict]) -> list[str]:
 def _write(rows: list[dict], unscored: list[Unscored], summary: dict, args: Args, shown: str) -> None:
     """bench/results/<name>.md and <name>_<k>.png overlays (name: segment, or segment_depth_noise; quick: under
     quick/); older overlays of the same name are removed."""
+    non_part = [r for r in rows if r["where"] in NON_PART]
+    rows = [r for r in rows if r["where"] not in NON_PART]
     stem = "segment_depth_noise" if args.depth_noise else "segment"
     name = results_name(stem, args.quick)
     folder = (RESULTS / name).parent
@@ -437,9 +486,10 @@ def _write(rows: list[dict], unscored: list[Unscored], summary: dict, args: Args
         f"# Click segmentation (`{_command(args)}`)",
         "",
         f"Segmenters {', '.join(segmenters)} against the simulator's mask, on the same clicks: along each handle and",
-        "on each front; a refused click scores IoU 0. Own scenes: the ambiguous cabinet and held-out procedural",
-        "objects; external: furniture no one here made (bench.external_objects), one world per part turned to the",
-        f"robot. Depth: {'D435-like noise (pipeline.perception.depth_noise)' if args.depth_noise else 'exact'}.",
+        "on each front; a refused click scores IoU 0 (and one on the floor and the body, to refuse). Own scenes: the",
+        "ambiguous cabinet and held-out procedural objects; external: furniture no one here made",
+        "(bench.external_objects), one world per part turned to the robot.",
+        f"Depth: {'D435-like noise (pipeline.perception.depth_noise)' if args.depth_noise else 'exact'}.",
         f"Overlays ({shown}): green = right, red = extra, blue = missed, cross = click.",
         "",
     ]
@@ -452,6 +502,13 @@ def _write(rows: list[dict], unscored: list[Unscored], summary: dict, args: Args
     lines += [f"- {r['segmenter']}: {r['source']}, {r['scene']}, {r['part']}, {r['where']} at "
               f"{r['uv'][0]:.0f},{r['uv'][1]:.0f}: {r['refused']}"
               for r in rows if r["refused"]] or ["- none"]  # fmt: skip
+    lines += ["", "Clicks on the floor and on the furniture's body (each should be refused):", ""]
+    for where in NON_PART:
+        for segmenter in segmenters:
+            group = [r for r in non_part if r["where"] == where and r["segmenter"] == segmenter]
+            lines.append(f"- {where}, {segmenter}: {sum(not r['refused'] for r in group)} of {len(group)} accepted")
+    lines += [f"  - {r['where']} click accepted by {r['segmenter']}: {r['source']}, {r['scene']}, at "
+              f"{r['uv'][0]:.0f},{r['uv'][1]:.0f}" for r in non_part if not r["refused"]]  # fmt: skip
     lines += ["", *images, "", "```json", json.dumps(summary, indent=1), "```", ""]
     (RESULTS / f"{name}.md").write_text("\n".join(lines))
 

@@ -36,6 +36,9 @@ class Args:
     """Times every segmenter runs on every click."""
     quick: bool = False
     """One procedural object, three rounds."""
+    baseline_weights: Path | None = None
+    """Also time the network's inference with these weights (``network_logits_baseline``): a network of another
+    shape or input scale against the committed one, in the same run."""
 
 
 def clicks(n_scenes: int) -> list[tuple]:
@@ -58,13 +61,15 @@ def clicks(n_scenes: int) -> list[tuple]:
     return out
 
 
-def _run(name: str, frame, exclude: np.ndarray, uv: tuple[float, float]) -> None:
+def _run(name: str, frame, exclude: np.ndarray, uv: tuple[float, float], baseline: Path | None = None) -> None:
     """One mask (or one stage of the learned segmenter's) for the click ``uv`` [px] in ``frame``."""
     from pipeline.perception.segment import make_segmenter
     from pipeline.perception.segment_net import NetworkSegmenter, image_regions
 
     if name == "network: logits":
         NetworkSegmenter(exclude=exclude).logits(frame.rgb, frame.depth, frame.intrinsics, uv)
+    elif name == "network: logits baseline":
+        NetworkSegmenter(baseline, exclude=exclude).logits(frame.rgb, frame.depth, frame.intrinsics, uv)
     elif name == "network: edge regions":
         image_regions(frame.rgb, frame.depth, frame.intrinsics)
     else:
@@ -79,19 +84,23 @@ def main(args: Args) -> dict:
     shots = clicks(1 if args.quick else args.scenes)
     rounds = 3 if args.quick else args.rounds
     names = sorted(n for n in SEGMENTERS if n != "sam")  # SAM needs a checkpoint of the user's
-    times: dict[str, list[float]] = {n: [] for n in [*names, "network: logits", "network: edge regions"]}
+    stages = ["network: logits", "network: edge regions"]
+    stages += ["network: logits baseline"] if args.baseline_weights else []
+    times: dict[str, list[float]] = {n: [] for n in [*names, *stages]}
     for r in tqdm(range(rounds + 1), desc="rounds", file=sys.stderr):
         for frame, exclude, uv in shots:
             for name in times:
                 start = time.perf_counter()
                 try:
-                    _run(name, frame, exclude, uv)
+                    _run(name, frame, exclude, uv, args.baseline_weights)
                 except SegmentationError:
                     pass  # a refusal costs its time too
                 if r > 0:  # round 0 warms up (torch builds its kernels on the first call)
                     times[name].append(1e3 * (time.perf_counter() - start))
     summary = {f"ms_median_{name.replace('network: ', 'network_').replace(' ', '_')}": float(np.median(t))
                for name, t in times.items()}  # fmt: skip
+    if args.baseline_weights:
+        summary["baseline_weights"] = str(args.baseline_weights)
     summary.update({"target_ms": TARGET_MS, "torch_threads": torch.get_num_threads(), "clicks": len(shots),
                     "rounds": rounds})  # fmt: skip
     RESULTS.mkdir(exist_ok=True)

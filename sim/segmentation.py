@@ -35,6 +35,16 @@ def part_mask(world: World, frame: RGBDFrame, index: int) -> np.ndarray:
     return np.isin(np.asarray(frame.segmentation), world.built.part_segmentation_ids[index])
 
 
+def floor_mask(world: World, frame: RGBDFrame) -> np.ndarray:
+    """(H, W) bool pixels of the world's ground (the floor) in ``frame``, where the depth is valid."""
+    return (np.asarray(frame.segmentation) == world.ground.per_scene_id) & (np.asarray(frame.depth) > 0)
+
+
+def body_mask(world: World, frame: RGBDFrame) -> np.ndarray:
+    """(H, W) bool pixels of the object's body (the links that do not move: carcass, frame, worktop) in ``frame``."""
+    return np.isin(np.asarray(frame.segmentation), list(world.built.base_segmentation_ids)) & (frame.depth > 0)
+
+
 def robot_mask(world: World, frame: RGBDFrame) -> np.ndarray:
     """(H, W) bool pixels of the robot (and its gripper): what a real robot knows from its own model."""
     seg = np.asarray(frame.segmentation)

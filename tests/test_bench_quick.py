@@ -1,5 +1,5 @@
 """Every bench takes --quick, and a quick run writes under bench/results/quick/ (git-ignored), never over the
-committed full-run results the README quotes."""
+committed full-run results the README and docs/ quote."""
 
 from __future__ import annotations
 
@@ -65,6 +65,23 @@ def test_segment_front_clicks_lie_inside_the_part_and_away_from_the_handle():
     assert front_pixels(thin, handle, 2, np.random.default_rng(0)) == []
 
 
+def test_segment_floor_clicks_lie_on_the_floor_away_from_the_part_and_the_robot():
+    from bench.segment import FLOOR_INSET, inset_pixels
+
+    h, w = 120, 160
+    floor = np.zeros((h, w), bool)
+    floor[70:, :] = True  # the floor: the image's lower part
+    exclude, truth = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    exclude[:, :40] = True  # the robot on the left
+    truth[90:, 100:] = True  # the part, standing on the floor bottom right
+    clicks = inset_pixels(floor, exclude, truth, 30, np.random.default_rng(0))
+    assert len(clicks) == 30
+    for u, v in clicks:
+        assert v >= 70 + FLOOR_INSET - 1 and u >= 40 + FLOOR_INSET - 1, "on the floor, away from the robot"
+        assert not (u >= 100 - FLOOR_INSET + 1 and v >= 90 - FLOOR_INSET + 1), "away from the part"
+    assert inset_pixels(floor, np.ones((h, w), bool), truth, 3, np.random.default_rng(0)) == []
+
+
 @pytest.mark.slow
 def test_quick_segment_bench_scores_outside_objects_per_source():
     pytest.importorskip("scene_synthesizer")
@@ -89,6 +106,8 @@ def test_quick_segment_bench_scores_outside_objects_per_source():
     fractions += [v for v in figures["iou_median_per_source"].values() if v is not None]
     assert all(0.0 <= f <= 1.0 for f in fractions), fractions
     assert 0 < figures["ms_per_mask_median"] <= figures["ms_per_mask_max"]
+    assert figures["floor_clicks"] > 0 and 0.0 <= figures["floor_accepted_fraction"] <= 1.0
+    assert figures["body_clicks"] > 0 and 0.0 <= figures["body_accepted_fraction"] <= 1.0
     text = (QUICK_RESULTS / "segment.md").read_text()
     assert "| source | segmenter | clicks | IoU median | IoU p10 | refused |" in text
     assert all(f"| {source} | geometric |" in text for source in figures["iou_median_per_source"])

@@ -46,6 +46,51 @@ def test_the_network_refuses_inputs_of_the_wrong_shape():
         net(torch.zeros(1, 3, 256, 320))
 
 
+def test_fine_tuning_keeps_the_weights_and_takes_the_new_input_scale():
+    from pipeline.perception.segment_train import start_from
+
+    trained = SegmentNet(SegmentNetConfig(scale=0.25)).eval()
+    tuned = start_from(trained, SegmentNetConfig(scale=0.5, click_sigma=4.0))
+    assert tuned.training and tuned.config.scale == 0.5 and tuned.config.click_sigma == 4.0
+    for (name, a), b in zip(trained.state_dict().items(), tuned.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    with pytest.raises(ValueError, match="widths"):
+        start_from(trained, SegmentNetConfig(widths=(8, 16, 32, 64, 96)))
+
+
+class _FixedLogits(NetworkSegmenter):
+    """The network's mask rules on logits given by the test instead of the network's."""
+
+    def __init__(self, logits: np.ndarray, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.fixed = logits
+
+    def logits(self, rgb, depth, intrinsics, click_uv) -> np.ndarray:
+        return self.fixed
+
+
+def test_a_part_the_network_is_unsure_of_is_taken_where_it_was_clicked_and_nothing_else():
+    from pipeline.perception.segment_net import NetworkSegmenterConfig
+
+    h, w = 240, 320
+    depth = np.full((h, w), 1.5, np.float32)  # a flat front 1.5 m away
+    rgb = np.full((h, w, 3), 128, np.uint8)
+    logits = np.full((h, w), -6.0, np.float32)  # sure: nothing that moves
+    logits[60:160, 100:200] = -0.5  # unsure: probably a part (0.33 m x 0.49 m)
+    part = logits > -1.0
+    unsure = _FixedLogits(logits, config=NetworkSegmenterConfig(snap=False))
+    np.testing.assert_array_equal(unsure(rgb, depth, K, (150.0, 110.0)), part)
+    with pytest.raises(SegmentationError, match="not on a part|does not move"):
+        unsure(rgb, depth, K, (40.0, 200.0))  # far below the unsure threshold: refused as before
+    sure_only = _FixedLogits(logits, config=NetworkSegmenterConfig(snap=False, unsure_threshold=-0.2))
+    with pytest.raises(SegmentationError, match="not on a part|does not move"):
+        sure_only(rgb, depth, K, (150.0, 110.0))
+    tiny = np.full((h, w), -6.0, np.float32)
+    tiny[100:103, 100:103] = -0.5  # 9 unsure pixels: fails the part checks, so the click is refused as not a part
+    with pytest.raises(SegmentationError, match="not on a part|does not move"):
+        _FixedLogits(tiny, config=NetworkSegmenterConfig(snap=False))(rgb, depth, K, (101.0, 101.0))
+
+
 def test_missing_or_foreign_weights_say_what_to_do(tmp_path):
     with pytest.raises(FileNotFoundError, match="segment_train"):
         load_weights(tmp_path / "none.pt")

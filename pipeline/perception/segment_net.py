@@ -2,8 +2,9 @@
 (sim.segment_data, pipeline.perception.segment_train). Registered as ``"network"`` in
 pipeline.perception.segment.SEGMENTERS.
 
-Input (:func:`network_input`): the frame at a quarter of its resolution (``SegmentNetConfig.scale``: 160 x 120 for
-the 640 x 480 camera) as 11 channels -- colour (3), depth relative to the click's [0.25 m units] (1), a valid-depth
+Input (:func:`network_input`): the frame at the scale the weights were trained at (``SegmentNetConfig.scale``: the
+committed weights take a quarter, 160 x 120 for the 640 x 480 camera; ``segment_train --init`` fine-tunes weights
+at another scale) as 11 channels -- colour (3), depth relative to the click's [0.25 m units] (1), a valid-depth
 flag (1), surface normals from the depth (3), a Gaussian at the click (1) and each pixel's metric offset from the
 click across the image (x, y [m at the click's depth]; 2). The offsets give the network the click's place and the
 image's scale: a 0.1 m jewellery-box drawer and a 1 m fridge door are told apart by how far their edges lie in
@@ -234,8 +235,13 @@ class NetworkSegmenterConfig:
     thresholds: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)
     """A pixel is on the part where its logit is above the first of these (0: probability 0.5); where that mask is
     too large to be a part (it ran on onto the floor or a wall), the next, surer one is tried."""
+    unsure_threshold: float = -1.0
+    """Where the first threshold finds no part at the click, the network is asked once more at this, less sure,
+    logit (probability 0.27): a person clicked there, and a door the network half-recognises (a fridge's tall
+    front filling the view) is taken when that region passes the part checks below. The floor, a wall or a
+    cabinet's body stay far below it and are refused as before (bench.segment's floor clicks)."""
     snap: bool = True
-    """Snap the mask to the image's edges (:func:`snap_to_edges`): the network's edges are upsampled from half
+    """Snap the mask to the image's edges (:func:`snap_to_edges`): the network's edges are upsampled from its own
     resolution and soft; the image's depth, normal and colour edges are sharp."""
     snap_vote: tuple[float, float] = (0.3, 0.7)
     """A region between edges with less than the first share of its pixels on the part is taken out whole, with more
@@ -291,14 +297,11 @@ class NetworkSegmenter:
         logits = self.logits(rgb, depth, K, seed)
         regions = image_regions(rgb, depth, K) if c.snap else None
         for k, threshold in enumerate(c.thresholds):
-            mask = (logits > threshold) & ~exclude
-            if regions is not None:
-                mask = snap_to_edges(mask, regions, c.snap_vote) & ~exclude
-            _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-            start = _nearest_valid(mask, u, v, radius=c.click_radius)
-            if start is None:
+            region = self._region_at(logits > threshold, regions, exclude, (u, v))
+            if region is None and k == 0:
+                region = self._unsure_region(logits, regions, exclude, (u, v), depth, K)
+            if region is None:
                 raise SegmentationError(self._not_a_part(depth, K, seed))
-            region = _fill_holes(labels == labels[start[1], start[0]]) & ~exclude
             try:
                 self._check_size(region, depth, K)
                 return region
@@ -306,6 +309,30 @@ class NetworkSegmenter:
                 if "too large" not in err.reason or k == len(c.thresholds) - 1:
                     raise
         raise AssertionError("unreachable: the last threshold returns or raises")
+
+    def _region_at(self, mask: np.ndarray, regions: np.ndarray | None, exclude: np.ndarray, uv: tuple[int, int]):
+        """(H, W) bool the connected part of ``mask`` at the click (snapped to the image's ``regions``, the robot's
+        pixels out, holes filled), or None when the mask has no pixel within ``click_radius`` of it."""
+        mask = mask & ~exclude
+        if regions is not None:
+            mask = snap_to_edges(mask, regions, self.config.snap_vote) & ~exclude
+        start = _nearest_valid(mask, uv[0], uv[1], radius=self.config.click_radius)
+        if start is None:
+            return None
+        _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+        return _fill_holes(labels == labels[start[1], start[0]]) & ~exclude
+
+    def _unsure_region(self, logits, regions, exclude, uv, depth, K) -> np.ndarray | None:
+        """The region at ``unsure_threshold`` when it passes the part checks, else None (the click is refused as
+        not a part, with the first threshold's reason)."""
+        region = self._region_at(logits > self.config.unsure_threshold, regions, exclude, uv)
+        if region is None:
+            return None
+        try:
+            self._check_size(region, depth, K)
+        except SegmentationError:
+            return None
+        return region
 
     def _check_size(self, region: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
         c = self.config

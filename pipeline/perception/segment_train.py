@@ -235,6 +235,20 @@ def evaluate(model: SegmentNet, samples: list[tuple], batch: int = 8) -> dict[st
     return {"iou": float(np.mean(ious)) if ious else float("nan"), "non_part_empty": float(np.mean(empty))}
 
 
+def start_from(trained: SegmentNet, config: SegmentNetConfig) -> SegmentNet:
+    """A network of ``config`` in training mode holding ``trained``'s weights: the layers must match (same
+    ``widths`` and ``head``); the input's geometry (``scale``, ``click_sigma``, ``depth_unit``) may differ -- a
+    network trained at a quarter of the camera's resolution is fine-tuned at half of it, say."""
+    if (tuple(config.widths), config.head) != (tuple(trained.config.widths), trained.config.head):
+        raise ValueError(
+            f"--init weights have widths {trained.config.widths} and head {trained.config.head}, the run asks for "
+            f"{config.widths} and {config.head}: pass the same shape (--network.widths, --network.head)"
+        )
+    model = SegmentNet(config)
+    model.load_state_dict(trained.state_dict())
+    return model.train()
+
+
 def main(args: Args) -> dict:
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
@@ -250,7 +264,7 @@ def main(args: Args) -> dict:
     print(f"[segment_train] {len(train)} train / {len(val)} val objects, sources {sources}", file=sys.stderr)
     if args.init is not None:
         start = load_weights(args.init)
-        model, init_meta = start.model.train(), start.meta
+        model, init_meta = start_from(start.model, args.network), start.meta
     else:
         model, init_meta = SegmentNet(args.network), None
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
