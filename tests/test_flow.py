@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -162,6 +163,14 @@ def test_the_scene_cut_draws_half_its_points_on_the_part():
         scene_points(scene, np.zeros(5000, bool), rng)
     with pytest.raises(ValueError, match="part_share"):
         scene_points(scene, on_part, rng, part_share=0.0)
+
+
+def test_the_trainers_write_their_curves_into_the_repositorys_bench_results():
+    from pipeline.perception import flow_train, segment_train
+
+    repo = Path(__file__).resolve().parents[1]
+    assert flow_train.RESULTS == repo / "bench" / "results" == segment_train.Args().results
+    assert flow_train.Args().results == repo / "bench" / "results"
 
 
 def test_the_trainer_keeps_the_step_with_the_lowest_validation_nll(tmp_path):

@@ -27,7 +27,8 @@ from tqdm import tqdm
 
 from pipeline.perception.flow import WEIGHTS, FlowNet, FlowNetConfig, flow_cosine, gaussian_nll, save_weights
 
-RESULTS = Path(__file__).resolve().parent.parent / "bench" / "results"
+RESULTS = Path(__file__).resolve().parents[2] / "bench" / "results"
+"""The repository's bench/results (this file is pipeline/perception/flow_train.py)."""
 
 
 @dataclass
