@@ -18,7 +18,7 @@ and NLL on the part points, seen and unseen families and per family, and -- wher
 of the ambiguous cabinet (sim.objects.ambiguous_cabinet: its four doors look alike), from ``cabinet_views`` camera
 views each: whether the network hedges (a std as large as its error) or is confidently wrong (error >> std).
 
-``--source external``: the same protocol on every part of the outside models (bench.external_objects:
+``--source external``: the same protocol on every part of the outside models (sim.external_objects:
 scene-synthesizer, the Franka kitchen, Meta-World) generated under ``--objects-dir``: one row per part, the model
 at the part's natural stance (sim.placement), every part closed, only that part pulled; a part whose scene cannot
 be built or that the camera barely sees is skipped with its reason.
@@ -83,7 +83,7 @@ class Args:
     """Held-out procedural objects (families in turn): 12 per family; one object is about one point of a success
     rate."""
     objects_dir: Path = Path("data/external")
-    """--source external: where bench.external_objects generated the outside models (a cache: reused as it is)."""
+    """--source external: where sim.external_objects generated the outside models (a cache: reused as it is)."""
     cabinet_views: int = 4
     """Camera views per door of the ambiguous cabinet (procedural run)."""
     force: float = 15.0
@@ -417,8 +417,8 @@ def _cabinet_lines(cabinet: list[list[dict]], args: Args) -> list[str]:
 
 
 def _outside_objects(objects_dir: Path) -> list:
-    """The whole set of outside models under ``objects_dir`` (bench.external_objects; generated there if missing)."""
-    from bench.external_objects import external_objects
+    """The whole set of outside models under ``objects_dir`` (sim.external_objects; generated there if missing)."""
+    from sim.external_objects import external_objects
 
     return external_objects(objects_dir)
 
@@ -439,7 +439,7 @@ def _external_jobs(args: Args) -> list[tuple[int, object, object]]:
 
 
 def _external(args: Args, predictor) -> dict:
-    """The table on every part of the outside models (bench.external_objects)."""
+    """The table on every part of the outside models (sim.external_objects)."""
     from sim.articulated import load_model
 
     jobs = _external_jobs(args)
@@ -524,7 +524,7 @@ def _external(args: Args, predictor) -> dict:
         "# bench.flow_table --source external: the simulation table on the outside models"
         + (" -- ORACLE (true flow in place of the network's)" if args.oracle else ""),
         "",
-        f"{len(parts)} of {len(jobs)} parts of the outside models (bench.external_objects under {args.objects_dir}: "
+        f"{len(parts)} of {len(jobs)} parts of the outside models (sim.external_objects under {args.objects_dir}: "
         f"{', '.join(sources)}) -- none of them seen in training; one row per part, the model at the part's natural "
         f"stance, every part closed, only that part pulled. A {args.force:.0f} N pull for {args.duration:.0f} s at "
         "the largest predicted flow; success: opened >= 90 % of the part's range.",

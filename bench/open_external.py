@@ -1,4 +1,4 @@
-"""Closed-loop opening of objects no one here wrote: outside URDF and MJCF models (bench.external_objects:
+"""Closed-loop opening of objects no one here wrote: outside URDF and MJCF models (sim.external_objects:
 NVIDIA's scene-synthesizer cabinets, microwaves, fridges, dishwashers, ovens; the MuJoCo models of the Franka kitchen
 and Meta-World), loaded through the one object loader (sim.articulated), opened by the controller from each prior.
 
@@ -54,7 +54,7 @@ class Args:
 
 def part_jobs(args: Args) -> list[tuple]:
     """(source, object name, model path, joint name) for each part to try."""
-    from bench.external_objects import external_objects
+    from sim.external_objects import external_objects
 
     jobs = []
     for obj in external_objects(args.out, quick=args.quick):
@@ -237,7 +237,7 @@ def _write_markdown(path, rows, summary, skipped, crashes, args, name) -> None:
     lines = [
         f"# Opening objects no one here wrote (`python -m bench.open_external{' --quick' if args.quick else ''}`)",
         "",
-        "Outside URDF and MJCF models (bench.external_objects), loaded by sim.articulated; success = opened >= 90 % "
+        "Outside URDF and MJCF models (sim.external_objects), loaded by sim.articulated; success = opened >= 90 % "
         "of the range. Green: the true axis; red: the final estimate.",
         "",
         f"![camera frames]({name}.png)",

@@ -4,7 +4,7 @@ ground-truth mask, every segmenter on the same clicks, on two kinds of scene:
 - ``own``: every door of the ambiguous cabinet and held-out procedural objects (sim.objects), as they have always
   been measured here (the clicks: sim.trial.emulated_click on each handle, and a point on each front from the
   procedural spec's boxes);
-- ``external``: furniture no one here made (bench.external_objects: scene-synthesizer, the Franka kitchen,
+- ``external``: furniture no one here made (sim.external_objects: scene-synthesizer, the Franka kitchen,
   Meta-World, PartNet-Mobility where present; grouped by ``ExternalObject.source``), one world per part with the
   part turned to the robot (sim.placement.natural_placement). Handle clicks are sim.trial.emulated_click made
   visible (sim.trial.click_in_view: the arm waits raised or swung aside); a part the camera cannot see from any
@@ -98,7 +98,7 @@ class Args:
     tabletop_sources: tuple[str, ...] = ("partnet-mobility", "scene-synthesizer")
     """... these sources (none: no tabletop sets)."""
     out: Path = Path("data/external")
-    """Where the outside models are generated (bench.external_objects' cache, not committed)."""
+    """Where the outside models are generated (sim.external_objects' cache, not committed)."""
     overlays: int = 6
     """Overlay images of the own scenes to save (each external source adds its worst and a typical click)."""
     quick: bool = False
@@ -250,7 +250,7 @@ def own_shots(args: Args) -> Iterator[Shot]:
 def external_shots(args: Args, unscored: list[Unscored]) -> Iterator[Shot]:
     """Every outside object's parts (at most ``args.max_parts_per_object`` each), one world per part with the part
     turned to the robot; parts with no clicks are appended to ``unscored``."""
-    from bench.external_objects import external_objects
+    from sim.external_objects import external_objects
 
     objects = external_objects(args.out, quick=args.quick)
     jobs = [(obj, part, 1.0, obj.source) for obj in objects for part in obj.parts[: args.max_parts_per_object]]
@@ -488,7 +488,7 @@ def _write(rows: list[dict], unscored: list[Unscored], summary: dict, args: Args
         f"Segmenters {', '.join(segmenters)} against the simulator's mask, on the same clicks: along each handle and",
         "on each front; a refused click scores IoU 0 (and one on the floor and the body, to refuse). Own scenes: the",
         "ambiguous cabinet and held-out procedural objects; external: furniture no one here made",
-        "(bench.external_objects), one world per part turned to the robot.",
+        "(sim.external_objects), one world per part turned to the robot.",
         f"Depth: {'D435-like noise (pipeline.perception.depth_noise)' if args.depth_noise else 'exact'}.",
         f"Overlays ({shown}): green = right, red = extra, blue = missed, cross = click.",
         "",

@@ -12,7 +12,7 @@ Three kinds of object:
 - the procedural families (sim.objects.FAMILIES), part 0 of each;
 - look-alike cabinets (sim.objects.lookalike_cabinet): four identical fronts whose motions are drawn at random, every
   door rendered -- what a door looks like says nothing there of how it moves, so the network learns to hedge;
-- outside models no one here wrote (bench.external_objects), every part: scene-synthesizer objects of other seeds
+- outside models no one here wrote (sim.external_objects), every part: scene-synthesizer objects of other seeds
   than the benchmarks' to train on, and the benchmarks' own set (seed 0) as the seen-source test.
 
 Splits: whole families (``heldout_families``) and whole outside sources (``outside_heldout_sources``: Meta-World,
@@ -87,7 +87,7 @@ class FlowDataConfig:
     lookalike_seed_start: int = 80_000
     lookalike_views_per_door: int = 3
     outside_train_seeds: tuple[int, ...] = (1, 2, 3)
-    """scene-synthesizer seeds whose objects are trained on (bench.external_objects; a tenth of them validate)."""
+    """scene-synthesizer seeds whose objects are trained on (sim.external_objects; a tenth of them validate)."""
     outside_test_seed: int = 0
     """The benchmarks' scene-synthesizer seed: its objects are the seen-source test, never trained on."""
     outside_heldout_sources: tuple[str, ...] = ("metaworld", "gymnasium-robotics kitchen", "partnet-mobility")
@@ -221,7 +221,7 @@ class _Job:
     path: str = ""
     """An outside model's file."""
     closed: tuple[tuple[str, float], ...] = ()
-    """An outside model's closed joint values (bench.external_objects)."""
+    """An outside model's closed joint values (sim.external_objects)."""
     joints: tuple[str, ...] = ()
     """An outside model's parts to render, by joint name."""
 
@@ -238,7 +238,7 @@ def _instance_split(k: int, n: int, config: FlowDataConfig) -> str:
 
 def _jobs(config: FlowDataConfig, outside: dict[int, list]) -> list[_Job]:
     """Every object of the dataset with its split. ``outside``: scene-synthesizer seed -> its outside objects
-    (bench.external_objects.ExternalObject; the MJCF ones come with every seed, and are taken from the test seed)."""
+    (sim.external_objects.ExternalObject; the MJCF ones come with every seed, and are taken from the test seed)."""
     families = sorted(objects.FAMILIES)
     jobs = []
     for family in families:
@@ -314,9 +314,9 @@ def _render_chunk(job: _Job, config: FlowDataConfig, chunk: Path) -> Path:
 
 
 def _outside_sets(config: FlowDataConfig, objects_dir: Path) -> dict[int, list]:
-    """scene-synthesizer seed -> the outside objects generated with it (bench.external_objects): the test seed in
+    """scene-synthesizer seed -> the outside objects generated with it (sim.external_objects): the test seed in
     ``objects_dir`` (where the benchmarks keep theirs), every other one in ``objects_dir``-seed<k>."""
-    from bench.external_objects import external_objects
+    from sim.external_objects import external_objects
 
     found = {}
     for seed in (config.outside_test_seed, *config.outside_train_seeds):
@@ -331,7 +331,7 @@ def generate(config: FlowDataConfig, out: Path, objects_dir: Path = Path("data/e
     """Render the dataset into ``out``/{train,val,test_seen,test_unseen}.npz (skipped when already there with the
     same config), one object per job on ``workers`` processes (or, with ``ray``, Ray workers: sim.pool), each
     object's views cached under ``out``/chunks so a run cut short resumes. Outside models are generated under
-    ``objects_dir`` (bench.external_objects). Returns the split files."""
+    ``objects_dir`` (sim.external_objects). Returns the split files."""
     from sim.pool import worker_pool
 
     out.mkdir(parents=True, exist_ok=True)
@@ -380,7 +380,7 @@ class Args:
     out: Path = Path("data/flow")
     """Cache directory (not committed)."""
     objects_dir: Path = Path("data/external")
-    """Where the outside models are generated (bench.external_objects): the test seed here, the training seeds in
+    """Where the outside models are generated (sim.external_objects): the test seed here, the training seeds in
     <this>-seed<k>."""
     workers: int = 2
     """Processes rendering objects in parallel."""

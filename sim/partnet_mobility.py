@@ -20,7 +20,7 @@ What the files are (measured with yourdfpy / sim.articulated and SAPIEN 3.0.3 on
   casters); closed at 0, where the meshes are. Handles are visuals named ``handle-<k>`` on the moving link.
 
 :func:`upright_urdf` writes a wrapper URDF (a new root link, fixed to ``base`` through a joint that turns it about
-z) in the convention of bench.external_objects: z up, front toward -y, the closed bounding box centred above the
+z) in the convention of sim.external_objects: z up, front toward -y, the closed bounding box centred above the
 origin, its bottom on z = 0, every length scaled to the category's real size (mesh ``scale``, origins, prismatic
 limits). The front is measured, not assumed: the mean outward normal of the parts that open (sim.articulated),
 rounded to the nearest of +-x, +-y; -x, the dataset's convention, where none faces sideways.
@@ -54,7 +54,7 @@ DEFAULT_ROOT = Path(__file__).resolve().parents[1] / "data" / "partnet-mobility"
 WRAPPER = "ajar.urdf"
 """The upright, real-size wrapper :func:`extract_from_git` writes beside each copied ``mobility.urdf``."""
 WRAPPER_VERSION = "1"
-"""Bump when what :func:`upright_urdf` writes for the same object changes (bench.external_objects' cache key)."""
+"""Bump when what :func:`upright_urdf` writes for the same object changes (sim.external_objects' cache key)."""
 SKIPPED_FOLDERS = ("parts_render", "parts_render_after_merging", "point_sample")
 """Not copied: per-part renders and point samples, of no use to a simulator (a third to a half of each folder)."""
 REAL_DIAGONAL = {  # [m] typical bounding box diagonal of a real object of the category
@@ -232,7 +232,7 @@ class Upright:
 
 
 def upright_urdf(folder: Path, target: Path, scale: float | None = None) -> Upright:
-    """Write ``target``: the folder's mobility.urdf turned and moved into bench.external_objects' convention (see
+    """Write ``target``: the folder's mobility.urdf turned and moved into sim.external_objects' convention (see
     the module docstring) and scaled by ``scale`` (default: to the category's REAL_DIAGONAL; 1 for a category not
     listed). Mesh paths are written relative to ``target``'s folder. PartNetError when the file cannot be loaded."""
     from sim.articulated import ModelError, load_urdf

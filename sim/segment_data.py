@@ -5,7 +5,7 @@ Sources (none of their files committed; generated or located at run time):
 
 - ``procedural``: sim.objects' families (cupboards, flaps, ovens, dishwashers, drawers, sliding doors, fridges,
   microwaves) and look-alike cabinets (several parts side by side), drawn from seeds no benchmark uses;
-- ``scene-synthesizer``: NVIDIA's procedural kitchen furniture (bench.external_objects) at seeds other than the
+- ``scene-synthesizer``: NVIDIA's procedural kitchen furniture (sim.external_objects) at seeds other than the
   benchmark's (seed 0 is the test set; training takes seeds 1 and 2);
 - ``gymnasium-robotics kitchen`` and ``metaworld``: the installed MJCF furniture.
 
@@ -56,8 +56,8 @@ class Args:
     lookalike: int = 24
     """Look-alike cabinets (four parts side by side)."""
     external: tuple[Path, ...] = (Path("data/external_train1"), Path("data/external_train2"))
-    """Folders of bench.external_objects sets to take scene-synthesizer objects from (generated with
-    ``python -m bench.external_objects --out DIR --seed 1`` and ``--seed 2`` when absent)."""
+    """Folders of sim.external_objects sets to take scene-synthesizer objects from (generated with
+    ``python -m sim.external_objects --out DIR --seed 1`` and ``--seed 2`` when absent)."""
     external_seeds: tuple[int, ...] = (1, 2)
     """Their scene-synthesizer seeds (seed 0 is the benchmark's test set)."""
     mjcf_views: int = 24
@@ -82,7 +82,7 @@ def object_jobs(args: Args) -> list[tuple[str, str, dict]]:
              for s in range(PROCEDURAL_SEED_START, PROCEDURAL_SEED_START + n_proc)]  # fmt: skip
     jobs += [("procedural", f"lookalike_{s}", {"kind": "lookalike", "seed": s})
              for s in range(LOOKALIKE_SEED_START, LOOKALIKE_SEED_START + n_look)]  # fmt: skip
-    from bench.external_objects import external_objects
+    from sim.external_objects import external_objects
 
     mjcf_done = False
     for folder, seed in zip(args.external, args.external_seeds, strict=True):

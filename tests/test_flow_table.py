@@ -85,7 +85,7 @@ def test_the_summary_rates_count_each_method_and_mode():
 
 
 def test_a_quick_call_for_outside_objects_reuses_a_full_set_instead_of_wiping_it(monkeypatch, tmp_path):
-    from bench import external_objects as ext
+    from sim import external_objects as ext
 
     def obj(name: str):
         return SimpleNamespace(name=name)

@@ -1,4 +1,4 @@
-"""PartNet-Mobility as an outside source (sim.partnet_mobility, bench.external_objects), on a fake object written
+"""PartNet-Mobility as an outside source (sim.partnet_mobility, sim.external_objects), on a fake object written
 here the way the dataset writes its files: y-up OBJ meshes under a root link ``base`` turned z-up by a fixed joint
 (front toward -x there), a door on a revolute joint [0, pi/2] with a visual named ``handle-<k>``, a 8 mm button that
 opens nothing, semantics.txt and meta.json -- committed to a throwaway git repository, extracted, located, listed."""
@@ -146,7 +146,7 @@ def test_the_wrapper_stands_the_object_upright_at_its_real_size_front_toward_min
 
 
 def test_external_objects_lists_a_located_object_as_a_partnet_part(repository, tmp_path, monkeypatch):
-    from bench import external_objects as ext
+    from sim import external_objects as ext
     from sim.articulated import load_model
     from sim.placement import natural_placement
     from sim.world import World

@@ -1,4 +1,5 @@
-"""Articulated furniture that no one on the team wrote, generated or located when the benchmark runs.
+"""Articulated furniture that no one on the team wrote, generated or located at run time: the outside test objects of
+the benchmarks, the training data's outside sources (sim.segment_data, sim.flow_data), the app's --objects folder.
 
 Three kinds of outside source, none of whose files is committed:
 
@@ -32,7 +33,7 @@ What the files need from a loader (measured with SAPIEN 3.0.3 and MuJoCo 3.3.0):
 - MJCF geoms come in two groups: visual (group 1, contype = conaffinity = 0) and collision (group 4, kitchen:
   contype 0 / conaffinity 1); a converter must take group 4 for collisions.
 
-Run from the repo root:  .venv/bin/python -m bench.external_objects --out data/external [--quick]
+Run from the repo root:  .venv/bin/python -m sim.external_objects --out data/external [--quick]
 Progress on stderr; stdout lists each object and part and ends with one JSON line (counts per source).
 """
 
@@ -636,7 +637,7 @@ def _wrapper_xml(spec: MjcfSpec, base: Path, chain: Path, pos: np.ndarray) -> st
     compiler = " ".join(f'{k}="{v}"' for k, v in spec.compiler.items())
     meshdir, texturedir = (base / spec.meshdir).resolve(), (base / spec.texturedir).resolve()
     return f"""<mujoco model="{spec.name}">
-  <!-- Written by bench/external_objects.py: {spec.source} ({spec.license}), files from {base} -->
+  <!-- Written by sim/external_objects.py: {spec.source} ({spec.license}), files from {base} -->
   <compiler angle="radian" meshdir="{meshdir}" texturedir="{texturedir}"/>
 {includes}
   <compiler {compiler}/>
