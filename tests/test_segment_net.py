@@ -91,6 +91,25 @@ def test_a_part_the_network_is_unsure_of_is_taken_where_it_was_clicked_and_nothi
         _FixedLogits(tiny, config=NetworkSegmenterConfig(snap=False))(rgb, depth, K, (101.0, 101.0))
 
 
+def test_negative_clicks_near_a_part_land_on_its_surroundings_not_on_it():
+    import cv2
+
+    from pipeline.perception.segment_train import draw_click
+
+    label = np.zeros((120, 160), np.uint8)
+    label[40:80, 60:100] = 1  # one part; around it the carcass and, far off, the floor (all label 0)
+    shard = {"label": label[None], "depth_mm": np.full((1, 120, 160), 1500, np.uint16),
+             "clicks": np.zeros((0, 4), np.float32)}  # fmt: skip
+    rng = np.random.default_rng(0)
+    distance = cv2.distanceTransform((label == 0).astype(np.uint8), cv2.DIST_L2, 5)
+    near = [draw_click(shard, 0, rng, 0.0, 1.0, near_part_share=1.0) for _ in range(200)]
+    assert all(k == 0 for _, k in near)
+    d = np.array([distance[int(v), int(u)] for (u, v), _ in near])
+    assert d.min() >= 2.0 and d.max() <= 15 * np.sqrt(2) + 1  # beside the part (a square ring), never on it
+    anywhere = [draw_click(shard, 0, rng, 0.0, 1.0) for _ in range(200)]
+    assert np.mean([distance[int(v), int(u)] > 16 for (u, v), _ in anywhere]) > 0.5  # mostly far off
+
+
 def test_missing_or_foreign_weights_say_what_to_do(tmp_path):
     with pytest.raises(FileNotFoundError, match="segment_train"):
         load_weights(tmp_path / "none.pt")

@@ -63,7 +63,12 @@ class Args:
     handle_share: float = 0.45
     """Share of the clicks on a stored handle click..."""
     negative_share: float = 0.15
-    """... on something that does not move (the rest: anywhere on a visible part)."""
+    """... on something that does not move (the rest: anywhere on a visible part)..."""
+    near_part_share: float = 0.0
+    """... and of those, the share drawn near a part (3-15 px of the stored view from its outline along the rows
+    and columns, up to 21 px diagonally: the carcass
+    around a door, the frame between two, the worktop above a drawer) rather than anywhere off the parts, where
+    the floor's many pixels take most draws."""
     eval_every: int = 250
     seed: int = 0
     threads: int = 2
@@ -110,7 +115,10 @@ class Sample:
     on_part: bool
 
 
-def draw_click(shard: dict, view: int, rng: np.random.Generator, handle_share: float, negative_share: float):
+def draw_click(
+    shard: dict, view: int, rng: np.random.Generator, handle_share: float, negative_share: float,
+    near_part_share: float = 0.0,
+):  # fmt: skip
     """((u, v) [px], label clicked (0: nothing that moves)) for one view, or None when the draw finds no pixel."""
     label = shard["label"][view]
     depth = shard["depth_mm"][view]
@@ -120,7 +128,12 @@ def draw_click(shard: dict, view: int, rng: np.random.Generator, handle_share: f
         _, u, v, k = clicks[rng.integers(len(clicks))]
         return (float(u + rng.normal(0, 0.7)), float(v + rng.normal(0, 0.7))), int(k)
     if r < handle_share + negative_share:
-        rows, cols = np.nonzero((label == 0) & (depth > 0))
+        still = (label == 0) & (depth > 0)
+        if rng.random() < near_part_share:
+            parts = ((label > 0) & (label < LABEL_ROBOT)).astype(np.uint8)
+            near = cv2.dilate(parts, np.ones((31, 31), np.uint8)) > 0
+            still &= near & ~(cv2.dilate(parts, np.ones((5, 5), np.uint8)) > 0)
+        rows, cols = np.nonzero(still)
         if len(rows) == 0:
             return None
         i = rng.integers(len(rows))
@@ -159,7 +172,7 @@ def augment_colour(
 
 def make_sample(shard: dict, rng: np.random.Generator, args: Args, augment: bool = True) -> Sample | None:
     view = int(rng.integers(len(shard["rgb"])))
-    drawn = draw_click(shard, view, rng, args.handle_share, args.negative_share)
+    drawn = draw_click(shard, view, rng, args.handle_share, args.negative_share, args.near_part_share)
     if drawn is None:
         return None
     (u, v), k = drawn
