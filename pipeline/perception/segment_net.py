@@ -296,18 +296,20 @@ class NetworkSegmenter:
         seed = depth_at_click((depth > 0) & ~exclude, u, v)
         logits = self.logits(rgb, depth, K, seed)
         regions = image_regions(rgb, depth, K) if c.snap else None
+        points = _backproject_image(depth, K)
         for k, threshold in enumerate(c.thresholds):
             region = self._region_at(logits > threshold, regions, exclude, (u, v))
-            if region is None and k == 0:
-                region = self._unsure_region(logits, regions, exclude, (u, v), depth, K)
+            if region is None and k == 0:  # nothing sure at the click: the unsure region, if it is a part
+                unsure = self._region_at(logits > c.unsure_threshold, regions, exclude, (u, v))
+                if unsure is not None and self._size_problem(unsure, points, depth) is None:
+                    return unsure
             if region is None:
                 raise SegmentationError(self._not_a_part(depth, K, seed))
-            try:
-                self._check_size(region, depth, K)
+            problem = self._size_problem(region, points, depth)
+            if problem is None:
                 return region
-            except SegmentationError as err:
-                if "too large" not in err.reason or k == len(c.thresholds) - 1:
-                    raise
+            if "too large" not in problem or k == len(c.thresholds) - 1:
+                raise SegmentationError(problem)
         raise AssertionError("unreachable: the last threshold returns or raises")
 
     def _region_at(self, mask: np.ndarray, regions: np.ndarray | None, exclude: np.ndarray, uv: tuple[int, int]):
@@ -322,30 +324,20 @@ class NetworkSegmenter:
         _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
         return _fill_holes(labels == labels[start[1], start[0]]) & ~exclude
 
-    def _unsure_region(self, logits, regions, exclude, uv, depth, K) -> np.ndarray | None:
-        """The region at ``unsure_threshold`` when it passes the part checks, else None (the click is refused as
-        not a part, with the first threshold's reason)."""
-        region = self._region_at(logits > self.config.unsure_threshold, regions, exclude, uv)
-        if region is None:
-            return None
-        try:
-            self._check_size(region, depth, K)
-        except SegmentationError:
-            return None
-        return region
-
-    def _check_size(self, region: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
+    def _size_problem(self, region: np.ndarray, points: np.ndarray, depth: np.ndarray) -> str | None:
+        """Why ``region`` (H, W) bool is no part -- too few pixels, too long, too short -- or None when it is one;
+        ``points`` (H, W, 3) [m] the image backprojected."""
         c = self.config
-        count = int(np.count_nonzero(region & (depth > 0)))
+        seen = region & (depth > 0)
+        count = int(np.count_nonzero(seen))
         if count < c.min_pixels:
-            raise SegmentationError(f"the part under the click shows only {count} pixels: zoom in or click its middle")
-        extent = point_extent(_backproject_image(depth, K)[region & (depth > 0)])
+            return f"the part under the click shows only {count} pixels: zoom in or click its middle"
+        extent = point_extent(points[seen])
         if extent > c.max_extent:
-            raise SegmentationError(
-                f"the region under the click is {extent:.1f} m long: too large to be a part (the floor or a wall?)"
-            )
+            return f"the region under the click is {extent:.1f} m long: too large to be a part (the floor or a wall?)"
         if extent < c.min_extent:
-            raise SegmentationError(f"the region under the click is {100 * extent:.0f} cm long: too small to grasp")
+            return f"the region under the click is {100 * extent:.0f} cm long: too small to grasp"
+        return None
 
     def _not_a_part(self, depth: np.ndarray, K: np.ndarray, seed: tuple[int, int]) -> str:
         """Why a click on nothing the network calls a part was refused: the floor or a wall (a plane running on
