@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up Ajar on a fresh Debian 12/13 machine: system packages (as root, through apt), then the Python virtual
-# environment .venv/ in the repo root with the project installed editable with its dev, objects and ray extras.
+# environment .venv/ in the repo root with the project installed editable with its dev, docs, objects and ray extras.
 # Idempotent: a second run checks and returns in a few seconds. Fails with a message naming the step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -57,7 +57,7 @@ want="$(sha256sum pyproject.toml | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   step "installing Python dependencies into .venv (torch==2.13.0 CPU build; first run takes a few minutes)"
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null || fail "pip upgrade"
-  .venv/bin/python -m pip install -q -e ".[dev,objects,ray]" || fail "pip install -e .[dev,objects,ray]"
+  .venv/bin/python -m pip install -q -e ".[dev,docs,objects,ray]" || fail "pip install -e .[dev,docs,objects,ray]"
   echo "$want" > "$stamp"
 fi
 .venv/bin/python -c "import gtsam, numpy, pipeline, sim, app" || fail "the installed project does not import"

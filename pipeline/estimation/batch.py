@@ -337,9 +337,7 @@ class BatchProblem:
         H_ss = screw_rows[:, :n] + aug[:-1, :-1]
         g_s = screw_rows[:, n] - aug[:-1, -1]
         error = 0.5 * (float(np.einsum("kij,kij->", J[:, :, m:], J[:, :, m:])) + prior_error + aug[-1, -1])
-        lin = _Linearization(
-            Hg[:, :BLOCK_DIM, :BLOCK_DIM], rhs[:, :, :n], H_ss, rhs[:, :, n], g_s, float(error), rhs
-        )
+        lin = _Linearization(Hg[:, :BLOCK_DIM, :BLOCK_DIM], rhs[:, :, :n], H_ss, rhs[:, :, n], g_s, float(error), rhs)
         self._cache(state)["lin"] = lin
         return lin
 
