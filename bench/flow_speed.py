@@ -27,9 +27,9 @@ import tyro
 from tqdm import tqdm
 
 from bench import results_name
-from bench.flow_table import CABINET_SEED_START, SEED_START, _direction, _Scene
+from bench.flow_table import CABINET_SEED_START, SEED_START, _direction, _predict, _Scene
 from pipeline.perception import flow as flow_module
-from pipeline.perception.flow import FlowPredictor
+from pipeline.perception.flow import WEIGHTS, FlowPredictor
 from sim import objects
 
 RESULTS = Path(__file__).parent / "results"
@@ -42,6 +42,11 @@ class Args:
     """4 objects, 5 rounds (instead of 16 objects, 20 rounds)."""
     objects: int = 16
     rounds: int = 20
+    weights: Path = WEIGHTS
+    """The network to time (default: the committed weights)."""
+    baseline_weights: Path | None = None
+    """Other weights to time in the same rounds, one thread (variant ``baseline``): e.g. the weights before, from
+    ``git show REV:pipeline/perception/weights/flow.pt > data/flow_before.pt``."""
 
 
 def _clouds(n: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -76,23 +81,26 @@ def _time_predict(predictor: FlowPredictor, points, on_part, threads: int, torch
 def main(args: Args) -> dict:
     n_objects, rounds = (4, 5) if args.quick else (args.objects, args.rounds)
     clouds = _clouds(n_objects)
-    predictor = FlowPredictor()
+    predictor = FlowPredictor(args.weights)
+    networks = {"now": predictor, "two_threads": predictor, "torch_fps": predictor}
     variants = {"now": (1, False), "two_threads": (2, False), "torch_fps": (1, True)}
+    if args.baseline_weights is not None:
+        networks["baseline"], variants["baseline"] = FlowPredictor(args.baseline_weights), (1, False)
     times: dict[str, list[float]] = {v: [] for v in variants}
     solve_ms: list[float] = []
     rng = np.random.default_rng(0)
     for _, points, on_part in clouds:  # warm every variant once
-        for threads, torch_fps in variants.values():
-            _time_predict(predictor, points, on_part, threads, torch_fps)
+        for variant, (threads, torch_fps) in variants.items():
+            _time_predict(networks[variant], points, on_part, threads, torch_fps)
     for _ in tqdm(range(rounds), desc="rounds", file=sys.stderr):
         for _, points, on_part in clouds:
             for variant, (threads, torch_fps) in variants.items():
-                times[variant].append(_time_predict(predictor, points, on_part, threads, torch_fps))
+                times[variant].append(_time_predict(networks[variant], points, on_part, threads, torch_fps))
     torch.set_num_threads(1)
     for _, points, on_part in clouds:
-        flow, std = predictor.predict(points, on_part)
+        flow, std, rivals, _ = _predict(predictor, points, on_part)
         grasp = points[on_part][np.argmax(np.linalg.norm(flow[on_part], axis=1))]
-        _, ms = _direction("factor1000", (points, on_part, flow, std), grasp, rng)
+        _, ms = _direction("factor1000", (points, on_part, flow, std, rivals), grasp, rng)
         solve_ms.append(ms)
     solve_mean = float(np.mean(solve_ms))
     summary = {
@@ -104,7 +112,10 @@ def main(args: Args) -> dict:
         "infer_ms_mean_now": float(np.mean(times["now"])) + solve_mean,
         "target_ms": TARGET_MS,
         "quick": args.quick,
-        "command": "python -m bench.flow_speed" + (" --quick" if args.quick else ""),
+        "modes": predictor.modes,
+        "weights": str(args.weights),
+        "baseline_weights": None if args.baseline_weights is None else str(args.baseline_weights),
+        "command": "python -m bench.flow_speed " + " ".join(sys.argv[1:]),
     }
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / f"{results_name('flow_speed', args.quick)}.json").write_text(json.dumps(summary, indent=1))

@@ -28,7 +28,7 @@ import tyro
 from tqdm import tqdm
 
 from bench import results_name
-from pipeline.perception.flow import WEIGHTS, FlowNet, load_weights
+from pipeline.perception.flow import WEIGHTS, FlowNet, likeliest, load_weights
 from pipeline.perception.flow_train import centred
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -54,7 +54,7 @@ def family_figures(model: FlowNet, points, mask, flow, batch: int) -> dict[str, 
         for i in range(0, len(points), batch):
             x = torch.from_numpy(centred(points[i : i + batch], mask[i : i + batch]))
             target = torch.from_numpy(flow[i : i + batch])
-            predicted, log_std = model(x)
+            predicted, log_std = likeliest(*model(x))
             part = x[..., 3] > 0.5
             std = torch.exp(log_std)
             z = (target - predicted) / std

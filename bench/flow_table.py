@@ -46,7 +46,8 @@ from tqdm import tqdm
 
 from bench import results_name
 from pipeline.estimation.estimator import ArticulationEstimator
-from pipeline.perception.flow import WEIGHTS, FlowPredictor, flow_cosine, gaussian_nll, scene_points
+from pipeline.perception.flow import WEIGHTS, FlowModes, FlowPredictor, flow_cosine, gaussian_nll, scene_points
+from pipeline.perception.prior import RIVAL_MIN_WEIGHT
 from pipeline.robot_interface import backproject
 from sim import objects
 from sim.articulated import ArticulatedModel
@@ -84,6 +85,9 @@ class Args:
     rate."""
     objects_dir: Path = Path("data/external")
     """--source external: where sim.external_objects generated the outside models (a cache: reused as it is)."""
+    sources: tuple[str, ...] = ()
+    """--source external: only the parts of these outside sources (e.g. partnet-mobility); all when empty. A run
+    limited so is a partial run: its files are named after the sources and weights, never the full run's."""
     cabinet_views: int = 4
     """Camera views per door of the ambiguous cabinet (procedural run)."""
     force: float = 15.0
@@ -105,9 +109,19 @@ class _Oracle:
     def __init__(self) -> None:
         self.scene: _Scene | None = None
 
-    def predict(self, points: np.ndarray, on_part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def predict_modes(self, points: np.ndarray, on_part: np.ndarray) -> FlowModes:
         flow = np.where(on_part[:, None], part_flow(self.scene.world, self.scene.index, points), 0.0)
-        return flow, np.full_like(flow, 0.005)
+        return FlowModes(flow[None], np.full_like(flow, 0.005)[None], np.ones(1))
+
+
+def _predict(predictor, points: np.ndarray, on_part: np.ndarray):
+    """(flow (n, 3), std (n, 3), rivals (R, n, 3) or None, modes): the network's likeliest mode with the std that
+    covers the rest (FlowModes.about_likeliest) and the modes at least RIVAL_MIN_WEIGHT likely -- what a click
+    hands the estimator (pipeline.perception.prior.network_prior)."""
+    modes = predictor.predict_modes(points, on_part)
+    flow, std = modes.about_likeliest()
+    keep = [k for k in range(1, len(modes.weight)) if modes.weight[k] >= RIVAL_MIN_WEIGHT]
+    return flow, std, (modes.flow[keep] if keep else None), modes
 
 
 class _Scene:
@@ -157,7 +171,7 @@ class _Scene:
 
 def _direction(method: str, prediction, grasp_world: np.ndarray, rng: np.random.Generator):
     """A function of the grasp point's current position (3,) -> unit pull direction (3,), and the ms it took."""
-    points, on_part, flow, std = prediction
+    points, on_part, flow, std, rivals = prediction
     start = time.perf_counter()
     if method == "maxflow":
         nearest = np.argmin(np.linalg.norm(points[on_part] - grasp_world, axis=1))
@@ -170,7 +184,8 @@ def _direction(method: str, prediction, grasp_world: np.ndarray, rng: np.random.
     T_world_base = np.eye(4)
     T_world_base[:3, 3] = grasp_world
     estimator = ArticulationEstimator(T_world_base)
-    estimator.add_affordance(part_points[keep], part_flow_[keep], part_std[keep])
+    estimator.add_affordance(part_points[keep], part_flow_[keep], part_std[keep],
+                             None if rivals is None else rivals[:, on_part][:, keep])  # fmt: skip
     estimate = estimator.solve()
     ms = 1e3 * (time.perf_counter() - start)
 
@@ -186,12 +201,12 @@ def _pull(scene: _Scene, predictor: FlowPredictor, method: str, multi: bool, arg
     scene.reset()
     points, on_part, true_flow = scene.observe()
     start = time.perf_counter()
-    flow, std = predictor.predict(points, on_part)
+    flow, std, rivals, _ = _predict(predictor, points, on_part)
     net_ms = 1e3 * (time.perf_counter() - start)
     grasp_index = np.nonzero(on_part)[0][np.argmax(np.linalg.norm(flow[on_part], axis=1))]
     grasp_world = points[grasp_index]
     grasp_link = np.linalg.solve(scene.T_world_link(), np.r_[grasp_world, 1.0])  # fixed on the part
-    direction, solve_ms = _direction(method, (points, on_part, flow, std), grasp_world, rng)
+    direction, solve_ms = _direction(method, (points, on_part, flow, std, rivals), grasp_world, rng)
     world = scene.world
     steps = int(round(args.duration / world.dt))
     every = int(round(args.multi_period / world.dt))
@@ -200,14 +215,26 @@ def _pull(scene: _Scene, predictor: FlowPredictor, method: str, multi: bool, arg
         p = (scene.T_world_link() @ grasp_link)[:3]
         if multi and k > 0 and k % every == 0:
             points, on_part, _ = scene.observe()
-            flow, std = predictor.predict(points, on_part)
-            direction, _ = _direction(method, (points, on_part, flow, std), p, rng)
+            flow, std, rivals, _ = _predict(predictor, points, on_part)
+            direction, _ = _direction(method, (points, on_part, flow, std, rivals), p, rng)
         scene.link.add_force_at_point(args.force * direction(p), p)
         world.scene.step()
         opened = max(opened, scene.opened())
         if opened >= 0.9:
             break
     return {"opened": opened, "success": opened >= 0.9, "net_ms": net_ms, "solve_ms": solve_ms}
+
+
+def _mode_quality(on_part: np.ndarray, modes: FlowModes, true_flow: np.ndarray) -> dict:
+    """The network's modes against the true flow on the part points: the likeliest mode's cosine, and the mode
+    nearest the truth (lowest mean error): its cosine, mean error over its own std per point, and its weight."""
+    error = [np.linalg.norm(f[on_part] - true_flow[on_part], axis=1) for f in modes.flow]
+    best = int(np.argmin([e.mean() for e in error]))
+    spread = np.linalg.norm(modes.std[best][on_part], axis=1)
+    cos = [_flow_quality(on_part, f, s, true_flow)["cosine"] for f, s in zip(modes.flow, modes.std, strict=True)]
+    return {"modes": len(modes.weight), "likeliest_cosine": cos[0], "best_mode": best, "best_mode_cosine": cos[best],
+            "best_mode_error_over_std": float(np.mean(error[best] / np.maximum(spread, 1e-12))),
+            "best_mode_weight": float(modes.weight[best]), "weights": [float(w) for w in modes.weight]}  # fmt: skip
 
 
 def _flow_quality(on_part: np.ndarray, flow: np.ndarray, std: np.ndarray, true_flow: np.ndarray) -> dict:
@@ -234,6 +261,10 @@ def _hinge_corr(on_part: np.ndarray, flow: np.ndarray, true_flow: np.ndarray) ->
     away from its hinge: > HINGE_SIDE_CORR says the hinge is on the right side)."""
     speed_true, speed = np.linalg.norm(true_flow[on_part], axis=1), np.linalg.norm(flow[on_part], axis=1)
     return float(np.corrcoef(speed_true, speed)[0, 1])
+
+
+def _rate(flags) -> float:
+    return float(np.mean(flags)) if len(flags) else float("nan")
 
 
 def _mean(values) -> float:
@@ -301,8 +332,8 @@ def _procedural(args: Args, predictor) -> dict:
         if args.oracle:
             predictor.scene = scene
         points, on_part, true_flow = scene.observe()
-        flow, std = predictor.predict(points, on_part)
-        q = _flow_quality(on_part, flow, std, true_flow)
+        flow, std, _, modes = _predict(predictor, points, on_part)
+        q = {**_flow_quality(on_part, flow, std, true_flow), **_mode_quality(on_part, modes, true_flow)}
         per_family[family].append(q)
         if spec.parts[0].joint_type == "revolute":  # is the hinge on the right side? The flow grows away from it
             hinge.append((family, _hinge_corr(on_part, flow, true_flow)))
@@ -335,6 +366,14 @@ def _procedural(args: Args, predictor) -> dict:
         summary[f"cosine_cabinet_door{door}"] = _mean([v["cosine"] for v in views])
         summary[f"nll_cabinet_door{door}"] = _mean([v["nll"] for v in views])
         summary[f"error_over_std_cabinet_door{door}"] = _mean([v["error_over_std"] for v in views])
+        summary[f"best_mode_error_over_std_cabinet_door{door}"] = _mean([v["best_mode_error_over_std"] for v in views])
+        summary[f"true_mode_weight_cabinet_door{door}"] = _mean([v["best_mode_weight"] for v in views])
+    summary["best_mode_error_over_std_cabinet_max"] = max(
+        summary[f"best_mode_error_over_std_cabinet_door{d}"] for d in range(len(cabinet))
+    )
+    doors = range(len(cabinet))
+    summary["true_mode_weight_cabinet_min"] = min(summary[f"true_mode_weight_cabinet_door{d}"] for d in doors)
+    summary["single_factor1000_gain_vs_maxflow"] = summary["single_gain_vs_maxflow"]
     lines = [
         "# bench.flow_table: the paper's simulation table on our network"
         + (" -- ORACLE (true flow in place of the network's)" if args.oracle else ""),
@@ -385,8 +424,8 @@ def _cabinet_doors(args: Args, predictor) -> list[list[dict]]:
             if args.oracle:
                 predictor.scene = scene
             points, on_part, true_flow = scene.observe()
-            flow, std = predictor.predict(points, on_part)
-            views.append(_flow_quality(on_part, flow, std, true_flow))
+            flow, std, _, modes = _predict(predictor, points, on_part)
+            views.append({**_flow_quality(on_part, flow, std, true_flow), **_mode_quality(on_part, modes, true_flow)})
         doors.append(views)
     return doors
 
@@ -425,7 +464,12 @@ def _outside_objects(objects_dir: Path) -> list:
 
 def _external_jobs(args: Args) -> list[tuple[int, object, object]]:
     """(k, outside object, outside part) per part to evaluate; k numbers the parts of the full set (the seed)."""
-    jobs = [(obj, part) for obj in _outside_objects(args.objects_dir) for part in obj.parts]
+    found = _outside_objects(args.objects_dir)
+    unknown = set(args.sources) - {obj.source for obj in found}
+    if unknown:
+        raise ValueError(f"--sources {sorted(unknown)}: not among the outside sources found under {args.objects_dir} "
+                         f"({sorted({obj.source for obj in found})})")  # fmt: skip
+    jobs = [(obj, part) for obj in found for part in obj.parts if not args.sources or obj.source in args.sources]
     jobs = [(k, obj, part) for k, (obj, part) in enumerate(jobs)]
     if not args.quick:
         return jobs
@@ -473,9 +517,10 @@ def _external(args: Args, predictor) -> dict:
                 continue
             stage = "prediction"
             points, on_part, true_flow = scene.observe()
-            flow, std = predictor.predict(points, on_part)
+            flow, std, _, modes = _predict(predictor, points, on_part)
             quality = {**where, "part_pixels": pixels, "part_points": int(on_part.sum()),
-                       **_flow_quality(on_part, flow, std, true_flow)}  # fmt: skip
+                       **_flow_quality(on_part, flow, std, true_flow),
+                       **_mode_quality(on_part, modes, true_flow)}  # fmt: skip
             if scene.part.joint_type == "revolute":
                 quality["hinge_corr"] = _hinge_corr(on_part, flow, true_flow)
             stage = "pull"
@@ -492,13 +537,18 @@ def _external(args: Args, predictor) -> dict:
         parts.append(quality)
         rows.extend(pulls)
     RESULTS.mkdir(exist_ok=True)
-    name = results_name("flow_table_external" + ("_oracle" if args.oracle else ""), args.quick)
+    stem = "flow_table_external" + ("_oracle" if args.oracle else "")
+    if args.sources:  # a partial run: named after what it ran on, so it never replaces the full run's files
+        stem += "_" + "_".join(s.replace(" ", "-") for s in sorted(args.sources)) + "_" + Path(args.weights).stem
+    name = results_name(stem, args.quick)
     (RESULTS / f"{name}_rows.json").write_text(
         json.dumps({"rows": rows, "parts": parts, "skipped": skipped}, indent=1, default=str)
     )
     sources = sorted({obj.source for _, obj, _ in jobs})
     joint_types = sorted({xpart.joint_type for _, _, xpart in jobs})
     hinge = [p["hinge_corr"] for p in parts if "hinge_corr" in p]
+    unseen = set(FlowDataConfig().outside_heldout_sources)  # never trained on (sim.flow_data)
+    hinge_unseen = [p["hinge_corr"] for p in parts if "hinge_corr" in p and p["source"] in unseen]
 
     def group(key: str, value: str) -> dict:
         mine, rated = [p for p in parts if p[key] == value], [r for r in rows if r[key] == value]
@@ -516,16 +566,27 @@ def _external(args: Args, predictor) -> dict:
         "cosine": _mean([p["cosine"] for p in parts]),
         "nll": _mean([p["nll"] for p in parts]),
         "hinge_side_right": float(np.mean([c > HINGE_SIDE_CORR for c in hinge])) if hinge else float("nan"),
+        "unseen_sources": sorted(unseen),
+        "cosine_unseen_source": _mean([p["cosine"] for p in parts if p["source"] in unseen]),
+        "cosine_seen_source": _mean([p["cosine"] for p in parts if p["source"] not in unseen]),
+        "hinge_side_right_unseen_source": _rate([c > HINGE_SIDE_CORR for c in hinge_unseen]),
+        "hinge_side_right_seen_source": _rate(
+            [p["hinge_corr"] > HINGE_SIDE_CORR for p in parts if "hinge_corr" in p and p["source"] not in unseen]
+        ),  # fmt: skip
+        "single_factor1000_unseen_source": _summary_rates([r for r in rows if r["source"] in unseen])[
+            "single_factor1000"
+        ],
         "per_source": {s: group("source", s) for s in sources},
         "per_joint_type": {t: group("joint_type", t) for t in joint_types},
     }
-    command = f".venv/bin/python -m bench.flow_table --source external{' --quick' if args.quick else ''}"
+    command = ".venv/bin/python -m bench.flow_table " + " ".join(sys.argv[1:])
     lines = [
         "# bench.flow_table --source external: the simulation table on the outside models"
         + (" -- ORACLE (true flow in place of the network's)" if args.oracle else ""),
         "",
         f"{len(parts)} of {len(jobs)} parts of the outside models (sim.external_objects under {args.objects_dir}: "
-        f"{', '.join(sources)}) -- none of them seen in training; one row per part, the model at the part's natural "
+        f"{', '.join(sources)}; never trained on: {', '.join(sorted(unseen))}; the scene-synthesizer objects of "
+        "this seed are not trained on either, other seeds' are); one row per part, the model at the part's natural "
         f"stance, every part closed, only that part pulled. A {args.force:.0f} N pull for {args.duration:.0f} s at "
         "the largest predicted flow; success: opened >= 90 % of the part's range.",
         f"Command: `{command}`.",

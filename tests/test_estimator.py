@@ -269,3 +269,36 @@ def test_estimate_predicts_the_part_pose_along_the_motion():
     for theta in np.deg2rad([20.0, 45.0, 80.0]):  # extrapolated well past the observed 10 deg
         predicted, true = e.T_world_part(theta), joint.T_world_ee(theta)
         assert np.linalg.norm(predicted[:3, 3] - true[:3, 3]) < 0.01
+
+
+def test_a_rival_flow_starts_a_solve_and_travels_with_the_journal():
+    """The flow network's other modes reach the estimator as rivals: not factors (the vision-only estimate follows
+    the likeliest flow), but starts of the batch solve (the rival's screw fit is among the guesses); with the arm's
+    first few degrees of a hinge the estimate is the rival's hinge. An EstimatorJournal records them and a replay
+    gives the same estimate; malformed rivals are refused with their shape."""
+    from pipeline.estimation.journal import EstimatorJournal, _apply
+
+    hinge = JOINTS["left-hinged door"]
+    rng = np.random.default_rng(4)
+    pts = synthetic.panel_points(hinge.T_world_base[:3, 3], np.array([1.0, 0, 0]), 0.3, 300, rng)
+    pull = JOINTS["drawer"].flow(pts)
+    rival = hinge.flow(pts)[None]
+    std = np.sqrt(0.5 * 0.02**2 + 0.5 * (rival[0] - pull) ** 2 + 0.02**2)  # the spread of two modes about the pull
+    plain, with_rival = ArticulationEstimator(hinge.T_world_base), ArticulationEstimator(hinge.T_world_base)
+    plain.add_affordance(pts, pull, std)
+    with_rival.add_affordance(pts, pull, std, rival)
+    assert len(with_rival._shared_guesses()) == len(plain._shared_guesses()) + 2
+    assert with_rival.solve().joint_type == plain.solve().joint_type == "prismatic"  # vision alone: the pull
+    for T in hinge.measurements(np.linspace(0, np.deg2rad(6), 7), rng):
+        with_rival.add_kinematic(T)
+    assert_matches(with_rival.solve(), hinge, max_angle_deg=5.0, max_point_err=0.03)
+    with pytest.raises(ValueError, match="rival_flows_world"):
+        plain.add_affordance(pts, pull, std, rival[:, :10])
+
+    journal = EstimatorJournal(hinge.T_world_base)
+    journal.add_affordance(pts, pull, std, rival)
+    kind, fields = journal._inputs[0]
+    assert kind == "affordance" and fields["rivals"].shape == (1, 300, 3)
+    again = ArticulationEstimator(hinge.T_world_base)
+    _apply(again, "affordance", {**fields, "rivals": fields["rivals"].tolist()})  # as an episode's JSON gives it
+    np.testing.assert_allclose(again.solve().twist, journal.solve().twist, atol=1e-9)

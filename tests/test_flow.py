@@ -18,7 +18,10 @@ from pipeline.perception.flow import (
     farthest_point_sample,
     flow_cosine,
     gaussian_nll,
+    likeliest,
     load_weights,
+    mixture_nll,
+    mode_nll,
     proud_of_plane,
     save_weights,
     scene_points,
@@ -77,9 +80,11 @@ def test_the_network_is_equivariant_to_the_order_of_the_points():
     x[..., 3] = (x[..., 0] > 0).float()
     permutation = torch.randperm(300)
     with torch.no_grad():
-        flow, log_std = model(x)
-        flow_p, log_std_p = model(x[:, permutation])
-    assert flow.shape == (1, 300, 3) and log_std.shape == (1, 300, 3)
+        flow, log_std, logits = model(x)
+        flow_p, log_std_p, logits_p = model(x[:, permutation])
+    k = SMALL.modes
+    assert flow.shape == (1, 300, k, 3) and log_std.shape == (1, 300, k, 3) and logits.shape == (1, k)
+    assert torch.allclose(logits, logits_p, atol=1e-5)
     low, high = SMALL.log_std_range
     assert float(log_std.min()) >= low and float(log_std.max()) <= high
     assert torch.allclose(flow[:, permutation], flow_p, atol=1e-5)
@@ -226,14 +231,13 @@ def test_the_network_learns_a_hinge_from_points():
         batch = [door(rng.uniform(0.3, 0.6)) for _ in range(8)]
         x = torch.from_numpy(np.stack([b[0] for b in batch]))
         target = torch.from_numpy(np.stack([b[1] for b in batch]))
-        flow, log_std = model(x)
-        loss = gaussian_nll(flow, log_std, target, x[..., 3] > 0.5)
+        loss = mixture_nll(*model(x), target, x[..., 3] > 0.5)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
     x, target, mask = door(0.45)
     with torch.no_grad():
-        flow, _ = model(torch.from_numpy(x)[None])
+        flow, _ = likeliest(*model(torch.from_numpy(x)[None]))
     cosine = float(flow_cosine(flow, torch.from_numpy(target)[None], torch.from_numpy(mask)[None]))
     assert cosine > 0.9, cosine
 
@@ -328,10 +332,11 @@ def test_mirroring_a_hinged_door_gives_the_flow_of_the_mirrored_hinge():
     np.testing.assert_allclose(kept, x)
 
 
-def test_the_data_holds_out_whole_families_and_sources_and_never_trains_on_the_benchmarks_objects():
-    """sim.flow_data's split plan (no rendering): held-out procedural families and outside sources only in the
-    unseen test, the benchmarks' scene-synthesizer seed only in the seen test, look-alike cabinets split by
-    instance, and every job with its own random stream."""
+def test_the_data_holds_out_a_whole_source_and_never_trains_on_the_benchmarks_objects():
+    """sim.flow_data's split plan (no rendering): the held-out outside source (PartNet-Mobility) only in the unseen
+    test, the benchmarks' scene-synthesizer seed only in the seen test, the other seeds' objects trained on (every
+    tenth seed validating), the MJCF furniture trained on once, look-alike cabinets split by instance, and every
+    job with its own random stream."""
     from types import SimpleNamespace
 
     from sim.flow_data import FlowDataConfig, _jobs
@@ -340,24 +345,128 @@ def test_the_data_holds_out_whole_families_and_sources_and_never_trains_on_the_b
         part = SimpleNamespace(joint=f"{name}_joint", closed=0.0)
         return SimpleNamespace(source=source, name=name, path=f"/x/{name}.urdf", parts=(part,))
 
-    config = FlowDataConfig(objects_per_family=10, lookalike_objects=10, outside_train_seeds=(1, 2))
-    kitchen = outside("gymnasium-robotics kitchen", "kitchen_microwave")
-    sets = {
-        seed: [outside("scene-synthesizer", f"ssynth_base_cabinet_{k:02d}") for k in range(10)] + [kitchen]
-        for seed in (0, 1, 2)
-    }
-    jobs = _jobs(config, sets)
+    config = FlowDataConfig(objects_per_family=10, lookalike_objects=30, outside_train_seeds=tuple(range(1, 21)))
+    test_set = [outside("scene-synthesizer", f"ssynth_base_cabinet_{k:02d}") for k in range(10)]
+    test_set += [outside("gymnasium-robotics kitchen", "kitchen_microwave"), outside("partnet-mobility", "p_7")]
+    jobs = _jobs(config, test_set)
     by_split = {split: [j for j in jobs if j.split == split] for split in ("train", "val", "test_seen", "test_unseen")}
-    assert {j.family for j in by_split["test_unseen"]} == {
-        "microwave",
-        "wall flap",
-        "gymnasium-robotics kitchen: kitchen_microwave",
-    }
-    trained = by_split["train"] + by_split["val"]
-    assert not {j.family for j in trained} & {"microwave", "wall flap"}
-    assert all(j.seed // 100_000 in (2, 3) for j in trained if j.kind == "outside")  # seeds 1 and 2, never 0
-    assert {j.seed // 100_000 for j in by_split["test_seen"] if j.kind == "outside"} == {1}  # seed 0: the benchmarks'
-    assert sum(j.kind == "outside" and "kitchen" in j.family for j in jobs) == 1  # the same file is rendered once
+    assert {j.family for j in by_split["test_unseen"]} == {"partnet-mobility: p"}
+    seen_outside = {j.family for j in by_split["test_seen"] if j.kind == "outside"}
+    assert seen_outside == {"scene-synthesizer: ssynth_base_cabinet"}
+    seeds = [j for j in jobs if j.kind == "outside-seed"]
+    assert sorted(j.synth_seed for j in seeds) == list(range(1, 21))  # never seed 0, the benchmarks'
+    assert {j.synth_seed for j in seeds if j.split == "val"} == {10, 20}
+    assert [j.split for j in jobs if "kitchen" in j.family] == ["train"]  # the same file, rendered once
     lookalike = [j for j in jobs if j.kind == "lookalike"]
     assert {j.split for j in lookalike} == {"train", "val", "test_seen"}
     assert len({(j.kind, j.seed) for j in jobs}) == len(jobs) and len({j.name for j in jobs}) == len(jobs)
+    with pytest.raises(ValueError, match="benchmarks' seed 0"):
+        _jobs(FlowDataConfig(outside_train_seeds=(0, 1)), test_set)
+    from pipeline.perception.flow_train import LOOKALIKE
+    from sim.objects import LOOKALIKE as SIM_LOOKALIKE
+
+    assert LOOKALIKE == SIM_LOOKALIKE  # the trainer finds the look-alike doors by the family the data gives them
+
+
+def test_the_mixture_loss_trains_the_mode_nearest_the_truth_and_its_weight():
+    """mixture_nll on fixed outputs: the gradient reaches the flow of the mode that explains the sample (and, by the
+    spread, a little of the other), and the weights move toward that mode; one mode is the Gaussian NLL."""
+    target = torch.zeros(1, 4, 3)
+    target[..., 0] = 0.03
+    mask = torch.ones(1, 4, dtype=torch.bool)
+    flow = torch.zeros(1, 4, 2, 3)
+    flow[:, :, 0, 0] = 0.03  # mode 0 right, mode 1 wrong
+    flow[:, :, 1, 0] = -0.03
+    flow.requires_grad_(True)
+    log_std = torch.full((1, 4, 2, 3), math.log(0.01))
+    logits = torch.zeros(1, 2, requires_grad=True)
+    mixture_nll(flow, log_std, logits, target, mask).backward()
+    assert float(flow.grad[:, :, 1].abs().sum()) > 0  # the spread keeps the wrong mode learning ...
+    assert float(logits.grad[0, 0]) < 0 < float(logits.grad[0, 1])  # descent raises mode 0's weight
+    nll = mode_nll(flow.detach(), log_std, target, mask)
+    assert float(nll[0, 0]) < float(nll[0, 1])
+    one = mixture_nll(flow.detach()[:, :, :1], log_std[:, :, :1], torch.zeros(1, 1), target, mask)
+    assert float(one) == pytest.approx(float(gaussian_nll(flow.detach()[:, :, 0], log_std[:, :, 0], target, mask)))
+
+
+def test_where_nothing_tells_the_hinge_side_the_mixture_holds_both_hinges():
+    """mixture_nll fitting free outputs (no network: what the loss does to whatever predicts them) to doors hinged
+    on their left or right edge at random, with nothing in the input to tell which: one mode becomes each hinge,
+    each weighted about a half -- where one Gaussian could only fit the average, which no door does."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    y = torch.linspace(-0.25, 0.25, 50)
+
+    def door(side: float) -> torch.Tensor:  # (50, 3): the free edge swings toward -x, faster away from the hinge
+        flow = torch.zeros(50, 3)
+        flow[:, 0] = -0.05 * (side * y + 0.25)
+        return flow
+
+    left, right = door(1.0), door(-1.0)
+    flow = (0.01 * torch.randn(1, 50, 2, 3)).requires_grad_(True)
+    log_std = torch.full((1, 50, 2, 3), math.log(0.01), requires_grad=True)
+    logits = torch.zeros(1, 2, requires_grad=True)
+    optimiser = torch.optim.Adam([flow, log_std, logits], lr=3e-3)
+    mask = torch.ones(8, 50, dtype=torch.bool)
+    for _ in range(600):
+        target = torch.stack([left if rng.random() < 0.5 else right for _ in range(8)])
+        loss = mixture_nll(flow.expand(8, -1, -1, -1), log_std.expand(8, -1, -1, -1), logits.expand(8, -1), target,
+                           mask)  # fmt: skip
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    error = [[float((flow[0, :, k] - t).norm() / t.norm()) for t in (left, right)] for k in range(2)]
+    best_left, best_right = int(np.argmin([e[0] for e in error])), int(np.argmin([e[1] for e in error]))
+    assert best_left != best_right, error
+    assert error[best_left][0] < 0.1 and error[best_right][1] < 0.1, error
+    weight = torch.softmax(logits[0], -1).detach().numpy()
+    assert np.all(np.abs(weight - 0.5) < 0.15), weight
+    one = (0.01 * torch.randn(1, 50, 1, 3)).requires_grad_(True)  # one mode can only fit the average
+    optimiser = torch.optim.Adam([one], lr=3e-3)
+    for _ in range(600):
+        target = torch.stack([left if rng.random() < 0.5 else right for _ in range(8)])
+        loss = mixture_nll(one.expand(8, -1, -1, -1), torch.full((8, 50, 1, 3), math.log(0.01)), torch.zeros(8, 1),
+                           target, mask)  # fmt: skip
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    assert min(float((one[0, :, 0] - t).norm() / t.norm()) for t in (left, right)) > 0.3
+
+
+def test_the_prior_centres_on_the_likeliest_mode_and_keeps_the_likely_rivals():
+    """FlowModes.about_likeliest: the likeliest mode's flow with the mixture's spread about it as std (a rival 2 cm
+    away at weight 0.3 widens a 1 cm std to sqrt(0.01^2 + 0.3 * 0.02^2)); network_prior hands the estimator that,
+    on the part's points, with the modes at least RIVAL_MIN_WEIGHT likely as rivals; bad modes are refused."""
+    from pipeline.perception.flow import FlowModes
+    from pipeline.perception.prior import RIVAL_MIN_WEIGHT, network_prior
+
+    n = 6
+    flow = np.zeros((3, n, 3))
+    flow[1, :, 0] = 0.02
+    flow[2, :, 1] = 0.5
+    weight = np.array([0.68, 0.3, 0.02])
+    modes = FlowModes(flow, np.full((3, n, 3), 0.01), weight)
+    mean, std = modes.about_likeliest()
+    assert np.array_equal(mean, flow[0])
+    expected_x = np.sqrt(0.01**2 + 0.3 * 0.02**2 + 0.02 * 0.0)
+    expected_y = np.sqrt(0.01**2 + 0.02 * 0.5**2)
+    np.testing.assert_allclose(std[:, 0], expected_x, rtol=1e-9)
+    np.testing.assert_allclose(std[:, 1], expected_y, rtol=1e-9)
+
+    class Fake:
+        def predict_modes(self, points, mask):
+            return modes
+
+    points = np.random.default_rng(0).normal(size=(n, 3))
+    on_part = np.array([True, True, False, True, False, True])
+    prior = network_prior(Fake(), points, on_part)
+    assert len(prior.points_world) == 4 and np.array_equal(prior.points_world, points[on_part])
+    assert 0.02 < RIVAL_MIN_WEIGHT < 0.3
+    assert prior.rival_flows_world.shape == (1, 4, 3) and np.allclose(prior.rival_flows_world[0], flow[1, on_part])
+    np.testing.assert_allclose(prior.weights, [0.68, 0.3])
+    sub = prior.subsample(2, np.random.default_rng(1))
+    assert sub.rival_flows_world.shape == (1, 2, 3)
+    with pytest.raises(ValueError, match="descending"):
+        FlowModes(flow, np.full((3, n, 3), 0.01), weight[::-1].copy())
+    with pytest.raises(ValueError, match="K, N, 3"):
+        FlowModes(flow[:, :, :2], np.full((3, n, 2), 0.01), weight)

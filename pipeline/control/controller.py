@@ -481,7 +481,8 @@ class OpeningController:
             self._q_grasp = self._q_first_grasp = q_cmd.copy()
             self.estimator = EstimatorJournal(T_world_base, c.estimator, self._record, "trial")
             if self.prior is not None:
-                self.estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world)
+                self.estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world,
+                                              self.prior.rival_flows_world)  # fmt: skip
             self.state = TrialState.PULL
             t_grasped = self._now
             estimate = self._solve(0.0)
@@ -947,7 +948,8 @@ class OpeningController:
         """Before the arm moves: what vision alone predicts, solved at the planned grasp frame, for observers (the
         operator sees the predicted joint at once). The trial's own estimator starts at the real grasp pose."""
         estimator = EstimatorJournal(self.T_world_grasp, self.config.estimator, self._record, "preview")
-        estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world)
+        estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world,
+                                 self.prior.rival_flows_world)  # fmt: skip
         self._solve(0.0, estimator)
 
     def _solve(self, force: float, estimator: EstimatorJournal | None = None) -> ArticulationEstimate:

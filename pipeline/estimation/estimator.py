@@ -3,7 +3,7 @@
 Usage (frames: W = world, B = grasp frame at theta = 0, A = grasped part = end effector)::
 
     est = ArticulationEstimator(T_world_base, config=EstimatorConfig())   # T_world_base = T_W_B (4, 4)
-    est.add_affordance(points_world, flow_world, flow_std_world)           # vision, once
+    est.add_affordance(points_world, flow_world, flow_std_world)           # vision, once (rivals optional)
     est.add_force(force_world)                                             # the part did not move
     est.add_kinematic(T_world_ee)                                          # every few mm / tenths of a degree
     estimate = est.solve()
@@ -543,6 +543,7 @@ class ArticulationEstimator:
         }
         self._affordances: list[factors.AffordanceData] = []
         self._affordance_guesses: list[np.ndarray] = []  # initial twists fitted to the flow, GTSAM order
+        self._rival_guesses: list[np.ndarray] = []  # ... and to each rival flow hypothesis
         self._forces: list[_Force] = []
         self._T_world_ee: list[np.ndarray] = []
         self._log_B_A = np.zeros((0, 6))  # (K, 6) Log(T_B^-1 T_A,k), GTSAM order
@@ -559,18 +560,33 @@ class ArticulationEstimator:
         """Number of kinematic measurements added so far."""
         return len(self._T_world_ee)
 
-    def add_affordance(self, points_world: np.ndarray, flow_world: np.ndarray, flow_std_world: np.ndarray) -> None:
+    def add_affordance(self, points_world: np.ndarray, flow_world: np.ndarray, flow_std_world: np.ndarray,
+                       rival_flows_world: np.ndarray | None = None) -> None:  # fmt: skip
         """Add the network's flow prediction: points (N, 3) [m] on the moving part, their flow (N, 3) [m]
         (displacement for theta = 0.05 of the unit twist, opening direction) and its std (N, 3) [m] per world
-        axis, all > 0. All N points form one stacked factor."""
+        axis, all > 0. All N points form one stacked factor. ``rival_flows_world`` (R, N, 3) [m]: other hypotheses
+        of the flow on the same points (the network's other modes, which the std already covers): not factors, but
+        starts of the batch solve, so a rival motion the measurements favour is found from its own basin."""
         points_world = _check_points(points_world, "points_world")
         flow_world = _check_points(flow_world, "flow_world", len(points_world))
         std = _check_points(flow_std_world, "flow_std_world", len(points_world))
         if np.any(std <= 0):
             raise ValueError(f"flow_std_world must be > 0 everywhere; its minimum is {std.min()}")
+        rivals = (
+            np.zeros((0, len(points_world), 3))
+            if rival_flows_world is None
+            else np.asarray(rival_flows_world, dtype=np.float64)
+        )
+        if rivals.ndim != 3 or rivals.shape[1:] != points_world.shape or not np.all(np.isfinite(rivals)):
+            raise ValueError(f"rival_flows_world must be finite (R, {len(points_world)}, 3), got {rivals.shape}")
         data = factors.AffordanceData.from_world(
             self.T_world_base, points_world, flow_world, std, self.config.affordance_theta
         )
+        for rival in rivals:
+            rival_data = factors.AffordanceData.from_world(
+                self.T_world_base, points_world, rival, std, self.config.affordance_theta
+            )
+            self._rival_guesses.extend(_affordance_guesses([rival_data]))
         for hyp in self._hypotheses.values():
             new = [factors.affordance_factor(hyp.model, _FLOW_SCALE, data)]
             values = None
@@ -759,6 +775,7 @@ class ArticulationEstimator:
         raw = [] if self._initial_twist is None else [self._initial_twist]
         if self._affordances:
             raw.extend(self._affordance_guesses)
+            raw.extend(self._rival_guesses)
         if len(self._log_B_A) and np.abs(self._log_B_A).max() > 1e-9:
             raw.append(_kinematic_guess(self._log_B_A))
         return raw

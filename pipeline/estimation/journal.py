@@ -38,10 +38,12 @@ class EstimatorJournal:
         """An input by its event name and fields ("affordance", "force", "kinematic"), as an episode records it."""
         _apply(self, kind, fields)
 
-    def add_affordance(self, points_world, flow_world, flow_std_world) -> None:
+    def add_affordance(self, points_world, flow_world, flow_std_world, rival_flows_world=None) -> None:
         fields = {"points": np.asarray(points_world, float), "flow": np.asarray(flow_world, float),
                   "std": np.asarray(flow_std_world, float)}  # fmt: skip
-        self.estimator.add_affordance(fields["points"], fields["flow"], fields["std"])
+        if rival_flows_world is not None and len(rival_flows_world):
+            fields["rivals"] = np.asarray(rival_flows_world, float)
+        _apply(self.estimator, "affordance", fields)
         self._keep("affordance", fields)
 
     def add_force(self, force_world, contact_point_world=None, one_sided: bool = False) -> None:
@@ -106,7 +108,9 @@ class EstimatorJournal:
 def _apply(estimator: ArticulationEstimator | EstimatorJournal, kind: str, fields: dict) -> None:
     """Give ``estimator`` one recorded input (an episode event's name and fields)."""
     if kind == "affordance":
-        estimator.add_affordance(fields["points"], fields["flow"], fields["std"])
+        rivals = fields.get("rivals")  # episodes from before the flow modes have none
+        rivals = None if rivals is None or np.size(rivals) == 0 else np.asarray(rivals, float)
+        estimator.add_affordance(fields["points"], fields["flow"], fields["std"], rivals)
     elif kind == "force":
         estimator.add_force(fields["force"], fields["contact"], fields["one_sided"])
     elif kind == "kinematic":

@@ -35,13 +35,17 @@ class FlowNetConfig:
     sa1_centroids: int = 128
     sa1_radius: float = 0.1
     sa1_neighbours: int = 16
-    sa1_mlp: tuple[int, ...] = (32, 32, 64)
-    sa2_centroids: int = 32
+    sa1_mlp: tuple[int, ...] = (48, 48, 96)
+    sa2_centroids: int = 48
     sa2_radius: float = 0.25
     sa2_neighbours: int = 16
-    sa2_mlp: tuple[int, ...] = (64, 64, 128)
-    global_mlp: tuple[int, ...] = (128, 256)
-    fp_channels: int = 96
+    sa2_mlp: tuple[int, ...] = (96, 128, 192)
+    global_mlp: tuple[int, ...] = (192, 384)
+    fp_channels: int = 128
+    modes: int = 5
+    """K: hypotheses of how the part moves, each a flow field with its per-point std, weighted by a probability the
+    network gives from the whole scene (:func:`mixture_nll` trains them). One: a single Gaussian per point (the
+    paper's network)."""
     log_std_range: tuple[float, float] = (-6.0, 0.0)
     """u is squashed into this range (std from 2.5 mm to 1 m): keeps the likelihood finite early in training, and
     the floor keeps the network from claiming sub-millimetre certainty on shapes it has never seen."""
@@ -163,9 +167,11 @@ class FlowNet(nn.Module):
         self.fp3 = FeaturePropagation(c.global_mlp[-1] + c.sa2_mlp[-1], f)
         self.fp2 = FeaturePropagation(f + c.sa1_mlp[-1], f)
         self.fp1 = FeaturePropagation(f + 1 + 3, f)
-        self.head = nn.Sequential(nn.Linear(f, 64), nn.ReLU(), nn.Linear(64, 6))
+        self.head = nn.Sequential(nn.Linear(f, 64), nn.ReLU(), nn.Linear(64, 6 * c.modes))
+        self.mode_head = nn.Linear(c.global_mlp[-1], c.modes) if c.modes > 1 else None
 
-    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, N, 4) -> flow (B, N, K, 3) [m], log-std (B, N, K, 3), mode logits (B, K) (zeros for K = 1)."""
         if points.ndim != 3 or points.shape[-1] != 4:
             raise ValueError(f"FlowNet takes (B, N, 4) points (xyz, mask), got {tuple(points.shape)}")
         xyz, mask = points[..., :3], points[..., 3:]
@@ -175,10 +181,12 @@ class FlowNet(nn.Module):
         f2 = self.fp3(xyz2, xyz.new_zeros(xyz.shape[0], 1, 3), f2, g)
         f1 = self.fp2(xyz1, xyz2, f1, f2)
         f0 = self.fp1(xyz, xyz1, torch.cat([mask, xyz], dim=-1), f1)
-        out = self.head(f0)
+        b, n, k = xyz.shape[0], xyz.shape[1], self.config.modes
+        out = self.head(f0).reshape(b, n, k, 6)
         low, high = self.config.log_std_range
         log_std = low + (high - low) * torch.sigmoid(out[..., 3:])
-        return AFFORDANCE_THETA * out[..., :3], log_std
+        logits = self.mode_head(g[:, 0]) if self.mode_head is not None else xyz.new_zeros(b, 1)
+        return AFFORDANCE_THETA * out[..., :3], log_std, logits
 
 
 def gaussian_nll(flow: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -188,6 +196,57 @@ def gaussian_nll(flow: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor
     per_point = 0.5 * (z**2).sum(-1) + log_std.sum(-1) + 1.5 * math.log(2 * math.pi)
     weight = mask.to(per_point.dtype)
     return (per_point * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def mode_nll(flow: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, K) each mode's Gaussian NLL per part point, averaged over each sample's part points: flow, log_std
+    (B, N, K, 3), target (B, N, 3), mask (B, N) bool."""
+    z = (target[:, :, None] - flow) * torch.exp(-log_std)
+    per_point = 0.5 * (z**2).sum(-1) + log_std.sum(-1) + 1.5 * math.log(2 * math.pi)  # (B, N, K)
+    weight = mask.to(per_point.dtype)[..., None]
+    return (per_point * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+
+
+@dataclass(frozen=True)
+class MixtureLoss:
+    """How :func:`mixture_nll` shares a sample between the modes."""
+
+    effective_points: float = 20.0
+    """A mode's likelihood of a sample is its mean per-point likelihood to this power: the points of one rigid part
+    share their errors (a hinge on the wrong edge is wrong at every point), so they count as this many independent
+    observations, not hundreds. Larger: harder assignment of each sample to one mode."""
+    spread: float = 0.05
+    """Share of every sample's weight given evenly to all modes (a relaxed winner-takes-all): a mode no sample
+    prefers still learns, so none dies at its random start."""
+    weight_loss: float = 0.2
+    """Weight of the mode probabilities' cross-entropy against the modes' posterior (which mode explains the
+    sample) in the loss, per-point NLL units."""
+
+
+def mixture_nll(flow: torch.Tensor, log_std: torch.Tensor, logits: torch.Tensor, target: torch.Tensor,
+                mask: torch.Tensor, loss: MixtureLoss | None = None) -> torch.Tensor:  # fmt: skip
+    """Scalar training loss of K flow hypotheses (flow, log_std (B, N, K, 3), logits (B, K)) against the true flow
+    target (B, N, 3) on the part points mask (B, N) bool: an EM step of a mixture over whole-part hypotheses. Each
+    sample's posterior over modes, r_k ~ pi_k exp(-n nll_k) (n: ``loss.effective_points``, held fixed), weights
+    the modes' per-point NLL (plus ``loss.spread`` evenly), and the mode probabilities pi = softmax(logits) learn
+    r by cross-entropy: where vision cannot tell, pi learns how often each motion is the one. K = 1 is the
+    paper's Gaussian NLL (:func:`gaussian_nll`)."""
+    loss = MixtureLoss() if loss is None else loss
+    nll = mode_nll(flow, log_std, target, mask)  # (B, K)
+    k = nll.shape[1]
+    if k == 1:
+        return nll.mean()
+    log_pi = torch.log_softmax(logits, dim=-1)
+    posterior = torch.softmax(log_pi - loss.effective_points * nll, dim=-1).detach()
+    share = (1.0 - loss.spread) * posterior + loss.spread / k
+    return (share * nll).sum(-1).mean() - loss.weight_loss * (posterior * log_pi).sum(-1).mean()
+
+
+def likeliest(flow: torch.Tensor, log_std: torch.Tensor, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each sample's likeliest mode of FlowNet's outputs: flow, log_std (B, N, K, 3), logits (B, K) -> flow,
+    log_std (B, N, 3)."""
+    pick = logits.argmax(-1)[:, None, None, None].expand(-1, flow.shape[1], 1, 3)
+    return flow.gather(2, pick)[:, :, 0], log_std.gather(2, pick)[:, :, 0]
 
 
 def flow_cosine(flow: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -232,7 +291,8 @@ def load_weights(path: Path) -> TrainedWeights:
     if not isinstance(blob, dict) or blob.get("format") != "ajar-flownet-1":
         raise ValueError(f"{path} is not an Ajar flow-network weights file (format ajar-flownet-1)")
     try:
-        config = FlowNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in blob["config"].items()})
+        saved = {"modes": 1, **blob["config"]}  # files from before the modes have one
+        config = FlowNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
         model = FlowNet(config)
         state = {k: v.float() if v.is_floating_point() else v for k, v in blob["state"].items()}
         model.load_state_dict(state)
@@ -334,9 +394,21 @@ class FlowPredictor:
         if threads is not None:
             torch.set_num_threads(threads)
 
+    @property
+    def modes(self) -> int:
+        """K, the hypotheses the network gives (1: one Gaussian per point)."""
+        return self.model.config.modes
+
     def predict(self, points_world: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flow (N, 3) [m] and its std (N, 3) [m] for points (N, 3) [m] (world frame, z up) with ``mask`` (N,)
-        bool marking the articulated part (at least one point). Base points get a prediction too; use the part's."""
+        bool marking the articulated part (at least one point). Base points get a prediction too; use the part's.
+        With several modes: the likeliest mode's flow, its std widened to cover the rivals
+        (:meth:`FlowModes.about_likeliest`)."""
+        return self.predict_modes(points_world, mask).about_likeliest()
+
+    def predict_modes(self, points_world: np.ndarray, mask: np.ndarray) -> FlowModes:
+        """Every hypothesis of the network (:class:`FlowModes`, K of them, likeliest first) for points (N, 3) [m]
+        (world frame, z up) with ``mask`` (N,) bool marking the articulated part (at least one point)."""
         points_world = np.asarray(points_world, dtype=np.float64)
         mask = np.asarray(mask, dtype=bool)
         if points_world.ndim != 2 or points_world.shape[1] != 3 or len(points_world) < 8:
@@ -348,5 +420,38 @@ class FlowPredictor:
         centre = points_world[mask].mean(axis=0)
         x = np.concatenate([points_world - centre, mask[:, None]], axis=1).astype(np.float32)
         with torch.inference_mode():
-            flow, log_std = self.model(torch.from_numpy(x)[None])
-        return flow[0].numpy().astype(np.float64), np.exp(log_std[0].numpy().astype(np.float64))
+            flow, log_std, logits = self.model(torch.from_numpy(x)[None])
+        weight = torch.softmax(logits[0], dim=-1).numpy().astype(np.float64)
+        order = np.argsort(-weight, kind="stable")
+        flow = flow[0].numpy().astype(np.float64).transpose(1, 0, 2)[order]
+        std = np.exp(log_std[0].numpy().astype(np.float64)).transpose(1, 0, 2)[order]
+        return FlowModes(flow, std, weight[order])
+
+
+@dataclass(frozen=True)
+class FlowModes:
+    """K hypotheses of a part's motion on the same N points, likeliest first: a flow field each with its per-point
+    std, and a probability each (summing to 1)."""
+
+    flow: np.ndarray
+    """(K, N, 3) [m] each mode's flow (displacement for AFFORDANCE_THETA of the opening twist), world frame."""
+    std: np.ndarray
+    """(K, N, 3) [m] each mode's std per world axis, > 0."""
+    weight: np.ndarray
+    """(K,) each mode's probability, descending."""
+
+    def __post_init__(self) -> None:
+        k = len(self.weight)
+        shape = self.flow.shape
+        if self.flow.ndim != 3 or shape[0] != k or shape[2] != 3 or self.std.shape != shape:
+            raise ValueError(f"FlowModes needs flow and std (K, N, 3) with K = {k} weights; got {self.flow.shape}, "
+                             f"{self.std.shape}")  # fmt: skip
+        if k == 0 or abs(float(np.sum(self.weight)) - 1.0) > 1e-6 or np.any(np.diff(self.weight) > 1e-12):
+            raise ValueError(f"FlowModes' weights must be probabilities summing to 1, descending; got {self.weight}")
+
+    def about_likeliest(self) -> tuple[np.ndarray, np.ndarray]:
+        """One Gaussian per point for the estimator: the likeliest mode's flow (N, 3) [m], and a std (N, 3) [m] of
+        the mixture's spread about it, sqrt(sum_k w_k (std_k^2 + (flow_k - flow_0)^2)) -- the flow of one motion
+        (not an average of a hinge and a slide, which no part makes), as unsure as the rivals make it."""
+        spread = self.std**2 + (self.flow - self.flow[0]) ** 2
+        return self.flow[0].copy(), np.sqrt(np.einsum("k,knc->nc", self.weight, spread))

@@ -2,8 +2,9 @@
 from a seed, on the CPU (or a GPU when there is one). The weights committed in pipeline/perception/weights/flow.pt came
 from:
 
-    .venv/bin/python -m sim.flow_data --out data/flow
-    .venv/bin/python -m pipeline.perception.flow_train --data data/flow
+    .venv/bin/python -m sim.flow_data --out data/flow20k
+    .venv/bin/python -m pipeline.perception.flow_train --data data/flow20k --minutes 85 --max-steps 40000 \
+        --eval-every 400
 
 and carry the exact command, the data's config and the final metrics inside (``FlowPredictor(...).meta``).
 Writes the weights, the loss curves (bench/results/flow_training.png) and their numbers (flow_training.json).
@@ -25,8 +26,20 @@ import torch
 import tyro
 from tqdm import tqdm
 
-from pipeline.perception.flow import WEIGHTS, FlowNet, FlowNetConfig, flow_cosine, gaussian_nll, save_weights
+from pipeline.perception.flow import (
+    WEIGHTS,
+    FlowNet,
+    FlowNetConfig,
+    MixtureLoss,
+    flow_cosine,
+    mixture_nll,
+    mode_nll,
+    save_weights,
+)
 
+LOOKALIKE = "look-alike cabinet"
+"""The family sim.flow_data gives the look-alike cabinets' doors (sim.objects.LOOKALIKE; pipeline/ does not import
+sim/, a test pins the two)."""
 RESULTS = Path(__file__).resolve().parents[2] / "bench" / "results"
 """The repository's bench/results (this file is pipeline/perception/flow_train.py)."""
 
@@ -58,13 +71,23 @@ class Args:
     seed: int = 0
     threads: int = 2
     network: FlowNetConfig = FlowNetConfig()
+    mixture: MixtureLoss = MixtureLoss()
 
 
 def load_split(path: Path) -> dict[str, np.ndarray]:
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: render the data (python -m sim.flow_data --out {path.parent})")
     with np.load(path) as data:
-        return {k: data[k] for k in ("points", "mask", "flow", "family")}
+        split = {k: data[k] for k in ("points", "mask", "flow", "family")}
+        split["family_names"] = data["family_names"] if "family_names" in data else np.array([])
+        return split
+
+
+def family_subset(split: dict[str, np.ndarray], family: str) -> dict[str, np.ndarray]:
+    """The samples of one family of a split (load_split)."""
+    names = [str(n) for n in split["family_names"]]
+    keep = split["family"] == (names.index(family) if family in names else -1)
+    return {k: (v[keep] if k != "family_names" else v) for k, v in split.items()}
 
 
 def centred(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -89,26 +112,44 @@ def augment(
     return x.astype(np.float32), np.einsum("bij,bnj->bni", R, flow).astype(np.float32)
 
 
-def evaluate(model: FlowNet, split: dict[str, np.ndarray], batch: int, device, limit: int = 240) -> dict[str, float]:
-    """NLL and flow cosine similarity on the part points of (up to ``limit``) samples of a split, spread evenly over
-    it (a split is stored object by object, family by family: its first samples would be one family)."""
+def evaluate(model: FlowNet, split: dict[str, np.ndarray], batch: int, device, limit: int = 240,
+             loss: MixtureLoss | None = None) -> dict[str, float]:  # fmt: skip
+    """On the part points of (up to ``limit``) samples of a split, spread evenly over it (a split is stored object by
+    object, family by family: its first samples would be one family), means per sample of:
+
+    - ``nll``: the mixture's NLL per part point, -log(sum_k pi_k exp(-n nll_k)) / n (n: the loss's effective
+      points; with one mode, the Gaussian NLL);
+    - ``cosine``: the likeliest mode's flow cosine with the truth (what the estimator centres on);
+    - ``cosine_best``, ``nll_best``: those of the mode nearest the truth (lowest NLL), and ``weight_best`` its
+      probability."""
+    loss = MixtureLoss() if loss is None else loss
     model.eval()
     n = min(limit, len(split["points"]))
     chosen = np.unique(np.linspace(0, len(split["points"]) - 1, n).round().astype(int))
-    nll, cos, count = 0.0, 0.0, 0
+    sums: dict[str, float] = {"nll": 0.0, "cosine": 0.0, "cosine_best": 0.0, "nll_best": 0.0, "weight_best": 0.0}
+    count = 0
     with torch.no_grad():
         for i in range(0, len(chosen), batch):
             index = chosen[i : i + batch]
             x = torch.from_numpy(centred(split["points"][index], split["mask"][index])).to(device)
             target = torch.from_numpy(split["flow"][index]).to(device)
             mask = x[..., 3] > 0.5
-            flow, log_std = model(x)
-            k = len(x)
-            nll += float(gaussian_nll(flow, log_std, target, mask)) * k
-            cos += float(flow_cosine(flow, target, mask)) * k
-            count += k
+            flow, log_std, logits = model(x)
+            nll = mode_nll(flow, log_std, target, mask)  # (B, K)
+            log_pi = torch.log_softmax(logits, dim=-1)
+            e = loss.effective_points
+            mixture = -torch.logsumexp(log_pi - e * nll, dim=-1) / e
+            best, likeliest = nll.argmin(-1), log_pi.argmax(-1)
+            rows = torch.arange(len(x), device=x.device)
+            for name, pick in (("cosine", likeliest), ("cosine_best", best)):
+                sums[name] += sum(float(flow_cosine(flow[b, :, pick[b]][None], target[b][None], mask[b][None]))
+                                  for b in range(len(x)))  # fmt: skip
+            sums["nll"] += float(mixture.sum())
+            sums["nll_best"] += float(nll[rows, best].sum())
+            sums["weight_best"] += float(log_pi[rows, best].exp().sum())
+            count += len(x)
     model.train()
-    return {"nll": nll / count, "cosine": cos / count}
+    return {key: value / count for key, value in sums.items()}
 
 
 def main(args: Args) -> dict:
@@ -119,13 +160,14 @@ def main(args: Args) -> dict:
     train = load_split(args.data / "train.npz")
     tests = {"val": load_split(args.data / "val.npz")}
     tests.update({name: load_split(args.data / f"test_{name}.npz") for name in ("seen", "unseen")})
+    lookalike = family_subset(tests["seen"], LOOKALIKE)
+    if len(lookalike["points"]):
+        tests["lookalike"] = lookalike  # the seen test's look-alike doors: where only the modes' weights can tell
     model = FlowNet(args.network).to(device)
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
     n = len(train["points"])
     steps_per_epoch = math.ceil(n / args.batch)
     history: dict[str, list] = {"step": [], "train_nll": []}
-    for name in tests:
-        history[f"{name}_nll"], history[f"{name}_cosine"] = [], []
     start, step, running, best = time.monotonic(), 0, [], None
     budget = 60.0 * args.minutes
     progress = tqdm(total=args.max_steps, desc="training", file=sys.stderr, mininterval=5.0)
@@ -141,8 +183,8 @@ def main(args: Args) -> dict:
             fraction = min(1.0, max(step / args.max_steps, (time.monotonic() - start) / budget))
             for group in optimiser.param_groups:
                 group["lr"] = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * fraction)))
-            predicted, log_std = model(x)
-            loss = gaussian_nll(predicted, log_std, target, x[..., 3] > 0.5)
+            predicted, log_std, logits = model(x)
+            loss = mixture_nll(predicted, log_std, logits, target, x[..., 3] > 0.5, args.mixture)
             optimiser.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -152,12 +194,13 @@ def main(args: Args) -> dict:
             progress.update(1)
             last = step >= args.max_steps or time.monotonic() - start > budget
             if step % args.eval_every == 0 or last:
-                metrics = {name: evaluate(model, split, args.batch, device) for name, split in tests.items()}
+                metrics = {name: evaluate(model, split, args.batch, device, loss=args.mixture)
+                           for name, split in tests.items()}  # fmt: skip
                 history["step"].append(step)
                 history["train_nll"].append(float(np.mean(running)))
                 for name in tests:
-                    history[f"{name}_nll"].append(metrics[name]["nll"])
-                    history[f"{name}_cosine"].append(metrics[name]["cosine"])
+                    for key, value in metrics[name].items():
+                        history.setdefault(f"{name}_{key}", []).append(value)
                 running = []
                 improved = best is None or metrics["val"]["nll"] < history["val_nll"][best]
                 if improved:
@@ -197,19 +240,22 @@ def _save(args: Args, model: FlowNet, history: dict, best: int, improved: bool, 
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     ax1.plot(history["step"], history["train_nll"], label="train (augmented)")
-    ax1.plot(history["step"], history["val_nll"], label="validation (seen families)")
-    ax1.plot(history["step"], history["seen_nll"], label="test, seen families")
-    ax1.plot(history["step"], history["unseen_nll"], label="test, unseen families")
+    ax1.plot(history["step"], history["val_nll"], label="validation (seen sources)")
+    ax1.plot(history["step"], history["seen_nll"], label="test, seen sources")
+    ax1.plot(history["step"], history["unseen_nll"], label="test, unseen source")
     ax1.set_xlabel("step")
     ax1.set_ylabel("Gaussian NLL per part point")
     ax1.set_yscale("symlog")
     ax1.legend()
     for ax in (ax1, ax2):
         ax.axvline(history["step"][best], color="grey", ls=":", label="kept (lowest validation NLL)")
-    ax2.plot(history["step"], history["seen_cosine"], label="seen families")
-    ax2.plot(history["step"], history["unseen_cosine"], label="unseen families")
+    ax2.plot(history["step"], history["seen_cosine"], label="seen sources, likeliest mode")
+    ax2.plot(history["step"], history["unseen_cosine"], label="unseen source, likeliest mode")
+    ax2.plot(history["step"], history["unseen_cosine_best"], ls="--", label="unseen source, nearest mode")
+    if "lookalike_weight_best" in history:
+        ax2.plot(history["step"], history["lookalike_weight_best"], label="look-alike doors: nearest mode's weight")
     ax2.set_xlabel("step")
-    ax2.set_ylabel("flow cosine similarity")
+    ax2.set_ylabel("flow cosine similarity / weight")
     ax2.set_ylim(-0.1, 1.0)
     ax2.legend()
     fig.suptitle(

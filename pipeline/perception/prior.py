@@ -33,6 +33,12 @@ class AffordancePrior:
     """(N, 3) [m] predicted displacement of each point for a step of AFFORDANCE_THETA along the opening motion."""
     std_world: np.ndarray
     """(N, 3) [m] std of the flow per world axis, > 0."""
+    rival_flows_world: np.ndarray | None = None
+    """(R, N, 3) [m] the flows of other hypotheses of the motion on the same points, likeliest first (the flow
+    network's other modes; ``flow_world`` is its likeliest and ``std_world`` covers these): the estimator starts a
+    solve from each. None: no rivals."""
+    weights: np.ndarray | None = None
+    """(R + 1,) the probabilities of ``flow_world`` and each rival (None: no rivals)."""
 
     def __post_init__(self) -> None:
         for name in ("points_world", "flow_world", "std_world"):
@@ -41,6 +47,13 @@ class AffordancePrior:
                 raise ValueError(f"{name} must be (N, 3) with N = {len(self.points_world)}, got {value.shape}")
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"{name} has non-finite entries")
+        rivals = self.rival_flows_world
+        if rivals is not None:
+            if rivals.ndim != 3 or rivals.shape[1:] != self.flow_world.shape or not np.all(np.isfinite(rivals)):
+                raise ValueError(f"rival_flows_world must be finite (R, N, 3) with N = {len(self.points_world)}, got "
+                                 f"{rivals.shape}")  # fmt: skip
+            if self.weights is None or self.weights.shape != (len(rivals) + 1,):
+                raise ValueError(f"weights must be ({len(rivals) + 1},): the main flow's and each rival's")
         if len(self.points_world) == 0:
             raise ValueError("an affordance prior needs at least one point on the part")
         if np.any(self.std_world <= 0):
@@ -51,7 +64,9 @@ class AffordancePrior:
         if len(self.points_world) <= n:
             return self
         keep = rng.choice(len(self.points_world), n, replace=False)
-        return AffordancePrior(self.points_world[keep], self.flow_world[keep], self.std_world[keep])
+        rivals = None if self.rival_flows_world is None else self.rival_flows_world[:, keep]
+        return AffordancePrior(self.points_world[keep], self.flow_world[keep], self.std_world[keep], rivals,
+                               self.weights)  # fmt: skip
 
 
 def plane_normal(points_world: np.ndarray) -> np.ndarray:
@@ -91,15 +106,23 @@ def heuristic_prior(
     return AffordancePrior(points_world, flow, np.tile(std_axis, (len(points_world), 1)))
 
 
+RIVAL_MIN_WEIGHT = 0.05
+"""A flow mode less likely than this is no rival worth a start of the estimator's solve."""
+
+
 def network_prior(predictor, points_world: np.ndarray, on_part: np.ndarray, min_std: float = 1e-4) -> AffordancePrior:
     """The flow network's prediction (``predictor``: pipeline.perception.flow.FlowPredictor) on a scene cut (N, 3) [m]
-    with ``on_part`` (N,) bool (pipeline.perception.flow.scene_points), as a prior on the part's points; std floored
-    at ``min_std`` [m] (the affordance factors divide by it)."""
-    flow, std = predictor.predict(points_world, on_part)
+    with ``on_part`` (N,) bool (pipeline.perception.flow.scene_points), as a prior on the part's points: its likeliest
+    mode, the std covering the other modes (FlowModes.about_likeliest) floored at ``min_std`` [m] (the affordance
+    factors divide by it), and the modes at least RIVAL_MIN_WEIGHT likely as rivals."""
     on_part = np.asarray(on_part, dtype=bool)
+    modes = predictor.predict_modes(points_world, on_part)
+    flow, std = modes.about_likeliest()
+    rivals = [k for k in range(1, len(modes.weight)) if modes.weight[k] >= RIVAL_MIN_WEIGHT]
     return AffordancePrior(
-        np.asarray(points_world, dtype=np.float64)[on_part], flow[on_part], np.maximum(std[on_part], min_std)
-    )
+        np.asarray(points_world, dtype=np.float64)[on_part], flow[on_part], np.maximum(std[on_part], min_std),
+        modes.flow[rivals][:, on_part] if rivals else None, modes.weight[[0, *rivals]] if rivals else None,
+    )  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------ by name
