@@ -120,7 +120,7 @@ def _predict(predictor, points: np.ndarray, on_part: np.ndarray):
     hands the estimator (pipeline.perception.prior.network_prior)."""
     modes = predictor.predict_modes(points, on_part)
     flow, std = modes.about_likeliest()
-    keep = [k for k in range(1, len(modes.weight)) if modes.weight[k] >= RIVAL_MIN_WEIGHT]
+    keep = modes.rivals(RIVAL_MIN_WEIGHT)
     return flow, std, (modes.flow[keep] if keep else None), modes
 
 
@@ -231,7 +231,8 @@ def _mode_quality(on_part: np.ndarray, modes: FlowModes, true_flow: np.ndarray) 
     error = [np.linalg.norm(f[on_part] - true_flow[on_part], axis=1) for f in modes.flow]
     best = int(np.argmin([e.mean() for e in error]))
     spread = np.linalg.norm(modes.std[best][on_part], axis=1)
-    cos = [_flow_quality(on_part, f, s, true_flow)["cosine"] for f, s in zip(modes.flow, modes.std, strict=True)]
+    target, mask = torch.from_numpy(true_flow)[None], torch.from_numpy(on_part)[None]
+    cos = [float(flow_cosine(torch.from_numpy(f)[None], target, mask)) for f in modes.flow]
     return {"modes": len(modes.weight), "likeliest_cosine": cos[0], "best_mode": best, "best_mode_cosine": cos[best],
             "best_mode_error_over_std": float(np.mean(error[best] / np.maximum(spread, 1e-12))),
             "best_mode_weight": float(modes.weight[best]), "weights": [float(w) for w in modes.weight]}  # fmt: skip
@@ -368,12 +369,11 @@ def _procedural(args: Args, predictor) -> dict:
         summary[f"error_over_std_cabinet_door{door}"] = _mean([v["error_over_std"] for v in views])
         summary[f"best_mode_error_over_std_cabinet_door{door}"] = _mean([v["best_mode_error_over_std"] for v in views])
         summary[f"true_mode_weight_cabinet_door{door}"] = _mean([v["best_mode_weight"] for v in views])
-    summary["best_mode_error_over_std_cabinet_max"] = max(
-        summary[f"best_mode_error_over_std_cabinet_door{d}"] for d in range(len(cabinet))
-    )
     doors = range(len(cabinet))
+    summary["best_mode_error_over_std_cabinet_max"] = max(
+        summary[f"best_mode_error_over_std_cabinet_door{d}"] for d in doors
+    )
     summary["true_mode_weight_cabinet_min"] = min(summary[f"true_mode_weight_cabinet_door{d}"] for d in doors)
-    summary["single_factor1000_gain_vs_maxflow"] = summary["single_gain_vs_maxflow"]
     lines = [
         "# bench.flow_table: the paper's simulation table on our network"
         + (" -- ORACLE (true flow in place of the network's)" if args.oracle else ""),

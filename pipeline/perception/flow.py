@@ -192,17 +192,22 @@ class FlowNet(nn.Module):
 def gaussian_nll(flow: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """The paper's Gaussian negative log-likelihood per part point, averaged over the part points (``mask`` (B, N)
     bool): 0.5 |(f - f_hat) / sigma|^2 + sum(log sigma) + 1.5 log(2 pi), Sigma = diag(exp(2u))."""
-    z = (target - flow) * torch.exp(-log_std)
-    per_point = 0.5 * (z**2).sum(-1) + log_std.sum(-1) + 1.5 * math.log(2 * math.pi)
+    per_point = _point_nll(flow, log_std, target)
     weight = mask.to(per_point.dtype)
     return (per_point * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def _point_nll(flow: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The Gaussian NLL of each point (the last axis dropped): 0.5 |(f - f_hat) / sigma|^2 + sum(log sigma)
+    + 1.5 log(2 pi)."""
+    z = (target - flow) * torch.exp(-log_std)
+    return 0.5 * (z**2).sum(-1) + log_std.sum(-1) + 1.5 * math.log(2 * math.pi)
 
 
 def mode_nll(flow: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """(B, K) each mode's Gaussian NLL per part point, averaged over each sample's part points: flow, log_std
     (B, N, K, 3), target (B, N, 3), mask (B, N) bool."""
-    z = (target[:, :, None] - flow) * torch.exp(-log_std)
-    per_point = 0.5 * (z**2).sum(-1) + log_std.sum(-1) + 1.5 * math.log(2 * math.pi)  # (B, N, K)
+    per_point = _point_nll(flow, log_std, target[:, :, None])  # (B, N, K)
     weight = mask.to(per_point.dtype)[..., None]
     return (per_point * weight).sum(1) / weight.sum(1).clamp(min=1.0)
 
@@ -245,8 +250,14 @@ def mixture_nll(flow: torch.Tensor, log_std: torch.Tensor, logits: torch.Tensor,
 def likeliest(flow: torch.Tensor, log_std: torch.Tensor, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Each sample's likeliest mode of FlowNet's outputs: flow, log_std (B, N, K, 3), logits (B, K) -> flow,
     log_std (B, N, 3)."""
-    pick = logits.argmax(-1)[:, None, None, None].expand(-1, flow.shape[1], 1, 3)
-    return flow.gather(2, pick)[:, :, 0], log_std.gather(2, pick)[:, :, 0]
+    pick = logits.argmax(-1)
+    return select_mode(flow, pick), select_mode(log_std, pick)
+
+
+def select_mode(x: torch.Tensor, mode: torch.Tensor) -> torch.Tensor:
+    """x (B, N, K, C) at each sample's mode (B,) long -> (B, N, C)."""
+    index = mode[:, None, None, None].expand(-1, x.shape[1], 1, x.shape[3])
+    return x.gather(2, index)[:, :, 0]
 
 
 def flow_cosine(flow: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -448,6 +459,10 @@ class FlowModes:
                              f"{self.std.shape}")  # fmt: skip
         if k == 0 or abs(float(np.sum(self.weight)) - 1.0) > 1e-6 or np.any(np.diff(self.weight) > 1e-12):
             raise ValueError(f"FlowModes' weights must be probabilities summing to 1, descending; got {self.weight}")
+
+    def rivals(self, min_weight: float) -> list[int]:
+        """The modes other than the likeliest at least ``min_weight`` likely, by index."""
+        return [k for k in range(1, len(self.weight)) if self.weight[k] >= min_weight]
 
     def about_likeliest(self) -> tuple[np.ndarray, np.ndarray]:
         """One Gaussian per point for the estimator: the likeliest mode's flow (N, 3) [m], and a std (N, 3) [m] of

@@ -31,10 +31,10 @@ from pipeline.perception.flow import (
     FlowNet,
     FlowNetConfig,
     MixtureLoss,
-    flow_cosine,
     mixture_nll,
     mode_nll,
     save_weights,
+    select_mode,
 )
 
 LOOKALIKE = "look-alike cabinet"
@@ -141,9 +141,10 @@ def evaluate(model: FlowNet, split: dict[str, np.ndarray], batch: int, device, l
             mixture = -torch.logsumexp(log_pi - e * nll, dim=-1) / e
             best, likeliest = nll.argmin(-1), log_pi.argmax(-1)
             rows = torch.arange(len(x), device=x.device)
+            weight = mask.to(flow.dtype)
             for name, pick in (("cosine", likeliest), ("cosine_best", best)):
-                sums[name] += sum(float(flow_cosine(flow[b, :, pick[b]][None], target[b][None], mask[b][None]))
-                                  for b in range(len(x)))  # fmt: skip
+                cos = torch.nn.functional.cosine_similarity(select_mode(flow, pick), target, dim=-1, eps=1e-9)
+                sums[name] += float(((cos * weight).sum(1) / weight.sum(1).clamp(min=1.0)).sum())  # per sample
             sums["nll"] += float(mixture.sum())
             sums["nll_best"] += float(nll[rows, best].sum())
             sums["weight_best"] += float(log_pi[rows, best].exp().sum())

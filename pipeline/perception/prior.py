@@ -118,7 +118,7 @@ def network_prior(predictor, points_world: np.ndarray, on_part: np.ndarray, min_
     on_part = np.asarray(on_part, dtype=bool)
     modes = predictor.predict_modes(points_world, on_part)
     flow, std = modes.about_likeliest()
-    rivals = [k for k in range(1, len(modes.weight)) if modes.weight[k] >= RIVAL_MIN_WEIGHT]
+    rivals = modes.rivals(RIVAL_MIN_WEIGHT)
     return AffordancePrior(
         np.asarray(points_world, dtype=np.float64)[on_part], flow[on_part], np.maximum(std[on_part], min_std),
         modes.flow[rivals][:, on_part] if rivals else None, modes.weight[[0, *rivals]] if rivals else None,
