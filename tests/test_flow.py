@@ -178,21 +178,27 @@ def test_the_trainers_write_their_curves_into_the_repositorys_bench_results():
     assert flow_train.Args().results == repo / "bench" / "results"
 
 
+def _tiny_flow_data(directory: Path, rng: np.random.Generator, family_names: list[str] | None = None) -> Path:
+    """A rendered-like dataset of 6 samples a split (a rotation's flow on the points with y > 0)."""
+    directory.mkdir()
+    names = {} if family_names is None else {"family_names": np.array(family_names)}
+    for split in ("train", "val", "test_seen", "test_unseen"):
+        points = rng.normal(0.0, 0.2, (6, 128, 3)).astype(np.float32)
+        mask = points[..., 1] > 0.0
+        flow = np.where(mask[..., None], 0.05 * np.stack([-points[..., 1], points[..., 0], 0 * points[..., 0]], -1), 0)
+        family = np.arange(6, dtype=np.int16) % max(1, len(family_names or []))
+        np.savez(directory / f"{split}.npz", points=points, mask=mask, flow=flow.astype(np.float32), family=family,
+                 **names)  # fmt: skip
+    return directory
+
+
 def test_the_trainer_keeps_the_step_with_the_lowest_validation_nll(tmp_path):
     """pipeline.perception.flow_train on a tiny rendered-like dataset: the weights it writes are those of the
     evaluation with the lowest validation NLL, their metadata says which step, and the curves are written where
     asked."""
     from pipeline.perception import flow_train
 
-    rng = np.random.default_rng(1)
-    data = tmp_path / "data"
-    data.mkdir()
-    for split in ("train", "val", "test_seen", "test_unseen"):
-        points = rng.normal(0.0, 0.2, (6, 128, 3)).astype(np.float32)
-        mask = points[..., 1] > 0.0
-        flow = np.where(mask[..., None], 0.05 * np.stack([-points[..., 1], points[..., 0], 0 * points[..., 0]], -1), 0)
-        np.savez(data / f"{split}.npz", points=points, mask=mask, flow=flow.astype(np.float32),
-                 family=np.zeros(6, np.int16))  # fmt: skip
+    data = _tiny_flow_data(tmp_path / "data", np.random.default_rng(1))
     args = flow_train.Args(data=data, out=tmp_path / "w.pt", results=tmp_path / "results", max_steps=12,
                            eval_every=2, batch=3, network=SMALL)  # fmt: skip
     best = flow_train.main(args)
@@ -204,7 +210,29 @@ def test_the_trainer_keeps_the_step_with_the_lowest_validation_nll(tmp_path):
     assert (tmp_path / "results" / "flow_training.png").exists()
 
 
-@pytest.mark.slow
+def test_a_fine_tune_starts_from_its_weights_and_joins_the_extra_data(tmp_path):
+    """--init starts from the weights (at a zero learning rate they come out unchanged) whatever --network says,
+    and the weights then tell how the ones they started from were made; --extra-data joins its families to the
+    base's by name."""
+    from pipeline.perception import flow_train
+
+    rng = np.random.default_rng(2)
+    base = _tiny_flow_data(tmp_path / "base", rng, ["cupboard", "drawer"])
+    extra = _tiny_flow_data(tmp_path / "extra", rng, ["drawer", flow_train.LOOKALIKE])
+    both = flow_train.joined([flow_train.load_split(base / "train.npz"), flow_train.load_split(extra / "train.npz")])
+    assert list(both["family_names"]) == sorted(["cupboard", "drawer", flow_train.LOOKALIKE])
+    named = [str(both["family_names"][f]) for f in both["family"]]
+    assert named == ["cupboard", "drawer"] * 3 + ["drawer", flow_train.LOOKALIKE] * 3
+    common = dict(data=base, results=tmp_path / "results", max_steps=4, eval_every=2, batch=3)
+    flow_train.main(flow_train.Args(out=tmp_path / "first.pt", network=SMALL, **common))
+    flow_train.main(flow_train.Args(out=tmp_path / "tuned.pt", init=tmp_path / "first.pt", extra_data=(extra,),
+                                    extra_repeat=2, lr=0.0, **common))  # fmt: skip
+    first, tuned = load_weights(tmp_path / "first.pt"), load_weights(tmp_path / "tuned.pt")
+    assert tuned.config == first.config == SMALL
+    assert all(torch.equal(first.state[k], tuned.state[k]) for k in first.state)
+    assert tuned.meta["init"]["steps_run"] == 4
+
+
 def test_the_network_learns_a_hinge_from_points():
     """Doors hinged on their left edge, random sizes: after a short training the predicted flow on an unseen
     door points along the true tangent."""

@@ -1,12 +1,25 @@
 """Train the articulation-flow network (pipeline.perception.flow) on the rendered dataset (sim.flow_data), reproducibly
 from a seed, on the CPU (or a GPU when there is one). The weights committed in pipeline/perception/weights/flow.pt came
-from:
+from a run from scratch and two fine-tunes on more look-alike cabinets (their slides, then with exact depth too):
 
     .venv/bin/python -m sim.flow_data --out data/flow20k
     .venv/bin/python -m pipeline.perception.flow_train --data data/flow20k --minutes 85 --max-steps 40000 \
-        --eval-every 400
+        --eval-every 400 --out data/flow_base.pt
+    .venv/bin/python -m sim.flow_data --out data/flow-lookalike --config.objects-per-family 0 \
+        --config.lookalike-objects 400 --config.lookalike-seed-start 90000 --config.outside-views-per-part 0 \
+        --config.closed-fraction 0.5
+    .venv/bin/python -m pipeline.perception.flow_train --data data/flow20k --init data/flow_base.pt \
+        --extra-data data/flow-lookalike --extra-repeat 3 --lr 3e-4 --minutes 35 --max-steps 12000 \
+        --eval-every 400 --out data/flow_ft.pt
+    .venv/bin/python -m sim.flow_data --out data/flow-lookalike-exact --config.objects-per-family 0 \
+        --config.lookalike-objects 200 --config.lookalike-seed-start 95000 --config.outside-views-per-part 0 \
+        --config.closed-fraction 0.5 --config.no-depth-noise
+    .venv/bin/python -m pipeline.perception.flow_train --data data/flow20k --init data/flow_ft.pt \
+        --extra-data data/flow-lookalike data/flow-lookalike-exact --extra-repeat 2 --lr 2e-4 --minutes 16 \
+        --max-steps 5000 --eval-every 400 --out pipeline/perception/weights/flow.pt
 
-and carry the exact command, the data's config and the final metrics inside (``FlowPredictor(...).meta``).
+and carry the exact command, the data's config and the final metrics inside (``FlowPredictor(...).meta``; a
+fine-tune's ``meta["init"]`` holds those of the weights it started from, and so on back to the first run).
 Writes the weights, the loss curves (bench/results/flow_training.png) and their numbers (flow_training.json).
 Progress on stderr. The weights kept are those of the evaluation with the lowest NLL on the validation split (other
 instances of the seen families); the test splits report, they do not choose.
@@ -31,6 +44,7 @@ from pipeline.perception.flow import (
     FlowNet,
     FlowNetConfig,
     MixtureLoss,
+    load_weights,
     mixture_nll,
     mode_nll,
     save_weights,
@@ -70,6 +84,14 @@ class Args:
     """Steps between evaluations on the validation and test splits."""
     seed: int = 0
     threads: int = 2
+    init: Path | None = None
+    """Start from these weights (a fine-tune: the network's shape is theirs and ``network`` is ignored; the learning
+    rate anneals from ``lr`` as in a fresh run). The weights then carry this command and the one that made ``init``."""
+    extra_data: tuple[Path, ...] = ()
+    """More rendered datasets (python -m sim.flow_data --out DIR) whose train splits join the training set."""
+    extra_repeat: int = 1
+    """Times each sample of ``extra_data`` is drawn per epoch (oversampling: a few hundred look-alike cabinets
+    against twenty thousand views of everything else)."""
     network: FlowNetConfig = FlowNetConfig()
     mixture: MixtureLoss = MixtureLoss()
 
@@ -81,6 +103,15 @@ def load_split(path: Path) -> dict[str, np.ndarray]:
         split = {k: data[k] for k in ("points", "mask", "flow", "family")}
         split["family_names"] = data["family_names"] if "family_names" in data else np.array([])
         return split
+
+
+def joined(splits: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Several splits (load_split) as one, their family indices mapped onto the union of their family names."""
+    names = sorted({str(n) for split in splits for n in split["family_names"]})
+    family = [np.array([names.index(str(n)) for n in split["family_names"]], dtype=np.int64)[split["family"]]
+              if len(split["family_names"]) else split["family"] for split in splits]  # fmt: skip
+    out = {k: np.concatenate([split[k] for split in splits]) for k in ("points", "mask", "flow")}
+    return {**out, "family": np.concatenate(family), "family_names": np.array(names)}
 
 
 def family_subset(split: dict[str, np.ndarray], family: str) -> dict[str, np.ndarray]:
@@ -159,22 +190,36 @@ def main(args: Args) -> dict:
     rng = np.random.default_rng(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     train = load_split(args.data / "train.npz")
+    n_base = len(train["points"])
+    if args.extra_data:
+        train = joined([train, *(load_split(Path(extra) / "train.npz") for extra in args.extra_data)])
     tests = {"val": load_split(args.data / "val.npz")}
     tests.update({name: load_split(args.data / f"test_{name}.npz") for name in ("seen", "unseen")})
-    lookalike = family_subset(tests["seen"], LOOKALIKE)
+    extra_tests = [load_split(Path(extra) / "test_seen.npz") for extra in args.extra_data]
+    if args.extra_data:  # the extras' validation splits choose the step too; their seen tests report
+        tests["val"] = joined([tests["val"], *(load_split(Path(extra) / "val.npz") for extra in args.extra_data)])
+    lookalike = family_subset(joined([tests["seen"], *extra_tests]), LOOKALIKE)
     if len(lookalike["points"]):
         tests["lookalike"] = lookalike  # the seen test's look-alike doors: where only the modes' weights can tell
-    model = FlowNet(args.network).to(device)
+    if args.init is not None:
+        start_from = load_weights(args.init)
+        model = FlowNet(start_from.config).to(device)
+        model.load_state_dict(start_from.state)
+        args.network, init_meta = start_from.config, start_from.meta  # read now: --out may be the same file
+    else:
+        model, init_meta = FlowNet(args.network).to(device), None
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
     n = len(train["points"])
-    steps_per_epoch = math.ceil(n / args.batch)
+    # every base sample once an epoch, every extra one extra_repeat times
+    pool = np.concatenate([np.arange(n_base), np.tile(np.arange(n_base, n), max(1, args.extra_repeat))])
+    steps_per_epoch = math.ceil(len(pool) / args.batch)
     history: dict[str, list] = {"step": [], "train_nll": []}
     start, step, running, best = time.monotonic(), 0, [], None
     budget = 60.0 * args.minutes
     progress = tqdm(total=args.max_steps, desc="training", file=sys.stderr, mininterval=5.0)
     done = False
     while not done:
-        order = rng.permutation(n)
+        order = rng.permutation(pool)
         for b in range(steps_per_epoch):
             index = order[b * args.batch : (b + 1) * args.batch]
             x, flow = augment(centred(train["points"][index], train["mask"][index]), train["flow"][index], rng,
@@ -208,7 +253,7 @@ def main(args: Args) -> dict:
                     best = len(history["step"]) - 1
                 progress.set_postfix(train=f"{history['train_nll'][-1]:.2f}", val=f"{metrics['val']['nll']:.2f}",
                                      best=history["step"][best], cos=f"{metrics['unseen']['cosine']:.2f}")  # fmt: skip
-                _save(args, model, history, best, improved, time.monotonic() - start, n)
+                _save(args, model, history, best, improved, time.monotonic() - start, n, init_meta)
             if last:
                 done = True
                 break
@@ -216,7 +261,16 @@ def main(args: Args) -> dict:
     return {k: v[best] for k, v in history.items()}
 
 
-def _save(args: Args, model: FlowNet, history: dict, best: int, improved: bool, seconds: float, n_train: int) -> None:
+def _save(
+    args: Args,
+    model: FlowNet,
+    history: dict,
+    best: int,
+    improved: bool,
+    seconds: float,
+    n_train: int,
+    init_meta: dict | None = None,
+) -> None:
     """Curves and their numbers so far, and the weights when this evaluation is the best on the validation split
     (a run cut short still leaves its best state). ``best`` indexes the history."""
     config_file = args.data / "config.txt"
@@ -230,10 +284,17 @@ def _save(args: Args, model: FlowNet, history: dict, best: int, improved: bool, 
         "train_samples": n_train,
         "final": {k: v[best] for k, v in history.items()},
     }
+    if init_meta is not None:
+        meta["init"] = init_meta  # how the weights fine-tuned from were made
     if improved:
         save_weights(args.out, model, meta)
     args.results.mkdir(parents=True, exist_ok=True)
     (args.results / "flow_training.json").write_text(json.dumps({"meta": meta, "history": history}, indent=1))
+    plot_history(history, best, seconds, args.results / "flow_training.png", "" if init_meta is None else "fine-tune, ")
+
+
+def plot_history(history: dict, best: int, seconds: float, path: Path, title: str = "") -> None:
+    """The loss and cosine curves of a run (flow_training.json's history; ``best`` indexes it) into ``path``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -246,7 +307,9 @@ def _save(args: Args, model: FlowNet, history: dict, best: int, improved: bool, 
     ax1.plot(history["step"], history["unseen_nll"], label="test, unseen source")
     ax1.set_xlabel("step")
     ax1.set_ylabel("Gaussian NLL per part point")
-    ax1.set_yscale("symlog")
+    values = [v for key in ("train_nll", "val_nll", "seen_nll", "unseen_nll") for v in history[key]]
+    if max(values) - min(values) > 20:  # a run from scratch starts far above where it ends
+        ax1.set_yscale("symlog")
     ax1.legend()
     for ax in (ax1, ax2):
         ax.axvline(history["step"][best], color="grey", ls=":", label="kept (lowest validation NLL)")
@@ -254,17 +317,18 @@ def _save(args: Args, model: FlowNet, history: dict, best: int, improved: bool, 
     ax2.plot(history["step"], history["unseen_cosine"], label="unseen source, likeliest mode")
     ax2.plot(history["step"], history["unseen_cosine_best"], ls="--", label="unseen source, nearest mode")
     if "lookalike_weight_best" in history:
+        ax2.plot(history["step"], history["lookalike_cosine_best"], ls="--", label="look-alike doors, nearest mode")
         ax2.plot(history["step"], history["lookalike_weight_best"], label="look-alike doors: nearest mode's weight")
     ax2.set_xlabel("step")
     ax2.set_ylabel("flow cosine similarity / weight")
     ax2.set_ylim(-0.1, 1.0)
-    ax2.legend()
+    ax2.legend(fontsize="small")
     fig.suptitle(
-        f"flow network training ({history['step'][-1]} steps, {seconds / 60:.0f} min; "
+        f"flow network training ({title}{history['step'][-1]} steps, {seconds / 60:.0f} min; "
         f"kept step {history['step'][best]})"
     )
     fig.tight_layout()
-    fig.savefig(args.results / "flow_training.png", dpi=90)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
