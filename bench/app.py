@@ -155,9 +155,7 @@ def _browser_trial(app, page, client, door: int, screenshot: Path | None = None)
 
 
 def main(args: Args) -> dict:
-    from playwright.sync_api import sync_playwright
-
-    from app.browser import free_port, launch_chromium, wait_for_camera_view, wait_until
+    from app.browser import free_port
     from app.origin import OriginGuard
     from app.server import OperatorApp
     from app.session import SceneChoice, SessionConfig
@@ -165,56 +163,85 @@ def main(args: Args) -> dict:
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
     app = OperatorApp(server, SessionConfig(scene=SceneChoice("cabinet", 0, args.door)))
     app.session.wait_idle(60)
-    url = app.operator_url()  # the page that operates (the token in its websocket address)
     trials = 1 if args.quick else args.trials
-    rows = []
     try:
-        for clients in (0, 1, 3):
-            streams = [_StreamClient(server.get_port()) for _ in range(clients)]
-            # (viser lists a client only once it sends something; these only listen)
-            wait_until(lambda c=streams: all(s.messages > 0 for s in c), 30, f"{clients} stream clients to receive")
-            for _ in range(trials):
-                received = [(c.messages, c.bytes) for c in streams]
-                start = time.monotonic()
-                row = _scripted_trial(app, args.door)
-                wall = time.monotonic() - start
-                row["client"] = "stream"
-                row["clients"] = clients
-                row["kb_per_s"] = (
-                    min((c.bytes - b) / wall / 1e3 for c, (_, b) in zip(streams, received, strict=True))
-                    if streams else 0.0
-                )  # fmt: skip
-                rows.append(row)
-                _log(row)
-            for c in streams:
-                c.close()
-        views = {}
-        with sync_playwright() as pw:
-            browser = launch_chromium(pw)
-            for size in VIEWPORTS:
-                name = f"{size[0]}x{size[1]}"
-                before = set(server.get_clients())
-                page = browser.new_page(viewport={"width": size[0], "height": size[1]})
-                page.goto(url)
-                wait_until(lambda b=before: set(server.get_clients()) - b, 30, "the browser to connect")
-                (client_id,) = set(server.get_clients()) - before
-                operator = server.get_clients()[client_id]
-                page.locator("#ajar-banner").wait_for(timeout=30_000)
-                wait_for_camera_view(app, operator, size)
-                page.wait_for_timeout(9500)  # viser's software-WebGL warning has closed itself (static/ajar.js)
-                for k in range(trials):
-                    shot = RESULTS / f"{results_name(f'app_{name}', args.quick)}.png" if k == 0 else None
-                    row = _browser_trial(app, page, operator, args.door, shot)
-                    row["client"], row["clients"], row["kb_per_s"], row["window"] = "chromium", 1, float("nan"), name
-                    if row["layout"]:
-                        views[name] = row["layout"]
-                    rows.append(row)
-                    _log({k: v for k, v in row.items() if k != "layout"})
-                page.close()
-            browser.close()
+        rows = _stream_rows(app, server, args.door, trials)
+        browser_rows, views = _browser_rows(app, server, args, trials)
+        rows += browser_rows
     finally:
         app.shutdown()
         server.stop()
+    summary = _summary(rows, views)
+    lines = _lines(args, trials, rows, views, summary)
+    (RESULTS / f"{results_name('app', args.quick)}.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    print(json.dumps(summary))
+    return summary
+
+
+def _stream_rows(app, server, door: int, trials: int) -> list[dict]:
+    """Scripted trials with 0, 1 and 3 stream clients listening (what a browser receives, rendering nothing)."""
+    from app.browser import wait_until
+
+    rows = []
+    for clients in (0, 1, 3):
+        streams = [_StreamClient(server.get_port()) for _ in range(clients)]
+        # (viser lists a client only once it sends something; these only listen)
+        wait_until(lambda c=streams: all(s.messages > 0 for s in c), 30, f"{clients} stream clients to receive")
+        for _ in range(trials):
+            received = [(c.messages, c.bytes) for c in streams]
+            start = time.monotonic()
+            row = _scripted_trial(app, door)
+            wall = time.monotonic() - start
+            row["client"] = "stream"
+            row["clients"] = clients
+            row["kb_per_s"] = (
+                min((c.bytes - b) / wall / 1e3 for c, (_, b) in zip(streams, received, strict=True))
+                if streams else 0.0
+            )  # fmt: skip
+            rows.append(row)
+            _log(row)
+        for c in streams:
+            c.close()
+    return rows
+
+
+def _browser_rows(app, server, args: Args, trials: int) -> tuple[list[dict], dict[str, dict]]:
+    """Trials clicked in a real Chromium at each of VIEWPORTS, and the operator view's layout per window."""
+    from playwright.sync_api import sync_playwright
+
+    from app.browser import launch_chromium, wait_for_camera_view, wait_until
+
+    url = app.operator_url()  # the page that operates (the token in its websocket address)
+    rows, views = [], {}
+    with sync_playwright() as pw:
+        browser = launch_chromium(pw)
+        for size in VIEWPORTS:
+            name = f"{size[0]}x{size[1]}"
+            before = set(server.get_clients())
+            page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+            page.goto(url)
+            wait_until(lambda b=before: set(server.get_clients()) - b, 30, "the browser to connect")
+            (client_id,) = set(server.get_clients()) - before
+            operator = server.get_clients()[client_id]
+            page.locator("#ajar-banner").wait_for(timeout=30_000)
+            wait_for_camera_view(app, operator, size)
+            page.wait_for_timeout(9500)  # viser's software-WebGL warning has closed itself (static/ajar.js)
+            for k in range(trials):
+                shot = RESULTS / f"{results_name(f'app_{name}', args.quick)}.png" if k == 0 else None
+                row = _browser_trial(app, page, operator, args.door, shot)
+                row["client"], row["clients"], row["kb_per_s"], row["window"] = "chromium", 1, float("nan"), name
+                if row["layout"]:
+                    views[name] = row["layout"]
+                rows.append(row)
+                _log({k: v for k, v in row.items() if k != "layout"})
+            page.close()
+        browser.close()
+    return rows, views
+
+
+def _summary(rows: list[dict], views: dict[str, dict]) -> dict:
+    """The bench's JSON fields: medians per client kind and count, the click's stages, the view's layout."""
 
     def median(key: str, client: str, clients: int) -> float:
         return float(np.median([r[key] for r in rows if r["client"] == client and r["clients"] == clients]))
@@ -249,6 +276,11 @@ def main(args: Args) -> dict:
         summary[f"camera_view_occluded_fraction_{name}"] = v["camera_view_occluded_fraction"]
         summary[f"plots_in_view_{name}"] = v["plots_in_view"]
         summary[f"stream_age_s_{name}"] = v["stream_age_s"]
+    return summary
+
+
+def _lines(args: Args, trials: int, rows: list[dict], views: dict[str, dict], summary: dict) -> list[str]:
+    """Markdown lines: a row per trial, the click's stages, the operator view's layout per window."""
     lines = [
         "# bench.app: the operator app's latency, stream rate and CPU",
         "",
@@ -295,10 +327,7 @@ def main(args: Args) -> dict:
         lines.append(f"| {name} | {v['camera_view_fraction']:.3f} | {v['camera_view_occluded_fraction']:.3f} | "
                      f"{v['plots_in_view']} | {age} | `{results_name(f'app_{name}', args.quick)}.png` |")  # fmt: skip
     lines += ["", "Summary: `" + json.dumps(summary) + "`", ""]
-    (RESULTS / f"{results_name('app', args.quick)}.md").write_text("\n".join(lines))
-    print("\n".join(lines))
-    print(json.dumps(summary))
-    return summary
+    return lines
 
 
 if __name__ == "__main__":

@@ -321,8 +321,24 @@ def _hits(rows: list[dict], method: str, mode: str) -> str:
 def _procedural(args: Args, predictor) -> dict:
     """The table on the held-out procedural objects, and the ambiguous cabinet's per-door flow table."""
     heldout = set(FlowDataConfig().heldout_families)
-    families = sorted(objects.FAMILIES)
     n = 8 if args.quick else args.objects
+    rows, hinge, per_family = _procedural_rows(args, predictor, n, heldout)
+    cabinet = _cabinet_doors(args, predictor)
+    RESULTS.mkdir(exist_ok=True)
+    name = results_name("flow_table_oracle" if args.oracle else "flow_table", args.quick)
+    (RESULTS / f"{name}_rows.json").write_text(json.dumps(rows, indent=1))
+    summary = _procedural_summary(n, rows, hinge, per_family, cabinet, heldout)
+    lines = _procedural_lines(args, summary, rows, hinge, heldout)
+    lines += ["", *_cabinet_lines(cabinet, args), "", "Summary: `" + json.dumps(summary) + "`", ""]
+    (RESULTS / f"{name}.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    return summary
+
+
+def _procedural_rows(args: Args, predictor, n: int, heldout: set[str]):
+    """(pull rows, (family, hinge correlation) per hinged object, flow quality per family) of ``n`` procedural
+    objects, the families in turn, each pulled by every method, Single and Multi."""
+    families = sorted(objects.FAMILIES)
     rng = np.random.default_rng(0)
     rows, hinge = [], []
     per_family: dict[str, list[dict]] = {family: [] for family in families}
@@ -344,10 +360,11 @@ def _procedural(args: Args, predictor) -> dict:
                 row.update(family=family, seed=SEED_START + k, method=method, mode="multi" if multi else "single",
                            seen=family not in heldout)  # fmt: skip
                 rows.append(row)
-    cabinet = _cabinet_doors(args, predictor)
-    RESULTS.mkdir(exist_ok=True)
-    name = results_name("flow_table_oracle" if args.oracle else "flow_table", args.quick)
-    (RESULTS / f"{name}_rows.json").write_text(json.dumps(rows, indent=1))
+    return rows, hinge, per_family
+
+
+def _procedural_summary(n: int, rows, hinge, per_family: dict, cabinet: list[list[dict]], heldout: set[str]) -> dict:
+    """The procedural table's JSON fields (see the module docstring)."""
 
     def split_mean(key: str, unseen: bool) -> float:
         return _mean([q[key] for family, qs in per_family.items() if (family in heldout) == unseen for q in qs])
@@ -374,6 +391,12 @@ def _procedural(args: Args, predictor) -> dict:
         summary[f"best_mode_error_over_std_cabinet_door{d}"] for d in doors
     )
     summary["true_mode_weight_cabinet_min"] = min(summary[f"true_mode_weight_cabinet_door{d}"] for d in doors)
+    return summary
+
+
+def _procedural_lines(args: Args, summary: dict, rows, hinge, heldout: set[str]) -> list[str]:
+    """Markdown lines: the procedural table, per method and per family."""
+    n = summary["objects"]
     lines = [
         "# bench.flow_table: the paper's simulation table on our network"
         + (" -- ORACLE (true flow in place of the network's)" if args.oracle else ""),
@@ -396,7 +419,7 @@ def _procedural(args: Args, predictor) -> dict:
         "| cosine | NLL |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for family in families:
+    for family in sorted(objects.FAMILIES):
         sides = [c > HINGE_SIDE_CORR for f, c in hinge if f == family]
         mine = [r for r in rows if r["family"] == family]
         count = sum(r["method"] == "maxflow" and r["mode"] == "single" for r in mine)
@@ -406,10 +429,7 @@ def _procedural(args: Args, predictor) -> dict:
             f"{_hits(mine, 'factor1000', 'multi')} | {f'{sum(sides)} / {len(sides)}' if sides else '-'} | "
             f"{summary['cosine_per_family'][family]:.3f} | {summary['nll_per_family'][family]:.2f} |"
         )
-    lines += ["", *_cabinet_lines(cabinet, args), "", "Summary: `" + json.dumps(summary) + "`", ""]
-    (RESULTS / f"{name}.md").write_text("\n".join(lines))
-    print("\n".join(lines))
-    return summary
+    return lines
 
 
 def _cabinet_doors(args: Args, predictor) -> list[list[dict]]:
@@ -484,8 +504,6 @@ def _external_jobs(args: Args) -> list[tuple[int, object, object]]:
 
 def _external(args: Args, predictor) -> dict:
     """The table on every part of the outside models (sim.external_objects)."""
-    from sim.articulated import load_model
-
     jobs = _external_jobs(args)
     rng = np.random.default_rng(0)
     rows, parts, skipped = [], [], []
@@ -493,46 +511,13 @@ def _external(args: Args, predictor) -> dict:
     for k, obj, xpart in tqdm(jobs, desc="outside parts", file=sys.stderr):
         where = {"source": obj.source, "object": obj.name, "joint": xpart.joint, "joint_type": xpart.joint_type,
                  "seed": EXTERNAL_SEED_START + k}  # fmt: skip
-        if obj.name not in models:
-            try:
-                models[obj.name] = load_model(obj.path, closed={p.joint: float(p.closed) for p in obj.parts})
-            except Exception as err:  # noqa: BLE001 -- a model the loader refuses is skipped with its reason
-                models[obj.name] = f"load: {type(err).__name__}: {err}"
-        model = models[obj.name]
+        model = _outside_model(obj, models)
         if isinstance(model, str):
             skipped.append({**where, "reason": model})
             continue
-        stage = "scene"
-        try:
-            index = model.part_index(xpart.joint)
-            scene = _Scene(model, np.random.default_rng(EXTERNAL_SEED_START + k), index)
-            if args.oracle:
-                predictor.scene = scene
-            scene.reset()
-            pixels = scene.part_pixels()
-            if pixels < MIN_PART_PIXELS:
-                skipped.append(
-                    {**where, "reason": f"the camera sees {pixels} pixels of the part (< {MIN_PART_PIXELS})"}
-                )
-                continue
-            stage = "prediction"
-            points, on_part, true_flow = scene.observe()
-            flow, std, _, modes = _predict(predictor, points, on_part)
-            quality = {**where, "part_pixels": pixels, "part_points": int(on_part.sum()),
-                       **_flow_quality(on_part, flow, std, true_flow),
-                       **_mode_quality(on_part, modes, true_flow)}  # fmt: skip
-            if scene.part.joint_type == "revolute":
-                quality["hinge_corr"] = _hinge_corr(on_part, flow, true_flow)
-            stage = "pull"
-            pulls = []
-            for method in METHODS:
-                for multi in (False, True):
-                    row = _pull(scene, predictor, method, multi, args, rng)
-                    row.update(**where, method=method, mode="multi" if multi else "single")
-                    pulls.append(row)
-        except Exception as err:  # noqa: BLE001 -- a part that breaks the bench is skipped with its reason, counted
-            skipped.append({**where, "reason": f"{stage}: {type(err).__name__}: {err}",
-                            "traceback": traceback.format_exc(limit=4)})  # fmt: skip
+        quality, pulls, skip = _external_part(args, predictor, model, xpart, where, rng)
+        if skip is not None:
+            skipped.append(skip)
             continue
         parts.append(quality)
         rows.extend(pulls)
@@ -544,6 +529,61 @@ def _external(args: Args, predictor) -> dict:
     (RESULTS / f"{name}_rows.json").write_text(
         json.dumps({"rows": rows, "parts": parts, "skipped": skipped}, indent=1, default=str)
     )
+    summary = _external_summary(jobs, parts, rows, skipped)
+    lines = _external_lines(args, jobs, parts, rows, skipped, summary)
+    (RESULTS / f"{name}.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    return summary
+
+
+def _outside_model(obj, models: dict[str, ArticulatedModel | str]) -> ArticulatedModel | str:
+    """The outside object's model, loaded once (cached in ``models``), or why the loader refused it."""
+    from sim.articulated import load_model
+
+    if obj.name not in models:
+        try:
+            models[obj.name] = load_model(obj.path, closed={p.joint: float(p.closed) for p in obj.parts})
+        except Exception as err:  # noqa: BLE001 -- a model the loader refuses is skipped with its reason
+            models[obj.name] = f"load: {type(err).__name__}: {err}"
+    return models[obj.name]
+
+
+def _external_part(args: Args, predictor, model: ArticulatedModel, xpart, where: dict, rng: np.random.Generator):
+    """One outside part in its scene: (flow quality, pull rows, None), or (None, [], why it was skipped) when the
+    camera barely sees it or a stage breaks (counted, with its traceback)."""
+    stage = "scene"
+    try:
+        index = model.part_index(xpart.joint)
+        scene = _Scene(model, np.random.default_rng(where["seed"]), index)
+        if args.oracle:
+            predictor.scene = scene
+        scene.reset()
+        pixels = scene.part_pixels()
+        if pixels < MIN_PART_PIXELS:
+            return None, [], {**where, "reason": f"the camera sees {pixels} pixels of the part (< {MIN_PART_PIXELS})"}
+        stage = "prediction"
+        points, on_part, true_flow = scene.observe()
+        flow, std, _, modes = _predict(predictor, points, on_part)
+        quality = {**where, "part_pixels": pixels, "part_points": int(on_part.sum()),
+                   **_flow_quality(on_part, flow, std, true_flow),
+                   **_mode_quality(on_part, modes, true_flow)}  # fmt: skip
+        if scene.part.joint_type == "revolute":
+            quality["hinge_corr"] = _hinge_corr(on_part, flow, true_flow)
+        stage = "pull"
+        pulls = []
+        for method in METHODS:
+            for multi in (False, True):
+                row = _pull(scene, predictor, method, multi, args, rng)
+                row.update(**where, method=method, mode="multi" if multi else "single")
+                pulls.append(row)
+    except Exception as err:  # noqa: BLE001 -- a part that breaks the bench is skipped with its reason, counted
+        return None, [], {**where, "reason": f"{stage}: {type(err).__name__}: {err}",
+                          "traceback": traceback.format_exc(limit=4)}  # fmt: skip
+    return quality, pulls, None
+
+
+def _external_summary(jobs, parts: list[dict], rows: list[dict], skipped: list[dict]) -> dict:
+    """The outside table's JSON fields (see the module docstring)."""
     sources = sorted({obj.source for _, obj, _ in jobs})
     joint_types = sorted({xpart.joint_type for _, _, xpart in jobs})
     hinge = [p["hinge_corr"] for p in parts if "hinge_corr" in p]
@@ -558,7 +598,7 @@ def _external(args: Args, predictor) -> dict:
                 "multi_maxflow": rates["multi_maxflow"], "multi_factor1000": rates["multi_factor1000"],
                 "cosine": _mean([p["cosine"] for p in mine]), "nll": _mean([p["nll"] for p in mine])}  # fmt: skip
 
-    summary = {
+    return {
         "parts": len(jobs),
         "parts_evaluated": len(parts),
         "parts_skipped": len(skipped),
@@ -579,13 +619,21 @@ def _external(args: Args, predictor) -> dict:
         "per_source": {s: group("source", s) for s in sources},
         "per_joint_type": {t: group("joint_type", t) for t in joint_types},
     }
+
+
+def _external_lines(args: Args, jobs, parts: list[dict], rows: list[dict], skipped: list[dict], summary: dict):
+    """Markdown lines: the outside table, by source and joint type, then per part and the skipped parts."""
+    sources = sorted({obj.source for _, obj, _ in jobs})
+    joint_types = sorted({xpart.joint_type for _, _, xpart in jobs})
+    unseen = summary["unseen_sources"]
+    hinged = sum("hinge_corr" in p for p in parts)
     command = ".venv/bin/python -m bench.flow_table " + " ".join(sys.argv[1:])
     lines = [
         "# bench.flow_table --source external: the simulation table on the outside models"
         + (" -- ORACLE (true flow in place of the network's)" if args.oracle else ""),
         "",
         f"{len(parts)} of {len(jobs)} parts of the outside models (sim.external_objects under {args.objects_dir}: "
-        f"{', '.join(sources)}; never trained on: {', '.join(sorted(unseen))}; the scene-synthesizer objects of "
+        f"{', '.join(sources)}; never trained on: {', '.join(unseen)}; the scene-synthesizer objects of "
         "this seed are not trained on either, other seeds' are); one row per part, the model at the part's natural "
         f"stance, every part closed, only that part pulled. A {args.force:.0f} N pull for {args.duration:.0f} s at "
         "the largest predicted flow; success: opened >= 90 % of the part's range.",
@@ -595,7 +643,7 @@ def _external(args: Args, predictor) -> dict:
         "",
         f"Flow on the part points: cosine similarity {summary['cosine']:.3f}; NLL {summary['nll']:.2f}. Hinged parts "
         f"whose predicted flow grows away from the true hinge: {100 * summary['hinge_side_right']:.0f} % of "
-        f"{len(hinge)}.",
+        f"{hinged}.",
         "",
         "| source / joint type | parts | skipped | maxflow Single | factor1000 Single | maxflow Multi | "
         "factor1000 Multi | cosine | NLL |",
@@ -633,9 +681,7 @@ def _external(args: Args, predictor) -> dict:
     lines += ["", f"Skipped ({len(skipped)}):", ""]
     lines += [f"- {s['object']} {s['joint']}: {s['reason'].splitlines()[0][:200]}" for s in skipped] or ["- none"]
     lines += ["", "Summary: `" + json.dumps(summary) + "`", ""]
-    (RESULTS / f"{name}.md").write_text("\n".join(lines))
-    print("\n".join(lines))
-    return summary
+    return lines
 
 
 def main(args: Args) -> dict:
