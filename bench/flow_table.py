@@ -623,8 +623,7 @@ def _external_summary(jobs, parts: list[dict], rows: list[dict], skipped: list[d
 
 def _external_lines(args: Args, jobs, parts: list[dict], rows: list[dict], skipped: list[dict], summary: dict):
     """Markdown lines: the outside table, by source and joint type, then per part and the skipped parts."""
-    sources = sorted({obj.source for _, obj, _ in jobs})
-    joint_types = sorted({xpart.joint_type for _, _, xpart in jobs})
+    sources, joint_types = list(summary["per_source"]), list(summary["per_joint_type"])  # sorted there
     unseen = summary["unseen_sources"]
     hinged = sum("hinge_corr" in p for p in parts)
     command = ".venv/bin/python -m bench.flow_table " + " ".join(sys.argv[1:])
@@ -652,7 +651,7 @@ def _external_lines(args: Args, jobs, parts: list[dict], rows: list[dict], skipp
     for key, values in (("source", sources), ("joint_type", joint_types)):
         for value in values:
             mine = [r for r in rows if r[key] == value]
-            g = summary["per_source" if key == "source" else "per_joint_type"][value]
+            g = summary[f"per_{key}"][value]
             lines.append(
                 f"| {value} | {g['parts']} | {g['skipped']} | {_hits(mine, 'maxflow', 'single')} | "
                 f"{_hits(mine, 'factor1000', 'single')} | {_hits(mine, 'maxflow', 'multi')} | "

@@ -79,8 +79,8 @@ def test_the_known_oversized_ones_are_still_there_at_their_size():
 
 @pytest.mark.parametrize("lines, over", [(80, False), (81, True)])
 def test_the_count_runs_from_def_to_the_last_line(tmp_path, lines, over):
-    body = "\n".join(f"    x{i} = {i}" for i in range(lines - 1))
-    (tmp_path / "m.py").write_text(f"class A:\n  def f(self):\n{body.replace('    ', '      ')}\n")
+    body = "".join(f"        x{i} = {i}\n" for i in range(lines - 1))  # the def line, then lines - 1 of body
+    (tmp_path / "m.py").write_text(f"class A:\n    def f(self):\n{body}")
     functions, classes = shape([tmp_path / "m.py"], tmp_path)
     assert functions == {"m.py:A.f": lines} and classes == {"m.py:A": 1}
     assert (functions["m.py:A.f"] > MAX_FUNCTION_LINES) == over

@@ -200,7 +200,7 @@ def main(args: Args) -> dict:
         tests["val"] = joined([tests["val"], *(load_split(Path(extra) / "val.npz") for extra in args.extra_data)])
     lookalike = family_subset(joined([tests["seen"], *extra_tests]), LOOKALIKE)
     if len(lookalike["points"]):
-        tests["lookalike"] = lookalike  # the seen test's look-alike doors: where only the modes' weights can tell
+        tests["lookalike"] = lookalike  # the seen tests' look-alike doors: where only the modes' weights can tell
     if args.init is not None:
         start_from = load_weights(args.init)
         model = FlowNet(start_from.config).to(device)
