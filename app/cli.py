@@ -10,9 +10,11 @@
 The same commands are the ``ajar`` console script (``ajar open --door 3``), installed with the project.
 
 ``open`` prints the per-step estimate log (every ``--every``-th update) and the outcome, and ends its stdout with
-one JSON line (success, opened, joint_type, true_joint_type, axis_error_deg, max_force, force_factors, reason, ...);
-exits 0 when the part opened >= 90 % of its range, 1 otherwise, 2 on bad input (an unknown object or joint, a model
-file that cannot be read or has no movable joint) with the reason on stderr. ``replay`` exits 0 when every recorded
+one JSON line (success, opened, opened_despite_failure, joint_type, true_joint_type, axis_error_deg, max_force,
+force_factors, reason, ...); exits 0 when the trial succeeded -- the controller succeeded and the part opened >= 90 %
+of its range --, 1 otherwise (a controller failure is a failure even if the part ended open: "opened_despite_failure"
+says so), 2 on bad input (an unknown object or joint, a model file that cannot be read or has no movable joint, a
+damaged weights file) with the reason on stderr. ``replay`` exits 0 when every recorded
 estimate is
 reproduced, 1 when not, 2 when the file is not a readable episode.
 """
@@ -40,8 +42,9 @@ class Open:
     """'cabinet' (the ambiguous cabinet) or a procedural family: cupboard, wall flap, oven, dishwasher, drawer,
     sliding door, fridge, microwave."""
     door: int = 0
-    """Cabinet door: 0 top left (hinged left), 1 top right (hinged right), 2 drawer, 3 sliding. Ignored for
-    procedural objects (one part each)."""
+    """Cabinet door: 0 top left (hinged left), 1 top right (hinged right), 2 drawer, 3 sliding; with --urdf /
+    --mjcf and no --joint, the part's index (movable joints in file order). Ignored for procedural objects (one
+    part each)."""
     seed: int = 0
     """Varies the click on the handle, the sensor noise and, for procedural objects, the object itself."""
     every: int = 5
@@ -62,6 +65,11 @@ class Open:
     """With --urdf / --mjcf: the movable joint to open (default: the first in the file)."""
     scale: float = 1.0
     """With --urdf / --mjcf: every length of the file is multiplied by this."""
+    click: str | None = None
+    """Click this pixel 'U,V' of the 640x480 camera image (the arm parked) instead of the part's handle; the trial is
+    scored on the part the click selects."""
+    weights: Path | None = None
+    """The flow network's weights for --prior network (default: the committed pipeline/perception/weights/flow.pt)."""
 
 
 @dataclass
@@ -114,7 +122,11 @@ def choose_part(command: Open):
         if command.mjcf is not None and path.suffix.lower() not in (".xml", ".mjcf"):
             raise ValueError(f"--mjcf {path}: expected an .xml or .mjcf file")
         model = load_model(path, scale=command.scale)
-        return model, (0 if command.joint is None else model.part_index(command.joint))
+        if command.joint is not None:
+            return model, model.part_index(command.joint)
+        if not 0 <= command.door < len(model.parts):
+            raise ValueError(f"{path} has parts 0..{len(model.parts) - 1}, not {command.door}")
+        return model, command.door
     if command.joint is not None:
         raise ValueError("--joint needs --urdf or --mjcf")
     objects.check_scene_object(command.object, command.door, "--object")
@@ -123,16 +135,35 @@ def choose_part(command: Open):
     return objects.random_object(command.seed, command.object), 0
 
 
+def parse_click(text: str) -> tuple[float, float]:
+    """'U,V' -> (u, v) [px]; ValueError saying the form otherwise."""
+    try:
+        u, v = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--click must be 'U,V' (two numbers, pixels), got {text!r}") from None
+    if not (math.isfinite(u) and math.isfinite(v)):
+        raise ValueError(f"--click must be a finite pixel, got {text!r}")
+    return u, v
+
+
 def open_one(command: Open) -> int:
+    """``open``: the one headless trial (``app.server --headless`` comes here too). Exit 0 on success, 1 when the
+    trial failed (a controller failure is a failure whatever the part's final opening), 2 on bad input."""
     from sim.trial import TrialConfig, log_lines, run_trial
 
     try:
         model, index = choose_part(command)
-        config = TrialConfig(prior=command.prior, runs_dir=command.runs_dir, segmenter=command.segmenter)
+        click_uv = parse_click(command.click) if command.click is not None else None
+        config = TrialConfig(prior=command.prior, runs_dir=command.runs_dir, segmenter=command.segmenter,
+                             weights=command.weights)  # fmt: skip
+        if command.prior == "network":  # a missing or damaged weights file is said at once, not after the set-up
+            from pipeline.perception.flow import WEIGHTS, load_weights
+
+            load_weights(command.weights if command.weights is not None else WEIGHTS)
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
-    outcome = run_trial(model, index, command.seed, config=config)
+    outcome = run_trial(model, index, command.seed, config=config, click_uv=click_uv)
     result = outcome.result
     lines = log_lines(result.log)
     print(lines[0])
@@ -140,9 +171,8 @@ def open_one(command: Open) -> int:
         if i % max(1, command.every) == 0 or i == len(lines) - 2:
             print(line)
     print(
-        f"\n{outcome.part_name} (seed {command.seed}): {result.state.value} -- {result.reason}\n"
-        f"opened {100 * outcome.opened_fraction:.1f} % of the range (success: {outcome.success}), closed to "
-        f"{outcome.closed_to:.3f}; force factors {result.force_factors}, re-grasps {result.regrasps}, "
+        f"\n{outcome.describe()} (seed {command.seed})\n"
+        f"closed to {outcome.closed_to:.3f}; force factors {result.force_factors}, re-grasps {result.regrasps}, "
         f"largest wrist force {result.max_force:.1f} N; "
         f"final estimate {result.estimate.joint_type if result.estimate else '-'} "
         f"(true {outcome.true_joint_type}), axis error {outcome.axis_error_deg:.2f} deg; "
@@ -161,7 +191,7 @@ def outcome_figures(outcome) -> dict:
 
     return {
         "object": outcome.object_name, "part": outcome.part_name, "seed": outcome.seed, "success": outcome.success,
-        "opened": number(outcome.opened_fraction),
+        "opened": number(outcome.opened_fraction), "opened_despite_failure": outcome.opened_despite_failure,
         "joint_type": result.estimate.joint_type if result.estimate else None,
         "true_joint_type": outcome.true_joint_type, "axis_error_deg": number(outcome.axis_error_deg),
         "max_force": number(result.max_force), "force_factors": result.force_factors, "regrasps": result.regrasps,

@@ -27,7 +27,7 @@ class AutoDemo:
         self.trials = 0
         """Trials the demo has started."""
         self.results: deque[tuple[int, object]] = deque(maxlen=MAX_RESULTS)
-        """(door, TrialSummary) of the last MAX_RESULTS finished demo trials."""
+        """(door, sim.trial.TrialOutcome) of the last MAX_RESULTS finished demo trials."""
         self._enabled = threading.Event()
         self._thread: threading.Thread | None = None
 

@@ -132,7 +132,7 @@ def describe_phase(state: str, record: StepRecord | None = None, since_force_fac
                    summary=None, door: str | None = None) -> Phase:  # fmt: skip
     """The banner for the session's ``state`` (Session.state); ``record``: the trial's newest estimate (None before
     the first); ``since_force_factor`` [s]: robot time since the newest force factor; ``summary``: the ended trial's
-    TrialSummary, for its outcome; ``door``: the kiosk's "door 2 of 4, ..." that leads each line."""
+    sim.trial.TrialOutcome, for its outcome; ``door``: the kiosk's "door 2 of 4, ..." that leads each line."""
     phase = _phase(state, record, since_force_factor, summary)
     if door is None or phase.tone == "idle":
         return phase
@@ -172,7 +172,7 @@ def _phase(state: str, record: StepRecord | None, since_force_factor: float, sum
         ok = summary.success
         kind = "" if r.estimate is None else f" as a {'hinge' if r.estimate.joint_type == 'revolute' else 'slide'}"
         phase = Phase("done" if ok else "failed", "done" if ok else "failed",
-                      f"{summary.part_name}: opened {100 * summary.opened_fraction:.0f} % of its range{kind}"
+                      f"{summary.part_name}: {summary.opened_text()}{kind}"
                       + ("" if ok else f" -- {r.reason}") + ".")  # fmt: skip
     return phase
 

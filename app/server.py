@@ -17,9 +17,10 @@ token comes. The app listens on 127.0.0.1 unless --host says otherwise, and open
 served itself (app.origin; --allow-origin admits a proxy's). A browser that disconnects mid-trial changes nothing
 for the trial.
 
-The headless mode calls exactly what a browser click calls (``Session.click`` with the pixel, or with the handle's
-pixel where the camera sees it) and exits with the outcome: 0 when the part opened >= 90 % of its range,
-1 when it did not, 2 when the click or the arguments were refused.
+The headless mode is the CLI's ``open`` (``app.cli``, the one headless trial: the same click segmentation, prior,
+controller and scoring as a browser click) on the scene the arguments name, and exits with its outcome: 0 when the
+trial succeeded (the controller succeeded and the part opened >= 90 % of its range), 1 when it did not, 2 when the
+click or the arguments were refused.
 
 Threads: viser's (callbacks), the session's (SAPIEN, the controller; app.session), and this app's pusher, which
 takes the latest data the session published and updates the browser scene and panels at the stream rate, so a
@@ -59,7 +60,6 @@ from app.session import (
     Session,
     SessionConfig,
     Snapshot,
-    TrialSummary,
     model_choices,
 )
 from pipeline.control.controller import StepRecord
@@ -70,6 +70,7 @@ from pipeline.recording.episode import EpisodeIndex, read_episode, replay
 from pipeline.robot_interface import project
 from sim import objects
 from sim.articulated import ArticulatedModel
+from sim.trial import TrialOutcome
 from sim.world import WorldConfig
 
 log = logging.getLogger("ajar.server")
@@ -233,7 +234,7 @@ class OperatorApp(Listener):
         self.series = Series()
         self.views: dict[int, str] = {}
         """Per browser (client id): "Camera" (the robot's camera, the default) or "3-D" (the free view)."""
-        self._summary: TrialSummary | None = None  # the ended trial the banner reports, until the next click
+        self._summary: TrialOutcome | None = None  # the ended trial the banner reports, until the next click
         self._force_factors = 0  # the trial's force factors so far, and the robot time the newest joined
         self._force_factor_at = -math.inf
         self._lock = threading.Lock()
@@ -306,8 +307,8 @@ class OperatorApp(Listener):
             self._records.append(record)
         self._wake.set()
 
-    def on_trial_end(self, summary: TrialSummary) -> None:
-        self._put("trial_end", summary)
+    def on_trial_end(self, outcome: TrialOutcome) -> None:
+        self._put("trial_end", outcome)
         self._put("episodes", True)
 
     def on_message(self, text: str, error: bool) -> None:
@@ -391,13 +392,13 @@ class OperatorApp(Listener):
             panels.show_phase(phase, time.time())
             self.frames_pushed += 1
         if "trial_end" in pending:
-            summary: TrialSummary = pending["trial_end"]
+            summary: TrialOutcome = pending["trial_end"]
             self._summary = summary
             self.series.end()
             r = summary.result
             panels.set_status(
-                outcome=f"{summary.part_name}: {r.state.value} ({r.reason}); opened "
-                f"{100 * summary.opened_fraction:.0f} % of its range, {r.force_factors} force factors, "
+                outcome=f"{summary.part_name}: {r.state.value} ({r.reason}); {summary.opened_text()}, "
+                f"{r.force_factors} force factors, "
                 f"{r.regrasps} re-grasps, max force {r.max_force:.1f} N"
             )
         if "episodes" in pending:
@@ -720,48 +721,19 @@ def _has_reported(camera) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
-def _parse_click(text: str) -> tuple[float, float]:
-    try:
-        u, v = (float(x) for x in text.split(","))
-    except ValueError:
-        raise ValueError(f"--click must be 'U,V' (two numbers, pixels), got {text!r}") from None
-    return u, v
-
-
 def run_headless(args: Args) -> int:
+    """--headless: the CLI's ``open`` (app.cli.open_one, the one headless trial) on the scene these arguments name,
+    the click at --click's pixel or on --handle's part. Exit codes as app.cli's."""
+    from app.cli import Open, open_one
+
     if (args.click is None) == (args.handle is None):
         print("--headless needs exactly one of --click U,V or --handle N", file=sys.stderr)
         return 2
-    try:
-        uv = _parse_click(args.click) if args.click is not None else None
-    except ValueError as err:
-        print(err, file=sys.stderr)
-        return 2
-    try:
-        model, _ = model_scene(args)
-        if model is not None and args.handle is not None:
-            model = replace(model, door=args.handle)  # the robot stands in front of the part to be clicked
-        scripted = args.handle is not None and args.object == CABINET  # the scene shows the door to be clicked
-        config = session_config(replace(args, door=args.handle) if scripted else args, model, real_time=False)
-    except ValueError as err:
-        print(err, file=sys.stderr)
-        return 2
-    try:
-        with Session(config) as session:
-            session.wait_idle(120)
-            summary = session.run_click(*(uv or (None, None)), handle=args.handle)
-    except (SegmentationError, BusyError, ValueError) as err:
-        print(f"click refused: {err}", file=sys.stderr)
-        return 2
-    r = summary.result
-    print(
-        f"{summary.part_name}: {r.state.value} -- {r.reason}\n"
-        f"opened {100 * summary.opened_fraction:.1f} % of its range (success: {summary.success}); "
-        f"force factors {r.force_factors}, re-grasps {r.regrasps}, largest wrist force {r.max_force:.1f} N; "
-        f"final estimate {r.estimate.joint_type if r.estimate else '-'}; {r.duration:.1f} s robot time, "
-        f"{summary.wall_s:.1f} s wall"
-    )
-    return 0 if summary.success else 1
+    door = args.handle if args.handle is not None else args.door
+    return open_one(Open(object=args.object, door=door, seed=args.seed, prior=args.prior, segmenter=args.segmenter,
+                         runs_dir=args.runs_dir, urdf=args.urdf, mjcf=args.mjcf,
+                         joint=args.joint if args.handle is None else None, click=args.click,
+                         weights=args.weights))  # fmt: skip
 
 
 def main(args: Args) -> int:

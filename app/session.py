@@ -21,7 +21,7 @@ import queue
 import threading
 import time
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +31,6 @@ from pipeline.control.controller import (
     Failure,
     OpeningController,
     StepRecord,
-    TrialResult,
-    TrialState,
 )
 from pipeline.control.motion import ArmKinematics
 from pipeline.perception.click import ClickConfig
@@ -43,7 +41,7 @@ from sim import articulated, objects
 from sim.articulated import ArticulatedModel
 from sim.placement import reachable_placement
 from sim.segmentation import click_pixel
-from sim.trial import ClickAccepted, TrialRunner, visible_click
+from sim.trial import ClickAccepted, EpisodeStart, TrialOutcome, TrialRunner, visible_click
 from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
 
 log = logging.getLogger("ajar.session")
@@ -172,21 +170,6 @@ class Snapshot:
     """The trial's state (TrialState value) or 'idle'."""
 
 
-@dataclass(frozen=True)
-class TrialSummary:
-    """A finished trial, with the simulator's ground truth beside it."""
-
-    result: TrialResult
-    part_index: int | None
-    part_name: str
-    opened_fraction: float
-    """Largest joint position reached over the part's range (nan if no part was identified)."""
-    success: bool
-    """Opened >= 90 % of the range."""
-    wall_s: float
-    """[s] wall time from the click to the trial's end."""
-
-
 class Listener:
     """Receives what the session publishes (on the session's thread; return quickly). Override what you need."""
 
@@ -202,7 +185,7 @@ class Listener:
     def on_estimate(self, record: StepRecord) -> None:
         """The estimator re-solved."""
 
-    def on_trial_end(self, summary: TrialSummary) -> None:
+    def on_trial_end(self, outcome: TrialOutcome) -> None:
         """A trial ended."""
 
     def on_message(self, text: str, error: bool) -> None:
@@ -246,7 +229,7 @@ class Session:
         self.scene = self.config.scene
         self.world: World | None = None
         self.robot: _StreamingRobot | None = None  # the world, streaming and pacing after every step
-        self.last_summary: TrialSummary | None = None
+        self.last_outcome: TrialOutcome | None = None
         self._trials = 0
         self._trial_ended_at = -math.inf
         self._errors, self._last_error = 0, None  # commands that raised (a trial that crashed ends run_click)
@@ -357,7 +340,7 @@ class Session:
         return True
 
     def run_click(self, u: float | None = None, v: float | None = None, handle: int | None = None,
-                  timeout: float = 300.0) -> TrialSummary:  # fmt: skip
+                  timeout: float = 300.0) -> TrialOutcome:  # fmt: skip
         """Click (pixel, or the handle of part ``handle``) and wait for the trial to end: the headless path.
         Raises what the click raises; TimeoutError if the trial outlasts ``timeout`` [s] of wall time."""
         self.wait_idle(timeout)
@@ -371,7 +354,7 @@ class Session:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"the trial did not end within {timeout} s")
             time.sleep(0.02)
-        return self.last_summary
+        return self.last_outcome
 
     def shutdown(self) -> None:
         self.stop()
@@ -565,34 +548,24 @@ class Session:
             command.future.set_result(accepted)
             self._publish("on_click", accepted)
 
-        start = {"object": world.model.name, "scene": self.scene, "pixel": [u, v], "index": accepted.part_index,
-                 "seed": self.scene.seed, "click_world": accepted.clicked.grasp_world,
-                 "T_world_grasp": accepted.T_world_grasp, "config": config,
-                 "click_config": self.config.click}  # fmt: skip
+        index = accepted.part_index
+        start = EpisodeStart(world.model.name, None if index is None else world.model.parts[index].name, index,
+                             self.scene.seed, (u, v), accepted.clicked.grasp_world, accepted.T_world_grasp, config,
+                             self.config.click, runner.segmenter, scene=self.scene)  # fmt: skip
         try:
-            result, outcome = runner.run(accepted, config, self.scene.seed, start, part_index=accepted.part_index,
-                                         on_start=on_start)  # fmt: skip
+            outcome = runner.run(accepted, config, self.scene.seed, start, part_index=accepted.part_index,
+                                 on_start=on_start)  # fmt: skip
         finally:
             self._controller = None
             self._trial_ended_at = time.monotonic()
-        part_index = accepted.part_index
-        wall_s = time.monotonic() - started
-        if outcome is None:
-            summary = TrialSummary(result, None, "?", float("nan"), False, wall_s)
-        else:
-            summary = TrialSummary(result, part_index, outcome.part_name, outcome.opened_fraction, outcome.success,
-                                   wall_s)  # fmt: skip
-        self.last_summary = summary
+        outcome = replace(outcome, wall_s=time.monotonic() - started)
+        self.last_outcome = outcome
         self._trials += 1
         if self.config.runs_keep is not None and self.config.runs_dir is not None:
             prune_episodes(self.config.runs_dir, self.config.runs_keep)
-        self._publish("on_trial_end", summary)
-        self._publish(
-            "on_message",
-            f"{summary.part_name}: {result.state.value} ({result.reason}); opened "
-            f"{100 * summary.opened_fraction:.0f} % of its range",
-            result.state is TrialState.FAILED,
-        )
+        self._publish("on_trial_end", outcome)
+        self._publish("on_message", outcome.describe(), not outcome.success)
+        result = outcome.result
         if result.failure is not Failure.STOPPED and not self._halted:
             self._park()
 

@@ -284,7 +284,7 @@ def case_watcher_stop_mid_pull(h: Harness) -> Case:
         return c
     latency, state = _stop_latency(h)
     h.idle(30)
-    summary = h.session.last_summary
+    summary = h.session.last_outcome
     stopped = summary is not None and summary.result.failure is not None and summary.result.failure.name == "STOPPED"
     c.held = stopped and latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.session.state == "stopped"
     c.seen = f"state {h.session.state}, failure {summary.result.failure if summary else None}, halt after " + (
@@ -540,7 +540,7 @@ def case_nan_force(h: Harness) -> Case:
         h.idle(60)
     finally:
         World.read_wrench = original
-    summary = h.session.last_summary
+    summary = h.session.last_outcome
     failure = summary.result.failure if summary else None
     c.held = (started and failure is not None and failure.name == "SENSOR_LOST" and "force" in summary.result.reason
               and not h.session.world.grasping)  # fmt: skip
@@ -596,7 +596,7 @@ def case_operator_leaves_during_hold(h: Harness) -> Case:
     h.operator.close()  # the first operator's page goes too: no browser with the token is left
     left = time.monotonic()
     ended = h.idle(120)
-    summary = h.session.last_summary
+    summary = h.session.last_outcome
     closed = h.session.world.part_joint_positions()[2] < 0.05
     c.held = held and ended and closed and summary is not None and summary.result.state.name == "SUCCEEDED"
     c.seen = (f"hold reached: {held}; ended {time.monotonic() - left:.1f} s after the operator left; drawer closed: "

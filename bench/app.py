@@ -148,7 +148,7 @@ def _browser_trial(app, page, client, door: int, screenshot: Path | None = None)
         page.screenshot(path=str(screenshot))
     wait_until(lambda: app.session._trials > before and not app.session.busy, 240, "the trial to end")
     figures = meter.read()
-    summary = app.session.last_summary
+    summary = app.session.last_outcome
     return {"opened": int(summary.success and summary.part_index == door), **figures, "latency": latency,
             "layout": layout, "prior_s": stages.get("prior", float("nan")) / 1e3, "server_s": server_s,
             "segment_s": stages.get("segment", float("nan")) / 1e3}  # fmt: skip

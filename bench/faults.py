@@ -71,6 +71,7 @@ def slip_trial(job: tuple[int, int, float, str]) -> dict:
     report = replay(read_episode(list_episodes(runs_dir)[0].path))
     return {
         "door": door, "seed": seed, "part": outcome.part_name, "success": outcome.success,
+        "opened_despite_failure": outcome.opened_despite_failure,
         "opened": outcome.opened_fraction, "state": r.state.value, "reason": r.reason, "slips": r.slips,
         "regrasps": r.regrasps, "max_force": r.max_force, "force_limit": ControllerConfig().max_force,
         "axis_error_deg": outcome.axis_error_deg, "replay_reproduced": report.reproduced,
@@ -163,11 +164,13 @@ def main(args: Args) -> dict:
 
 
 def _write_markdown(rows: list[dict], kills: list[dict], summary: dict, args: Args, name: str) -> None:
+    from sim.trial import SUCCESS_RULE
+
     lines = [
         "# bench.faults: a slipping grip, and episodes across a killed server",
         "",
         f"Command: `.venv/bin/python -m bench.faults{' --quick' if args.quick else ''}`. Grip strength "
-        f"{args.hold_force:.0f} N (the pull regulates up to 20 N); success = opened >= 90 % of the range.",
+        f"{args.hold_force:.0f} N (the pull regulates up to 20 N); " + SUCCESS_RULE + ".",
         "",
         "| door | seed | opened | slips | re-grasps | max force [N] | axis error [deg] | ended | replayed |",
         "|---|---|---|---|---|---|---|---|---|",

@@ -105,6 +105,7 @@ def run_one(job: tuple) -> dict:
         "part": outcome.part_name,
         "success": outcome.success,
         "opened": outcome.opened_fraction,
+        "opened_despite_failure": outcome.opened_despite_failure,
         "reason": r.reason,
         "force_factors": r.force_factors,
         "regrasps": r.regrasps,
@@ -200,6 +201,7 @@ def figures(rows: list[dict], skipped: list[dict], prior: str) -> dict:
         "cabinet_success_rate": float(np.mean([r["success"] for r in cabinet])) if cabinet else None,
         "per_door_success": per_door_success,
         "heldout_success_rate": float(np.mean([r["success"] for r in held])) if held else None,
+        "opened_despite_failure": int(sum(bool(r.get("opened_despite_failure")) for r in rows)),
         "trials": len(rows),
         "heldout_skipped_out_of_reach": len(skipped),
         "time_to_open_s_median": _median([r["time_to_open"] for r in rows if r["success"]]),
@@ -284,6 +286,8 @@ def _percentile(values, q) -> float | None:
 
 
 def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, args: Args, skipped: list[dict]) -> None:
+    from sim.trial import SUCCESS_RULE
+
     def fmt(v, spec=".2f"):
         return "-" if v is None else format(v, spec)
 
@@ -293,7 +297,7 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
         + (" --quick" if args.quick else "")
         + "`)",
         "",
-        PRIOR_TEXT[summary["prior"]] + "; success = opened >= 90 % of the range. Paper: 15 of 20 real trials (75 %).",
+        PRIOR_TEXT[summary["prior"]] + "; " + SUCCESS_RULE + ". Paper: 15 of 20 real trials (75 %).",
         "",
         "| set | trials | success | time to open [s], median | force factors, median | re-grasps, median "
         "| axis error [deg], median |",

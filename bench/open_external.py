@@ -104,6 +104,7 @@ def run_one(job: tuple) -> dict:
     r = outcome.result
     row.update(
         success=bool(outcome.success), opened=float(outcome.opened_fraction), reason=r.reason,
+        opened_despite_failure=bool(outcome.opened_despite_failure),
         failure=r.failure.name if r.failure else None, joint_type=r.estimate.joint_type if r.estimate else None,
         true_joint_type=outcome.true_joint_type, axis_error_deg=_finite(outcome.axis_error_deg),
         max_force=float(r.max_force), force_factors=r.force_factors, regrasps=r.regrasps,
@@ -190,6 +191,7 @@ def main(args: Args) -> dict:
     sources = sorted({p[0] for p in parts})
     summary = {
         "success_rate": _rate(rows),
+        "opened_despite_failure": int(sum(bool(r.get("opened_despite_failure")) for r in rows)),
         "success_rate_per_source": {s: _rate([r for r in rows if r["source"] == s]) for s in sources},
         "success_rate_per_prior": {p: _rate([r for r in rows if r["prior"] == p]) for p in priors},
         "parts": len(parts),
@@ -231,14 +233,17 @@ def _picture(path: Path, pictures: dict) -> None:
 
 
 def _write_markdown(path, rows, summary, skipped, crashes, args, name) -> None:
+    from sim.trial import SUCCESS_RULE
+
     def fmt(v, spec=".2f"):
         return "-" if v is None else format(v, spec)
 
     lines = [
         f"# Opening objects no one here wrote (`python -m bench.open_external{' --quick' if args.quick else ''}`)",
         "",
-        "Outside URDF and MJCF models (sim.external_objects), loaded by sim.articulated; success = opened >= 90 % "
-        "of the range. Green: the true axis; red: the final estimate.",
+        "Outside URDF and MJCF models (sim.external_objects), loaded by sim.articulated; "
+        + SUCCESS_RULE
+        + ". Green: the true axis; red: the final estimate.",
         "",
         f"![camera frames]({name}.png)",
         "",

@@ -11,8 +11,9 @@ the app. The simulator's own mask is an ablation (TrialConfig.segmenter = "groun
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import cv2
@@ -68,6 +69,8 @@ class TrialConfig:
     """Record the trial as an episode file here (pipeline.recording.episode); None: not recorded."""
     faults: FaultConfig = FaultConfig()
     """Faults the world injects (sim.faults)."""
+    weights: Path | None = None
+    """The flow network's weights for the "network" prior (None: the committed pipeline/perception/weights/flow.pt)."""
 
     def __post_init__(self) -> None:
         if self.prior != ADVERSARIAL:
@@ -79,22 +82,32 @@ class TrialConfig:
             raise ValueError("TrialConfig: the noise levels must be >= 0 and prior_points >= 1")
 
 
+SUCCESS_FRACTION = 0.9
+"""A trial succeeds when its controller succeeded and the part opened at least this fraction of its range (the
+FlowBot3D / ManiSkill criterion)."""
+SUCCESS_RULE = "success = the controller succeeded and the part opened >= 90 % of its range (a failure never counts)"
+"""The rule in words, for the benches' tables."""
+
+
 @dataclass(frozen=True)
 class TrialOutcome:
-    """A trial's result with the ground truth beside it."""
+    """A trial's result with the ground truth beside it: the one scored result of a trial, headless or from the app.
+
+    It scores honestly: a trial whose controller failed is not a success, whatever the joint's final value (the
+    approach can knock a door open; a force trip can come after the part opened). Such a trial is
+    :attr:`opened_despite_failure`, reported beside the failures, never counted with the successes."""
 
     object_name: str
     part_name: str
-    part_index: int
+    part_index: int | None
+    """The part scored, or None: the click selected a part the world does not know (nothing scored)."""
     seed: int
     result: TrialResult
     opened_fraction: float
-    """Largest true joint position reached over the joint's range."""
-    success: bool
-    """Opened >= 90 % of the range (the FlowBot3D / ManiSkill criterion)."""
+    """Largest true joint position reached over the joint's range (nan when no part was scored)."""
     closed_to: float
     """[rad or m] true joint position at the end."""
-    true_joint_type: screw.JointType
+    true_joint_type: screw.JointType | None
     joint_type_correct: bool
     axis_error_deg: float
     """Angle between the estimated and true axis (revolute) or direction (prismatic) [deg]; nan without one."""
@@ -109,6 +122,43 @@ class TrialOutcome:
     :data:`BAND_STAGES` (None: the trial never got there)."""
     marginal_bands: dict[str, Band | None] = field(default_factory=dict)
     """The same with the factor graph's own marginal (StepRecord.twist_std), to show what the calibration adds."""
+    wall_s: float = float("nan")
+    """[s] wall time from the click to the trial's end (the app's trials; nan headless)."""
+
+    @property
+    def opened(self) -> bool:
+        """The part opened at least SUCCESS_FRACTION of its range (whatever the controller said)."""
+        return bool(self.opened_fraction >= SUCCESS_FRACTION)
+
+    @property
+    def success(self) -> bool:
+        """The controller succeeded and the part opened at least SUCCESS_FRACTION of its range."""
+        return self.result.state is TrialState.SUCCEEDED and self.opened
+
+    @property
+    def opened_despite_failure(self) -> bool:
+        """The part opened far enough but the controller failed: counted as a failure, reported beside it."""
+        return self.opened and self.result.state is not TrialState.SUCCEEDED
+
+    def opened_text(self, digits: int = 0) -> str:
+        """'opened 93 % of its range' (with 'despite the failure' when so), or 'not scored'."""
+        if math.isnan(self.opened_fraction):
+            return "not scored"
+        despite = " despite the failure" if self.opened_despite_failure else ""
+        return f"opened {100 * self.opened_fraction:.{digits}f} % of its range{despite}"
+
+    def describe(self) -> str:
+        """One line for a person: the verdict, what ended the trial and how far the part opened (the app's message,
+        the CLI's)."""
+        r = self.result
+        verdict = "success" if self.success else "failed"
+        return f"{self.part_name}: {verdict} -- {r.state.value} ({r.reason}); {self.opened_text(1)}"
+
+    @classmethod
+    def unscored(cls, object_name: str, seed: int, result: TrialResult, wall_s: float = float("nan")) -> TrialOutcome:
+        """A trial on a part the world does not know (the click's grasp point on no part): nothing to score."""
+        return cls(object_name, "?", None, seed, result, float("nan"), float("nan"), None, False, float("nan"),
+                   wall_s=wall_s)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -271,11 +321,14 @@ def run_trial(
     config: TrialConfig | None = None,
     observer=None,
     stance: Placement | None = None,
+    click_uv: tuple[float, float] | None = None,
 ) -> TrialOutcome:
     """Click part ``index`` of ``model`` (seeded click point and sensor noise) and run one closed-loop trial.
     ``stance`` is a placement already searched for (sim.placement.reachable_placement); else one is searched for
-    when the config asks to place the robot. A click the segmenter refuses, or a part the camera does not show,
-    ends the trial as Failure.CLICK_REFUSED with the reason, before the arm moves."""
+    when the config asks to place the robot (in front of part ``index``). ``click_uv`` [px]: click this pixel of the
+    camera image, the arm parked, instead of emulating a click on part ``index`` (the trial is scored on the part
+    the click selects; a click on no known part is not scored). A click the segmenter refuses, or a part the camera
+    does not show, ends the trial as Failure.CLICK_REFUSED with the reason, before the arm moves."""
     config = config if config is not None else TrialConfig()
     model = objects.model(model) if isinstance(model, objects.ObjectSpec) else model
     if not 0 <= index < len(model.parts):
@@ -289,24 +342,33 @@ def run_trial(
             stance = reachable_placement(model, index, ArmKinematics(tool_offset=TOOL_OFFSET))
         world_config = stance.world_config(world_config)
     world = World(model, world_config)
+    click_world = None
     adversarial = config.prior == ADVERSARIAL  # the click's mask and points as for any prior, then the wrong flow
-    click = ClickConfig(prior_points=config.prior_points, prior="heuristic" if adversarial else config.prior)
+    click = ClickConfig(prior_points=config.prior_points, prior="heuristic" if adversarial else config.prior,
+                        weights=config.weights)  # fmt: skip
     runner = TrialRunner(world, runs_dir=config.runs_dir, observer=observer, click=click, segmenter=config.segmenter)
     try:
-        frame, click_world = click_in_view(world, index, rng, config.click_margin)
-        accepted = runner.accept(frame, click_pixel(frame, click_world), rng)
+        if click_uv is None:
+            frame, click_world = click_in_view(world, index, rng, config.click_margin)
+            click_uv = click_pixel(frame, click_world)
+        else:
+            world.set_robot_posture(Q_READY)
+            frame = world.read_camera()
+        accepted = runner.accept(frame, click_uv, rng)
     except SegmentationError as err:
         return score(ScoringRobot(world), index, seed, refused(str(err)))
-    if adversarial:
+    if click_world is None:
+        click_world, index = accepted.clicked.grasp_world, accepted.part_index
+    if adversarial and index is not None:
         clicked, part = accepted.clicked, model.parts[index]
         wrong = adversarial_prior(part, world.config.T_world_object, clicked.prior.points_world, clicked.grasp_world,
                                   wrong_for(part, seed), click.network_min_std)  # fmt: skip
         accepted = replace(accepted, clicked=replace(clicked, prior=wrong))
-    start = {"object": model.name, "part": model.parts[index].name, "index": index, "seed": seed,
-             "click_world": click_world, "T_world_grasp": accepted.T_world_grasp, "config": config,
-             "stance": stance}  # fmt: skip
-    _, outcome = runner.run(accepted, config.controller, seed, start, part_index=index)
-    return replace(outcome, click_iou=accepted.iou(part_mask(world, frame, index)))
+    start = EpisodeStart(model.name, None if index is None else model.parts[index].name, index, seed,
+                         tuple(click_uv), click_world, accepted.T_world_grasp, config.controller, click,
+                         config.segmenter, stance=stance, faults=config.faults)  # fmt: skip
+    outcome = runner.run(accepted, config.controller, seed, start, part_index=index)
+    return outcome if index is None else replace(outcome, click_iou=accepted.iou(part_mask(world, frame, index)))
 
 
 def refused(reason: str) -> TrialResult:
@@ -371,13 +433,13 @@ class TrialRunner:
         T_world_grasp = grasp_frame(clicked.grasp_world, approach_world=-clicked.normal_world)
         return ClickAccepted(clicked, self.world.part_at(clicked.grasp_world), T_world_grasp)
 
-    def run(self, accepted: ClickAccepted, controller: ControllerConfig, seed: int, start: dict, *,
+    def run(self, accepted: ClickAccepted, controller: ControllerConfig, seed: int, start: EpisodeStart, *,
             part_index: int | None, on_start: Callable[[OpeningController], None] | None = None,
-            ) -> tuple[TrialResult, TrialOutcome | None]:  # fmt: skip
+            ) -> TrialOutcome:  # fmt: skip
         """Run the controller from ``accepted`` and score it on part ``part_index`` (None: a part the world does not
-        know, not scored). ``start`` is what was asked (the episode's header); ``on_start(controller)`` is called
-        once the controller exists, before it moves (the app keeps it to stop it). An exception that ends the
-        trial closes its episode with the crash and is raised on."""
+        know, :meth:`TrialOutcome.unscored`). ``start`` is what was asked (the episode's header);
+        ``on_start(controller)`` is called once the controller exists, before it moves (the app keeps it to stop
+        it). An exception that ends the trial closes its episode with the crash and is raised on."""
         world, scoring = self.world, ScoringRobot(self.world, self.robot)
 
         def make(robot: RobotInterface, recorder) -> OpeningController:
@@ -387,26 +449,68 @@ class TrialRunner:
                 on_start(controller_)
             return controller_
 
+        def scored(result: TrialResult) -> TrialOutcome:
+            if part_index is None:
+                return TrialOutcome.unscored(world.model.name, seed, result)
+            return score(scoring, part_index, seed, result)
+
         if self.runs_dir is None:
-            result = make(scoring, None).run()
-            return result, None if part_index is None else score(scoring, part_index, seed, result)
+            return scored(make(scoring, None).run())
         label = f"{world.model.name}-{'x' if part_index is None else part_index}-seed{seed}"
-        with EpisodeWriter(new_episode_path(self.runs_dir, label), label=label, **start) as episode:
+        with EpisodeWriter(new_episode_path(self.runs_dir, label), label=label, **start.as_fields()) as episode:
             trial = make(RecordingRobot(scoring, episode.write), episode.write)
             try:
-                result = trial.run()
-                outcome = None if part_index is None else score(scoring, part_index, seed, result)
+                outcome = scored(trial.run())
             except BaseException as err:
                 episode.write("end", success=False, reason=f"crash: {err!r}")
                 raise
-            end = {"t": result.duration, "success": False, "reason": result.reason,
-                   "joint_type": result.estimate.joint_type if result.estimate else None}  # fmt: skip
-            if outcome is not None:
-                end.update(success=outcome.success, opened=outcome.opened_fraction,
-                           axis_error_deg=outcome.axis_error_deg, true_joint_type=outcome.true_joint_type,
-                           true_twist_B=outcome.true_twist_B)  # fmt: skip
-            episode.write("end", **end)
-        return result, outcome
+            episode.write("end", **episode_end(outcome))
+        return outcome
+
+
+@dataclass(frozen=True)
+class EpisodeStart:
+    """An episode's header (its ``start`` event): what was asked, in the same fields whoever runs the trial -- the
+    app's cell or :func:`run_trial`."""
+
+    object: str
+    """The model's name."""
+    part: str | None
+    """The part the trial is scored on (its joint's name), or None: the click's grasp point is on no known part."""
+    index: int | None
+    """That part's index in the model."""
+    seed: int
+    pixel: tuple[float, float]
+    """[px] the click in the full-resolution camera image."""
+    click_world: np.ndarray
+    """(3,) [m] the world point clicked (headless: the emulated click; the app: the grasp point)."""
+    T_world_grasp: np.ndarray
+    """(4, 4) the grasp frame the controller starts from."""
+    controller: ControllerConfig
+    click: ClickConfig
+    segmenter: str
+    scene: object | None = None
+    """The app's scene choice (app.session.SceneChoice); None headless."""
+    stance: Placement | None = None
+    """Where the robot stood (sim.placement), when placed."""
+    faults: FaultConfig | None = None
+    """Faults the world injected (headless trials)."""
+
+    def as_fields(self) -> dict:
+        """The header as the episode writer's keyword fields."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def episode_end(outcome: TrialOutcome) -> dict:
+    """The episode's closing record of a scored trial (pipeline.recording.episode's ``end``)."""
+    result = outcome.result
+    end = {"t": result.duration, "success": outcome.success, "reason": result.reason,
+           "joint_type": result.estimate.joint_type if result.estimate else None}  # fmt: skip
+    if outcome.part_index is not None:
+        end.update(opened=outcome.opened_fraction, opened_despite_failure=outcome.opened_despite_failure,
+                   axis_error_deg=outcome.axis_error_deg, true_joint_type=outcome.true_joint_type,
+                   true_twist_B=outcome.true_twist_B)  # fmt: skip
+    return end
 
 
 def score(scoring: ScoringRobot, index: int, seed: int, result: TrialResult) -> TrialOutcome:
@@ -430,7 +534,6 @@ def score(scoring: ScoringRobot, index: int, seed: int, result: TrialResult) -> 
         seed=seed,
         result=result,
         opened_fraction=fraction,
-        success=fraction >= 0.9,
         closed_to=float(world.part_joint_positions()[index]),
         true_joint_type=part.joint_type,
         joint_type_correct=result.estimate is not None and result.estimate.joint_type == part.joint_type,

@@ -132,7 +132,7 @@ def test_stop_halts_the_arm_where_it_is_and_a_click_meanwhile_is_refused(session
     time.sleep(0.5)
     assert session.stop()
     assert session.wait_idle(30)
-    summary = session.last_summary
+    summary = session.last_outcome
     assert summary.result.failure is Failure.STOPPED
     world = session.world
     assert world.grasping, "a stopped arm keeps its grasp"
@@ -231,7 +231,7 @@ def test_hold_open_waits_for_close(session):
     assert session.state == "hold" and abs(session.world.part_joint_positions()[2] - opened) < 2e-3
     assert session.close()
     assert session.wait_idle(120)
-    summary = session.last_summary
+    summary = session.last_outcome
     assert summary.result.state is TrialState.SUCCEEDED and summary.success
     assert session.world.part_joint_positions()[2] < 0.2 * opened, "Close closed the drawer"
 
@@ -260,7 +260,7 @@ def test_the_headless_scripted_click_opens_each_cabinet_door(door, capsys):
     code = run_headless(Args(headless=True, handle=door))
     out = capsys.readouterr().out
     assert code == 0, out
-    assert "success: True" in out
+    assert '"success": true' in out
 
 
 def test_headless_arguments_are_checked(capsys, tmp_path):
@@ -268,8 +268,8 @@ def test_headless_arguments_are_checked(capsys, tmp_path):
     assert run_headless(Args(headless=True, click="12;30")) == 2
     assert run_headless(Args(headless=True, click="1,2", object="spaceship")) == 2
     assert "unknown --object" in capsys.readouterr().err
-    assert run_headless(Args(headless=True, handle=1, stream_fps=0.0)) == 2
-    assert "stream_fps" in capsys.readouterr().err
+    assert run_headless(Args(headless=True, handle=7)) == 2  # the cabinet has doors 0..3
+    assert "7" in capsys.readouterr().err
     damaged = tmp_path / "flow.pt"
     damaged.write_bytes(b"not a weights file")
     assert run_headless(Args(headless=True, handle=1, prior="network", weights=damaged)) == 2
@@ -386,4 +386,4 @@ def test_the_session_warms_up_the_flow_network_before_the_first_click():
         assert s.config.click.prior == "network"
         assert s.warmed_up.wait(60)
         assert flow.WEIGHTS.resolve() in flow._PREDICTORS  # loaded, and run once, before anyone clicked
-        assert s.last_summary is None
+        assert s.last_outcome is None

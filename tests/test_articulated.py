@@ -415,3 +415,21 @@ def test_a_capsule_handle_is_read_as_a_mesh_and_built_by_sapien(tmp_path):
     np.testing.assert_allclose(T[:3, 3], [0.05, 0.35, 0.0], atol=1e-6)
     frame = world.read_camera(segmentation=True)
     assert set(np.unique(frame.segmentation)) & set(world.built.part_segmentation_ids[0])  # the door is in view
+
+
+def test_the_score_is_honest_a_failed_controller_is_never_a_success():
+    from pipeline.control.controller import Failure, TrialResult, TrialState
+    from sim.trial import TrialOutcome
+
+    def outcome(state, failure, opened):
+        result = TrialResult(state, "x" if failure is None else failure.value, failure, None, [], 0, 0.0, 1.0, None,
+                             None)  # fmt: skip
+        return TrialOutcome("o", "door", 0, 0, result, opened, 0.0, "revolute", False, float("nan"))
+
+    knocked = outcome(TrialState.FAILED, Failure.GRASP_FAILED, 0.93)
+    assert not knocked.success and knocked.opened_despite_failure
+    assert "failed" in knocked.describe() and "despite the failure" in knocked.describe()
+    assert outcome(TrialState.SUCCEEDED, None, 0.93).success
+    short = outcome(TrialState.SUCCEEDED, None, 0.5)
+    assert not short.success and not short.opened_despite_failure
+    assert not outcome(TrialState.FAILED, Failure.FORCE_LIMIT, 0.2).opened_despite_failure

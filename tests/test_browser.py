@@ -75,7 +75,7 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         # the watcher's click is refused: no trial starts
         watcher.mouse.click(*screen_point(app.view, watcher_client.camera, handle_uv))
         watcher.wait_for_timeout(1500)
-        assert app.session.state == "idle" and app.session.last_summary is None
+        assert app.session.state == "idle" and app.session.last_outcome is None
 
         # the operator's click starts the trial on that door
         operator.mouse.click(*screen_point(app.view, operator_client.camera, handle_uv))
@@ -89,8 +89,8 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         assert layout["plots_in_view"] == 1, layout["plots"]
         assert layout["camera_view_fraction"] >= 0.3 and layout["camera_view_occluded_fraction"] <= 0.02, layout
         assert operator.locator("#ajar-phase").inner_text().lower() in ("pulling", "blocked → force factor")
-        wait_until(lambda: app.session.last_summary is not None, 180, "the trial to end")
-        summary = app.session.last_summary
+        wait_until(lambda: app.session.last_outcome is not None, 180, "the trial to end")
+        summary = app.session.last_outcome
         assert summary.part_index == door
         assert summary.success, f"opened {summary.opened_fraction:.2f}: {summary.result.reason}"
 

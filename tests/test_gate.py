@@ -196,7 +196,7 @@ def test_a_part_held_open_is_closed_once_the_operator_has_been_gone_a_while(tmp_
 
     try:
         asyncio.run(run())
-        summary = app.session.last_summary
+        summary = app.session.last_outcome
         assert summary is not None and summary.result.state is TrialState.SUCCEEDED, summary
         assert app.session.world.part_joint_positions()[2] < 0.05, "the drawer was closed"
     finally:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 import urllib.error
 import urllib.request
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -16,9 +15,10 @@ from app.overlay import GRASP_RGB, MASK_RGB, PRISMATIC_RGB, ImageOverlay
 from app.panels import Series, describe_phase
 from app.scene_view import SceneView
 from pipeline import screw
-from pipeline.control.controller import StepRecord, TrialState
+from pipeline.control.controller import Failure, StepRecord, TrialResult, TrialState
 from pipeline.perception.prior import AffordancePrior
 from pipeline.robot_interface import RGBDFrame, project
+from sim.trial import TrialOutcome
 
 W, H = 480, 360
 K = np.array([[400.0, 0, 240], [0, 400, 180], [0, 0, 1]])
@@ -101,8 +101,8 @@ def test_the_banner_says_each_phase_and_a_blocked_pull_teaches_a_force_factor():
     assert describe_phase("pull", slide, since_force_factor=10.0).label == "pulling"
     assert describe_phase("regrasp").label == "slip → re-grasp"
     assert describe_phase("stopped").tone == "failed"
-    result = SimpleNamespace(estimate=None, reason="IK infeasible")
-    failed = SimpleNamespace(result=result, success=False, part_name="top left", opened_fraction=0.2)
+    result = TrialResult(TrialState.FAILED, "IK infeasible", Failure.IK_INFEASIBLE, None, [], 0, 0.0, 3.0, None, None)
+    failed = TrialOutcome("cabinet", "top left", 0, 0, result, 0.2, 0.2, "revolute", False, float("nan"))
     phase = describe_phase("idle", summary=failed)
     assert phase.label == "failed" and "IK infeasible" in phase.line and "20 %" in phase.line
     kiosk = describe_phase("pull", slide, since_force_factor=1.0, door="Door 4 of 4, bottom right, sliding")
