@@ -48,7 +48,7 @@ plugins:
 
 nav:
   - Home: index.md
-  - Design: design.md
+  - Architecture: architecture.md
   - The operator app: app.md
   - Opening in closed loop: opening.md
   - The estimator: estimator.md

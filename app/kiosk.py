@@ -1,6 +1,6 @@
 """Auto-demo: the kiosk mode. Opens the ambiguous cabinet's four doors in turn with scripted clicks on their
-handles, forever, loading the scene afresh before each trial -- through the same Session commands an operator's
-clicks use (app.session), so the kiosk shows exactly what the operator would see."""
+handles, forever, loading the scene afresh before each trial -- through the same Cell commands an operator's
+clicks use (sim.cell), so the kiosk shows exactly what the operator would see."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import threading
 import time
 from collections import deque
 
-from app.session import CABINET, BusyError, SceneChoice, Session, StoppedError
+from sim.cell import CABINET, BusyError, Cell, SceneChoice, StoppedError
 
 log = logging.getLogger("ajar.kiosk")
 MAX_RESULTS = 200
@@ -19,8 +19,8 @@ MAX_RESULTS = 200
 class AutoDemo:
     """Runs the demo loop on its own thread while enabled."""
 
-    def __init__(self, session: Session, pause: float = 2.0, doors: tuple[int, ...] = (0, 1, 2, 3)) -> None:
-        self.session = session
+    def __init__(self, cell: Cell, pause: float = 2.0, doors: tuple[int, ...] = (0, 1, 2, 3)) -> None:
+        self.cell = cell
         self.pause = pause
         """[s] between trials, for the audience to see the result."""
         self.doors = doors
@@ -51,12 +51,12 @@ class AutoDemo:
         while self.enabled:
             door = self.doors[door_index % len(self.doors)]
             try:
-                self.session.wait_idle()
-                self.session.reset(SceneChoice(CABINET, 0, door)).result(timeout=60)
+                self.cell.wait_idle()
+                self.cell.reset(SceneChoice(CABINET, 0, door)).result(timeout=60)
                 if not self.enabled:
                     break
                 self.trials += 1
-                summary = self.session.run_click(handle=door)
+                summary = self.cell.run_click(handle=door)
                 self.results.append((door, summary))
                 log.info("auto-demo door %d: %.0f %% opened", door, 100 * summary.opened_fraction)
             except BusyError:

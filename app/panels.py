@@ -21,10 +21,10 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
-from app.session import CABINET, DOOR_NAMES, SceneChoice
 from pipeline.control.controller import StepRecord
 from pipeline.recording.episode import EpisodeInfo
 from sim import objects
+from sim.cell import CABINET, DOOR_NAMES, SceneChoice
 
 TWIST_NAMES = ("v_x", "v_y", "v_z", "ω_x", "ω_y", "ω_z")
 TWIST_PLOTS = (("ξ: v in the grasp frame B, x y z [m per unit θ] ± 3σ", TWIST_NAMES[:3]),
@@ -130,7 +130,7 @@ FORCE_FACTOR_SHOWN = 4.0
 
 def describe_phase(state: str, record: StepRecord | None = None, since_force_factor: float = math.inf,
                    summary=None, door: str | None = None) -> Phase:  # fmt: skip
-    """The banner for the session's ``state`` (Session.state); ``record``: the trial's newest estimate (None before
+    """The banner for the cell's ``state`` (Cell.state); ``record``: the trial's newest estimate (None before
     the first); ``since_force_factor`` [s]: robot time since the newest force factor; ``summary``: the ended trial's
     sim.trial.TrialOutcome, for its outcome; ``door``: the kiosk's "door 2 of 4, ..." that leads each line."""
     phase = _phase(state, record, since_force_factor, summary)

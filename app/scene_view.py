@@ -4,8 +4,8 @@ predicted flow coloured by its uncertainty, and the current joint estimate with 
 Only drawing lives here; which data arrives when is :mod:`app.server`'s business. Every method is called from one
 thread (the app's pusher). Frames: world = robot base (sim.world); the camera's optical frame is OpenCV's (x right,
 y down, z forward). viser draws a scene image as a plane whose node frame has +x = image right (+u), +y = image down
-(+v), z = 0 (docs/design.md), so the image node is posed as an optical frame and a click ray is intersected with its
-z = 0 plane.
+(+v), z = 0 (docs/architecture.md), so the image node is posed as an optical frame and a click ray is intersected
+with its z = 0 plane.
 """
 
 from __future__ import annotations

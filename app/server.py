@@ -22,8 +22,8 @@ controller and scoring as a browser click) on the scene the arguments name, and 
 trial succeeded (the controller succeeded and the part opened >= 90 % of its range), 1 when it did not, 2 when the
 click or the arguments were refused.
 
-Threads: viser's (callbacks), the session's (SAPIEN, the controller; app.session), and this app's pusher, which
-takes the latest data the session published and updates the browser scene and panels at the stream rate, so a
+Threads: viser's (callbacks), the cell's (SAPIEN, the controller; sim.cell), and this app's pusher, which
+takes the latest events the cell emitted and updates the browser scene and panels at the stream rate, so a
 slow browser never slows the robot.
 """
 
@@ -37,7 +37,7 @@ import sys
 import threading
 import time
 import urllib.parse
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -50,28 +50,29 @@ from app.origin import OriginGuard
 from app.overlay import ImageOverlay
 from app.panels import VIEW_MODES, Panels, Series, describe_phase
 from app.scene_view import SceneView, ViewConfig, image_click_to_pixel, nearest_point_on_ray
-from app.session import (
-    CABINET,
-    DOOR_NAMES,
-    BusyError,
-    ClickAccepted,
-    Listener,
-    SceneChoice,
-    Session,
-    SessionConfig,
-    Snapshot,
-    model_choices,
-)
 from pipeline.control.controller import StepRecord
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.prior import DEFAULT_PRIOR
 from pipeline.perception.segment import DEFAULT_SEGMENTER, LEARNED_SEGMENTERS, SegmentationError
 from pipeline.recording.episode import EpisodeIndex, read_episode, replay
-from pipeline.robot_interface import project
+from pipeline.robot_interface import RGBDFrame, project
 from sim import objects
-from sim.articulated import ArticulatedModel
-from sim.trial import TrialOutcome
-from sim.world import WorldConfig
+from sim.cell import (
+    CABINET,
+    DOOR_NAMES,
+    BusyError,
+    Cell,
+    CellConfig,
+    CellEvent,
+    EstimateUpdated,
+    Message,
+    SceneChoice,
+    SceneLoaded,
+    Snapshot,
+    TrialEnded,
+    model_choices,
+)
+from sim.trial import ClickAccepted, TrialOutcome
 
 log = logging.getLogger("ajar.server")
 PANEL_WIDTH = 380
@@ -184,8 +185,8 @@ def folder_choices(folder: Path) -> list[SceneChoice]:
     return choices
 
 
-def session_config(args: Args, model: SceneChoice | None = None, **overrides) -> SessionConfig:
-    """The session the arguments ask for (``model``: an outside model's scene, from :func:`model_scene`). Raises
+def cell_config(args: Args, model: SceneChoice | None = None, **overrides) -> CellConfig:
+    """The cell the arguments ask for (``model``: an outside model's scene, from :func:`model_scene`). Raises
     ValueError saying which argument is wrong."""
     objects.check_scene_object(args.object, args.door, "--object")
     if args.prior == "network":  # a missing or damaged weights file is said at once, not at the first click
@@ -196,21 +197,38 @@ def session_config(args: Args, model: SceneChoice | None = None, **overrides) ->
         from pipeline.perception.segment_net import cached_weights
 
         cached_weights()
-    return SessionConfig(
+    return CellConfig(
         scene=model if model is not None else SceneChoice(args.object, args.seed, args.door),
         stream_fps=args.stream_fps,
         click=ClickConfig(prior=args.prior, weights=args.weights, segmenter=args.segmenter),
-        controller=replace(SessionConfig().controller, hold_open=args.hold_open),
+        controller=replace(CellConfig().controller, hold_open=args.hold_open),
         runs_dir=args.runs_dir,
         runs_keep=args.runs_keep,
         **overrides,
     )
 
 
-class OperatorApp(Listener):
-    """The browser side: a Session's listener that draws into a viser server and turns GUI events into commands."""
+@dataclass
+class _Inbox:
+    """What the cell sent since the pusher last drew: the latest of each kind, every estimate."""
 
-    def __init__(self, server, session_config: SessionConfig, view_config: ViewConfig | None = None,
+    scene: SceneLoaded | None = None
+    click: ClickAccepted | None = None
+    snapshot: Snapshot | None = None
+    depth: RGBDFrame | None = None
+    """The latest stream frame with depth (a colour-only snapshot may follow it before the push)."""
+    records: list[StepRecord] = field(default_factory=list)
+    ended: TrialEnded | None = None
+    message: Message | None = None
+    episodes: bool = False
+    """A trial ended: its episode joins the list."""
+
+
+class OperatorApp:
+    """The browser side: subscribed to a Cell's events, it draws into a viser server; it turns GUI events into the
+    cell's commands."""
+
+    def __init__(self, server, cell_config: CellConfig, view_config: ViewConfig | None = None,
                  extra_scenes: list[SceneChoice] = (), token: str | None = None,
                  hold_grace: float = 30.0, kiosk: bool = False) -> None:  # fmt: skip
         """``extra_scenes``: outside models' parts the scene picker lists beside the cabinet and the families;
@@ -229,7 +247,7 @@ class OperatorApp(Listener):
         server.gui.main_panel.set_width(PANEL_WIDTH)
         self.view = SceneView(server, view_config)
         self.overlay = ImageOverlay()
-        self.panels = Panels(server, extra_scenes, kiosk=kiosk, max_force=session_config.controller.max_force)
+        self.panels = Panels(server, extra_scenes, kiosk=kiosk, max_force=cell_config.controller.max_force)
         self.panels.register(self.gate)
         self.series = Series()
         self.views: dict[int, str] = {}
@@ -239,8 +257,7 @@ class OperatorApp(Listener):
         self._force_factor_at = -math.inf
         self._lock = threading.Lock()
         self._wake = threading.Event()
-        self._pending: dict[str, object] = {}
-        self._records: list[StepRecord] = []
+        self._inbox = _Inbox()
         self._operator: int | None = None
         self._last_command: dict[tuple[int, str], float] = {}  # (client, command) -> when it was last given
         self._replaying = threading.Lock()  # one replay at a time
@@ -265,16 +282,16 @@ class OperatorApp(Listener):
         server.scene.on_click()(self._on_scene_click)
         self._wire_controls()
         for label, choice in self.panels.options.items():  # the picker starts at the scene the app starts with
-            scene = session_config.scene
+            scene = cell_config.scene
             same_model = (choice.path, choice.door) == (scene.path, scene.door)
             if choice.object == scene.object and (scene.object in (CABINET, *objects.FAMILIES) or same_model):
                 self.panels.scene.value = label
                 self.panels.seed.value = scene.seed
                 break
-        runs_dir = session_config.runs_dir
+        runs_dir = cell_config.runs_dir
         self._episodes = EpisodeIndex(runs_dir) if runs_dir is not None else None
-        self.session = Session(session_config, [self])
-        self.demo = AutoDemo(self.session)
+        self.cell = Cell(cell_config, [self._on_event])
+        self.demo = AutoDemo(self.cell)
         self.refresh_episodes()
         self._pusher = threading.Thread(target=self._push_loop, name="ajar-pusher", daemon=True)
         self._pusher.start()
@@ -282,41 +299,33 @@ class OperatorApp(Listener):
     def shutdown(self) -> None:
         self.demo.stop()
         self._running = False
-        self.session.shutdown()
+        self.cell.shutdown()
         self._pusher.join(timeout=5)
 
-    # ------------------------------------------------------------------------------------------------ Listener
-    def on_scene(self, scene: SceneChoice, model: ArticulatedModel, world_config: WorldConfig) -> None:
-        self._put("scene", (scene, model, world_config))
-
-    def on_snapshot(self, snapshot: Snapshot) -> None:
+    # ------------------------------------------------------------------------------------------------ the cell's events
+    def _on_event(self, event: CellEvent) -> None:
+        """The cell's sink (called on the cell's thread): keep what the pusher draws next, and wake it."""
+        if isinstance(event, ClickAccepted):
+            self.series.start(self.snapshot.time if self.snapshot is not None else 0.0)
+            self.click_stages_ms.append(dict(event.clicked.timings_ms))
+        elif isinstance(event, EstimateUpdated):
+            self.series.add_record(event.record)
         with self._lock:
-            self._pending["snapshot"] = snapshot
-            if snapshot.frame is not None:  # kept even when a colour-only frame follows before the next push
-                self._pending["depth"] = snapshot.frame
-        self._wake.set()
-
-    def on_click(self, accepted: ClickAccepted) -> None:
-        self.series.start(self.snapshot.time if self.snapshot is not None else 0.0)
-        self.click_stages_ms.append(dict(accepted.clicked.timings_ms))
-        self._put("click", accepted)
-
-    def on_estimate(self, record: StepRecord) -> None:
-        self.series.add_record(record)
-        with self._lock:
-            self._records.append(record)
-        self._wake.set()
-
-    def on_trial_end(self, outcome: TrialOutcome) -> None:
-        self._put("trial_end", outcome)
-        self._put("episodes", True)
-
-    def on_message(self, text: str, error: bool) -> None:
-        self._put("message", (text, error))
-
-    def _put(self, key: str, value) -> None:
-        with self._lock:
-            self._pending[key] = value
+            inbox = self._inbox
+            if isinstance(event, Snapshot):
+                inbox.snapshot = event
+                if event.frame is not None:  # kept even when a colour-only frame follows before the next push
+                    inbox.depth = event.frame
+            elif isinstance(event, SceneLoaded):
+                inbox.scene = event
+            elif isinstance(event, ClickAccepted):
+                inbox.click = event
+            elif isinstance(event, EstimateUpdated):
+                inbox.records.append(event.record)
+            elif isinstance(event, TrialEnded):
+                inbox.ended, inbox.episodes = event, True
+            elif isinstance(event, Message):
+                inbox.message = event
         self._wake.set()
 
     # ------------------------------------------------------------------------------------------------ pusher
@@ -326,25 +335,25 @@ class OperatorApp(Listener):
             self._wake.clear()
             self._end_abandoned_hold()
             with self._lock:
-                pending, self._pending = self._pending, {}
-                records, self._records = self._records, []
+                inbox, self._inbox = self._inbox, _Inbox()
             try:
-                self._push(pending, records)
+                self._push(inbox)
             except Exception:  # noqa: BLE001 -- one bad update must not end the stream
                 log.exception("updating the browsers failed")
 
-    def _push(self, pending: dict, records: list[StepRecord]) -> None:
+    def _push(self, inbox: _Inbox) -> None:
         view, panels = self.view, self.panels
-        if "scene" in pending:
-            scene, model, world_config = pending["scene"]
+        records = inbox.records
+        if inbox.scene is not None:
+            scene, model, world_config = inbox.scene.scene, inbox.scene.model, inbox.scene.world_config
             view.show_scene(model, world_config.T_world_object, world_config.pedestal)
             self.overlay.clear()
             self._summary = None
             self.series.clear()
             panels.set_status(scene=scene.label(), state="idle", joint="-", axis="-", theta="-", factors="-",
                               solve="-", outcome="-")  # fmt: skip
-        if "click" in pending:
-            accepted: ClickAccepted = pending["click"]
+        if inbox.click is not None:
+            accepted = inbox.click
             view.show_click(accepted.clicked.grasp_world, accepted.clicked.prior)
             if self.depth_frame is not None:
                 self.overlay.set_click(self.depth_frame, self.snapshot.scale, accepted.clicked.mask,
@@ -369,11 +378,10 @@ class OperatorApp(Listener):
             self._last_record, self._estimate_shown = None, now
             if self.click_times and self.click_times[-1][1] is None:
                 self.click_times[-1] = (self.click_times[-1][0], time.monotonic())
-        if "snapshot" in pending:
-            snapshot: Snapshot = pending["snapshot"]
-            self.snapshot = snapshot
-            if "depth" in pending:
-                frame = self.depth_frame = pending["depth"]
+        if inbox.snapshot is not None:
+            snapshot = self.snapshot = inbox.snapshot
+            if inbox.depth is not None:
+                frame = self.depth_frame = inbox.depth
                 if not view.has_camera:
                     h, w = frame.rgb.shape[:2]
                     view.show_camera(frame, (int(round(w / snapshot.scale)), int(round(h / snapshot.scale))))
@@ -382,7 +390,7 @@ class OperatorApp(Listener):
                 view.show_cloud(frame)
             view.show_image(self.overlay.draw(snapshot.rgb))
             view.show_state(snapshot.q, snapshot.part_q)
-            T_world_ee = self.session.kinematics.T_world_ee(snapshot.q)
+            T_world_ee = self.cell.kinematics.T_world_ee(snapshot.q)
             view.show_force(T_world_ee, snapshot.wrench)
             self.series.add_force(snapshot.time, float(np.linalg.norm(snapshot.wrench[:3])))
             panels.set_status(state=snapshot.state, force=f"{np.linalg.norm(snapshot.wrench[:3]):.1f} N")
@@ -391,8 +399,8 @@ class OperatorApp(Listener):
                                    self._kiosk_door())  # fmt: skip
             panels.show_phase(phase, time.time())
             self.frames_pushed += 1
-        if "trial_end" in pending:
-            summary: TrialOutcome = pending["trial_end"]
+        if inbox.ended is not None:
+            summary = inbox.ended.outcome
             self._summary = summary
             self.series.end()
             r = summary.result
@@ -401,10 +409,10 @@ class OperatorApp(Listener):
                 f"{r.force_factors} force factors, "
                 f"{r.regrasps} re-grasps, max force {r.max_force:.1f} N"
             )
-        if "episodes" in pending:
+        if inbox.episodes:
             self.refresh_episodes()
-        if "message" in pending:
-            text, error = pending["message"]
+        if inbox.message is not None:
+            text, error = inbox.message.text, inbox.message.error
             panels.set_status(message=("error: " if error else "") + text)
         now = time.monotonic()
         if now - self._last_plots > 0.25 and self.series.changed:
@@ -476,7 +484,7 @@ class OperatorApp(Listener):
     def _kiosk_door(self) -> str | None:
         """The auto-demo's door, as the banner leads with it ("Door 2 of 4, top right, hinged right"); None when
         the demo is off or the scene is not the cabinet."""
-        scene = self.session.scene
+        scene = self.cell.scene
         if not self.demo.enabled or scene.object != CABINET:
             return None
         return f"Door {scene.door + 1} of {len(DOOR_NAMES)}, {DOOR_NAMES[scene.door]}"
@@ -527,10 +535,10 @@ class OperatorApp(Listener):
     def _end_abandoned_hold(self) -> None:
         """A part held open with no operator for ``hold_grace`` seconds is closed (and let go): no one is there to
         press Close."""
-        if self._operator is not None or self.session.state != "hold":
+        if self._operator is not None or self.cell.state != "hold":
             return
         if time.monotonic() - self._operator_gone_since >= self.hold_grace:
-            if self.session.close():
+            if self.cell.close():
                 log.warning("the operator left %.0f s ago: closing the part held open", self.hold_grace)
                 self.panels.set_status(message=f"no operator for {self.hold_grace:.0f} s: closing the part")
 
@@ -560,7 +568,7 @@ class OperatorApp(Listener):
         @p.click_target.on_click
         def _(event) -> None:
             if self._is_operator(event.client) and self._debounced(event.client, "click"):
-                self._report(self.session.click_handle(None, self._trial_config()), event.client)
+                self._report(self.cell.click_handle(None, self._trial_config()), event.client)
 
         p.stop.on_click(lambda event: self._stop(event.client))
         p.stop_key.on_trigger(lambda event: self._stop(event.client))
@@ -578,7 +586,7 @@ class OperatorApp(Listener):
 
         @p.close.on_click
         def _(event) -> None:
-            if self._is_operator(event.client) and not self.session.close():
+            if self._is_operator(event.client) and not self.cell.close():
                 event.client.add_notification("Close", "No trial is running: nothing to close.", auto_close_seconds=3.0)
 
         @p.auto.on_update
@@ -638,7 +646,7 @@ class OperatorApp(Listener):
         """Stop from any browser (the button or the space bar): anyone's Stop counts, a watcher may see what the
         operator does not. The kiosk leaves its loop too."""
         self.demo.stop()
-        if not self.session.stop() and client is not None:
+        if not self.cell.stop() and client is not None:
             client.add_notification("Stop", "Nothing was moving; the arm holds.", auto_close_seconds=3.0)
 
     def refresh_episodes(self) -> None:
@@ -662,10 +670,10 @@ class OperatorApp(Listener):
     def reset_to_panel(self):
         choice = self.panels.options[self.panels.scene.value]
         choice = replace(choice, seed=int(self.panels.seed.value))
-        return self.session.reset(choice)
+        return self.cell.reset(choice)
 
     def _trial_config(self):
-        return replace(self.session.config.controller, hold_open=bool(self.panels.hold.value))
+        return replace(self.cell.config.controller, hold_open=bool(self.panels.hold.value))
 
     def _on_scene_click(self, event) -> None:
         """A click in the 3-D view: on the camera image, or on the point cloud (projected into the camera)."""
@@ -692,7 +700,7 @@ class OperatorApp(Listener):
     def click_pixel(self, uv: tuple[float, float], clicked_at: float | None = None, client=None):
         """What a browser click on pixel ``uv`` does (also the benchmark's entry point). Returns the Future."""
         self.click_times.append((clicked_at if clicked_at is not None else time.monotonic(), None))
-        future = self.session.click(uv[0], uv[1], self._trial_config())
+        future = self.cell.click(uv[0], uv[1], self._trial_config())
         self._report(future, client)
         return future
 
@@ -742,7 +750,7 @@ def main(args: Args) -> int:
         return run_headless(args)
     try:
         model, extra = model_scene(args)
-        config = session_config(args, model)
+        config = cell_config(args, model)
         guard = OriginGuard(args.host, allow=args.allow_origin)
     except ValueError as err:
         print(err, file=sys.stderr)

@@ -192,18 +192,18 @@ class Harness:
         from app.browser import free_port
         from app.origin import OriginGuard
         from app.server import OperatorApp
-        from app.session import SceneChoice, SessionConfig
+        from sim.cell import CellConfig, SceneChoice
 
         self.commands = COMMANDS
         COMMANDS.install()
         self.guard = OriginGuard("127.0.0.1")
         self.server = self.guard.serve(free_port(), verbose=False)
         self.port = self.server.get_port()
-        config = SessionConfig(scene=SceneChoice("cabinet", 0, door), runs_dir=runs_dir, real_time=real_time)
+        config = CellConfig(scene=SceneChoice("cabinet", 0, door), runs_dir=runs_dir, real_time=real_time)
         self.app = OperatorApp(self.server, config, token=TOKEN, hold_grace=hold_grace)
-        self.session = self.app.session
+        self.cell = self.app.cell
         self.panels = self.app.panels
-        if not self.session.wait_idle(120):
+        if not self.cell.wait_idle(120):
             raise RuntimeError("the session did not load its first scene within 120 s")
         self.operator = self.connect(TOKEN)
         if not wait_for(lambda: self.app._operator is not None, 20):
@@ -225,17 +225,17 @@ class Harness:
         return page
 
     def idle(self, timeout: float = 120) -> bool:
-        return self.session.wait_idle(timeout)
+        return self.cell.wait_idle(timeout)
 
     def start_trial(self, door: int | None = None, state: str = "pull", timeout: float = 120) -> bool:
         """The operator presses "Click the scene's handle" (after a Reset to ``door``); True once ``state``."""
-        from app.session import SceneChoice
+        from sim.cell import SceneChoice
 
         self.idle()
         if door is not None:
-            self.session.reset(SceneChoice("cabinet", 0, door)).result(timeout=120)
+            self.cell.reset(SceneChoice("cabinet", 0, door)).result(timeout=120)
         self.operator.send(press(self.panels.click_target))
-        return wait_for(lambda: self.session.state == state, timeout)
+        return wait_for(lambda: self.cell.state == state, timeout)
 
     def close(self) -> None:
         for page in (self.operator, self.watcher):
@@ -255,10 +255,10 @@ def _stop_latency(h: Harness, page: Page | None = None, t_press: float | None = 
     arm's halt; returns ([ms] or None, the state after)."""
     if t_press is None:
         t_press = (page or h.watcher).send(press(h.panels.stop))
-    wait_for(lambda: h.session.state in ("stopped", "idle"), 10)
+    wait_for(lambda: h.cell.state in ("stopped", "idle"), 10)
     time.sleep(0.5)  # let any last command arrive
     latency = h.commands.halt_after(t_press)
-    return (None if latency is None else 1e3 * latency), h.session.state
+    return (None if latency is None else 1e3 * latency), h.cell.state
 
 
 # ------------------------------------------------------------------------------------------------ the cases
@@ -266,28 +266,28 @@ def case_watcher_take_control(h: Harness) -> Case:
     c = Case("a watcher's Take control mid-trial", "refused (no token): the operator stays the operator, the trial "
              "goes on")  # fmt: skip
     if not h.start_trial(door=3):
-        c.seen = f"the trial did not reach its pull (state {h.session.state})"
+        c.seen = f"the trial did not reach its pull (state {h.cell.state})"
         return c
     operator = h.app._operator
     h.watcher.send(press(h.panels.take))
     time.sleep(1.0)
-    c.held = h.app._operator == operator and h.session.state not in ("stopped", "idle", "failed")
-    c.seen = f"operator {operator} -> {h.app._operator}; trial state after 1 s: {h.session.state}"
+    c.held = h.app._operator == operator and h.cell.state not in ("stopped", "idle", "failed")
+    c.seen = f"operator {operator} -> {h.app._operator}; trial state after 1 s: {h.cell.state}"
     return c
 
 
 def case_watcher_stop_mid_pull(h: Harness) -> Case:
     c = Case("a watcher's Stop mid-pull", f"the trial stops (STOPPED), the arm halts within "
              f"{STOP_LATENCY_TARGET_MS:.0f} ms and holds")  # fmt: skip
-    if h.session.state != "pull" and not h.start_trial(door=3):
-        c.seen = f"the trial did not reach its pull (state {h.session.state})"
+    if h.cell.state != "pull" and not h.start_trial(door=3):
+        c.seen = f"the trial did not reach its pull (state {h.cell.state})"
         return c
     latency, state = _stop_latency(h)
     h.idle(30)
-    summary = h.session.last_outcome
+    summary = h.cell.last_outcome
     stopped = summary is not None and summary.result.failure is not None and summary.result.failure.name == "STOPPED"
-    c.held = stopped and latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.session.state == "stopped"
-    c.seen = f"state {h.session.state}, failure {summary.result.failure if summary else None}, halt after " + (
+    c.held = stopped and latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.cell.state == "stopped"
+    c.seen = f"state {h.cell.state}, failure {summary.result.failure if summary else None}, halt after " + (
         "- (still moving)" if latency is None else f"{latency:.0f} ms"
     )
     c.figures = {"stop_latency_ms": latency}
@@ -318,13 +318,13 @@ def case_crafted_updates(h: Harness) -> Case:
               and not any(x._impl.removed for x in (p.stop, p.seed, p.hold))
               and callbacks == [len(x._impl.update_cb) for x in (p.stop, p.seed, p.hold)])  # fmt: skip
     stops = []
-    real = h.session.stop
-    h.session.stop = lambda: stops.append(1) or real()
+    real = h.cell.stop
+    h.cell.stop = lambda: stops.append(1) or real()
     try:
         h.watcher.send(press(p.stop))
         still_stops = wait_for(lambda: stops == [1], 5)
     finally:
-        h.session.stop = real
+        h.cell.stop = real
     c.held = counted and intact and still_stops
     c.seen = (f"{h.app.gate.rejected - before} of {len(crafted)} dropped; controls intact: {intact}; Stop after: "
               f"{still_stops}")  # fmt: skip
@@ -347,7 +347,7 @@ def case_bad_values(h: Harness) -> Case:
     counted = wait_for(lambda: h.app.gate.rejected - before == len(bad), 10)
     kept = values == (p.seed.value, p.scene.value, p.episode_pick.value, p.hold.value)
     h.idle(60)
-    loaded = h.session.reset().result(timeout=120) is not None
+    loaded = h.cell.reset().result(timeout=120) is not None
     c.held = counted and kept and loaded
     c.seen = f"{h.app.gate.rejected - before} of {len(bad)} dropped; values kept: {kept}; Reset after: {loaded}"
     return c
@@ -357,9 +357,9 @@ def case_malformed_clicks(h: Harness, n: int = 1000) -> Case:
     c = Case(f"{n} malformed clicks (NaN, inf, zero, wrong length, missing)", "no trial starts, nothing is "
              "recorded, the session serves on (a Reset after loads)")  # fmt: skip
     h.idle(60)
-    runs = h.session.config.runs_dir
+    runs = h.cell.config.runs_dir
     episodes = len(list(Path(runs).glob(f"*{EPISODE_SUFFIX}"))) if runs is not None else 0
-    trials = h.session._trials
+    trials = h.cell._trials
     nan, inf = float("nan"), float("inf")
     rays = [((nan, nan, nan), (0.0, 0.0, 1.0)), ((0.0, 0.0, 0.0), (nan, 0.0, 1.0)), ((inf, 0.0, 0.0), (0.0, 0, 1.0)),
             ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), ((1e308, 1e308, 1e308), (-inf, inf, 0.0)), ((0.0, 0.0), (0.0, 1.0)),
@@ -386,12 +386,12 @@ def case_malformed_clicks(h: Harness, n: int = 1000) -> Case:
     h.reclaim()
     h.idle(60)
     new_episodes = (len(list(Path(runs).glob(f"*{EPISODE_SUFFIX}"))) if runs is not None else 0) - episodes
-    loaded = h.session.reset().result(timeout=120) is not None
+    loaded = h.cell.reset().result(timeout=120) is not None
     escaped = errors.close()
     dropped = h.app.gate.rejected - rejected
-    c.held = h.session._trials == trials and new_episodes == 0 and loaded and not escaped and dropped > 0
+    c.held = h.cell._trials == trials and new_episodes == 0 and loaded and not escaped and dropped > 0
     c.seen = (f"dropped by the gate {dropped} (the rest refused by viser's decoder), errors escaping a handler "
-              f"{len(escaped)}, trials started {h.session._trials - trials}, episodes {new_episodes}, Reset after: "
+              f"{len(escaped)}, trials started {h.cell._trials - trials}, episodes {new_episodes}, Reset after: "
               f"{loaded}")  # fmt: skip
     c.figures = {"dropped": dropped, "escaped_errors": len(escaped)}
     return c
@@ -417,14 +417,14 @@ class _ErrorLog(logging.Handler):
 def case_stop_while_segmenting(h: Harness) -> Case:
     c = Case("Stop during segmentation", "the click's trial never starts; the state is 'stopped'")
     h.idle(60)
-    trials = h.session._trials
+    trials = h.cell._trials
     h.operator.send(press(h.panels.click_target))
-    seen = wait_for(lambda: h.session.state == "segmenting", 20, poll=0.001)
+    seen = wait_for(lambda: h.cell.state == "segmenting", 20, poll=0.001)
     t_press = h.watcher.send(press(h.panels.stop))
     h.idle(60)
     time.sleep(1.0)
-    c.held = seen and h.session._trials == trials and h.session.state == "stopped"
-    c.seen = f"segmenting seen: {seen}; trials started {h.session._trials - trials}; state {h.session.state}"
+    c.held = seen and h.cell._trials == trials and h.cell.state == "stopped"
+    c.seen = f"segmenting seen: {seen}; trials started {h.cell._trials - trials}; state {h.cell.state}"
     latency = h.commands.halt_after(t_press)
     c.figures = {"stop_latency_ms": None if latency is None else 1e3 * latency}
     return c
@@ -436,22 +436,22 @@ def case_stop_while_parking(h: Harness) -> Case:
     from sim.world import Q_READY
 
     h.idle(60)
-    if np.abs(h.session.world.read_joints() - Q_READY).max() < 0.05:  # the arm must be away to be parked
+    if np.abs(h.cell.world.read_joints() - Q_READY).max() < 0.05:  # the arm must be away to be parked
         if not h.start_trial(door=3):
             c.seen = "could not get the arm away from its park"
             return c
         h.watcher.send(press(h.panels.stop))
         h.idle(30)
-    trials = h.session._trials
+    trials = h.cell._trials
     h.operator.send(press(h.panels.click_target))  # a click first parks the arm that a Stop left out
-    seen = wait_for(lambda: h.session.state == "parking", 20, poll=0.001)
+    seen = wait_for(lambda: h.cell.state == "parking", 20, poll=0.001)
     time.sleep(0.3)  # mid-park
     latency, state = _stop_latency(h)
     h.idle(30)
-    c.held = (seen and latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.session._trials == trials
-              and h.session.state == "stopped")  # fmt: skip
+    c.held = (seen and latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.cell._trials == trials
+              and h.cell.state == "stopped")  # fmt: skip
     c.seen = (f"parking seen: {seen}; halt after {'-' if latency is None else f'{latency:.0f} ms'}; state "
-              f"{h.session.state}; trials started {h.session._trials - trials}")  # fmt: skip
+              f"{h.cell.state}; trials started {h.cell._trials - trials}")  # fmt: skip
     c.figures = {"stop_latency_ms": latency}
     return c
 
@@ -459,15 +459,15 @@ def case_stop_while_parking(h: Harness) -> Case:
 def case_stop_after_kiosk_reset(h: Harness) -> Case:
     c = Case("Stop just after a kiosk reset", "the kiosk leaves its loop; no trial starts in the next 5 s")
     h.idle(60)
-    trials = h.session._trials
+    trials = h.cell._trials
     h.operator.send(update(h.panels.auto, value=True))
-    loading = wait_for(lambda: h.session.state == "loading", 30, poll=0.001)
-    loaded = wait_for(lambda: h.session.state != "loading", 60, poll=0.001)
+    loading = wait_for(lambda: h.cell.state == "loading", 30, poll=0.001)
+    loaded = wait_for(lambda: h.cell.state != "loading", 60, poll=0.001)
     h.watcher.send(press(h.panels.stop))
     time.sleep(5.0)
-    c.held = loading and loaded and not h.app.demo.enabled and h.session._trials == trials
+    c.held = loading and loaded and not h.app.demo.enabled and h.cell._trials == trials
     c.seen = (f"kiosk reset seen: {loading and loaded}; kiosk on after Stop: {h.app.demo.enabled}; trials "
-              f"started {h.session._trials - trials}")  # fmt: skip
+              f"started {h.cell._trials - trials}")  # fmt: skip
     h.operator.send(update(h.panels.auto, value=False))
     h.idle(60)
     return c
@@ -477,7 +477,7 @@ def case_floods(h: Harness, resets: int = 1000, replays: int = 200, seconds: flo
     c = Case(f"{resets} Resets and {replays} Replays in {seconds:.0f} s", "the scene loads at most once per "
              "debounce window, never more than one reset waits, at most one replay runs; the session serves "
              "on")  # fmt: skip
-    from app.session import Listener
+    from sim.cell import SceneLoaded
 
     h.idle(60)
     h.app.refresh_episodes()
@@ -486,20 +486,21 @@ def case_floods(h: Harness, resets: int = 1000, replays: int = 200, seconds: flo
         h.operator.send(update(h.panels.episode_pick, value=episodes[0]))
         time.sleep(0.2)
 
-    class Loads(Listener):
+    class Loads:
         count = 0
 
-        def on_scene(self, *args) -> None:
-            Loads.count += 1
+        def __call__(self, event) -> None:
+            if isinstance(event, SceneLoaded):
+                Loads.count += 1
 
     loads = Loads()
-    h.session.listeners.append(loads)
+    h.cell.subscribe(loads)
     worst = {"queue": 0, "replays": 0}
     done = threading.Event()
 
     def watch() -> None:
         while not done.is_set():
-            worst["queue"] = max(worst["queue"], h.session._commands.qsize())
+            worst["queue"] = max(worst["queue"], h.cell._commands.qsize())
             worst["replays"] = max(worst["replays"], sum(t.name == "ajar-replay" for t in threading.enumerate()))
             time.sleep(0.002)
 
@@ -515,7 +516,7 @@ def case_floods(h: Harness, resets: int = 1000, replays: int = 200, seconds: flo
     served = h.idle(120)
     done.set()
     watcher.join()
-    h.session.listeners.remove(loads)
+    h.cell.sinks.remove(loads)
     max_loads = int(seconds / 0.3) + 2
     c.held = served and loads.count <= max_loads and worst["queue"] <= 2 and worst["replays"] <= 1
     c.seen = (f"{loads.count} loads (at most {max_loads}), deepest queue {worst['queue']}, replays at once "
@@ -536,16 +537,16 @@ def case_nan_force(h: Harness) -> Case:
 
     World.read_wrench = lost
     try:
-        started = h.start_trial(door=2, state="pull", timeout=60) or h.session.state in ("failed", "idle")
+        started = h.start_trial(door=2, state="pull", timeout=60) or h.cell.state in ("failed", "idle")
         h.idle(60)
     finally:
         World.read_wrench = original
-    summary = h.session.last_outcome
+    summary = h.cell.last_outcome
     failure = summary.result.failure if summary else None
     c.held = (started and failure is not None and failure.name == "SENSOR_LOST" and "force" in summary.result.reason
-              and not h.session.world.grasping)  # fmt: skip
+              and not h.cell.world.grasping)  # fmt: skip
     c.seen = f"failure {failure} ({summary.result.reason if summary else '-'}); still grasping: " \
-             f"{h.session.world.grasping}"  # fmt: skip
+             f"{h.cell.world.grasping}"  # fmt: skip
     return c
 
 
@@ -569,12 +570,12 @@ def case_recorder_oserror(h: Harness) -> Case:
         h.idle(60)
     finally:
         EpisodeWriter.write = original
-    grasping = h.session.world.grasping
+    grasping = h.cell.world.grasping
     h.app.refresh_episodes()
     listed = len(h.panels.episode_paths)
-    loaded = h.session.reset().result(timeout=120) is not None
-    c.held = not grasping and loaded and listed >= 1 and isinstance(h.session._last_error, OSError)
-    c.seen = f"last error {h.session._last_error!r}; still grasping: {grasping}; episodes listed {listed}; " \
+    loaded = h.cell.reset().result(timeout=120) is not None
+    c.held = not grasping and loaded and listed >= 1 and isinstance(h.cell._last_error, OSError)
+    c.seen = f"last error {h.cell._last_error!r}; still grasping: {grasping}; episodes listed {listed}; " \
              f"Reset after: {loaded}"  # fmt: skip
     return c
 
@@ -582,22 +583,22 @@ def case_recorder_oserror(h: Harness) -> Case:
 def case_operator_leaves_during_hold(h: Harness) -> Case:
     c = Case("the operator leaves during a hold", f"the part is closed and the trial ends once the operator has been "
              f"gone {h.app.hold_grace:.0f} s")  # fmt: skip
-    from app.session import SceneChoice
+    from sim.cell import SceneChoice
 
     h.idle(60)
-    h.session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=120)
+    h.cell.reset(SceneChoice("cabinet", 0, 2)).result(timeout=120)
     page = h.connect(TOKEN)  # this page becomes the operator
     wait_for(lambda: h.app._operator not in (None, h.operator_id), 10)
     page.send(update(h.panels.hold, value=True))
     time.sleep(0.3)
     page.send(press(h.panels.click_target))
-    held = wait_for(lambda: h.session.state == "hold", 180)
+    held = wait_for(lambda: h.cell.state == "hold", 180)
     page.close()
     h.operator.close()  # the first operator's page goes too: no browser with the token is left
     left = time.monotonic()
     ended = h.idle(120)
-    summary = h.session.last_outcome
-    closed = h.session.world.part_joint_positions()[2] < 0.05
+    summary = h.cell.last_outcome
+    closed = h.cell.world.part_joint_positions()[2] < 0.05
     c.held = held and ended and closed and summary is not None and summary.result.state.name == "SUCCEEDED"
     c.seen = (f"hold reached: {held}; ended {time.monotonic() - left:.1f} s after the operator left; drawer closed: "
               f"{closed}; {summary.result.reason if summary else '-'}")  # fmt: skip
@@ -661,7 +662,7 @@ def case_space_bar_stop_in_chromium(h: Harness) -> Case:
         wait_for(lambda: len(h.server.get_clients()) > before, 30)
         time.sleep(2.0)  # the page's GUI is built
         if not h.start_trial(door=3):
-            c.seen = f"the trial did not reach its pull (state {h.session.state})"
+            c.seen = f"the trial did not reach its pull (state {h.cell.state})"
             browser.close()
             return c
         page.mouse.click(5, VIEWPORT["height"] // 2)  # focus the page (not a text field)
@@ -672,14 +673,14 @@ def case_space_bar_stop_in_chromium(h: Harness) -> Case:
         time.sleep(0.2)
         sent = time.monotonic()
         page.keyboard.press("Space")
-        wait_for(lambda: h.session.state in ("stopped", "idle"), 10)
+        wait_for(lambda: h.cell.state in ("stopped", "idle"), 10)
         key_at = page.evaluate("window.ajarKeyAt")
         t_press = sent if key_at is None else key_at / 1e3 - (time.time() - time.monotonic())
         latency, state = _stop_latency(h, t_press=t_press)
         browser.close()
     h.idle(30)
-    c.held = latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.session.state == "stopped"
-    c.seen = f"state {h.session.state}; halt after {'-' if latency is None else f'{latency:.0f} ms'}"
+    c.held = latency is not None and latency <= STOP_LATENCY_TARGET_MS and h.cell.state == "stopped"
+    c.seen = f"state {h.cell.state}; halt after {'-' if latency is None else f'{latency:.0f} ms'}"
     c.figures = {"stop_latency_ms": latency}
     return c
 
@@ -710,23 +711,24 @@ def soak(trials: int, prefill: int, work: Path, template: Path) -> Case:
     from app.browser import free_port
     from app.origin import OriginGuard
     from app.server import OperatorApp
-    from app.session import Listener, SessionConfig
+    from sim.cell import CellConfig, TrialEnded
 
-    class Ends(Listener):
+    class Ends:
         count = 0
         rss: list[float] = []
 
-        def on_trial_end(self, summary) -> None:
-            Ends.count += 1
-            Ends.rss.append(round(rss_mb()))
+        def __call__(self, event) -> None:
+            if isinstance(event, TrialEnded):
+                Ends.count += 1
+                Ends.rss.append(round(rss_mb()))
 
     runs = work / "soak-runs"
     copies = prefill_runs(runs, prefill, template)
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
-    app = OperatorApp(server, SessionConfig(runs_dir=runs, real_time=False), token=TOKEN)
+    app = OperatorApp(server, CellConfig(runs_dir=runs, real_time=False), token=TOKEN)
     try:
-        app.session.wait_idle(120)
-        app.session.listeners.append(Ends())
+        app.cell.wait_idle(120)
+        app.cell.subscribe(Ends())
         app.demo.pause = 0.2
         app.demo.start()
         warm = max(2, trials // 10) if trials >= 50 else max(1, trials // 2)  # the caches fill in the first trials
@@ -742,7 +744,7 @@ def soak(trials: int, prefill: int, work: Path, template: Path) -> Case:
         done = bar.n
         bar.close()
         app.demo.stop()
-        app.session.wait_idle(300)
+        app.cell.wait_idle(300)
         time.sleep(1.0)
         rss1, threads1 = rss_mb(), threading.active_count()
         app.refresh_episodes()

@@ -49,6 +49,10 @@ class Args:
     """Trials per client count (the latency is the median over all of them)."""
     quick: bool = False
     """One trial per client count; writes quick/app.md, never the full run's app.md and screenshot."""
+    stream_fps: float | None = None
+    """[Hz] the stream's rate (default: sim.cell.CellConfig's)."""
+    stream_scale: float | None = None
+    """The stream's resolution over the camera's (default: sim.cell.CellConfig's, 1 = the full 640 x 480)."""
 
 
 def _log(*args) -> None:
@@ -61,7 +65,7 @@ class _Meter:
     def __init__(self, app) -> None:
         self.app = app
         self.wall, self.cpu, self.frames = time.monotonic(), time.process_time(), app.frames_pushed
-        self.robot_time = app.session.world.time
+        self.robot_time = app.cell.world.time
 
     def read(self) -> dict:
         """cpu [% of one core], fps [frames pushed per wall second], real_time [robot seconds per wall second: the
@@ -69,7 +73,7 @@ class _Meter:
         wall = time.monotonic() - self.wall
         return {"cpu": 100 * (time.process_time() - self.cpu) / wall,
                 "fps": (self.app.frames_pushed - self.frames) / wall,
-                "real_time": (self.app.session.world.time - self.robot_time) / wall}  # fmt: skip
+                "real_time": (self.app.cell.world.time - self.robot_time) / wall}  # fmt: skip
 
 
 class _StreamClient:
@@ -101,12 +105,12 @@ class _StreamClient:
 
 
 def _scripted_trial(app, door: int) -> dict:
-    from app.session import SceneChoice
+    from sim.cell import SceneChoice
 
-    app.session.reset(SceneChoice("cabinet", 0, door)).result(timeout=60)
-    app.session.wait_idle(60)
+    app.cell.reset(SceneChoice("cabinet", 0, door)).result(timeout=60)
+    app.cell.wait_idle(60)
     meter = _Meter(app)
-    summary = app.session.run_click(handle=door)
+    summary = app.cell.run_click(handle=door)
     return {"opened": int(summary.success), **meter.read(), "latency": float("nan")}
 
 
@@ -118,18 +122,18 @@ def _browser_trial(app, page, client, door: int, screenshot: Path | None = None)
     """One trial from a click in the browser; with ``screenshot``, the view is measured (and saved there) while the
     part is being pulled."""
     from app.browser import screen_point, view_layout, wait_until
-    from app.session import SceneChoice
+    from sim.cell import SceneChoice
     from sim.segmentation import click_pixel
     from sim.trial import emulated_click
 
-    app.session.reset(SceneChoice("cabinet", 0, door)).result(timeout=60)
-    app.session.wait_idle(60)
+    app.cell.reset(SceneChoice("cabinet", 0, door)).result(timeout=60)
+    app.cell.wait_idle(60)
     page.wait_for_function("document.querySelector('#ajar-joint')?.textContent === '-'", timeout=30_000)
     page.wait_for_timeout(1500)
     snapshot = app.snapshot
-    uv = click_pixel(app.depth_frame, emulated_click(app.session.world, door, np.random.default_rng(0)))
+    uv = click_pixel(app.depth_frame, emulated_click(app.cell.world, door, np.random.default_rng(0)))
     uv = (uv[0] / snapshot.scale, uv[1] / snapshot.scale)
-    before = app.session._trials
+    before = app.cell._trials
     clicks_before = len(app.click_stages_ms)
     meter = _Meter(app)
     clicked = time.monotonic()
@@ -141,14 +145,14 @@ def _browser_trial(app, page, client, door: int, screenshot: Path | None = None)
     server_s = (shown - received) if shown is not None else float("nan")  # the click's arrival to the push
     layout = {}
     if screenshot is not None:
-        wait_until(lambda: app.session.state == "pull", 60, "the pull")
+        wait_until(lambda: app.cell.state == "pull", 60, "the pull")
         page.wait_for_timeout(4000)  # the estimate and the plots a few seconds into the pull
         layout = view_layout(page, app.view, client.camera)
         screenshot.parent.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(screenshot))
-    wait_until(lambda: app.session._trials > before and not app.session.busy, 240, "the trial to end")
+    wait_until(lambda: app.cell._trials > before and not app.cell.busy, 240, "the trial to end")
     figures = meter.read()
-    summary = app.session.last_outcome
+    summary = app.cell.last_outcome
     return {"opened": int(summary.success and summary.part_index == door), **figures, "latency": latency,
             "layout": layout, "prior_s": stages.get("prior", float("nan")) / 1e3, "server_s": server_s,
             "segment_s": stages.get("segment", float("nan")) / 1e3}  # fmt: skip
@@ -158,11 +162,12 @@ def main(args: Args) -> dict:
     from app.browser import free_port
     from app.origin import OriginGuard
     from app.server import OperatorApp
-    from app.session import SceneChoice, SessionConfig
+    from sim.cell import CellConfig, SceneChoice
 
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
-    app = OperatorApp(server, SessionConfig(scene=SceneChoice("cabinet", 0, args.door)))
-    app.session.wait_idle(60)
+    stream = {k: v for k, v in (("stream_fps", args.stream_fps), ("stream_scale", args.stream_scale)) if v is not None}
+    app = OperatorApp(server, CellConfig(scene=SceneChoice("cabinet", 0, args.door), **stream))
+    app.cell.wait_idle(60)
     trials = 1 if args.quick else args.trials
     try:
         rows = _stream_rows(app, server, args.door, trials)
@@ -171,9 +176,10 @@ def main(args: Args) -> dict:
     finally:
         app.shutdown()
         server.stop()
-    summary = _summary(rows, views)
+    summary = _summary(rows, views, app.cell.config)
     lines = _lines(args, trials, rows, views, summary)
-    (RESULTS / f"{results_name('app', args.quick)}.md").write_text("\n".join(lines))
+    variant = "".join(f"_{k.removeprefix('stream_')}{v:g}" for k, v in stream.items())  # never the default's file
+    (RESULTS / f"{results_name('app' + variant, args.quick)}.md").write_text("\n".join(lines))
     print("\n".join(lines))
     print(json.dumps(summary))
     return summary
@@ -240,7 +246,7 @@ def _browser_rows(app, server, args: Args, trials: int) -> tuple[list[dict], dic
     return rows, views
 
 
-def _summary(rows: list[dict], views: dict[str, dict]) -> dict:
+def _summary(rows: list[dict], views: dict[str, dict], config) -> dict:
     """The bench's JSON fields: medians per client kind and count, the click's stages, the view's layout."""
 
     def median(key: str, client: str, clients: int) -> float:
@@ -253,6 +259,8 @@ def _summary(rows: list[dict], views: dict[str, dict]) -> dict:
         "click_to_estimate_s": float(np.median([r["latency"] for r in browser_rows])),
         "click_to_estimate_max_s": float(np.max([r["latency"] for r in browser_rows])),
         "stream_fps": min(median("fps", "stream", 1), median("fps", "stream", 3)),
+        "stream_scale": config.stream_scale,
+        "stream_fps_configured": config.stream_fps,
         "stream_fps_0_clients": median("fps", "stream", 0),
         "stream_fps_3_clients": median("fps", "stream", 3),
         "stream_fps_chromium_same_cpu": median("fps", "chromium", 1),

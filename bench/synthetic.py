@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from pipeline import screw
 from pipeline.control.motion import grasp_frame
 
-FLOW_THETA = 0.05  # [rad or m] the flow label step (docs/design.md)
+FLOW_THETA = 0.05  # [rad or m] the flow label step (docs/architecture.md)
 
 
 @dataclass(frozen=True)

@@ -7,9 +7,9 @@ the rigid transform of the moving part A relative to the base frame B after a mo
 GTSAM stores tangent vectors of Pose3 as ``[omega; v]``. The conversion between the two orders happens in
 :func:`to_gtsam_order` / :func:`from_gtsam_order` and nowhere else.
 
-Conventions (docs/design.md): a revolute twist has ``|omega| = 1`` and ``omega . v = 0`` (theta in rad); a prismatic
-twist has ``omega = 0`` and ``|v| = 1`` (theta in m). Twists are expressed in the grasp frame B, whose origin is
-the grasp point, so ``|v| / |omega|`` is the distance from the grasp point to a revolute axis.
+Conventions (docs/architecture.md): a revolute twist has ``|omega| = 1`` and ``omega . v = 0`` (theta in rad); a
+prismatic twist has ``omega = 0`` and ``|v| = 1`` (theta in m). Twists are expressed in the grasp frame B, whose
+origin is the grasp point, so ``|v| / |omega|`` is the distance from the grasp point to a revolute axis.
 """
 
 from __future__ import annotations
@@ -275,7 +275,7 @@ def project_theta(log_B_A: np.ndarray, xi: np.ndarray) -> float:
     return float(np.asarray(log_B_A, dtype=np.float64) @ xi / max(float(xi @ xi), 1e-12))
 
 
-def point_velocity(xi: np.ndarray, points: np.ndarray) -> np.ndarray:
+def velocity_at(xi: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Velocity ``v + omega x p`` of points (M, 3) moving with twist ``xi`` (6,), both in one frame -> (M, 3)."""
     xi = _as_vec(xi, 6, "xi")
     points = np.asarray(points, dtype=np.float64)
@@ -289,8 +289,8 @@ def tangent_similarity(xi_true: np.ndarray, xi_est: np.ndarray, contact_points: 
     one frame. With the points sampled uniformly in theta along the true trajectory this is the paper's integral
     ``1/(theta_max - theta_min) * integral of the cosine``. 1 means identical directions, 0 perpendicular.
     """
-    u_true = point_velocity(xi_true, contact_points)
-    u_est = point_velocity(xi_est, contact_points)
+    u_true = velocity_at(xi_true, contact_points)
+    u_est = velocity_at(xi_est, contact_points)
     n_true = np.linalg.norm(u_true, axis=1)
     n_est = np.linalg.norm(u_est, axis=1)
     if np.any(n_true == 0):

@@ -97,5 +97,5 @@ def adversarial_prior(
         raise ValueError(f"the adversarial prior's std must be > 0, got {std}")
     points_world = np.asarray(points_world, dtype=np.float64)
     xi = wrong_twist_world(part, T_world_O, points_world, np.asarray(grasp_world, dtype=np.float64), wrong)
-    flow = AFFORDANCE_THETA * screw.point_velocity(xi, points_world)
+    flow = AFFORDANCE_THETA * screw.velocity_at(xi, points_world)
     return AffordancePrior(points_world, flow, np.full_like(points_world, std))

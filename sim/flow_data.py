@@ -1,7 +1,7 @@
 """Training data for the articulation-flow network (pipeline.perception.flow): point clouds rendered by the RGB-D
 camera from randomised viewpoints and part states -- the scene around the part as the camera sees it: the part, its
 base and the floor -- with a mask channel (articulated part vs the rest) and the ground-truth flow of every point
-(docs/design.md's label convention, :data:`pipeline.estimation.factors.AFFORDANCE_THETA`):
+(docs/architecture.md's label convention, :data:`pipeline.estimation.factors.AFFORDANCE_THETA`):
 
     f_i = exp(xi^ * 0.05) p_i - p_i,   |omega| = 1 (revolute) or |v| = 1 (prismatic), in the opening direction
 
@@ -49,7 +49,7 @@ from pipeline.robot_interface import backproject
 from sim import objects
 from sim.articulated import ArticulatedModel
 from sim.placement import natural_placement
-from sim.world import World, sapien_pose
+from sim.world import World
 
 
 @dataclass(frozen=True)
@@ -123,17 +123,6 @@ def part_flow(world: World, index: int, points_world: np.ndarray) -> np.ndarray:
     return points_world @ T[:3, :3].T + T[:3, 3] - points_world
 
 
-def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(4, 4) SAPIEN camera entity pose (x forward, y left, z up) at ``eye`` looking at ``target``."""
-    forward = (target - eye) / np.linalg.norm(target - eye)
-    left = np.cross([0.0, 0.0, 1.0], forward)
-    left /= np.linalg.norm(left)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([forward, left, np.cross(forward, left)])
-    T[:3, 3] = eye
-    return T
-
-
 def object_scene(spec: objects.ObjectSpec | ArticulatedModel, index: int = 0) -> World:
     """``spec`` at part ``index``'s natural stance (sim.placement: its outward face toward the robot, the grasp point
     0.7 m ahead) with the robot moved out of the camera's picture."""
@@ -193,7 +182,7 @@ def _place_camera(world: World, around: np.ndarray, heading: float, distance: fl
     eye = around + distance * np.array(
         [np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading), np.sin(elevation)]
     )
-    world._camera.set_entity_pose(sapien_pose(_look_at(eye, target)))
+    world.camera.aim(eye, target)
 
 
 def render_views(spec: objects.ObjectSpec | ArticulatedModel, config: FlowDataConfig, rng: np.random.Generator,

@@ -313,6 +313,29 @@ def trial_segmenter(name: str, world: World, frame, exclude: np.ndarray) -> Segm
     return make_segmenter(name, exclude=exclude)
 
 
+def build_world(
+    model: articulated.ArticulatedModel,
+    index: int,
+    seed: int,
+    *,
+    encoder_noise: float,
+    wrench_noise: float,
+    faults: FaultConfig | None = None,
+    place: bool = True,
+    stance: Placement | None = None,
+) -> tuple[World, Placement | None]:
+    """The one world builder (the cell's scenes and the headless trials): ``model`` with the sensors' noise seeded by
+    ``seed``, and the robot stood where it reaches the whole motion of part ``index`` (``stance``, else searched for
+    with ``place``: sim.placement; neither, the world's default layout). Returns (world, the stance used or None)."""
+    world_config = WorldConfig(encoder_noise=encoder_noise, wrench_noise=wrench_noise, seed=seed,
+                               faults=faults if faults is not None else FaultConfig())  # fmt: skip
+    if place and stance is None:
+        stance = reachable_placement(model, index, ArmKinematics(tool_offset=TOOL_OFFSET))
+    if stance is not None:
+        world_config = stance.world_config(world_config)
+    return World(model, world_config), stance
+
+
 def run_trial(
     model: articulated.ArticulatedModel | objects.ObjectSpec,
     index: int,
@@ -334,14 +357,10 @@ def run_trial(
     if not 0 <= index < len(model.parts):
         raise ValueError(f"{model.name} has parts 0..{len(model.parts) - 1}, not {index}")
     rng = np.random.default_rng(seed)
-    world_config = WorldConfig(encoder_noise=config.encoder_noise, wrench_noise=config.wrench_noise, seed=seed,
-                               faults=config.faults)  # fmt: skip
     place = config.place_robot if config.place_robot is not None else model.name != objects.CABINET_NAME
-    if place or stance is not None:
-        if stance is None:
-            stance = reachable_placement(model, index, ArmKinematics(tool_offset=TOOL_OFFSET))
-        world_config = stance.world_config(world_config)
-    world = World(model, world_config)
+    world, stance = build_world(model, index, seed, encoder_noise=config.encoder_noise,
+                                wrench_noise=config.wrench_noise, faults=config.faults, place=place,
+                                stance=stance)  # fmt: skip
     click_world = None
     adversarial = config.prior == ADVERSARIAL  # the click's mask and points as for any prior, then the wrong flow
     click = ClickConfig(prior_points=config.prior_points, prior="heuristic" if adversarial else config.prior,

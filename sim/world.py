@@ -23,6 +23,7 @@ from pipeline import screw
 from pipeline.control.motion import ArmKinematics, default_iiwa_urdf
 from pipeline.robot_interface import RGBDFrame, RobotInterface
 from sim import articulated, objects
+from sim.camera import CameraConfig, SimCamera
 from sim.faults import FaultConfig, FaultState
 
 TOOL_OFFSET = np.eye(4)
@@ -37,22 +38,6 @@ def _default_T_world_object() -> np.ndarray:
     # every door of the default cabinet over its whole range (sim.placement.reachable_fraction: 0.99-1.0)
     T[:3, 3] = [0.75, 0.0, -0.2]
     return T
-
-
-@dataclass(frozen=True)
-class CameraConfig:
-    """A RealSense-D435-like colour + depth camera, fixed in the world."""
-
-    width: int = 640
-    height: int = 480
-    fx: float = 615.0  # [px]
-    fy: float = 615.0  # [px]
-    cx: float = 320.0  # [px]
-    cy: float = 240.0  # [px]
-    near: float = 0.1  # [m]
-    far: float = 4.0  # [m]
-    position: tuple[float, float, float] = (-0.1, 1.1, 1.05)  # [m] beside and above the robot, to its left
-    look_at: tuple[float, float, float] = (0.75, 0.0, 0.15)  # [m]
 
 
 @dataclass(frozen=True)
@@ -95,11 +80,6 @@ def _use_lavapipe_if_no_icd_chosen() -> None:
         found = sorted(glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"))
         if found:
             os.environ["VK_ICD_FILENAMES"] = found[0]
-
-
-def _colour(camera) -> np.ndarray:
-    """(H, W, 3) uint8 of a camera's last picture."""
-    return (np.clip(np.asarray(camera.get_picture("Color"))[..., :3], 0, 1) * 255).astype(np.uint8)
 
 
 def _matrix(pose) -> np.ndarray:
@@ -235,12 +215,8 @@ class World(RobotInterface):
                 groups[2] |= 2  # shapes sharing a bit in group 2 ignore each other: robot vs object, both ways
                 shape.set_collision_groups(groups)
 
-        self._camera = self.scene.add_camera("rgbd", c.camera.width, c.camera.height, 1.0, c.camera.near, c.camera.far)
-        self._camera.set_focal_lengths(c.camera.fx, c.camera.fy)
-        self._camera.set_principal_point(c.camera.cx, c.camera.cy)
-        self._camera.set_entity_pose(sapien_pose(self._camera_entity_pose()))
-
-        self._scaled_cameras: dict[float, object] = {}
+        self.camera = SimCamera(self.scene, c.camera, lambda: self._gripper.set_pose(self._ee_link.get_entity_pose()))
+        """The RGB-D camera (sim.camera): read_camera reads it; the cell's stream stages and collects pictures."""
         self._grasp = None  # (drive, part index, pose of the tool frame in the part link)
         self._q_target = Q_READY.copy()
         self.time = 0.0  # [s]
@@ -329,55 +305,9 @@ class World(RobotInterface):
         return wrench
 
     def read_camera(self, segmentation: bool = True, scale: float = 1.0) -> RGBDFrame:
-        """The RGB-D frame; with ``segmentation`` the simulator's ground-truth ids too (a few ms more). ``scale``
-        < 1 renders a smaller image from the same viewpoint (intrinsics scaled alike): the app's video stream,
-        about a third of the full frame's cost at 0.75."""
-        camera = self._take_picture(scale)
-        rgb = _colour(camera)
-        position = np.asarray(camera.get_picture("Position"))  # OpenGL camera space: z points backward
-        ids = np.asarray(camera.get_picture("Segmentation"))[..., 1].astype(np.int32) if segmentation else None
-        depth = np.where(position[..., 3] < 1, -position[..., 2], 0.0).astype(np.float32)
-        c = self.config.camera
-        K = np.array([[c.fx * scale, 0, c.cx * scale], [0, c.fy * scale, c.cy * scale], [0, 0, 1.0]])
-        T_entity = _matrix(camera.get_entity_pose())
-        opencv_in_entity = np.eye(4)
-        opencv_in_entity[:3, :3] = [[0, 0, 1.0], [-1.0, 0, 0], [0, -1.0, 0]]  # SAPIEN camera: x fwd, y left, z up
-        return RGBDFrame(
-            rgb=rgb,
-            depth=depth,
-            intrinsics=K,
-            T_world_camera=T_entity @ opencv_in_entity,
-            segmentation=ids,
-        )
-
-    def read_colour(self, scale: float = 1.0) -> np.ndarray:
-        """(H, W, 3) uint8 the camera's colour image alone, at ``scale`` of its resolution: a video frame (the depth
-        and ids read_camera adds cost a third more)."""
-        return _colour(self._take_picture(scale))
-
-    def _take_picture(self, scale: float):
-        """Render the camera at ``scale`` (the gripper's visual moved onto the hand first); returns the camera."""
-        camera = self._camera_at(scale)
-        self._gripper.set_pose(self._ee_link.get_entity_pose())
-        self.scene.update_render()
-        camera.take_picture()
-        return camera
-
-    def _camera_at(self, scale: float):
-        """The camera rendering at ``scale`` of the configured resolution (made on first use)."""
-        if scale == 1.0:
-            return self._camera
-        if not 0.1 <= scale < 1.0:
-            raise ValueError(f"camera scale must be in [0.1, 1], got {scale}")
-        if scale not in self._scaled_cameras:
-            c = self.config.camera
-            width, height = int(round(c.width * scale)), int(round(c.height * scale))
-            camera = self.scene.add_camera(f"rgbd x{scale}", width, height, 1.0, c.near, c.far)
-            camera.set_focal_lengths(c.fx * scale, c.fy * scale)
-            camera.set_principal_point(c.cx * scale, c.cy * scale)
-            camera.set_entity_pose(sapien_pose(self._camera_entity_pose()))
-            self._scaled_cameras[scale] = camera
-        return self._scaled_cameras[scale]
+        """The RGB-D frame (sim.camera.SimCamera.read); with ``segmentation`` the simulator's ground-truth ids too.
+        ``scale`` < 1 renders a smaller image from the same viewpoint (intrinsics scaled alike)."""
+        return self.camera.read(segmentation, scale)
 
     def close_gripper(self) -> bool:
         if self._grasp is not None:
@@ -493,23 +423,4 @@ class World(RobotInterface):
         generation: views of an object from where a robot's camera might be)."""
         from dataclasses import replace
 
-        position, look_at = (np.asarray(p, dtype=np.float64).reshape(3) for p in (position, look_at))
-        forward = look_at - position
-        length = np.linalg.norm(forward)
-        if length < 1e-6 or np.linalg.norm(np.cross([0.0, 0, 1], forward)) < 1e-6 * length:
-            raise ValueError(f"aim_camera: cannot look from {position} at {look_at} (the same point, or straight down)")
-        camera = replace(self.config.camera, position=tuple(position), look_at=tuple(look_at))
-        self.config = replace(self.config, camera=camera)
-        for cam in [self._camera, *self._scaled_cameras.values()]:
-            cam.set_entity_pose(sapien_pose(self._camera_entity_pose()))
-
-    def _camera_entity_pose(self) -> np.ndarray:
-        c = self.config.camera
-        eye, target = np.array(c.position), np.array(c.look_at)
-        forward = (target - eye) / np.linalg.norm(target - eye)
-        left = np.cross([0.0, 0, 1], forward)
-        left /= np.linalg.norm(left)
-        T = np.eye(4)
-        T[:3, :3] = np.column_stack([forward, left, np.cross(forward, left)])  # SAPIEN: x forward, y left, z up
-        T[:3, 3] = eye
-        return T
+        self.config = replace(self.config, camera=self.camera.aim(position, look_at))

@@ -27,7 +27,7 @@ def _front(part, T_world_O):
 
 
 def _hand_direction(xi, grasp):
-    u = screw.point_velocity(xi, grasp[None])[0]
+    u = screw.velocity_at(xi, grasp[None])[0]
     return u / np.linalg.norm(u)
 
 

@@ -12,11 +12,11 @@ import pytest
 from app.browser import free_port
 from app.scene_view import axis_lines, image_click_to_pixel, nearest_point_on_ray, uncertainty_colours
 from app.server import Args, run_headless
-from app.session import BusyError, SceneChoice, Session, SessionConfig
 from pipeline import screw
 from pipeline.control.controller import ControllerConfig, Failure, StepRecord, TrialState
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.segment import SegmentationError
+from sim.cell import BusyError, Cell, CellConfig, SceneChoice
 
 
 # ---------------------------------------------------------------------------------------------------- geometry
@@ -96,7 +96,7 @@ def test_the_light_robot_update_poses_the_joints_as_viser_urdf_does():
 # ---------------------------------------------------------------------------------------------------- session
 @pytest.fixture(scope="module")
 def session():
-    with Session(SessionConfig(real_time=False)) as s:
+    with Cell(CellConfig(real_time=False)) as s:
         assert s.wait_idle(60)
         yield s
 
@@ -161,7 +161,7 @@ def _held(world, seconds: float = 0.5, settle: float = 0.5) -> float:
 
 @pytest.mark.slow
 def test_stop_during_segmentation_and_park_holds_the_arm_and_cancels_what_is_queued(session):
-    from app.session import StoppedError
+    from sim.cell import StoppedError
     from sim.world import Q_READY
 
     session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
@@ -240,7 +240,7 @@ def test_hold_open_waits_for_close(session):
 def test_the_auto_demo_opens_the_doors_in_turn_resetting_between_trials():
     from app.kiosk import AutoDemo
 
-    with Session(SessionConfig(real_time=False)) as kiosk_session:
+    with Cell(CellConfig(real_time=False)) as kiosk_session:
         demo = AutoDemo(kiosk_session, pause=0.1, doors=(2, 3))
         demo.start()
         deadline = time.monotonic() + 240
@@ -283,15 +283,15 @@ def test_a_damaged_weights_file_refuses_the_click_and_the_session_serves_on(tmp_
     from pipeline.recording.episode import list_episodes, read_episode
 
     runs = tmp_path / "runs"
-    config = SessionConfig(real_time=False, runs_dir=runs)
-    with Session(config) as s:
+    config = CellConfig(real_time=False, runs_dir=runs)
+    with Cell(config) as s:
         assert s.wait_idle(60)
         assert s.run_click(handle=2).success
     (recorded,) = list_episodes(runs)
     before = recorded.path.read_bytes()
     damaged = tmp_path / "flow.pt"
     damaged.write_bytes(b"\x80\x04 truncated")
-    with Session(replace(config, click=ClickConfig(prior="network", weights=damaged))) as s:
+    with Cell(replace(config, click=ClickConfig(prior="network", weights=damaged))) as s:
         assert s.wait_idle(60)
         with pytest.raises(ValueError, match="flow.pt"):
             s.click_handle(2).result(timeout=60)
@@ -344,22 +344,21 @@ def test_nan_depth_is_a_hole_not_a_crash():
 def test_the_watchdog_reports_a_silent_session_thread():
     """A listener that blocks the session's thread for 3 s (a hung driver call would look the same): the watchdog,
     set to 1 s, reports it once, from its own thread; the session then carries on."""
-    from app.session import Listener
+    from sim.cell import Message, Snapshot
 
-    class Hang(Listener):
+    class Hang:
         def __init__(self) -> None:
             self.armed, self.hung, self.messages = False, False, []
 
-        def on_snapshot(self, snapshot) -> None:
-            if self.armed and not self.hung:
+        def __call__(self, event) -> None:
+            if isinstance(event, Snapshot) and self.armed and not self.hung:
                 self.hung = True
                 time.sleep(3.0)
-
-        def on_message(self, text: str, error: bool) -> None:
-            self.messages.append((text, error))
+            elif isinstance(event, Message):
+                self.messages.append((event.text, event.error))
 
     hang = Hang()
-    with Session(SessionConfig(real_time=True, watchdog=1.0, runs_dir=None), [hang]) as s:
+    with Cell(CellConfig(real_time=True, watchdog=1.0, runs_dir=None), [hang]) as s:
         assert s.wait_idle(60)
         time.sleep(1.5)
         before, hang.armed = s.stalls, True  # (loading the scene may take longer than 1 s itself)
@@ -373,7 +372,7 @@ def test_the_watchdog_reports_a_silent_session_thread():
         time.sleep(0.5)
         assert s.world.time > t  # it carries on
     with pytest.raises(ValueError, match="watchdog"):
-        SessionConfig(watchdog=0.0)
+        CellConfig(watchdog=0.0)
 
 
 @pytest.mark.slow
@@ -382,7 +381,7 @@ def test_the_session_warms_up_the_flow_network_before_the_first_click():
     from pipeline.perception import flow
 
     flow._PREDICTORS.clear()
-    with Session(SessionConfig(real_time=False, runs_dir=None)) as s:
+    with Cell(CellConfig(real_time=False, runs_dir=None)) as s:
         assert s.config.click.prior == "network"
         assert s.warmed_up.wait(60)
         assert flow.WEIGHTS.resolve() in flow._PREDICTORS  # loaded, and run once, before anyone clicked

@@ -71,7 +71,7 @@ def test_ground_truth_read_from_the_file(cupboard):
     assert door.limits == pytest.approx((0.0, 1.6))
     np.testing.assert_allclose(door.axis_O, [0, 0, -1.0])
     np.testing.assert_allclose(door.point_O, [0, -0.245, 0.45])
-    v = screw.point_velocity(door.twist_O(), door.grasp_O[None])[0]
+    v = screw.velocity_at(door.twist_O(), door.grasp_O[None])[0]
     assert v[0] > 0.3  # opening swings the free edge out of the front
     # the handle is a link of its own two fixed joints down: part of the door, and where the grasp goes
     assert set(door.links) == {"door", "bracket", "door_handle"} and door.named_handle
@@ -219,7 +219,7 @@ def test_an_mjcf_goes_through_the_same_loader_with_its_ranges_in_radians(tmp_pat
     np.testing.assert_allclose(door.axis_O, [0, 0, -1.0], atol=1e-9)
     assert door.named_handle and "door_handle" in door.links
     np.testing.assert_allclose(door.grasp_O[1:], [-0.15 + 0.27, 0.15], atol=2e-3)
-    assert screw.point_velocity(door.twist_O(), door.grasp_O[None])[0][0] > 0  # the door swings out toward +x
+    assert screw.velocity_at(door.twist_O(), door.grasp_O[None])[0][0] > 0  # the door swings out toward +x
 
 
 def test_sapien_pose_of_a_half_turn_about_a_diagonal_axis():
@@ -276,7 +276,7 @@ def test_the_app_opens_a_urdf_part_headless(cupboard, capsys):
 
     code = run_headless(Args(headless=True, urdf=cupboard, handle=1, runs_dir=cupboard.parent / "runs"))
     out = capsys.readouterr().out
-    assert code == 0 and "success: True" in out, out
+    assert code == 0 and "\"success\": true" in out, out
     assert run_headless(Args(headless=True, urdf=cupboard.with_suffix(".missing.urdf"), handle=0)) == 2
     assert "no such file" in capsys.readouterr().err
 

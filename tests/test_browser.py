@@ -26,11 +26,11 @@ def app(tmp_path_factory):
         pytest.fail("Debian's chromium is missing: bash scripts/setup.sh installs it (or deselect: -m 'not browser')")
     from app.origin import OriginGuard
     from app.server import OperatorApp
-    from app.session import SessionConfig
+    from sim.cell import CellConfig
 
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
-    app = OperatorApp(server, SessionConfig(runs_dir=tmp_path_factory.mktemp("runs")))
-    assert app.session.wait_idle(60)
+    app = OperatorApp(server, CellConfig(runs_dir=tmp_path_factory.mktemp("runs")))
+    assert app.cell.wait_idle(60)
     yield app
     app.shutdown()
     server.stop()
@@ -68,19 +68,19 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         operator.wait_for_timeout(3000)  # the image texture reaches the page
 
         # where the camera sees the door's handle, and where that pixel is on each browser's screen
-        world = app.session.world
+        world = app.cell.world
         handle_uv = click_pixel(app.depth_frame, emulated_click(world, door, np.random.default_rng(0)))
         handle_uv = (handle_uv[0] / app.snapshot.scale, handle_uv[1] / app.snapshot.scale)
 
         # the watcher's click is refused: no trial starts
         watcher.mouse.click(*screen_point(app.view, watcher_client.camera, handle_uv))
         watcher.wait_for_timeout(1500)
-        assert app.session.state == "idle" and app.session.last_outcome is None
+        assert app.cell.state == "idle" and app.cell.last_outcome is None
 
         # the operator's click starts the trial on that door
         operator.mouse.click(*screen_point(app.view, operator_client.camera, handle_uv))
-        wait_until(lambda: app.session.busy, 10, "the click to start a trial")
-        wait_until(lambda: app.session.state == "pull", 30, "the pull to start")
+        wait_until(lambda: app.cell.busy, 10, "the click to start a trial")
+        wait_until(lambda: app.cell.state == "pull", 30, "the pull to start")
         watcher.close()  # a watcher leaves mid-trial
         operator.wait_for_timeout(3000)
         operator.screenshot(path=str(ARTIFACTS / "browser_mid_trial.png"))
@@ -89,8 +89,8 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         assert layout["plots_in_view"] == 1, layout["plots"]
         assert layout["camera_view_fraction"] >= 0.3 and layout["camera_view_occluded_fraction"] <= 0.02, layout
         assert operator.locator("#ajar-phase").inner_text().lower() in ("pulling", "blocked → force factor")
-        wait_until(lambda: app.session.last_outcome is not None, 180, "the trial to end")
-        summary = app.session.last_outcome
+        wait_until(lambda: app.cell.last_outcome is not None, 180, "the trial to end")
+        summary = app.cell.last_outcome
         assert summary.part_index == door
         assert summary.success, f"opened {summary.opened_fraction:.2f}: {summary.result.reason}"
 
@@ -123,10 +123,10 @@ def test_a_click_on_the_point_cloud_selects_the_pixel_it_shows(app):
     from pipeline.robot_interface import project
 
     door = 1
-    app.session.reset().result(timeout=60)
-    wait_until(lambda: app.session.state == "idle" and app.depth_frame is not None and len(app.view.cloud_world) > 0,
+    app.cell.reset().result(timeout=60)
+    wait_until(lambda: app.cell.state == "idle" and app.depth_frame is not None and len(app.view.cloud_world) > 0,
           60, "the point cloud")  # fmt: skip
-    handle = app.session.world.handle_world(door)
+    handle = app.cell.world.handle_world(door)
     cloud = app.view.cloud_world
     target = cloud[np.argmin(np.linalg.norm(cloud - handle, axis=1))].astype(np.float64)
     origin = target + np.array([-1.0, -0.2, 0.6])  # from behind the robot, away from the camera image
@@ -136,8 +136,8 @@ def test_a_click_on_the_point_cloud_selects_the_pixel_it_shows(app):
     assert np.linalg.norm(np.asarray(uv) - expected) < 1.0
     accepted = app.click_pixel(uv).result(timeout=30)
     assert accepted.part_index == door
-    app.session.stop()
-    assert app.session.wait_idle(60)
+    app.cell.stop()
+    assert app.cell.wait_idle(60)
 
 
 def test_the_space_bar_stops_the_arm_from_a_watching_browser(app):
@@ -147,8 +147,8 @@ def test_the_space_bar_stops_the_arm_from_a_watching_browser(app):
     from app.browser import VIEWPORT, launch_chromium
 
     stops = []
-    real_stop = app.session.stop
-    app.session.stop = lambda: stops.append(1) or real_stop()
+    real_stop = app.cell.stop
+    app.cell.stop = lambda: stops.append(1) or real_stop()
     try:
         with sync_playwright() as pw:
             browser = launch_chromium(pw)
@@ -161,6 +161,6 @@ def test_the_space_bar_stops_the_arm_from_a_watching_browser(app):
             wait_until(lambda: stops == [1], 10, "the space bar's Stop to reach the session")
             browser.close()
     finally:
-        app.session.stop = real_stop
-    assert app.session.state in ("stopped", "idle")
-    app.session.reset().result(timeout=60)
+        app.cell.stop = real_stop
+    assert app.cell.state in ("stopped", "idle")
+    app.cell.reset().result(timeout=60)

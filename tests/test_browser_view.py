@@ -24,11 +24,11 @@ def app():
         pytest.fail("Debian's chromium is missing: bash scripts/setup.sh installs it (or deselect: -m 'not browser')")
     from app.origin import OriginGuard
     from app.server import OperatorApp
-    from app.session import SessionConfig
+    from sim.cell import CellConfig
 
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
-    app = OperatorApp(server, SessionConfig(runs_dir=None))
-    assert app.session.wait_idle(60)
+    app = OperatorApp(server, CellConfig(runs_dir=None))
+    assert app.cell.wait_idle(60)
     yield app
     app.shutdown()
     server.stop()
@@ -68,7 +68,7 @@ def _handle_pixel(app, door: int) -> tuple[float, float]:
     from sim.segmentation import click_pixel
     from sim.trial import emulated_click
 
-    uv = click_pixel(app.depth_frame, emulated_click(app.session.world, door, np.random.default_rng(0)))
+    uv = click_pixel(app.depth_frame, emulated_click(app.cell.world, door, np.random.default_rng(0)))
     return uv[0] / app.snapshot.scale, uv[1] / app.snapshot.scale
 
 

@@ -239,7 +239,7 @@ def test_the_workspace_edge_crawling_pinned_or_lagging():
 def test_the_pull_regulates_its_speed_on_the_resistance_and_yields_across():
     door = screw.twist_from_joint("revolute", np.array([0.0, 0.0, 1.0]), np.array([0.0, -0.5, 0.0]))
     hand = np.zeros(3)
-    v = screw.point_velocity(door, hand)  # the door's free edge, 0.5 m from the hinge: along +x
+    v = screw.velocity_at(door, hand)  # the door's free edge, 0.5 m from the hinge: along +x
     direction, speed = v / np.linalg.norm(v), np.linalg.norm(v)
     options = {"speed": 0.06, "threshold": 20.0, "pull_force": 10.0, "compliance": 0.01, "rot_compliance": 0.05}
 

@@ -65,7 +65,7 @@ def test_converges_from_a_poor_initial_twist(name):
     estimate = est.solve()
     assert_matches(estimate, joint)
     v = estimate.velocity_world(joint.T_world_base[:3, 3][None])[0]
-    v_true = joint.T_world_base[:3, :3] @ screw.point_velocity(joint.twist_B, np.zeros((1, 3)))[0]
+    v_true = joint.T_world_base[:3, :3] @ screw.velocity_at(joint.twist_B, np.zeros((1, 3)))[0]
     assert angle_deg(v, v_true) < 2.0
 
 
@@ -120,8 +120,8 @@ def test_force_turns_a_pull_guess_into_the_sliding_door():
 
 
 def test_one_sided_force_flips_a_wrong_lateral_guess():
-    """docs/design.md's hard case: the first lateral guess (-y) is blocked by the closed end of the door. A one-sided
-    force factor says only "not toward -y" and the estimate flips to +y; a plane constraint would remove y."""
+    """docs/architecture.md's hard case: the first lateral guess (-y) is blocked by the closed end of the door. A
+    one-sided force factor says only "not toward -y" and the estimate flips to +y; a plane constraint would remove y."""
     joint, pts, flow, std = sliding_door_vision(np.random.default_rng(1), lateral=-0.15)
     est = ArticulationEstimator(joint.T_world_base)
     est.add_affordance(pts, flow, std)

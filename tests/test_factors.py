@@ -40,7 +40,7 @@ def test_affordance_jacobian_matches_finite_differences(rng):
 
 
 def test_affordance_residual_is_zero_for_the_label_flow(rng):
-    """Flow labels made by the docs/design.md convention are fitted exactly by the true twist."""
+    """Flow labels made by the docs/architecture.md convention are fitted exactly by the true twist."""
     T_world_B = random_pose(rng).matrix()
     xi = screw.twist_from_joint("revolute", [0, 0, 1.0], [0.3, -0.2, 0.0])
     pts_B = rng.normal(size=(20, 3))
@@ -81,7 +81,7 @@ def test_force_residual_measures_motion_out_of_the_force_plane():
 def test_force_residual_uses_the_contact_velocity_of_a_hinge():
     """A door hinged on z through (0, 0.5, 0): the contact at the origin moves along -x... or +x by sign."""
     xi = screw.to_gtsam_order(screw.twist_from_joint("revolute", [0, 0, 1.0], [0, 0.5, 0]))
-    u = screw.point_velocity(screw.from_gtsam_order(xi), np.zeros((1, 3)))[0]
+    u = screw.velocity_at(screw.from_gtsam_order(xi), np.zeros((1, 3)))[0]
     assert abs(factors.force_residual(xi, u / np.linalg.norm(u), np.zeros(3))[0]) == pytest.approx(1.0)
     assert factors.force_residual(xi, np.array([0, 1.0, 0]), np.zeros(3))[0] == pytest.approx(0.0, abs=1e-12)
 

@@ -118,13 +118,13 @@ def test_only_the_token_operates_and_anyone_may_stop(tmp_path):
     """The operator is the page whose websocket carries the token; a page without it watches, cannot Take control,
     and its Stop still reaches the session; when the operator leaves, no one operates."""
     from app.server import OperatorApp
-    from app.session import SessionConfig
+    from sim.cell import CellConfig
 
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
-    app = OperatorApp(server, SessionConfig(runs_dir=tmp_path, real_time=False), token="s3cret-token")
+    app = OperatorApp(server, CellConfig(runs_dir=tmp_path, real_time=False), token="s3cret-token")
     stops = []
-    real_stop = app.session.stop
-    app.session.stop = lambda: stops.append(1) or real_stop()
+    real_stop = app.cell.stop
+    app.cell.stop = lambda: stops.append(1) or real_stop()
     port = server.get_port()
     assert "token%3Ds3cret-token" in app.operator_url()
 
@@ -160,7 +160,7 @@ def test_only_the_token_operates_and_anyone_may_stop(tmp_path):
         app.shutdown()
         server.stop()
     with pytest.raises(ValueError, match="at least 8 characters"):
-        OperatorApp.__init__(object.__new__(OperatorApp), server, SessionConfig(), token="short")
+        OperatorApp.__init__(object.__new__(OperatorApp), server, CellConfig(), token="short")
 
 
 @pytest.mark.slow
@@ -168,11 +168,11 @@ def test_a_part_held_open_is_closed_once_the_operator_has_been_gone_a_while(tmp_
     from dataclasses import replace
 
     from app.server import OperatorApp
-    from app.session import SceneChoice, SessionConfig
     from pipeline.control.controller import ControllerConfig, TrialState
+    from sim.cell import CellConfig, SceneChoice
 
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
-    config = SessionConfig(scene=SceneChoice("cabinet", 0, 2), runs_dir=tmp_path, real_time=False)
+    config = CellConfig(scene=SceneChoice("cabinet", 0, 2), runs_dir=tmp_path, real_time=False)
     app = OperatorApp(server, config, token="s3cret-token", hold_grace=1.0)
     port = server.get_port()
 
@@ -182,23 +182,23 @@ def test_a_part_held_open_is_closed_once_the_operator_has_been_gone_a_while(tmp_
             await op.send(msgspec.msgpack.encode(CAMERA))
             await asyncio.sleep(0.5)
             assert app._operator is not None
-            assert app.session.wait_idle(60)
-            app.session.click_handle(2, replace(ControllerConfig(), hold_open=True)).result(timeout=60)
+            assert app.cell.wait_idle(60)
+            app.cell.click_handle(2, replace(ControllerConfig(), hold_open=True)).result(timeout=60)
             deadline = time.monotonic() + 120
-            while app.session.state != "hold" and time.monotonic() < deadline:
+            while app.cell.state != "hold" and time.monotonic() < deadline:
                 await asyncio.sleep(0.05)
-            assert app.session.state == "hold"
+            assert app.cell.state == "hold"
             await asyncio.sleep(2.0)
-            assert app.session.state == "hold"  # the operator is there: the hold waits for Close
+            assert app.cell.state == "hold"  # the operator is there: the hold waits for Close
         left = time.monotonic()
-        while app.session.busy and time.monotonic() - left < 120:
+        while app.cell.busy and time.monotonic() - left < 120:
             await asyncio.sleep(0.05)
 
     try:
         asyncio.run(run())
-        summary = app.session.last_outcome
+        summary = app.cell.last_outcome
         assert summary is not None and summary.result.state is TrialState.SUCCEEDED, summary
-        assert app.session.world.part_joint_positions()[2] < 0.05, "the drawer was closed"
+        assert app.cell.world.part_joint_positions()[2] < 0.05, "the drawer was closed"
     finally:
         app.shutdown()
         server.stop()

@@ -1,7 +1,7 @@
-"""The layers import downward only (docs/design.md): ``pipeline/`` is the method and runs on any robot, so it imports
-nothing of the simulator, the app or the benches; ``sim/`` builds on ``pipeline/`` and imports neither the app nor
-the benches; ``app/`` imports no bench. Checked on the source (every import statement, those inside functions too),
-so a lazy import cannot hide an arrow running back up."""
+"""The layers import downward only (docs/architecture.md): ``pipeline/`` is the method and runs on any robot, so it
+imports nothing of the simulator, the app or the benches; ``sim/`` builds on ``pipeline/`` and imports neither the
+app nor the benches; ``app/`` imports no bench. Checked on the source (every import statement, those inside functions
+too), so a lazy import cannot hide an arrow running back up."""
 
 from __future__ import annotations
 

@@ -43,7 +43,7 @@ def test_cabinet_parts_look_alike_but_move_differently():
     model = objects.model(spec)
     for part in model.parts:  # opening moves every handle out of the front or along it, never into the cabinet
         assert part.named_handle
-        v = screw.point_velocity(part.twist_O(), part.grasp_O[None])[0]
+        v = screw.velocity_at(part.twist_O(), part.grasp_O[None])[0]
         assert v[0] >= -1e-9
         np.testing.assert_allclose(part.normal_O, [1.0, 0, 0], atol=1e-9)  # the front faces +x of O
 
@@ -60,7 +60,7 @@ def test_look_alike_cabinets_hide_how_their_doors_move():
             np.testing.assert_allclose(part.handle[0][1:], part.panel[0][1:], atol=1e-12)
             motions.add((door, part.name.split(", ")[1]))
         for part in objects.model(spec).parts:
-            v = screw.point_velocity(part.twist_O(), part.grasp_O[None])[0]
+            v = screw.velocity_at(part.twist_O(), part.grasp_O[None])[0]
             assert v[0] >= -1e-9 and np.linalg.norm(v) > 1e-3
     assert len(motions) >= 12  # most (door, motion) pairs occur: where a door is says little of how it moves
     assert objects.lookalike_cabinet(3) == objects.lookalike_cabinet(3)
@@ -116,7 +116,7 @@ def test_pushing_along_the_true_motion_opens_each_part_and_pulling_a_slider_does
     for i, part in enumerate(world.model.parts):
         world.set_part_positions(np.zeros(4))
         handle = T_world_O[:3, :3] @ part.grasp_O + T_world_O[:3, 3]
-        direction = T_world_O[:3, :3] @ screw.point_velocity(part.twist_O(), part.grasp_O[None])[0]
+        direction = T_world_O[:3, :3] @ screw.velocity_at(part.twist_O(), part.grasp_O[None])[0]
         direction /= np.linalg.norm(direction)
         T_closed = _matrix(links[i].get_entity_pose())
         for _ in range(120):  # 0.5 s of a 20 N push at the handle, along the handle's initial motion
@@ -147,7 +147,7 @@ def test_every_family_loads_with_consistent_ground_truth(sapien_ok, name, seed):
     world = _world(model, T_world_O)
     for i, part in enumerate(model.parts):
         assert part.joint_type == spec.parts[i].joint_type and part.named_handle
-        v = screw.point_velocity(part.twist_O(), part.grasp_O[None])[0]
+        v = screw.velocity_at(part.twist_O(), part.grasp_O[None])[0]
         assert v[0] > -1e-9 and np.linalg.norm(v) > 0  # the handle moves out of the front or along it
         q = np.zeros(len(model.parts))
         world.set_part_positions(q)

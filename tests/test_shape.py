@@ -17,15 +17,13 @@ LAYERS = ("app", "pipeline", "sim", "bench")
 MAX_FUNCTION_LINES = 80
 MAX_CLASS_METHODS = 20
 
-KNOWN_LONG_FUNCTIONS = {"pipeline/control/controller.py:OpeningController._admittance": 109}
-"""Over MAX_FUNCTION_LINES today, with their length: the controller of handlers (issue 33) takes this apart."""
+KNOWN_LONG_FUNCTIONS: dict[str, int] = {}
+"""Over MAX_FUNCTION_LINES today, with their length (none: the controller's _admittance, 109 lines, was the last)."""
 KNOWN_BIG_CLASSES = {
-    "app/server.py:OperatorApp": 36,
-    "pipeline/control/controller.py:OpeningController": 34,
+    "app/server.py:OperatorApp": 30,
     "pipeline/estimation/estimator.py:ArticulationEstimator": 30,
     "sim/mjcf.py:_Converter": 29,
-    "sim/world.py:World": 26,
-    "app/session.py:Session": 26,
+    "sim/world.py:World": 22,
 }
 """Over MAX_CLASS_METHODS today, with their method counts."""
 

@@ -9,7 +9,7 @@ States (:data:`pipeline.control.states.TRANSITIONS`; the controller refuses a ch
     PULL     -> REGRASP: the arm can follow a revolute part no further, or the fingers slipped
     REGRASP  -> PULL: holding the handle again, turned about the axis
     PULL     -> HOLD: opened, when configured to hold open
-    HOLD     -> PULL: request_close()
+    HOLD     -> CLOSE: request_close()
     PULL     -> CLOSE: opened: the range, the joint's stop or the workspace edge
     CLOSE    -> REGRASP: as while pulling
     REGRASP  -> CLOSE: as while pulling
@@ -24,16 +24,21 @@ States (:data:`pipeline.control.states.TRANSITIONS`; the controller refuses a ch
     CLOSE    -> FAILED: a Failure
     RELEASE  -> FAILED: a Failure
 
-PULL and CLOSE are admittance motions (:meth:`OpeningController._admittance`) that end on an event
-(:mod:`pipeline.control.events`) as an :class:`~pipeline.control.states.Outcome`. Opening, a blocked pull before the
-part moved (the whole wrist force held near the threshold) becomes a one-sided force factor; the hand returns to the
-grasp pose and pulls along the re-solved estimate -- or, if that is within ``explore_cone`` of a pull already
-refused, along the likeliest direction the estimate's covariance still allows (:mod:`pipeline.control.explore`),
-until the part moves (bounded tries). Once moving, a kinematic measurement every 2 mm / 0.5 deg re-solves the
-estimate the pull follows; a stop soon after the start is a force factor too (``early_stop``); a slip or, on a
-revolute part, the workspace edge leads to REGRASP; the configured range, the joint's stop (no progress at the
-threshold) or the workspace edge ends the opening. Any state may end in FAILED with a
-:class:`~pipeline.control.states.Failure`: no motion after the allowed force factors, IK infeasible, force limit,
+The controller is a dispatcher over that table: one handler per state returns a typed :class:`Transition`, and a
+:class:`TrialContext` carries what passes between states (the grasp's offset, the force factors, the pull's limits
+lowered by slips, the re-grasp a state planned). PULL and CLOSE share one motion handler: an admittance motion
+(:meth:`OpeningController._admittance`) that ends on an event (:mod:`pipeline.control.events`) as an
+:class:`~pipeline.control.states.Outcome`. Stop, the timeout, the force trip and lost sensors are checked at every
+control step by :class:`pipeline.control.guard.GuardedRobot` and end the trial from wherever it is.
+
+Opening, a blocked pull before the part moved (the whole wrist force held near the threshold) becomes a one-sided
+force factor; the hand returns to the grasp pose and pulls along the re-solved estimate -- or, if that is within
+``explore_cone`` of a pull already refused, along the likeliest direction the estimate's covariance still allows
+(:mod:`pipeline.control.explore`), until the part moves (bounded tries). Once moving, a kinematic measurement every
+2 mm / 0.5 deg re-solves the estimate the pull follows; a stop soon after the start is a force factor too
+(``early_stop``); a slip or, on a revolute part, the workspace edge leads to REGRASP; the configured range, the
+joint's stop (no progress at the threshold) or the workspace edge ends the opening. Any state may end in FAILED with
+a :class:`~pipeline.control.states.Failure`: no motion after the allowed force factors, IK infeasible, force limit,
 timeout, lost sensors, or the operator's request_stop() (the arm halts and holds where it is, still grasping). The
 force limit and the sensor dropout timeouts hold in every state, the approach and the hold included; an unexpected
 error relaxes the arm and lets go before it is raised on.
@@ -54,12 +59,11 @@ every later measurement is mapped through it into the first grasp frame B, and t
 
 Blocked pulls are recorded as one-sided force factors ("the part cannot move along -F"): a plane constraint would
 also forbid the opposite direction, which is the one a sliding door runs on when the first lateral guess had the
-wrong sign (docs/design.md, the sliding door).
+wrong sign (docs/architecture.md, the sliding door).
 """
 
 from __future__ import annotations
 
-import enum
 import logging
 import math
 import time
@@ -79,6 +83,7 @@ from pipeline.control.events import (
     WorkspaceEdgeDetector,
 )
 from pipeline.control.explore import next_pull_direction
+from pipeline.control.guard import GuardedRobot, TrialEndedError
 from pipeline.control.motion import (
     ArmKinematics,
     DifferentialIK,
@@ -88,14 +93,26 @@ from pipeline.control.motion import (
     plan_regrasp,
     pose_error,
     pre_grasp_pose,
+    return_to_pose,
 )
+from pipeline.control.probe import probe_grasp
 from pipeline.control.states import Failure, Outcome, TrialState, allowed
 from pipeline.estimation.estimator import ArticulationEstimate, EstimatorConfig
 from pipeline.estimation.journal import EstimatorJournal, Sink
 from pipeline.perception.prior import AffordancePrior
 from pipeline.robot_interface import RobotInterface
 
-__all__ = ["ControllerConfig", "Failure", "OpeningController", "Outcome", "StepRecord", "TrialResult", "TrialState"]
+__all__ = [
+    "ControllerConfig",
+    "Failure",
+    "OpeningController",
+    "Outcome",
+    "StepRecord",
+    "TrialContext",
+    "TrialResult",
+    "TrialState",
+    "Transition",
+]
 
 log = logging.getLogger("ajar.controller")
 
@@ -251,6 +268,14 @@ class ControllerConfig:
         if not all(0 < v < 1 for v in (self.slip_drop, self.slip_force_margin, self.slip_slow_down)):
             raise ValueError("ControllerConfig.slip_drop, slip_force_margin and slip_slow_down must be in (0, 1)")
 
+    def range_for(self, joint_type: str) -> float:
+        """[rad or m] the configured range of a joint of this type (revolute_range, prismatic_range)."""
+        return self.revolute_range if joint_type == "revolute" else self.prismatic_range
+
+    def early_stop_for(self, joint_type: str) -> float:
+        """[rad or m] early_stop for a joint of this type."""
+        return self.early_stop[0] if joint_type == "revolute" else self.early_stop[1]
+
 
 @dataclass(frozen=True)
 class StepRecord:
@@ -318,13 +343,75 @@ class TrialResult:
     """Joint and wrist-force readings that did not arrive (NaN) and were skipped."""
 
 
-class _TrialEndedError(Exception):
-    """Ends the trial from wherever it is (a motion's step callback, a sensor read): the one way stop, timeout, the
-    force trip and lost sensors travel to :meth:`OpeningController._run`."""
+@dataclass(frozen=True)
+class Transition:
+    """What a state's handler returns: the next state (the dispatcher checks it against the transition table), and
+    for FAILED the Failure and its detail."""
 
-    def __init__(self, failure: Failure, detail: str = "") -> None:
-        super().__init__(failure.value + (f": {detail}" if detail else ""))
-        self.failure, self.detail = failure, detail
+    to: TrialState
+    failure: Failure | None = None
+    detail: str = ""
+    relax: bool = True
+    """FAILED: relax the arm and let go (Stop halts it instead, keeping the grasp)."""
+
+    @staticmethod
+    def failed(failure: Failure, detail: str = "", relax: bool = True) -> Transition:
+        return Transition(TrialState.FAILED, failure, detail, relax)
+
+
+@dataclass
+class TrialContext:
+    """What passes between the states of one trial: the handlers read and write it, nothing else does."""
+
+    q_cmd: np.ndarray | None = None
+    """(7,) [rad] the commanded joints."""
+    T_world_base: np.ndarray | None = None
+    """(4, 4) B: where the hand was once it first held the handle (the kinematics are relative to it)."""
+    estimate: ArticulationEstimate | None = None
+    """The latest estimate (None before the first solve at the grasp)."""
+    guide: ArticulationEstimate | None = None
+    """After a blocked pull: a pull along another direction, followed until the part moves (a solve)."""
+    ended: Outcome | None = None
+    """How the motion a re-grasp interrupted ends without moving again (it slipped twice at one place)."""
+    resume: TrialState | None = None
+    """The motion (PULL or CLOSE) a re-grasp returns to."""
+    slip_target: tuple[np.ndarray, bool] | None = None
+    """REGRASP after a slip: (the first grasp frame where the part was left (4, 4), slipped there before)."""
+    plan: tuple | None = None
+    """REGRASP at the workspace edge: (the plan (pipeline.control.motion.plan_regrasp), the hand pose it was made at
+    (4, 4), the first grasp frame there (4, 4))."""
+    opening: Outcome | None = None
+    """How the opening ended (the reason a successful trial gives)."""
+    t_grasped: float = 0.0
+    """[s] robot time of the first solve at the grasp."""
+    time_to_open: float | None = None
+    opened_theta: float | None = None
+    # the grasp
+    T_ee_first: np.ndarray = field(default_factory=lambda: np.eye(4))
+    """(4, 4) the first grasp frame seen from the hand (identity until a re-grasp)."""
+    rotation: float = 0.0
+    """[rad] the held grasp's rotation about the joint axis from the first grasp."""
+    q_grasp: np.ndarray | None = None
+    """(7,) [rad] the posture at the held grasp: where the redundant arm returns when closing."""
+    q_first_grasp: np.ndarray | None = None
+    regrasps: int = 0
+    """Re-grasps at the workspace edge in this direction (opening, closing)."""
+    regrasps_total: int = 0
+    moved: bool = False
+    """The part has moved since the grasp."""
+    # what the part taught
+    force_factors: int = 0
+    measured: list = field(default_factory=list)
+    """Per kinematic measurement: (t [s], |F| [N], T_world_first (4, 4))."""
+    blocked_directions: list = field(default_factory=list)
+    """(3,) world: the pulls the part did not follow."""
+    # the pull's limits, lowered by slips
+    force_threshold: float = 0.0
+    pull_force: float = 0.0
+    slip_speed: float = 1.0
+    slips: int = 0
+    slip_pose: np.ndarray | None = None
+    """(4, 4) where the last slip left the part (the first grasp frame)."""
 
 
 @dataclass(frozen=True)
@@ -346,20 +433,17 @@ class _MotionEnd:
     """SLIP: the slip detector's event (the force peak it fell from, and when)."""
 
 
-class SlipRecovery(enum.Enum):
-    RESUMED = "resumed"
-    """Holding the handle again where the part was before the slip."""
-    STOPPED = "stopped"
-    """Slipped again where the last slip left the part: it goes no further."""
-
-
 class OpeningController:
     """Runs one trial on ``robot``. ``T_world_grasp`` (4, 4) is the grasp frame at the clicked handle (tool z along
     the approach); ``prior`` the vision's affordance prediction, or None for kinematics and force alone.
     ``observer(record)`` is called after every estimate update. ``recorder(event, **fields)`` (an episode's
     :meth:`pipeline.recording.episode.EpisodeWriter.write`) gets every estimator input and solve, the state changes and
     the result as they happen; hand it a :class:`pipeline.recording.episode.RecordingRobot` as ``robot`` to record the
-    robot's measurements and commands too."""
+    robot's measurements and commands too.
+
+    The trial is a dispatcher over the transition table: one handler per state (:meth:`_approach`, :meth:`_grasp`,
+    :meth:`_move` for PULL and CLOSE, :meth:`_regrasp`, :meth:`_hold`, :meth:`_release`) takes the
+    :class:`TrialContext` and returns a :class:`Transition`."""
 
     def __init__(
         self,
@@ -375,38 +459,19 @@ class OpeningController:
         self.robot, self.kin = robot, kinematics
         self.T_world_grasp = screw.check_rigid_transform(T_world_grasp, "T_world_grasp")
         self.prior = prior
-        self.config = config if config is not None else ControllerConfig()
+        self.config = c = config if config is not None else ControllerConfig()
         self.observer = observer
-        self.recorder = recorder
+        self._record: Sink = recorder if recorder is not None else (lambda event, **fields: None)
         self.ik = DifferentialIK(kinematics)
+        self._plan_ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30))  # coarse steps: lookahead, not control
+        self.guard = GuardedRobot(robot, max_dropped_time=c.max_dropped_time, trip_force=c.force_trip * c.max_force,
+                                  timeout=c.timeout)  # fmt: skip
         self.estimator: EstimatorJournal | None = None
         self.log: list[StepRecord] = []
-        self._now = 0.0
+        self.context = TrialContext(force_threshold=c.force_threshold, pull_force=c.pull_force)
+        self._close_requested = False
         self._state = None
         self.state = TrialState.APPROACH
-        self._force_factors = 0
-        self._max_force = 0.0
-        self._stop_requested = False
-        self._close_requested = False
-        self._held = 0.0  # [s] robot time spent holding the part open (not counted toward the timeout)
-        self._plan_ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30))  # coarse steps: lookahead, not control
-        self._T_ee_first = np.eye(4)  # the first grasp frame seen from the hand (identity until a re-grasp)
-        self._rotation = 0.0  # [rad] the held grasp's rotation about the joint axis from the first grasp
-        self._regrasps = self._regrasps_total = 0
-        self._moved = False  # the part has moved since the grasp
-        # lowered by slips:
-        self._force_threshold, self._pull_force = self.config.force_threshold, self.config.pull_force
-        self._slips = 0
-        self._dropped = 0  # joint and wrench readings that did not arrive
-        self._last_joints: np.ndarray | None = None
-        self._last_wrench = np.zeros(6)
-        self._wrench_time = -np.inf  # [s] robot time of the last wrench read (the force limit holds every step)
-        self._wrench_ok_time = 0.0  # [s] robot time of the last wrench reading that arrived
-        self._last_pose: np.ndarray | None = None
-        self._measured: list[tuple[float, float, np.ndarray]] = []  # per kinematic measurement: (t, |F|, T_first)
-        self._blocked_directions: list[np.ndarray] = []  # (3,) world: the pulls the part did not follow
-        self._slip_pose: np.ndarray | None = None  # where the last slip left the part (the first grasp frame)
-        self._slip_speed = 1.0  # the pull's speed, scaled down by each slip
 
     @property
     def state(self) -> TrialState:
@@ -418,17 +483,13 @@ class OpeningController:
             if self._state is not None and not allowed(self._state, value):
                 raise RuntimeError(f"the controller went {self._state.name} -> {value.name}, which is not in "
                                    "pipeline.control.states.TRANSITIONS: a bug in the controller")  # fmt: skip
-            self._record("state", t=self._now, state=value)
+            self._record("state", t=self.guard.now, state=value)
         self._state = value
-
-    def _record(self, event: str, **fields) -> None:
-        if self.recorder is not None:
-            self.recorder(event, **fields)
 
     def request_stop(self) -> None:
         """End the trial at the next control step, from any thread: the arm halts and holds where it is (keeping
         its grasp, if any); the trial fails with Failure.STOPPED."""
-        self._stop_requested = True
+        self.guard.stop_requested = True
 
     def request_close(self) -> None:
         """From any thread: end the opening where it is now (or the HOLD) and close the part. Ignored before the
@@ -437,570 +498,432 @@ class OpeningController:
 
     # ------------------------------------------------------------------------------------------------ run
     def run(self) -> TrialResult:
-        """Run the trial to its end (SUCCEEDED or FAILED) and return what happened. Whatever goes wrong inside -- a
-        solver error, a recorder that cannot write -- the arm relaxes and lets go before the error goes on."""
+        """Run the trial to its end (SUCCEEDED or FAILED) and return what happened: each state's handler in turn,
+        the transition table checking every change. Whatever goes wrong inside -- a solver error, a recorder that
+        cannot write -- the arm relaxes and lets go before the error goes on."""
+        handlers = {TrialState.APPROACH: self._approach, TrialState.GRASP: self._grasp, TrialState.PULL: self._move,
+                    TrialState.CLOSE: self._move, TrialState.REGRASP: self._regrasp, TrialState.HOLD: self._hold,
+                    TrialState.RELEASE: self._release}  # fmt: skip
+        ctx, transition = self.context, Transition(TrialState.APPROACH)
         try:
-            result = self._run()
+            while self.state not in (TrialState.SUCCEEDED, TrialState.FAILED):
+                try:
+                    transition = handlers[self.state](ctx)
+                except (MotionError, TrialEndedError) as err:
+                    failure = err.failure if isinstance(err, TrialEndedError) else Failure.IK_INFEASIBLE
+                    transition = Transition.failed(failure, str(err) if isinstance(err, MotionError) else err.detail)
+                if transition.failure is Failure.STOPPED:  # halt here; the grasp (if any) holds
+                    self.guard.halt()
+                elif transition.failure is not None and transition.relax:
+                    self.guard.relax()
+                self.state = transition.to
         except BaseException:
             try:
-                self._relax()
+                self.guard.relax()
             except Exception:  # noqa: BLE001 -- the first error is the one to report
                 log.exception("relaxing the arm after an error failed too")
             raise
-        self._record(
-            "result",
-            t=self._now,
-            state=result.state,
-            reason=result.reason,
-            failure=result.failure,
-            force_factors=result.force_factors,
-            max_force=result.max_force,
-            duration=result.duration,
-            time_to_open=result.time_to_open,
-            opened_theta=result.opened_theta,
-            regrasps=result.regrasps,
-        )
+        result = _result(self.state, transition, ctx, self.guard, self.log)
+        self._record("result", t=self.guard.now, state=result.state, reason=result.reason, failure=result.failure,
+                     force_factors=result.force_factors, max_force=result.max_force, duration=result.duration,
+                     time_to_open=result.time_to_open, opened_theta=result.opened_theta,
+                     regrasps=result.regrasps)  # fmt: skip
         return result
 
-    def _run(self) -> TrialResult:
-        c = self.config
-        estimate, time_to_open, opened_theta = None, None, None
-        try:
-            if self.prior is not None:
-                self._preview()
-            q_cmd = self._read_joints()
-            pre = pre_grasp_pose(self.T_world_grasp, c.approach_distance)
-            posture = None if c.working_posture is None else np.asarray(c.working_posture, dtype=np.float64)
-            q_cmd = move_to_pose(self.robot, self.ik, q_cmd, pre, c.approach_time, on_step=self._tick, q_start=posture)
-            q_cmd = move_to_pose(self.robot, self.ik, q_cmd, self.T_world_grasp, c.approach_time, on_step=self._tick)
-            self.state = TrialState.GRASP
-            if not self.robot.close_gripper():
-                return self._finish(Failure.GRASP_FAILED)
-            # B is where the hand really is once it holds the handle: the kinematics are relative to it
-            T_world_base = self._read_pose()
-            self._q_grasp = self._q_first_grasp = q_cmd.copy()
-            self.estimator = EstimatorJournal(T_world_base, c.estimator, self._record, "trial")
-            if self.prior is not None:
-                self.estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world,
-                                              self.prior.rival_flows_world)  # fmt: skip
-            self.state = TrialState.PULL
-            t_grasped = self._now
-            estimate = self._solve(0.0)
-            outcome, q_cmd, estimate = self._follow(q_cmd, T_world_base, estimate, closing=False)
-            time_to_open = self._now - t_grasped
-            opened_theta = self._theta_along(estimate, self._T_world_first())
-            if isinstance(outcome, Failure):
-                self._relax()
-                return self._finish(outcome, estimate, time_to_open, opened_theta)
-            if c.hold_open and not self._close_requested:
-                self._hold(q_cmd)
-            if c.close_after_opening or self._close_requested:
-                self.state = TrialState.CLOSE
-                self._regrasps = 0
-                closed, q_cmd, estimate = self._follow(q_cmd, T_world_base, estimate, closing=True)
-                if closed in (Failure.SLIPPED, Failure.REGRASP_FAILED):
-                    self._relax()
-                    return self._finish(closed, estimate, time_to_open, opened_theta)
-            self.state = TrialState.RELEASE
-            self.robot.open_gripper()
-            reason = outcome.value + self._retreat(q_cmd)
-            self.state = TrialState.SUCCEEDED
-            return TrialResult(
-                TrialState.SUCCEEDED, reason, None, estimate, self.log, self._force_factors, self._max_force,
-                self._now, time_to_open, opened_theta, self._regrasps_total, self._slips, self._dropped,
-            )  # fmt: skip
-        except (MotionError, _TrialEndedError) as err:
-            failure = err.failure if isinstance(err, _TrialEndedError) else Failure.IK_INFEASIBLE
-            if failure is Failure.STOPPED:  # halt here; the grasp (if any) holds
-                q = self._latest_joints()
-                if q is not None:
-                    self.robot.command_joints(q)
-                self.robot.step()
-            else:
-                self._relax()
-            detail = str(err) if isinstance(err, MotionError) else err.detail
-            return self._finish(failure, estimate, time_to_open, opened_theta, detail=detail)
+    # ------------------------------------------------------------------------------------------------ handlers
+    def _approach(self, ctx: TrialContext) -> Transition:
+        """APPROACH: the vision-only estimate at the planned grasp for observers (the operator sees the predicted
+        joint at once; the trial's own estimator starts at the real grasp pose), then pre-grasp and grasp poses."""
+        c, guard = self.config, self.guard
+        if self.prior is not None:
+            preview = EstimatorJournal(self.T_world_grasp, c.estimator, self._record, "preview")
+            preview.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world,
+                                   self.prior.rival_flows_world)  # fmt: skip
+            self._solve(ctx, 0.0, preview)
+        q_cmd = guard.read_joints()
+        pre = pre_grasp_pose(self.T_world_grasp, c.approach_distance)
+        posture = None if c.working_posture is None else np.asarray(c.working_posture, dtype=np.float64)
+        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, pre, c.approach_time, on_step=guard.tick, q_start=posture)
+        ctx.q_cmd = move_to_pose(self.robot, self.ik, q_cmd, self.T_world_grasp, c.approach_time, on_step=guard.tick)
+        return Transition(TrialState.GRASP)
 
-    def _follow(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate, closing: bool):
-        """Open (or close) the part to the end: admittance motions, a slip re-grasped, the workspace edge
-        re-grasped on a revolute part, and, opening, a blocked pull turned into a force factor and pulled again.
-        Returns (how it ended: an Outcome or a Failure, q_cmd, estimate). Closing, every outcome but a slip or the
-        workspace edge ends the motion (so does a hand on the estimated axis, which has nothing to follow back)."""
-        c = self.config
-        guide = None  # after a blocked pull: a pull along another direction, until the part moves (a solve)
-        while True:
-            end = self._admittance(q_cmd, T_world_base, guide if guide is not None else estimate, closing)
-            outcome, q_cmd, followed = end.outcome, end.q_cmd, end.estimate
-            if followed is not guide:  # solved meanwhile: the estimate leads again
-                estimate, guide = followed, None
-            if outcome is Outcome.SLIP:
-                recovered, q_cmd, estimate = self._recover_slip(q_cmd, T_world_base, end.slip)
-                if isinstance(recovered, Failure):
-                    return recovered, q_cmd, estimate
-                if recovered is SlipRecovery.STOPPED and closing:  # slipped twice at one place: it closes no further
-                    return Outcome.CLOSED, q_cmd, estimate
-                if recovered is SlipRecovery.STOPPED and self._moved:  # ... opening, after moving: the limit
-                    return Outcome.LIMIT_SLIPPED, q_cmd, estimate
-                continue
-            if outcome is Outcome.WORKSPACE:
-                regrasped, q_cmd = self._regrasp(q_cmd, estimate, closing=closing)
-                if isinstance(regrasped, Failure):
-                    return regrasped, q_cmd, estimate
-                if regrasped:
+    def _grasp(self, ctx: TrialContext) -> Transition:
+        """GRASP: close the fingers; B is where the hand really is once it holds the handle."""
+        if not self.robot.close_gripper():
+            return Transition.failed(Failure.GRASP_FAILED, relax=False)
+        ctx.T_world_base = self.guard.read_pose()
+        ctx.q_grasp, ctx.q_first_grasp = ctx.q_cmd.copy(), ctx.q_cmd.copy()
+        self.estimator = EstimatorJournal(ctx.T_world_base, self.config.estimator, self._record, "trial")
+        if self.prior is not None:
+            self.estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world,
+                                          self.prior.rival_flows_world)  # fmt: skip
+        return Transition(TrialState.PULL)
+
+    def _move(self, ctx: TrialContext) -> Transition:
+        """PULL and CLOSE, the one motion handler: an admittance motion along the estimate (opening, or back to the
+        grasp pose closing), and where its end leads -- a slip or, on a revolute part, the workspace edge to
+        REGRASP; opening, a blocked pull or an early stop to a force factor and another pull; else the motion's
+        end."""
+        closing = self.state is TrialState.CLOSE
+        if ctx.estimate is None:  # the first solve at the grasp
+            ctx.t_grasped = self.guard.now
+            ctx.estimate = self._solve(ctx, 0.0)
+        ended, ctx.ended = ctx.ended, None
+        if ended is not None:  # a re-grasp found it goes no further
+            return self._motion_ended(ctx, ended, closing)
+        end = self._admittance(ctx, ctx.guide if ctx.guide is not None else ctx.estimate, closing)
+        ctx.q_cmd = end.q_cmd
+        if end.estimate is not ctx.guide:  # solved meanwhile: the estimate leads again
+            ctx.estimate, ctx.guide = end.estimate, None
+        if end.outcome is Outcome.SLIP:
+            return self._recover_slip(ctx, end.slip)
+        if end.outcome is Outcome.WORKSPACE:
+            if self._plan_regrasp(ctx, closing):
+                return Transition(TrialState.REGRASP)
+        elif not closing and (explored := self._explore(ctx, end)) is not None:
+            return explored
+        return self._motion_ended(ctx, end.outcome, closing)
+
+    def _regrasp(self, ctx: TrialContext) -> Transition:
+        """REGRASP: take hold of the handle again -- after a slip where the part was left, or at the workspace edge
+        turned about the axis as planned -- and return to the motion (PULL or CLOSE)."""
+        c, resume = self.config, ctx.resume
+        if ctx.slip_target is not None:
+            (T_first_kept, again), ctx.slip_target = ctx.slip_target, None
+            T_now = self.guard.read_pose()
+            T_target = T_first_kept @ screw.inverse_transform(ctx.T_ee_first)  # the held grasp, on the part as it is
+            # back off the handle and come in again along the approach axis; at the edge of the workspace (a drawer
+            # pulled out to its stop) the arm may manage neither way-point: then straight to the grasp
+            for waypoint in (pre_grasp_pose(T_now, c.slip_retreat), pre_grasp_pose(T_target, c.slip_retreat)):
+                try:
+                    ctx.q_cmd = move_to_pose(self.robot, self.ik, ctx.q_cmd, waypoint, c.approach_time / 2,
+                                             on_step=self.guard.tick)  # fmt: skip
+                except MotionError:  # raised before the arm moves: it stays where it is
                     continue
-                return outcome, q_cmd, estimate
-            early = not closing and outcome is Outcome.LIMIT and self._opened(estimate) < self._early_stop(estimate)
-            if early and self._force_factors < c.max_force_factors:
-                # stopped soon after it started: the pull, not the joint, is wrong -- learn where the hand is
-                self._record("early_stop", t=self._now, opened=self._opened(estimate))
-                estimate = self._add_force_factor(end.force, (self._last_pose @ self._T_ee_first)[:3, 3])
-                continue
-            if outcome is not Outcome.BLOCKED:
-                return outcome, q_cmd, estimate
-            if self._force_factors >= c.max_force_factors:
-                return Failure.NO_MOTION, q_cmd, estimate
-            # the whole reaction force is the force factor; the next pull is the likeliest one not yet refused
-            self._blocked_directions.append(end.direction)
-            estimate = self._add_force_factor(end.force, T_world_base[:3, 3])
-            q_cmd = self._return_to(q_cmd, T_world_base)
-            direction = next_pull_direction(estimate, self._blocked_directions, c.explore_cone)
-            if direction is None:
-                return Failure.NO_MOTION, q_cmd, estimate
-            guide = _prismatic_guide(estimate, direction)
-            self._record("explore", t=self._now, direction=direction, follows_estimate=guide is None)
+            ctx.q_cmd = move_to_pose(self.robot, self.ik, ctx.q_cmd, T_target, c.approach_time, on_step=self.guard.tick)
+            if not self._take_hold(ctx, T_first_kept):
+                return self._motion_ended(ctx, Failure.REGRASP_FAILED, resume is TrialState.CLOSE)
+            if again:  # slipped twice at one place: closing, it closes no further; opening, after moving, the limit
+                ctx.ended = Outcome.CLOSED if resume is TrialState.CLOSE else (Outcome.LIMIT_SLIPPED if ctx.moved
+                                                                                else None)  # fmt: skip
+            return Transition(resume)
+        (plan, T_now, T_first), ctx.plan = ctx.plan, None
+        self.robot.open_gripper()
+        T_new, retreat = plan.T_world_grasp, pre_grasp_pose(T_now, plan.retreat)
+        q_cmd = move_to_pose(self.robot, self.ik, ctx.q_cmd, retreat, c.approach_time, on_step=self.guard.tick)
+        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, pre_grasp_pose(T_new, plan.approach), c.approach_time,
+                             on_step=self.guard.tick, q_start=plan.q_rest)  # fmt: skip
+        ctx.q_cmd = move_to_pose(self.robot, self.ik, q_cmd, T_new, c.approach_time, on_step=self.guard.tick)
+        if not self._take_hold(ctx, T_first):
+            return self._motion_ended(ctx, Failure.REGRASP_FAILED, resume is TrialState.CLOSE)
+        ctx.rotation = plan.rotation
+        ctx.regrasps += 1
+        return Transition(resume)
 
-    def _admittance(self, q_cmd: np.ndarray, T_world_base: np.ndarray, estimate: ArticulationEstimate, closing: bool):
-        """Move along the estimate (opening, or back toward theta = 0 when ``closing``) under admittance control
+    def _hold(self, ctx: TrialContext) -> Transition:
+        """HOLD: hold the part open, the arm where it is, until request_close() (request_stop() ends the trial)."""
+        self.robot.command_joints(ctx.q_cmd)
+        while not self._close_requested:
+            self.guard.step()
+            self.guard.held += self.robot.dt
+        ctx.regrasps = 0
+        return Transition(TrialState.CLOSE)
+
+    def _release(self, ctx: TrialContext) -> Transition:
+        """RELEASE: open the fingers and back the hand away along its approach axis; the part is already released,
+        so a retreat the arm cannot make ends the trial where it is instead of failing it."""
+        self.robot.open_gripper()
+        T_now = self.guard.read_pose()
+        try:
+            move_to_pose(self.robot, self.ik, ctx.q_cmd, pre_grasp_pose(T_now, self.config.approach_distance), 0.5,
+                         0.2)  # fmt: skip
+        except MotionError as err:
+            return Transition(TrialState.SUCCEEDED, detail=f"; no retreat ({err})")
+        return Transition(TrialState.SUCCEEDED)
+
+    # ------------------------------------------------------------------------------------------------ the motion
+    def _admittance(self, ctx: TrialContext, estimate: ArticulationEstimate, closing: bool) -> _MotionEnd:
+        """Move along ``estimate`` (opening, or back toward theta = 0 when ``closing``) under admittance control
         (:func:`pipeline.control.admittance.admittance_command`) until an event ends the motion. Returns how it
-        ended (:class:`_MotionEnd`: an Outcome or Failure.NO_MOTION, with what it learned)."""
-        c, dt = self.config, self.robot.dt
+        ended (an Outcome or Failure.NO_MOTION, with what it learned)."""
+        c, dt, guard = self.config, self.robot.dt, self.guard
         sign = -1.0 if closing else 1.0
-        speed = self._slip_speed * (c.closing_speed if closing else c.opening_speed)
-        p_base = T_world_base[:3, 3]
-        T_cmd = self.kin.T_world_ee(q_cmd)
-        T_last_measured = self._T_world_first()
-        moving = closing or self._moved
-        slip = SlipDetector(self._now, window=c.slip_window, min_force=c.slip_min_force, drop=c.slip_drop,
-                            holdoff=c.probe_holdoff)  # fmt: skip
-        blocked = BlockedDetector(threshold=self._force_threshold, fraction=c.blocked_fraction, time=c.blocked_time,
-                                  hold=c.blocked_hold, spike=c.blocked_spike)  # fmt: skip
-        stall = StallDetector(self._now, T_last_measured[:3, 3], time=c.stall_time, distance=c.stall_distance,
-                              pull_force=self._pull_force)  # fmt: skip
-        edge = WorkspaceEdgeDetector(
-            self.kin.lower, self.kin.upper, margin=self.ik.config.limit_margin + 0.005,
-            min_speed_scale=c.min_speed_scale, pinned_time=c.pinned_time, threshold=self._force_threshold,
-            max_tracking_error=c.max_tracking_error,
-        )  # fmt: skip
-        speed_scale, dropped_for = 1.0, 0.0
+        speed = ctx.slip_speed * (c.closing_speed if closing else c.opening_speed)
+        p_base = ctx.T_world_base[:3, 3]
+        T_cmd = self.kin.T_world_ee(ctx.q_cmd)
+        T_last_measured = guard.read_pose() @ ctx.T_ee_first
+        watch = _Watchers(c, ctx, self.kin, self.ik, guard.now, T_last_measured[:3, 3])
+        q_cmd, moving, speed_scale, dropped_for = ctx.q_cmd, closing or ctx.moved, 1.0, 0.0
         held_probes, strongest, direction = 0, np.zeros(3), np.zeros(3)  # the largest force, the last pull direction
-        self.ik.start_motion(self._q_grasp)  # the posture at the grasp: where the redundant arm returns when closing
+        self.ik.start_motion(ctx.q_grasp)
         while True:
             if self._close_requested and not closing:
                 return _MotionEnd(Outcome.CLOSE_REQUESTED, q_cmd, estimate)
-            wrench = self._read_wrench()
-            force = wrench[:3]
-            force_norm = float(np.linalg.norm(force))
-            if force_norm > np.linalg.norm(strongest):
-                strongest = force.copy()
-            reading = self.robot.read_T_world_ee()
-            fresh = bool(np.all(np.isfinite(reading)))
-            if fresh:
-                T_now, dropped_for = reading, 0.0
-                self._last_pose = reading
-            else:  # the joint reading did not arrive: carry on from the last one, measure nothing from it
-                T_now, dropped_for = self._last_pose, dropped_for + dt
-                self._dropped += 1
-                if dropped_for > c.max_dropped_time:
-                    raise _TrialEndedError(Failure.SENSOR_LOST, "the joints")
+            wrench = guard.read_wrench()
+            force, force_norm = wrench[:3], float(np.linalg.norm(wrench[:3]))
+            strongest = force.copy() if force_norm > np.linalg.norm(strongest) else strongest
+            T_now, fresh, dropped_for = guard.read_hand(dropped_for)
             p_now = T_now[:3, 3]
             # a slip? Then a probe across the estimated motion tells a free hand from a held part
-            event = slip.update(Sample(self._now, dt, force, p_now, moving))
-            if event is not None:
-                free, q_cmd = self._probe(q_cmd, T_cmd, estimate)
+            if (event := watch.slip.update(Sample(guard.now, dt, force, p_now, moving))) is not None:
+                free, resisted, q_cmd = probe_grasp(guard, self.ik, q_cmd, T_cmd, estimate, distance=c.probe_distance,
+                                                    duration=c.probe_time, force=c.probe_force)  # fmt: skip
+                self._record("probe", t=guard.now, resisted=resisted, free=free)
                 if free:
                     return _MotionEnd(Outcome.SLIP, q_cmd, estimate, slip=event)
-                slip.held(self._now, event)
-                stall.restart(self._now, T_now[:3, 3])
+                watch.slip.held(guard.now, event)
+                watch.stall.restart(guard.now, T_now[:3, 3])
                 held_probes += 1
                 if not moving and held_probes >= c.max_held_probes:  # the force swings at a part giving nowhere
                     return _MotionEnd(Outcome.BLOCKED, q_cmd, estimate, force=strongest, direction=direction)
                 continue
-            T_first = T_now @ self._T_ee_first  # the first grasp frame, where the part has carried it
-            p_first = T_first[:3, 3]
-            # a kinematic measurement every measure_distance / measure_angle of motion, then re-solve
-            if moving and fresh:
-                rotation = np.linalg.norm(pose_error(T_last_measured, T_first)[3:])
-                moved = np.linalg.norm(p_first - T_last_measured[:3, 3])
-                if moved >= c.measure_distance or rotation >= c.measure_angle:
-                    self.estimator.add_kinematic(T_first)
-                    self._measured.append((self._now, force_norm, T_first))
-                    T_last_measured = T_first
-                    estimate = self._solve(force_norm)
-            elif np.linalg.norm(p_first - p_base) > c.moved_distance:
-                moving = self._moved = True
+            T_first = T_now @ ctx.T_ee_first  # the first grasp frame, where the part has carried it
+            if moving and fresh:  # a kinematic measurement every measure_distance / measure_angle, then re-solve
+                if (measured := self._measure(ctx, T_last_measured, T_first, force_norm)) is not None:
+                    T_last_measured, estimate = T_first, measured
+            elif np.linalg.norm(T_first[:3, 3] - p_base) > c.moved_distance:
+                moving = ctx.moved = True
             # the estimated motion at the hand, per unit of theta, oriented to open (or close)
             xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
-            v_hand = screw.point_velocity(xi_world, p_now)
+            v_hand = screw.velocity_at(xi_world, p_now)
             v_norm = float(np.linalg.norm(v_hand))
             if v_norm < 1e-6:  # the hand sits on the estimated axis: nothing to follow
                 return _MotionEnd(Failure.NO_MOTION, q_cmd, estimate)
-            if not closing and self._theta_along(estimate, T_first) >= self._range(estimate):
+            if not closing and theta_along(estimate, T_first) >= c.range_for(estimate.joint_type):
                 return _MotionEnd(Outcome.RANGE, q_cmd, estimate)
-            if closing and np.linalg.norm(p_first - p_base) < c.closed_distance:
+            if closing and np.linalg.norm(T_first[:3, 3] - p_base) < c.closed_distance:
                 return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
             direction = sign * v_hand / v_norm
             command = admittance_command(
                 direction, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed,
-                threshold=self._force_threshold, pull_force=self._pull_force, compliance=c.compliance,
+                threshold=ctx.force_threshold, pull_force=ctx.pull_force, compliance=c.compliance,
                 rot_compliance=c.rot_compliance,
             )  # fmt: skip
-            sample = Sample(self._now, dt, force, p_now, moving, resistance=command.resistance)
-            if (event := blocked.update(sample)) is not None:
+            sample = Sample(guard.now, dt, force, p_now, moving, resistance=command.resistance)
+            if (event := watch.blocked.update(sample)) is not None:
                 return _MotionEnd(Outcome.BLOCKED, q_cmd, estimate, force=event.force, direction=direction)
-            if (event := stall.update(sample)) is not None:
-                if closing:
-                    return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
-                # pulled against: the part's limit; without resistance: the arm cannot go on
-                outcome = Outcome.LIMIT if event.resisted else Outcome.WORKSPACE
-                return _MotionEnd(outcome, q_cmd, estimate, force=force)
-            v_cmd, omega_cmd = command.velocity, command.angular_velocity
-            T_cmd[:3, 3] += v_cmd * dt
-            T_cmd[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, omega_cmd], dt)[:3, :3] @ T_cmd[:3, :3]
-            q_dot, _ = self.ik.step(q_cmd, T_cmd, np.concatenate([v_cmd, omega_cmd]))
-            q_cmd = q_cmd + q_dot * dt
-            # near a wrist singularity a slow hand needs fast joints, which lag and shake the grasp: slow down
-            joint_speed = float(np.abs(q_dot).max())
-            speed_scale = min(1.0, c.max_joint_speed / max(joint_speed, 1e-9), speed_scale * 1.05)
-            tracking = float(np.linalg.norm(self.kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]))
+            if (event := watch.stall.update(sample)) is not None:  # pulled against: the part's limit; else the arm
+                outcome = Outcome.CLOSED if closing else (Outcome.LIMIT if event.resisted else Outcome.WORKSPACE)
+                return _MotionEnd(outcome, q_cmd, estimate, force=None if closing else force)
+            q_cmd, q_dot, speed_scale, tracking = _follow_command(self.ik, self.kin, q_cmd, T_cmd, command, dt,
+                                                                  speed_scale, c.max_joint_speed)  # fmt: skip
             sample = replace(sample, speed_scale=speed_scale, q_cmd=q_cmd, tracking_error=tracking)
-            if (event := edge.update(sample)) is not None:
-                self._record("workspace_edge", t=self._now, detail=event.detail)
+            if (event := watch.edge.update(sample)) is not None:
+                self._record("workspace_edge", t=guard.now, detail=event.detail)
                 return _MotionEnd(Outcome.WORKSPACE, q_cmd, estimate)
             self.robot.command_joints(q_cmd, q_dot)
-            self._step()
+            guard.step()
 
-    def _recover_slip(self, q_cmd: np.ndarray, T_world_base: np.ndarray, slip: Event):
-        """The fingers came off the handle (:meth:`_admittance` returned Outcome.SLIP). The kinematic measurements since
-        the force reached its pre-slip level are the hand sliding, not the part moving: the estimator is rebuilt
-        without them. The part is where the last measurement before them put it; the hand takes hold of the
-        handle there again, and from now on the pull stops advancing below the force the grip gave way at.
-        Returns (SlipRecovery.RESUMED; STOPPED when it slipped where the last slip left the part, which therefore
-        goes no further; or a Failure -- q_cmd, estimate)."""
+    def _measure(self, ctx: TrialContext, T_last: np.ndarray, T_first: np.ndarray, force: float):
+        """A kinematic measurement of the first grasp frame ``T_first`` (4, 4) once it moved measure_distance or
+        turned measure_angle from ``T_last``, and the re-solved estimate (None: not yet)."""
         c = self.config
-        self._slips += 1
+        rotation = np.linalg.norm(pose_error(T_last, T_first)[3:])
+        moved = np.linalg.norm(T_first[:3, 3] - T_last[:3, 3])
+        if moved < c.measure_distance and rotation < c.measure_angle:
+            return None
+        self.estimator.add_kinematic(T_first)
+        ctx.measured.append((self.guard.now, force, T_first))
+        return self._solve(ctx, force)
+
+    def _explore(self, ctx: TrialContext, end: _MotionEnd) -> Transition | None:
+        """Opening, a pull the part did not follow: a stop soon after the start (the pull, not the joint, is wrong)
+        or a blocked pull becomes a one-sided force factor (the pull's whole reaction force, "the part cannot move
+        along -F"), and the next pull is the likeliest one not yet refused (:mod:`pipeline.control.explore`). None:
+        the motion's end is not such a pull."""
+        c = self.config
+
+        def learn(contact_world: np.ndarray) -> ArticulationEstimate:
+            self.estimator.add_force(end.force, contact_point_world=contact_world, one_sided=True)
+            ctx.force_factors += 1
+            return self._solve(ctx, float(np.linalg.norm(end.force)))
+
+        opened = theta_along(ctx.estimate, self.guard.last_pose @ ctx.T_ee_first)  # [rad or m] from the grasp
+        if end.outcome is Outcome.LIMIT and opened < c.early_stop_for(ctx.estimate.joint_type):
+            if ctx.force_factors < c.max_force_factors:  # learn where the hand is, and pull on
+                self._record("early_stop", t=self.guard.now, opened=opened)
+                ctx.estimate = learn((self.guard.last_pose @ ctx.T_ee_first)[:3, 3])
+                return Transition(TrialState.PULL)
+        if end.outcome is not Outcome.BLOCKED:
+            return None
+        if ctx.force_factors >= c.max_force_factors:
+            return self._motion_ended(ctx, Failure.NO_MOTION, closing=False)
+        ctx.blocked_directions.append(end.direction)
+        ctx.estimate = learn(ctx.T_world_base[:3, 3])
+        ctx.q_cmd = return_to_pose(self.robot, self.ik, self.kin, ctx.q_cmd, ctx.T_world_base, on_step=self.guard.tick)
+        direction = next_pull_direction(ctx.estimate, ctx.blocked_directions, c.explore_cone)
+        if direction is None:
+            return self._motion_ended(ctx, Failure.NO_MOTION, closing=False)
+        ctx.guide = _prismatic_guide(ctx.estimate, direction)
+        self._record("explore", t=self.guard.now, direction=direction, follows_estimate=ctx.guide is None)
+        return Transition(TrialState.PULL)
+
+    def _motion_ended(self, ctx: TrialContext, ended: Outcome | Failure, closing: bool) -> Transition:
+        """Where the end of the opening (or closing) motion leads: opening, to HOLD, CLOSE or RELEASE; closing,
+        to RELEASE; a Failure that ends either, to FAILED (closing, only a slip or a failed re-grasp does: the part
+        is open as it should be, and the hand lets go)."""
+        c = self.config
+        if closing:
+            if ended in (Failure.SLIPPED, Failure.REGRASP_FAILED):
+                return Transition.failed(ended)
+            return Transition(TrialState.RELEASE)
+        ctx.guide = None  # closing follows the estimate, not a pull that explored
+        ctx.time_to_open = self.guard.now - ctx.t_grasped
+        ctx.opened_theta = theta_along(ctx.estimate, self.guard.read_pose() @ ctx.T_ee_first)
+        if isinstance(ended, Failure):
+            return Transition.failed(ended)
+        ctx.opening = ended
+        if c.hold_open and not self._close_requested:
+            return Transition(TrialState.HOLD)
+        if c.close_after_opening or self._close_requested:
+            ctx.regrasps = 0
+            return Transition(TrialState.CLOSE)
+        return Transition(TrialState.RELEASE)
+
+    # ------------------------------------------------------------------------------------------------ re-grasping
+    def _recover_slip(self, ctx: TrialContext, slip: Event) -> Transition:
+        """The fingers came off the handle (:meth:`_admittance` returned Outcome.SLIP). The kinematic measurements
+        since the force reached its pre-slip level are the hand sliding, not the part moving: the estimator is
+        rebuilt without them. The part is where the last measurement before them put it; REGRASP takes hold of the
+        handle there, and from now on the pull stops advancing below the force the grip gave way at. Too many
+        slips fail the trial with SLIPPED."""
+        c = self.config
+        ctx.slips += 1
         peak, t_peak = slip.peak, slip.t_peak
-        keep = len(self._measured)
-        while keep > 0 and self._measured[keep - 1][0] > t_peak:  # after the fall: the hand came free
+        keep = len(ctx.measured)
+        while keep > 0 and ctx.measured[keep - 1][0] > t_peak:  # after the fall: the hand came free
             keep -= 1
-        while keep > 0 and self._measured[keep - 1][1] >= 0.8 * peak:  # at the peak: the fingers were sliding
+        while keep > 0 and ctx.measured[keep - 1][1] >= 0.8 * peak:  # at the peak: the fingers were sliding
             keep -= 1
-        T_first_kept = self._measured[keep - 1][2] if keep > 0 else T_world_base
-        self._record("slip", t=self._now, peak_force=peak, dropped_measurements=len(self._measured) - keep,
-                     T_world_first=T_first_kept, slips=self._slips)  # fmt: skip
+        T_first_kept = ctx.measured[keep - 1][2] if keep > 0 else ctx.T_world_base
+        self._record("slip", t=self.guard.now, peak_force=peak, dropped_measurements=len(ctx.measured) - keep,
+                     T_world_first=T_first_kept, slips=ctx.slips)  # fmt: skip
         self.robot.open_gripper()  # whatever the fingers still touch, let go before moving
         # slipping again where the last slip left the part: it stops there (its limit, or it is stuck)
-        again = self._slip_pose is not None and np.linalg.norm(T_first_kept[:3, 3] - self._slip_pose[:3, 3]) < 0.01
-        self._slip_pose = T_first_kept
-        if self._slips > c.max_slips and not again:
-            return Failure.SLIPPED, q_cmd, self._solve(peak)
-        self.estimator.rollback(keep, t=self._now)
-        del self._measured[keep:]
-        self._moved = keep > 0
-        estimate = self._solve(peak)
-        self._force_threshold = c.slip_force_margin * min(self._force_threshold, peak)
-        self._pull_force = min(self._pull_force, 0.5 * self._force_threshold)
-        self._slip_speed *= c.slip_slow_down
-        resumed, self.state = self.state, TrialState.REGRASP
-        T_now = self._read_pose()
-        T_target = T_first_kept @ screw.inverse_transform(self._T_ee_first)  # the held grasp, on the part as it is
-        # back off the handle and come in again along the approach axis; at the edge of the workspace (a drawer
-        # pulled out to its stop) the arm may manage neither way-point: then straight to the grasp
-        for waypoint in (pre_grasp_pose(T_now, c.slip_retreat), pre_grasp_pose(T_target, c.slip_retreat)):
-            try:
-                q_cmd = move_to_pose(self.robot, self.ik, q_cmd, waypoint, c.approach_time / 2, on_step=self._tick)
-            except MotionError:  # raised before the arm moves: it stays where it is
-                continue
-        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, T_target, c.approach_time, on_step=self._tick)
-        if not self._take_hold(q_cmd, T_first_kept, resumed):
-            return Failure.REGRASP_FAILED, q_cmd, estimate
-        return (SlipRecovery.STOPPED if again else SlipRecovery.RESUMED), q_cmd, estimate
+        again = ctx.slip_pose is not None and np.linalg.norm(T_first_kept[:3, 3] - ctx.slip_pose[:3, 3]) < 0.01
+        ctx.slip_pose = T_first_kept
+        closing = self.state is TrialState.CLOSE
+        if ctx.slips > c.max_slips and not again:
+            ctx.estimate = self._solve(ctx, peak)
+            return self._motion_ended(ctx, Failure.SLIPPED, closing)
+        self.estimator.rollback(keep, t=self.guard.now)
+        del ctx.measured[keep:]
+        ctx.moved = keep > 0
+        ctx.estimate = self._solve(ctx, peak)
+        ctx.force_threshold = c.slip_force_margin * min(ctx.force_threshold, peak)
+        ctx.pull_force = min(ctx.pull_force, 0.5 * ctx.force_threshold)
+        ctx.slip_speed *= c.slip_slow_down
+        ctx.resume, ctx.slip_target = self.state, (T_first_kept, again)
+        return Transition(TrialState.REGRASP)
 
-    def _probe(self, q_cmd: np.ndarray, T_cmd: np.ndarray, estimate: ArticulationEstimate):
-        """Is the hand still holding the part? The articulation model says a held handle cannot move across the
-        estimated motion: move the commanded hand probe_distance across it (the most vertical such direction) and
-        back, and see whether the wrist feels the part resist. Returns (free: nothing resisted, q_cmd)."""
-        c, dt = self.config, self.robot.dt
-        p = T_cmd[:3, 3]
-        xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
-        motion = screw.point_velocity(xi_world, p)
-        motion = motion / max(np.linalg.norm(motion), 1e-9)
-        across = np.array([0.0, 0.0, 1.0]) - motion[2] * motion
-        if np.linalg.norm(across) < 0.3:  # a vertical motion: probe along the hand's approach axis instead
-            across = T_cmd[:3, 2] - (T_cmd[:3, 2] @ motion) * motion
-        across /= np.linalg.norm(across)
-        baseline = float(self._read_wrench()[:3] @ across)
-        n, hold = max(1, int(round(c.probe_time / dt))), max(1, int(round(0.05 / dt)))
-        # out over n steps -- stopping as soon as the part clearly pushes back: a probe must not itself pull the
-        # fingers off a weak grip -- held for `hold` steps (the push back is read there), and back
-        a, pushed_back, held_early = 0.0, [], False
-        self.ik.start_motion(q_cmd)
-        for phase, steps in (("out", n), ("hold", hold), ("back", n)):
-            if phase == "hold" and held_early:
-                continue
-            if phase == "back":
-                steps = int(np.ceil(a * n - 1e-9))
-            for i in range(steps):
-                if phase == "out":
-                    a = (i + 1) / n
-                elif phase == "back":
-                    a = max(0.0, a - 1.0 / n)
-                target = T_cmd.copy()
-                target[:3, 3] = p + a * c.probe_distance * across
-                q_dot, _ = self.ik.step(q_cmd, target)
-                q_cmd = q_cmd + q_dot * dt
-                self.robot.command_joints(q_cmd, q_dot)
-                self._step()
-                push = baseline - float(self._read_wrench()[:3] @ across)
-                if phase == "hold":
-                    pushed_back.append(push)
-                if phase == "out" and push > 2.0 * c.probe_force:  # clearly held: enough
-                    held_early, pushed_back = True, [push]
-                    break
-        resisted = float(np.mean(pushed_back))
-        free = resisted < c.probe_force
-        self._record("probe", t=self._now, resisted=resisted, free=free)
-        return free, q_cmd
-
-    def _read_wrench(self) -> np.ndarray:
-        """(6,) the wrist wrench (the last one for a reading that did not arrive, for up to max_dropped_time: then
-        the trial fails with SENSOR_LOST). Keeps the largest force, and trips at force_trip of max_force: the spike
-        still rising must stay below the maximum."""
-        reading = self.robot.read_wrench()
-        self._wrench_time = self._now
-        if np.all(np.isfinite(reading)):
-            self._last_wrench = reading
-            self._wrench_ok_time = self._now
-        else:
-            self._dropped += 1
-            if self._now - self._wrench_ok_time > self.config.max_dropped_time:
-                raise _TrialEndedError(Failure.SENSOR_LOST, "the wrist force")
-        norm = float(np.linalg.norm(self._last_wrench[:3]))
-        self._max_force = max(self._max_force, norm)
-        if norm > self.config.force_trip * self.config.max_force:
-            raise _TrialEndedError(Failure.FORCE_LIMIT)
-        return self._last_wrench
-
-    def _regrasp(self, q_cmd: np.ndarray, estimate: ArticulationEstimate, closing: bool):
+    def _plan_regrasp(self, ctx: TrialContext, closing: bool) -> bool:
         """At the edge of the workspace on a revolute part: plan the grasp, turned about the estimated axis, from
-        which the arm can follow the estimate furthest, let go, take hold there, and carry on. Returns (True if it
-        re-grasped / False if no re-grasp helps or none is left / a Failure, q_cmd)."""
-        c = self.config
-        if self._regrasps >= c.max_regrasps or estimate.joint_type != "revolute":
-            return False, q_cmd
+        which the arm can follow the estimate furthest (into ``ctx.plan`` for REGRASP). False if no re-grasp helps
+        or none is left."""
+        c, estimate = self.config, ctx.estimate
+        if ctx.regrasps >= c.max_regrasps or estimate.joint_type != "revolute":
+            return False
         xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
         xi_world = (-1.0 if closing else 1.0) * xi_world / np.linalg.norm(xi_world[3:])
         backed_off = 0.0
         for back_off in c.regrasp_back_off:
             if back_off > backed_off:  # at the very edge the hand may not even let go: bring the part back first
-                target = screw.exp(-xi_world, back_off - backed_off) @ self._read_pose()
-                q_cmd = self._return_to(q_cmd, target, duration=(back_off - backed_off) / 0.3)
+                target = screw.exp(-xi_world, back_off - backed_off) @ self.guard.read_pose()
+                ctx.q_cmd = return_to_pose(self.robot, self.ik, self.kin, ctx.q_cmd, target,
+                                           duration=(back_off - backed_off) / 0.3, on_step=self.guard.tick)  # fmt: skip
                 backed_off = back_off
-            T_now = self._read_pose()
-            T_first = T_now @ self._T_ee_first
-            theta_now = self._theta_along(estimate, T_first)
-            to_go = theta_now if closing else self._range(estimate) - theta_now
+            T_now = self.guard.read_pose()
+            T_first = T_now @ ctx.T_ee_first
+            theta_now = theta_along(estimate, T_first)
+            to_go = theta_now if closing else c.range_for(estimate.joint_type) - theta_now
             plan = plan_regrasp(
-                self._plan_ik, self._read_joints(), T_now, xi_world, to_go, self._rotation, c.regrasp_rotations,
-                speed=0.3, approach_distance=c.approach_distance, q_rests=(self._q_first_grasp,),
+                self._plan_ik, self.guard.read_joints(), T_now, xi_world, to_go, ctx.rotation, c.regrasp_rotations,
+                speed=0.3, approach_distance=c.approach_distance, q_rests=(ctx.q_first_grasp,),
             )  # fmt: skip
             if plan is not None and plan.reach >= back_off + c.regrasp_min_gain:
-                break
-        else:
-            return False, q_cmd
-        resumed, self.state = self.state, TrialState.REGRASP
-        self.robot.open_gripper()
-        T_new, retreat = plan.T_world_grasp, pre_grasp_pose(T_now, plan.retreat)
-        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, retreat, c.approach_time, on_step=self._tick)
-        q_cmd = move_to_pose(
-            self.robot, self.ik, q_cmd, pre_grasp_pose(T_new, plan.approach), c.approach_time, on_step=self._tick,
-            q_start=plan.q_rest,
-        )  # fmt: skip
-        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, T_new, c.approach_time, on_step=self._tick)
-        if not self._take_hold(q_cmd, T_first, resumed):
-            return Failure.REGRASP_FAILED, q_cmd
-        self._rotation = plan.rotation
-        self._regrasps += 1
-        return True, q_cmd
+                ctx.plan, ctx.resume = (plan, T_now, T_first), self.state
+                return True
+        return False
 
-    def _take_hold(self, q_cmd: np.ndarray, T_world_first: np.ndarray, resumed: TrialState) -> bool:
+    def _take_hold(self, ctx: TrialContext, T_world_first: np.ndarray) -> bool:
         """Close the gripper on the handle again (the hand is there); False if nothing is held. The part kept still
         while the hand was off it, so ``T_world_first`` (4, 4) -- the first grasp frame where the part was left --
-        gives the new grasp's offset from the first one; the trial resumes in state ``resumed``."""
+        gives the new grasp's offset from the first one."""
         if not self.robot.close_gripper():
             return False
-        self._T_ee_first = screw.inverse_transform(self._read_pose()) @ T_world_first
-        self._q_grasp = q_cmd.copy()
-        self._regrasps_total += 1
-        self.state = resumed
+        ctx.T_ee_first = screw.inverse_transform(self.guard.read_pose()) @ T_world_first
+        ctx.q_grasp = ctx.q_cmd.copy()
+        ctx.regrasps_total += 1
         return True
 
-    def _hold(self, q_cmd: np.ndarray) -> None:
-        """Hold the part open, the arm where it is, until request_close() (request_stop() ends the trial)."""
-        resumed, self.state = self.state, TrialState.HOLD
-        self.robot.command_joints(q_cmd)
-        while not self._close_requested:
-            self._step()
-            self._held += self.robot.dt
-        self.state = resumed
-
-    def _read_joints(self) -> np.ndarray:
-        """(7,) [rad] a joint reading; one that did not arrive (NaN) is waited for, a control period at a time,
-        for up to max_dropped_time (then the trial fails with SENSOR_LOST)."""
-        return self._read(self.robot.read_joints, "_last_joints")
-
-    def _read_pose(self) -> np.ndarray:
-        """(4, 4) the hand pose from a joint reading, waited for like :meth:`_read_joints`."""
-        return self._read(self.robot.read_T_world_ee, "_last_pose")
-
-    def _read(self, read: Callable[[], np.ndarray], last: str) -> np.ndarray:
-        waited = 0.0
-        while True:
-            value = read()
-            if np.all(np.isfinite(value)):
-                setattr(self, last, value)
-                return value
-            self._dropped += 1
-            if waited >= self.config.max_dropped_time:
-                raise _TrialEndedError(Failure.SENSOR_LOST, "the joints")
-            self._step()
-            waited += self.robot.dt
-
-    def _latest_joints(self) -> np.ndarray | None:
-        """(7,) [rad] the latest joint reading that arrived, without waiting (to halt the arm where it is); None if
-        none ever did."""
-        q = self.robot.read_joints()
-        if np.all(np.isfinite(q)):
-            self._last_joints = q
-        return self._last_joints
-
-    def _T_world_first(self) -> np.ndarray:
-        """(4, 4) where the first grasp frame is now: the hand pose mapped through the re-grasps' offset."""
-        return self._read_pose() @ self._T_ee_first
-
-    def _return_to(self, q_cmd: np.ndarray, T_world_target: np.ndarray, duration: float = 0.4) -> np.ndarray:
-        """Bring the commanded hand back to a pose (the grasp pose after a blocked pull) and let it settle."""
-        T_start = self.kin.T_world_ee(q_cmd)
-        delta = screw.log(T_world_target @ screw.inverse_transform(T_start))  # world-frame twist to the target
-        self.ik.start_motion(q_cmd)
-        n = max(1, int(round(duration / self.robot.dt)))
-        for i in range(1, n + int(round(0.2 / self.robot.dt)) + 1):
-            a = min(1.0, i / n)
-            target = screw.exp(delta, a) @ T_start
-            q_dot, _ = self.ik.step(q_cmd, target)
-            q_cmd = q_cmd + q_dot * self.robot.dt
-            self.robot.command_joints(q_cmd, q_dot)
-            self._step()
-        return q_cmd
-
-    def _retreat(self, q_cmd: np.ndarray) -> str:
-        """Back the open hand away along its approach axis; the part is already released, so a retreat the arm
-        cannot make ends the trial where it is instead of failing it. Returns a note for the outcome."""
-        T_now = self._read_pose()
-        try:
-            move_to_pose(self.robot, self.ik, q_cmd, pre_grasp_pose(T_now, self.config.approach_distance), 0.5, 0.2)
-        except MotionError as err:
-            return f"; no retreat ({err})"
-        return ""
-
-    def _relax(self) -> None:
-        """Hold the arm where it is (no force builds up) and let go."""
-        q = self._latest_joints()
-        if q is not None:
-            self.robot.command_joints(q)
-        self.robot.open_gripper()
-        self.robot.step()
-
-    # ------------------------------------------------------------------------------------------------ helpers
-    def _add_force_factor(self, force: np.ndarray, contact_world: np.ndarray) -> ArticulationEstimate:
-        """A pull's whole reaction ``force`` (3,) [N] world as a one-sided force factor at ``contact_world`` (3,) [m];
-        returns the re-solved estimate."""
-        self.estimator.add_force(force, contact_point_world=contact_world, one_sided=True)
-        self._force_factors += 1
-        return self._solve(float(np.linalg.norm(force)))
-
-    def _opened(self, estimate: ArticulationEstimate) -> float:
-        """[rad or m] how far the hand is along ``estimate`` from the grasp."""
-        return self._theta_along(estimate, self._last_pose @ self._T_ee_first)
-
-    def _early_stop(self, estimate: ArticulationEstimate) -> float:
-        return self.config.early_stop[0] if estimate.joint_type == "revolute" else self.config.early_stop[1]
-
-    def _range(self, estimate: ArticulationEstimate) -> float:
-        return self.config.revolute_range if estimate.joint_type == "revolute" else self.config.prismatic_range
-
-    @staticmethod
-    def _theta_along(estimate: ArticulationEstimate, T_world_ee: np.ndarray) -> float:
-        """[rad or m] configuration of the hand pose along the estimated screw (least squares on the log)."""
-        log_B_A = screw.log(screw.inverse_transform(estimate.T_world_base) @ T_world_ee)
-        return screw.project_theta(log_B_A, estimate.twist)
-
-    def _preview(self) -> None:
-        """Before the arm moves: what vision alone predicts, solved at the planned grasp frame, for observers (the
-        operator sees the predicted joint at once). The trial's own estimator starts at the real grasp pose."""
-        estimator = EstimatorJournal(self.T_world_grasp, self.config.estimator, self._record, "preview")
-        estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world,
-                                 self.prior.rival_flows_world)  # fmt: skip
-        self._solve(0.0, estimator)
-
-    def _solve(self, force: float, estimator: EstimatorJournal | None = None) -> ArticulationEstimate:
+    # ------------------------------------------------------------------------------------------------ estimates
+    def _solve(self, ctx: TrialContext, force: float, estimator: EstimatorJournal | None = None):
         estimator = estimator if estimator is not None else self.estimator
         start = time.perf_counter()
-        estimate = estimator.solve(t=self._now)
-        solve_ms = 1e3 * (time.perf_counter() - start)
+        estimate = estimator.solve(t=self.guard.now)
         record = StepRecord(
-            time=self._now,
-            state=self.state,
-            twist=estimate.twist.copy(),
-            twist_std=estimate.twist_std.copy(),
-            joint_type=estimate.joint_type,
-            axis_direction_world=estimate.axis_direction_world.copy(),
+            time=self.guard.now, state=self.state, twist=estimate.twist.copy(), twist_std=estimate.twist_std.copy(),
+            joint_type=estimate.joint_type, axis_direction_world=estimate.axis_direction_world.copy(),
             axis_point_world=estimate.axis_point_world.copy(),
-            theta=float(estimate.theta[-1]) if len(estimate.theta) else 0.0,
-            force=force,
-            force_factors=self._force_factors,
-            kinematic_measurements=estimator.num_kinematic,
-            solve_ms=solve_ms,
-            T_world_base=estimate.T_world_base.copy(),
-            twist_covariance=estimate.twist_covariance.copy(),
-            band_covariance=estimate.band_covariance.copy(),
-        )
+            theta=float(estimate.theta[-1]) if len(estimate.theta) else 0.0, force=force,
+            force_factors=ctx.force_factors, kinematic_measurements=estimator.num_kinematic,
+            solve_ms=1e3 * (time.perf_counter() - start), T_world_base=estimate.T_world_base.copy(),
+            twist_covariance=estimate.twist_covariance.copy(), band_covariance=estimate.band_covariance.copy(),
+        )  # fmt: skip
         self.log.append(record)
         if self.observer is not None:
             self.observer(record)
         return estimate
 
-    def _step(self) -> None:
-        self.robot.step()
-        self._tick()
 
-    def _tick(self) -> None:
-        """After every control step of every phase: Stop, the timeout, and the force limit (a phase that does not
-        read the wrist force itself -- the approach, a return, a re-grasp's moves, the hold -- has it read here)."""
-        self._now += self.robot.dt
-        if self._stop_requested:
-            raise _TrialEndedError(Failure.STOPPED)
-        if self._now - self._held > self.config.timeout:
-            raise _TrialEndedError(Failure.TIMEOUT)
-        if self._now - self._wrench_time > 1.5 * self.robot.dt:
-            self._read_wrench()
+class _Watchers:
+    """The event detectors (:mod:`pipeline.control.events`) one admittance motion watches."""
 
-    def _finish(self, failure: Failure, estimate=None, time_to_open=None, opened_theta=None, detail: str = ""):
-        self.state = TrialState.FAILED
-        reason = failure.value + (f": {detail}" if detail else "")
-        return TrialResult(
-            TrialState.FAILED, reason, failure, estimate, self.log, self._force_factors, self._max_force, self._now,
-            time_to_open, opened_theta, self._regrasps_total, self._slips, self._dropped,
+    def __init__(self, c: ControllerConfig, ctx: TrialContext, kin: ArmKinematics, ik: DifferentialIK, now: float,
+                 p_start: np.ndarray) -> None:  # fmt: skip
+        self.slip = SlipDetector(now, window=c.slip_window, min_force=c.slip_min_force, drop=c.slip_drop,
+                                 holdoff=c.probe_holdoff)  # fmt: skip
+        self.blocked = BlockedDetector(threshold=ctx.force_threshold, fraction=c.blocked_fraction,
+                                       time=c.blocked_time, hold=c.blocked_hold, spike=c.blocked_spike)  # fmt: skip
+        self.stall = StallDetector(now, p_start, time=c.stall_time, distance=c.stall_distance,
+                                   pull_force=ctx.pull_force)  # fmt: skip
+        self.edge = WorkspaceEdgeDetector(
+            kin.lower, kin.upper, margin=ik.config.limit_margin + 0.005, min_speed_scale=c.min_speed_scale,
+            pinned_time=c.pinned_time, threshold=ctx.force_threshold, max_tracking_error=c.max_tracking_error,
         )  # fmt: skip
+
+
+def _follow_command(ik: DifferentialIK, kin: ArmKinematics, q_cmd: np.ndarray, T_cmd: np.ndarray, command, dt: float,
+                    speed_scale: float, max_joint_speed: float):  # fmt: skip
+    """Advance the commanded hand pose ``T_cmd`` (4, 4, updated in place) by the admittance ``command`` over ``dt``
+    and follow it by differential IK. Near a wrist singularity a slow hand needs fast joints, which lag and shake
+    the grasp: the speed scale drops so that no joint goes faster than ``max_joint_speed`` [rad/s]. Returns
+    (q_cmd (7,), q_dot (7,), the new speed scale, the IK's tracking error [m])."""
+    v_cmd, omega_cmd = command.velocity, command.angular_velocity
+    T_cmd[:3, 3] += v_cmd * dt
+    T_cmd[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, omega_cmd], dt)[:3, :3] @ T_cmd[:3, :3]
+    q_dot, _ = ik.step(q_cmd, T_cmd, np.concatenate([v_cmd, omega_cmd]))
+    q_cmd = q_cmd + q_dot * dt
+    joint_speed = float(np.abs(q_dot).max())
+    speed_scale = min(1.0, max_joint_speed / max(joint_speed, 1e-9), speed_scale * 1.05)
+    tracking = float(np.linalg.norm(kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]))
+    return q_cmd, q_dot, speed_scale, tracking
+
+
+def theta_along(estimate: ArticulationEstimate, T_world_ee: np.ndarray) -> float:
+    """[rad or m] configuration of a hand pose (4, 4) along the estimated screw (least squares on the log)."""
+    log_B_A = screw.log(screw.inverse_transform(estimate.T_world_base) @ T_world_ee)
+    return screw.project_theta(log_B_A, estimate.twist)
+
+
+def _result(state: TrialState, last: Transition, ctx: TrialContext, guard: GuardedRobot, log_: list) -> TrialResult:
+    """The trial's result once the dispatcher reached SUCCEEDED or FAILED by ``last``."""
+    if state is TrialState.SUCCEEDED:
+        reason, failure = ctx.opening.value + last.detail, None
+    else:
+        reason, failure = last.failure.value + (f": {last.detail}" if last.detail else ""), last.failure
+    return TrialResult(state, reason, failure, ctx.estimate, log_, ctx.force_factors, guard.max_force, guard.now,
+                       ctx.time_to_open, ctx.opened_theta, ctx.regrasps_total, ctx.slips, guard.dropped)  # fmt: skip
 
 
 def _prismatic_guide(estimate: ArticulationEstimate, direction_world: np.ndarray) -> ArticulationEstimate | None:

@@ -329,7 +329,7 @@ def screw_step(
     (fed forward). Returns (the next joint command (dof,), the target (4, 4))."""
     target = T_world_base @ screw.exp(twist, theta)
     twist_world = screw.adjoint(T_world_base) @ np.asarray(twist, float) * theta_rate  # (v, omega), world
-    v_origin = screw.point_velocity(twist_world, target[:3, 3])  # velocity of the target's origin
+    v_origin = screw.velocity_at(twist_world, target[:3, 3])  # velocity of the target's origin
     q_dot, _ = ik.step(q, target, np.concatenate([v_origin, twist_world[3:]]))
     return q + q_dot * ik.config.dt, target
 
@@ -385,6 +385,36 @@ def move_to_pose(
         if on_step is not None:
             on_step()
     return q_goal
+
+
+def return_to_pose(
+    robot,
+    ik: DifferentialIK,
+    kinematics: ArmKinematics,
+    q_cmd: np.ndarray,
+    T_world_target: np.ndarray,
+    duration: float = 0.4,
+    settle: float = 0.2,
+    on_step=None,
+) -> np.ndarray:
+    """Bring the commanded hand from where ``q_cmd`` (7,) [rad] puts it to a pose (4, 4) along the straight screw
+    between them over ``duration`` [s], by differential IK, and let it settle ``settle`` [s] (the grasp pose after
+    a blocked pull: the hand holds the part meanwhile). ``on_step()`` runs after every step. Returns the final
+    command."""
+    T_start = kinematics.T_world_ee(q_cmd)
+    delta = screw.log(T_world_target @ screw.inverse_transform(T_start))  # world-frame twist to the target
+    ik.start_motion(q_cmd)
+    n = max(1, int(round(duration / robot.dt)))
+    for i in range(1, n + int(round(settle / robot.dt)) + 1):
+        a = min(1.0, i / n)
+        target = screw.exp(delta, a) @ T_start
+        q_dot, _ = ik.step(q_cmd, target)
+        q_cmd = q_cmd + q_dot * robot.dt
+        robot.command_joints(q_cmd, q_dot)
+        robot.step()
+        if on_step is not None:
+            on_step()
+    return q_cmd
 
 
 # ------------------------------------------------------------------------------------------------ re-grasping

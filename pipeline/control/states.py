@@ -9,7 +9,9 @@ from __future__ import annotations
 import enum
 
 
-class TrialState(enum.Enum):
+class TrialState(enum.StrEnum):
+    """A trial's state (a str enum: its value is its name in the episode, the app, the log)."""
+
     APPROACH = "approach"
     GRASP = "grasp"
     PULL = "pull"
@@ -66,7 +68,7 @@ TRANSITIONS: tuple[tuple[TrialState, TrialState, str], ...] = (
     (S.PULL, S.REGRASP, "the arm can follow a revolute part no further, or the fingers slipped"),
     (S.REGRASP, S.PULL, "holding the handle again, turned about the axis"),
     (S.PULL, S.HOLD, "opened, when configured to hold open"),
-    (S.HOLD, S.PULL, "request_close()"),
+    (S.HOLD, S.CLOSE, "request_close()"),
     (S.PULL, S.CLOSE, "opened: the range, the joint's stop or the workspace edge"),
     (S.CLOSE, S.REGRASP, "as while pulling"),
     (S.REGRASP, S.CLOSE, "as while pulling"),

@@ -175,7 +175,7 @@ class ArticulationEstimate:
         points_world = _check_points(points_world, "points_world")
         R = self.T_world_base[:3, :3]
         points_B = (points_world - self.T_world_base[:3, 3]) @ R
-        u = screw.point_velocity(self.twist, points_B) @ R.T
+        u = screw.velocity_at(self.twist, points_B) @ R.T
         norm = np.linalg.norm(u, axis=1, keepdims=True)
         return np.divide(u, norm, out=np.zeros_like(u), where=norm > 1e-12)
 
@@ -1097,7 +1097,7 @@ def _force_guesses(xi: np.ndarray | None, force: _Force) -> list[np.ndarray]:
     if xi is None:
         return []
     w, v = xi[:3], xi[3:]
-    s = float((v + np.cross(w, force.contact_B)) @ force.direction_B)
+    s = float(screw.velocity_at(screw.from_gtsam_order(xi), force.contact_B) @ force.direction_B)
     if not force.one_sided:
         return [np.concatenate([w, v - s * force.direction_B])]
     if s >= 0:

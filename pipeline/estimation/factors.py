@@ -33,7 +33,7 @@ from gtsam.symbol_shorthand import P, V, W
 from pipeline import screw
 
 AFFORDANCE_THETA = 0.05
-"""The articulation step of the flow labels (docs/design.md): f = exp(hat(xi) 0.05) p - p with unit xi."""
+"""The articulation step of the flow labels (docs/architecture.md): f = exp(hat(xi) 0.05) p - p with unit xi."""
 
 
 MAX_AXIS_DISTANCE = 2.0
@@ -309,7 +309,7 @@ class AffordanceData:
 
 def affordance_factor(model: ScrewModel, key_log_scale: int, data: AffordanceData) -> gtsam.CustomFactor:
     """One stacked factor for all N points on the screw variables and the log flow scale (Vector1 at
-    ``key_log_scale``), measured ~35x faster than N separate ones (docs/design.md).
+    ``key_log_scale``), measured ~35x faster than N separate ones (docs/architecture.md).
 
     The flow scale ``s = exp(l) > 0`` lets the predicted flow magnitudes be off by a common factor, as the
     paper's free 6-D twist lets them be: the residual uses the motion ``exp(hat(xi) 0.05 s)``. Without it a
@@ -379,7 +379,7 @@ def force_residual(
     out-of-plane component is penalised and the other factors choose the direction within the plane.
 
     One-sided: the part was pushed along one direction only, which says just "not along -F_hat"
-    (docs/design.md, the sliding door): residual ``min(0, F_hat . u / |u|)``, zero for any u with u . F_hat >= 0.
+    (docs/architecture.md, the sliding door): residual ``min(0, F_hat . u / |u|)``, zero for any u with u . F_hat >= 0.
     """
     w, v = xi_gtsam[:3], xi_gtsam[3:]
     hat_c = _hat(contact_B)

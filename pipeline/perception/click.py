@@ -1,6 +1,6 @@
 """From the operator's click to what a trial needs: the clicked part's pixels, a grasp point on its handle, and the
-visual prior (docs/design.md, steps 2-3 of the data flow). The app, its headless scripted clicks and the kiosk all go
-through :func:`interpret_click`, so a browser click and a scripted one take exactly the same path.
+visual prior (docs/architecture.md, steps 2-3 of the data flow). The app, its headless scripted clicks and the
+kiosk all go through :func:`interpret_click`, so a browser click and a scripted one take exactly the same path.
 
 The grasp point is the clicked pixel's 3-D point when the click is on the handle (a point standing out of the
 part's front toward the robot); a click on the front beside the handle grasps the nearest handle point, as an
@@ -23,6 +23,7 @@ from pipeline.perception.prior import (
     PartView,
     PriorOptions,
     check_prior_name,
+    height_over_front,
     part_prior,
     surface_normal,
 )
@@ -127,13 +128,11 @@ def interpret_click(
         raise SegmentationError(f"the clicked part shows only {len(points)} pixels with depth: nothing to grasp")
     toward = np.zeros(3) if toward_world is None else np.asarray(toward_world, dtype=np.float64)
     normal = surface_normal(points, toward_world=toward)
-    # heights out of the front plane; the front is the bulk of the mask, the handle the few points proud of it
-    height = (points - np.median(points, axis=0)) @ normal
-    front = np.median(height)
-    handle = points[height - front > config.handle_proud]
+    # the front is the bulk of the mask, the handle the few points proud of it, toward the viewer
+    handle = points[height_over_front(points, normal) > config.handle_proud]
     u, v = int(round(click_uv[0])), int(round(click_uv[1]))
     clicked = pixel_point(frame, u, v)
-    on_handle = clicked is not None and (clicked - np.median(points, axis=0)) @ normal - front > config.handle_proud
+    on_handle = clicked is not None and float(height_over_front(points, normal, clicked[None])[0]) > config.handle_proud
     # a click on a depth hole (say the gap around the handle) measures from the part's middle instead
     reference = (
         clicked if clicked is not None else points[np.argmin(np.linalg.norm(points - np.median(points, 0), axis=1))]

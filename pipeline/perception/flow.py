@@ -1,8 +1,8 @@
 """The articulation-flow network with per-point uncertainty (paper section "Uncertainty-aware Articulation
 Prediction from Vision"): a PointNet++-style network in pure PyTorch (no custom ops) that takes a point cloud with a
 mask channel, (N, 4) = xyz + [point on the articulated part], and predicts per point the flow f (3) -- the point's
-displacement for a step of AFFORDANCE_THETA along the part's unit twist, opening (docs/design.md's label convention) --
-and its log-std u (3), Sigma = diag(exp(2u)). Trained with the paper's Gaussian negative log-likelihood
+displacement for a step of AFFORDANCE_THETA along the part's unit twist, opening (docs/architecture.md's label
+convention) -- and its log-std u (3), Sigma = diag(exp(2u)). Trained with the paper's Gaussian negative log-likelihood
 (:func:`gaussian_nll`): the flow is supervised, the std learned without labels.
 
 Frames: points and flow in the world frame (z up, as the robot's base sees them), centred on the part's centroid
@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from pipeline.estimation.factors import AFFORDANCE_THETA
-from pipeline.perception.prior import plane_normal
+from pipeline.perception.prior import height_over_front, plane_normal
 
 
 @dataclass(frozen=True)
@@ -327,8 +327,7 @@ def proud_of_plane(points: np.ndarray, height: float = PROUD_HEIGHT) -> np.ndarr
     """(M,) bool: the points (M, 3) [m], M >= 3, that lie more than ``height`` [m] from the plane of the bulk of them
     (pipeline.perception.prior.plane_normal, offset to the median point): a handle or knob on a panel. One-sided,
     toward the viewer, the click's handle finder (pipeline.perception.click) does the same."""
-    d = points @ plane_normal(points)
-    return np.abs(d - np.median(d)) > height
+    return np.abs(height_over_front(points, plane_normal(points))) > height
 
 
 def scene_points(

@@ -88,6 +88,19 @@ def surface_normal(points_world: np.ndarray, toward_world: np.ndarray) -> np.nda
     return normal
 
 
+def height_over_front(points_world: np.ndarray, normal_world: np.ndarray, at_world: np.ndarray | None = None):
+    """[m] the signed height along ``normal_world`` (3,) over the front: the plane through the bulk of
+    ``points_world`` (M, 3) (their median height), of those points (M,), or of the points ``at_world`` (K, 3) -- a
+    handle or knob stands proud of its front. The one definition of "proud of the front": the click's handle finder
+    (pipeline.perception.click, toward the viewer, ``ClickConfig.handle_proud``) and the flow network's input sampling
+    (pipeline.perception.flow.proud_of_plane, either side) threshold it; the geometric segmenter measures the same
+    in the image, per pixel, from its plane fit (pipeline.perception.segment)."""
+    normal = np.asarray(normal_world, dtype=np.float64)
+    heights = np.asarray(points_world, dtype=np.float64) @ normal
+    front = np.median(heights)
+    return (heights if at_world is None else np.asarray(at_world, dtype=np.float64) @ normal) - front
+
+
 def heuristic_prior(
     points_world: np.ndarray,
     normal_world: np.ndarray,

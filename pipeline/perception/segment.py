@@ -1,4 +1,4 @@
-"""Click-prompted segmentation of the part to open (docs/design.md, step 2 of the data flow).
+"""Click-prompted segmentation of the part to open (docs/architecture.md, step 2 of the data flow).
 
 A click segmenter returns the (H, W) bool mask of the articulated part under the operator's click: the door or
 drawer front and the handle on it. Backends by name (:data:`SEGMENTERS`; :data:`DEFAULT_SEGMENTER` is the one the

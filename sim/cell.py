@@ -1,11 +1,14 @@
-"""One simulated robot cell and the trials run in it: what the app, its headless scripted clicks and the kiosk drive.
+"""The simulated robot cell: one world, its command queue, real-time pacing, and the trials run in it -- what the
+operator app, its headless scripted clicks and the kiosk drive.
 
-All of SAPIEN lives on the session's own thread: physics, rendering and the closed-loop controller, paced to real
-time. Other threads (viser's callbacks, the kiosk, a test) talk to it through methods that queue a command and
-return a :class:`concurrent.futures.Future`: :meth:`Session.click`, :meth:`Session.reset`; :meth:`Session.stop` and
-:meth:`Session.close` reach a running trial's controller at once. What the session sees it publishes to a listener
-(:class:`Listener`), called on the session's thread -- listeners must return quickly (hand the data to another
-thread). A failing listener is logged and never stops the simulation.
+All of SAPIEN's physics and the closed-loop controller live on the cell's own thread, paced to real time. Other
+threads (viser's callbacks, the kiosk, a test) talk to it through methods that queue a command and return a
+:class:`concurrent.futures.Future`: :meth:`Cell.click`, :meth:`Cell.reset`; :meth:`Cell.stop` and :meth:`Cell.close`
+reach a running trial's controller at once. What happens in the cell it emits as typed events (:data:`CellEvent`:
+:class:`SceneLoaded`, :class:`Snapshot`, :class:`~sim.trial.ClickAccepted`, :class:`EstimateUpdated`,
+:class:`StateChanged`, :class:`TrialEnded`, :class:`Message`) into the sinks that subscribed
+(:meth:`Cell.subscribe`), called on the cell's thread -- a sink must return quickly (hand the event to another
+thread). A failing sink is logged and never stops the simulation. Nothing here knows who subscribed.
 
 A click goes: camera frame -> click segmentation (pipeline.perception.click) -> visual prior and grasp point -> the
 controller's trial (pipeline.control.controller) -> outcome scored against the simulator's ground truth -> the arm parks
@@ -14,48 +17,55 @@ again where the camera sees the whole object. A click while a trial runs is refu
 
 from __future__ import annotations
 
+import enum
 import gc
 import logging
 import math
 import queue
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.control.controller import (
-    ControllerConfig,
-    Failure,
-    OpeningController,
-    StepRecord,
-)
+from pipeline.control.controller import ControllerConfig, Failure, OpeningController, StepRecord, TrialState
 from pipeline.control.motion import ArmKinematics
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.segment import LEARNED_SEGMENTERS, SegmentationError
 from pipeline.recording.episode import prune_episodes
-from pipeline.robot_interface import RGBDFrame, RobotDecorator
+from pipeline.robot_interface import RGBDFrame, RobotDecorator, RobotInterface
 from sim import articulated, objects
 from sim.articulated import ArticulatedModel
-from sim.placement import reachable_placement
 from sim.segmentation import click_pixel
-from sim.trial import ClickAccepted, EpisodeStart, TrialOutcome, TrialRunner, visible_click
+from sim.trial import ClickAccepted, EpisodeStart, TrialOutcome, TrialRunner, build_world, visible_click
 from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
 
-log = logging.getLogger("ajar.session")
+log = logging.getLogger("ajar.cell")
 
 CABINET = objects.CABINET
 DOOR_NAMES = ("top left, hinged left", "top right, hinged right", "bottom left, drawer", "bottom right, sliding")
 
 
 class BusyError(RuntimeError):
-    """A command the session cannot take now (a trial is running); the message says what to do."""
+    """A command the cell cannot take now (a trial is running); the message says what to do."""
 
 
 class StoppedError(RuntimeError):
     """The command was cancelled or cut short by Stop (the arm holds where it was)."""
+
+
+class CellState(enum.StrEnum):
+    """What the cell does when no trial runs (a running trial's state is its controller's TrialState)."""
+
+    IDLE = "idle"
+    STOPPED = "stopped"
+    """After a Stop, until the next command."""
+    LOADING = "loading"
+    PARKING = "parking"
+    SEGMENTING = "segmenting"
 
 
 MODEL = "model"
@@ -102,20 +112,21 @@ def model_choices(path: Path) -> list[SceneChoice]:
 
 
 @dataclass(frozen=True)
-class SessionConfig:
+class CellConfig:
     """The cell and how trials run in it."""
 
     scene: SceneChoice = SceneChoice()
     stream_fps: float = 15.0
     """[Hz] camera frames published per second of robot time (paced to real time)."""
     stream_scale: float = 0.75
-    """The published frames are rendered at this fraction of the camera's resolution (a third of the cost at
-    0.75); clicks are still made in the full-resolution frame, in its pixels."""
+    """The published frames are rendered at this fraction of the camera's resolution (0.75 costs a third less than
+    the full 640 x 480, which this 2-core machine cannot stream at 25 fps in real time: bench.app); clicks are made
+    in the full-resolution frame, in its pixels."""
     depth_period: float = 1.0
     """[s] a stream frame carries depth (for the point cloud) this often; the others are colour only (cheaper)."""
     real_time: bool = True
     """Pace the simulation to the wall clock (False: trials as fast as they go -- tests, benchmarks; an idle
-    session, holding the arm, still streams at about real time rather than spin a core)."""
+    cell, holding the arm, still streams at about real time rather than spin a core)."""
     park_time: float = 1.5
     """[s] the arm returns to its parked posture (out of the camera's view of the object) over this long."""
     encoder_noise: float = 2e-4
@@ -129,7 +140,7 @@ class SessionConfig:
     runs_keep: int | None = None
     """Keep at most this many episodes under ``runs_dir`` (the oldest are deleted after each trial); None: all."""
     watchdog: float = 10.0
-    """[s] the session's thread silent this long (no physics step, no command finished) is reported; when paced
+    """[s] the cell's thread silent this long (no physics step, no command finished) is reported; when paced
     to the wall clock (``real_time``) a running trial is also told to stop (it does at its next step). Unpaced
     (headless runs, tests, benchmarks), the simulation waits for the thread: a silence there is a slow machine, not
     an arm moving unwatched -- in CI a headless trial was stopped this way 10 s into its approach."""
@@ -143,7 +154,7 @@ class SessionConfig:
         for name, ok in checks.items():
             value = getattr(self, name)
             if not (ok and (value is None or math.isfinite(value))):
-                raise ValueError(f"SessionConfig.{name} = {value} is out of range (see its docstring)")
+                raise ValueError(f"CellConfig.{name} = {value} is out of range (see its docstring)")
 
 
 @dataclass(frozen=True)
@@ -166,37 +177,59 @@ class Snapshot:
     """(4, 4) the object's frame O."""
     wrench: np.ndarray
     """(6,) wrist force [N] and torque [N m], world frame."""
-    state: str
-    """The trial's state (TrialState value) or 'idle'."""
+    state: CellState | TrialState
+    """The running trial's state, else the cell's."""
 
 
-class Listener:
-    """Receives what the session publishes (on the session's thread; return quickly). Override what you need."""
+@dataclass(frozen=True)
+class SceneLoaded:
+    """A scene was (re)loaded: the object closed, the arm parked."""
 
-    def on_scene(self, scene: SceneChoice, model: ArticulatedModel, world_config: WorldConfig) -> None:
-        """A scene was (re)loaded."""
+    scene: SceneChoice
+    model: ArticulatedModel
+    world_config: WorldConfig
 
-    def on_snapshot(self, snapshot: Snapshot) -> None:
-        """A camera frame and the robot's state."""
 
-    def on_click(self, accepted: ClickAccepted) -> None:
-        """A click selected a part; its trial starts."""
+@dataclass(frozen=True)
+class EstimateUpdated:
+    """The estimator re-solved (the vision-only preview included)."""
 
-    def on_estimate(self, record: StepRecord) -> None:
-        """The estimator re-solved."""
+    record: StepRecord
 
-    def on_trial_end(self, outcome: TrialOutcome) -> None:
-        """A trial ended."""
 
-    def on_message(self, text: str, error: bool) -> None:
-        """Something the operator should read."""
+@dataclass(frozen=True)
+class StateChanged:
+    """The cell's state, or its running trial's, changed."""
+
+    state: CellState | TrialState
+
+
+@dataclass(frozen=True)
+class TrialEnded:
+    """A trial ended, scored against the simulator's ground truth."""
+
+    outcome: TrialOutcome
+
+
+@dataclass(frozen=True)
+class Message:
+    """Something the operator should read."""
+
+    text: str
+    error: bool = False
+
+
+CellEvent = SceneLoaded | Snapshot | ClickAccepted | EstimateUpdated | StateChanged | TrialEnded | Message
+"""Everything the cell emits, in the order it happens, on the cell's thread."""
+Sink = Callable[[CellEvent], None]
+"""Where the cell's events go (:meth:`Cell.subscribe`): it must return quickly."""
 
 
 _BUSY = "a trial is running: Stop it (or wait for it to end) before clicking again"
 
 
 def _failed(err: Exception) -> Future:
-    """A Future already holding ``err``: a command refused before it reaches the session's thread."""
+    """A Future already holding ``err``: a command refused before it reaches the cell's thread."""
     future: Future = Future()
     future.set_exception(err)
     return future
@@ -210,43 +243,103 @@ class _Command:
     queued_at: float = field(default_factory=time.monotonic)
 
 
-class Session:
-    """The cell's thread and its commands (see the module docstring). Use as a context manager or call
-    :meth:`shutdown`."""
+class _Commands:
+    """The cell's command queue: at most one reset and one click wait at a time (a newer reset replaces the waiting
+    one's scene); Stop cancels whatever waits."""
 
-    def __init__(self, config: SessionConfig | None = None, listeners: list[Listener] | None = None) -> None:
-        self.config = config if config is not None else SessionConfig()
-        self.listeners: list[Listener] = list(listeners or [])
-        self.kinematics = ArmKinematics(tool_offset=TOOL_OFFSET)
-        self._commands: queue.Queue[_Command] = queue.Queue()
-        self._queue_lock = threading.Lock()
+    def __init__(self) -> None:
+        self._queue: queue.Queue[_Command] = queue.Queue()
+        self._lock = threading.Lock()
         self._pending: dict[str, _Command] = {}  # "reset", "click": the one queued command of that kind not started
+        self.open = True
+
+    def put(self, kind: str, args: tuple, pending: str | None = None) -> Future:
+        """Queue a command; ``pending`` names its kind among those that wait one at a time: a second click while
+        one waits is refused (BusyError), a second reset takes the waiting one's place (the same Future)."""
+        with self._lock:
+            if not self.open:
+                raise RuntimeError("the cell has shut down")
+            waiting = self._pending.get(pending) if pending is not None else None
+            if waiting is not None and pending == "click":
+                return _failed(BusyError("a click is already waiting to be segmented; wait for it"))
+            if waiting is not None:
+                waiting.args = args
+                return waiting.future
+            command = _Command(kind, args)
+            if pending is not None:
+                self._pending[pending] = command
+            self._queue.put(command)
+            return command.future
+
+    def take(self) -> _Command | None:
+        """The next command (it no longer holds its kind's waiting place), or None."""
+        try:
+            command = self._queue.get_nowait()
+        except queue.Empty:
+            return None
+        with self._lock:
+            for key, pending in list(self._pending.items()):
+                if pending is command:
+                    del self._pending[key]
+        return command
+
+    def cancel_all(self) -> int:
+        """Cancel every waiting command (their Futures raise StoppedError); returns how many."""
+        cancelled = 0
+        while (command := self.take()) is not None:
+            cancelled += 1
+            if not command.future.done():
+                command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
+        return cancelled
+
+    def empty(self) -> bool:
+        return self._queue.empty()
+
+    def qsize(self) -> int:
+        """Commands waiting (approximately, as queue.Queue's)."""
+        return self._queue.qsize()
+
+
+class Cell:
+    """The cell's thread and its commands (see the module docstring). Use as a context manager or call
+    :meth:`shutdown`. ``sinks`` receive every event from the first scene on (:meth:`subscribe` adds more)."""
+
+    def __init__(self, config: CellConfig | None = None, sinks: list[Sink] = ()) -> None:
+        self.config = config if config is not None else CellConfig()
+        self.sinks: list[Sink] = list(sinks)
+        self.kinematics = ArmKinematics(tool_offset=TOOL_OFFSET)
+        self._commands = _Commands()
         self._controller: OpeningController | None = None
-        self._state = "idle"
+        self._state = CellState.IDLE
         self._placements: dict[tuple[str, int], object] = {}
         self._running = True
-        self._scene_ready = threading.Event()
         self.scene = self.config.scene
         self.world: World | None = None
         self.robot: _StreamingRobot | None = None  # the world, streaming and pacing after every step
+        self._stream: _Stream | None = None
         self.last_outcome: TrialOutcome | None = None
         self._trials = 0
         self._trial_ended_at = -math.inf
         self._errors, self._last_error = 0, None  # commands that raised (a trial that crashed ends run_click)
         self._stopped_at = -math.inf  # wall time of the last Stop: commands queued before it are cancelled
         self._halted = False  # a Stop holds the arm until the next command queued after it
-        self._beat = time.monotonic()  # the session's thread's heartbeat: each physics step and command
+        self._heartbeat = _Heartbeat()  # the cell's thread's: each physics step and command
         self.stalls = 0
-        """Times the watchdog found the session's thread silent for SessionConfig.watchdog seconds."""
-        self._thread = threading.Thread(target=self._main, name="ajar-session", daemon=True)
+        """Times the watchdog found the cell's thread silent for CellConfig.watchdog seconds."""
+        self._thread = threading.Thread(target=self._main, name="ajar-cell", daemon=True)
         self._thread.start()
-        self._watchdog = threading.Thread(target=self._watch, name="ajar-session-watchdog", daemon=True)
+        self._watchdog = threading.Thread(target=self._watch, name="ajar-cell-watchdog", daemon=True)
         self._watchdog.start()
         self.warmed_up = threading.Event()
-        """Set once the visual prior is ready: the flow network loaded and run once (its first call costs ~1.5 s of
-        torch set-up, which the operator's first click would otherwise wait for)."""
-        threading.Thread(target=self._warm_up, name="ajar-warm-up", daemon=True).start()
+        """Set once the perception services are loaded and run once (the flow network's first call costs ~1.5 s
+        of torch set-up, which the operator's first click would otherwise wait for)."""
+        threading.Thread(target=warm_up, args=(self.config.click, self.warmed_up), name="ajar-warm-up",
+                         daemon=True).start()  # fmt: skip
         self.reset(self.config.scene)
+
+    def subscribe(self, sink: Sink) -> None:
+        """Send the cell's events to ``sink`` from now on (called on the cell's thread: return quickly)."""
+        self.sinks.append(sink)
 
     # ------------------------------------------------------------------------------------------------ commands
     def click(self, u: float, v: float, trial_config: ControllerConfig | None = None) -> Future:
@@ -260,14 +353,14 @@ class Session:
             return _failed(SegmentationError(f"the click ({u}, {v}) is not a finite pixel"))
         if self._controller is not None:
             return _failed(BusyError(_BUSY))
-        return self._queue_click("click", (u, v, trial_config))
+        return self._commands.put("click", (u, v, trial_config), pending="click")
 
     def click_handle(self, index: int | None = None, trial_config: ControllerConfig | None = None) -> Future:
         """A scripted click on the handle of part ``index`` (default: the scene's door) where the camera sees it
         now; then exactly the path of :meth:`click`."""
         if self._controller is not None:
             return _failed(BusyError(_BUSY))
-        return self._queue_click("click_handle", (index, trial_config))
+        return self._commands.put("click_handle", (index, trial_config), pending="click")
 
     def reset(self, scene: SceneChoice | None = None) -> Future:
         """Load ``scene`` (default: the current one) afresh: the object closed, the arm parked. A running trial is
@@ -280,12 +373,7 @@ class Session:
         controller = self._controller
         if controller is not None:
             controller.request_stop()  # the trial ends; the reset queued after it runs next
-        with self._queue_lock:
-            pending = self._pending.get("reset")
-            if pending is not None:  # one pending reset: a newer one replaces its scene (the same Future)
-                pending.args = (scene,)
-                return pending.future
-            return self._queue("reset", (scene,))
+        return self._commands.put("reset", (scene,), pending="reset")
 
     def stop(self) -> bool:
         """Halt whatever the cell does, at once: a running trial (its controller stops the arm and holds), the
@@ -294,20 +382,11 @@ class Session:
         Returns whether anything was running or queued."""
         self._stopped_at = time.monotonic()
         self._halted = True
-        controller = self._controller  # read once: the session's thread may clear it meanwhile
+        controller = self._controller  # read once: the cell's thread may clear it meanwhile
         if controller is not None:
             controller.request_stop()
-        cancelled = 0
-        while True:
-            try:
-                command = self._commands.get_nowait()
-            except queue.Empty:
-                break
-            cancelled += 1
-            self._unpend(command)
-            if not command.future.done():
-                command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
-        return controller is not None or cancelled > 0 or self._state != "idle"
+        cancelled = self._commands.cancel_all()
+        return controller is not None or cancelled > 0 or self._state is not CellState.IDLE
 
     def close(self) -> bool:
         """End the opening where it is (or the hold) and close the part. Returns whether a trial was running."""
@@ -318,17 +397,16 @@ class Session:
         return True
 
     @property
-    def state(self) -> str:
-        """'idle', 'stopped' (after a Stop, until the next command), 'loading', 'parking', 'segmenting', or the
-        running trial's state."""
+    def state(self) -> CellState | TrialState:
+        """The running trial's state, else the cell's (STOPPED after a Stop, until the next command)."""
         controller = self._controller
         if controller is not None:
-            return controller.state.value
-        return "stopped" if self._halted and self._state == "idle" else self._state
+            return controller.state
+        return CellState.STOPPED if self._halted and self._state is CellState.IDLE else self._state
 
     @property
     def busy(self) -> bool:
-        return self._controller is not None or self._state != "idle"
+        return self._controller is not None or self._state is not CellState.IDLE
 
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Block until no trial runs and nothing is queued; returns False on timeout."""
@@ -358,88 +436,41 @@ class Session:
 
     def shutdown(self) -> None:
         self.stop()
+        self._commands.open = False
         self._running = False
         self._thread.join(timeout=10)
 
-    def __enter__(self) -> Session:
+    def __enter__(self) -> Cell:
         return self
 
     def __exit__(self, *exc) -> None:
         self.shutdown()
 
-    def _unpend(self, command: _Command) -> None:
-        """``command`` left the queue (started or cancelled): it no longer holds its kind's one pending place."""
-        with self._queue_lock:
-            for key, pending in list(self._pending.items()):
-                if pending is command:
-                    del self._pending[key]
-
-    def _queue_click(self, kind: str, args: tuple) -> Future:
-        """At most one click waits at a time: another while one is pending is refused (BusyError)."""
-        with self._queue_lock:
-            if "click" in self._pending:
-                return _failed(BusyError("a click is already waiting to be segmented; wait for it"))
-            return self._queue(kind, args, pending="click")
-
-    def _queue(self, kind: str, args: tuple, pending: str | None = None) -> Future:
-        """Put a command on the queue; ``pending`` names its kind among the commands that wait one at a time
-        (callers hold _queue_lock)."""
-        if not self._running:
-            raise RuntimeError("the session has shut down")
-        command = _Command(kind, args)
-        key = pending if pending is not None else ("reset" if kind == "reset" else None)
-        if key is not None:
-            self._pending[key] = command
-        self._commands.put(command)
-        return command.future
-
     # ------------------------------------------------------------------------------------------------ the thread
     def _watch(self) -> None:
-        """The watchdog: report a session thread that has gone silent; paced to the wall clock, tell a running trial
+        """The watchdog: report a cell thread that has gone silent; paced to the wall clock, tell a running trial
         to stop."""
         reported = False
         while self._running:
             time.sleep(min(0.5, self.config.watchdog / 4))
-            silent = time.monotonic() - self._beat
+            silent = self._heartbeat.silent()
             if silent < self.config.watchdog:
                 reported = False
                 continue
             if not reported:
                 reported = True
                 self.stalls += 1
-                log.error("the session's thread has been silent for %.1f s (state %s)", silent, self.state)
+                log.error("the cell's thread has been silent for %.1f s (state %s)", silent, self.state)
                 stopping = ": stopping" if self.config.real_time and self._controller is not None else ""
-                self._publish("on_message", f"the robot's thread is not responding ({silent:.0f} s){stopping}", True)
+                self._publish(Message(f"the robot's thread is not responding ({silent:.0f} s){stopping}", True))
             controller = self._controller
             if controller is not None and self.config.real_time:
                 controller.request_stop()
 
-    def _warm_up(self) -> None:
-        try:
-            if self.config.click.prior == "network":
-                from pipeline.perception.flow import WEIGHTS, cached_predictor
-
-                weights = WEIGHTS if self.config.click.weights is None else self.config.click.weights
-                points = np.random.default_rng(0).uniform(-0.3, 0.3, (1200, 3))
-                cached_predictor(weights).predict(points, points[:, 0] > 0.1)
-            if self.config.click.segmenter in LEARNED_SEGMENTERS:  # its first call builds torch's kernels
-                from pipeline.perception.segment_net import NetworkSegmenter
-
-                rgb, depth, K = np.zeros((480, 640, 3), np.uint8), np.full((480, 640), 1.0), np.diag([615.0, 615, 1])
-                NetworkSegmenter().logits(rgb, depth, K, (320, 240))
-        except Exception:  # noqa: BLE001 -- a bad weights file is refused, with its reason, at the click
-            log.exception("warming up the visual prior failed")
-        finally:
-            self.warmed_up.set()
-
     def _main(self) -> None:
-        self._wall_start, self._sim_start = time.monotonic(), 0.0
         while self._running:
-            self._beat = time.monotonic()
-            try:
-                command = self._commands.get_nowait()
-            except queue.Empty:
-                command = None
+            self._heartbeat.beat()
+            command = self._commands.take()
             if command is not None:
                 self._execute(command)
                 continue
@@ -457,7 +488,6 @@ class Session:
                 time.sleep(1.0 / self.config.stream_fps)
 
     def _execute(self, command: _Command) -> None:
-        self._unpend(command)  # it starts: the next one of its kind may queue
         if command.queued_at <= self._stopped_at:  # queued before a Stop that missed it in the queue
             if not command.future.done():
                 command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
@@ -470,46 +500,45 @@ class Session:
                 self._run_click(command)
             else:
                 raise ValueError(f"unknown command {command.kind!r}")
-        except Exception as err:  # noqa: BLE001 -- the session keeps serving; the caller gets the error
+        except Exception as err:  # noqa: BLE001 -- the cell keeps serving; the caller gets the error
             self._errors += 1
             self._last_error = err
             if not command.future.done():
                 command.future.set_exception(err)
             if not isinstance(err, (SegmentationError, BusyError, StoppedError)):
                 log.exception("command %s failed", command.kind)
-            self._publish("on_message", f"{command.kind}: {err}", True)
+            self._publish(Message(f"{command.kind}: {err}", True))
         finally:
-            self._state = "idle"
+            self._state = CellState.IDLE
 
     def _load(self, scene: SceneChoice) -> SceneChoice:
-        self._state = "loading"
+        self._state = CellState.LOADING
         c = self.config
-        world_config = WorldConfig(encoder_noise=c.encoder_noise, wrench_noise=c.wrench_noise, seed=scene.seed)
-        if scene.object == CABINET:
-            model = objects.model(objects.ambiguous_cabinet())
+        if scene.object == CABINET:  # the world's default layout: the camera sees every door
+            model, part, key = objects.model(objects.ambiguous_cabinet()), scene.door, None
+        elif scene.object == MODEL:
+            model, part, key = articulated.load_model(scene.path), scene.door, (str(scene.path), scene.door)
+            if not 0 <= part < len(model.parts):
+                raise ValueError(f"{scene.path} has parts 0..{len(model.parts) - 1}, not {part}")
         else:
-            if scene.object == MODEL:
-                model, part, key = articulated.load_model(scene.path), scene.door, (str(scene.path), scene.door)
-                if not 0 <= part < len(model.parts):
-                    raise ValueError(f"{scene.path} has parts 0..{len(model.parts) - 1}, not {part}")
-            else:
-                model, part, key = objects.model(objects.random_object(scene.seed, scene.object)), 0, scene
-            if key not in self._placements:  # the stance an operator would park a mobile base at (sim.placement)
-                self._placements[key] = reachable_placement(model, part, self.kinematics)
-            stance = self._placements[key]
-            world_config = stance.world_config(world_config)
-        self.world = World(model, world_config)
-        self.robot = _StreamingRobot(self.world, self._after_step)
+            model, part, key = objects.model(objects.random_object(scene.seed, scene.object)), 0, scene
+        # the stance an operator would park a mobile base at (sim.placement), searched for once per scene
+        self.world, stance = build_world(model, part, scene.seed, encoder_noise=c.encoder_noise,
+                                         wrench_noise=c.wrench_noise, place=key is not None,
+                                         stance=self._placements.get(key))  # fmt: skip
+        if key is not None:
+            self._placements[key] = stance
+        world_config = self.world.config
+        self._stream = _Stream(self.world, self.config, self._publish, lambda: self.state, self._heartbeat.beat)
+        self.robot = _StreamingRobot(self.world, self._stream.after_step)
         # the old world's SAPIEN scene and render buffers sit in reference cycles: free them now (else they wait
         # for a full collection; a kiosk soak grew 960 -> 1550 MB in 12 trials, flat at 1065 MB with this)
         gc.collect()
-        self._last_frame_time = self._last_depth_time = -1.0
         self.scene = scene
         self._rng = np.random.default_rng(scene.seed)
-        self._sim_start, self._wall_start = self.world.time, time.monotonic()
-        self._publish("on_scene", scene, model, world_config)
-        self._publish("on_message", f"loaded {scene.label()}", False)
-        self._publish_snapshot()
+        self._publish(SceneLoaded(scene, model, world_config))
+        self._publish(Message(f"loaded {scene.label()}"))
+        self._stream.publish_now()
         return scene
 
     def _run_click(self, command: _Command) -> None:
@@ -525,28 +554,29 @@ class Session:
             u, v, trial_config = command.args
         started = time.monotonic()
         if world.grasping or np.abs(world.read_joints() - Q_READY).max() > 0.05:
-            self._park()  # a stopped trial left the arm where it was: free the view first
+            self._state = CellState.PARKING  # a stopped trial left the arm where it was: free the view first
+            park_arm(self.robot, self.config.park_time, lambda: self._halted)
             if self._halted:
                 raise StoppedError("Stop pressed during the park: the click was dropped")
-        self._state = "segmenting"
+        self._state = CellState.SEGMENTING
         frame = world.read_camera()
         if command.kind == "click_handle":
             u, v = click_pixel(frame, visible_click(world, frame, index, self._rng))
         runner = TrialRunner(world, robot=self.robot, runs_dir=self.config.runs_dir, click=self.config.click,
-                             observer=lambda record: self._publish("on_estimate", record))  # fmt: skip
+                             observer=lambda record: self._publish(EstimateUpdated(record)))  # fmt: skip
         accepted = runner.accept(frame, (u, v), self._rng)
-        self._beat = time.monotonic()  # the segmentation and the prior took their time: the thread is alive
+        self._heartbeat.beat()  # the segmentation and the prior took their time: the thread is alive
         if self._halted:
             raise StoppedError("Stop pressed while the click was segmented: no trial started")
         config = trial_config if trial_config is not None else self.config.controller
 
         def on_start(controller: OpeningController) -> None:
-            self._beat = time.monotonic()  # the watchdog measures a trial's silence from its start
+            self._heartbeat.beat()  # the watchdog measures a trial's silence from its start
             self._controller = controller
             if self._halted:  # Stop came between the segmentation and the controller
                 controller.request_stop()
             command.future.set_result(accepted)
-            self._publish("on_click", accepted)
+            self._publish(accepted)
 
         index = accepted.part_index
         start = EpisodeStart(world.model.name, None if index is None else world.model.parts[index].name, index,
@@ -563,40 +593,50 @@ class Session:
         self._trials += 1
         if self.config.runs_keep is not None and self.config.runs_dir is not None:
             prune_episodes(self.config.runs_dir, self.config.runs_keep)
-        self._publish("on_trial_end", outcome)
-        self._publish("on_message", outcome.describe(), not outcome.success)
+        self._publish(TrialEnded(outcome))
+        self._publish(Message(outcome.describe(), not outcome.success))
         result = outcome.result
         if result.failure is not Failure.STOPPED and not self._halted:
-            self._park()
+            self._state = CellState.PARKING
+            park_arm(self.robot, self.config.park_time, lambda: self._halted)
 
-    def _park(self) -> None:
-        """Let go and bring the arm back to its parked posture (joint space; the sim ignores robot-object contact).
-        A Stop meanwhile ends it where the arm is, holding there (the park is the session's own motion)."""
-        self._state = "parking"
-        robot = self.robot
-        robot.open_gripper()
-        q_start = robot.read_joints()
-        n = max(1, int(round(self.config.park_time / robot.dt)))
-        for i in range(1, n + 1):
-            if self._halted:
-                robot.command_joints(robot.read_joints())
-                return
-            a = 0.5 - 0.5 * math.cos(math.pi * i / n)
-            robot.command_joints(q_start + a * (Q_READY - q_start))
-            robot.step()
-        for _ in range(int(round(0.3 / robot.dt))):
-            robot.step()
+    def _publish(self, event: CellEvent) -> None:
+        for sink in list(self.sinks):
+            try:
+                sink(event)
+            except Exception:  # noqa: BLE001 -- a broken view must not stop the robot
+                log.exception("sink %r failed on %s", sink, type(event).__name__)
 
-    # ------------------------------------------------------------------------------------------------ publishing
-    def _after_step(self) -> None:
-        """Called by the world after every physics step (on this thread): stream frames, pace to real time."""
-        self._beat = time.monotonic()
+
+class _Stream:
+    """After every physics step, on the cell's thread: the camera stream, state changes, and real-time pacing.
+
+    A frame is staged at ``stream_fps`` of robot time -- the joints, the wrench and the state read then, the picture
+    handed to the renderer's own threads (sim.camera) -- and published as a :class:`Snapshot` when the next one is
+    staged, by then rendered: the physics and the controller step on while it renders, and the stream runs one
+    frame behind. Paced to the wall clock, the thread sleeps off what robot time is ahead of it."""
+
+    def __init__(self, world: World, config: CellConfig, publish: Sink, state: Callable[[], object],
+                 beat: Callable[[], None]) -> None:  # fmt: skip
+        self.world, self.config, self._publish, self._state_of, self._beat = world, config, publish, state, beat
+        self._staged: tuple[Snapshot, tuple, bool] | None = None  # (the snapshot without its picture, the ticket,
+        # with depth)
+        self._last_frame_time = self._last_depth_time = -1.0
+        self._last_state = None
+        self._sim_start, self._wall_start = world.time, time.monotonic()
+
+    def after_step(self) -> None:
+        self._beat()
+        state = self._state_of()
+        if state != self._last_state:
+            self._last_state = state
+            self._publish(StateChanged(state))
         world = self.world
-        period = 1.0 / self.config.stream_fps
-        if world.time - self._last_frame_time < period - 1e-9:
+        if world.time - self._last_frame_time < 1.0 / self.config.stream_fps - 1e-9:
             return
         self._last_frame_time = world.time
-        self._publish_snapshot()
+        self._collect()
+        self._stage()
         if self.config.real_time:
             ahead = (world.time - self._sim_start) - (time.monotonic() - self._wall_start)
             if ahead > 0:
@@ -604,40 +644,36 @@ class Session:
             elif ahead < -0.5:  # fell behind (a slow render, a long solve): do not rush to catch up
                 self._sim_start, self._wall_start = world.time, time.monotonic()
 
-    _last_frame_time = -1.0
-    _last_depth_time = -1.0
+    def publish_now(self) -> None:
+        """Stage a frame and publish it at once (a scene just loaded: the operator sees it without waiting)."""
+        self._stage()
+        self._collect()
 
-    def _publish_snapshot(self) -> None:
-        if not self.listeners:
-            return
+    def _stage(self) -> None:
         world, c = self.world, self.config
-        frame = None
-        if world.time - self._last_depth_time >= c.depth_period - 1e-9 or self._last_depth_time < 0:
-            frame = world.read_camera(segmentation=False, scale=c.stream_scale)
+        depth = world.time - self._last_depth_time >= c.depth_period - 1e-9 or self._last_depth_time < 0
+        if depth:
             self._last_depth_time = world.time
-        snapshot = Snapshot(
-            time=world.time,
-            rgb=frame.rgb if frame is not None else world.read_colour(c.stream_scale),
-            frame=frame,
-            scale=c.stream_scale,
-            q=world.read_joints(),
-            part_q=world.part_joint_positions(),
-            T_world_object=world.config.T_world_object,
-            wrench=world.read_wrench(),
-            state=self.state,
-        )
-        self._publish("on_snapshot", snapshot)
+        ticket = world.camera.stage(c.stream_scale)
+        snapshot = Snapshot(time=world.time, rgb=np.zeros((0, 0, 3), np.uint8), frame=None, scale=c.stream_scale,
+                            q=world.read_joints(), part_q=world.part_joint_positions(),
+                            T_world_object=world.config.T_world_object, wrench=world.read_wrench(),
+                            state=self._state_of())  # fmt: skip
+        self._staged = (snapshot, ticket, depth)
 
-    def _publish(self, method: str, *args) -> None:
-        for listener in list(self.listeners):
-            try:
-                getattr(listener, method)(*args)
-            except Exception:  # noqa: BLE001 -- a broken view must not stop the robot
-                log.exception("listener %s.%s failed", type(listener).__name__, method)
+    def _collect(self) -> None:
+        if self._staged is None:
+            return
+        (snapshot, ticket, depth), self._staged = self._staged, None
+        picture = self.world.camera.collect(ticket, depth)
+        if picture is None:  # the camera took another picture meanwhile (a click's frame): this one is gone
+            return
+        frame = picture if depth else None
+        self._publish(replace(snapshot, rgb=frame.rgb if depth else picture, frame=frame))
 
 
 class _StreamingRobot(RobotDecorator):
-    """The world, calling ``after_step`` (the session's streaming and pacing) after every physics step."""
+    """The world, calling ``after_step`` (the cell's stream and pacing) after every physics step."""
 
     def __init__(self, world: World, after_step) -> None:
         super().__init__(world)
@@ -646,3 +682,55 @@ class _StreamingRobot(RobotDecorator):
     def step(self) -> None:
         super().step()
         self._after_step()
+
+
+def warm_up(click: ClickConfig, done: threading.Event) -> None:
+    """Load the perception services ``click`` asks for and run each once (torch builds its kernels on the first
+    call), then set ``done``. A bad weights file is only logged here: the click refuses with its reason."""
+    try:
+        if click.prior == "network":
+            from pipeline.perception.flow import WEIGHTS, cached_predictor
+
+            weights = WEIGHTS if click.weights is None else click.weights
+            points = np.random.default_rng(0).uniform(-0.3, 0.3, (1200, 3))
+            cached_predictor(weights).predict(points, points[:, 0] > 0.1)
+        if click.segmenter in LEARNED_SEGMENTERS:
+            from pipeline.perception.segment_net import NetworkSegmenter
+
+            rgb, depth, K = np.zeros((480, 640, 3), np.uint8), np.full((480, 640), 1.0), np.diag([615.0, 615, 1])
+            NetworkSegmenter().logits(rgb, depth, K, (320, 240))
+    except Exception:  # noqa: BLE001 -- a bad weights file is refused, with its reason, at the click
+        log.exception("warming up the perception services failed")
+    finally:
+        done.set()
+
+
+class _Heartbeat:
+    """When the cell's thread last showed it is alive (the watchdog reads it from its own thread)."""
+
+    def __init__(self) -> None:
+        self._at = time.monotonic()
+
+    def beat(self) -> None:
+        self._at = time.monotonic()
+
+    def silent(self) -> float:
+        """[s] since the last beat."""
+        return time.monotonic() - self._at
+
+
+def park_arm(robot: RobotInterface, duration: float, halted: Callable[[], bool]) -> None:
+    """Let go and bring the arm back to its parked posture Q_READY over ``duration`` [s] (joint space; the sim ignores
+    robot-object contact), then let it settle. ``halted()`` (a Stop) ends it where the arm is, holding there."""
+    robot.open_gripper()
+    q_start = robot.read_joints()
+    n = max(1, int(round(duration / robot.dt)))
+    for i in range(1, n + 1):
+        if halted():
+            robot.command_joints(robot.read_joints())
+            return
+        a = 0.5 - 0.5 * math.cos(math.pi * i / n)
+        robot.command_joints(q_start + a * (Q_READY - q_start))
+        robot.step()
+    for _ in range(int(round(0.3 / robot.dt))):
+        robot.step()
