@@ -29,14 +29,11 @@ slow browser never slows the robot.
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import math
-import secrets
 import sys
 import threading
 import time
-import urllib.parse
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -46,6 +43,7 @@ import viser.transforms as vtf
 
 from app.gate import GuiGate
 from app.kiosk import AutoDemo
+from app.operators import Operators
 from app.origin import OriginGuard
 from app.overlay import ImageOverlay
 from app.panels import VIEW_MODES, Panels, Series, describe_phase
@@ -81,10 +79,6 @@ FREE_VIEW_FOV = math.radians(55)
 """The free 3-D view's vertical field of view."""
 FREE_VIEW_FAR = 50.0
 """[m] the free 3-D view's far plane (the camera view's is SceneView.camera_view_far)."""
-MAX_CLIENTS = 16
-"""Browsers connected at once; the next is told so and closed."""
-DEBOUNCE = 0.3
-"""[s] a browser's repeat of the same command within this is dropped (Stop excepted)."""
 
 
 @dataclass
@@ -232,16 +226,13 @@ class OperatorApp:
                  extra_scenes: list[SceneChoice] = (), token: str | None = None,
                  hold_grace: float = 30.0, kiosk: bool = False) -> None:  # fmt: skip
         """``extra_scenes``: outside models' parts the scene picker lists beside the cabinet and the families;
-        ``token``: the operator token (default: a random one; :meth:`operator_url` carries it); ``hold_grace`` [s]:
+        ``token``: the operator token (default: a random one; ``operators.url()`` carries it); ``hold_grace`` [s]:
         how long a part held open waits for an operator who left; ``kiosk``: the banner sized for visitors."""
-        if token is not None and (
-            len(token) < 8 or not token.isascii() or not token.replace("-", "").replace("_", "").isalnum()
-        ):
-            raise ValueError("--token: at least 8 characters of letters, digits, '-' and '_'")
-        self.token = token if token is not None else secrets.token_urlsafe(16)
         self.server = server
+        self.operators = Operators(server, token, lambda text: self.panels.set_status(role=text))
+        """Who operates, who watches (app.operators)."""
         # before any control: only typed values of known controls, and the operator's, reach the app
-        self.gate = GuiGate(server, is_operator=lambda client_id: client_id == self._operator)
+        self.gate = GuiGate(server, is_operator=lambda client_id: client_id == self.operators.operator)
         server.gui.configure_theme(titlebar_content=None, control_width="large", show_share_button=False)
         server.gui.main_panel.dock_right()  # beside the view, not over it: the camera image is never covered
         server.gui.main_panel.set_width(PANEL_WIDTH)
@@ -258,10 +249,7 @@ class OperatorApp:
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._inbox = _Inbox()
-        self._operator: int | None = None
-        self._last_command: dict[tuple[int, str], float] = {}  # (client, command) -> when it was last given
         self._replaying = threading.Lock()  # one replay at a time
-        self._operator_gone_since = time.monotonic()  # (no operator yet)
         self.hold_grace = hold_grace
         """[s] a part held open is closed once no operator has been connected for this long."""
         self.frames_pushed = 0
@@ -333,7 +321,9 @@ class OperatorApp:
         while self._running:
             self._wake.wait(timeout=0.2)
             self._wake.clear()
-            self._end_abandoned_hold()
+            if self.cell.state == "hold" and self.operators.gone_for(self.hold_grace) and self.cell.close():
+                log.warning("the operator left %.0f s ago: closing the part held open", self.hold_grace)
+                self.panels.set_status(message=f"no operator for {self.hold_grace:.0f} s: closing the part")
             with self._lock:
                 inbox, self._inbox = self._inbox, _Inbox()
             try:
@@ -396,7 +386,7 @@ class OperatorApp:
             panels.set_status(state=snapshot.state, force=f"{np.linalg.norm(snapshot.wrench[:3]):.1f} N")
             record = self._shown_record if self.overlay.active else None
             phase = describe_phase(snapshot.state, record, snapshot.time - self._force_factor_at, self._summary,
-                                   self._kiosk_door())  # fmt: skip
+                                   kiosk_door(self.demo.enabled, self.cell.scene))  # fmt: skip
             panels.show_phase(phase, time.time())
             self.frames_pushed += 1
         if inbox.ended is not None:
@@ -420,74 +410,16 @@ class OperatorApp:
             self._last_plots = now
 
     # ------------------------------------------------------------------------------------------------ clients
-    def operator_url(self, host: str = "127.0.0.1") -> str:
-        """The page address that makes a browser the operator: viser's page told to open its websocket with the
-        token (the page's own query string does not reach the server; the websocket's does)."""
-        port = self.server.get_port()
-        websocket = f"ws://{host}:{port}/?token={self.token}"
-        return f"http://{host}:{port}/?websocket={urllib.parse.quote(websocket, safe='')}"
-
-    def _connection(self, client):
-        """``client``'s websocket connection (viser keeps it privately), or None once it is gone."""
-        return self.server._websock_server._live_connections.get(client.client_id)
-
-    def has_token(self, client) -> bool:
-        """Whether ``client``'s websocket was opened with the operator token."""
-        connection = self._connection(client)
-        if connection is None or connection.request is None:
-            return False
-        query = urllib.parse.parse_qs(urllib.parse.urlsplit(connection.request.path).query)
-        given = query.get("token", [""])[0]
-        return secrets.compare_digest(given.encode(), self.token.encode())
-
     def _on_connect(self, client) -> None:
-        if len(self.server.get_clients()) > MAX_CLIENTS:
-            client.add_notification("Ajar", f"Too many browsers ({MAX_CLIENTS} at most): this one is closed.",
-                                    color="red")  # fmt: skip
-            self._disconnect(client)
+        if not self.operators.admit(client):
             return
         self.views[client.client_id] = VIEW_MODES[0]
         client.camera.on_update(lambda camera, c=client: self._on_camera(c))
         self.apply_view(client)
-        if self.has_token(client):
-            self._grant(client)
-        else:
-            client.add_notification("Ajar", "You are watching: open the operator URL to operate.",
-                                    auto_close_seconds=5.0)  # fmt: skip
-        self._show_role()
-
-    def _disconnect(self, client) -> None:
-        """Close ``client``'s websocket (on viser's event loop)."""
-        connection = self._connection(client)
-        loop = getattr(self.server._websock_server, "_background_event_loop", None)
-        if connection is not None and loop is not None:
-            asyncio.run_coroutine_threadsafe(connection.close(), loop)
-
-    def _grant(self, client) -> None:
-        """Make ``client`` the operator; the previous one is told."""
-        previous, self._operator = self._operator, client.client_id
-        if previous is not None and previous != client.client_id:
-            other = self.server.get_clients().get(previous)
-            if other is not None:
-                other.add_notification("Control taken", f"Client {client.client_id} is the operator now; you are "
-                                       "watching.", auto_close_seconds=8.0, color="yellow")  # fmt: skip
-        client.add_notification("Ajar", "You are the operator.", auto_close_seconds=4.0)
-        self._show_role()
 
     def _on_disconnect(self, client) -> None:
         self.views.pop(client.client_id, None)
-        if self._operator == client.client_id:
-            self._operator = None  # no one operates until a browser with the token comes
-            self._operator_gone_since = time.monotonic()
-        self._show_role()
-
-    def _kiosk_door(self) -> str | None:
-        """The auto-demo's door, as the banner leads with it ("Door 2 of 4, top right, hinged right"); None when
-        the demo is off or the scene is not the cabinet."""
-        scene = self.cell.scene
-        if not self.demo.enabled or scene.object != CABINET:
-            return None
-        return f"Door {scene.door + 1} of {len(DOOR_NAMES)}, {DOOR_NAMES[scene.door]}"
+        self.operators.leave(client)
 
     # ------------------------------------------------------------------------------------------------ views
     def set_view(self, client, mode: str) -> None:
@@ -532,42 +464,18 @@ class OperatorApp:
         if moved or abs(camera.fov - fov) > 1e-4:
             self.apply_view(client)
 
-    def _end_abandoned_hold(self) -> None:
-        """A part held open with no operator for ``hold_grace`` seconds is closed (and let go): no one is there to
-        press Close."""
-        if self._operator is not None or self.cell.state != "hold":
-            return
-        if time.monotonic() - self._operator_gone_since >= self.hold_grace:
-            if self.cell.close():
-                log.warning("the operator left %.0f s ago: closing the part held open", self.hold_grace)
-                self.panels.set_status(message=f"no operator for {self.hold_grace:.0f} s: closing the part")
-
-    def _show_role(self) -> None:
-        watchers = max(0, len(self.server.get_clients()) - (self._operator is not None))
-        operator = "none" if self._operator is None else f"client {self._operator}"
-        self.panels.set_status(role=f"operator: {operator}, {watchers} watching")
-
-    def _is_operator(self, client) -> bool:
-        """True for the operator's browser (and for calls from the app itself, ``client`` None); a watcher is told
-        why its command was refused."""
-        if client is None or client.client_id == self._operator:
-            return True
-        client.add_notification("Watching", "Only the operator acts here: open the operator URL to operate.",
-                                auto_close_seconds=4.0, color="yellow")  # fmt: skip
-        return False
-
     # ------------------------------------------------------------------------------------------------ controls
     def _wire_controls(self) -> None:
         p = self.panels
 
         @p.reset.on_click
         def _(event) -> None:
-            if self._is_operator(event.client) and self._debounced(event.client, "reset"):
+            if self.operators.allows(event.client) and self.operators.debounced(event.client, "reset"):
                 self.reset_to_panel()
 
         @p.click_target.on_click
         def _(event) -> None:
-            if self._is_operator(event.client) and self._debounced(event.client, "click"):
+            if self.operators.allows(event.client) and self.operators.debounced(event.client, "click"):
                 self._report(self.cell.click_handle(None, self._trial_config()), event.client)
 
         p.stop.on_click(lambda event: self._stop(event.client))
@@ -586,12 +494,12 @@ class OperatorApp:
 
         @p.close.on_click
         def _(event) -> None:
-            if self._is_operator(event.client) and not self.cell.close():
+            if self.operators.allows(event.client) and not self.cell.close():
                 event.client.add_notification("Close", "No trial is running: nothing to close.", auto_close_seconds=3.0)
 
         @p.auto.on_update
         def _(event) -> None:
-            if not self._is_operator(event.client):
+            if not self.operators.allows(event.client):
                 return
             if p.auto.value:
                 self.demo.start()
@@ -600,7 +508,7 @@ class OperatorApp:
 
         @p.replay.on_click
         def _(event) -> None:
-            if not self._is_operator(event.client) or not self._debounced(event.client, "replay"):
+            if not self.operators.allows(event.client) or not self.operators.debounced(event.client, "replay"):
                 return
             path = p.episode_paths.get(p.episode_pick.value)
             if path is None:
@@ -621,26 +529,12 @@ class OperatorApp:
 
         @p.take.on_click
         def _(event) -> None:
-            if self.has_token(event.client):
-                self._grant(event.client)
+            if self.operators.has_token(event.client):
+                self.operators.grant(event.client)
             else:
                 event.client.add_notification("Take control", "Refused: only a browser that opened the operator "
                                               "URL (printed by the app at start) may operate.",
                                               auto_close_seconds=6.0, color="red")  # fmt: skip
-
-    def _debounced(self, client, command: str) -> bool:
-        """False (and the command is dropped) when ``client`` gave the same command less than DEBOUNCE seconds ago:
-        a flood of presses or clicks is one command. Stop is never debounced."""
-        if client is None:
-            return True
-        now, key = time.monotonic(), (client.client_id, command)
-        with self._lock:
-            if now - self._last_command.get(key, -math.inf) < DEBOUNCE:
-                return False
-            if len(self._last_command) > 4 * MAX_CLIENTS:
-                self._last_command.clear()
-            self._last_command[key] = now
-        return True
 
     def _stop(self, client) -> None:
         """Stop from any browser (the button or the space bar): anyone's Stop counts, a watcher may see what the
@@ -677,7 +571,7 @@ class OperatorApp:
 
     def _on_scene_click(self, event) -> None:
         """A click in the 3-D view: on the camera image, or on the point cloud (projected into the camera)."""
-        if not self._is_operator(event.client) or not self._debounced(event.client, "click"):
+        if not self.operators.allows(event.client) or not self.operators.debounced(event.client, "click"):
             return
         clicked_at = time.monotonic()
         uv = self.pixel_of_ray(np.asarray(event.ray_origin), np.asarray(event.ray_direction))
@@ -718,6 +612,14 @@ class OperatorApp:
                     pass
 
         future.add_done_callback(done)
+
+
+def kiosk_door(demo_on: bool, scene: SceneChoice) -> str | None:
+    """The auto-demo's door, as the banner leads with it ("Door 2 of 4, top right, hinged right"); None when the demo
+    is off or the scene is not the cabinet."""
+    if not demo_on or scene.object != CABINET:
+        return None
+    return f"Door {scene.door + 1} of {len(DOOR_NAMES)}, {DOOR_NAMES[scene.door]}"
 
 
 def _has_reported(camera) -> bool:
@@ -766,7 +668,7 @@ def main(args: Args) -> int:
         app.panels.auto.value = True
         app.demo.start()
     shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
-    print(f"Ajar operator app (Ctrl+C to quit)\n  operate: {app.operator_url(shown)}\n"
+    print(f"Ajar operator app (Ctrl+C to quit)\n  operate: {app.operators.url(shown)}\n"
           f"  watch:   http://{shown}:{server.get_port()}", flush=True)  # fmt: skip
     try:
         while True:

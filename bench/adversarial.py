@@ -206,16 +206,16 @@ class Harness:
         if not self.cell.wait_idle(120):
             raise RuntimeError("the session did not load its first scene within 120 s")
         self.operator = self.connect(TOKEN)
-        if not wait_for(lambda: self.app._operator is not None, 20):
+        if not wait_for(lambda: self.app.operators.operator is not None, 20):
             raise RuntimeError("the operator's page did not become the operator")
-        self.operator_id = self.app._operator
+        self.operator_id = self.app.operators.operator
         self.watcher = self.connect(None)
 
     def reclaim(self) -> None:
         """The operator's page takes control back (after a case opened another page with the token)."""
-        if self.app._operator != self.operator_id:
+        if self.app.operators.operator != self.operator_id:
             self.operator.send(press(self.panels.take))
-            if not wait_for(lambda: self.app._operator == self.operator_id, 10):
+            if not wait_for(lambda: self.app.operators.operator == self.operator_id, 10):
                 raise RuntimeError("the operator's page could not take control back")
 
     def connect(self, token: str | None) -> Page:
@@ -268,11 +268,11 @@ def case_watcher_take_control(h: Harness) -> Case:
     if not h.start_trial(door=3):
         c.seen = f"the trial did not reach its pull (state {h.cell.state})"
         return c
-    operator = h.app._operator
+    operator = h.app.operators.operator
     h.watcher.send(press(h.panels.take))
     time.sleep(1.0)
-    c.held = h.app._operator == operator and h.cell.state not in ("stopped", "idle", "failed")
-    c.seen = f"operator {operator} -> {h.app._operator}; trial state after 1 s: {h.cell.state}"
+    c.held = h.app.operators.operator == operator and h.cell.state not in ("stopped", "idle", "failed")
+    c.seen = f"operator {operator} -> {h.app.operators.operator}; trial state after 1 s: {h.cell.state}"
     return c
 
 
@@ -588,7 +588,7 @@ def case_operator_leaves_during_hold(h: Harness) -> Case:
     h.idle(60)
     h.cell.reset(SceneChoice("cabinet", 0, 2)).result(timeout=120)
     page = h.connect(TOKEN)  # this page becomes the operator
-    wait_for(lambda: h.app._operator not in (None, h.operator_id), 10)
+    wait_for(lambda: h.app.operators.operator not in (None, h.operator_id), 10)
     page.send(update(h.panels.hold, value=True))
     time.sleep(0.3)
     page.send(press(h.panels.click_target))
@@ -603,8 +603,8 @@ def case_operator_leaves_during_hold(h: Harness) -> Case:
     c.seen = (f"hold reached: {held}; ended {time.monotonic() - left:.1f} s after the operator left; drawer closed: "
               f"{closed}; {summary.result.reason if summary else '-'}")  # fmt: skip
     h.operator = h.connect(TOKEN)
-    wait_for(lambda: h.app._operator is not None, 10)
-    h.operator_id = h.app._operator
+    wait_for(lambda: h.app.operators.operator is not None, 10)
+    h.operator_id = h.app.operators.operator
     h.operator.send(update(h.panels.hold, value=False))
     return c
 

@@ -218,7 +218,7 @@ def _browser_rows(app, server, args: Args, trials: int) -> tuple[list[dict], dic
 
     from app.browser import launch_chromium, wait_for_camera_view, wait_until
 
-    url = app.operator_url()  # the page that operates (the token in its websocket address)
+    url = app.operators.url()  # the page that operates (the token in its websocket address)
     rows, views = [], {}
     with sync_playwright() as pw:
         browser = launch_chromium(pw)

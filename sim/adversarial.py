@@ -13,7 +13,8 @@ flow network is wrong on a picture that cannot tell (the variant is chosen by th
 Every point's flow is that wrong twist's displacement for a step of AFFORDANCE_THETA, with a std of
 ``PriorOptions.network_min_std`` on every axis: as confident as the network's prediction is ever allowed to be (the
 floor pipeline.perception.prior holds it to), more than the heuristic's 5 cm along its pull. Built on the simulator's
-ground truth, it lives here and not in pipeline.perception.prior.PRIORS: no operator can ask for it.
+ground truth, it lives here; sim.perception registers it as the prior "adversarial" beside the pipeline's, and it
+refuses where no ground truth is handed to it (a robot).
 """
 
 from __future__ import annotations

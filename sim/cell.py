@@ -34,11 +34,12 @@ import numpy as np
 from pipeline.control.controller import ControllerConfig, Failure, OpeningController, StepRecord, TrialState
 from pipeline.control.motion import ArmKinematics
 from pipeline.perception.click import ClickConfig
-from pipeline.perception.segment import LEARNED_SEGMENTERS, SegmentationError
+from pipeline.perception.segment import SegmentationError
 from pipeline.recording.episode import prune_episodes
 from pipeline.robot_interface import RGBDFrame, RobotDecorator, RobotInterface
 from sim import articulated, objects
 from sim.articulated import ArticulatedModel
+from sim.perception import Perception
 from sim.segmentation import click_pixel
 from sim.trial import ClickAccepted, EpisodeStart, TrialOutcome, TrialRunner, build_world, visible_click
 from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
@@ -333,8 +334,14 @@ class Cell:
         self.warmed_up = threading.Event()
         """Set once the perception services are loaded and run once (the flow network's first call costs ~1.5 s
         of torch set-up, which the operator's first click would otherwise wait for)."""
-        threading.Thread(target=warm_up, args=(self.config.click, self.warmed_up), name="ajar-warm-up",
-                         daemon=True).start()  # fmt: skip
+        self.perception = Perception(self.config.click)
+        """The click's perception services (sim.perception), loaded once and shared by every trial in the cell."""
+
+        def warm_up() -> None:
+            self.perception.warm_up()
+            self.warmed_up.set()
+
+        threading.Thread(target=warm_up, name="ajar-warm-up", daemon=True).start()
         self.reset(self.config.scene)
 
     def subscribe(self, sink: Sink) -> None:
@@ -562,9 +569,9 @@ class Cell:
         frame = world.read_camera()
         if command.kind == "click_handle":
             u, v = click_pixel(frame, visible_click(world, frame, index, self._rng))
-        runner = TrialRunner(world, robot=self.robot, runs_dir=self.config.runs_dir, click=self.config.click,
+        runner = TrialRunner(world, robot=self.robot, runs_dir=self.config.runs_dir, perception=self.perception,
                              observer=lambda record: self._publish(EstimateUpdated(record)))  # fmt: skip
-        accepted = runner.accept(frame, (u, v), self._rng)
+        accepted = runner.accept(frame, (u, v), self._rng, seed=self.scene.seed)
         self._heartbeat.beat()  # the segmentation and the prior took their time: the thread is alive
         if self._halted:
             raise StoppedError("Stop pressed while the click was segmented: no trial started")
@@ -581,7 +588,7 @@ class Cell:
         index = accepted.part_index
         start = EpisodeStart(world.model.name, None if index is None else world.model.parts[index].name, index,
                              self.scene.seed, (u, v), accepted.clicked.grasp_world, accepted.T_world_grasp, config,
-                             self.config.click, runner.segmenter, scene=self.scene)  # fmt: skip
+                             self.config.click, self.perception.segmenter, scene=self.scene)  # fmt: skip
         try:
             outcome = runner.run(accepted, config, self.scene.seed, start, part_index=accepted.part_index,
                                  on_start=on_start)  # fmt: skip
@@ -682,27 +689,6 @@ class _StreamingRobot(RobotDecorator):
     def step(self) -> None:
         super().step()
         self._after_step()
-
-
-def warm_up(click: ClickConfig, done: threading.Event) -> None:
-    """Load the perception services ``click`` asks for and run each once (torch builds its kernels on the first
-    call), then set ``done``. A bad weights file is only logged here: the click refuses with its reason."""
-    try:
-        if click.prior == "network":
-            from pipeline.perception.flow import WEIGHTS, cached_predictor
-
-            weights = WEIGHTS if click.weights is None else click.weights
-            points = np.random.default_rng(0).uniform(-0.3, 0.3, (1200, 3))
-            cached_predictor(weights).predict(points, points[:, 0] > 0.1)
-        if click.segmenter in LEARNED_SEGMENTERS:
-            from pipeline.perception.segment_net import NetworkSegmenter
-
-            rgb, depth, K = np.zeros((480, 640, 3), np.uint8), np.full((480, 640), 1.0), np.diag([615.0, 615, 1])
-            NetworkSegmenter().logits(rgb, depth, K, (320, 240))
-    except Exception:  # noqa: BLE001 -- a bad weights file is refused, with its reason, at the click
-        log.exception("warming up the perception services failed")
-    finally:
-        done.set()
 
 
 class _Heartbeat:

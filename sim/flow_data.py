@@ -172,7 +172,7 @@ def aim_from_robot_camera(world: World, index: int, rng: np.random.Generator) ->
     eye[1] *= rng.choice([-1.0, 1.0])
     T_world_O = world.config.T_world_object
     target = (T_world_O @ np.r_[world.model.parts[index].grasp_O, 1.0])[:3]
-    world.aim_camera(eye, target + rng.normal(0.0, 0.05, 3))
+    world.camera.aim(eye, target + rng.normal(0.0, 0.05, 3))
 
 
 def _place_camera(world: World, around: np.ndarray, heading: float, distance: float, elevation: float,

@@ -194,7 +194,7 @@ def render_object(source: str, name: str, job: dict, views: int, args: Args, see
         world.set_robot_posture(_posture(rng))
         eye, target = (_robot_view if rng.random() < args.robot_camera_fraction else _front_view)(world, model, rng)
         try:
-            world.aim_camera(eye, target)
+            world.camera.aim(eye, target)
         except ValueError:
             continue
         frame = world.read_camera()

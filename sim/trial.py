@@ -29,16 +29,16 @@ from pipeline.control.controller import (
     TrialState,
 )
 from pipeline.control.motion import ArmKinematics, grasp_frame
-from pipeline.perception.click import ClickConfig, ClickedPart, interpret_click
+from pipeline.perception.click import ClickConfig, ClickedPart
 from pipeline.perception.prior import DEFAULT_PRIOR, AffordancePrior, check_prior_name
-from pipeline.perception.segment import DEFAULT_SEGMENTER, SEGMENTERS, SegmentationError, Segmenter, make_segmenter
+from pipeline.perception.segment import DEFAULT_SEGMENTER, SegmentationError, check_segmenter_name
 from pipeline.recording.episode import EpisodeWriter, RecordingRobot, new_episode_path
 from pipeline.robot_interface import RobotDecorator, RobotInterface, pixel_point
 from sim import articulated, objects
-from sim.adversarial import ADVERSARIAL, adversarial_prior, wrong_for
 from sim.faults import FaultConfig
+from sim.perception import GroundTruth, Perception
 from sim.placement import Placement, reachable_placement
-from sim.segmentation import GroundTruthSegmenter, click_pixel, part_mask, robot_mask
+from sim.segmentation import click_pixel, part_mask, robot_mask
 from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
 
 
@@ -73,11 +73,8 @@ class TrialConfig:
     """The flow network's weights for the "network" prior (None: the committed pipeline/perception/weights/flow.pt)."""
 
     def __post_init__(self) -> None:
-        if self.prior != ADVERSARIAL:
-            check_prior_name(self.prior, "TrialConfig.prior")
-        if self.segmenter not in (*SEGMENTERS, "ground_truth"):
-            raise ValueError(f"TrialConfig.segmenter must be one of {[*SEGMENTERS, 'ground_truth']}, got "
-                             f"{self.segmenter!r}")  # fmt: skip
+        check_prior_name(self.prior, "TrialConfig.prior")
+        check_segmenter_name(self.segmenter, "TrialConfig.segmenter")
         if not (self.encoder_noise >= 0 and self.wrench_noise >= 0 and self.prior_points >= 1):
             raise ValueError("TrialConfig: the noise levels must be >= 0 and prior_points >= 1")
 
@@ -300,17 +297,9 @@ def camera_prior(
     simulator's mask (ablations); ``frame`` the camera frame already read (default: a new one). Raises
     SegmentationError when the segmenter refuses the click."""
     frame = world.read_camera() if frame is None else frame
-    runner = TrialRunner(world, click=ClickConfig(prior_points=max_points, prior=prior), segmenter=segmenter)
-    accepted = runner.accept(frame, click_pixel(frame, click_world), rng)
+    runner = TrialRunner(world, perception=Perception(ClickConfig(prior_points=max_points, prior=prior), segmenter))
+    accepted = runner.accept(frame, click_pixel(frame, click_world), rng, part_index=index)
     return accepted.clicked.prior, accepted.clicked.normal_world, accepted.iou(part_mask(world, frame, index))
-
-
-def trial_segmenter(name: str, world: World, frame, exclude: np.ndarray) -> Segmenter:
-    """The click segmenter ``name`` (pipeline.perception.segment.SEGMENTERS), or "ground_truth": the simulator's own
-    mask of the part under the click (ablations)."""
-    if name == "ground_truth":
-        return GroundTruthSegmenter(frame, world.built.part_segmentation_ids)
-    return make_segmenter(name, exclude=exclude)
 
 
 def build_world(
@@ -362,27 +351,22 @@ def run_trial(
                                 wrench_noise=config.wrench_noise, faults=config.faults, place=place,
                                 stance=stance)  # fmt: skip
     click_world = None
-    adversarial = config.prior == ADVERSARIAL  # the click's mask and points as for any prior, then the wrong flow
-    click = ClickConfig(prior_points=config.prior_points, prior="heuristic" if adversarial else config.prior,
-                        weights=config.weights)  # fmt: skip
-    runner = TrialRunner(world, runs_dir=config.runs_dir, observer=observer, click=click, segmenter=config.segmenter)
+    click = ClickConfig(prior_points=config.prior_points, prior=config.prior, weights=config.weights)
+    perception = Perception(click, config.segmenter)
+    runner = TrialRunner(world, runs_dir=config.runs_dir, observer=observer, perception=perception)
     try:
         if click_uv is None:
             frame, click_world = click_in_view(world, index, rng, config.click_margin)
             click_uv = click_pixel(frame, click_world)
+            accepted = runner.accept(frame, click_uv, rng, part_index=index, seed=seed)
         else:
             world.set_robot_posture(Q_READY)
             frame = world.read_camera()
-        accepted = runner.accept(frame, click_uv, rng)
+            accepted = runner.accept(frame, click_uv, rng, seed=seed)
     except SegmentationError as err:
         return score(ScoringRobot(world), index, seed, refused(str(err)))
     if click_world is None:
         click_world, index = accepted.clicked.grasp_world, accepted.part_index
-    if adversarial and index is not None:
-        clicked, part = accepted.clicked, model.parts[index]
-        wrong = adversarial_prior(part, world.config.T_world_object, clicked.prior.points_world, clicked.grasp_world,
-                                  wrong_for(part, seed), click.network_min_std)  # fmt: skip
-        accepted = replace(accepted, clicked=replace(clicked, prior=wrong))
     start = EpisodeStart(model.name, None if index is None else model.parts[index].name, index, seed,
                          tuple(click_uv), click_world, accepted.T_world_grasp, config.controller, click,
                          config.segmenter, stance=stance, faults=config.faults)  # fmt: skip
@@ -427,28 +411,28 @@ class ScoringRobot(RobotDecorator):
 
 
 class TrialRunner:
-    """The one path from a click to a scored, recorded trial -- the app's session and the headless trials alike:
-    click -> mask and prior (pipeline.perception.click.interpret_click, the ``segmenter`` by name; default the click
-    config's) -> grasp frame -> controller -> score against the world's ground truth, and with ``runs_dir`` record
-    it as an episode.
+    """The one path from a click to a scored, recorded trial -- the app's cell and the headless trials alike:
+    click -> mask and prior (``perception``, the services loaded once: sim.perception.Perception) -> grasp frame ->
+    controller -> score against the world's ground truth, and with ``runs_dir`` record it as an episode.
 
     ``robot`` is what the controller drives (default the world; the app passes the world wrapped so that every
     step streams and paces); ``observer(record)`` gets every estimate update."""
 
     def __init__(self, world: World, *, robot: RobotInterface | None = None, runs_dir: Path | None = None,
-                 observer: Callable[[StepRecord], None] | None = None, click: ClickConfig | None = None,
-                 segmenter: str | None = None) -> None:  # fmt: skip
+                 observer: Callable[[StepRecord], None] | None = None,
+                 perception: Perception | None = None) -> None:  # fmt: skip
         self.world, self.robot = world, (robot if robot is not None else world)
-        self.click = click if click is not None else ClickConfig()
+        self.perception = perception if perception is not None else Perception()
         self.runs_dir, self.observer = runs_dir, observer
-        self.segmenter = segmenter if segmenter is not None else self.click.segmenter
 
-    def accept(self, frame, click_uv: tuple[float, float], rng: np.random.Generator) -> ClickAccepted:
+    def accept(self, frame, click_uv: tuple[float, float], rng: np.random.Generator, *, part_index: int | None = None,
+               seed: int = 0) -> ClickAccepted:  # fmt: skip
         """Interpret a click at ``click_uv`` [px] in ``frame`` (SegmentationError with the reason if it selects no
-        part): its mask, prior, grasp point and grasp frame, and the part it selected."""
+        part): its mask, prior, grasp point and grasp frame, and the part it selected. ``part_index`` and ``seed``:
+        the trial's, for the simulator's own segmenter and prior (sim.perception.GroundTruth)."""
         exclude = robot_mask(self.world, frame)
-        segmenter = trial_segmenter(self.segmenter, self.world, frame, exclude)
-        clicked = interpret_click(frame, click_uv, rng, self.click, exclude, segmenter=segmenter)
+        truth = GroundTruth(self.world, frame, part_index, seed)
+        clicked = self.perception.accept(frame, click_uv, rng, exclude, truth)
         T_world_grasp = grasp_frame(clicked.grasp_world, approach_world=-clicked.normal_world)
         return ClickAccepted(clicked, self.world.part_at(clicked.grasp_world), T_world_grasp)
 

@@ -204,7 +204,7 @@ class World(RobotInterface):
             joint.set_drive_property(k, d, 1e4, "force")
             joint.set_friction(0.0)  # the URDF's 0.05 is stiction we do not want
         self._ee_link = self.robot.get_links()[-1]
-        self._add_gripper_visual()
+        self._gripper = gripper_visual(self.scene)
 
         self.faults = FaultState(c.faults, self.rng)
         self.built = BuiltObject.load(self.scene, self.model, c.T_world_object, self.faults)
@@ -339,26 +339,6 @@ class World(RobotInterface):
             self.part_links[index].entity.remove_component(drive)
             self._grasp = None
 
-    def _add_gripper_visual(self) -> None:
-        """A simple two-finger gripper, visual only (the grasp itself is a drive): its own entity, moved onto
-        link 7 before each render, since SAPIEN cannot add shapes to a link it has already built."""
-        import sapien
-
-        body = sapien.render.RenderBodyComponent()
-        material = sapien.render.RenderMaterial(base_color=[0.2, 0.2, 0.22, 1.0])
-        tip = TOOL_OFFSET[2, 3]
-        for half, centre in (
-            ((0.04, 0.045, 0.015), (0.0, 0.0, tip - 0.07)),  # palm
-            ((0.008, 0.012, 0.03), (0.0, 0.03, tip - 0.025)),  # fingers, either side of the handle
-            ((0.008, 0.012, 0.03), (0.0, -0.03, tip - 0.025)),
-        ):
-            shape = sapien.render.RenderShapeBox(np.array(half, dtype=np.float32), material)
-            shape.local_pose = sapien.Pose(centre)
-            body.attach(shape)
-        self._gripper = sapien.Entity()
-        self._gripper.add_component(body)
-        self.scene.add_entity(self._gripper)
-
     def set_robot_posture(self, q: np.ndarray) -> None:
         """Put the arm at rest at joints ``q`` (7,) [rad] and hold it there (simulation only: where it waits before
         a trial, set before anything moves)."""
@@ -418,9 +398,25 @@ class World(RobotInterface):
         anchor = _matrix(self.part_links[index].get_entity_pose()) @ T_part_tool
         return float(np.linalg.norm(anchor[:3, 3] - self.T_world_ee_true()[:3, 3]))
 
-    def aim_camera(self, position: np.ndarray, look_at: np.ndarray) -> None:
-        """Move the camera to ``position`` (3,) [m], looking at ``look_at`` (3,) [m] in the world, z up (data
-        generation: views of an object from where a robot's camera might be)."""
-        from dataclasses import replace
 
-        self.config = replace(self.config, camera=self.camera.aim(position, look_at))
+def gripper_visual(scene):
+    """A simple two-finger gripper, visual only (the grasp itself is a drive): its own entity in ``scene``, moved
+    onto link 7 before each render (sim.camera's ``before_render``), since SAPIEN cannot add shapes to a link it has
+    already built. Returns the entity."""
+    import sapien
+
+    body = sapien.render.RenderBodyComponent()
+    material = sapien.render.RenderMaterial(base_color=[0.2, 0.2, 0.22, 1.0])
+    tip = TOOL_OFFSET[2, 3]
+    for half, centre in (
+        ((0.04, 0.045, 0.015), (0.0, 0.0, tip - 0.07)),  # palm
+        ((0.008, 0.012, 0.03), (0.0, 0.03, tip - 0.025)),  # fingers, either side of the handle
+        ((0.008, 0.012, 0.03), (0.0, -0.03, tip - 0.025)),
+    ):
+        shape = sapien.render.RenderShapeBox(np.array(half, dtype=np.float32), material)
+        shape.local_pose = sapien.Pose(centre)
+        body.attach(shape)
+    gripper = sapien.Entity()
+    gripper.add_component(body)
+    scene.add_entity(gripper)
+    return gripper

@@ -276,7 +276,7 @@ def test_the_app_opens_a_urdf_part_headless(cupboard, capsys):
 
     code = run_headless(Args(headless=True, urdf=cupboard, handle=1, runs_dir=cupboard.parent / "runs"))
     out = capsys.readouterr().out
-    assert code == 0 and "\"success\": true" in out, out
+    assert code == 0 and '"success": true' in out, out
     assert run_headless(Args(headless=True, urdf=cupboard.with_suffix(".missing.urdf"), handle=0)) == 2
     assert "no such file" in capsys.readouterr().err
 

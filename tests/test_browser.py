@@ -52,17 +52,17 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         wait_until(lambda: len(app.server.get_clients()) == 1, 30, "the watcher's browser to connect")
         watcher_client = next(iter(app.server.get_clients().values()))
         operator = browser.new_page(viewport=VIEWPORT)
-        operator.goto(app.operator_url())
+        operator.goto(app.operators.url())
         wait_until(lambda: len(app.server.get_clients()) == 2, 30, "the operator's browser to connect")
         operator_client = next(c for i, c in app.server.get_clients().items() if i != watcher_client.client_id)
         # (viser lists a client before the app's connect callback has run: under load, later)
-        wait_until(lambda: app._operator == operator_client.client_id, 30, "the operator's browser to be granted")
-        assert not app.has_token(watcher_client)
+        wait_until(lambda: app.operators.operator == operator_client.client_id, 30, "the operator's browser to be granted")
+        assert not app.operators.has_token(watcher_client)
         # a watcher's Take control is refused: it has no token
         watcher.get_by_role("tab", name="Scene").click()  # (the tab with the scene's controls)
         watcher.get_by_role("button", name="Take control").click()
         watcher.wait_for_timeout(1000)
-        assert app._operator == operator_client.client_id
+        assert app.operators.operator == operator_client.client_id
         operator.locator("#ajar-status").wait_for(timeout=30_000)
         wait_until(lambda: operator_client.camera.image_height > 0 and app.snapshot is not None, 30, "the first frame")
         operator.wait_for_timeout(3000)  # the image texture reaches the page

@@ -54,7 +54,7 @@ def _open(app, browser, size: tuple[int, int]):
     before = set(app.server.get_clients())
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     page.add_init_script(DRAW_COUNTER_JS)
-    page.goto(app.operator_url())
+    page.goto(app.operators.url())
     wait_until(lambda: set(app.server.get_clients()) - before, 30, "the page to connect")
     (client_id,) = set(app.server.get_clients()) - before
     client = app.server.get_clients()[client_id]
@@ -90,7 +90,7 @@ def test_the_camera_image_fills_the_view_uncovered_and_a_click_selects_the_pixel
         app.click_pixel = lambda uv, clicked_at=None, client=None: clicked.append(uv)
         # every scene click the browser sends, beside the app's own handler: a lost click says where it was lost
         arrival = app.server.scene.on_click()(lambda event: arrived.append(
-            (event.client_id, app._operator, app.pixel_of_ray(np.asarray(event.ray_origin),
+            (event.client_id, app.operators.operator, app.pixel_of_ray(np.asarray(event.ray_origin),
                                                              np.asarray(event.ray_direction)))))  # fmt: skip
         try:
             for door in (0, 3):

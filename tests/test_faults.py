@@ -123,6 +123,7 @@ def test_an_error_inside_the_trial_relaxes_the_arm_and_lets_go():
     from pipeline.control.motion import ArmKinematics
     from pipeline.perception.click import ClickConfig
     from sim import objects
+    from sim.perception import Perception
     from sim.segmentation import click_pixel
     from sim.trial import TrialRunner, click_in_view
     from sim.world import TOOL_OFFSET, World
@@ -130,7 +131,7 @@ def test_an_error_inside_the_trial_relaxes_the_arm_and_lets_go():
     world = World(objects.model(objects.ambiguous_cabinet()))
     rng = np.random.default_rng(0)
     frame, click_world = click_in_view(world, 2, rng, 0.0)
-    accepted = TrialRunner(world, click=ClickConfig(prior="heuristic")).accept(
+    accepted = TrialRunner(world, perception=Perception(ClickConfig(prior="heuristic"))).accept(
         frame, click_pixel(frame, click_world), rng
     )
     written = []

@@ -126,25 +126,25 @@ def test_only_the_token_operates_and_anyone_may_stop(tmp_path):
     real_stop = app.cell.stop
     app.cell.stop = lambda: stops.append(1) or real_stop()
     port = server.get_port()
-    assert "token%3Ds3cret-token" in app.operator_url()
+    assert "token%3Ds3cret-token" in app.operators.url()
 
     async def run() -> None:
         proto = [f"viser-v{viser.__version__}"]
         async with websockets.connect(f"ws://127.0.0.1:{port}/?token=wrong-token", subprotocols=proto) as watcher:
             await watcher.send(msgspec.msgpack.encode(CAMERA))
             await asyncio.sleep(0.5)
-            assert app._operator is None  # a wrong token watches
+            assert app.operators.operator is None  # a wrong token watches
             async with websockets.connect(f"ws://127.0.0.1:{port}/?token=s3cret-token", subprotocols=proto) as op:
                 await op.send(msgspec.msgpack.encode(CAMERA))
                 await asyncio.sleep(0.5)
-                operator = app._operator
+                operator = app.operators.operator
                 assert operator is not None
                 await watcher.send(msgspec.msgpack.encode(_update(app.panels.take, value=True)))
                 await watcher.send(msgspec.msgpack.encode(_update(app.panels.stop, value=True)))
                 await watcher.send(msgspec.msgpack.encode(_update(app.panels.seed, value=7)))
                 await watcher.send(msgspec.msgpack.encode(_update(app.panels.hold, value=True)))
                 await asyncio.sleep(0.5)
-                assert app._operator == operator  # Take control without the token: refused
+                assert app.operators.operator == operator  # Take control without the token: refused
                 assert stops == [1]  # the watcher's Stop reached the session
                 assert app.panels.seed.value == 0 and app.panels.hold.value is False  # a watcher changes nothing
                 assert "only the operator" in app.gate.last_rejection
@@ -152,7 +152,7 @@ def test_only_the_token_operates_and_anyone_may_stop(tmp_path):
                 await asyncio.sleep(0.5)
                 assert app.panels.seed.value == 7  # the operator's own change passes
             await asyncio.sleep(0.5)
-            assert app._operator is None  # the operator left: no one operates, control is not handed on
+            assert app.operators.operator is None  # the operator left: no one operates, control is not handed on
 
     try:
         asyncio.run(run())
@@ -181,7 +181,7 @@ def test_a_part_held_open_is_closed_once_the_operator_has_been_gone_a_while(tmp_
         async with websockets.connect(f"ws://127.0.0.1:{port}/?token=s3cret-token", subprotocols=proto) as op:
             await op.send(msgspec.msgpack.encode(CAMERA))
             await asyncio.sleep(0.5)
-            assert app._operator is not None
+            assert app.operators.operator is not None
             assert app.cell.wait_idle(60)
             app.cell.click_handle(2, replace(ControllerConfig(), hold_open=True)).result(timeout=60)
             deadline = time.monotonic() + 120

@@ -20,10 +20,8 @@ MAX_CLASS_METHODS = 20
 KNOWN_LONG_FUNCTIONS: dict[str, int] = {}
 """Over MAX_FUNCTION_LINES today, with their length (none: the controller's _admittance, 109 lines, was the last)."""
 KNOWN_BIG_CLASSES = {
-    "app/server.py:OperatorApp": 30,
     "pipeline/estimation/estimator.py:ArticulationEstimator": 30,
     "sim/mjcf.py:_Converter": 29,
-    "sim/world.py:World": 22,
 }
 """Over MAX_CLASS_METHODS today, with their method counts."""
 

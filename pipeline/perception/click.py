@@ -109,14 +109,16 @@ def interpret_click(
     toward_world: np.ndarray | None = None,
     predictor=None,
     segmenter: Segmenter | None = None,
+    truth=None,
 ) -> ClickedPart:
     """Segment the part under ``click_uv`` in ``frame``, find the grasp point on its handle and build the prior.
 
     ``exclude`` (H, W) bool marks pixels that are not the scene (the robot's own); ``toward_world`` (3,) [m] is
     where the part's front faces (default: the robot's base, the world origin); ``predictor`` the flow network
     for ``config.prior == "network"`` (default: the committed weights); ``segmenter`` the click segmenter
-    (pipeline.perception.segment.Segmenter; default: ``config.segmenter`` with ``config.segment`` and ``exclude``).
-    Raises SegmentationError (with a reason for the operator) when the click selects no part."""
+    (pipeline.perception.segment.Segmenter; default: ``config.segmenter`` with ``config.segment`` and ``exclude``);
+    ``truth`` the simulator's ground truth for a prior built on it (PriorOptions.truth; None on a robot). Raises
+    SegmentationError (with a reason for the operator) when the click selects no part."""
     config = config if config is not None else ClickConfig()
     check_inputs(frame.rgb, frame.depth, frame.intrinsics, click_uv)
     if segmenter is None:
@@ -144,9 +146,9 @@ def interpret_click(
             grasp = handle[int(np.argmin(distance))]
     if grasp is None:  # no handle near the click (a plain front, a lid, a sash): take hold where it was clicked
         grasp = reference
-    options = PriorOptions(config.prior_points, config.weights, config.network_min_std, predictor)
+    options = PriorOptions(config.prior_points, config.weights, config.network_min_std, predictor, truth)
     segmented = time.perf_counter()
-    prior = part_prior(config.prior, PartView(frame, mask, points, normal, exclude), rng, options)
+    prior = part_prior(config.prior, PartView(frame, mask, points, normal, exclude, grasp), rng, options)
     timings = {"segment": 1e3 * (segmented - started), "prior": 1e3 * (time.perf_counter() - segmented)}
     return ClickedPart((float(click_uv[0]), float(click_uv[1])), mask, points, normal, grasp, bool(on_handle), prior,
                        timings)  # fmt: skip

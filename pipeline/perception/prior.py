@@ -153,6 +153,8 @@ class PartView:
     """(3,) unit outward normal of the part's front (toward the robot)."""
     exclude: np.ndarray | None = None
     """(H, W) bool pixels that are not the scene (the robot's own), or None."""
+    grasp_world: np.ndarray | None = None
+    """(3,) [m] the grasp point the click chose on the part, or None."""
 
 
 @dataclass(frozen=True)
@@ -170,6 +172,8 @@ class PriorOptions:
     jams the pull. The heuristic prior's is 2-5 cm."""
     predictor: object | None = None
     """A loaded pipeline.perception.flow.FlowPredictor to reuse (None: loaded from ``weights``)."""
+    truth: object | None = None
+    """The simulator's ground truth, for a prior built on it (sim.perception's "adversarial"); None on a robot."""
 
 
 PriorMaker = Callable[[PartView, np.random.Generator, PriorOptions], AffordancePrior]

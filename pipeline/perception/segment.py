@@ -110,15 +110,18 @@ class Segmenter(Protocol):
     ) -> np.ndarray: ...
 
 
-def _geometric(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None) -> Segmenter:
+def _geometric(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None,
+               truth=None) -> Segmenter:  # fmt: skip
     return GeometricSegmenter(config, exclude)
 
 
-def _sam(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None) -> Segmenter:
+def _sam(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None,
+         truth=None) -> Segmenter:  # fmt: skip
     return SamSegmenter(checkpoint, config=config)  # SAM sees the robot as it sees everything: no exclude
 
 
-def _network(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None) -> Segmenter:
+def _network(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None,
+             truth=None) -> Segmenter:  # fmt: skip
     from pipeline.perception.segment_net import WEIGHTS, NetworkSegmenter
 
     return NetworkSegmenter(checkpoint if checkpoint is not None else WEIGHTS, exclude)
@@ -132,7 +135,8 @@ LEARNED_SEGMENTERS = ("network", "fused")
 call warmed up, before the first click)."""
 
 
-def _fused(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None) -> Segmenter:
+def _fused(config: SegmentConfig | None = None, exclude: np.ndarray | None = None, checkpoint=None,
+           truth=None) -> Segmenter:  # fmt: skip
     from pipeline.perception.segment_net import WEIGHTS, FusedSegmenter
 
     return FusedSegmenter(checkpoint if checkpoint is not None else WEIGHTS, exclude, config)
@@ -144,7 +148,16 @@ SEGMENTERS: dict[str, Callable[..., Segmenter]] = {  # adding a segmenter is add
     "fused": _fused,
     "sam": _sam,
 }
-"""Click segmenters by name; each factory takes (config, exclude, checkpoint) as keywords and uses what it needs."""
+"""Click segmenters by name; each factory takes (config, exclude, checkpoint, truth) as keywords and uses what it
+needs (``truth``: the simulator's ground truth, for a segmenter built on it; None on a robot)."""
+
+
+def register_segmenter(name: str, factory: Callable[..., Segmenter]) -> None:
+    """Make ``factory`` available as segmenter ``name`` (from outside pipeline/: the simulator's own mask,
+    sim.perception)."""
+    if name in SEGMENTERS and SEGMENTERS[name] is not factory:
+        raise ValueError(f"a segmenter named {name!r} is already registered")
+    SEGMENTERS[name] = factory
 
 
 def check_segmenter_name(name: str, what: str = "segmenter") -> None:
@@ -154,7 +167,7 @@ def check_segmenter_name(name: str, what: str = "segmenter") -> None:
 
 
 def make_segmenter(name: str, **options) -> Segmenter:
-    """The segmenter ``name`` (:data:`SEGMENTERS`) built with ``options`` (config, exclude, checkpoint)."""
+    """The segmenter ``name`` (:data:`SEGMENTERS`) built with ``options`` (config, exclude, checkpoint, truth)."""
     check_segmenter_name(name)
     return SEGMENTERS[name](**options)
 
