@@ -202,6 +202,132 @@ def _origin(parent: ET.Element, T: np.ndarray) -> None:
 # ------------------------------------------------------------------------------------------------ converter
 
 
+class _Names:
+    """Names and type names of a compiled MjModel's objects (MuJoCo's, or made up from the kind and index)."""
+
+    def __init__(self, model) -> None:
+        import mujoco
+
+        self.mj, self.model = mujoco, model
+        # type names by value ("hinge", "mesh", ...): plain ints, as MuJoCo 4's enums do not compare equal to numpy
+        # ints from the left (`enum == np.int32(3)` is False there)
+        self.joint_types = {int(v): k.removeprefix("mjJNT_").lower() for k, v in mujoco.mjtJoint.__members__.items()}
+        self.geom_types = {int(v): k.removeprefix("mjGEOM_").lower() for k, v in mujoco.mjtGeom.__members__.items()}
+
+    def of(self, obj_type, index: int, fallback: str) -> str:
+        return self.mj.mj_id2name(self.model, obj_type, index) or f"{fallback}{index}"
+
+    @staticmethod
+    def unique(used: set[str], name: str) -> str:
+        """``name``, or ``name_2``, ``name_3``... the first not in ``used`` (which it joins)."""
+        candidate, n = name, 1
+        while candidate in used:
+            n += 1
+            candidate = f"{name}_{n}"
+        used.add(candidate)
+        return candidate
+
+    def joint_type(self, joint: int) -> str:
+        return self.joint_types[int(self.model.jnt_type[joint])]
+
+    def geom_type(self, geom: int) -> str:
+        return self.geom_types[int(self.model.geom_type[geom])]
+
+    def body(self, body: int) -> str:
+        return self.of(self.mj.mjtObj.mjOBJ_BODY, body, "body")
+
+    def joint(self, joint: int) -> str:
+        return self.of(self.mj.mjtObj.mjOBJ_JOINT, joint, "joint")
+
+    def geom(self, geom: int) -> str:
+        return self.of(self.mj.mjtObj.mjOBJ_GEOM, geom, "geom")
+
+
+class _Geoms:
+    """A compiled MjModel's geoms as URDF visuals and collisions, meshes written once per shape into ``meshes``
+    (relative path -> OBJ text); what URDF cannot say goes to ``warnings``."""
+
+    def __init__(self, model, names: _Names, meshes: dict[str, str], warnings: list[str]) -> None:
+        self.model, self.names, self.meshes, self.warnings = model, names, meshes, warnings
+        self.mesh_files: dict[tuple[str, int], str] = {}  # ("mesh", mesh id) or ("geom", geom id) -> OBJ path
+
+    def kind(self, geom: int) -> str | None:
+        """The URDF geometry a geom becomes, or None when it has none (plane, height field, SDF)."""
+        kind = self.names.geom_type(geom)
+        if kind in ("box", "sphere", "cylinder"):
+            return kind
+        return "mesh" if kind in ("capsule", "ellipsoid", "mesh") else None
+
+    def add(self, link: ET.Element, geom: int) -> None:
+        m = self.model
+        if self.kind(geom) is None:
+            if (kind := self.names.geom_type(geom)) != "plane":
+                self.warnings.append(f"MJCF: geom {self.names.geom(geom)!r} skipped: URDF has no {kind}")
+            return
+        T_body_geom = _T_from_pos_quat(m.geom_pos[geom], m.geom_quat[geom])
+        rgba = self._rgba(geom)
+        if m.geom_group[geom] in VISIBLE_GROUPS and rgba[3] > 0:
+            visual = ET.SubElement(link, "visual", name=self.names.geom(geom))
+            _origin(visual, T_body_geom)
+            self._add_geometry(visual, geom)
+            material = ET.SubElement(visual, "material", name=f"{self.names.geom(geom)}_colour")
+            ET.SubElement(material, "color", rgba=_numbers(rgba))
+        if m.geom_contype[geom] or m.geom_conaffinity[geom]:
+            collision = ET.SubElement(link, "collision", name=self.names.geom(geom))
+            _origin(collision, T_body_geom)
+            self._add_geometry(collision, geom)
+
+    def _rgba(self, geom: int) -> np.ndarray:
+        """The colour MuJoCo draws: the geom's rgba, or its material's when the geom's is left at the default."""
+        m = self.model
+        rgba, material = np.asarray(m.geom_rgba[geom], dtype=np.float64), m.geom_matid[geom]
+        if material >= 0 and np.allclose(rgba, MUJOCO_DEFAULT_RGBA):
+            return np.asarray(m.mat_rgba[material], dtype=np.float64)
+        return rgba
+
+    def _add_geometry(self, parent: ET.Element, geom: int) -> None:
+        size, kind = self.model.geom_size[geom], self.names.geom_type(geom)
+        geometry = ET.SubElement(parent, "geometry")
+        if kind == "box":
+            ET.SubElement(geometry, "box", size=_numbers(2 * size))
+        elif kind == "sphere":
+            ET.SubElement(geometry, "sphere", radius=_number(size[0]))
+        elif kind == "cylinder":
+            ET.SubElement(geometry, "cylinder", radius=_number(size[0]), length=_number(2 * size[1]))
+        else:
+            ET.SubElement(geometry, "mesh", filename=self._mesh_file(geom))
+
+    def _mesh_file(self, geom: int) -> str:
+        """The OBJ (path relative to the URDF) of a mesh, capsule or ellipsoid geom, written once per shape."""
+        if self.names.geom_type(geom) == "mesh":
+            mesh = int(self.model.geom_dataid[geom])
+            key, name = ("mesh", mesh), self.names.of(self.names.mj.mjtObj.mjOBJ_MESH, mesh, "mesh")
+        else:
+            key, name = ("geom", geom), f"{self.names.geom(geom)}_{self.names.geom_type(geom)}"
+        if key not in self.mesh_files:
+            stems = {Path(relative).stem for relative in self.meshes}
+            relative = f"meshes/{self.names.unique(stems, _file_stem(name))}.obj"
+            self.meshes[relative] = self._mesh_obj(key)
+            self.mesh_files[key] = relative
+        return self.mesh_files[key]
+
+    def _mesh_obj(self, key: tuple[str, int]) -> str:
+        kind, index = key
+        if kind == "mesh":
+            return self._compiled_mesh_obj(index)
+        size = self.model.geom_size[index]
+        if self.names.geom_type(index) == "capsule":
+            return obj_text(*capsule_mesh(size[0], size[1]))
+        return obj_text(*ellipsoid_mesh(size))
+
+    def _compiled_mesh_obj(self, mesh: int) -> str:
+        """OBJ of a compiled mesh: vertices in the mesh frame (MuJoCo's recentring already in geom_pos/quat)."""
+        m = self.model
+        v0, nv = m.mesh_vertadr[mesh], m.mesh_vertnum[mesh]
+        f0, nf = m.mesh_faceadr[mesh], m.mesh_facenum[mesh]
+        return obj_text(m.mesh_vert[v0 : v0 + nv], m.mesh_face[f0 : f0 + nf])
+
+
 class _Converter:
     """One compiled MjModel turned into a URDF document and its meshes."""
 
@@ -210,14 +336,11 @@ class _Converter:
 
         self.mj = mujoco
         self.model = model
-        # type names by value ("hinge", "mesh", ...): plain ints, as MuJoCo 4's enums do not compare equal to numpy
-        # ints from the left (`enum == np.int32(3)` is False there)
-        self.joint_types = {int(v): k.removeprefix("mjJNT_").lower() for k, v in mujoco.mjtJoint.__members__.items()}
-        self.geom_types = {int(v): k.removeprefix("mjGEOM_").lower() for k, v in mujoco.mjtGeom.__members__.items()}
+        self.names = _Names(model)
         self.robot = ET.Element("robot", name=robot_name)
         self.meshes: dict[str, str] = {}
-        self.mesh_files: dict[tuple[str, int], str] = {}  # ("mesh", mesh id) or ("geom", geom id) -> OBJ path
         self.warnings: list[str] = []
+        self.geoms = _Geoms(model, self.names, self.meshes, self.warnings)
         self.link_names: set[str] = set()
         self.joint_names: set[str] = set()
         self.body_links: dict[int, str] = {}
@@ -225,38 +348,12 @@ class _Converter:
     def convert(self) -> _Urdf:
         root_body = self._root_body()
         if root_body is None:
-            self.body_links[0] = self._add_link(self._unique(self.link_names, "world"), body=0)
+            self.body_links[0] = self._add_link(self.names.unique(self.link_names, "world"), body=0)
         for body in range(1, self.model.nbody):
             self._add_body(body, is_root=body == root_body)
         ET.indent(self.robot)
         xml = ET.tostring(self.robot, encoding="unicode") + "\n"
         return _Urdf(xml, dict(sorted(self.meshes.items())), self.warnings)
-
-    # -------------------------------------------------------------------------------- names
-
-    def _name(self, obj_type, index: int, fallback: str) -> str:
-        return self.mj.mj_id2name(self.model, obj_type, index) or f"{fallback}{index}"
-
-    @staticmethod
-    def _unique(used: set[str], name: str) -> str:
-        candidate, n = name, 1
-        while candidate in used:
-            n += 1
-            candidate = f"{name}_{n}"
-        used.add(candidate)
-        return candidate
-
-    def _joint_type(self, joint: int) -> str:
-        return self.joint_types[int(self.model.jnt_type[joint])]
-
-    def _geom_type(self, geom: int) -> str:
-        return self.geom_types[int(self.model.geom_type[geom])]
-
-    def _body_name(self, body: int) -> str:
-        return self._name(self.mj.mjtObj.mjOBJ_BODY, body, "body")
-
-    def _joint_name(self, joint: int) -> str:
-        return self._name(self.mj.mjtObj.mjOBJ_JOINT, joint, "joint")
 
     # -------------------------------------------------------------------------------- bodies and links
 
@@ -277,7 +374,7 @@ class _Converter:
 
     def _has_shapes(self, body: int) -> bool:
         geoms = range(self.model.body_geomadr[body], self.model.body_geomadr[body] + self.model.body_geomnum[body])
-        return any(self._geometry_kind(g) is not None for g in geoms)
+        return any(self.geoms.kind(g) is not None for g in geoms)
 
     def _add_link(self, name: str, body: int | None) -> str:
         """A link with the inertia and geoms of body (None: an intermediate link with a tiny mass, no geoms)."""
@@ -289,7 +386,7 @@ class _Converter:
         T_body_inertia = _T_from_pos_quat(m.body_ipos[body], m.body_iquat[body])
         self._add_inertial(link, m.body_mass[body], T_body_inertia, m.body_inertia[body])
         for geom in range(m.body_geomadr[body], m.body_geomadr[body] + m.body_geomnum[body]):
-            self._add_geom(link, geom)
+            self.geoms.add(link, geom)
         return name
 
     @staticmethod
@@ -302,14 +399,14 @@ class _Converter:
 
     def _add_body(self, body: int, is_root: bool) -> None:
         m = self.model
-        link = self._add_link(self._unique(self.link_names, self._body_name(body)), body)
+        link = self._add_link(self.names.unique(self.link_names, self.names.body(body)), body)
         self.body_links[body] = link
         if is_root:
             return
         parent = self.body_links[m.body_parentid[body]]
         joints = list(range(m.body_jntadr[body], m.body_jntadr[body] + m.body_jntnum[body]))
         T_parent_body = self._T_parent_body(body)
-        if joints and self._joint_type(joints[0]) == "free":
+        if joints and self.names.joint_type(joints[0]) == "free":
             T_parent_body = self._drop_free_joint(body, joints[0])
             joints = []
         for joint in joints:
@@ -321,23 +418,23 @@ class _Converter:
         m = self.model
         if m.body_parentid[body] != 0:
             raise MjcfError(
-                f"joint {self._joint_name(joint)!r}: a free joint on body {self._body_name(body)!r}, which is not "
+                f"joint {self.names.joint(joint)!r}: a free joint on body {self.names.body(body)!r}, which is not "
                 "top-level; remove the free joint"
             )
         self.warnings.append(
-            f"MJCF: free joint {self._joint_name(joint)!r} dropped; body {self._body_name(body)!r} is fixed at its "
+            f"MJCF: free joint {self.names.joint(joint)!r} dropped; body {self.names.body(body)!r} is fixed at its "
             "initial pose"
         )
         qpos0 = m.qpos0[m.jnt_qposadr[joint] : m.jnt_qposadr[joint] + 7]
         return _T_from_pos_quat(qpos0[:3], qpos0[3:])
 
     def _check_joint(self, body: int, joint: int) -> None:
-        kind = self._joint_type(joint)
+        kind = self.names.joint_type(joint)
         if kind in ("hinge", "slide"):
             return
         what = "a ball joint" if kind == "ball" else "a free joint among other joints"
         raise MjcfError(
-            f"joint {self._joint_name(joint)!r} of body {self._body_name(body)!r} is {what}, which URDF cannot "
+            f"joint {self.names.joint(joint)!r} of body {self.names.body(body)!r} is {what}, which URDF cannot "
             "express; replace it by hinges (one per axis) in the MJCF file"
         )
 
@@ -352,7 +449,7 @@ class _Converter:
             if k == len(joints) - 1 and _is_identity(T_pending):
                 child = link
             else:
-                child = self._add_link(self._unique(self.link_names, f"{link}__{self._joint_name(joint)}"), None)
+                child = self._add_link(self.names.unique(self.link_names, f"{link}__{self.names.joint(joint)}"), None)
             self._add_moving_joint(joint, parent, child, T_parent_joint)
             parent = child
         if parent != link:
@@ -366,17 +463,17 @@ class _Converter:
         T(p) R(axis, -ref) (hinge) or T(-axis ref) (slide), and T(-p) follows it."""
         m = self.model
         axis, ref = m.jnt_axis[joint], m.qpos0[m.jnt_qposadr[joint]]
-        if self._joint_type(joint) == "slide":
+        if self.names.joint_type(joint) == "slide":
             return T_pending @ _T_translation(-axis * ref), np.eye(4)
         anchor = m.jnt_pos[joint]
         return T_pending @ _T_translation(anchor) @ _T_rotation(axis, -ref), _T_translation(-anchor)
 
     def _add_moving_joint(self, joint: int, parent: str, child: str, T_parent_joint: np.ndarray) -> None:
         m = self.model
-        hinge = self._joint_type(joint) == "hinge"
+        hinge = self.names.joint_type(joint) == "hinge"
         limited = bool(m.jnt_limited[joint])
         kind = ("revolute" if limited else "continuous") if hinge else "prismatic"
-        element = self._add_joint_element(self._joint_name(joint), kind, parent, child, T_parent_joint)
+        element = self._add_joint_element(self.names.joint(joint), kind, parent, child, T_parent_joint)
         ET.SubElement(element, "axis", xyz=_numbers(m.jnt_axis[joint]))
         if kind != "continuous":
             lower, upper = m.jnt_range[joint] if limited else (-UNLIMITED_SLIDE, UNLIMITED_SLIDE)
@@ -393,89 +490,8 @@ class _Converter:
         self._add_joint_element(f"{child}_fixed", "fixed", parent, child, T_parent_child)
 
     def _add_joint_element(self, name: str, kind: str, parent: str, child: str, T_parent_joint) -> ET.Element:
-        element = ET.SubElement(self.robot, "joint", name=self._unique(self.joint_names, name), type=kind)
+        element = ET.SubElement(self.robot, "joint", name=self.names.unique(self.joint_names, name), type=kind)
         _origin(element, T_parent_joint)
         ET.SubElement(element, "parent", link=parent)
         ET.SubElement(element, "child", link=child)
         return element
-
-    # -------------------------------------------------------------------------------- geoms
-
-    def _geometry_kind(self, geom: int) -> str | None:
-        """The URDF geometry a geom becomes, or None when it has none (plane, height field, SDF)."""
-        kind = self._geom_type(geom)
-        if kind in ("box", "sphere", "cylinder"):
-            return kind
-        return "mesh" if kind in ("capsule", "ellipsoid", "mesh") else None
-
-    def _add_geom(self, link: ET.Element, geom: int) -> None:
-        m = self.model
-        if self._geometry_kind(geom) is None:
-            if (kind := self._geom_type(geom)) != "plane":
-                self.warnings.append(f"MJCF: geom {self._geom_name(geom)!r} skipped: URDF has no {kind}")
-            return
-        T_body_geom = _T_from_pos_quat(m.geom_pos[geom], m.geom_quat[geom])
-        rgba = self._rgba(geom)
-        if m.geom_group[geom] in VISIBLE_GROUPS and rgba[3] > 0:
-            visual = ET.SubElement(link, "visual", name=self._geom_name(geom))
-            _origin(visual, T_body_geom)
-            self._add_geometry(visual, geom)
-            material = ET.SubElement(visual, "material", name=f"{self._geom_name(geom)}_colour")
-            ET.SubElement(material, "color", rgba=_numbers(rgba))
-        if m.geom_contype[geom] or m.geom_conaffinity[geom]:
-            collision = ET.SubElement(link, "collision", name=self._geom_name(geom))
-            _origin(collision, T_body_geom)
-            self._add_geometry(collision, geom)
-
-    def _geom_name(self, geom: int) -> str:
-        return self._name(self.mj.mjtObj.mjOBJ_GEOM, geom, "geom")
-
-    def _rgba(self, geom: int) -> np.ndarray:
-        """The colour MuJoCo draws: the geom's rgba, or its material's when the geom's is left at the default."""
-        m = self.model
-        rgba, material = np.asarray(m.geom_rgba[geom], dtype=np.float64), m.geom_matid[geom]
-        if material >= 0 and np.allclose(rgba, MUJOCO_DEFAULT_RGBA):
-            return np.asarray(m.mat_rgba[material], dtype=np.float64)
-        return rgba
-
-    def _add_geometry(self, parent: ET.Element, geom: int) -> None:
-        size, kind = self.model.geom_size[geom], self._geom_type(geom)
-        geometry = ET.SubElement(parent, "geometry")
-        if kind == "box":
-            ET.SubElement(geometry, "box", size=_numbers(2 * size))
-        elif kind == "sphere":
-            ET.SubElement(geometry, "sphere", radius=_number(size[0]))
-        elif kind == "cylinder":
-            ET.SubElement(geometry, "cylinder", radius=_number(size[0]), length=_number(2 * size[1]))
-        else:
-            ET.SubElement(geometry, "mesh", filename=self._mesh_file(geom))
-
-    def _mesh_file(self, geom: int) -> str:
-        """The OBJ (path relative to the URDF) of a mesh, capsule or ellipsoid geom, written once per shape."""
-        if self._geom_type(geom) == "mesh":
-            mesh = int(self.model.geom_dataid[geom])
-            key, name = ("mesh", mesh), self._name(self.mj.mjtObj.mjOBJ_MESH, mesh, "mesh")
-        else:
-            key, name = ("geom", geom), f"{self._geom_name(geom)}_{self._geom_type(geom)}"
-        if key not in self.mesh_files:
-            stems = {Path(relative).stem for relative in self.meshes}
-            relative = f"meshes/{self._unique(stems, _file_stem(name))}.obj"
-            self.meshes[relative] = self._mesh_obj(key)
-            self.mesh_files[key] = relative
-        return self.mesh_files[key]
-
-    def _mesh_obj(self, key: tuple[str, int]) -> str:
-        kind, index = key
-        if kind == "mesh":
-            return self._compiled_mesh_obj(index)
-        size = self.model.geom_size[index]
-        if self._geom_type(index) == "capsule":
-            return obj_text(*capsule_mesh(size[0], size[1]))
-        return obj_text(*ellipsoid_mesh(size))
-
-    def _compiled_mesh_obj(self, mesh: int) -> str:
-        """OBJ of a compiled mesh: vertices in the mesh frame (MuJoCo's recentring already in geom_pos/quat)."""
-        m = self.model
-        v0, nv = m.mesh_vertadr[mesh], m.mesh_vertnum[mesh]
-        f0, nf = m.mesh_faceadr[mesh], m.mesh_facenum[mesh]
-        return obj_text(m.mesh_vert[v0 : v0 + nv], m.mesh_face[f0 : f0 + nf])

@@ -230,16 +230,17 @@ def test_profile_cost_paths_agree():
     for T in joint.measurements(np.deg2rad(np.linspace(0, 10, 9)), np.random.default_rng(9)):
         est.add_kinematic(T)
     xi = screw.to_gtsam_order(joint.twist_B) * 1.01
-    all_nine = est._kinematic_cost(xi)  # batched
-    last_four = est._kinematic_cost(xi, 5)  # scalar
+    all_nine = est._scoring.kinematic_cost(xi)  # batched
+    last_four = est._scoring.kinematic_cost(xi, 5)  # scalar
     first_five = all_nine - last_four
     assert last_four > 0 and first_five > 0
     # batched over the first five alone must equal the difference: rebuild an estimator with only those
     est5 = ArticulationEstimator(joint.T_world_base)
     for T in est._T_world_ee[:5]:
         est5.add_kinematic(T)
-    assert est5._kinematic_cost(xi) == pytest.approx(first_five, rel=1e-9)
-    assert est5._kinematic_cost(xi, 1) == pytest.approx(est._kinematic_cost(xi, 1) - last_four, rel=1e-9)
+    assert est5._scoring.kinematic_cost(xi) == pytest.approx(first_five, rel=1e-9)
+    expected = est._scoring.kinematic_cost(xi, 1) - last_four
+    assert est5._scoring.kinematic_cost(xi, 1) == pytest.approx(expected, rel=1e-9)
 
 
 def test_online_updates_reuse_the_solver():

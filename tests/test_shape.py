@@ -1,8 +1,7 @@
 """The code's shape: no function over 80 lines and no class over 20 methods in app/, pipeline/, sim/, bench/.
 
 Counted on the AST: a function's lines from its ``def`` to its last line, a class's methods defined in its own body.
-The few that are over today are listed with their size: each may shrink (then lower or drop its entry), none may
-grow, and nothing new may join them.
+None is over today; the lists below are where an exception would be named, with its size, to shrink and go.
 """
 
 from __future__ import annotations
@@ -19,11 +18,8 @@ MAX_CLASS_METHODS = 20
 
 KNOWN_LONG_FUNCTIONS: dict[str, int] = {}
 """Over MAX_FUNCTION_LINES today, with their length (none: the controller's _admittance, 109 lines, was the last)."""
-KNOWN_BIG_CLASSES = {
-    "pipeline/estimation/estimator.py:ArticulationEstimator": 30,
-    "sim/mjcf.py:_Converter": 29,
-}
-"""Over MAX_CLASS_METHODS today, with their method counts."""
+KNOWN_BIG_CLASSES: dict[str, int] = {}
+"""Over MAX_CLASS_METHODS today, with their method counts (none since issue 33's second round)."""
 
 
 def shape(paths: list[Path], root: Path) -> tuple[dict[str, int], dict[str, int]]:

@@ -553,6 +553,7 @@ class ArticulationEstimator:
         self._check_basin = False  # K reached a power of two: re-solve a hypothesis the kinematics' guess beats
         self._estimate: ArticulationEstimate | None = None
         self._skipped_updates: dict[str, int] = {}  # per hypothesis: solves since its last update while paused
+        self._scoring = _Scoring(self)  # the profile costs and the calibrated band
 
     # ------------------------------------------------------------------------------------------- measurements
     @property
@@ -709,7 +710,7 @@ class ArticulationEstimator:
         guess = hyp.project(_kinematic_guess(self._log_B_A))
         if guess is None:
             return False
-        return self._profile_cost_at(guess, hyp) < self._profile_cost(hyp)
+        return self._scoring.profile_cost_at(guess, hyp) < self._scoring.profile_cost(hyp)
 
     def _is_paused(self, name: str) -> bool:
         """True if this hypothesis may skip its incremental update at this solve.
@@ -805,68 +806,6 @@ class ArticulationEstimator:
             out.append((hyp.project(np.array([0.0, 0, 1, 1, 0, 0])), 0.0))
         return out
 
-    def _profile_cost(self, hyp: _Hypothesis) -> float:
-        """Chi-square cost of the hypothesis' screw against the data, with T_A, T_B at the measurements and theta_k
-        fitted to them in closed form (not read from the solver: that needs a full back-substitution).
-
-        The kinematic sum over all K measurements is the costly part; it is cached per hypothesis, and while the
-        screw stays within a tolerance of the cached one only the newest measurements are added: 1e-4 (the cost
-        moves by well under a percent) while the decision is open, 1e-2 once the last solve found one hypothesis
-        100 times worse than the other, when the costs only need to stay far apart.
-        """
-        last = self._estimate.hypothesis_costs if self._estimate is not None else None
-        decided = last is not None and max(last.values()) > self.config.reject_cost_ratio * max(min(last.values()), 1.0)
-        tolerance = 1e-2 if decided else 1e-4
-        cached = hyp.kinematic_cost_cache
-        if cached is not None and np.abs(cached[0] - hyp.xi).max() < tolerance:
-            xi_ref, start, kinematic = cached
-        else:
-            xi_ref, start, kinematic = hyp.xi.copy(), 0, 0.0
-        kinematic += self._kinematic_cost(hyp.xi, start)
-        hyp.kinematic_cost_cache = (xi_ref, self.num_kinematic, kinematic)
-        return kinematic + self._vision_force_cost(hyp.xi, hyp)
-
-    def _profile_cost_at(self, xi: np.ndarray, hyp: _Hypothesis) -> float:
-        """Chi-square cost of any twist xi (GTSAM order) against the data, as in _profile_cost."""
-        return self._kinematic_cost(xi) + self._vision_force_cost(xi, hyp)
-
-    def _vision_force_cost(self, xi: np.ndarray, hyp: _Hypothesis) -> float:
-        vision, scale_prior, force = self._vision_force_parts(xi, hyp)
-        return sum(vision) + scale_prior + force / self.config.force_sigma**2
-
-    def _vision_force_parts(self, xi: np.ndarray, hyp: _Hypothesis) -> tuple[list[float], float, float]:
-        """At ``xi`` (GTSAM order): each prediction's chi-square, the flow-scale prior's, and the sum of the squared
-        force residuals (sines, unweighted). The last call's are kept per hypothesis (the band reads them again)."""
-        scale = hyp.flow_scale()
-        key = (xi.tobytes(), scale, len(self._affordances), len(self._forces))
-        if hyp.vision_force_cache is not None and hyp.vision_force_cache[0] == key:
-            return hyp.vision_force_cache[1]
-        vision = [float(np.sum(d.residual(xi, scale)[0] ** 2)) for d in self._affordances]
-        scale_prior = (math.log(scale) / self.config.flow_log_scale_sigma) ** 2 if self._affordances else 0.0
-        force = sum(factors.force_residual(xi, f.direction_B, f.contact_B, f.one_sided)[0] ** 2 for f in self._forces)
-        hyp.vision_force_cache = (key, (vision, scale_prior, force))
-        return vision, scale_prior, force
-
-    def _kinematic_cost(self, xi: np.ndarray, start: int = 0) -> float:
-        """Whitened squared articulation residuals of measurements start..K-1 at the measured poses."""
-        if start >= self.num_kinematic:
-            return 0.0
-        c = self.config
-        theta = self._log_B_A[start:] @ xi / max(float(xi @ xi), 1e-12)
-        if self.num_kinematic - start <= 4:  # the usual online case: GTSAM's scalar maps beat numpy's batch setup
-            r_gtsam = np.array(
-                [
-                    gtsam.Pose3.Logmap(gtsam.Pose3.Expmap(-th * xi).compose(gtsam.Pose3(self._T_base_ee[start + i])))
-                    for i, th in enumerate(theta)
-                ]
-            )
-        else:  # the batch maps of the numpy solver: Exp(-theta_k xi) on one ray, then Logmap, GTSAM order
-            D = self._T_base_ee[start : self.num_kinematic]
-            r_gtsam = se3.logmap(se3.expmap_along(xi, -theta, derivative=False)[0] @ D)
-        sig_rot = math.sqrt(c.kinematic_sigma_rot**2 + c.grasp_sigma_rot**2 + c.articulation_sigma_rot**2)
-        sig_trans = math.sqrt(c.kinematic_sigma_trans**2 + c.grasp_sigma_trans**2 + c.articulation_sigma_trans**2)
-        return float(np.sum(r_gtsam[:, 3:] ** 2) / sig_trans**2 + np.sum(r_gtsam[:, :3] ** 2) / sig_rot**2)
-
     def _prefer_revolute(self, cost_rev: float, cost_pri: float) -> bool:
         c = self.config
         gain = cost_pri - cost_rev
@@ -883,7 +822,7 @@ class ArticulationEstimator:
     def _choose(self) -> tuple[str, dict[str, float]]:
         """The joint type to report, and each hypothesis' cost."""
         rev, pri = self._hypotheses["revolute"], self._hypotheses["prismatic"]
-        costs = {"revolute": self._profile_cost(rev), "prismatic": self._profile_cost(pri)}
+        costs = {"revolute": self._scoring.profile_cost(rev), "prismatic": self._scoring.profile_cost(pri)}
         chosen = "prismatic"
         if self._prefer_revolute(costs["revolute"], costs["prismatic"]):
             xi_paper = screw.from_gtsam_order(rev.xi)
@@ -911,7 +850,7 @@ class ArticulationEstimator:
             theta=theta,
             T_world_base=self.T_world_base.copy(),
             hypothesis_costs=costs,
-            band_covariance=self._band(hyp, xi_n, scale, cov_screw, J, costs),
+            band_covariance=self._scoring.band_covariance(hyp, xi_n, scale, cov_screw, J, costs),
         )
 
     def _normalised(self, hyp: _Hypothesis, want_theta: bool = True) -> tuple[np.ndarray, np.ndarray | None, float]:
@@ -935,15 +874,92 @@ class ArticulationEstimator:
             xi_n, theta = -xi_n, -theta
         return xi_n, theta, scale
 
-    def _band(self, hyp: _Hypothesis, xi_n: np.ndarray, scale: float, cov_screw: np.ndarray, J: np.ndarray,
+
+class _Scoring:
+    """How well a twist explains an estimator's data (the profile costs that choose the joint type), and the
+    calibrated band the chosen estimate earns from them (pipeline.estimation.band): the estimator's scoring, kept
+    apart from its graphs. Reads the estimator ``est``'s data and hypotheses; writes only their caches."""
+
+    def __init__(self, est: ArticulationEstimator) -> None:
+        self.est = est
+
+    def profile_cost(self, hyp: _Hypothesis) -> float:
+        """Chi-square cost of the hypothesis' screw against the data, with T_A, T_B at the measurements and theta_k
+        fitted to them in closed form (not read from the solver: that needs a full back-substitution).
+
+        The kinematic sum over all K measurements is the costly part; it is cached per hypothesis, and while the
+        screw stays within a tolerance of the cached one only the newest measurements are added: 1e-4 (the cost
+        moves by well under a percent) while the decision is open, 1e-2 once the last solve found one hypothesis
+        100 times worse than the other, when the costs only need to stay far apart.
+        """
+        last = self.est._estimate.hypothesis_costs if self.est._estimate is not None else None
+        decided = last is not None and max(last.values()) > self.est.config.reject_cost_ratio * max(
+            min(last.values()), 1.0
+        )
+        tolerance = 1e-2 if decided else 1e-4
+        cached = hyp.kinematic_cost_cache
+        if cached is not None and np.abs(cached[0] - hyp.xi).max() < tolerance:
+            xi_ref, start, kinematic = cached
+        else:
+            xi_ref, start, kinematic = hyp.xi.copy(), 0, 0.0
+        kinematic += self.kinematic_cost(hyp.xi, start)
+        hyp.kinematic_cost_cache = (xi_ref, self.est.num_kinematic, kinematic)
+        return kinematic + self.vision_force_cost(hyp.xi, hyp)
+
+    def profile_cost_at(self, xi: np.ndarray, hyp: _Hypothesis) -> float:
+        """Chi-square cost of any twist xi (GTSAM order) against the data, as in _profile_cost."""
+        return self.kinematic_cost(xi) + self.vision_force_cost(xi, hyp)
+
+    def vision_force_cost(self, xi: np.ndarray, hyp: _Hypothesis) -> float:
+        vision, scale_prior, force = self.vision_force_parts(xi, hyp)
+        return sum(vision) + scale_prior + force / self.est.config.force_sigma**2
+
+    def vision_force_parts(self, xi: np.ndarray, hyp: _Hypothesis) -> tuple[list[float], float, float]:
+        """At ``xi`` (GTSAM order): each prediction's chi-square, the flow-scale prior's, and the sum of the squared
+        force residuals (sines, unweighted). The last call's are kept per hypothesis (the band reads them again)."""
+        scale = hyp.flow_scale()
+        key = (xi.tobytes(), scale, len(self.est._affordances), len(self.est._forces))
+        if hyp.vision_force_cache is not None and hyp.vision_force_cache[0] == key:
+            return hyp.vision_force_cache[1]
+        vision = [float(np.sum(d.residual(xi, scale)[0] ** 2)) for d in self.est._affordances]
+        scale_prior = (math.log(scale) / self.est.config.flow_log_scale_sigma) ** 2 if self.est._affordances else 0.0
+        force = sum(
+            factors.force_residual(xi, f.direction_B, f.contact_B, f.one_sided)[0] ** 2 for f in self.est._forces
+        )
+        hyp.vision_force_cache = (key, (vision, scale_prior, force))
+        return vision, scale_prior, force
+
+    def kinematic_cost(self, xi: np.ndarray, start: int = 0) -> float:
+        """Whitened squared articulation residuals of measurements start..K-1 at the measured poses."""
+        if start >= self.est.num_kinematic:
+            return 0.0
+        c = self.est.config
+        theta = self.est._log_B_A[start:] @ xi / max(float(xi @ xi), 1e-12)
+        if self.est.num_kinematic - start <= 4:  # the usual online case: GTSAM's scalar maps beat numpy's batch setup
+            r_gtsam = np.array(
+                [
+                    gtsam.Pose3.Logmap(
+                        gtsam.Pose3.Expmap(-th * xi).compose(gtsam.Pose3(self.est._T_base_ee[start + i]))
+                    )
+                    for i, th in enumerate(theta)
+                ]
+            )
+        else:  # the batch maps of the numpy solver: Exp(-theta_k xi) on one ray, then Logmap, GTSAM order
+            D = self.est._T_base_ee[start : self.est.num_kinematic]
+            r_gtsam = se3.logmap(se3.expmap_along(xi, -theta, derivative=False)[0] @ D)
+        sig_rot = math.sqrt(c.kinematic_sigma_rot**2 + c.grasp_sigma_rot**2 + c.articulation_sigma_rot**2)
+        sig_trans = math.sqrt(c.kinematic_sigma_trans**2 + c.grasp_sigma_trans**2 + c.articulation_sigma_trans**2)
+        return float(np.sum(r_gtsam[:, 3:] ** 2) / sig_trans**2 + np.sum(r_gtsam[:, :3] ** 2) / sig_rot**2)
+
+    def band_covariance(self, hyp: _Hypothesis, xi_n: np.ndarray, scale: float, cov_screw: np.ndarray, J: np.ndarray,
               costs: dict[str, float]) -> np.ndarray:  # fmt: skip
         """(6, 6) the calibrated band about ``xi_n`` (pipeline.estimation.band): the chosen hypothesis' marginal
         with the vision counted as ``band_effective_points`` per prediction and the model-error floor added,
         mixed with the other joint type and the mirrored hinge by their posterior weights."""
-        c = self.config
-        alphas = [min(1.0, c.band_effective_points / len(d.points_B)) for d in self._affordances]
-        own = self._calibrated(hyp, cov_screw, J, alphas) / scale**2
-        other = self._hypotheses["prismatic" if hyp.joint_type == "revolute" else "revolute"]
+        c = self.est.config
+        alphas = [min(1.0, c.band_effective_points / len(d.points_B)) for d in self.est._affordances]
+        own = self.calibrated(hyp, cov_screw, J, alphas) / scale**2
+        other = self.est._hypotheses["prismatic" if hyp.joint_type == "revolute" else "revolute"]
         if other.xi is None or other.joint_type not in costs:
             return own
         revolute = hyp if hyp.joint_type == "revolute" else other
@@ -954,13 +970,16 @@ class ArticulationEstimator:
             kinematic = self._mirror_kinematic_cost(mirror, revolute)
             weights.append(band.posterior_weight(self._band_cost_at(mirror, revolute, alphas, kinematic), cost))
             if weights[1] < c.band_min_weight:
-                revolute.mirror_ruled_out = (len(self._affordances), len(self._forces))  # kinematics only lower it
+                revolute.mirror_ruled_out = (
+                    len(self.est._affordances),
+                    len(self.est._forces),
+                )  # kinematics only lower it
         if max(weights) < c.band_min_weight:
             return own
         total = sum(weights)
         weights = [w / max(total, 1.0) for w in weights]  # each against the chosen; together at most 1
         xi_other, cov_other = self._rival_band(other, alphas)
-        if not self._affordances and not any(f.one_sided for f in self._forces) and xi_other @ xi_n < 0:
+        if not self.est._affordances and not any(f.one_sided for f in self.est._forces) and xi_other @ xi_n < 0:
             xi_other = -xi_other  # no sign is observed: compare like with like
         others = [(weights[0], xi_other, cov_other)]
         if mirror is not None and weights[1] >= c.band_min_weight:
@@ -974,31 +993,31 @@ class ArticulationEstimator:
         cost as much as the estimate's)."""
         solved = other.graph.size() - other.pending_graph.size()
         cache = other.band_cache  # (xi GTSAM order, solved factors, predictions, xi normalised, covariance)
-        if (cache is None or np.abs(cache[0] - other.xi).max() > self.config.band_rival_tolerance
-                or solved > 2 * cache[1] or cache[2] != len(self._affordances)):  # fmt: skip
-            xi_other, _, scale_other = self._normalised(other, want_theta=False)
-            cov_other = self._calibrated(other, *other.screw_marginal(), alphas) / scale_other**2
-            other.band_cache = (other.xi.copy(), solved, len(self._affordances), xi_other, cov_other)
+        if (cache is None or np.abs(cache[0] - other.xi).max() > self.est.config.band_rival_tolerance
+                or solved > 2 * cache[1] or cache[2] != len(self.est._affordances)):  # fmt: skip
+            xi_other, _, scale_other = self.est._normalised(other, want_theta=False)
+            cov_other = self.calibrated(other, *other.screw_marginal(), alphas) / scale_other**2
+            other.band_cache = (other.xi.copy(), solved, len(self.est._affordances), xi_other, cov_other)
         return other.band_cache[3], other.band_cache[4]
 
     def _mirrored_hinge(self, revolute: _Hypothesis) -> np.ndarray | None:
         """The revolute hypothesis' hinge mirrored through the grasp, GTSAM order [-omega; v]: the same velocity at
         the grasp, turning the other way (a centred handle's other side). None when a solve since the last
         prediction or force found its weight negligible: more kinematics only lower it further."""
-        if revolute.xi is None or revolute.mirror_ruled_out == (len(self._affordances), len(self._forces)):
+        if revolute.xi is None or revolute.mirror_ruled_out == (len(self.est._affordances), len(self.est._forces)):
             return None
         return np.concatenate([-revolute.xi[:3], revolute.xi[3:]])
 
-    def _calibrated(self, hyp: _Hypothesis, cov_screw: np.ndarray, J: np.ndarray, alphas: list[float]) -> np.ndarray:
+    def calibrated(self, hyp: _Hypothesis, cov_screw: np.ndarray, J: np.ndarray, alphas: list[float]) -> np.ndarray:
         """(6, 6) one hypothesis' band before normalisation, paper order: its screw marginal with each vision
         factor's information scaled by its alpha, plus the floor, mapped to the twist."""
-        c = self.config
-        if self._affordances:
-            info = hyp.vision_information(self._affordances)
+        c = self.est.config
+        if self.est._affordances:
+            info = hyp.vision_information(self.est._affordances)
             cov_screw = band.deflated_marginal(cov_screw, info, alphas, 1.0 / c.flow_log_scale_sigma**2)
         dims = [2 if chr(gtsam.Symbol(k).chr()) in "wv" else 3 for k in hyp.model.keys]
         direction_floor = math.hypot(
-            c.band_direction_floor, band.slack_angle(self._travel, c.band_grasp_slack, c.band_slack_cap)
+            c.band_direction_floor, band.slack_angle(self.est._travel, c.band_grasp_slack, c.band_slack_cap)
         )
         cov_screw = cov_screw + band.floor_covariance(dims, direction_floor, c.band_point_floor)
         return _paper_order(J @ cov_screw @ J.T)
@@ -1008,19 +1027,19 @@ class ArticulationEstimator:
         cost is: while the mirror stays within ``band_rival_tolerance`` of the one summed for, only the newest
         measurements are added."""
         cached = revolute.mirror_cost_cache
-        if cached is not None and np.abs(cached[0] - mirror).max() < self.config.band_rival_tolerance:
+        if cached is not None and np.abs(cached[0] - mirror).max() < self.est.config.band_rival_tolerance:
             xi_ref, start, cost = cached
         else:
             xi_ref, start, cost = mirror.copy(), 0, 0.0
-        cost += self._kinematic_cost(mirror, start)
-        revolute.mirror_cost_cache = (xi_ref, self.num_kinematic, cost)
+        cost += self.kinematic_cost(mirror, start)
+        revolute.mirror_cost_cache = (xi_ref, self.est.num_kinematic, cost)
         return cost
 
     def _band_cost(self, hyp: _Hypothesis, costs: dict[str, float], alphas: list[float]) -> float:
         """The hypothesis' chi-square cost as the band weighs it, at its own solution (see _band_cost_at; its
         kinematic part is the one the profile cost already summed)."""
-        vision, scale_prior, force = self._vision_force_parts(hyp.xi, hyp)
-        kinematic = costs[hyp.joint_type] - (sum(vision) + scale_prior + force / self.config.force_sigma**2)
+        vision, scale_prior, force = self.vision_force_parts(hyp.xi, hyp)
+        kinematic = costs[hyp.joint_type] - (sum(vision) + scale_prior + force / self.est.config.force_sigma**2)
         return self._band_cost_at(hyp.xi, hyp, alphas, kinematic)
 
     def _band_cost_at(self, xi: np.ndarray, hyp: _Hypothesis, alphas: list[float], kinematic: float | None = None
@@ -1029,9 +1048,9 @@ class ArticulationEstimator:
         prediction's flow residuals and the flow-scale prior (the prediction's own nuisance) counted by alpha, the
         kinematic residuals (``kinematic``: their graph cost, else summed here) with ``band_kinematic_std_factor``
         times their std, the forces with ``band_force_sigma``."""
-        c = self.config
-        vision, scale_prior, force = self._vision_force_parts(xi, hyp)
-        kinematic = self._kinematic_cost(xi) if kinematic is None else kinematic
+        c = self.est.config
+        vision, scale_prior, force = self.vision_force_parts(xi, hyp)
+        kinematic = self.kinematic_cost(xi) if kinematic is None else kinematic
         return (
             sum(a * v for a, v in zip(alphas, vision, strict=True))
             + min(alphas, default=1.0) * scale_prior
