@@ -56,8 +56,9 @@ def test_a_click_on_the_handle_in_the_browser_opens_the_door_and_the_page_shows_
         wait_until(lambda: len(app.server.get_clients()) == 2, 30, "the operator's browser to connect")
         operator_client = next(c for i, c in app.server.get_clients().items() if i != watcher_client.client_id)
         # (viser lists a client before the app's connect callback has run: under load, later)
-        wait_until(lambda: app.operators.operator == operator_client.client_id, 30,
-                   "the operator's browser to be granted")
+        wait_until(
+            lambda: app.operators.operator == operator_client.client_id, 30, "the operator's browser to be granted"
+        )
         assert not app.operators.has_token(watcher_client)
         # a watcher's Take control is refused: it has no token
         watcher.get_by_role("tab", name="Scene").click()  # (the tab with the scene's controls)
