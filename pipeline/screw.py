@@ -71,6 +71,12 @@ def from_gtsam_order(xi_gtsam: np.ndarray) -> np.ndarray:
     return np.concatenate([xi_gtsam[..., 3:], xi_gtsam[..., :3]], axis=-1)
 
 
+def covariance_from_gtsam_order(cov_gtsam: np.ndarray) -> np.ndarray:
+    """(6, 6) a twist covariance in GTSAM's ``[omega; v]`` order reordered to ``(v, omega)``."""
+    order = [3, 4, 5, 0, 1, 2]
+    return np.asarray(cov_gtsam, dtype=np.float64)[np.ix_(order, order)]
+
+
 def _rotation_series(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(sin t / t, (1 - cos t) / t^2, (t - sin t) / t^3) with their Taylor series near t = 0."""
     t2 = theta * theta
@@ -164,10 +170,11 @@ def log(T: np.ndarray) -> np.ndarray:
 def inverse_transform(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform (..., 4, 4) without a general matrix inverse."""
     T = np.asarray(T, dtype=np.float64)
-    R_t = np.swapaxes(T[..., :3, :3], -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = R_t
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", R_t, T[..., :3, 3])
+    R = T[..., :3, :3]
+    out = np.empty(T.shape)
+    out[..., :3, :3] = np.swapaxes(R, -1, -2)
+    out[..., :3, 3] = -np.einsum("...ji,...j->...i", R, T[..., :3, 3])  # -R^T t
+    out[..., 3, :3] = 0.0
     out[..., 3, 3] = 1.0
     return out
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from bench import synthetic
-from pipeline.estimation import batch, se3
+from pipeline import screw
+from pipeline.estimation import batch, pose3
 from pipeline.estimation.estimator import ArticulationEstimator, EstimatorConfig
 
 JOINTS = {j.name: j for j in synthetic.cabinet_joints()}
@@ -57,29 +58,29 @@ def assert_same_estimate(a, b, tol=1e-6):
 def test_se3_maps_match_gtsam(scale, rng):
     x = rng.normal(size=(40, 6))
     x[:, :3] *= scale
-    T = se3.expmap(x)
-    H = se3.expmap_derivative(x)
+    T = pose3.expmap(x)
+    H = pose3.expmap_derivative(x)
     for k in range(len(x)):
         H_ref = np.zeros((6, 6), order="F")
         pose = gtsam.Pose3.Expmap(x[k], H_ref)
         np.testing.assert_allclose(T[k], pose.matrix(), atol=1e-13)
         np.testing.assert_allclose(H[k], H_ref, atol=1e-11)  # GTSAM's own closed form cancels near 1e-2 rad
-    L = se3.logmap(T)
-    J = se3.logmap_derivative(L)
-    Ad = se3.adjoint(T)
+    L = pose3.logmap(T)
+    J = pose3.logmap_derivative(L)
+    Ad = pose3.adjoint(T)
     for k in range(len(x)):
         pose = gtsam.Pose3(T[k])
         np.testing.assert_allclose(L[k], gtsam.Pose3.Logmap(pose), atol=1e-12)
         np.testing.assert_allclose(J[k], gtsam.Pose3.LogmapDerivative(pose), atol=1e-11)
         np.testing.assert_allclose(Ad[k], pose.AdjointMap(), atol=1e-13)
-    np.testing.assert_allclose(se3.inverse(T) @ T, np.broadcast_to(np.eye(4), T.shape), atol=1e-12)
+    np.testing.assert_allclose(screw.inverse_transform(T) @ T, np.broadcast_to(np.eye(4), T.shape), atol=1e-12)
     xi = rng.normal(size=6)
     xi[:3] *= scale
     theta = np.concatenate([np.linspace(-1, 2, 30), [0.0]])
-    E, H_along = se3.expmap_along(xi, theta)
-    np.testing.assert_allclose(E, se3.expmap(theta[:, None] * xi), atol=1e-13)
-    np.testing.assert_allclose(se3.expmap_along(xi, theta, derivative=False)[0], E, atol=1e-13)
-    np.testing.assert_allclose(H_along, se3.expmap_derivative(theta[:, None] * xi), atol=1e-13)
+    E, H_along = pose3.expmap_along(xi, theta)
+    np.testing.assert_allclose(E, pose3.expmap(theta[:, None] * xi), atol=1e-13)
+    np.testing.assert_allclose(pose3.expmap_along(xi, theta, derivative=False)[0], E, atol=1e-13)
+    np.testing.assert_allclose(H_along, pose3.expmap_derivative(theta[:, None] * xi), atol=1e-13)
 
 
 @pytest.mark.parametrize("scale", [1.0, 0.3, 1e-2, 1e-3, 0.0])
@@ -88,17 +89,17 @@ def test_factored_maps_match_gtsam(scale, rng):
     Taylor and the closed-form branch), Jr^-1 from the ad series with the closed form on the rows above 1e-2 rad."""
     x = rng.normal(size=(40, 6))
     x[:, :3] *= scale
-    T = se3.expmap(x)
+    T = pose3.expmap(x)
     for k in range(len(x)):
-        np.testing.assert_allclose(se3.adjoint_inverse(T)[k], gtsam.Pose3(T[k]).inverse().AdjointMap(), atol=1e-13)
+        np.testing.assert_allclose(pose3.adjoint_inverse(T)[k], gtsam.Pose3(T[k]).inverse().AdjointMap(), atol=1e-13)
     xi = rng.normal(size=6)
     xi[:3] *= scale
     for theta in (np.linspace(-0.3, 0.4, 30), np.linspace(-1.0, 2.0, 30)):
-        coefficients, basis = se3.right_jacobian_along(xi, theta)
+        coefficients, basis = pose3.right_jacobian_along(xi, theta)
         factored = np.eye(6) + np.einsum("kj,jab->kab", coefficients, basis)
-        np.testing.assert_allclose(factored, se3.expmap_derivative(theta[:, None] * xi), atol=1e-13)
+        np.testing.assert_allclose(factored, pose3.expmap_derivative(theta[:, None] * xi), atol=1e-13)
     mixed = np.concatenate([x, 1e-3 * x])  # rows above and below the series bound in one call
-    J = se3.logmap_derivative(mixed)
+    J = pose3.logmap_derivative(mixed)
     for k in range(len(mixed)):
         np.testing.assert_allclose(J[k], gtsam.Pose3.LogmapDerivative(gtsam.Pose3.Expmap(mixed[k])), atol=1e-11)
 
@@ -118,8 +119,8 @@ def test_start_at_the_prior_means_is_the_general_path():
 def test_logmap_near_pi_matches_gtsam(rng):
     x = rng.normal(size=(5, 6))
     x[:, :3] *= (np.pi - 1e-5) / np.linalg.norm(x[:, :3], axis=1, keepdims=True)
-    T = se3.expmap(x)
-    for k, xi in enumerate(se3.logmap(T)):
+    T = pose3.expmap(x)
+    for k, xi in enumerate(pose3.logmap(T)):
         np.testing.assert_allclose(xi, gtsam.Pose3.Logmap(gtsam.Pose3(T[k])), atol=1e-8)
 
 

@@ -13,7 +13,7 @@ The graph :class:`pipeline.estimation.estimator._Hypothesis` holds has two parts
 So the Gauss-Newton system is arrow-shaped: ``H = [[H_yy (K blocks 13 x 13), H_ys], [H_sy, H_ss]]``. Each step
 factorises the K small blocks at once (numpy batched), solves the Schur complement on ``s`` (n <= 6) and
 back-substitutes; every residual and Jacobian of the K blocks is computed in one pass of stacked arrays
-(:mod:`.se3`). The same system, the same solution (to round-off) as GTSAM's multifrontal Cholesky on the
+(:mod:`.pose3`). The same system, the same solution (to round-off) as GTSAM's multifrontal Cholesky on the
 whole graph, at a fraction of the cost of K Python CustomFactor callbacks per linearisation and error.
 
 :class:`LevenbergMarquardt` reproduces ``gtsam.LevenbergMarquardtOptimizer.iterate`` with the parameters the
@@ -42,7 +42,8 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
-from pipeline.estimation import factors, se3
+from pipeline import screw
+from pipeline.estimation import factors, pose3
 
 BLOCK_DIM = 13
 """Variables of one kinematic block: theta_k (1, [rad or m]), A_k and B_k (6 each, Pose3 tangent [omega; v])."""
@@ -83,8 +84,8 @@ class KinematicData:
         with the stacked ``[A; B]`` of a state gives both priors' residual poses (shared by both hypotheses)."""
         K = self.size
         out = np.empty((2 * K, 4, 4))
-        out[:K] = se3.inverse(np.asarray(self.T_world_A, dtype=np.float64))
-        out[K:] = se3.inverse(np.asarray(self.T_world_B, dtype=np.float64)[None])[0]
+        out[:K] = screw.inverse_transform(np.asarray(self.T_world_A, dtype=np.float64))
+        out[K:] = screw.inverse_transform(np.asarray(self.T_world_B, dtype=np.float64)[None])[0]
         return out
 
 
@@ -195,10 +196,10 @@ class BatchProblem:
             xi = self._twist(state)[0]
             K = len(state.theta)
             AB = state.poses()
-            E_inv = se3.expmap_along(xi, -state.theta, derivative=False)[0]  # Exp(theta xi)^-1
+            E_inv = pose3.expmap_along(xi, -state.theta, derivative=False)[0]  # Exp(theta xi)^-1
             at_means = self._at_prior_means(state)
             poses = cache["poses"] = np.empty((2 * K if at_means else 4 * K, 4, 4))
-            np.matmul(se3.inverse(AB[K:]), AB[:K], out=poses[:K])
+            np.matmul(screw.inverse_transform(AB[K:]), AB[:K], out=poses[:K])
             np.matmul(E_inv, poses[:K], out=poses[K : 2 * K])
             if not at_means:
                 np.matmul(self._prior_inverses, AB, out=poses[2 * K :])
@@ -230,9 +231,9 @@ class BatchProblem:
             K = len(state.theta)
             if self._at_prior_means(state):
                 residuals = np.zeros((3 * K, 6))
-                residuals[:K] = se3.logmap(poses[K : 2 * K])
+                residuals[:K] = pose3.logmap(poses[K : 2 * K])
             else:
-                residuals = se3.logmap(poses[K:])
+                residuals = pose3.logmap(poses[K:])
             cached = cache["residuals"] = (residuals, poses)
         return cached
 
@@ -244,7 +245,7 @@ class BatchProblem:
         K = len(state.theta)
         flat = self._block_poses(state)[K : 2 * K].reshape(K, 16)
         angle = np.arccos(np.clip((flat[:, 0] + flat[:, 5] + flat[:, 10] - 1.0) * 0.5, -1.0, 1.0))
-        t = flat[:, se3.TRANSLATION16]
+        t = flat[:, pose3.TRANSLATION16]
         w_rot, w_trans = float(self._w_art[:3].min()), float(self._w_art[3:].min())
         total = w_rot * w_rot * float(angle @ angle) + w_trans * w_trans * float(np.einsum("ki,ki->", t, t))
         return 0.5 * total * (1.0 - 1e-9)
@@ -293,11 +294,11 @@ class BatchProblem:
         residuals, poses = self._block_residuals(state)  # (3K, 6), (4K, 4, 4)
         K, n, nm = len(state.theta), self.n, self.n_model
         at_means = self._at_prior_means(state)
-        J_inv = se3.logmap_derivative(residuals[:K] if at_means else residuals)  # (3K or K, 6, 6)
-        adjoints = se3.adjoint_inverse(poses[: 2 * K]).reshape(2, K, 6, 6)  # Ad(D^-1), Ad(Z^-1)
+        J_inv = pose3.logmap_derivative(residuals[:K] if at_means else residuals)  # (3K or K, 6, 6)
+        adjoints = pose3.adjoint_inverse(poses[: 2 * K]).reshape(2, K, 6, 6)  # Ad(D^-1), Ad(Z^-1)
         minus_L = J_inv[:K] * -self._w_art[:, None]
         products = minus_L[None] @ adjoints  # -L Ad(D^-1), -L Ad(Z^-1)
-        coefficients, basis = se3.right_jacobian_along(xi, state.theta)
+        coefficients, basis = pose3.right_jacobian_along(xi, state.theta)
         columns = np.empty((K, 6, 1 + nm))  # [xi, theta Jr(theta xi) J_model]
         columns[:, :, 0] = xi
         columns[:, :, 1:] = (J_model + (coefficients @ (basis @ J_model).reshape(7, 6 * nm)).reshape(K, 6, nm)) * (
@@ -397,7 +398,7 @@ class BatchProblem:
         steps = np.empty((2 * K, 6))
         steps[:K] = delta_y[:, _A]
         steps[K:] = delta_y[:, _B]
-        AB = state.poses() @ se3.expmap(steps)
+        AB = state.poses() @ pose3.expmap(steps)
         new = BatchState(screw=screw, theta=state.theta + delta_y[:, _THETA], T_world_A=AB[:K], T_world_B=AB[K:])
         new.cache["AB"] = AB
         return new

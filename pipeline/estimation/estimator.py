@@ -38,7 +38,7 @@ import numpy as np
 from gtsam.symbol_shorthand import A, B, C, Q
 
 from pipeline import screw
-from pipeline.estimation import band, batch, factors, se3
+from pipeline.estimation import band, batch, factors, pose3
 
 _FLOW_SCALE = C(0)  # log of the common scale of the predicted flow magnitudes, Vector1
 _LAMBDA_UPPER_BOUND = 1e10  # Levenberg-Marquardt's damping may grow this far before a start gives up
@@ -833,7 +833,7 @@ class ArticulationEstimator:
     def _make_estimate(self, hyp: _Hypothesis, costs: dict[str, float]) -> ArticulationEstimate:
         xi_n, theta, scale = self._normalised(hyp)
         cov_screw, J = hyp.screw_marginal()
-        cov = _paper_order(J @ cov_screw @ J.T) / scale**2
+        cov = screw.covariance_from_gtsam_order(J @ cov_screw @ J.T) / scale**2
         joint = screw.joint_from_twist(xi_n, threshold=0.0) if hyp.joint_type == "revolute" else None
         R, t = self.T_world_base[:3, :3], self.T_world_base[:3, 3]
         if joint is not None:
@@ -946,7 +946,7 @@ class _Scoring:
             )
         else:  # the batch maps of the numpy solver: Exp(-theta_k xi) on one ray, then Logmap, GTSAM order
             D = self.est._T_base_ee[start : self.est.num_kinematic]
-            r_gtsam = se3.logmap(se3.expmap_along(xi, -theta, derivative=False)[0] @ D)
+            r_gtsam = pose3.logmap(pose3.expmap_along(xi, -theta, derivative=False)[0] @ D)
         sig_rot = math.sqrt(c.kinematic_sigma_rot**2 + c.grasp_sigma_rot**2 + c.articulation_sigma_rot**2)
         sig_trans = math.sqrt(c.kinematic_sigma_trans**2 + c.grasp_sigma_trans**2 + c.articulation_sigma_trans**2)
         return float(np.sum(r_gtsam[:, 3:] ** 2) / sig_trans**2 + np.sum(r_gtsam[:, :3] ** 2) / sig_rot**2)
@@ -1020,7 +1020,7 @@ class _Scoring:
             c.band_direction_floor, band.slack_angle(self.est._travel, c.band_grasp_slack, c.band_slack_cap)
         )
         cov_screw = cov_screw + band.floor_covariance(dims, direction_floor, c.band_point_floor)
-        return _paper_order(J @ cov_screw @ J.T)
+        return screw.covariance_from_gtsam_order(J @ cov_screw @ J.T)
 
     def _mirror_kinematic_cost(self, mirror: np.ndarray, revolute: _Hypothesis) -> float:
         """The kinematic cost of the mirrored hinge ``mirror`` (GTSAM order), summed incrementally as the profile
@@ -1057,12 +1057,6 @@ class _Scoring:
             + force / c.band_force_sigma**2
             + kinematic / c.band_kinematic_std_factor**2
         )
-
-
-def _paper_order(cov_gtsam: np.ndarray) -> np.ndarray:
-    """(6, 6) a twist covariance in GTSAM order [omega; v] reordered to the paper's (v, omega)."""
-    order = [3, 4, 5, 0, 1, 2]
-    return cov_gtsam[np.ix_(order, order)]
 
 
 def _f_critical(significance: float, dof: int) -> float:

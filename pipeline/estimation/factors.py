@@ -80,11 +80,11 @@ class RevoluteModel(ScrewModel):
         axis = values.atUnit3(W(0))
         w, basis = axis.point3(), axis.basis()
         q = values.atPoint3(P(0))
-        hat_q = _hat(q)
+        hat_q = screw.hat3(q)
         J_w = np.empty((6, 2))  # d[omega; v]/d(axis tangent), with v = q x omega
         J_w[:3], J_w[3:] = basis, hat_q @ basis
         J_q = np.zeros((6, 3))
-        J_q[3:] = -_hat(w)  # dv/dq = -hat(omega)
+        J_q[3:] = -screw.hat3(w)  # dv/dq = -hat(omega)
         return np.concatenate([w, hat_q @ w]), [J_w, J_q]
 
     def project(self, xi: np.ndarray) -> np.ndarray | None:
@@ -92,20 +92,20 @@ class RevoluteModel(ScrewModel):
         if n < 1e-9:
             return None
         w, v = xi[:3] / n, xi[3:] / n
-        q = _hat(w) @ v  # the point of the axis closest to the grasp point
+        q = screw.hat3(w) @ v  # the point of the axis closest to the grasp point
         # A nearly flat flow field fits omega ~ 0, i.e. an axis hundreds of metres away; the weak prior on q
         # would then drag it in over dozens of iterations. Such axes start at the prior's scale instead.
         far = np.linalg.norm(q) / MAX_AXIS_DISTANCE
         if far > 1:
             q = q / far
-        return np.concatenate([w, _hat(q) @ w])
+        return np.concatenate([w, screw.hat3(q) @ w])
 
     def insert(self, values: gtsam.Values, xi: np.ndarray) -> bool:
         p = self.project(xi)
         if p is None:
             return False
         values.insert(W(0), gtsam.Unit3(p[:3]))
-        values.insert(P(0), _hat(p[:3]) @ p[3:])  # q = omega x v for v = q x omega, q perpendicular to omega
+        values.insert(P(0), screw.hat3(p[:3]) @ p[3:])  # q = omega x v for v = q x omega, q perpendicular to omega
         return True
 
     def __init__(self, min_axis_distance: float = 0.05) -> None:
@@ -187,11 +187,6 @@ def axis_distance_factor(model: RevoluteModel, min_distance: float, sigma: float
         return np.array([min_distance - d]), J, []
 
     return _screw_factor(model, gtsam.noiseModel.Isotropic.Sigma(1, sigma), residual)
-
-
-def _hat(p: np.ndarray) -> np.ndarray:
-    """screw.hat3 without its argument checks, for the residuals' inner loops."""
-    return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
 
 
 def _screw_factor(model: ScrewModel, noise, residual, extra_keys: tuple[int, ...] = ()) -> gtsam.CustomFactor:
@@ -382,7 +377,7 @@ def force_residual(
     (docs/architecture.md, the sliding door): residual ``min(0, F_hat . u / |u|)``, zero for any u with u . F_hat >= 0.
     """
     w, v = xi_gtsam[:3], xi_gtsam[3:]
-    hat_c = _hat(contact_B)
+    hat_c = screw.hat3(contact_B)
     u = v - hat_c @ w
     norm = max(float(np.linalg.norm(u)), 1e-12)
     u_hat = u / norm

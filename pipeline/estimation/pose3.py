@@ -1,4 +1,11 @@
-"""Batched SE(3) maps in GTSAM's conventions, for K poses at once in numpy.
+"""gtsam.Pose3's maps for K poses at once in numpy: GTSAM's side of the project's one twist-order boundary.
+
+The project has one SE(3) module, :mod:`pipeline.screw`, with the paper's twist order ``(v, omega)``; GTSAM's
+tangent order is ``[omega; v]``, and :func:`pipeline.screw.to_gtsam_order` / :func:`pipeline.screw.from_gtsam_order`
+convert at that boundary and nowhere else. The estimator's graphs and its numpy batch solver live on GTSAM's side:
+these are GTSAM's own maps, Jacobians included, in GTSAM's order because they must match GTSAM's to 1e-11 (the
+solver's and GTSAM's solutions are compared, and episodes replay to the bit). Nothing outside
+``pipeline/estimation/`` uses them; order-free helpers (a skew matrix, a rigid inverse) are screw's.
 
 The batch solver (:mod:`.batch`) evaluates K articulation factors and pose priors per linearisation; GTSAM's
 scalar maps cost a Python round trip each. These are the same maps on stacked arrays:
@@ -23,6 +30,8 @@ import math
 import gtsam
 import numpy as np
 
+from pipeline import screw
+
 _SERIES_BELOW = 1e-2
 """[rad] below this rotation angle the coefficients are Taylor series (error < angle^6 / 5040 < 1e-15)."""
 
@@ -34,11 +43,6 @@ _EYE9 = np.eye(3).reshape(9)
 _NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
 # Small (K, 3) and (K, 9) arrays: one gather and one product beat broadcasting over an inner axis of 3, and
 # np.cross, several times over (measured at K = 300).
-
-
-def skew(w: np.ndarray) -> np.ndarray:
-    """(K, 3) -> (K, 3, 3) with ``skew(w)[k] @ p == cross(w[k], p)``."""
-    return _skew9(w).reshape(-1, 3, 3)
 
 
 def _skew9(w: np.ndarray) -> np.ndarray:
@@ -494,7 +498,7 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     Ad = np.zeros((len(T), 6, 6))
     Ad[:, :3, :3] = R
     Ad[:, 3:, 3:] = R
-    Ad[:, 3:, :3] = skew(T[:, :3, 3]) @ R
+    Ad[:, 3:, :3] = screw.hat3_batch(T[:, :3, 3]) @ R
     return Ad
 
 
@@ -512,14 +516,3 @@ def adjoint_inverse(T: np.ndarray) -> np.ndarray:
     Ad[:, _LL36] = lower
     Ad[:, _UR36] = 0.0
     return Ad.reshape(n, 6, 6)
-
-
-def inverse(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms (K, 4, 4)."""
-    R = T[:, :3, :3]
-    out = np.empty(T.shape)
-    out[:, :3, :3] = np.swapaxes(R, 1, 2)
-    out[:, :3, 3] = -np.einsum("kji,kj->ki", R, T[:, :3, 3])  # -R^T t
-    out[:, 3, :3] = 0.0
-    out[:, 3, 3] = 1.0
-    return out
