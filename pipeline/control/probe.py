@@ -3,12 +3,23 @@ articulation model says a held handle cannot move across it), run when the wrist
 
 from __future__ import annotations
 
+import enum
+
 import numpy as np
 
 from pipeline import screw
 from pipeline.control.guard import GuardedRobot
 from pipeline.control.motion import DifferentialIK
 from pipeline.estimation.estimator import ArticulationEstimate
+
+
+class _Phase(enum.Enum):
+    OUT = "out"
+    """The commanded hand moves across the estimated motion (stopping early once the part clearly resists)."""
+    HOLD = "hold"
+    """It holds there; the push back is read."""
+    BACK = "back"
+    """It comes back as far as it went."""
 
 
 def probe_grasp(
@@ -41,15 +52,15 @@ def probe_grasp(
     # there), and back
     a, pushed_back, held_early = 0.0, [], False
     ik.start_motion(q_cmd)
-    for phase, steps in (("out", n), ("hold", hold), ("back", n)):
-        if phase == "hold" and held_early:
+    for phase, steps in ((_Phase.OUT, n), (_Phase.HOLD, hold), (_Phase.BACK, n)):
+        if phase is _Phase.HOLD and held_early:
             continue
-        if phase == "back":
+        if phase is _Phase.BACK:
             steps = int(np.ceil(a * n - 1e-9))
         for i in range(steps):
-            if phase == "out":
+            if phase is _Phase.OUT:
                 a = (i + 1) / n
-            elif phase == "back":
+            elif phase is _Phase.BACK:
                 a = max(0.0, a - 1.0 / n)
             target = T_cmd.copy()
             target[:3, 3] = p + a * distance * across
@@ -58,9 +69,9 @@ def probe_grasp(
             robot.command_joints(q_cmd, q_dot)
             guard.step()
             push = baseline - float(guard.read_wrench()[:3] @ across)
-            if phase == "hold":
+            if phase is _Phase.HOLD:
                 pushed_back.append(push)
-            if phase == "out" and push > 2.0 * force:  # clearly held: enough
+            if phase is _Phase.OUT and push > 2.0 * force:  # clearly held: enough
                 held_early, pushed_back = True, [push]
                 break
     resisted = float(np.mean(pushed_back))
