@@ -14,9 +14,8 @@ one JSON line (success, opened, opened_despite_failure, joint_type, true_joint_t
 force_factors, reason, ...); exits 0 when the trial succeeded -- the controller succeeded and the part opened >= 90 %
 of its range --, 1 otherwise (a controller failure is a failure even if the part ended open: "opened_despite_failure"
 says so), 2 on bad input (an unknown object or joint, a model file that cannot be read or has no movable joint, a
-damaged weights file) with the reason on stderr. ``replay`` exits 0 when every recorded
-estimate is
-reproduced, 1 when not, 2 when the file is not a readable episode.
+damaged weights file: the reason on stderr; a click the segmenter refuses: the reason in the JSON line).
+``replay`` exits 0 when every recorded estimate is reproduced, 1 when not, 2 when the file is not a readable episode.
 """
 
 from __future__ import annotations
@@ -149,6 +148,7 @@ def parse_click(text: str) -> tuple[float, float]:
 def open_one(command: Open) -> int:
     """``open``: the one headless trial (``app.server --headless`` comes here too). Exit 0 on success, 1 when the
     trial failed (a controller failure is a failure whatever the part's final opening), 2 on bad input."""
+    from pipeline.control.states import Failure
     from sim.trial import TrialConfig, log_lines, run_trial
 
     try:
@@ -179,6 +179,8 @@ def open_one(command: Open) -> int:
         f"time to open {result.time_to_open or float('nan'):.1f} s of {result.duration:.1f} s robot time"
     )
     print(json.dumps(outcome_figures(outcome)))
+    if result.failure is Failure.CLICK_REFUSED:  # nothing moved: the click was bad input
+        return 2
     return 0 if outcome.success else 1
 
 
