@@ -329,7 +329,7 @@ class Cell:
         """Times the watchdog found the cell's thread silent for CellConfig.watchdog seconds."""
         self._thread = threading.Thread(target=self._main, name="ajar-cell", daemon=True)
         self._thread.start()
-        self._watchdog = threading.Thread(target=self._watch, name="ajar-cell-watchdog", daemon=True)
+        self._watchdog = threading.Thread(target=_watch, args=(self,), name="ajar-cell-watchdog", daemon=True)
         self._watchdog.start()
         self.warmed_up = threading.Event()
         """Set once the perception services are loaded and run once (the flow network's first call costs ~1.5 s
@@ -454,25 +454,11 @@ class Cell:
         self.shutdown()
 
     # ------------------------------------------------------------------------------------------------ the thread
-    def _watch(self) -> None:
-        """The watchdog: report a cell thread that has gone silent; paced to the wall clock, tell a running trial
-        to stop."""
-        reported = False
-        while self._running:
-            time.sleep(min(0.5, self.config.watchdog / 4))
-            silent = self._heartbeat.silent()
-            if silent < self.config.watchdog:
-                reported = False
-                continue
-            if not reported:
-                reported = True
-                self.stalls += 1
-                log.error("the cell's thread has been silent for %.1f s (state %s)", silent, self.state)
-                stopping = ": stopping" if self.config.real_time and self._controller is not None else ""
-                self._publish(Message(f"the robot's thread is not responding ({silent:.0f} s){stopping}", True))
-            controller = self._controller
-            if controller is not None and self.config.real_time:
-                controller.request_stop()
+    def _set_state(self, state: CellState) -> None:
+        """The cell's own state (a running trial's states come from its controller), emitted when it changes."""
+        if state is not self._state:
+            self._state = state
+            self._publish(StateChanged(state))
 
     def _main(self) -> None:
         while self._running:
@@ -516,10 +502,10 @@ class Cell:
                 log.exception("command %s failed", command.kind)
             self._publish(Message(f"{command.kind}: {err}", True))
         finally:
-            self._state = CellState.IDLE
+            self._set_state(CellState.IDLE)
 
     def _load(self, scene: SceneChoice) -> SceneChoice:
-        self._state = CellState.LOADING
+        self._set_state(CellState.LOADING)
         c = self.config
         if scene.object == CABINET:  # the world's default layout: the camera sees every door
             model, part, key = objects.model(objects.ambiguous_cabinet()), scene.door, None
@@ -561,16 +547,17 @@ class Cell:
             u, v, trial_config = command.args
         started = time.monotonic()
         if world.grasping or np.abs(world.read_joints() - Q_READY).max() > 0.05:
-            self._state = CellState.PARKING  # a stopped trial left the arm where it was: free the view first
+            self._set_state(CellState.PARKING)  # a stopped trial left the arm where it was: free the view first
             park_arm(self.robot, self.config.park_time, lambda: self._halted)
             if self._halted:
                 raise StoppedError("Stop pressed during the park: the click was dropped")
-        self._state = CellState.SEGMENTING
+        self._set_state(CellState.SEGMENTING)
         frame = world.read_camera()
         if command.kind == "click_handle":
             u, v = click_pixel(frame, visible_click(world, frame, index, self._rng))
         runner = TrialRunner(world, robot=self.robot, runs_dir=self.config.runs_dir, perception=self.perception,
-                             observer=lambda record: self._publish(EstimateUpdated(record)))  # fmt: skip
+                             observer=lambda record: self._publish(EstimateUpdated(record)),
+                             on_state=lambda state: self._publish(StateChanged(state)))  # fmt: skip
         accepted = runner.accept(frame, (u, v), self._rng, seed=self.scene.seed)
         self._heartbeat.beat()  # the segmentation and the prior took their time: the thread is alive
         if self._halted:
@@ -604,7 +591,7 @@ class Cell:
         self._publish(Message(outcome.describe(), not outcome.success))
         result = outcome.result
         if result.failure is not Failure.STOPPED and not self._halted:
-            self._state = CellState.PARKING
+            self._set_state(CellState.PARKING)
             park_arm(self.robot, self.config.park_time, lambda: self._halted)
 
     def _publish(self, event: CellEvent) -> None:
@@ -613,6 +600,27 @@ class Cell:
                 sink(event)
             except Exception:  # noqa: BLE001 -- a broken view must not stop the robot
                 log.exception("sink %r failed on %s", sink, type(event).__name__)
+
+
+def _watch(cell: Cell) -> None:
+    """The cell's watchdog (its own thread): report a cell thread that has gone silent; paced to the wall clock, tell
+    a running trial to stop."""
+    reported = False
+    while cell._running:
+        time.sleep(min(0.5, cell.config.watchdog / 4))
+        silent = cell._heartbeat.silent()
+        if silent < cell.config.watchdog:
+            reported = False
+            continue
+        if not reported:
+            reported = True
+            cell.stalls += 1
+            log.error("the cell's thread has been silent for %.1f s (state %s)", silent, cell.state)
+            stopping = ": stopping" if cell.config.real_time and cell._controller is not None else ""
+            cell._publish(Message(f"the robot's thread is not responding ({silent:.0f} s){stopping}", True))
+        controller = cell._controller
+        if controller is not None and cell.config.real_time:
+            controller.request_stop()
 
 
 class _Stream:
@@ -629,15 +637,10 @@ class _Stream:
         self._staged: tuple[Snapshot, tuple, bool] | None = None  # (the snapshot without its picture, the ticket,
         # with depth)
         self._last_frame_time = self._last_depth_time = -1.0
-        self._last_state = None
         self._sim_start, self._wall_start = world.time, time.monotonic()
 
     def after_step(self) -> None:
         self._beat()
-        state = self._state_of()
-        if state != self._last_state:
-            self._last_state = state
-            self._publish(StateChanged(state))
         world = self.world
         if world.time - self._last_frame_time < 1.0 / self.config.stream_fps - 1e-9:
             return

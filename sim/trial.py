@@ -415,15 +415,17 @@ class TrialRunner:
     click -> mask and prior (``perception``, the services loaded once: sim.perception.Perception) -> grasp frame ->
     controller -> score against the world's ground truth, and with ``runs_dir`` record it as an episode.
 
-    ``robot`` is what the controller drives (default the world; the app passes the world wrapped so that every
-    step streams and paces); ``observer(record)`` gets every estimate update."""
+    ``robot`` is what the controller drives (default the world; the cell passes the world wrapped so that every
+    step streams and paces); ``observer(record)`` gets every estimate update, ``on_state(state)`` every change of
+    the trial's state."""
 
     def __init__(self, world: World, *, robot: RobotInterface | None = None, runs_dir: Path | None = None,
                  observer: Callable[[StepRecord], None] | None = None,
-                 perception: Perception | None = None) -> None:  # fmt: skip
+                 perception: Perception | None = None,
+                 on_state: Callable[[TrialState], None] | None = None) -> None:  # fmt: skip
         self.world, self.robot = world, (robot if robot is not None else world)
         self.perception = perception if perception is not None else Perception()
-        self.runs_dir, self.observer = runs_dir, observer
+        self.runs_dir, self.observer, self.on_state = runs_dir, observer, on_state
 
     def accept(self, frame, click_uv: tuple[float, float], rng: np.random.Generator, *, part_index: int | None = None,
                seed: int = 0) -> ClickAccepted:  # fmt: skip
@@ -447,7 +449,8 @@ class TrialRunner:
 
         def make(robot: RobotInterface, recorder) -> OpeningController:
             controller_ = OpeningController(robot, world.kinematics, accepted.T_world_grasp, accepted.clicked.prior,
-                                            config=controller, observer=self.observer, recorder=recorder)  # fmt: skip
+                                            config=controller, observer=self.observer, recorder=recorder,
+                                            on_state=self.on_state)  # fmt: skip
             if on_start is not None:
                 on_start(controller_)
             return controller_

@@ -436,7 +436,8 @@ class _MotionEnd:
 class OpeningController:
     """Runs one trial on ``robot``. ``T_world_grasp`` (4, 4) is the grasp frame at the clicked handle (tool z along
     the approach); ``prior`` the vision's affordance prediction, or None for kinematics and force alone.
-    ``observer(record)`` is called after every estimate update. ``recorder(event, **fields)`` (an episode's
+    ``observer(record)`` is called after every estimate update, ``on_state(state)`` after every change of state.
+    ``recorder(event, **fields)`` (an episode's
     :meth:`pipeline.recording.episode.EpisodeWriter.write`) gets every estimator input and solve, the state changes and
     the result as they happen; hand it a :class:`pipeline.recording.episode.RecordingRobot` as ``robot`` to record the
     robot's measurements and commands too.
@@ -455,8 +456,10 @@ class OpeningController:
         config: ControllerConfig | None = None,
         observer: Callable[[StepRecord], None] | None = None,
         recorder: Sink | None = None,
+        on_state: Callable[[TrialState], None] | None = None,
     ) -> None:
         self.robot, self.kin = robot, kinematics
+        self._on_state = on_state
         self.T_world_grasp = screw.check_rigid_transform(T_world_grasp, "T_world_grasp")
         self.prior = prior
         self.config = c = config if config is not None else ControllerConfig()
@@ -484,7 +487,9 @@ class OpeningController:
                 raise RuntimeError(f"the controller went {self._state.name} -> {value.name}, which is not in "
                                    "pipeline.control.states.TRANSITIONS: a bug in the controller")  # fmt: skip
             self._record("state", t=self.guard.now, state=value)
-        self._state = value
+            self._state = value
+            if self._on_state is not None:
+                self._on_state(value)
 
     def request_stop(self) -> None:
         """End the trial at the next control step, from any thread: the arm halts and holds where it is (keeping
