@@ -1,6 +1,6 @@
 """Trials in simulation: :class:`TrialRunner` is the one path from a click to a scored, recorded trial -- click ->
 mask and prior (pipeline.perception.click) -> grasp frame -> controller -> score against the ground truth, recorded
-as an episode -- used by the app's session (sim clicks from the browser) and by :func:`run_trial`, the headless
+as an episode -- used by the cell (sim.cell: clicks from the browser) and by :func:`run_trial`, the headless
 trial of ``app.cli open``, the benchmarks and the controller's tests. Scoring, like recording and the app's
 streaming, wraps the robot the controller drives (pipeline.robot_interface.RobotDecorator).
 
@@ -496,7 +496,7 @@ class EpisodeStart:
     click: ClickConfig
     segmenter: str
     scene: object | None = None
-    """The app's scene choice (app.session.SceneChoice); None headless."""
+    """The app's scene choice (sim.cell.SceneChoice); None headless."""
     stance: Placement | None = None
     """Where the robot stood (sim.placement), when placed."""
     faults: FaultConfig | None = None

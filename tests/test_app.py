@@ -1,4 +1,4 @@
-"""The operator app without a browser: click geometry, the session's commands (bad clicks, busy, stop, close), and the
+"""The operator app without a browser: click geometry, the cell's commands (bad clicks, busy, stop, close), and the
 headless scripted-click path that opens each cabinet door (slow)."""
 
 from __future__ import annotations
@@ -93,16 +93,16 @@ def test_the_light_robot_update_poses_the_joints_as_viser_urdf_does():
         server.stop()
 
 
-# ---------------------------------------------------------------------------------------------------- session
+# ---------------------------------------------------------------------------------------------------- cell
 @pytest.fixture(scope="module")
-def session():
+def cell():
     with Cell(CellConfig(real_time=False)) as s:
         assert s.wait_idle(60)
         yield s
 
 
 @pytest.mark.slow
-def test_bad_clicks_are_refused_and_the_session_keeps_serving(session):
+def test_bad_clicks_are_refused_and_the_cell_keeps_serving(cell):
     for uv, words in [
         ((float("nan"), 10.0), "finite"),
         (("left", 3), "not a pixel"),
@@ -110,49 +110,49 @@ def test_bad_clicks_are_refused_and_the_session_keeps_serving(session):
         ((5000.0, 10.0), "outside"),
         ((20.0, 20.0), "depth"),  # the sky above the cabinet: nothing hit
     ]:
-        future = session.click(*uv)
+        future = cell.click(*uv)
         with pytest.raises(SegmentationError, match=words):
             future.result(timeout=30)
-    assert session.wait_idle(30) and session.state == "idle"
+    assert cell.wait_idle(30) and cell.state == "idle"
     # and it still opens a door afterwards: the scripted click of the sliding door
-    summary = session.run_click(handle=3)
+    summary = cell.run_click(handle=3)
     assert summary.success, summary.result.reason
 
 
 @pytest.mark.slow
-def test_stop_halts_the_arm_where_it_is_and_a_click_meanwhile_is_refused(session):
-    session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
-    session.click_handle(2).result(timeout=30)
+def test_stop_halts_the_arm_where_it_is_and_a_click_meanwhile_is_refused(cell):
+    cell.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
+    cell.click_handle(2).result(timeout=30)
     deadline = time.monotonic() + 60
-    while session.state != "pull" and time.monotonic() < deadline:
+    while cell.state != "pull" and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert session.state == "pull"
+    assert cell.state == "pull"
     with pytest.raises(BusyError):
-        session.click(300.0, 300.0).result(timeout=5)
+        cell.click(300.0, 300.0).result(timeout=5)
     time.sleep(0.5)
-    assert session.stop()
-    assert session.wait_idle(30)
-    summary = session.last_outcome
+    assert cell.stop()
+    assert cell.wait_idle(30)
+    summary = cell.last_outcome
     assert summary.result.failure is Failure.STOPPED
-    world = session.world
+    world = cell.world
     assert world.grasping, "a stopped arm keeps its grasp"
     q_before, part_before = world.robot.get_qpos().copy(), world.part_joint_positions()
-    time.sleep(0.5)  # the session keeps stepping the held arm meanwhile
+    time.sleep(0.5)  # the cell keeps stepping the held arm meanwhile
     assert np.abs(world.robot.get_qpos() - q_before).max() < 2e-3
     assert np.abs(world.part_joint_positions() - part_before).max() < 2e-3
-    session.reset().result(timeout=60)
+    cell.reset().result(timeout=60)
 
 
-def _wait_state(session, state: str, seconds: float = 60.0) -> None:
+def _wait_state(cell, state: str, seconds: float = 60.0) -> None:
     deadline = time.monotonic() + seconds
-    while session.state != state and time.monotonic() < deadline:
+    while cell.state != state and time.monotonic() < deadline:
         time.sleep(0.002)
-    assert session.state == state
+    assert cell.state == state
 
 
 def _held(world, seconds: float = 0.5, settle: float = 0.5) -> float:
-    """[rad] how far the arm moved over ``seconds`` of the session stepping it, after ``settle`` seconds to come to
-    rest (an idle unpaced session steps at about real time: a stopped arm is still braking right after the Stop)."""
+    """[rad] how far the arm moved over ``seconds`` of the cell stepping it, after ``settle`` seconds to come to
+    rest (an idle unpaced cell steps at about real time: a stopped arm is still braking right after the Stop)."""
     time.sleep(settle)
     q_before = world.robot.get_qpos().copy()
     time.sleep(seconds)
@@ -160,94 +160,94 @@ def _held(world, seconds: float = 0.5, settle: float = 0.5) -> float:
 
 
 @pytest.mark.slow
-def test_stop_during_segmentation_and_park_holds_the_arm_and_cancels_what_is_queued(session):
+def test_stop_during_segmentation_and_park_holds_the_arm_and_cancels_what_is_queued(cell):
     from sim.cell import StoppedError
     from sim.world import Q_READY
 
-    session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
-    assert session.wait_idle(60)
-    trials = session._trials
+    cell.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
+    assert cell.wait_idle(60)
+    trials = cell._trials
     # during the click's segmentation (and prior inference): no trial starts, the parked arm stays
-    future = session.click_handle(2)
-    _wait_state(session, "segmenting")
-    queued = session.reset()  # queued behind the click
-    assert session.stop()
+    future = cell.click_handle(2)
+    _wait_state(cell, "segmenting")
+    queued = cell.reset()  # queued behind the click
+    assert cell.stop()
     with pytest.raises(StoppedError, match="segmented"):
         future.result(timeout=30)
     with pytest.raises(StoppedError, match="cancelled"):
         queued.result(timeout=5)
-    assert session.wait_idle(30) and session.state == "stopped" and session._trials == trials
-    assert _held(session.world) < 2e-3
+    assert cell.wait_idle(30) and cell.state == "stopped" and cell._trials == trials
+    assert _held(cell.world) < 2e-3
     # during the park after a trial: the arm halts where it is, short of its parked posture, and holds
-    session.click_handle(2).result(timeout=30)
-    _wait_state(session, "parking", 180)
-    assert session.stop()
-    assert session.wait_idle(30) and session.state == "stopped"
-    world = session.world
+    cell.click_handle(2).result(timeout=30)
+    _wait_state(cell, "parking", 180)
+    assert cell.stop()
+    assert cell.wait_idle(30) and cell.state == "stopped"
+    world = cell.world
     assert np.abs(world.read_joints() - Q_READY).max() > 0.05, "stopped before the arm was parked"
     assert _held(world) < 2e-3
     # the next command moves the cell again
-    session.reset().result(timeout=60)
-    assert session.wait_idle(60) and session.state == "idle"
+    cell.reset().result(timeout=60)
+    assert cell.wait_idle(60) and cell.state == "idle"
 
 
 @pytest.mark.slow
-def test_floods_of_clicks_and_resets_queue_one_command_each(session):
+def test_floods_of_clicks_and_resets_queue_one_command_each(cell):
     """1000 malformed clicks are refused at once; of 1000 good clicks one waits and the rest are refused; 1000
     resets are one pending reset (the last scene asked for wins)."""
-    assert session.wait_idle(60)
+    assert cell.wait_idle(60)
     bad = [(float("nan"), 1.0), (float("inf"), 2.0), ("x", 3.0), (None, None), (1e308 * 10, 0.0)]
-    futures = [session.click(*bad[k % len(bad)]) for k in range(1000)]
+    futures = [cell.click(*bad[k % len(bad)]) for k in range(1000)]
     assert all(f.done() and isinstance(f.exception(), SegmentationError) for f in futures)
-    assert session._commands.qsize() == 0
-    session.stop()  # (the resets below queue behind nothing)
-    resets = [session.reset(SceneChoice("cabinet", 0, k % 4)) for k in range(1000)]
-    assert session._commands.qsize() <= 1 and len({id(f) for f in resets}) <= 2
+    assert cell._commands.qsize() == 0
+    cell.stop()  # (the resets below queue behind nothing)
+    resets = [cell.reset(SceneChoice("cabinet", 0, k % 4)) for k in range(1000)]
+    assert cell._commands.qsize() <= 1 and len({id(f) for f in resets}) <= 2
     assert resets[-1].result(timeout=60).door == 3
-    assert session.wait_idle(60)
-    first = session.click(320.0, 240.0)
-    refused = [session.click(320.0, 240.0) for _ in range(999)]
+    assert cell.wait_idle(60)
+    first = cell.click(320.0, 240.0)
+    refused = [cell.click(320.0, 240.0) for _ in range(999)]
     assert sum(isinstance(f.exception(timeout=1), BusyError) for f in refused if f.done()) >= 990
-    session.stop()
+    cell.stop()
     try:
         first.result(timeout=30)
     except Exception:  # noqa: BLE001 -- stopped or refused: either way it was the only one
         pass
-    assert session.wait_idle(60)
-    session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
+    assert cell.wait_idle(60)
+    cell.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
 
 
 @pytest.mark.slow
-def test_hold_open_waits_for_close(session):
-    session.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
+def test_hold_open_waits_for_close(cell):
+    cell.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
     config = replace(ControllerConfig(), hold_open=True)
-    session.click_handle(2, config).result(timeout=30)
+    cell.click_handle(2, config).result(timeout=30)
     deadline = time.monotonic() + 120
-    while session.state != "hold" and time.monotonic() < deadline:
+    while cell.state != "hold" and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert session.state == "hold"
-    opened = session.world.part_joint_positions()[2]
+    assert cell.state == "hold"
+    opened = cell.world.part_joint_positions()[2]
     time.sleep(1.0)
-    assert session.state == "hold" and abs(session.world.part_joint_positions()[2] - opened) < 2e-3
-    assert session.close()
-    assert session.wait_idle(120)
-    summary = session.last_outcome
+    assert cell.state == "hold" and abs(cell.world.part_joint_positions()[2] - opened) < 2e-3
+    assert cell.close()
+    assert cell.wait_idle(120)
+    summary = cell.last_outcome
     assert summary.result.state is TrialState.SUCCEEDED and summary.success
-    assert session.world.part_joint_positions()[2] < 0.2 * opened, "Close closed the drawer"
+    assert cell.world.part_joint_positions()[2] < 0.2 * opened, "Close closed the drawer"
 
 
 @pytest.mark.slow
 def test_the_auto_demo_opens_the_doors_in_turn_resetting_between_trials():
     from app.kiosk import AutoDemo
 
-    with Cell(CellConfig(real_time=False)) as kiosk_session:
-        demo = AutoDemo(kiosk_session, pause=0.1, doors=(2, 3))
+    with Cell(CellConfig(real_time=False)) as kiosk_cell:
+        demo = AutoDemo(kiosk_cell, pause=0.1, doors=(2, 3))
         demo.start()
         deadline = time.monotonic() + 240
         while len(demo.results) < 2 and time.monotonic() < deadline:
             time.sleep(0.1)
         demo.stop()
-        assert kiosk_session.wait_idle(120)
+        assert kiosk_cell.wait_idle(120)
     assert [door for door, _ in list(demo.results)[:2]] == [2, 3]
     for door, summary in list(demo.results)[:2]:
         assert summary.part_index == door and summary.success, summary.result.reason
@@ -277,9 +277,9 @@ def test_headless_arguments_are_checked(capsys, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_damaged_weights_file_refuses_the_click_and_the_session_serves_on(tmp_path):
+def test_a_damaged_weights_file_refuses_the_click_and_the_cell_serves_on(tmp_path):
     """A trial is recorded; then the weights file is damaged: the network-prior click is refused naming the file,
-    no episode is begun, the recorded one is untouched, and the session still loads scenes."""
+    no episode is begun, the recorded one is untouched, and the cell still loads scenes."""
     from pipeline.recording.episode import list_episodes, read_episode
 
     runs = tmp_path / "runs"
@@ -341,9 +341,9 @@ def test_nan_depth_is_a_hole_not_a_crash():
 
 
 @pytest.mark.slow
-def test_the_watchdog_reports_a_silent_session_thread():
-    """A listener that blocks the session's thread for 3 s (a hung driver call would look the same): the watchdog,
-    set to 1 s, reports it once, from its own thread; the session then carries on."""
+def test_the_watchdog_reports_a_silent_cell_thread():
+    """A sink that blocks the cell's thread for 3 s (a hung driver call would look the same): the watchdog,
+    set to 1 s, reports it once, from its own thread; the cell then carries on."""
     from sim.cell import Message, Snapshot
 
     class Hang:
@@ -376,8 +376,8 @@ def test_the_watchdog_reports_a_silent_session_thread():
 
 
 @pytest.mark.slow
-def test_the_session_warms_up_the_flow_network_before_the_first_click():
-    """Its first call costs ~1.5 s of torch set-up: a session loads and runs it at start, not at the first click."""
+def test_the_cell_warms_up_the_flow_network_before_the_first_click():
+    """Its first call costs ~1.5 s of torch set-up: a cell loads and runs it at start, not at the first click."""
     from pipeline.perception import flow
 
     flow._PREDICTORS.clear()

@@ -270,8 +270,9 @@ def test_the_app_lists_every_model_under_a_folder(cupboard, tmp_path):
 
 @pytest.mark.slow
 def test_the_app_opens_a_urdf_part_headless(cupboard, capsys):
-    """app.server --headless --urdf FILE --handle N: the session loads the model, stands the robot in front of part
-    N, clicks its grasp point where the camera sees it and opens it (the path a browser click takes)."""
+    """app.server --headless --urdf FILE --handle N: the one headless open (app.cli) loads the model, stands the robot
+    in front of part N, clicks its grasp point where the camera sees it and opens it (the path a browser click
+    takes: the same segmentation, prior, controller and scoring)."""
     from app.server import Args, run_headless
 
     code = run_headless(Args(headless=True, urdf=cupboard, handle=1, runs_dir=cupboard.parent / "runs"))
