@@ -69,7 +69,7 @@ class SimCamera:
     def __init__(self, scene, config: CameraConfig, before_render: Callable[[], None] = lambda: None) -> None:
         self.scene, self.config, self._before_render = scene, config, before_render
         self._cameras: dict[float, object] = {}  # per scale: a SAPIEN camera (made on first use)
-        self._pictures: dict[float, int] = {}  # per scale: pictures taken (stage's tickets)
+        self._pictures = 0  # pictures taken, of any camera (stage's tickets)
         self._at(1.0)
 
     def read(self, segmentation: bool = True, scale: float = 1.0) -> RGBDFrame:
@@ -85,14 +85,14 @@ class SimCamera:
         """Start rendering at ``scale`` as the scene is now, without waiting; returns the picture's ticket for
         :meth:`collect`."""
         self._take(scale)
-        return scale, self._pictures[scale]
+        return scale, self._pictures
 
     def collect(self, ticket: tuple[float, int], depth: bool) -> RGBDFrame | np.ndarray | None:
         """The picture :meth:`stage` started (waiting for it if not rendered yet): the RGB-D frame with ``depth``,
-        else the colour image (H, W, 3) uint8; None when that camera took another picture since, which replaced it
-        (a click's frame)."""
+        else the colour image (H, W, 3) uint8; None when a picture was taken since (a click's frame): the scene's
+        render state moved on, and SAPIEN would warn of a picture without its update."""
         scale, serial = ticket
-        if self._pictures.get(scale) != serial:
+        if self._pictures != serial:
             return None
         camera = self._at(scale)
         return self._frame(camera, scale, segmentation=False) if depth else _colour(camera)
@@ -122,7 +122,7 @@ class SimCamera:
         self._before_render()
         self.scene.update_render()
         camera.take_picture()
-        self._pictures[scale] = self._pictures.get(scale, 0) + 1
+        self._pictures += 1
         return camera
 
     def _at(self, scale: float):

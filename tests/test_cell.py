@@ -30,7 +30,7 @@ def test_a_staged_picture_is_the_scene_when_staged_and_gives_way_to_a_newer_one(
     assert frame.rgb.shape == (240, 320, 3) and (frame.depth > 0).mean() > 0.5
     np.testing.assert_allclose(frame.intrinsics[0, 0], 0.5 * world.config.camera.fx)
     ticket = world.camera.stage(0.5)
-    world.camera.read_colour(0.5)  # another picture of that camera (a click's) replaces the staged one
+    world.read_camera()  # a click's picture (another camera) replaces the staged one
     assert world.camera.collect(ticket, depth=False) is None
     ticket = world.camera.stage(0.5)
     colour = world.camera.collect(ticket, depth=False)
