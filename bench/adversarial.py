@@ -204,7 +204,7 @@ class Harness:
         self.cell = self.app.cell
         self.panels = self.app.panels
         if not self.cell.wait_idle(120):
-            raise RuntimeError("the session did not load its first scene within 120 s")
+            raise RuntimeError("the cell did not load its first scene within 120 s")
         self.operator = self.connect(TOKEN)
         if not wait_for(lambda: self.app.operators.operator is not None, 20):
             raise RuntimeError("the operator's page did not become the operator")
@@ -355,7 +355,7 @@ def case_bad_values(h: Harness) -> Case:
 
 def case_malformed_clicks(h: Harness, n: int = 1000) -> Case:
     c = Case(f"{n} malformed clicks (NaN, inf, zero, wrong length, missing)", "no trial starts, nothing is "
-             "recorded, the session serves on (a Reset after loads)")  # fmt: skip
+             "recorded, the cell serves on (a Reset after loads)")  # fmt: skip
     h.idle(60)
     runs = h.cell.config.runs_dir
     episodes = len(list(Path(runs).glob(f"*{EPISODE_SUFFIX}"))) if runs is not None else 0
@@ -475,7 +475,7 @@ def case_stop_after_kiosk_reset(h: Harness) -> Case:
 
 def case_floods(h: Harness, resets: int = 1000, replays: int = 200, seconds: float = 10.0) -> Case:
     c = Case(f"{resets} Resets and {replays} Replays in {seconds:.0f} s", "the scene loads at most once per "
-             "debounce window, never more than one reset waits, at most one replay runs; the session serves "
+             "debounce window, never more than one reset waits, at most one replay runs; the cell serves "
              "on")  # fmt: skip
     from sim.cell import SceneLoaded
 
@@ -527,7 +527,7 @@ def case_floods(h: Harness, resets: int = 1000, replays: int = 200, seconds: flo
 
 def case_nan_force(h: Harness) -> Case:
     c = Case("NaN wrist force after the grasp", "the trial fails with the sensor named, the hand lets go, the "
-             "session serves on")  # fmt: skip
+             "cell serves on")  # fmt: skip
     from sim.world import World
 
     original = World.read_wrench
@@ -552,7 +552,7 @@ def case_nan_force(h: Harness) -> Case:
 
 def case_recorder_oserror(h: Harness) -> Case:
     c = Case("a recorder that raises OSError mid-trial (a full disk)", "the trial ends, the hand lets go, the "
-             "episode so far stays listed, the session serves on (a Reset after loads)")  # fmt: skip
+             "episode so far stays listed, the cell serves on (a Reset after loads)")  # fmt: skip
     from pipeline.recording.episode import EpisodeWriter
 
     original = EpisodeWriter.write

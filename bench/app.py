@@ -69,7 +69,7 @@ class _Meter:
 
     def read(self) -> dict:
         """cpu [% of one core], fps [frames pushed per wall second], real_time [robot seconds per wall second: the
-        session streams stream_fps per robot second, so fps is at most stream_fps times this]."""
+        cell streams stream_fps per robot second, so fps is at most stream_fps times this]."""
         wall = time.monotonic() - self.wall
         return {"cpu": 100 * (time.process_time() - self.cpu) / wall,
                 "fps": (self.app.frames_pushed - self.frames) / wall,
@@ -296,7 +296,7 @@ def _lines(args: Args, trials: int, rows: list[dict], views: dict[str, dict], su
         "clients receive all a browser receives and render nothing (a browser on another machine); the Chromium rows",
         "are a real browser (SwiftShader WebGL) on the same two cores as the server, clicking the handle on the camera",
         "image. CPU: the server process, % of one core, during the trial. Real time: robot seconds simulated per wall",
-        "second (the session streams 15 frames per robot second, so the stream rate is at most 15 times this).",
+        "second (the cell streams 15 frames per robot second, so the stream rate is at most 15 times this).",
         f"Command: `.venv/bin/python -m bench.app{' --quick' if args.quick else ''}`.",
         "",
         "| client | clients | opened | click to first estimate [s] | stream [fps] | real time | received per client"
