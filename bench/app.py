@@ -288,6 +288,9 @@ def _summary(rows: list[dict], views: dict[str, dict], config) -> dict:
 
 
 def _lines(args: Args, trials: int, rows: list[dict], views: dict[str, dict], summary: dict) -> list[str]:
+    fps, scale = summary["stream_fps_configured"], summary["stream_scale"]
+    options = "".join(f" --{k.replace('_', '-')} {v:g}" for k in ("stream_fps", "stream_scale")
+                      if (v := getattr(args, k)) is not None)  # fmt: skip
     """Markdown lines: a row per trial, the click's stages, the operator view's layout per window."""
     lines = [
         "# bench.app: the operator app's latency, stream rate and CPU",
@@ -296,8 +299,9 @@ def _lines(args: Args, trials: int, rows: list[dict], views: dict[str, dict], su
         "clients receive all a browser receives and render nothing (a browser on another machine); the Chromium rows",
         "are a real browser (SwiftShader WebGL) on the same two cores as the server, clicking the handle on the camera",
         "image. CPU: the server process, % of one core, during the trial. Real time: robot seconds simulated per wall",
-        "second (the cell streams 15 frames per robot second, so the stream rate is at most 15 times this).",
-        f"Command: `.venv/bin/python -m bench.app{' --quick' if args.quick else ''}`.",
+        f"second (the cell streams {fps:g} frames per robot second at {scale:g} of 640 x 480, so the stream rate is",
+        f"at most {fps:g} times this).",
+        f"Command: `.venv/bin/python -m bench.app{' --quick' if args.quick else ''}{options}`.",
         "",
         "| client | clients | opened | click to first estimate [s] | stream [fps] | real time | received per client"
         " [kB/s] | server CPU [%] |",
