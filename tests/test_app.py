@@ -3,6 +3,7 @@ headless scripted-click path that opens each cabinet door (slow)."""
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import replace
 
@@ -274,6 +275,15 @@ def test_headless_arguments_are_checked(capsys, tmp_path):
     damaged.write_bytes(b"not a weights file")
     assert run_headless(Args(headless=True, handle=1, prior="network", weights=damaged)) == 2
     assert str(damaged) in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_refused_headless_click_exits_2_and_says_why(capsys, tmp_path):
+    """A pixel on no part (the image's corner: the floor far off, a depth hole) moves nothing: exit 2, the reason in
+    the JSON line, no success."""
+    assert run_headless(Args(headless=True, click="5,5", runs_dir=tmp_path / "runs")) == 2
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert figures["failure"] == "CLICK_REFUSED" and figures["success"] is False and figures["reason"]
 
 
 @pytest.mark.slow
