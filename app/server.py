@@ -395,9 +395,8 @@ class OperatorApp:
             self.series.end()
             r = summary.result
             panels.set_status(
-                outcome=f"{summary.part_name}: {r.state.value} ({r.reason}); {summary.opened_text()}, "
-                f"{r.force_factors} force factors, "
-                f"{r.regrasps} re-grasps, max force {r.max_force:.1f} N"
+                outcome=f"{summary.describe()}, {r.force_factors} force factors, {r.regrasps} re-grasps, "
+                f"max force {r.max_force:.1f} N"
             )
         if inbox.episodes:
             self.refresh_episodes()

@@ -624,7 +624,7 @@ def _watch(cell: Cell) -> None:
 
 
 class _Stream:
-    """After every physics step, on the cell's thread: the camera stream, state changes, and real-time pacing.
+    """After every physics step, on the cell's thread: the camera stream and real-time pacing.
 
     A frame is staged at ``stream_fps`` of robot time -- the joints, the wrench and the state read then, the picture
     handed to the renderer's own threads (sim.camera) -- and published as a :class:`Snapshot` when the next one is
