@@ -51,6 +51,7 @@ nav:
   - Architecture: architecture.md
   - The operator app: app.md
   - Opening in closed loop: opening.md
+  - The mobile base: mobile-base.md
   - The estimator: estimator.md
   - The articulation-flow network: flow-network.md
   - Segmenting the click: segmentation.md

@@ -25,6 +25,7 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -69,6 +70,9 @@ class Open:
     scored on the part the click selects."""
     weights: Path | None = None
     """The flow network's weights for --prior network (default: the committed pipeline/perception/weights/flow.pt)."""
+    base: Literal["fixed", "mobile"] = "fixed"
+    """The robot: "fixed" (the iiwa on a pedestal, stood where it reaches the part) or "mobile" (on an
+    omnidirectional base with a lift: it parks in front of the clicked handle and moves with the arm)."""
 
 
 @dataclass
@@ -155,7 +159,7 @@ def open_one(command: Open) -> int:
         model, index = choose_part(command)
         click_uv = parse_click(command.click) if command.click is not None else None
         config = TrialConfig(prior=command.prior, runs_dir=command.runs_dir, segmenter=command.segmenter,
-                             weights=command.weights)  # fmt: skip
+                             weights=command.weights, base=command.base)  # fmt: skip
         if command.prior == "network":  # a missing or damaged weights file is said at once, not after the set-up
             from pipeline.perception.flow import WEIGHTS, load_weights
 

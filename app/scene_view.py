@@ -11,6 +11,7 @@ with its z = 0 plane.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import viser
@@ -151,34 +152,55 @@ class RobotView:
     times the CPU: it cost the simulation thread a fifth of real time). Uses ViserUrdf's joint frames (viser 1.1.1;
     tests/test_app.py checks this agrees with update_cfg)."""
 
-    def __init__(self, server: viser.ViserServer) -> None:
-        self.urdf = ViserUrdf(server, default_iiwa_urdf(), root_node_name="/robot")
+    def __init__(self, server: viser.ViserServer, urdf_path: Path | None = None) -> None:
+        """``urdf_path``: the robot's URDF (default: the fixed-base iiwa; a mobile robot's composed URDF,
+        pipeline.control.mobile_base, has prismatic joints too: their frames move instead of turning)."""
+        self.root = server.scene.add_frame("/robot", show_axes=False)
+        """The URDF's root link in the world (:meth:`place`)."""
+        self.urdf = ViserUrdf(server, urdf_path if urdf_path is not None else default_iiwa_urdf(),
+                              root_node_name="/robot")  # fmt: skip
         names = list(self.urdf.get_actuated_joint_names())
         by_name = {}
         for frame, joint in zip(self.urdf._joint_frames, self.urdf._joint_map_values, strict=True):
             if joint.name in names:
-                if joint.type != "revolute":
-                    raise ValueError(f"RobotView draws revolute joints only; {joint.name} is {joint.type}")
+                if joint.type not in ("revolute", "continuous", "prismatic"):
+                    raise ValueError(
+                        f"RobotView draws revolute and prismatic joints only; {joint.name} is {joint.type}"
+                    )
                 origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=np.float64)
-                by_name[joint.name] = (frame, origin[:3, :3], np.asarray(joint.axis, dtype=np.float64))
+                by_name[joint.name] = (
+                    frame,
+                    origin,
+                    np.asarray(joint.axis, dtype=np.float64),
+                    joint.type == "prismatic",
+                )
         self._joints = [by_name[name] for name in names]
-        self.urdf.update_cfg(np.zeros(len(names)))  # every frame's full pose once; later only orientations
+        self.urdf.update_cfg(np.zeros(len(names)))  # every frame's full pose once; later only what moves
+
+    def place(self, T_world_root: np.ndarray) -> None:
+        """Put the robot's root link at ``T_world_root`` (4, 4) (a mobile robot's sits on the scene's floor)."""
+        self.root.wxyz, self.root.position = wxyz(T_world_root[:3, :3]), T_world_root[:3, 3]
 
     def update(self, q: np.ndarray) -> None:
-        """Joint positions (n,) [rad], in the URDF's actuated-joint order."""
-        for (frame, R_origin, axis), angle in zip(self._joints, q, strict=True):
-            frame.wxyz = wxyz(R_origin @ vtf.SO3.exp(axis * angle).as_matrix())
+        """Joint positions (n,) [rad or m], in the URDF's actuated-joint order."""
+        for (frame, origin, axis, prismatic), value in zip(self._joints, q, strict=True):
+            if prismatic:
+                frame.position = origin[:3, 3] + origin[:3, :3] @ axis * value
+            else:
+                frame.wxyz = wxyz(origin[:3, :3] @ vtf.SO3.exp(axis * value).as_matrix())
 
 
 class SceneView:
     """The viser scene nodes, created once per loaded scene and updated in place."""
 
-    def __init__(self, server: viser.ViserServer, config: ViewConfig | None = None) -> None:
+    def __init__(self, server: viser.ViserServer, config: ViewConfig | None = None,
+                 robot_urdf: Path | None = None) -> None:  # fmt: skip
+        """``robot_urdf``: the robot's URDF (default: the fixed-base iiwa's)."""
         self.server = server
         self.config = config if config is not None else ViewConfig()
         # shadows cost a CPU-rendered browser (WebGL on SwiftShader) more than the rest of the scene together
         server.scene.configure_default_lights(enabled=True, cast_shadow=False)
-        self.robot = RobotView(server)
+        self.robot = RobotView(server, robot_urdf)
         self._image: viser.ImageHandle | None = None
         self._links: dict[str, viser.FrameHandle] = {}
         self._model: ArticulatedModel | None = None
@@ -202,10 +224,14 @@ class SceneView:
     def has_camera(self) -> bool:
         return self._image is not None
 
-    def show_scene(self, model: ArticulatedModel, T_world_object: np.ndarray, pedestal: float) -> None:
-        """Draw a newly loaded object (its links' meshes, frame O at ``T_world_object`` (4, 4)) and clear the last
-        trial."""
+    def show_scene(self, model: ArticulatedModel, T_world_object: np.ndarray, pedestal: float,
+                   T_world_robot: np.ndarray | None = None) -> None:  # fmt: skip
+        """Draw a newly loaded object (its links' meshes, frame O at ``T_world_object`` (4, 4)) on the floor
+        ``pedestal`` [m] below the world's origin, the robot's root at ``T_world_robot`` (4, 4; default: the
+        world's origin), and clear the last trial."""
         scene = self.server.scene
+        self.robot.place(np.eye(4) if T_world_robot is None else T_world_robot)
+        self._shown_q = None
         self.clear_trial()
         if self._object is not None:
             self._object.remove()  # and its children
@@ -305,7 +331,7 @@ class SceneView:
         self.server.scene.add_point_cloud("/cloud", points, colours, point_size=0.006, point_shape="square")
 
     def show_state(self, q: np.ndarray, part_q: np.ndarray) -> None:
-        """The robot at joints ``q`` (7,) [rad]; the object's parts at ``part_q`` (n,) [rad or m]. Unchanged
+        """The robot at joints ``q`` (dof,) [rad, m]; the object's parts at ``part_q`` (n,) [rad or m]. Unchanged
         joints are not sent again (each update is a message to every browser)."""
         q, part_q = np.asarray(q, dtype=np.float64), np.asarray(part_q, dtype=np.float64)
         if self._shown_q is None or np.abs(q - self._shown_q).max() > 1e-4:

@@ -36,6 +36,7 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import tyro
@@ -49,6 +50,7 @@ from app.overlay import ImageOverlay
 from app.panels import VIEW_MODES, Panels, Series, describe_phase
 from app.scene_view import SceneView, ViewConfig, image_click_to_pixel, nearest_point_on_ray
 from pipeline.control.controller import StepRecord
+from pipeline.control.mobile_base import T_world_root, mobile_iiwa_urdf
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.prior import DEFAULT_PRIOR
 from pipeline.perception.segment import DEFAULT_SEGMENTER, LEARNED_SEGMENTERS, SegmentationError
@@ -126,6 +128,9 @@ class Args:
     """Keep at most this many episodes in runs_dir (the oldest are deleted after each trial); default: all."""
     weights: Path | None = None
     """The flow network's weights for --prior network (default: the committed pipeline/perception/weights/flow.pt)."""
+    base: Literal["fixed", "mobile"] = "fixed"
+    """The robot: "fixed" (the iiwa on a pedestal, stood where it reaches the part) or "mobile" (on an
+    omnidirectional base with a lift: it parks in front of the clicked handle and moves with the arm)."""
     urdf: Path | None = None
     """Start on this URDF model (its movable joints are its parts; the robot stands in front of --joint)."""
     mjcf: Path | None = None
@@ -198,6 +203,7 @@ def cell_config(args: Args, model: SceneChoice | None = None, **overrides) -> Ce
         controller=replace(CellConfig().controller, hold_open=args.hold_open),
         runs_dir=args.runs_dir,
         runs_keep=args.runs_keep,
+        base=args.base,
         **overrides,
     )
 
@@ -236,7 +242,8 @@ class OperatorApp:
         server.gui.configure_theme(titlebar_content=None, control_width="large", show_share_button=False)
         server.gui.main_panel.dock_right()  # beside the view, not over it: the camera image is never covered
         server.gui.main_panel.set_width(PANEL_WIDTH)
-        self.view = SceneView(server, view_config)
+        robot_urdf = None if cell_config.base == "fixed" else mobile_iiwa_urdf()
+        self.view = SceneView(server, view_config, robot_urdf)
         self.overlay = ImageOverlay()
         self.panels = Panels(server, extra_scenes, kiosk=kiosk, max_force=cell_config.controller.max_force)
         self.panels.register(self.gate)
@@ -336,7 +343,8 @@ class OperatorApp:
         records = inbox.records
         if inbox.scene is not None:
             scene, model, world_config = inbox.scene.scene, inbox.scene.model, inbox.scene.world_config
-            view.show_scene(model, world_config.T_world_object, world_config.pedestal)
+            robot_root = None if world_config.base is None else T_world_root(-world_config.pedestal, world_config.base)
+            view.show_scene(model, world_config.T_world_object, world_config.pedestal, robot_root)
             self.overlay.clear()
             self._summary = None
             self.series.clear()
@@ -642,7 +650,7 @@ def run_headless(args: Args) -> int:
     return open_one(Open(object=args.object, door=door, seed=args.seed, prior=args.prior, segmenter=args.segmenter,
                          runs_dir=args.runs_dir, urdf=args.urdf, mjcf=args.mjcf,
                          joint=args.joint if args.handle is None else None, click=args.click,
-                         weights=args.weights))  # fmt: skip
+                         weights=args.weights, base=args.base))  # fmt: skip
 
 
 def main(args: Args) -> int:

@@ -433,10 +433,8 @@ def case_stop_while_segmenting(h: Harness) -> Case:
 def case_stop_while_parking(h: Harness) -> Case:
     c = Case("Stop during the park", f"the arm halts where it is within {STOP_LATENCY_TARGET_MS:.0f} ms and holds; "
              "no trial starts")  # fmt: skip
-    from sim.world import Q_READY
-
     h.idle(60)
-    if np.abs(h.cell.world.read_joints() - Q_READY).max() < 0.05:  # the arm must be away to be parked
+    if np.abs(h.cell.world.read_joints() - h.cell.world.q_ready).max() < 0.05:  # the arm must be away to be parked
         if not h.start_trial(door=3):
             c.seen = "could not get the arm away from its park"
             return c

@@ -15,6 +15,7 @@ import json
 import sys
 import time
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -53,6 +54,10 @@ class Args:
     """3 trials per door and 6 held-out objects."""
     prior: Literal["heuristic", "network", "adversarial"] | None = None
     """The vision prior (sim.trial.TrialConfig.prior); None: TrialConfig's default."""
+    base: Literal["fixed", "mobile"] = "fixed"
+    """The robot (sim.trial.TrialConfig.base): "fixed", stood by sim.placement where it reaches the whole motion (a
+    held-out object it cannot reach from any stance is skipped); "mobile", on its base, waiting 1 m in front of the
+    part (sim.placement.mobile_layout) and parking from the vision's estimate: no object is skipped."""
     runs_dir: Path | None = None
     """Record every trial as an episode here (pipeline.recording.episode; its end event holds the true twist), to
     study the estimator offline; None: not recorded."""
@@ -63,19 +68,23 @@ class Args:
     def trial_config(self):
         from sim.trial import TrialConfig
 
-        config = TrialConfig() if self.prior is None else replace(TrialConfig(), prior=self.prior)
+        config = TrialConfig(base=self.base) if self.prior is None else TrialConfig(prior=self.prior, base=self.base)
         return config if self.runs_dir is None else replace(config, runs_dir=self.runs_dir)
 
 
-def find_stance(seed: int):
-    """(seed, family, part name, the placement sim.placement finds for held-out object ``seed``)."""
+def find_stance(seed: int, base: str = "fixed"):
+    """(seed, family, part name, the placement for held-out object ``seed``: the fixed robot's, searched by
+    sim.placement with the true joint; the mobile robot's waiting place, sim.placement.mobile_layout)."""
     from pipeline.control.motion import ArmKinematics
     from sim import objects
-    from sim.placement import reachable_placement
+    from sim.placement import mobile_layout, reachable_placement
     from sim.world import TOOL_OFFSET
 
     spec = objects.random_object(seed)
-    stance = reachable_placement(objects.model(spec), 0, ArmKinematics(tool_offset=TOOL_OFFSET))
+    model = objects.model(spec)
+    if base == "mobile":
+        return seed, spec.name, spec.parts[0].name, mobile_layout(model, 0)
+    stance = reachable_placement(model, 0, ArmKinematics(tool_offset=TOOL_OFFSET))
     return seed, spec.name, spec.parts[0].name, stance
 
 
@@ -115,6 +124,8 @@ def run_one(job: tuple) -> dict:
         "max_force": r.max_force,
         "force_limit": 0.0,
         "wall_s": time.perf_counter() - start,
+        "base": config.base,
+        "base_travel_m": outcome.base_travel,
         **_band_fields(outcome.bands),
         **_band_fields(outcome.marginal_bands, "marginal_"),
     }
@@ -178,8 +189,8 @@ def sweep(per_door: int, heldout: int, config, pool) -> tuple[list[dict], list[d
         while len(feasible) < heldout:
             chunk = range(next_seed, next_seed + 2 * pool.workers)
             next_seed += len(chunk)
-            for seed, family, part, stance in pool.map(find_stance, chunk):
-                if stance.reachable_fraction < FEASIBLE_REACH:
+            for seed, family, part, stance in pool.map(partial(find_stance, base=config.base), chunk):
+                if stance.base is None and stance.reachable_fraction < FEASIBLE_REACH:  # the mobile robot: none
                     skipped.append({"seed": seed, "family": family, "part": part, "reach": stance.reachable_fraction})
                 elif len(feasible) < heldout:
                     feasible.append(("heldout", 0, seed, stance, config))
@@ -204,6 +215,10 @@ def figures(rows: list[dict], skipped: list[dict], prior: str) -> dict:
         "opened_despite_failure": int(sum(bool(r.get("opened_despite_failure")) for r in rows)),
         "trials": len(rows),
         "heldout_skipped_out_of_reach": len(skipped),
+        "heldout_success_rate_all": (
+            sum(r["success"] for r in held) / (len(held) + len(skipped)) if held or skipped else None
+        ),  # fmt: skip
+        "base_travel_m_median": _median([r.get("base_travel_m") for r in rows]),
         "time_to_open_s_median": _median([r["time_to_open"] for r in rows if r["success"]]),
         "force_factors_median_per_door": [
             _median([r["force_factors"] for r in cabinet if r["index"] == d]) for d in range(4)
@@ -214,6 +229,7 @@ def figures(rows: list[dict], skipped: list[dict], prior: str) -> dict:
         "max_force_n": max(forces) if forces else None,
         "max_force_limit_n": ControllerConfig().max_force,
         "prior": prior,
+        "base": rows[0].get("base", "fixed") if rows else None,
     }
 
 
@@ -224,7 +240,10 @@ def main(args: Args) -> dict:
     config = args.trial_config()
     partial = args.quick or (per_door, heldout) != (Args.trials_per_door, Args.heldout)
     suffix = f"_partial_{per_door}x4_{heldout}" if partial and not args.quick else ""
-    name = results_name(f"open_cabinet_{config.prior}{suffix}", args.quick)  # a quick or partial run keeps the full
+    base = "" if args.base == "fixed" else f"_{args.base}"
+    name = results_name(
+        f"open_cabinet_{config.prior}{base}{suffix}", args.quick
+    )  # a quick or partial run keeps the full
     start = time.perf_counter()
     with worker_pool(args.workers, args.ray) as pool:
         rows, skipped = sweep(per_door, heldout, config, pool)

@@ -20,7 +20,9 @@ import sys
 import time
 import traceback
 from dataclasses import dataclass, replace
+from functools import partial as partial_
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import tyro
@@ -47,6 +49,12 @@ class Args:
     """Where the outside models are generated (a cache, not committed)."""
     max_parts_per_object: int = 3
     """At most this many parts of one object (a kitchen island's ten drawers would outweigh every other model)."""
+    base: Literal["fixed", "mobile"] = "fixed"
+    """The robot (sim.trial.TrialConfig.base): "fixed", stood by sim.placement where it reaches the whole motion (a
+    part it cannot reach from any stance is skipped); "mobile", on its base, waiting 1 m in front of the part
+    (sim.placement.mobile_layout) and parking from the vision's estimate: no part is skipped."""
+    only: tuple[str, ...] = ()
+    """Only these objects (by name; a partial run, written under its own name)."""
     ray: str | None = None
     """Run on Ray (sim.pool): "local" starts a Ray cluster here, an address (HOST:PORT, auto) joins one; None: a
     local process pool. Every node needs this checkout and its data/external at the driver's path."""
@@ -58,6 +66,8 @@ def part_jobs(args: Args) -> list[tuple]:
 
     jobs = []
     for obj in external_objects(args.out, quick=args.quick):
+        if args.only and obj.name not in args.only:
+            continue
         for part in obj.parts[: args.max_parts_per_object]:
             jobs.append((obj.source, obj.name, str(obj.path), part.joint, _closed(obj, part)))
     return jobs
@@ -69,17 +79,23 @@ def _closed(obj, part) -> dict[str, float]:
     return {part.joint: float(part.closed)}
 
 
-def find_stance(job: tuple) -> tuple:
-    """job + (placement or None, error text)."""
+def find_stance(job: tuple, base: str = "fixed") -> tuple:
+    """job + (placement or None, error text): the fixed robot's stance searched with the true joint
+    (sim.placement.reachable_placement), the mobile robot's waiting place (sim.placement.mobile_layout: its
+    reachable_fraction is nan, and no part is skipped)."""
     from pipeline.control.motion import ArmKinematics
     from sim.articulated import load_model
-    from sim.placement import reachable_placement
+    from sim.external_objects import mount_height
+    from sim.placement import mobile_layout, reachable_placement
     from sim.world import TOOL_OFFSET
 
     source, name, path, joint, closed = job
     try:
         model = load_model(Path(path), closed=closed)
-        stance = reachable_placement(model, model.part_index(joint), ArmKinematics(tool_offset=TOOL_OFFSET))
+        index, elevation = model.part_index(joint), mount_height(name)
+        if base == "mobile":
+            return (*job, mobile_layout(model, index, elevation=elevation), "")
+        stance = reachable_placement(model, index, ArmKinematics(tool_offset=TOOL_OFFSET), elevation=elevation)
         return (*job, stance, "")
     except Exception as err:  # noqa: BLE001 -- a model that breaks the loader or the search is a crash, counted
         return (*job, None, f"crash: {err!r}\n{traceback.format_exc(limit=4)}")
@@ -91,13 +107,15 @@ def run_one(job: tuple) -> dict:
     from sim.trial import TrialConfig, run_trial
 
     source, name, path, joint, closed, stance, prior, seed, picture = job
-    row = {"source": source, "object": name, "joint": joint, "prior": prior, "seed": seed,
-           "reach": stance.reachable_fraction, "success": False, "opened": 0.0, "crash": False}  # fmt: skip
+    base = "fixed" if stance.base is None else "mobile"
+    row = {"source": source, "object": name, "joint": joint, "prior": prior, "seed": seed, "base": base,
+           "reach": _finite(stance.reachable_fraction), "success": False, "opened": 0.0, "crash": False}  # fmt: skip
     start = time.perf_counter()
     try:
         model = load_model(Path(path), closed=closed)
         index = model.part_index(joint)
-        outcome = run_trial(model, index, seed, config=replace(TrialConfig(), prior=prior), stance=stance)
+        row.update(_where(model, index, name))
+        outcome = run_trial(model, index, seed, config=replace(TrialConfig(), prior=prior, base=base), stance=stance)
     except Exception as err:  # noqa: BLE001 -- a crash is a failed trial with its reason, not a lost benchmark
         row.update(crash=True, reason=f"crash: {err!r}", traceback=traceback.format_exc(limit=6))
         return row
@@ -109,10 +127,27 @@ def run_one(job: tuple) -> dict:
         true_joint_type=outcome.true_joint_type, axis_error_deg=_finite(outcome.axis_error_deg),
         max_force=float(r.max_force), force_factors=r.force_factors, regrasps=r.regrasps,
         time_to_open=r.time_to_open, click_iou=_finite(outcome.click_iou), wall_s=time.perf_counter() - start,
+        base_travel_m=float(outcome.base_travel),
     )  # fmt: skip
     if picture and r.estimate is not None:
         row["picture"] = camera_picture(model, index, stance, r.estimate)
     return row
+
+
+LOW, HIGH = 0.15, 1.6
+"""[m] a handle below LOW or above HIGH is at the edge of a person's reach too: near the floor, or high up."""
+
+
+def _where(model, index: int, name: str) -> dict:
+    """Row fields of where the part is: its handle's height above the floor, whether it is low or high, whether its
+    hinge is horizontal (an oven or dishwasher door, a flap)."""
+    from sim.external_objects import mount_height
+    from sim.placement import handle_height
+
+    part = model.parts[index]
+    height = handle_height(model, index, mount_height(name))
+    horizontal = part.joint_type == "revolute" and abs(part.axis_O[2]) < 0.5
+    return {"handle_height_m": height, "extreme": bool(height < LOW or height > HIGH), "horizontal_hinge": horizontal}
 
 
 def camera_picture(model, index: int, stance, estimate) -> list:
@@ -155,18 +190,23 @@ def main(args: Args) -> dict:
 
     priors = ("heuristic",) if args.quick else args.priors
     seeds = 1 if args.quick else args.seeds
-    partial = (args.seeds, tuple(args.priors), args.max_parts_per_object) != (
-        Args.seeds, Args.priors, Args.max_parts_per_object)  # fmt: skip
+    partial = (args.seeds, tuple(args.priors), args.max_parts_per_object, args.only) != (
+        Args.seeds, Args.priors, Args.max_parts_per_object, ())  # fmt: skip
     suffix = f"_partial_{'+'.join(args.priors)}_{args.seeds}seeds" if partial and not args.quick else ""
-    name = results_name("open_external" + suffix, args.quick)  # a quick or partial run keeps the full one
+    suffix += f"_{len(args.only)}objects" if args.only and not args.quick else ""
+    base = "" if args.base == "fixed" else f"_{args.base}"
+    name = results_name("open_external" + base + suffix, args.quick)  # a quick or partial run keeps the full one
     start = time.perf_counter()
     parts = part_jobs(args)
     with worker_pool(args.workers, args.ray) as pool:
         ray_workers = pool.ray_workers
-        stances = list(tqdm(pool.imap(find_stance, parts), total=len(parts), desc="stances", file=sys.stderr))
+        stances = list(tqdm(pool.imap(partial_(find_stance, base=args.base), parts), total=len(parts),
+                            desc="stances", file=sys.stderr))  # fmt: skip
         crashed = [s for s in stances if s[5] is None]
-        skipped = [s for s in stances if s[5] is not None and s[5].reachable_fraction < FEASIBLE_REACH]
-        reachable = [s for s in stances if s[5] is not None and s[5].reachable_fraction >= FEASIBLE_REACH]
+        placed = [s for s in stances if s[5] is not None]
+        # the fixed robot skips a part it reaches < FEASIBLE_REACH of from its best stance; the mobile robot none
+        skipped = [s for s in placed if s[5].base is None and s[5].reachable_fraction < FEASIBLE_REACH]
+        reachable = [s for s in placed if all(s is not k for k in skipped)]
         pictured: set[str] = set()
         jobs = []
         for s in reachable:
@@ -189,8 +229,13 @@ def main(args: Args) -> dict:
     limit = ControllerConfig().max_force
     forces = [r["max_force"] for r in rows if r.get("max_force") is not None]
     sources = sorted({p[0] for p in parts})
+    per_part = len(priors) * seeds
     summary = {
+        "base": args.base,
         "success_rate": _rate(rows),
+        "success_rate_all_parts": (
+            sum(r["success"] for r in rows) / (len(rows) + per_part * len(skipped)) if rows or skipped else None
+        ),  # fmt: skip
         "opened_despite_failure": int(sum(bool(r.get("opened_despite_failure")) for r in rows)),
         "success_rate_per_source": {s: _rate([r for r in rows if r["source"] == s]) for s in sources},
         "success_rate_per_prior": {p: _rate([r for r in rows if r["prior"] == p]) for p in priors},
@@ -204,6 +249,9 @@ def main(args: Args) -> dict:
         "max_force_limit": limit,
         "force_limit_exceeded": bool(forces and max(forces) > limit),
         "axis_error_deg_median": _median([r.get("axis_error_deg") for r in rows]),
+        "base_travel_m_median": _median([r.get("base_travel_m") for r in rows]),
+        **_row_group("extremes", [r for r in rows if r.get("extreme")]),
+        **_row_group("horizontal_hinge", [r for r in rows if r.get("horizontal_hinge")]),
         "click_iou_median": _median([r.get("click_iou") for r in rows]),
         "click_iou_per_source": {s: _median([r.get("click_iou") for r in rows if r["source"] == s]) for s in sources},
         "clicks_refused": sum(r.get("failure") == "CLICK_REFUSED" for r in rows),
@@ -213,6 +261,16 @@ def main(args: Args) -> dict:
     _picture(RESULTS / f"{name}.png", pictures)
     _write_markdown(RESULTS / f"{name}.md", rows, summary, skipped_rows, crash_rows, args, name)
     return summary
+
+
+def _row_group(label: str, rows: list[dict]) -> dict:
+    """<label>_trials, _success_rate, _axis_error_deg_max and _max_force of a group of rows (the handles near the
+    floor or high up; the horizontal hinges)."""
+    axis = [r.get("axis_error_deg") for r in rows if r.get("axis_error_deg") is not None]
+    forces = [r["max_force"] for r in rows if r.get("max_force") is not None]
+    return {f"{label}_trials": len(rows), f"{label}_success_rate": _rate(rows),
+            f"{label}_axis_error_deg_max": max(axis) if axis else None,
+            f"{label}_max_force": max(forces) if forces else None}  # fmt: skip
 
 
 def _rate(rows: list[dict]) -> float | None:
@@ -265,7 +323,12 @@ def _write_markdown(path, rows, summary, skipped, crashes, args, name) -> None:
     for r in rows:
         lines.append(f"| {r['object']} | {r['joint']} | {r['prior']} | {r['seed']} | {100 * r['opened']:.0f} % | "
                      f"{r.get('reason', '')[:90]} |")  # fmt: skip
-    lines += ["", f"Skipped as out of the fixed-base arm's reach (< {100 * FEASIBLE_REACH:.0f} % of the range):", ""]
+    lines += [
+        "",
+        f"Skipped as out of the fixed-base arm's reach (< {100 * FEASIBLE_REACH:.0f} % of the range; the "
+        "mobile robot skips none):",
+        "",
+    ]
     lines += [f"- {k['object']} {k['joint']}: reach {100 * k['reach']:.0f} %" for k in skipped] or ["- none"]
     lines += ["", "Crashes (loading or stance search):", ""]
     lines += [f"- {k['object']} {k['joint']}: {k['error'].splitlines()[0]}" for k in crashes] or ["- none"]

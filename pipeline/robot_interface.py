@@ -2,8 +2,9 @@
 robot driver the same way: command joint positions, advance one control period, read encoders, wrist wrench
 and the RGB-D camera, close or open the gripper.
 
-Frames: world = robot base. ``T_world_ee`` is the tool frame; wrenches are world-frame (force [N], torque [N m]
-about the tool origin) and are the reaction the grasped part exerts on the hand.
+Frames: world = the fixed robot's base (a mobile robot moves in it; its joint vector begins with the base's x, y,
+yaw and lift: pipeline.control.mobile_base). ``T_world_ee`` is the tool frame; wrenches are world-frame (force
+[N], torque [N m] about the tool origin) and are the reaction the grasped part exerts on the hand.
 """
 
 from __future__ import annotations

@@ -33,6 +33,7 @@ import numpy as np
 
 from pipeline.control.controller import ControllerConfig, Failure, OpeningController, StepRecord, TrialState
 from pipeline.control.motion import ArmKinematics
+from pipeline.control.stance import base_move_duration
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.segment import SegmentationError
 from pipeline.recording.episode import prune_episodes
@@ -41,7 +42,16 @@ from sim import articulated, objects
 from sim.articulated import ArticulatedModel
 from sim.perception import Perception
 from sim.segmentation import click_pixel
-from sim.trial import ClickAccepted, EpisodeStart, TrialOutcome, TrialRunner, build_world, visible_click
+from sim.trial import (
+    BaseKind,
+    ClickAccepted,
+    EpisodeStart,
+    TrialOutcome,
+    TrialRunner,
+    build_world,
+    check_base_kind,
+    visible_click,
+)
 from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
 
 log = logging.getLogger("ajar.cell")
@@ -136,6 +146,9 @@ class CellConfig:
     """[N] std of each wrist force component."""
     click: ClickConfig = ClickConfig()
     controller: ControllerConfig = ControllerConfig()
+    base: BaseKind = "fixed"
+    """The robot (sim.trial.TrialConfig.base): "fixed", the iiwa on a pedestal stood where it reaches the part, or
+    "mobile", the iiwa on its mobile base, parking from the vision's estimate and moving with the arm."""
     runs_dir: Path | None = Path("runs")
     """Every trial is recorded here as an episode (pipeline.recording.episode); None: not recorded."""
     runs_keep: int | None = None
@@ -147,6 +160,7 @@ class CellConfig:
     an arm moving unwatched -- in CI a headless trial was stopped this way 10 s into its approach."""
 
     def __post_init__(self) -> None:
+        check_base_kind(self.base, "CellConfig.base")
         checks = {"stream_fps": self.stream_fps > 0, "stream_scale": 0 < self.stream_scale <= 1,
                   "depth_period": self.depth_period > 0, "park_time": self.park_time > 0,
                   "encoder_noise": self.encoder_noise >= 0, "wrench_noise": self.wrench_noise >= 0,
@@ -171,7 +185,7 @@ class Snapshot:
     scale: float
     """Stream frame size over the click frame's: a stream pixel (u, v) is the click pixel (u, v) * scale."""
     q: np.ndarray
-    """(7,) [rad] the arm's joint positions."""
+    """(dof,) [rad, m] the robot's joint positions (the arm's 7; a mobile base's x, y, yaw and lift first)."""
     part_q: np.ndarray
     """(n_parts,) [rad or m] the object's joint positions."""
     T_world_object: np.ndarray
@@ -309,6 +323,7 @@ class Cell:
         self.config = config if config is not None else CellConfig()
         self.sinks: list[Sink] = list(sinks)
         self.kinematics = ArmKinematics(tool_offset=TOOL_OFFSET)
+        """The robot's kinematics (the loaded world's: a mobile robot's root sits on the scene's floor)."""
         self._commands = _Commands()
         self._controller: OpeningController | None = None
         self._state = CellState.IDLE
@@ -316,6 +331,9 @@ class Cell:
         self._running = True
         self.scene = self.config.scene
         self.world: World | None = None
+        self.stance = None
+        """Where the loaded scene stood the robot and the object (sim.placement.Placement), or None (the default
+        layout)."""
         self.robot: _StreamingRobot | None = None  # the world, streaming and pacing after every step
         self._stream: _Stream | None = None
         self.last_outcome: TrialOutcome | None = None
@@ -518,9 +536,11 @@ class Cell:
         # the stance an operator would park a mobile base at (sim.placement), searched for once per scene
         self.world, stance = build_world(model, part, scene.seed, encoder_noise=c.encoder_noise,
                                          wrench_noise=c.wrench_noise, place=key is not None,
-                                         stance=self._placements.get(key))  # fmt: skip
+                                         stance=self._placements.get(key), base=c.base)  # fmt: skip
+        self.kinematics = self.world.kinematics
         if key is not None:
             self._placements[key] = stance
+        self.stance = stance
         world_config = self.world.config
         self._stream = _Stream(self.world, self.config, self._publish, lambda: self.state, self._heartbeat.beat)
         self.robot = _StreamingRobot(self.world, self._stream.after_step)
@@ -546,9 +566,9 @@ class Cell:
         else:
             u, v, trial_config = command.args
         started = time.monotonic()
-        if world.grasping or np.abs(world.read_joints() - Q_READY).max() > 0.05:
+        if world.grasping or np.abs(world.read_joints() - world.q_ready).max() > 0.05:
             self._set_state(CellState.PARKING)  # a stopped trial left the arm where it was: free the view first
-            park_arm(self.robot, self.config.park_time, lambda: self._halted)
+            park_arm(self.robot, self.config.park_time, lambda: self._halted, world.q_ready, world.kinematics)
             if self._halted:
                 raise StoppedError("Stop pressed during the park: the click was dropped")
         self._set_state(CellState.SEGMENTING)
@@ -575,7 +595,8 @@ class Cell:
         index = accepted.part_index
         start = EpisodeStart(world.model.name, None if index is None else world.model.parts[index].name, index,
                              self.scene.seed, (u, v), accepted.clicked.grasp_world, accepted.T_world_grasp, config,
-                             self.config.click, self.perception.segmenter, scene=self.scene)  # fmt: skip
+                             self.config.click, self.perception.segmenter, scene=self.scene,
+                             stance=self.stance)  # fmt: skip
         try:
             outcome = runner.run(accepted, config, self.scene.seed, start, part_index=accepted.part_index,
                                  on_start=on_start)  # fmt: skip
@@ -708,18 +729,23 @@ class _Heartbeat:
         return time.monotonic() - self._at
 
 
-def park_arm(robot: RobotInterface, duration: float, halted: Callable[[], bool]) -> None:
-    """Let go and bring the arm back to its parked posture Q_READY over ``duration`` [s] (joint space; the sim ignores
-    robot-object contact), then let it settle. ``halted()`` (a Stop) ends it where the arm is, holding there."""
+def park_arm(robot: RobotInterface, duration: float, halted: Callable[[], bool], q_park: np.ndarray = Q_READY,
+             kinematics: ArmKinematics | None = None) -> None:  # fmt: skip
+    """Let go and bring the robot back to its parked posture ``q_park`` (dof,) (the arm's Q_READY; a mobile base at
+    home) over ``duration`` [s] -- longer if a mobile base (``kinematics``) needs longer within its limits -- in joint
+    space (the sim ignores arm-object contact), then let it settle. ``halted()`` (a Stop) ends it where the robot is,
+    holding there."""
     robot.open_gripper()
     q_start = robot.read_joints()
+    if kinematics is not None and kinematics.base_dof:  # a cosine profile's peak speed and acceleration are within
+        duration = max(duration, 0.93 * base_move_duration(kinematics, q_start, q_park))  # a minimum-jerk's 0.93 T
     n = max(1, int(round(duration / robot.dt)))
     for i in range(1, n + 1):
         if halted():
             robot.command_joints(robot.read_joints())
             return
         a = 0.5 - 0.5 * math.cos(math.pi * i / n)
-        robot.command_joints(q_start + a * (Q_READY - q_start))
+        robot.command_joints(q_start + a * (q_park - q_start))
         robot.step()
     for _ in range(int(round(0.3 / robot.dt))):
         robot.step()

@@ -112,6 +112,16 @@ class ExternalObject:
     """[m] (min, max) corners of the closed object's bounding box in the file's root frame (collision geometry)."""
 
 
+WALL_MOUNT = 1.4
+"""[m] a wall cabinet's underside above the floor, as in a kitchen (its handles end up 1.5-1.9 m high)."""
+
+
+def mount_height(name: str) -> float:
+    """[m] where object ``name``'s lowest point is above the floor in the benches' scenes: WALL_MOUNT for a wall
+    cabinet (it hangs on the wall), 0 for the rest (they stand on the floor)."""
+    return WALL_MOUNT if "wall_cabinet" in name else 0.0
+
+
 def external_objects(
     out_dir: Path,
     quick: bool = False,

@@ -16,6 +16,7 @@ import numpy as np
 
 from pipeline import screw
 from pipeline.control.controller import ControllerConfig
+from pipeline.control.mobile_base import MobileBaseConfig
 from pipeline.control.motion import (
     ArmKinematics,
     DifferentialIK,
@@ -46,12 +47,15 @@ class Placement:
     pedestal: float
     """[m] height of the robot base above the floor."""
     reachable_fraction: float
-    """Share of the part's range IK could follow from here (the best candidate's if none reached the required)."""
+    """Share of the part's range IK could follow from here (the best candidate's if none reached the required; nan
+    where nothing was worked out: :func:`natural_placement`, :func:`mobile_layout`)."""
+    base: MobileBaseConfig | None = None
+    """The robot is the iiwa on this mobile base, its arm's base starting ``pedestal`` above the floor; None: fixed."""
 
     def world_config(self, config: WorldConfig | None = None) -> WorldConfig:
-        """``config`` (default: the defaults) with the object and the robot's pedestal placed here."""
+        """``config`` (default: the defaults) with the object, the robot's pedestal (or lift) and base placed here."""
         return replace(config if config is not None else WorldConfig(), T_world_object=self.T_world_object,
-                       pedestal=self.pedestal)  # fmt: skip
+                       pedestal=self.pedestal, base=self.base)  # fmt: skip
 
 
 def facing_yaw(part: Part) -> float:
@@ -63,14 +67,20 @@ def facing_yaw(part: Part) -> float:
     return float(np.pi - np.arctan2(n[1], n[0]))
 
 
-def _T_world_object(model: ArticulatedModel, part: Part, handle_world: np.ndarray, pedestal: float) -> np.ndarray:
-    """The object turned by facing_yaw, standing on the floor (``pedestal`` below the robot's base), with the
-    part's grasp point at ``handle_world``'s x and y."""
+def _T_world_object(model: ArticulatedModel, part: Part, handle_world: np.ndarray, pedestal: float,
+                    elevation: float = 0.0) -> np.ndarray:  # fmt: skip
+    """The object turned by facing_yaw, its lowest point ``elevation`` [m] above the floor (``pedestal`` below the
+    robot's base; a wall cabinet hangs), with the part's grasp point at ``handle_world``'s x and y."""
     T = screw.exp(np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 1.0], facing_yaw(part))
     lowest = model.bounds_O[0, 2]  # O's origin need not be on the floor: the model's lowest point is
     xy = np.asarray(handle_world[:2]) - (T[:3, :3] @ part.grasp_O)[:2]
-    T[:3, 3] = [xy[0], xy[1], -pedestal - lowest]
+    T[:3, 3] = [xy[0], xy[1], -pedestal - lowest + elevation]
     return T
+
+
+def handle_height(model: ArticulatedModel, index: int, elevation: float = 0.0) -> float:
+    """[m] part ``index``'s grasp point above the floor, the object's lowest point ``elevation`` above it."""
+    return float(model.parts[index].grasp_O[2] - model.bounds_O[0, 2] + elevation)
 
 
 def reachable_fraction(
@@ -155,28 +165,48 @@ def _clear_of_the_robot(part: Part, T_world_object: np.ndarray, twist_world: np.
     return float(limit)
 
 
-def natural_placement(model: ArticulatedModel, index: int) -> Placement:
+def natural_placement(model: ArticulatedModel, index: int, elevation: float = 0.0) -> Placement:
     """The stance an operator would take first: part ``index``'s outward face turned to the robot, its grasp point
     straight ahead 0.7 m in front of the robot's base and 0.3 m above it (reachable_fraction not worked out:
-    nan)."""
+    nan); the object's lowest point ``elevation`` [m] above the floor."""
     part = model.parts[index]
-    height = part.grasp_O[2] - model.bounds_O[0, 2]  # [m] above the floor
-    pedestal = float(np.clip(height - 0.3, 0.0, 1.0))
-    return Placement(_T_world_object(model, part, np.array([0.7, 0.0]), pedestal), pedestal, float("nan"))
+    pedestal = float(np.clip(handle_height(model, index, elevation) - 0.3, 0.0, 1.0))
+    T = _T_world_object(model, part, np.array([0.7, 0.0]), pedestal, elevation)
+    return Placement(T, pedestal, float("nan"))
+
+
+MOBILE_DISTANCE = 1.0
+"""[m] a mobile robot waits with its arm's base this far from the handle (it drives the rest: control.stance)."""
+
+
+def mobile_layout(model: ArticulatedModel, index: int, base: MobileBaseConfig | None = None,
+                  distance: float = MOBILE_DISTANCE, elevation: float = 0.0) -> Placement:  # fmt: skip
+    """The scene for the iiwa on a mobile base: part ``index``'s outward face turned to the robot, its grasp point
+    straight ahead ``distance`` [m] from where the arm's base waits, the lift raising it to 0.3 m below the handle
+    (within its range) so the camera, fixed in the world, sees the part as it does the fixed robot's; the object's
+    lowest point ``elevation`` [m] above the floor. Nothing here knows the joint: where the robot parks to open it
+    is the controller's choice, from the vision's estimate."""
+    base = base if base is not None else MobileBaseConfig()
+    part = model.parts[index]
+    lo, hi = base.lift_range
+    pedestal = float(np.clip(handle_height(model, index, elevation) - 0.3, lo + 0.03, hi - 0.03))
+    T = _T_world_object(model, part, np.array([distance, 0.0]), pedestal, elevation)
+    return Placement(T, pedestal, float("nan"), base)
 
 
 def reachable_placement(
-    model: ArticulatedModel, index: int, kinematics: ArmKinematics, required: float = 0.97
+    model: ArticulatedModel, index: int, kinematics: ArmKinematics, required: float = 0.97, elevation: float = 0.0
 ) -> Placement:
-    """A placement from which part ``index`` can be opened over its whole range (see the module docstring)."""
+    """A placement from which part ``index`` can be opened over its whole range (see the module docstring); the
+    object's lowest point ``elevation`` [m] above the floor."""
     part = model.parts[index]
     slack = PRISMATIC_SLACK if part.joint_type == "prismatic" else 0.0
-    natural = natural_placement(model, index)
+    natural = natural_placement(model, index, elevation)
     pedestal0 = natural.pedestal
     candidates = []
     for dx, dy, dz, yaw in _search_offsets():
         pedestal = max(0.0, pedestal0 + dz)
-        T = _T_world_object(model, part, np.array([0.7 + dx, dy]), pedestal)
+        T = _T_world_object(model, part, np.array([0.7 + dx, dy]), pedestal, elevation)
         if yaw:  # turn the object about the vertical through its handle: the robot stands off to one side
             T = _yaw_about(T @ np.r_[part.grasp_O, 1.0], yaw) @ T
         candidates.append((T, pedestal))

@@ -15,6 +15,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -28,6 +29,7 @@ from pipeline.control.controller import (
     TrialResult,
     TrialState,
 )
+from pipeline.control.mobile_base import MobileBaseConfig
 from pipeline.control.motion import ArmKinematics, grasp_frame
 from pipeline.perception.click import ClickConfig, ClickedPart
 from pipeline.perception.prior import DEFAULT_PRIOR, AffordancePrior, check_prior_name
@@ -37,9 +39,18 @@ from pipeline.robot_interface import RobotDecorator, RobotInterface, pixel_point
 from sim import articulated, objects
 from sim.faults import FaultConfig
 from sim.perception import GroundTruth, Perception
-from sim.placement import Placement, reachable_placement
+from sim.placement import Placement, mobile_layout, reachable_placement
 from sim.segmentation import click_pixel, part_mask, robot_mask
 from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
+
+BaseKind = Literal["fixed", "mobile"]
+BASE_KINDS = ("fixed", "mobile")
+"""The robots a trial can run: the iiwa on a pedestal, or on a mobile base (pipeline.control.mobile_base)."""
+
+
+def check_base_kind(name: str, where: str) -> None:
+    if name not in BASE_KINDS:
+        raise ValueError(f"{where}: the base is one of {BASE_KINDS}, not {name!r}")
 
 
 @dataclass(frozen=True)
@@ -71,8 +82,13 @@ class TrialConfig:
     """Faults the world injects (sim.faults)."""
     weights: Path | None = None
     """The flow network's weights for the "network" prior (None: the committed pipeline/perception/weights/flow.pt)."""
+    base: BaseKind = "fixed"
+    """The robot: "fixed" (the iiwa on a pedestal, stood where it reaches the whole motion: sim.placement, with the
+    true joint) or "mobile" (on an omnidirectional base with a lift, waiting MOBILE_DISTANCE from the handle; it
+    parks from the vision's estimate and moves with the arm: pipeline.control.stance)."""
 
     def __post_init__(self) -> None:
+        check_base_kind(self.base, "TrialConfig.base")
         check_prior_name(self.prior, "TrialConfig.prior")
         check_segmenter_name(self.segmenter, "TrialConfig.segmenter")
         if not (self.encoder_noise >= 0 and self.wrench_noise >= 0 and self.prior_points >= 1):
@@ -121,6 +137,8 @@ class TrialOutcome:
     """The same with the factor graph's own marginal (StepRecord.twist_std), to show what the calibration adds."""
     wall_s: float = float("nan")
     """[s] wall time from the click to the trial's end (the app's trials; nan headless)."""
+    base_travel: float = 0.0
+    """[m] how far a mobile base's footprint centre travelled over the floor during the trial (0 for a fixed base)."""
 
     @property
     def opened(self) -> bool:
@@ -312,12 +330,25 @@ def build_world(
     faults: FaultConfig | None = None,
     place: bool = True,
     stance: Placement | None = None,
+    base: BaseKind = "fixed",
 ) -> tuple[World, Placement | None]:
     """The one world builder (the cell's scenes and the headless trials): ``model`` with the sensors' noise seeded by
     ``seed``, and the robot stood where it reaches the whole motion of part ``index`` (``stance``, else searched for
-    with ``place``: sim.placement; neither, the world's default layout). Returns (world, the stance used or None)."""
+    with ``place``: sim.placement; neither, the world's default layout). With ``base`` "mobile" the robot is the iiwa
+    on its mobile base, waiting in front of part ``index`` (sim.placement.mobile_layout; the default layout's cabinet
+    on the floor at the lift's lowest). Returns (world, the stance used or None)."""
+    check_base_kind(base, "build_world")
     world_config = WorldConfig(encoder_noise=encoder_noise, wrench_noise=wrench_noise, seed=seed,
                                faults=faults if faults is not None else FaultConfig())  # fmt: skip
+    if base == "mobile" and stance is None:
+        if place:
+            stance = mobile_layout(model, index)
+        else:
+            mobile = MobileBaseConfig()
+            pedestal = mobile.lift_range[0]
+            T = world_config.T_world_object.copy()
+            T[2, 3] += world_config.pedestal - pedestal  # the object stays on the floor
+            stance = Placement(T, pedestal, float("nan"), mobile)
     if place and stance is None:
         stance = reachable_placement(model, index, ArmKinematics(tool_offset=TOOL_OFFSET))
     if stance is not None:
@@ -349,7 +380,7 @@ def run_trial(
     place = config.place_robot if config.place_robot is not None else model.name != objects.CABINET_NAME
     world, stance = build_world(model, index, seed, encoder_noise=config.encoder_noise,
                                 wrench_noise=config.wrench_noise, faults=config.faults, place=place,
-                                stance=stance)  # fmt: skip
+                                stance=stance, base=config.base)  # fmt: skip
     click_world = None
     click = ClickConfig(prior_points=config.prior_points, prior=config.prior, weights=config.weights)
     perception = Perception(click, config.segmenter)
@@ -404,10 +435,18 @@ class ScoringRobot(RobotDecorator):
         super().__init__(robot if robot is not None else world)
         self.world = world
         self.max_joint_positions = world.part_joint_positions()
+        self.base_travel = 0.0
+        """[m] the mobile base's path length on the floor so far (its true x and y joints: the footprint's centre)."""
+        self._mobile = world.kinematics.base_dof > 0
+        self._base_xy = np.asarray(world.robot.get_qpos(), dtype=np.float64)[:2]
 
     def step(self) -> None:
         super().step()
         self.max_joint_positions = np.maximum(self.max_joint_positions, self.world.part_joint_positions())
+        if self._mobile:
+            xy = np.asarray(self.world.robot.get_qpos(), dtype=np.float64)[:2]
+            self.base_travel += float(np.linalg.norm(xy - self._base_xy))
+            self._base_xy = xy
 
 
 class TrialRunner:
@@ -547,6 +586,7 @@ def score(scoring: ScoringRobot, index: int, seed: int, result: TrialResult) -> 
         true_twist_B=xi_true,
         bands=bands(result.log, xi_true) if xi_true is not None else {stage: None for stage in BAND_STAGES},
         marginal_bands=bands(result.log, xi_true, marginal=True) if xi_true is not None else {},
+        base_travel=scoring.base_travel,
     )
 
 

@@ -1,4 +1,5 @@
-"""The SAPIEN world: a compliant KUKA LBR iiwa 14, an articulated object in reach, a fixed RGB-D camera.
+"""The SAPIEN world: a compliant KUKA LBR iiwa 14 (on a pedestal or a mobile base), an articulated object, a fixed
+RGB-D camera.
 
 ``World`` implements :class:`pipeline.robot_interface.RobotInterface`. Physics steps at ``1 / dt`` (240 Hz by
 default); the arm is joint-impedance controlled (drive stiffness and damping) with gravity compensation
@@ -7,7 +8,8 @@ grasp is a stiff 6-D drive between the tool frame and the handle it closes on (a
 slip can be simulated). Robot and object do not collide with each other: the grasp is their only contact,
 which keeps the arm from snagging door edges (the paper's simulated trials applied forces for the same reason).
 
-Frames: world = robot base; the floor is ``pedestal`` below it. Rendering needs a Vulkan device; on a machine
+Frames: world = the fixed-base robot's base (a mobile robot's arm starts there and moves); the floor is ``pedestal``
+below it. Rendering needs a Vulkan device; on a machine
 without a GPU that is Mesa's lavapipe (scripts/setup.sh installs it), found through ``VK_ICD_FILENAMES``.
 """
 
@@ -20,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline import screw
+from pipeline.control.mobile_base import MobileBaseConfig, T_world_root, home_base, mobile_iiwa_urdf
 from pipeline.control.motion import ArmKinematics, default_iiwa_urdf
 from pipeline.robot_interface import RGBDFrame, RobotInterface
 from sim import articulated, objects
@@ -73,6 +76,19 @@ class WorldConfig:
     """Injected faults (sim.faults): slip, noise bursts, dropped readings, a locked or part-way part."""
     seed: int = 0
     """Seed of the sensor noise (and of the faults' timing)."""
+    base: MobileBaseConfig | None = None
+    """The iiwa on this mobile base (pipeline.control.mobile_base: x, y, yaw and lift, first in the joint vector,
+    the footprint colliding with the object), its arm's base starting at the world's origin (the lift at
+    ``pedestal``, which must be within its range); None: the iiwa fixed on its pedestal."""
+    base_stiffness: tuple[float, float, float, float] = (1e5, 1e5, 3e4, 2e5)
+    """[N/m, N/m, N m/rad, N/m] the base's drives (x, y, yaw, lift): its wheels' and lift's controllers, stiff."""
+    base_damping: tuple[float, float, float, float] = (6e3, 6e3, 1.5e3, 1e4)
+    """[N s/m, N s/m, N m s/rad, N s/m] their damping."""
+
+    def __post_init__(self) -> None:
+        if self.base is not None and not self.base.lift_range[0] <= self.pedestal <= self.base.lift_range[1]:
+            raise ValueError(f"WorldConfig: a mobile base's lift reaches {self.base.lift_range} m; the arm cannot "
+                             f"start {self.pedestal} m above the floor (set pedestal within that range)")  # fmt: skip
 
 
 def _use_lavapipe_if_no_icd_chosen() -> None:
@@ -116,9 +132,10 @@ class BuiltObject:
     def load(cls, scene, model: articulated.ArticulatedModel, T_world_O: np.ndarray, faults: FaultState):
         """Load ``model``'s URDF at ``T_world_O`` (4, 4) with the parts closed. Joint friction and damping are set
         from the model (SAPIEN's loader leaves its own), a fault may lock a part or stop it part way (not a
-        continuous joint: it turns freely, its stated range is the score's), and a part on a horizontal hinge is
-        counterbalanced (no gravity: a flap or an oven door on gas struts neither slams open nor has to be
-        lifted)."""
+        continuous joint: it turns freely, its stated range is the score's), and a hinged part carries no gravity: a
+        flap or an oven door on gas struts neither slams open nor has to be lifted, and a heavy door on a vertical
+        hinge does not load it (PhysX's joint friction grows with the force through the joint: a 26 kg fridge door's
+        weight held it against a 20 N pull, 0.6 deg in 2 s)."""
         T_world_O = screw.check_rigid_transform(T_world_O, "T_world_O")
         loader = scene.create_urdf_loader()
         loader.fix_root_link = True
@@ -141,7 +158,7 @@ class BuiltObject:
             if part.file_joint_type != "continuous":  # PhysX cannot give a free joint a limit once built
                 joint.set_limit(np.array([sorted((part.closed_q, part.file_q(max(stop, 1e-6))))]))
             qpos[active.index(part.name)] = part.closed_q
-            if part.joint_type == "revolute" and abs(part.axis_O[2]) < 0.5:
+            if part.joint_type == "revolute":  # a flap's weight would slam it; a door's would load its hinge
                 for name in part.links:
                     links[name].set_disable_gravity(True)
         articulation.set_qpos(qpos)
@@ -194,16 +211,27 @@ class World(RobotInterface):
         self.scene.set_ambient_light([0.5, 0.5, 0.5])
         self.scene.add_directional_light([0.3, 0.2, -1.0], [0.8, 0.8, 0.8])
         self.rng = np.random.default_rng(c.seed)
-        self.kinematics = ArmKinematics(tool_offset=TOOL_OFFSET)
-
         loader = self.scene.create_urdf_loader()
         loader.fix_root_link = True
-        self.robot = loader.load(str(default_iiwa_urdf()))
+        stiffness, damping, force = c.stiffness, c.damping, (1e4,) * 7
+        if c.base is None:
+            self.kinematics = ArmKinematics(tool_offset=TOOL_OFFSET)
+            self.robot = loader.load(str(default_iiwa_urdf()))
+            self.q_ready = Q_READY.copy()
+        else:
+            self.kinematics = ArmKinematics.mobile(-c.pedestal, c.base, tool_offset=TOOL_OFFSET)
+            self.robot = loader.load(str(mobile_iiwa_urdf(c.base)))
+            self.robot.set_root_pose(sapien_pose(T_world_root(-c.pedestal, c.base)))
+            stiffness, damping, force = (*c.base_stiffness, *stiffness), (*c.base_damping, *damping), (1e6,) * 4 + force
+            self.q_ready = np.r_[home_base(-c.pedestal, c.base), Q_READY]
+        """(dof,) where the robot waits: the base at home (the world's origin), the arm at Q_READY."""
         self._joints = self.robot.get_active_joints()
-        for joint, k, d in zip(self._joints, c.stiffness, c.damping, strict=True):
-            joint.set_drive_property(k, d, 1e4, "force")
+        for joint, k, d, f in zip(self._joints, stiffness, damping, force, strict=True):
+            joint.set_drive_property(k, d, f, "force")
             joint.set_friction(0.0)  # the URDF's 0.05 is stiction we do not want
-        self._ee_link = self.robot.get_links()[-1]
+        links = {link.get_name(): link for link in self.robot.get_links()}
+        self._ee_link = links["lbr_iiwa_link_7"]
+        self._base_link = links.get("base_link")
         self._gripper = gripper_visual(self.scene)
 
         self.faults = FaultState(c.faults, self.rng)
@@ -212,16 +240,28 @@ class World(RobotInterface):
         for link in [*self.robot.get_links(), *self.object.get_links()]:
             for shape in link.get_collision_shapes():
                 groups = shape.get_collision_groups()
-                groups[2] |= 2  # shapes sharing a bit in group 2 ignore each other: robot vs object, both ways
+                # shapes sharing a bit in group 2 ignore each other: the arm and the object, both ways; the base's
+                # footprint (bit 4, shared with the arm) collides with the object, and the arm never with the base
+                if link is self._base_link:
+                    groups[2] |= 4
+                elif link in self.robot.get_links():
+                    groups[2] |= 2 | 4
+                else:  # the object (fixed in place) never touches the floor: a fridge door whose bottom edge is
+                    groups[2] |= 2 | 8  # the model's lowest point would drag on it (26 kg: 20 N moved it 0.6 deg)
+                shape.set_collision_groups(groups)
+        for component in self.ground.get_components():
+            for shape in getattr(component, "get_collision_shapes", lambda: [])():
+                groups = shape.get_collision_groups()
+                groups[2] |= 8
                 shape.set_collision_groups(groups)
 
         self.camera = SimCamera(self.scene, c.camera, lambda: self._gripper.set_pose(self._ee_link.get_entity_pose()))
         """The RGB-D camera (sim.camera): read_camera reads it; the cell's stream stages and collects pictures."""
         self._grasp = None  # (drive, part index, pose of the tool frame in the part link)
-        self._q_target = Q_READY.copy()
+        self._q_target = self.q_ready.copy()
         self.time = 0.0  # [s]
-        self.robot.set_qpos(Q_READY)
-        self.command_joints(Q_READY)
+        self.robot.set_qpos(self.q_ready)
+        self.command_joints(self.q_ready)
 
     # ---------------------------------------------------------------------------------------- RobotInterface
     @property
@@ -229,12 +269,13 @@ class World(RobotInterface):
         return self.config.dt
 
     def command_joints(self, q_target: np.ndarray, qd_target: np.ndarray | None = None) -> None:
+        n = self.kinematics.dof  # 7 (the arm), or 11 on a mobile base (x, y, yaw, lift, the arm's 7)
         q_target = np.asarray(q_target, dtype=np.float64)
-        if q_target.shape != (7,) or not np.all(np.isfinite(q_target)):
-            raise ValueError(f"q_target must be a finite (7,) joint vector [rad], got {q_target!r}")
-        qd_target = np.zeros(7) if qd_target is None else np.asarray(qd_target, dtype=np.float64)
-        if qd_target.shape != (7,) or not np.all(np.isfinite(qd_target)):
-            raise ValueError(f"qd_target must be a finite (7,) joint velocity [rad/s], got {qd_target!r}")
+        if q_target.shape != (n,) or not np.all(np.isfinite(q_target)):
+            raise ValueError(f"q_target must be a finite ({n},) joint vector [rad, m], got {q_target!r}")
+        qd_target = np.zeros(n) if qd_target is None else np.asarray(qd_target, dtype=np.float64)
+        if qd_target.shape != (n,) or not np.all(np.isfinite(qd_target)):
+            raise ValueError(f"qd_target must be a finite ({n},) joint velocity [rad/s, m/s], got {qd_target!r}")
         self._q_target = np.clip(q_target, self.kinematics.lower, self.kinematics.upper)
         for joint, q, qd in zip(self._joints, self._q_target, qd_target, strict=True):
             joint.set_drive_target(float(q))
@@ -340,13 +381,16 @@ class World(RobotInterface):
             self._grasp = None
 
     def set_robot_posture(self, q: np.ndarray) -> None:
-        """Put the arm at rest at joints ``q`` (7,) [rad] and hold it there (simulation only: where it waits before
-        a trial, set before anything moves)."""
-        q = np.asarray(q, dtype=np.float64)
-        if q.shape != (7,) or not np.all(np.isfinite(q)):
-            raise ValueError(f"q must be a finite (7,) joint vector [rad], got {q!r}")
+        """Put the robot at rest at joints ``q`` (dof,) [rad, m] -- or the arm at ``q`` (7,) [rad], a mobile base
+        staying where it is -- and hold it there (simulation only: where it waits before a trial, set before anything
+        moves)."""
+        q, n = np.asarray(q, dtype=np.float64), self.kinematics.dof
+        if q.shape == (7,) and n != 7:
+            q = self.kinematics.with_arm(np.asarray(self.robot.get_qpos(), dtype=np.float64), q)
+        if q.shape != (n,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q must be a finite ({n},) joint vector (or the arm's (7,)), got {q!r}")
         self.robot.set_qpos(q)
-        self.robot.set_qvel(np.zeros(7))
+        self.robot.set_qvel(np.zeros(n))
         self.command_joints(q)
 
     # ---------------------------------------------------------------------------------------- ground truth

@@ -15,6 +15,7 @@ from app.scene_view import axis_lines, image_click_to_pixel, nearest_point_on_ra
 from app.server import Args, run_headless
 from pipeline import screw
 from pipeline.control.controller import ControllerConfig, Failure, StepRecord, TrialState
+from pipeline.control.mobile_base import mobile_iiwa_urdf
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.segment import SegmentationError
 from sim.cell import BusyError, Cell, CellConfig, SceneChoice
@@ -82,14 +83,16 @@ def test_the_light_robot_update_poses_the_joints_as_viser_urdf_does():
 
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
     try:
-        robot = RobotView(server)
-        q = np.array([0.3, -0.5, 1.1, -1.4, 0.7, 1.2, -2.0])
-        robot.update(q)
-        ours = [(f.wxyz.copy(), f.position.copy()) for f in robot.urdf._joint_frames]
-        robot.urdf.update_cfg(q)
-        for (wxyz, position), frame in zip(ours, robot.urdf._joint_frames, strict=True):
-            assert np.allclose(position, frame.position, atol=1e-9)
-            assert min(np.abs(wxyz - frame.wxyz).max(), np.abs(wxyz + frame.wxyz).max()) < 1e-6
+        arm = np.array([0.3, -0.5, 1.1, -1.4, 0.7, 1.2, -2.0])
+        base = np.array([0.4, -0.3, 0.8, 0.65])  # the mobile robot's x, y, yaw, lift: prismatic joints move frames
+        for urdf, q in ((None, arm), (mobile_iiwa_urdf(), np.r_[base, arm])):
+            robot = RobotView(server, urdf)
+            robot.update(q)
+            ours = [(f.wxyz.copy(), f.position.copy()) for f in robot.urdf._joint_frames]
+            robot.urdf.update_cfg(q)
+            for (wxyz, position), frame in zip(ours, robot.urdf._joint_frames, strict=True):
+                assert np.allclose(position, frame.position, atol=1e-9)
+                assert min(np.abs(wxyz - frame.wxyz).max(), np.abs(wxyz + frame.wxyz).max()) < 1e-6
     finally:
         server.stop()
 

@@ -113,7 +113,7 @@ def test_tracking_the_true_screw_opens_the_part(kin, name, span, speed):
     assert np.degrees(np.linalg.norm(errors[:, 3:], axis=1).max()) < 1.0
     assert np.all((qs >= kin.lower) & (qs <= kin.upper))
     speeds = np.abs(np.diff(qs, axis=0)) / ik.config.dt
-    assert np.all(speeds <= ik.config.velocity_limits + 1e-3)  # proxsuite's tolerance
+    assert np.all(speeds <= ik.velocity_limits + 1e-3)  # proxsuite's tolerance
 
 
 def test_a_regrasp_turned_about_the_axis_lets_the_arm_follow_a_wide_door_further(kin):

@@ -96,6 +96,7 @@ from pipeline.control.motion import (
     return_to_pose,
 )
 from pipeline.control.probe import probe_grasp
+from pipeline.control.stance import StanceConfig, choose_stance, park
 from pipeline.control.states import Failure, Outcome, TrialState, allowed
 from pipeline.estimation.estimator import ArticulationEstimate, EstimatorConfig
 from pipeline.estimation.journal import EstimatorJournal, Sink
@@ -132,7 +133,7 @@ class ControllerConfig:
     """[m/s] speed of the grasp point along the estimated motion."""
     closing_speed: float = 0.1
     """[m/s] same, closing."""
-    revolute_range: float = math.radians(130)
+    revolute_range: float = math.radians(170)
     """[rad] the configured range of a revolute joint: opening stops here if no joint limit stops it first."""
     prismatic_range: float = 0.7
     """[m] the same for a prismatic joint (outside drawers slide out 0.55-0.7 m: nearly their depth)."""
@@ -243,6 +244,11 @@ class ControllerConfig:
     timeout: float = 90.0
     """[s] of robot time for the whole trial."""
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    stance: StanceConfig = field(default_factory=StanceConfig)
+    """Where a mobile base parks before the approach (pipeline.control.stance; a fixed base ignores it)."""
+    park_base: bool = True
+    """A mobile base parks at a stance chosen from the vision-only estimate before the approach; False: the arm
+    reaches from where the base waits."""
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -364,7 +370,7 @@ class TrialContext:
     """What passes between the states of one trial: the handlers read and write it, nothing else does."""
 
     q_cmd: np.ndarray | None = None
-    """(7,) [rad] the commanded joints."""
+    """(dof,) [rad, m] the commanded joints."""
     T_world_base: np.ndarray | None = None
     """(4, 4) B: where the hand was once it first held the handle (the kinematics are relative to it)."""
     estimate: ArticulationEstimate | None = None
@@ -392,7 +398,7 @@ class TrialContext:
     rotation: float = 0.0
     """[rad] the held grasp's rotation about the joint axis from the first grasp."""
     q_grasp: np.ndarray | None = None
-    """(7,) [rad] the posture at the held grasp: where the redundant arm returns when closing."""
+    """(dof,) [rad, m] the posture at the held grasp: where the redundant arm returns when closing."""
     q_first_grasp: np.ndarray | None = None
     regrasps: int = 0
     """Re-grasps at the workspace edge in this direction (opening, closing)."""
@@ -420,7 +426,7 @@ class _MotionEnd:
 
     outcome: Outcome | Failure
     q_cmd: np.ndarray
-    """(7,) [rad] the commanded joints where it ended."""
+    """(dof,) [rad, m] the commanded joints where it ended."""
     estimate: ArticulationEstimate
     """The estimate the motion followed last (a solve during it replaces the one it started with)."""
     force: np.ndarray | None = None
@@ -466,7 +472,11 @@ class OpeningController:
         self.observer = observer
         self._record: Sink = recorder if recorder is not None else (lambda event, **fields: None)
         self.ik = DifferentialIK(kinematics)
-        self._plan_ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30))  # coarse steps: lookahead, not control
+        """The motion's IK: on a mobile robot, base and arm together (whole-body)."""
+        mobile = kinematics.base_dof > 0
+        self._reach_ik = DifferentialIK(kinematics, IKConfig(move_base=False)) if mobile else self.ik
+        """Point-to-point moves of the hand (approach, re-grasps, retreat): the arm alone, the base where it is."""
+        self._plan_ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30, move_base=False))  # lookahead, not control
         self.guard = GuardedRobot(robot, max_dropped_time=c.max_dropped_time, trip_force=c.force_trip * c.max_force,
                                   timeout=c.timeout)  # fmt: skip
         self.estimator: EstimatorJournal | None = None
@@ -540,16 +550,36 @@ class OpeningController:
         """APPROACH: the vision-only estimate at the planned grasp for observers (the operator sees the predicted
         joint at once; the trial's own estimator starts at the real grasp pose), then pre-grasp and grasp poses."""
         c, guard = self.config, self.guard
+        preview = None
         if self.prior is not None:
-            preview = EstimatorJournal(self.T_world_grasp, c.estimator, self._record, "preview")
-            preview.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world,
+            journal = EstimatorJournal(self.T_world_grasp, c.estimator, self._record, "preview")
+            journal.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world,
                                    self.prior.rival_flows_world)  # fmt: skip
-            self._solve(ctx, 0.0, preview)
+            preview = self._solve(ctx, 0.0, journal)
         q_cmd = guard.read_joints()
         pre = pre_grasp_pose(self.T_world_grasp, c.approach_distance)
         posture = None if c.working_posture is None else np.asarray(c.working_posture, dtype=np.float64)
-        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, pre, c.approach_time, on_step=guard.tick, q_start=posture)
-        ctx.q_cmd = move_to_pose(self.robot, self.ik, q_cmd, self.T_world_grasp, c.approach_time, on_step=guard.tick)
+        if self.kin.base_dof > 0 and c.park_base:  # a mobile base parks from the vision-only estimate (without one:
+            if preview is not None:  # a pull straight back from the front), the arm taking its working posture
+                twist = screw.adjoint(preview.T_world_base) @ preview.twist
+                twist /= np.linalg.norm(twist[3:] if preview.joint_type == "revolute" else twist[:3])
+                expected = c.range_for(preview.joint_type)
+            else:
+                twist, expected = np.r_[-self.T_world_grasp[:3, 2], 0.0, 0.0, 0.0], c.range_for("prismatic")
+            points = None if self.prior is None else self.prior.points_world
+            stance = choose_stance(self.kin, q_cmd, self.T_world_grasp, twist, expected, points, c.stance)
+            self._record("stance", t=guard.now, q_base=stance.q_base, reach=stance.reach, clear=stance.clear,
+                         candidates=stance.candidates)  # fmt: skip
+            log.info("%s", stance.describe())
+            q_cmd = park(self.robot, self.kin, q_cmd, stance.q_base, posture, on_step=guard.tick)
+        if self.kin.base_dof > 0 and posture is not None:
+            posture = self.kin.with_arm(q_cmd, posture)
+        q_cmd = move_to_pose(
+            self.robot, self._reach_ik, q_cmd, pre, c.approach_time, on_step=guard.tick, q_start=posture
+        )
+        ctx.q_cmd = move_to_pose(
+            self.robot, self._reach_ik, q_cmd, self.T_world_grasp, c.approach_time, on_step=guard.tick
+        )
         return Transition(TrialState.GRASP)
 
     def _grasp(self, ctx: TrialContext) -> Transition:
@@ -601,11 +631,13 @@ class OpeningController:
             # pulled out to its stop) the arm may manage neither way-point: then straight to the grasp
             for waypoint in (pre_grasp_pose(T_now, c.slip_retreat), pre_grasp_pose(T_target, c.slip_retreat)):
                 try:
-                    ctx.q_cmd = move_to_pose(self.robot, self.ik, ctx.q_cmd, waypoint, c.approach_time / 2,
+                    ctx.q_cmd = move_to_pose(self.robot, self._reach_ik, ctx.q_cmd, waypoint, c.approach_time / 2,
                                              on_step=self.guard.tick)  # fmt: skip
                 except MotionError:  # raised before the arm moves: it stays where it is
                     continue
-            ctx.q_cmd = move_to_pose(self.robot, self.ik, ctx.q_cmd, T_target, c.approach_time, on_step=self.guard.tick)
+            ctx.q_cmd = move_to_pose(
+                self.robot, self._reach_ik, ctx.q_cmd, T_target, c.approach_time, on_step=self.guard.tick
+            )
             if not self._take_hold(ctx, T_first_kept):
                 return self._motion_ended(ctx, Failure.REGRASP_FAILED, resume is TrialState.CLOSE)
             if again:  # slipped twice at one place: closing, it closes no further; opening, after moving, the limit
@@ -615,10 +647,10 @@ class OpeningController:
         (plan, T_now, T_first), ctx.plan = ctx.plan, None
         self.robot.open_gripper()
         T_new, retreat = plan.T_world_grasp, pre_grasp_pose(T_now, plan.retreat)
-        q_cmd = move_to_pose(self.robot, self.ik, ctx.q_cmd, retreat, c.approach_time, on_step=self.guard.tick)
-        q_cmd = move_to_pose(self.robot, self.ik, q_cmd, pre_grasp_pose(T_new, plan.approach), c.approach_time,
+        q_cmd = move_to_pose(self.robot, self._reach_ik, ctx.q_cmd, retreat, c.approach_time, on_step=self.guard.tick)
+        q_cmd = move_to_pose(self.robot, self._reach_ik, q_cmd, pre_grasp_pose(T_new, plan.approach), c.approach_time,
                              on_step=self.guard.tick, q_start=plan.q_rest)  # fmt: skip
-        ctx.q_cmd = move_to_pose(self.robot, self.ik, q_cmd, T_new, c.approach_time, on_step=self.guard.tick)
+        ctx.q_cmd = move_to_pose(self.robot, self._reach_ik, q_cmd, T_new, c.approach_time, on_step=self.guard.tick)
         if not self._take_hold(ctx, T_first):
             return self._motion_ended(ctx, Failure.REGRASP_FAILED, resume is TrialState.CLOSE)
         ctx.rotation = plan.rotation
@@ -640,7 +672,8 @@ class OpeningController:
         self.robot.open_gripper()
         T_now = self.guard.read_pose()
         try:
-            move_to_pose(self.robot, self.ik, ctx.q_cmd, pre_grasp_pose(T_now, self.config.approach_distance), 0.5,
+            move_to_pose(self.robot, self._reach_ik, ctx.q_cmd, pre_grasp_pose(T_now, self.config.approach_distance),
+                         0.5,
                          0.2)  # fmt: skip
         except MotionError as err:
             return Transition(TrialState.SUCCEEDED, detail=f"; no retreat ({err})")
@@ -892,8 +925,10 @@ class _Watchers:
                                        time=c.blocked_time, hold=c.blocked_hold, spike=c.blocked_spike)  # fmt: skip
         self.stall = StallDetector(now, p_start, time=c.stall_time, distance=c.stall_distance,
                                    pull_force=ctx.pull_force)  # fmt: skip
+        arm = np.arange(kin.dof) >= kin.base_dof  # a base joint at its limit is no workspace edge: the arm may go on
         self.edge = WorkspaceEdgeDetector(
-            kin.lower, kin.upper, margin=ik.config.limit_margin + 0.005, min_speed_scale=c.min_speed_scale,
+            np.where(arm, kin.lower, -np.inf), np.where(arm, kin.upper, np.inf), margin=ik.config.limit_margin + 0.005,
+            min_speed_scale=c.min_speed_scale,
             pinned_time=c.pinned_time, threshold=ctx.force_threshold, max_tracking_error=c.max_tracking_error,
         )  # fmt: skip
 
@@ -903,13 +938,13 @@ def _follow_command(ik: DifferentialIK, kin: ArmKinematics, q_cmd: np.ndarray, T
     """Advance the commanded hand pose ``T_cmd`` (4, 4, updated in place) by the admittance ``command`` over ``dt``
     and follow it by differential IK. Near a wrist singularity a slow hand needs fast joints, which lag and shake
     the grasp: the speed scale drops so that no joint goes faster than ``max_joint_speed`` [rad/s]. Returns
-    (q_cmd (7,), q_dot (7,), the new speed scale, the IK's tracking error [m])."""
+    (q_cmd (dof,), q_dot (dof,), the new speed scale, the IK's tracking error [m])."""
     v_cmd, omega_cmd = command.velocity, command.angular_velocity
     T_cmd[:3, 3] += v_cmd * dt
     T_cmd[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, omega_cmd], dt)[:3, :3] @ T_cmd[:3, :3]
     q_dot, _ = ik.step(q_cmd, T_cmd, np.concatenate([v_cmd, omega_cmd]))
     q_cmd = q_cmd + q_dot * dt
-    joint_speed = float(np.abs(q_dot).max())
+    joint_speed = float(np.abs(q_dot[kin.base_dof :]).max())  # the arm's: a base's speeds are limited by the QP
     speed_scale = min(1.0, max_joint_speed / max(joint_speed, 1e-9), speed_scale * 1.05)
     tracking = float(np.linalg.norm(kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]))
     return q_cmd, q_dot, speed_scale, tracking

@@ -10,13 +10,14 @@
 - :func:`track_screw` follows ``T_world_A(theta_t) = T_world_B exp(hat(xi) theta_t)`` with
   ``theta_{t+1} = theta_t + g_v dt`` (the opening motion for a given twist).
 
-Frames: world = robot base (URDF root link), ee = the tool frame (link 7 composed with ``tool_offset``).
+Frames: world = the fixed-base robot's base (its URDF root link; a mobile robot's root is placed in it by
+``T_world_root``), ee = the tool frame (link 7 composed with ``tool_offset``).
 Twists, where they appear, are (v, omega) as in :mod:`pipeline.screw`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -24,6 +25,7 @@ import numpy as np
 import proxsuite
 
 from pipeline import screw
+from pipeline.control.mobile_base import BASE_JOINT_PREFIX, MobileBaseConfig, T_world_root, mobile_iiwa_urdf
 
 # KUKA LBR iiwa 14 R820 joint speed limits [rad/s] (datasheet: 85, 85, 100, 75, 130, 135, 135 deg/s); the URDF's
 # own velocity="10" is not a real limit.
@@ -71,14 +73,18 @@ class UnreachableTargetError(MotionError):
 @dataclass(frozen=True)
 class _Joint:
     origin: np.ndarray  # (4, 4) parent link -> joint frame at q = 0
-    axis: np.ndarray  # (3,) unit, in the joint frame
-    lower: float  # [rad]
-    upper: float  # [rad]
+    axis: np.ndarray  # (3,) unit, in the joint frame; zero for a fixed joint
+    lower: float  # [rad or m]
+    upper: float  # [rad or m]
+    name: str = ""
+    prismatic: bool = False
+    velocity: float = np.inf  # [rad/s or m/s] the URDF's velocity limit
 
 
 def _chain_from_urdf(path: Path, tip_link: str) -> list[_Joint]:
     """The joints from the root to ``tip_link``, read with yourdfpy (the project's one URDF reader: it applies the
-    spec's defaults, such as an axis of x when ``<axis>`` is absent). Continuous joints turn without limit."""
+    spec's defaults, such as an axis of x when ``<axis>`` is absent). Continuous joints turn without limit; prismatic
+    joints (a mobile base's, pipeline.control.mobile_base) slide along their axis."""
     import yourdfpy
 
     try:
@@ -90,18 +96,20 @@ def _chain_from_urdf(path: Path, tip_link: str) -> list[_Joint]:
     while link in by_child:
         joint = by_child[link]
         origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=np.float64)
-        if joint.type in ("revolute", "continuous"):
+        if joint.type in ("revolute", "continuous", "prismatic"):
             axis = np.array([1.0, 0, 0]) if joint.axis is None else np.asarray(joint.axis, dtype=np.float64)
             limit = joint.limit
-            bounded = joint.type == "revolute" and limit is not None and limit.lower is not None
+            bounded = joint.type != "continuous" and limit is not None and limit.lower is not None
             lower, upper = (float(limit.lower), float(limit.upper)) if bounded else (-np.inf, np.inf)
-            chain.append(_Joint(origin, axis / np.linalg.norm(axis), lower, upper))
+            velocity = float(limit.velocity) if limit is not None and limit.velocity else np.inf
+            chain.append(_Joint(origin, axis / np.linalg.norm(axis), lower, upper, joint.name,
+                                joint.type == "prismatic", velocity))  # fmt: skip
         elif joint.type == "fixed":
-            chain.append(_Joint(origin, np.zeros(3), 0.0, 0.0))
+            chain.append(_Joint(origin, np.zeros(3), 0.0, 0.0, joint.name))
         else:
             raise ValueError(
-                f"{path}: joint {joint.name} has type {joint.type}; an arm chain has revolute, continuous and "
-                "fixed joints only"
+                f"{path}: joint {joint.name} has type {joint.type}; a robot chain has revolute, continuous, "
+                "prismatic and fixed joints only"
             )
         link = joint.parent
     if not chain:
@@ -116,49 +124,90 @@ def _rotation_about(axis: np.ndarray, angle) -> ca.SX:
 
 
 class ArmKinematics:
-    """Forward kinematics and geometric Jacobian of a revolute chain, from its URDF, as CasADi functions."""
+    """Forward kinematics and geometric Jacobian of a serial chain, from its URDF, as CasADi functions: the fixed-base
+    iiwa (7 revolute joints) or the iiwa on a mobile base (pipeline.control.mobile_base: the base's x, y, yaw and lift
+    first, then the arm's 7; :meth:`mobile`). The joint vector q is in the chain's order; ``base_dof`` of its entries
+    are the base's."""
 
     def __init__(
-        self, urdf_path: Path | None = None, tip_link: str = "lbr_iiwa_link_7", tool_offset: np.ndarray | None = None
+        self,
+        urdf_path: Path | None = None,
+        tip_link: str = "lbr_iiwa_link_7",
+        tool_offset: np.ndarray | None = None,
+        T_world_root: np.ndarray | None = None,
+        acceleration_limits: np.ndarray | None = None,
     ) -> None:
-        """``tool_offset`` (4, 4) is the tool frame in the tip link's frame (default: identity)."""
+        """``tool_offset`` (4, 4) is the tool frame in the tip link's frame (default: identity); ``T_world_root``
+        (4, 4) the URDF's root link in the world (default: the root is the world); ``acceleration_limits`` (dof,)
+        [rad/s^2 or m/s^2] (default: none)."""
         self.urdf_path = Path(urdf_path) if urdf_path is not None else default_iiwa_urdf()
         chain = _chain_from_urdf(self.urdf_path, tip_link)
         moving = [j for j in chain if j.axis.any()]
         self.dof = len(moving)
-        self.lower = np.array([j.lower for j in moving])  # [rad]
-        self.upper = np.array([j.upper for j in moving])  # [rad]
+        self.joint_names = [j.name for j in moving]
+        self.base_dof = next((i for i, j in enumerate(moving) if not j.name.startswith(BASE_JOINT_PREFIX)), self.dof)
+        """Leading joints that are a mobile base's (named base_*); 0 for the fixed-base arm."""
+        self.lower = np.array([j.lower for j in moving])  # [rad or m]
+        self.upper = np.array([j.upper for j in moving])  # [rad or m]
+        arm_limits = IIWA14_VELOCITY_LIMITS if self.dof - self.base_dof == 7 else [j.velocity for j in moving]
+        self.velocity_limits = np.r_[[j.velocity for j in moving[: self.base_dof]], arm_limits[-(self.dof -
+                                     self.base_dof):]]  # fmt: skip
+        """(dof,) [rad/s or m/s] the base's from its URDF; the iiwa's from its datasheet (its URDF says 10)."""
+        self.acceleration_limits = (np.full(self.dof, np.inf) if acceleration_limits is None
+                                    else np.asarray(acceleration_limits, float))  # fmt: skip
+        if self.acceleration_limits.shape != (self.dof,):
+            raise ValueError(f"acceleration_limits must be ({self.dof},), got {self.acceleration_limits.shape}")
+        self.base: MobileBaseConfig | None = None
+        """The mobile base's configuration (set by :meth:`mobile`; None: a fixed base)."""
+        self.T_world_root = (
+            np.eye(4) if T_world_root is None else screw.check_rigid_transform(T_world_root, "T_world_root")
+        )
         T_tool = np.eye(4) if tool_offset is None else screw.check_rigid_transform(tool_offset, "tool_offset")
         q = ca.SX.sym("q", self.dof)
-        R, p = ca.SX.eye(3), ca.SX.zeros(3)
-        axes_world, origins_world, i = [], [], 0
+        R, p = ca.SX(self.T_world_root[:3, :3]), ca.SX(self.T_world_root[:3, 3])
+        columns, origins_world, i = [], [], 0
         for joint in chain:
             p = p + R @ ca.SX(joint.origin[:3, 3])
             R = R @ ca.SX(joint.origin[:3, :3])
             if joint.axis.any():
-                axes_world.append(R @ ca.SX(joint.axis))
                 origins_world.append(p)
-                R = R @ _rotation_about(joint.axis, q[i])
+                columns.append((R @ ca.SX(joint.axis), p, joint.prismatic))
+                if joint.prismatic:
+                    p = p + R @ ca.SX(joint.axis) * q[i]
+                else:
+                    R = R @ _rotation_about(joint.axis, q[i])
                 i += 1
         p_ee = p + R @ ca.SX(T_tool[:3, 3])
         R_ee = R @ ca.SX(T_tool[:3, :3])
-        J = ca.vertcat(
-            ca.horzcat(*[ca.cross(a, p_ee - o) for a, o in zip(axes_world, origins_world, strict=True)]),
-            ca.horzcat(*axes_world),
-        )  # rows: linear velocity, angular velocity, both in the world frame
+        J = ca.horzcat(*[ca.vertcat(a, ca.SX.zeros(3)) if prismatic else ca.vertcat(ca.cross(a, p_ee - o), a)
+                         for a, o, prismatic in columns])  # fmt: skip
+        # rows: linear velocity, angular velocity, both in the world frame
         T = ca.vertcat(ca.horzcat(R_ee, p_ee), ca.DM([[0, 0, 0, 1]]))
         self._fk = ca.Function("T_world_ee", [q], [T])
         self._jac = ca.Function("J_world", [q], [J])
-        self._points = ca.Function("points_world", [q], [ca.horzcat(*origins_world[1:])])
+        self._points = ca.Function("points_world", [q], [ca.horzcat(*origins_world[self.base_dof + 1 :])])
+
+    @classmethod
+    def mobile(
+        cls, floor_z: float, base: MobileBaseConfig | None = None, tool_offset: np.ndarray | None = None
+    ) -> ArmKinematics:
+        """The iiwa on the mobile base ``base`` (pipeline.control.mobile_base), its root on the floor at ``floor_z``
+        [m] placed by :func:`pipeline.control.mobile_base.T_world_root`; q = (x, y, yaw, lift, q_arm (7,))."""
+        base = base if base is not None else MobileBaseConfig()
+        accel = np.r_[base.acceleration_limits, np.full(7, np.inf)]
+        kin = cls(mobile_iiwa_urdf(base), tool_offset=tool_offset, T_world_root=T_world_root(floor_z, base),
+                  acceleration_limits=accel)  # fmt: skip
+        kin.base = base
+        return kin
 
     def _check_q(self, q: np.ndarray) -> np.ndarray:
         q = np.asarray(q, dtype=np.float64)
         if q.shape != (self.dof,) or not np.all(np.isfinite(q)):
-            raise ValueError(f"q must be a finite ({self.dof},) joint vector [rad], got {q!r}")
+            raise ValueError(f"q must be a finite ({self.dof},) joint vector [rad, m], got {q!r}")
         return q
 
     def T_world_ee(self, q: np.ndarray) -> np.ndarray:
-        """(4, 4) tool pose in the world (robot base) frame for joint angles q (dof,) [rad]."""
+        """(4, 4) tool pose in the world frame for joint values q (dof,) [rad, m]."""
         return np.asarray(self._fk(self._check_q(q)))
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
@@ -166,9 +215,19 @@ class ArmKinematics:
         return np.asarray(self._jac(self._check_q(q)))
 
     def points_world(self, q: np.ndarray) -> np.ndarray:
-        """(dof - 1, 3) [m] the origins of joints 2..dof: where the arm's body is, roughly (not the tool point,
-        which may well touch what it holds)."""
+        """(arm dof - 1, 3) [m] the origins of the arm's joints 2..7: where the arm's body is, roughly (not the tool
+        point, which may well touch what it holds)."""
         return np.asarray(self._points(self._check_q(q))).T
+
+    def with_arm(self, q: np.ndarray, q_arm: np.ndarray) -> np.ndarray:
+        """(dof,) ``q`` with its arm joints replaced by ``q_arm`` (dof - base_dof,) [rad]: an arm posture where the
+        base is now."""
+        q = np.array(self._check_q(q))
+        q_arm = np.asarray(q_arm, dtype=np.float64)
+        if q_arm.shape != (self.dof - self.base_dof,):
+            raise ValueError(f"q_arm must be ({self.dof - self.base_dof},), got {q_arm.shape}")
+        q[self.base_dof :] = q_arm
+        return q
 
 
 def grasp_frame(position: np.ndarray, approach_world: np.ndarray | None = None) -> np.ndarray:
@@ -205,19 +264,35 @@ class IKConfig:
     """[s] control period: the velocity command is integrated over this."""
     task_gain: float = 20.0
     """[1/s] desired task velocity = task_gain * pose error."""
-    velocity_limits: np.ndarray = field(default_factory=lambda: IIWA14_VELOCITY_LIMITS.copy())
-    """(dof,) [rad/s] joint speed limits."""
+    velocity_limits: np.ndarray | None = None
+    """(dof,) [rad/s or m/s] joint speed limits; None: the robot's own (ArmKinematics.velocity_limits)."""
     limit_margin: float = 0.02
-    """[rad] kept from each joint position limit."""
+    """[rad or m] kept from each joint position limit."""
     joint_velocity_weight: float = 1e-3
-    """[1] weight of |q_dot|^2 (damping; keeps the QP strictly convex near singularities)."""
+    """[1] weight of |q_dot|^2 of the arm's joints (damping; keeps the QP strictly convex near singularities)."""
+    base_velocity_weight: float = 0.1
+    """[1] weight of |q_dot|^2 of a mobile base's joints (ArmKinematics.base_dof), per (m/s)^2 or (rad/s)^2: the
+    arm is preferred, and the base takes over as the arm's posture task strains -- near a joint limit, a singularity
+    or the edge of its workspace, where the arm alone would need large joint speeds or leave its posture far."""
+    move_base: bool = True
+    """A mobile base may move; False holds it where it is (the arm alone reaches: the approach and re-grasps)."""
+    limit_acceleration: bool = True
+    """Each control step's joint speeds stay within ArmKinematics.acceleration_limits of the last step's (a mobile
+    base's are finite; the arm's are not limited). :meth:`DifferentialIK.solve`, an iteration to a pose, never is."""
+    hand_ahead: float = 0.15
+    """[m] a mobile base's footprint keeps its front edge at least this far behind the hand, along its heading (a
+    constraint of the QP while the base may move): what the hand holds -- a drawer coming out, a door swinging
+    toward the robot, a flap coming down -- is never nearer the robot than the hand by much, so the base backs away
+    before it touches it."""
+    hand_ahead_time: float = 0.25
+    """[s] a gap under hand_ahead is not let shrink; above it, it may close at most at (gap - hand_ahead) / this."""
     slack_weight: float = 1e4
     """[1] weight of |s|^2: the task is met whenever the bounds allow."""
     rotation_weight: float = 0.3
     """[m/rad] scales the rotation rows of the task against the position rows."""
     posture_weight: float = 1e-2
-    """[1] weight of the secondary task q_dot = posture_gain (q_rest - q): keeps the redundant 7th degree of
-    freedom away from the joint limits it otherwise drifts into."""
+    """[1] weight of the secondary task q_dot = posture_gain (q_rest - q) on the arm's joints: keeps the redundant
+    7th degree of freedom away from the joint limits it otherwise drifts into."""
     posture_gain: float = 2.0
     """[1/s] gain of the posture task."""
     limit_zone: float = 0.5
@@ -232,32 +307,53 @@ class IKConfig:
 
 
 class DifferentialIK:
-    """One QP per control step over (q_dot, slack), solved with proxsuite; build once, solve many times."""
+    """One QP per control step over (q_dot, slack), solved with proxsuite; build once, solve many times. On a mobile
+    robot (ArmKinematics.base_dof > 0) the QP moves the base and the arm together (whole-body motion)."""
 
     def __init__(self, kinematics: ArmKinematics, config: IKConfig | None = None) -> None:
         self.kin = kinematics
-        self.config = config if config is not None else IKConfig()
-        n = kinematics.dof
-        self._qp = proxsuite.proxqp.dense.QP(n + 6, 6, n)
+        self.config = c = config if config is not None else IKConfig()
+        n, nb = kinematics.dof, kinematics.base_dof
+        self._keep_ahead = nb > 0 and c.move_base and kinematics.base is not None
+        self._qp = proxsuite.proxqp.dense.QP(n + 6, 6, n + int(self._keep_ahead))
         self._initialised = False
-        c = self.config
-        self._H = np.diag(np.r_[np.full(n, c.joint_velocity_weight + c.posture_weight), np.full(6, c.slack_weight)])
+        weights = np.r_[
+            np.full(nb, c.base_velocity_weight), np.full(n - nb, c.joint_velocity_weight + c.posture_weight)
+        ]
+        self._H = np.diag(np.r_[weights, np.full(6, c.slack_weight)])
+        self._posture = np.r_[np.zeros(nb), np.ones(n - nb)]  # the posture task is the arm's
         self._q_rest = None if c.q_rest is None else np.asarray(c.q_rest, float)
         self._C = np.hstack([np.eye(n), np.zeros((n, 6))])
         self._row_scale = np.r_[np.ones(3), np.full(3, c.rotation_weight)]
+        self.velocity_limits = kinematics.velocity_limits if c.velocity_limits is None else np.asarray(
+            c.velocity_limits, float)  # fmt: skip
+        if self.velocity_limits.shape != (n,):
+            raise ValueError(
+                f"IKConfig.velocity_limits must be ({n},) for this robot, got {self.velocity_limits.shape}"
+            )
+        self._held = np.r_[np.full(nb, not c.move_base), np.zeros(n - nb, bool)]
+        self.q_dot = np.zeros(n)
+        """(dof,) the last step's joint speeds (the acceleration limit's reference; zero at a motion's start)."""
 
     def start_motion(self, q0: np.ndarray) -> None:
-        """Begin a new motion at q0: unless a fixed q_rest is configured, q0 becomes the posture target."""
+        """Begin a new motion at q0, at rest: unless a fixed q_rest is configured, q0 becomes the posture target."""
         if self.config.q_rest is None:
             self._q_rest = self.kin._check_q(q0).copy()
+        self.q_dot = np.zeros(self.kin.dof)
 
     def step(
-        self, q: np.ndarray, T_world_target: np.ndarray, target_velocity: np.ndarray | None = None
+        self,
+        q: np.ndarray,
+        T_world_target: np.ndarray,
+        target_velocity: np.ndarray | None = None,
+        *,
+        accelerate: bool = True,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Joint velocity (dof,) [rad/s] toward the target (4, 4) and the slack (6,) the task needed.
+        """Joint velocity (dof,) [rad/s or m/s] toward the target (4, 4) and the slack (6,) the task needed.
 
         ``target_velocity`` (6,) is the target's own motion (velocity of its origin [m/s], angular velocity
-        [rad/s], world frame), fed forward so a moving target is tracked without lag."""
+        [rad/s], world frame), fed forward so a moving target is tracked without lag. With ``accelerate`` False the
+        acceleration limits are not applied (an iteration toward a pose, not a motion)."""
         c, n = self.config, self.kin.dof
         q = self.kin._check_q(q)
         error = pose_error(self.kin.T_world_ee(q), T_world_target)
@@ -269,22 +365,44 @@ class DifferentialIK:
             self.start_motion(q)
         into_lower = np.maximum(c.limit_zone - (q - self.kin.lower), 0.0)
         into_upper = np.maximum(c.limit_zone - (self.kin.upper - q), 0.0)
-        q_dot_posture = c.posture_gain * (self._q_rest - q) + c.limit_gain * (into_lower - into_upper)
+        q_dot_posture = c.posture_gain * (self._q_rest - q) * self._posture + c.limit_gain * (into_lower - into_upper)
         g[:n] = -c.posture_weight * q_dot_posture
-        lower = np.maximum(-c.velocity_limits, (self.kin.lower + c.limit_margin - q) / c.dt)
-        upper = np.minimum(c.velocity_limits, (self.kin.upper - c.limit_margin - q) / c.dt)
-        lower = np.minimum(lower, upper)  # a joint already past its margin may only move back
+        lower = np.maximum(-self.velocity_limits, (self.kin.lower + c.limit_margin - q) / c.dt)
+        upper = np.minimum(self.velocity_limits, (self.kin.upper - c.limit_margin - q) / c.dt)
+        if accelerate and c.limit_acceleration:
+            step = self.kin.acceleration_limits * c.dt
+            lower, upper = np.maximum(lower, self.q_dot - step), np.minimum(upper, self.q_dot + step)
+        lower = np.minimum(lower, upper)  # a joint already past its margin (or its speed) may only come back
+        lower[self._held], upper[self._held] = 0.0, 0.0
+        C = self._C
+        if self._keep_ahead:
+            row, bound = self._hand_ahead_row(q)
+            C, lower, upper = np.vstack([C, np.r_[row, np.zeros(6)]]), np.r_[lower, bound], np.r_[upper, 1e9]
         if not self._initialised:
-            self._qp.init(self._H, g, A, b, self._C, lower, upper)
+            self._qp.init(self._H, g, A, b, C, lower, upper)
             self._initialised = True
         else:
-            self._qp.update(g=g, A=A, b=b, l=lower, u=upper)
+            self._qp.update(g=g, A=A, b=b, C=C, l=lower, u=upper)
         self._qp.solve()
         status = self._qp.results.info.status
         if status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
             raise IKInfeasibleError(str(status), q)
         x = self._qp.results.x
+        if accelerate:
+            self.q_dot = x[:n].copy()
         return x[:n].copy(), x[n:].copy()
+
+    def _hand_ahead_row(self, q: np.ndarray) -> tuple[np.ndarray, float]:
+        """The constraint ``row @ q_dot >= bound`` that keeps the hand IKConfig.hand_ahead in front of the base's
+        footprint along its heading h: d/dt [h . (p_hand - p_front)] = h . J_hand q_dot - h . (x_dot, y_dot) (the
+        front edge's turn about the centre moves it across h, not along it)."""
+        c, base = self.config, self.kin.base
+        heading = np.array([np.cos(q[2]), np.sin(q[2])])
+        front = self.kin.T_world_root[:2, 3] + q[:2] + 0.5 * base.length * heading
+        gap = float(heading @ (self.kin.T_world_ee(q)[:2, 3] - front))
+        row = heading @ self.kin.jacobian(q)[:2]
+        row[:2] -= heading
+        return row, min(0.0, -(gap - c.hand_ahead) / c.hand_ahead_time)
 
     def solve(
         self,
@@ -305,7 +423,7 @@ class DifferentialIK:
             e_p, e_r = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
             if e_p < position_tol and e_r < rotation_tol:
                 return q
-            q_dot, _ = self.step(q, T_world_target)
+            q_dot, _ = self.step(q, T_world_target, accelerate=False)
             q = q + q_dot * self.config.dt
             total = e_p + self.config.rotation_weight * e_r
             if np.linalg.norm(q_dot) < 1e-6 and total >= best - 1e-9:
@@ -397,7 +515,7 @@ def return_to_pose(
     settle: float = 0.2,
     on_step=None,
 ) -> np.ndarray:
-    """Bring the commanded hand from where ``q_cmd`` (7,) [rad] puts it to a pose (4, 4) along the straight screw
+    """Bring the commanded hand from where ``q_cmd`` (dof,) [rad] puts it to a pose (4, 4) along the straight screw
     between them over ``duration`` [s], by differential IK, and let it settle ``settle`` [s] (the grasp pose after
     a blocked pull: the hand holds the part meanwhile). ``on_step()`` runs after every step. Returns the final
     command."""

@@ -15,9 +15,11 @@ is the wall-clock time [s since the epoch], ``"t"`` the robot time [s] since the
                  (the calibrated band, pipeline.estimation.band), joint type, theta
     rollback     the estimator was rebuilt from its inputs, keeping the first ``keep_kinematic`` measurements
                  (the controller found the grasp had slipped: the measurements after the slip are not the part's)
-    sample       the robot, every few control periods: measured joints q (7,) [rad], commanded q_cmd (7,), the
-                 wrist wrench (6,) in the world frame, the hand position p (3,) [m] and its rotation R_world_ee
-                 (3, 3) (episodes before 2026-12-18 lack R_world_ee)
+    stance       a mobile base chose where to park (pipeline.control.stance): q_base (4,), reach, clear
+    sample       the robot, every few control periods: measured joints q (dof,) [rad, m] (7; 11 on a mobile base,
+                 its x, y, yaw, lift first), commanded q_cmd (dof,), the wrist wrench (6,) in the world frame,
+                 the hand position p (3,) [m] and its rotation R_world_ee (3, 3) (episodes before 2026-12-18 lack
+                 R_world_ee)
     gripper      closed (held: bool) or opened
     state        the controller's state changed
     slip         the controller detected a slip (why, and where it re-grasps)
@@ -101,7 +103,9 @@ class EpisodeWriter:
 
 
 def _finite(value):
-    """``value`` with non-finite floats (also inside arrays) replaced by None."""
+    """``value`` with non-finite floats (also inside arrays and dataclasses) replaced by None."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _finite(dataclasses.asdict(value))
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.isfinite(value).all():

@@ -12,8 +12,12 @@ times strictly increase.
 What maps to what (``{S}`` is the estimator's stream prefix: "" for the "trial" stream, "preview/" for the
 "preview" stream and so on -- /estimate and /preview/estimate; frames are named alike)::
 
-    sample      /joint_states        sensor_msgs/msg/JointState: measured q (7,) [rad], names lbr_iiwa_joint_1..7
-                /joint_commands      sensor_msgs/msg/JointState: commanded q_cmd (7,) [rad]
+    sample      /joint_states        sensor_msgs/msg/JointState: measured q (7,) [rad], names lbr_iiwa_joint_1..7;
+                                     on a mobile base (11,): base_x, base_y [m], base_yaw [rad], base_lift [m] first
+                /joint_commands      sensor_msgs/msg/JointState: commanded q_cmd, the same
+                /tf                  world -> base (a mobile base's footprint centre on the floor, heading x): from
+                                     the measured base_x, base_y, base_yaw and the robot's root, which the start
+                                     event's stance gives (pipeline.control.mobile_base.T_world_root)
                 /wrist_wrench        geometry_msgs/msg/WrenchStamped: wrench (6,) [N, N m] in the sensor's frame
                                      "hand" (R_world_ee^T times the recorded world-frame wrench; an episode
                                      without R_world_ee keeps frame "world")
@@ -41,6 +45,7 @@ infinite when recorded) is exported as NaN. Episodes record no camera image, so 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -55,9 +60,13 @@ from mcap_ros2.writer import Writer
 from scipy.spatial.transform import Rotation
 
 from pipeline import screw
+from pipeline.control.mobile_base import BASE_JOINTS, MobileBaseConfig, T_world_root
 from pipeline.recording.episode import Episode, read_episode
 
 IIWA_JOINT_NAMES = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
+MOBILE_JOINT_NAMES = (*BASE_JOINTS, *IIWA_JOINT_NAMES)
+"""The iiwa on its mobile base (pipeline.control.mobile_base): the base's joints first."""
+MOBILE_BASE_FRAME = "base"
 """The joint names of pybullet's kuka_iiwa/model.urdf, the arm the simulator loads."""
 WORLD_FRAME, HAND_FRAME = "world", "hand"
 GRASP_FRAME, BASE_FRAME, AXIS_FRAME = "grasp", "grasp_base", "axis"
@@ -174,9 +183,10 @@ def _write_episode(episode: Episode, file) -> tuple[Counter, list[int]]:
     writer = Writer(file)
     writer.add_metadata("ajar_episode", _metadata(episode))
     schemas, counts = {}, Counter()
+    root = _robot_root(episode.start)
     for number, (event, ns) in enumerate(zip(episode.events, times, strict=True), 1):
         try:
-            messages = list(_messages(event, ns))
+            messages = list(_messages(event, ns, root))
         except (KeyError, TypeError, ValueError) as err:
             kind = event.get("event")
             raise ValueError(f"{episode.path}: event {number} ({kind!r}) cannot be exported: {err}") from err
@@ -218,11 +228,23 @@ Message = tuple[str, str, dict]
 """(topic, "pkg/Type", the message as a dict)."""
 
 
-def _messages(event: dict, ns: int) -> Iterator[Message]:
+def _robot_root(start: dict) -> np.ndarray | None:
+    """(4, 4) a mobile robot's root link in the world, from the start event's stance (pedestal, base); None for a
+    fixed base (or an episode that does not say)."""
+    stance = start.get("stance") or {}
+    base = stance.get("base")
+    if not base:
+        return None
+    fields = {f.name for f in dataclasses.fields(MobileBaseConfig)}
+    config = MobileBaseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in base.items() if k in fields})
+    return T_world_root(-float(stance["pedestal"]), config)
+
+
+def _messages(event: dict, ns: int, root: np.ndarray | None = None) -> Iterator[Message]:
     kind = event["event"]
     prefix = _stream_prefix(event)
     if kind == "sample":
-        yield from _sample_messages(event, ns)
+        yield from _sample_messages(event, ns, root)
     elif kind == "kinematic":
         T_world_grasp = _array(event, "T_world_ee", (4, 4))
         yield _tf(ns, WORLD_FRAME, prefix + GRASP_FRAME, T_world_grasp)
@@ -241,12 +263,17 @@ def _stream_prefix(event: dict) -> str:
     return "" if stream == TRIAL_STREAM else f"{stream}/"
 
 
-def _sample_messages(event: dict, ns: int) -> Iterator[Message]:
+def _sample_messages(event: dict, ns: int, root: np.ndarray | None = None) -> Iterator[Message]:
+    names = IIWA_JOINT_NAMES if root is None else MOBILE_JOINT_NAMES
     for key, topic in (("q", "/joint_states"), ("q_cmd", "/joint_commands")):
         if event.get(key) is not None:
-            q = _array(event, key, (len(IIWA_JOINT_NAMES),))  # [rad]
-            message = {"header": _header(ns), "name": list(IIWA_JOINT_NAMES), "position": q.tolist()}
+            q = _array(event, key, (len(names),))  # [rad, m]
+            message = {"header": _header(ns), "name": list(names), "position": q.tolist()}
             yield topic, "sensor_msgs/JointState", message
+            if key == "q" and root is not None and np.isfinite(q[:3]).all():
+                T_root_base = screw.exp(np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 1.0], float(q[2]))
+                T_root_base[:2, 3] = q[:2]
+                yield _tf(ns, WORLD_FRAME, MOBILE_BASE_FRAME, root @ T_root_base)
     R_world_hand = _array(event, "R_world_ee", (3, 3)) if event.get("R_world_ee") is not None else None
     if event.get("wrench") is not None:
         wrench_world = _array(event, "wrench", (6,))  # force [N], torque [N m], world frame
