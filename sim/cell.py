@@ -52,7 +52,7 @@ from sim.trial import (
     check_base_kind,
     visible_click,
 )
-from sim.world import Q_READY, TOOL_OFFSET, World, WorldConfig
+from sim.world import TOOL_OFFSET, World, WorldConfig
 
 log = logging.getLogger("ajar.cell")
 
@@ -613,7 +613,7 @@ class Cell:
         result = outcome.result
         if result.failure is not Failure.STOPPED and not self._halted:
             self._set_state(CellState.PARKING)
-            park_arm(self.robot, self.config.park_time, lambda: self._halted)
+            park_arm(self.robot, self.config.park_time, lambda: self._halted, self.world.q_ready, self.world.kinematics)
 
     def _publish(self, event: CellEvent) -> None:
         for sink in list(self.sinks):
@@ -729,7 +729,7 @@ class _Heartbeat:
         return time.monotonic() - self._at
 
 
-def park_arm(robot: RobotInterface, duration: float, halted: Callable[[], bool], q_park: np.ndarray = Q_READY,
+def park_arm(robot: RobotInterface, duration: float, halted: Callable[[], bool], q_park: np.ndarray,
              kinematics: ArmKinematics | None = None) -> None:  # fmt: skip
     """Let go and bring the robot back to its parked posture ``q_park`` (dof,) (the arm's Q_READY; a mobile base at
     home) over ``duration`` [s] -- longer if a mobile base (``kinematics``) needs longer within its limits -- in joint

@@ -181,8 +181,8 @@ def test_a_mobile_robot_opens_a_drawer_on_the_floor_the_fixed_one_cannot_reach(t
 
 @pytest.mark.slow
 def test_the_cell_runs_the_mobile_robot_and_parks_it_home_before_the_next_click(tmp_path):
-    """The app's cell with --base mobile: the drawer of the cabinet opens; the next click drives the base home first
-    (the camera's view free), and its trial opens the top-right door."""
+    """The app's cell with --base mobile: the drawer of the cabinet opens, and after the trial the robot drives home
+    (the camera's view free, the next stance chosen from there); the next click opens the top-right door."""
     from sim.cell import Cell, CellConfig, CellState, StateChanged
 
     states = []
@@ -192,11 +192,10 @@ def test_the_cell_runs_the_mobile_robot_and_parks_it_home_before_the_next_click(
         assert cell.world.kinematics.dof == 11
         outcome = cell.run_click(handle=2)
         assert outcome.success, outcome.describe()
-        assert outcome.base_travel > 0.05
-        assert np.abs(cell.world.read_joints()[:3] - cell.world.q_ready[:3]).max() > 0.02  # it moved off home
-        parked_before = states.count(CellState.PARKING)
+        assert outcome.base_travel > 0.05  # [m] it drove to its stance
+        assert states[-2:] == [CellState.PARKING, CellState.IDLE]
+        assert np.abs(cell.world.read_joints() - cell.world.q_ready).max() < 0.01  # home again
         outcome = cell.run_click(handle=1)
-        assert states.count(CellState.PARKING) == parked_before + 1  # home first, then the click was read
         assert outcome.success, outcome.describe()
 
 

@@ -145,10 +145,14 @@ def compose_mobile_urdf(arm_urdf: Path, config: MobileBaseConfig) -> str:
     _inertial(body, c.mass, (c.length, c.width, c.deck_height))
     height = c.deck_height - 0.02
     _box(body, (c.length, c.width, height), (0.0, 0.0, 0.02 + height / 2), "0.85 0.55 0.1 1", collide=True)
+    # the lift: a mast fixed on the deck behind the arm, from the deck to the highest mount, and a carriage plate
+    # under the arm's base that rides it (visual only: the arm's own links and the footprint are what collide)
+    mast = c.lift_range[1] + 0.05 - c.deck_height
+    _box(body, (0.08, 0.16, mast), (c.mount_offset - 0.14, 0.0, c.deck_height + mast / 2), "0.3 0.3 0.32 1",
+         collide=False)  # fmt: skip
     mount = ET.SubElement(robot, "link", name="base_mount")
     _inertial(mount, 5.0)
-    column = c.lift_range[1]  # hangs from the mount to below the floor at any lift (the floor hides the rest)
-    _box(mount, (0.16, 0.16, column), (0.0, 0.0, -column / 2), "0.3 0.3 0.32 1", collide=False)
+    _box(mount, (0.28, 0.2, 0.03), (-0.04, 0.0, -0.015), "0.3 0.3 0.32 1", collide=False)
     _joint(robot, "base_x", "prismatic", "base_root", "base_x_link", "1 0 0", (-c.travel, c.travel), c.linear_speed)
     _joint(robot, "base_y", "prismatic", "base_x_link", "base_y_link", "0 1 0", (-c.travel, c.travel), c.linear_speed)
     _joint(robot, "base_yaw", "revolute", "base_y_link", "base_link", "0 0 1", (-2 * np.pi, 2 * np.pi), c.yaw_speed)
