@@ -314,6 +314,7 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
         "# Closed-loop opening (`python -m bench.open_cabinet --prior "
         + summary["prior"]
         + (" --quick" if args.quick else "")
+        + ("" if args.base == "fixed" else f" --base {args.base}")
         + "`)",
         "",
         PRIOR_TEXT[summary["prior"]] + "; " + SUCCESS_RULE + ". Paper: 15 of 20 real trials (75 %).",

@@ -146,7 +146,7 @@ def _where(model, index: int, name: str) -> dict:
 
     part = model.parts[index]
     height = handle_height(model, index, mount_height(name))
-    horizontal = part.joint_type == "revolute" and abs(part.axis_O[2]) < 0.5
+    horizontal = bool(part.joint_type == "revolute" and abs(part.axis_O[2]) < 0.5)  # a numpy bool is JSON "False"
     return {"handle_height_m": height, "extreme": bool(height < LOW or height > HIGH), "horizontal_hinge": horizontal}
 
 
@@ -297,7 +297,8 @@ def _write_markdown(path, rows, summary, skipped, crashes, args, name) -> None:
         return "-" if v is None else format(v, spec)
 
     lines = [
-        f"# Opening objects no one here wrote (`python -m bench.open_external{' --quick' if args.quick else ''}`)",
+        f"# Opening objects no one here wrote (`python -m bench.open_external{' --quick' if args.quick else ''}"
+        f"{'' if args.base == 'fixed' else ' --base ' + args.base}`)",
         "",
         "Outside URDF and MJCF models (sim.external_objects), loaded by sim.articulated; "
         + SUCCESS_RULE
