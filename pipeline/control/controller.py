@@ -116,6 +116,8 @@ __all__ = [
 ]
 
 log = logging.getLogger("ajar.controller")
+MOBILE_LIMIT_APPROACH = 10.0
+"""[1/s] on the mobile base the controller's IK slows each joint into its limit margin (IKConfig.limit_approach)."""
 
 
 @dataclass(frozen=True)
@@ -471,10 +473,11 @@ class OpeningController:
         self.config = c = config if config is not None else ControllerConfig()
         self.observer = observer
         self._record: Sink = recorder if recorder is not None else (lambda event, **fields: None)
-        self.ik = DifferentialIK(kinematics)
-        """The motion's IK: on a mobile robot, base and arm together (whole-body)."""
         mobile = kinematics.base_dof > 0
-        self._reach_ik = DifferentialIK(kinematics, IKConfig(move_base=False)) if mobile else self.ik
+        self.ik = DifferentialIK(kinematics, IKConfig(limit_approach=MOBILE_LIMIT_APPROACH if mobile else None))
+        """The motion's IK: on a mobile robot, base and arm together (whole-body)."""
+        self._reach_ik = DifferentialIK(kinematics, IKConfig(move_base=False, limit_approach=MOBILE_LIMIT_APPROACH)) \
+            if mobile else self.ik  # fmt: skip
         """Point-to-point moves of the hand (approach, re-grasps, retreat): the arm alone, the base where it is."""
         self._plan_ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30, move_base=False))  # lookahead, not control
         self.guard = GuardedRobot(robot, max_dropped_time=c.max_dropped_time, trip_force=c.force_trip * c.max_force,

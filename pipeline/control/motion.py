@@ -279,6 +279,12 @@ class IKConfig:
     limit_acceleration: bool = True
     """Each control step's joint speeds stay within ArmKinematics.acceleration_limits of the last step's (a mobile
     base's are finite; the arm's are not limited). :meth:`DifferentialIK.solve`, an iteration to a pose, never is."""
+    limit_approach: float | None = None
+    """[1/s] a joint may approach its limit margin at most at this times its distance to it, so it slows into the
+    margin; None: at any speed, stopping at the margin within one control period (the fixed robot's figures were
+    measured so). On the mobile base the controller sets 10: with five redundant degrees of freedom a joint's hard
+    stop makes the others jump to keep the hand's task, and a grasp on a part at its stop feels it (an oven door held
+    at 6 N went to 51 N in 50 ms; with 10/s it opened to 100 % at 21 N)."""
     hand_ahead: float = 0.15
     """[m] a mobile base's footprint keeps its front edge at least this far behind the hand, along its heading (a
     constraint of the QP while the base may move): what the hand holds -- a drawer coming out, a door swinging
@@ -367,8 +373,9 @@ class DifferentialIK:
         into_upper = np.maximum(c.limit_zone - (self.kin.upper - q), 0.0)
         q_dot_posture = c.posture_gain * (self._q_rest - q) * self._posture + c.limit_gain * (into_lower - into_upper)
         g[:n] = -c.posture_weight * q_dot_posture
-        lower = np.maximum(-self.velocity_limits, (self.kin.lower + c.limit_margin - q) / c.dt)
-        upper = np.minimum(self.velocity_limits, (self.kin.upper - c.limit_margin - q) / c.dt)
+        rate = 1.0 / c.dt if c.limit_approach is None else c.limit_approach  # [1/s] how fast a margin may be met
+        lower = np.maximum(-self.velocity_limits, (self.kin.lower + c.limit_margin - q) * rate)
+        upper = np.minimum(self.velocity_limits, (self.kin.upper - c.limit_margin - q) * rate)
         if accelerate and c.limit_acceleration:
             step = self.kin.acceleration_limits * c.dt
             lower, upper = np.maximum(lower, self.q_dot - step), np.minimum(upper, self.q_dot + step)
