@@ -237,14 +237,15 @@ class World(RobotInterface):
         self.faults = FaultState(c.faults, self.rng)
         self.built = BuiltObject.load(self.scene, self.model, c.T_world_object, self.faults)
         self.object, self.part_links = self.built.articulation, self.built.part_links
-        for link in [*self.robot.get_links(), *self.object.get_links()]:
+        robot_links = self.robot.get_links()
+        for link in [*robot_links, *self.object.get_links()]:
             for shape in link.get_collision_shapes():
                 groups = shape.get_collision_groups()
                 # shapes sharing a bit in group 2 ignore each other: the arm and the object, both ways; the base's
                 # footprint (bit 4, shared with the arm) collides with the object, and the arm never with the base
                 if link is self._base_link:
                     groups[2] |= 4
-                elif link in self.robot.get_links():
+                elif link in robot_links:
                     groups[2] |= 2 | 4
                 else:  # the object (fixed in place) never touches the floor: a fridge door whose bottom edge is
                     groups[2] |= 2 | 8  # the model's lowest point would drag on it (26 kg: 20 N moved it 0.6 deg)

@@ -96,7 +96,7 @@ from pipeline.control.motion import (
     return_to_pose,
 )
 from pipeline.control.probe import probe_grasp
-from pipeline.control.stance import StanceConfig, choose_stance, park
+from pipeline.control.stance import WORKING_POSTURE, StanceConfig, choose_stance, park
 from pipeline.control.states import Failure, Outcome, TrialState, allowed
 from pipeline.estimation.estimator import ArticulationEstimate, EstimatorConfig
 from pipeline.estimation.journal import EstimatorJournal, Sink
@@ -128,7 +128,7 @@ class ControllerConfig:
     """[m] pre-grasp stand-off along the approach axis."""
     approach_time: float = 1.0
     """[s] per approach segment (pre-grasp, grasp)."""
-    working_posture: tuple[float, ...] | None = (0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0)
+    working_posture: tuple[float, ...] | None = WORKING_POSTURE
     """[rad] the approach's IK starts from (and its redundancy rests at) this posture -- the iiwa's elbow up, hand
     forward -- rather than wherever the arm waits (raised out of the camera's view); None: where it waits."""
     opening_speed: float = 0.06
@@ -570,7 +570,8 @@ class OpeningController:
             else:
                 twist, expected = np.r_[-self.T_world_grasp[:3, 2], 0.0, 0.0, 0.0], c.range_for("prismatic")
             points = None if self.prior is None else self.prior.points_world
-            stance = choose_stance(self.kin, q_cmd, self.T_world_grasp, twist, expected, points, c.stance)
+            arm = q_cmd[self.kin.base_dof :] if posture is None else posture
+            stance = choose_stance(self.kin, q_cmd, self.T_world_grasp, twist, expected, points, c.stance, arm)
             self._record("stance", t=guard.now, q_base=stance.q_base, reach=stance.reach, clear=stance.clear,
                          candidates=stance.candidates)  # fmt: skip
             log.info("%s", stance.describe())

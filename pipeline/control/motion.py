@@ -149,9 +149,9 @@ class ArmKinematics:
         """Leading joints that are a mobile base's (named base_*); 0 for the fixed-base arm."""
         self.lower = np.array([j.lower for j in moving])  # [rad or m]
         self.upper = np.array([j.upper for j in moving])  # [rad or m]
-        arm_limits = IIWA14_VELOCITY_LIMITS if self.dof - self.base_dof == 7 else [j.velocity for j in moving]
-        self.velocity_limits = np.r_[[j.velocity for j in moving[: self.base_dof]], arm_limits[-(self.dof -
-                                     self.base_dof):]]  # fmt: skip
+        base, arm = moving[: self.base_dof], moving[self.base_dof :]
+        arm_limits = IIWA14_VELOCITY_LIMITS if len(arm) == 7 else [j.velocity for j in arm]
+        self.velocity_limits = np.r_[[j.velocity for j in base], arm_limits]
         """(dof,) [rad/s or m/s] the base's from its URDF; the iiwa's from its datasheet (its URDF says 10)."""
         self.acceleration_limits = (np.full(self.dof, np.inf) if acceleration_limits is None
                                     else np.asarray(acceleration_limits, float))  # fmt: skip
@@ -362,9 +362,10 @@ class DifferentialIK:
         acceleration limits are not applied (an iteration toward a pose, not a motion)."""
         c, n = self.config, self.kin.dof
         q = self.kin._check_q(q)
-        error = pose_error(self.kin.T_world_ee(q), T_world_target)
+        T_world_ee, J = self.kin.T_world_ee(q), self.kin.jacobian(q)
+        error = pose_error(T_world_ee, T_world_target)
         feedforward = np.zeros(6) if target_velocity is None else np.asarray(target_velocity, float)
-        A = np.hstack([self.kin.jacobian(q) * self._row_scale[:, None], np.eye(6)])
+        A = np.hstack([J * self._row_scale[:, None], np.eye(6)])
         b = (c.task_gain * error + feedforward) * self._row_scale
         g = np.zeros(n + 6)
         if self._q_rest is None:
@@ -373,9 +374,13 @@ class DifferentialIK:
         into_upper = np.maximum(c.limit_zone - (self.kin.upper - q), 0.0)
         q_dot_posture = c.posture_gain * (self._q_rest - q) * self._posture + c.limit_gain * (into_lower - into_upper)
         g[:n] = -c.posture_weight * q_dot_posture
-        rate = 1.0 / c.dt if c.limit_approach is None else c.limit_approach  # [1/s] how fast a margin may be met
-        lower = np.maximum(-self.velocity_limits, (self.kin.lower + c.limit_margin - q) * rate)
-        upper = np.minimum(self.velocity_limits, (self.kin.upper - c.limit_margin - q) * rate)
+        to_lower, to_upper = self.kin.lower + c.limit_margin - q, self.kin.upper - c.limit_margin - q
+        if c.limit_approach is None:  # met within one control period (divided, as the fixed robot's figures were)
+            to_lower, to_upper = to_lower / c.dt, to_upper / c.dt
+        else:  # slowed into the margin
+            to_lower, to_upper = to_lower * c.limit_approach, to_upper * c.limit_approach
+        lower = np.maximum(-self.velocity_limits, to_lower)
+        upper = np.minimum(self.velocity_limits, to_upper)
         if accelerate and c.limit_acceleration:
             step = self.kin.acceleration_limits * c.dt
             lower, upper = np.maximum(lower, self.q_dot - step), np.minimum(upper, self.q_dot + step)
@@ -383,7 +388,7 @@ class DifferentialIK:
         lower[self._held], upper[self._held] = 0.0, 0.0
         C = self._C
         if self._keep_ahead:
-            row, bound = self._hand_ahead_row(q)
+            row, bound = self._hand_ahead_row(q, T_world_ee, J)
             C, lower, upper = np.vstack([C, np.r_[row, np.zeros(6)]]), np.r_[lower, bound], np.r_[upper, 1e9]
         if not self._initialised:
             self._qp.init(self._H, g, A, b, C, lower, upper)
@@ -399,15 +404,16 @@ class DifferentialIK:
             self.q_dot = x[:n].copy()
         return x[:n].copy(), x[n:].copy()
 
-    def _hand_ahead_row(self, q: np.ndarray) -> tuple[np.ndarray, float]:
+    def _hand_ahead_row(self, q: np.ndarray, T_world_ee: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, float]:
         """The constraint ``row @ q_dot >= bound`` that keeps the hand IKConfig.hand_ahead in front of the base's
         footprint along its heading h: d/dt [h . (p_hand - p_front)] = h . J_hand q_dot - h . (x_dot, y_dot) (the
-        front edge's turn about the centre moves it across h, not along it)."""
+        front edge's turn about the centre moves it across h, not along it). ``T_world_ee`` (4, 4) and ``J`` (6, dof)
+        are the hand's pose and Jacobian at q (step's, not computed again)."""
         c, base = self.config, self.kin.base
         heading = np.array([np.cos(q[2]), np.sin(q[2])])
         front = self.kin.T_world_root[:2, 3] + q[:2] + 0.5 * base.length * heading
-        gap = float(heading @ (self.kin.T_world_ee(q)[:2, 3] - front))
-        row = heading @ self.kin.jacobian(q)[:2]
+        gap = float(heading @ (T_world_ee[:2, 3] - front))
+        row = heading @ J[:2]
         row[:2] -= heading
         return row, min(0.0, -(gap - c.hand_ahead) / c.hand_ahead_time)
 

@@ -31,6 +31,10 @@ from pipeline.control.motion import (
     pre_grasp_pose,
 )
 
+WORKING_POSTURE = (0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0)
+"""[rad] the iiwa's elbow up, hand forward: where the approach's IK starts (ControllerConfig.working_posture's
+default) and so where the stance's reach check starts too."""
+
 
 @dataclass(frozen=True)
 class StanceConfig:
@@ -52,8 +56,6 @@ class StanceConfig:
     (or the expected range, if less); the base follows the rest (pipeline.control.motion.DifferentialIK)."""
     sweep_steps: int = 12
     """Poses along the expected range at which the part's points are checked against the footprint."""
-    working_posture: tuple[float, ...] = (0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0)
-    """[rad] the arm's IK starts here (pipeline.control.controller.ControllerConfig.working_posture)."""
     speed: tuple[float, float] = (0.3, 0.1)
     """[rad/s, m/s] (revolute, prismatic) planning speed along the motion at 30 Hz (sim.placement's)."""
 
@@ -117,12 +119,14 @@ def choose_stance(
     expected: float,
     part_points_world: np.ndarray | None = None,
     config: StanceConfig | None = None,
+    posture: np.ndarray | None = None,
 ) -> Stance:
     """The stance to park at (see the module docstring). ``kinematics`` is the mobile robot's (base_dof > 0), ``q_now``
     (dof,) where it is; ``T_world_grasp`` (4, 4) the planned grasp frame (tool z into the front); ``twist_world``
     (6,) the estimated opening motion (v, omega) in the world, unit (|omega| = 1 revolute, |v| = 1 prismatic);
     ``expected`` [rad or m] how far it is expected to open; ``part_points_world`` (N, 3) [m] the part's points (the
-    prior's), or None to check only the front."""
+    prior's), or None to check only the front; ``posture`` (7,) [rad] where the arm's IK starts (default
+    WORKING_POSTURE)."""
     c = config if config is not None else StanceConfig()
     base = kinematics.base
     if base is None or kinematics.base_dof != 4:
@@ -150,6 +154,7 @@ def choose_stance(
     if part_points_world is not None and len(part_points_world):
         swept = swept_points(np.asarray(part_points_world, float), twist_world, comfort, c.sweep_steps)
         low_points = swept[swept[:, 2] < floor_z + base.deck_height + c.clearance, :2]  # what the body can touch
+    arm_start = np.asarray(WORKING_POSTURE if posture is None else posture, dtype=np.float64)
     ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30, move_base=False))
     best, looked = None, 0
     for distance in c.distances:
@@ -162,7 +167,7 @@ def choose_stance(
             front = float(np.min((grasp[:2] - corners) @ heading))
             clear = front >= c.clearance and (low_points is None or not len(low_points)
                                               or _footprint_distance(corners, low_points) >= c.clearance)  # fmt: skip
-            reach = _arm_reach(ik, kinematics, np.r_[q_base, c.working_posture], T_world_grasp, twist_world,
+            reach = _arm_reach(ik, kinematics, np.r_[q_base, arm_start], T_world_grasp, twist_world,
                                comfort, speed) if clear else 0.0  # fmt: skip
             stance = Stance(q_base, reach, clear, looked)
             if clear and reach >= 0.999:
