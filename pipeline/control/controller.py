@@ -118,6 +118,11 @@ __all__ = [
 log = logging.getLogger("ajar.controller")
 MOBILE_LIMIT_APPROACH = 10.0
 """[1/s] on the mobile base the controller's IK slows each joint into its limit margin (IKConfig.limit_approach)."""
+MOBILE_LIMIT_SLOW_ZONE = 0.25
+"""[rad or m] on the mobile base the hand slows as an arm joint moving toward a limit comes within this of its margin
+(to a fifth at the margin): the base has time to take over, and a part that the arm cannot follow further is let go
+(re-grasped) at the workspace edge's crawl instead of the wrist force spiking as the joint stops dead (a dishwasher
+door at 80 %: 56 N). The fixed robot keeps the figures it was measured with."""
 
 
 @dataclass(frozen=True)
@@ -209,6 +214,14 @@ class ControllerConfig:
     regrasp_back_off: tuple[float, ...] = (0.0, math.radians(6), math.radians(12))
     """[rad] if no re-grasp can be planned where the arm stopped, bring the part back by each of these (total)
     and plan again: at the very edge of its workspace the arm may not be able to back its hand off the handle."""
+    regrasp_back_off_speed: float = 0.1
+    """[rad/s] how fast the part is brought back (a minimum-jerk move; at 0.3 rad/s a 0.7 m dishwasher door's hand
+    moved at up to 0.4 m/s and the wrist force spiked to 51 N)."""
+    regrasp_settle: float = 0.5
+    """[s] after bringing the part back, the arm holds still up to this long (until the hand moves less than
+    stall_distance per stall_time) before the re-grasp is planned and the fingers let go: a part let go while it
+    still rebounds from the back-off drifts away from where the plan expects it (a dishwasher door, undamped, went
+    on 0.17 rad while the hand came round)."""
     closed_distance: float = 0.004
     """[m] closing ends when the grasp point is back this close to the grasp pose."""
     close_after_opening: bool = True
@@ -475,6 +488,7 @@ class OpeningController:
         self._record: Sink = recorder if recorder is not None else (lambda event, **fields: None)
         mobile = kinematics.base_dof > 0
         self.ik = DifferentialIK(kinematics, IKConfig(limit_approach=MOBILE_LIMIT_APPROACH if mobile else None))
+        self._slow_zone = MOBILE_LIMIT_SLOW_ZONE if mobile else None
         """The motion's IK: on a mobile robot, base and arm together (whole-body)."""
         self._reach_ik = DifferentialIK(kinematics, IKConfig(move_base=False, limit_approach=MOBILE_LIMIT_APPROACH)) \
             if mobile else self.ik  # fmt: skip
@@ -575,6 +589,7 @@ class OpeningController:
             self._record("stance", t=guard.now, q_base=stance.q_base, reach=stance.reach, clear=stance.clear,
                          candidates=stance.candidates)  # fmt: skip
             log.info("%s", stance.describe())
+            posture = stance.posture
             q_cmd = park(self.robot, self.kin, q_cmd, stance.q_base, posture, on_step=guard.tick)
         if self.kin.base_dof > 0 and posture is not None:
             posture = self.kin.with_arm(q_cmd, posture)
@@ -748,7 +763,8 @@ class OpeningController:
                 outcome = Outcome.CLOSED if closing else (Outcome.LIMIT if event.resisted else Outcome.WORKSPACE)
                 return _MotionEnd(outcome, q_cmd, estimate, force=None if closing else force)
             q_cmd, q_dot, speed_scale, tracking = _follow_command(self.ik, self.kin, q_cmd, T_cmd, command, dt,
-                                                                  speed_scale, c.max_joint_speed)  # fmt: skip
+                                                                  speed_scale, c.max_joint_speed,
+                                                                  self._slow_zone)  # fmt: skip
             sample = replace(sample, speed_scale=speed_scale, q_cmd=q_cmd, tracking_error=tracking)
             if (event := watch.edge.update(sample)) is not None:
                 self._record("workspace_edge", t=guard.now, detail=event.detail)
@@ -871,9 +887,11 @@ class OpeningController:
         for back_off in c.regrasp_back_off:
             if back_off > backed_off:  # at the very edge the hand may not even let go: bring the part back first
                 target = screw.exp(-xi_world, back_off - backed_off) @ self.guard.read_pose()
-                ctx.q_cmd = return_to_pose(self.robot, self.ik, self.kin, ctx.q_cmd, target,
-                                           duration=(back_off - backed_off) / 0.3, on_step=self.guard.tick)  # fmt: skip
+                duration = (back_off - backed_off) / c.regrasp_back_off_speed
+                ctx.q_cmd = return_to_pose(self.robot, self.ik, self.kin, ctx.q_cmd, target, duration=duration,
+                                           on_step=self.guard.tick)  # fmt: skip
                 backed_off = back_off
+                _settle(self.robot, self.guard, ctx.q_cmd, c.regrasp_settle, c.stall_time, c.stall_distance)
             T_now = self.guard.read_pose()
             T_first = T_now @ ctx.T_ee_first
             theta_now = theta_along(estimate, T_first)
@@ -938,20 +956,41 @@ class _Watchers:
 
 
 def _follow_command(ik: DifferentialIK, kin: ArmKinematics, q_cmd: np.ndarray, T_cmd: np.ndarray, command, dt: float,
-                    speed_scale: float, max_joint_speed: float):  # fmt: skip
+                    speed_scale: float, max_joint_speed: float, slow_zone: float | None = None):  # fmt: skip
     """Advance the commanded hand pose ``T_cmd`` (4, 4, updated in place) by the admittance ``command`` over ``dt``
     and follow it by differential IK. Near a wrist singularity a slow hand needs fast joints, which lag and shake
-    the grasp: the speed scale drops so that no joint goes faster than ``max_joint_speed`` [rad/s]. Returns
-    (q_cmd (dof,), q_dot (dof,), the new speed scale, the IK's tracking error [m])."""
+    the grasp: the speed scale drops so that no joint goes faster than ``max_joint_speed`` [rad/s]. With
+    ``slow_zone`` [rad] it also drops, to a fifth, as an arm joint moving toward a limit nears the IK's margin.
+    Returns (q_cmd (dof,), q_dot (dof,), the new speed scale, the IK's tracking error [m])."""
     v_cmd, omega_cmd = command.velocity, command.angular_velocity
     T_cmd[:3, 3] += v_cmd * dt
     T_cmd[:3, :3] = screw.exp(np.r_[0.0, 0.0, 0.0, omega_cmd], dt)[:3, :3] @ T_cmd[:3, :3]
     q_dot, _ = ik.step(q_cmd, T_cmd, np.concatenate([v_cmd, omega_cmd]))
     q_cmd = q_cmd + q_dot * dt
     joint_speed = float(np.abs(q_dot[kin.base_dof :]).max())  # the arm's: a base's speeds are limited by the QP
-    speed_scale = min(1.0, max_joint_speed / max(joint_speed, 1e-9), speed_scale * 1.05)
+    limit_scale = 1.0
+    if slow_zone is not None:
+        arm, margin = slice(kin.base_dof, None), ik.config.limit_margin
+        room = np.where(q_dot[arm] > 0, kin.upper[arm] - margin - q_cmd[arm], q_cmd[arm] - kin.lower[arm] - margin)
+        moving = np.abs(q_dot[arm]) > 1e-3
+        if np.any(moving):
+            limit_scale = float(np.clip(np.min(room[moving]) / slow_zone, 0.2, 1.0))
+    speed_scale = min(limit_scale, max_joint_speed / max(joint_speed, 1e-9), speed_scale * 1.05)
     tracking = float(np.linalg.norm(kin.T_world_ee(q_cmd)[:3, 3] - T_cmd[:3, 3]))
     return q_cmd, q_dot, speed_scale, tracking
+
+
+def _settle(robot, guard: GuardedRobot, q_cmd: np.ndarray, duration: float, window_s: float, still: float) -> None:
+    """Hold the arm at ``q_cmd`` (dof,) for up to ``duration`` [s], less once the hand has come to rest: it moved less
+    than a quarter of ``still`` [m] over the last ``window_s`` [s] (ControllerConfig.stall_time, stall_distance)."""
+    window = max(1, int(round(window_s / robot.dt)))
+    positions = [guard.read_pose()[:3, 3]]
+    for _ in range(int(round(duration / robot.dt))):
+        robot.command_joints(q_cmd)
+        guard.step()
+        positions.append(guard.read_pose()[:3, 3])
+        if len(positions) > window // 2 and np.ptp(np.asarray(positions[-window:]), axis=0).max() < still / 4:
+            return
 
 
 def theta_along(estimate: ArticulationEstimate, T_world_ee: np.ndarray) -> float:

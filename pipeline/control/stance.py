@@ -10,7 +10,12 @@ vision-only estimate of the motion (the joint's twist and the part's points from
 1. the footprint keeps ``clearance`` from the part wherever the estimated motion takes it over that first stretch
    (a door swinging toward the robot sweeps the floor in front of it), and stays behind the clicked front;
 2. the arm alone, the base parked there, reaches the pre-grasp and grasp poses and follows the estimated motion
-   ``comfort`` far (30 deg, 15 cm; the base follows the rest).
+   ``comfort`` far (30 deg, 15 cm; the base follows the rest), starting from the working posture with its last
+   joint turned to the grasp's roll (:func:`rolled_posture`; the stance carries that posture for the approach).
+
+Candidates straight in front come first, each at every distance, then those to the side: a stance off to one side
+turns the arm's shoulder, and a door on a horizontal hinge (an oven, a dishwasher) is then followed with the arm
+twisted toward its limits.
 
 The first candidate passing both wins; if none does, the clear one the arm follows furthest, else the nearest.
 """
@@ -32,7 +37,7 @@ from pipeline.control.motion import (
 )
 
 WORKING_POSTURE = (0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0)
-"""[rad] the iiwa's elbow up, hand forward: where the approach's IK starts (ControllerConfig.working_posture's
+"""[rad] the iiwa's elbow up, the hand 0.6 m ahead of its base pointing down: where the approach's IK starts (ControllerConfig.working_posture's
 default) and so where the stance's reach check starts too."""
 
 
@@ -72,12 +77,35 @@ class Stance:
     """The footprint stays clear of the part's estimated sweep."""
     candidates: int
     """Candidates looked at before this one was chosen."""
+    posture: np.ndarray | None = None
+    """(7,) [rad] the arm's posture to reach from here: the working posture with its last joint turned to the grasp's
+    roll (:func:`rolled_posture`)."""
 
     def describe(self) -> str:
         x, y, yaw, lift = self.q_base
         return (f"stance x {x:+.2f} m, y {y:+.2f} m, heading {np.degrees(yaw):+.0f} deg, lift {lift:.2f} m: the arm "
                 f"alone follows {100 * self.reach:.0f} % of the first stretch"
                 f"{'' if self.clear else ', the footprint NOT clear of the part'}")  # fmt: skip
+
+
+def rolled_posture(kinematics: ArmKinematics, q: np.ndarray, T_world_grasp: np.ndarray, margin: float = 0.1):
+    """(7,) [rad] the arm's joints of ``q`` (dof,) with the last joint (the flange's roll) turned so that the hand's
+    x axis lies where the grasp's (4, 4) does about its approach axis. The differential IK reaching from a posture
+    whose roll is wrong by 90 degrees (a horizontal bar) spreads the turn over the shoulder and elbow too, and the
+    arm grasps twisted, near its limits before the part has moved; the roll is the last joint's job."""
+    q = kinematics._check_q(q)
+    T_ee = kinematics.T_world_ee(q)
+    z = T_world_grasp[:3, 2]
+    x_now = T_ee[:3, 0] - (T_ee[:3, 0] @ z) * z  # the hand's x, seen along the approach
+    if np.linalg.norm(x_now) < 1e-6:
+        return np.array(q[kinematics.base_dof :])
+    roll = float(np.arctan2(np.cross(x_now, T_world_grasp[:3, 0]) @ z, x_now @ T_world_grasp[:3, 0]))
+    arm = np.array(q[kinematics.base_dof :])
+    lo, hi = kinematics.lower[-1] + margin, kinematics.upper[-1] - margin
+    a7 = arm[-1] + roll
+    a7 = a7 - 2 * np.pi if a7 > hi else a7 + 2 * np.pi if a7 < lo else a7
+    arm[-1] = float(np.clip(a7, lo, hi))
+    return arm
 
 
 def _heading(T_world_grasp: np.ndarray, mount_xy: np.ndarray) -> np.ndarray:
@@ -157,19 +185,20 @@ def choose_stance(
     arm_start = np.asarray(WORKING_POSTURE if posture is None else posture, dtype=np.float64)
     ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30, move_base=False))
     best, looked = None, 0
-    for distance in c.distances:
-        for lateral in c.lateral:
+    for lateral in c.lateral:
+        for distance in c.distances:
             looked += 1
             mount = grasp[:2] - distance * heading + side * lateral * across
             centre = mount - base.mount_offset * heading
             q_base = np.array([*(centre - kinematics.T_world_root[:2, 3]), yaw, lift])  # x, y: in the root's frame
+            arm = rolled_posture(kinematics, np.r_[q_base, arm_start], T_world_grasp)
             corners = base.footprint_corners(centre[0], centre[1], yaw)
             front = float(np.min((grasp[:2] - corners) @ heading))
             clear = front >= c.clearance and (low_points is None or not len(low_points)
                                               or _footprint_distance(corners, low_points) >= c.clearance)  # fmt: skip
-            reach = _arm_reach(ik, kinematics, np.r_[q_base, arm_start], T_world_grasp, twist_world,
+            reach = _arm_reach(ik, kinematics, np.r_[q_base, arm], T_world_grasp, twist_world,
                                comfort, speed) if clear else 0.0  # fmt: skip
-            stance = Stance(q_base, reach, clear, looked)
+            stance = Stance(q_base, reach, clear, looked, arm)
             if clear and reach >= 0.999:
                 return stance
             if best is None or (stance.clear, stance.reach) > (best.clear, best.reach):
