@@ -8,8 +8,16 @@ import pytest
 
 from pipeline import screw
 from pipeline.control.mobile_base import BASE_JOINTS, MobileBaseConfig, home_base, mobile_iiwa_urdf
-from pipeline.control.motion import ArmKinematics, DifferentialIK, IKConfig, grasp_frame, pose_error, track_screw
-from pipeline.control.stance import base_move_duration, choose_stance
+from pipeline.control.motion import (
+    ArmKinematics,
+    DifferentialIK,
+    IKConfig,
+    grasp_frame,
+    pose_error,
+    pre_grasp_pose,
+    track_screw,
+)
+from pipeline.control.stance import WORKING_POSTURE, base_move_duration, choose_stance, rolled_posture
 from sim.world import Q_READY, TOOL_OFFSET
 
 FLOOR = -0.4  # [m] the world's floor below the arm's home: within the lift's range
@@ -127,6 +135,29 @@ def test_the_stance_keeps_the_footprint_out_of_a_door_swinging_toward_the_robot(
     for theta in np.linspace(0, np.radians(30), 7):
         moved = panel @ screw.exp(twist, theta)[:3, :3].T + screw.exp(twist, theta)[:3, 3]
         assert np.min(moved[:, 0]) > corners[:, 0].max()  # the panel stays in front of the footprint
+
+
+def test_a_horizontal_bar_is_grasped_with_the_wrist_roll_not_a_twisted_arm(mobile):
+    """A dishwasher's bar straight ahead: the hand's x axis must turn 90 deg about the approach. From the rolled
+    posture the stance's arm reaches it planar -- shoulder, elbow and wrist turns (joints 1, 3, 5) near zero; from
+    the working posture as it is, the IK spreads the roll over the arm (the arm then meets its limits as the door
+    comes down)."""
+    handle = np.array([1.0, 0.05, FLOOR + 0.8])
+    T_grasp = grasp_frame(handle, np.array([1.0, 0.0, 0.0]))  # x horizontal: along the world's y
+    stance = choose_stance(mobile, home(), T_grasp, np.r_[-1.0, 0.0, 0.0, 0.0, 0.0, 0.0], 0.5)
+    q_rest = np.r_[stance.q_base, stance.posture]
+    T_rest = mobile.T_world_ee(q_rest)
+    x_seen = T_rest[:3, 0] - (T_rest[:3, 0] @ T_grasp[:3, 2]) * T_grasp[:3, 2]
+    assert np.degrees(np.arccos(np.clip(x_seen @ T_grasp[:3, 0] / np.linalg.norm(x_seen), -1, 1))) < 1.0
+    assert np.allclose(stance.posture[:6], WORKING_POSTURE[:6])  # only the last joint turned
+
+    def approach(q0):  # as the controller's approach: the pre-grasp, then the grasp, resting at q0
+        ik = DifferentialIK(mobile, IKConfig(dt=1 / 30, move_base=False, q_rest=q0))
+        return ik.solve(ik.solve(q0, pre_grasp_pose(T_grasp, 0.1), max_steps=300), T_grasp, max_steps=300)
+
+    assert np.abs(approach(q_rest)[4:][[0, 2, 4]]).max() < 0.1  # planar: joints 1, 3, 5 at rest
+    assert np.abs(approach(np.r_[stance.q_base, WORKING_POSTURE])[4:][[0, 2, 4]]).max() > 0.3  # what the roll fixes
+    assert np.allclose(rolled_posture(mobile, q_rest, T_grasp), stance.posture, atol=1e-6)  # already rolled
 
 
 def test_a_base_move_takes_as_long_as_its_limits_need(mobile):

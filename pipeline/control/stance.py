@@ -37,8 +37,8 @@ from pipeline.control.motion import (
 )
 
 WORKING_POSTURE = (0.0, 0.6, 0.0, -1.4, 0.0, 1.1, 0.0)
-"""[rad] the iiwa's elbow up, the hand 0.6 m ahead of its base pointing down: where the approach's IK starts (ControllerConfig.working_posture's
-default) and so where the stance's reach check starts too."""
+"""[rad] the iiwa's elbow up, the hand 0.6 m ahead of its base pointing down: where the approach's IK starts
+(ControllerConfig.working_posture's default) and so where the stance's reach check starts too."""
 
 
 @dataclass(frozen=True)
@@ -89,17 +89,23 @@ class Stance:
 
 
 def rolled_posture(kinematics: ArmKinematics, q: np.ndarray, T_world_grasp: np.ndarray, margin: float = 0.1):
-    """(7,) [rad] the arm's joints of ``q`` (dof,) with the last joint (the flange's roll) turned so that the hand's
-    x axis lies where the grasp's (4, 4) does about its approach axis. The differential IK reaching from a posture
-    whose roll is wrong by 90 degrees (a horizontal bar) spreads the turn over the shoulder and elbow too, and the
-    arm grasps twisted, near its limits before the part has moved; the roll is the last joint's job."""
+    """(7,) [rad] the arm's joints of ``q`` (dof,) with the last joint (the flange's roll) turned by the roll the hand
+    still needs to match the grasp's (4, 4) once its approach axis has swung onto the grasp's (the shortest rotation:
+    what the shoulder, elbow and wrist pitch do). The differential IK reaching from a posture whose roll is wrong
+    by 90 degrees (a horizontal bar) spreads the turn over the whole arm, and the arm grasps twisted, near its
+    limits before the part has moved; the roll is the last joint's job."""
     q = kinematics._check_q(q)
-    T_ee = kinematics.T_world_ee(q)
-    z = T_world_grasp[:3, 2]
-    x_now = T_ee[:3, 0] - (T_ee[:3, 0] @ z) * z  # the hand's x, seen along the approach
-    if np.linalg.norm(x_now) < 1e-6:
-        return np.array(q[kinematics.base_dof :])
-    roll = float(np.arctan2(np.cross(x_now, T_world_grasp[:3, 0]) @ z, x_now @ T_world_grasp[:3, 0]))
+    R_ee = kinematics.T_world_ee(q)[:3, :3]
+    z_now, z_goal, x_goal = R_ee[:, 2], T_world_grasp[:3, 2], T_world_grasp[:3, 0]
+    axis = np.cross(z_now, z_goal)
+    if np.linalg.norm(axis) < 1e-9:  # aligned, or opposite: any axis across the approach swings it
+        axis = np.cross(z_now, R_ee[:, 0]) if z_now @ z_goal < 0 else np.zeros(3)
+    swing = np.eye(4)
+    if np.linalg.norm(axis):
+        angle = float(np.arctan2(np.linalg.norm(np.cross(z_now, z_goal)), z_now @ z_goal))
+        swing = screw.exp(np.r_[0.0, 0.0, 0.0, axis / np.linalg.norm(axis)], angle)
+    x_swung = swing[:3, :3] @ R_ee[:, 0]
+    roll = float(np.arctan2(np.cross(x_swung, x_goal) @ z_goal, x_swung @ x_goal))
     arm = np.array(q[kinematics.base_dof :])
     lo, hi = kinematics.lower[-1] + margin, kinematics.upper[-1] - margin
     a7 = arm[-1] + roll
