@@ -160,6 +160,25 @@ def test_a_horizontal_bar_is_grasped_with_the_wrist_roll_not_a_twisted_arm(mobil
     assert np.allclose(rolled_posture(mobile, q_rest, T_grasp), stance.posture, atol=1e-6)  # already rolled
 
 
+def test_the_whole_body_ik_keeps_the_wrist_off_the_floor(mobile):
+    """A hand pointing up at a point 0.1 m over the floor (under a dishwasher door nearly down) would put the wrist
+    under it: the whole-body IK stops the wrist at IKConfig.wrist_clearance; without the row it goes on, toward the
+    floor (to the arm's joint limits)."""
+    T = grasp_frame(np.array([0.7, 0.0, FLOOR + 0.1]), np.array([0.3, 0.0, 1.0]))
+
+    def lowest_wrist(config: IKConfig) -> float:
+        ik, q, low = DifferentialIK(mobile, config), home(), np.inf
+        for _ in range(400):
+            q = q + ik.step(q, T, accelerate=False)[0] * config.dt
+            T_ee = mobile.T_world_ee(q)
+            low = min(low, T_ee[2, 3] - config.wrist_back * T_ee[2, 2] - FLOOR)
+        return low
+
+    whole_body = IKConfig(dt=1 / 30)
+    assert lowest_wrist(whole_body) > whole_body.wrist_clearance - 0.005
+    assert lowest_wrist(IKConfig(dt=1 / 30, wrist_clearance=None)) < whole_body.wrist_clearance - 0.04  # unchecked
+
+
 def test_a_base_move_takes_as_long_as_its_limits_need(mobile):
     q1 = home()
     q1[0] += 1.0

@@ -292,6 +292,15 @@ class IKConfig:
     before it touches it."""
     hand_ahead_time: float = 0.25
     """[s] a gap under hand_ahead is not let shrink; above it, it may close at most at (gap - hand_ahead) / this."""
+    wrist_clearance: float | None = 0.08
+    """[m] while a mobile base may move (its floor known: ArmKinematics.T_world_root) the wrist -- wrist_back behind
+    the hand along its approach -- is not let fall below this height over the floor (the iiwa's link 6 is 6.5 cm in
+    radius). A door hinged near the floor brings the hand, under it, down to the floor: without the row the arm
+    pressed on the floor and the wrist force went 3 -> 53 N in 0.1 s (a dishwasher at 80 %); with it the hand stops
+    there and the pull ends at the workspace edge. The approach (the arm alone) has no such row: a handle 6 cm above
+    the floor is reached with the wrist as low. None: no such row."""
+    wrist_back: float = 0.2
+    """[m] where the wrist is, behind the hand's tool point along its approach axis (flange 0.126 m, link 6's axis)."""
     slack_weight: float = 1e4
     """[1] weight of |s|^2: the task is met whenever the bounds allow."""
     rotation_weight: float = 0.3
@@ -321,7 +330,8 @@ class DifferentialIK:
         self.config = c = config if config is not None else IKConfig()
         n, nb = kinematics.dof, kinematics.base_dof
         self._keep_ahead = nb > 0 and c.move_base and kinematics.base is not None
-        self._qp = proxsuite.proxqp.dense.QP(n + 6, 6, n + int(self._keep_ahead))
+        self._keep_up = self._keep_ahead and c.wrist_clearance is not None
+        self._qp = proxsuite.proxqp.dense.QP(n + 6, 6, n + int(self._keep_ahead) + int(self._keep_up))
         self._initialised = False
         weights = np.r_[
             np.full(nb, c.base_velocity_weight), np.full(n - nb, c.joint_velocity_weight + c.posture_weight)
@@ -390,6 +400,9 @@ class DifferentialIK:
         if self._keep_ahead:
             row, bound = self._hand_ahead_row(q, T_world_ee, J)
             C, lower, upper = np.vstack([C, np.r_[row, np.zeros(6)]]), np.r_[lower, bound], np.r_[upper, 1e9]
+        if self._keep_up:
+            row, bound = self._wrist_up_row(T_world_ee, J)
+            C, lower, upper = np.vstack([C, np.r_[row, np.zeros(6)]]), np.r_[lower, bound], np.r_[upper, 1e9]
         if not self._initialised:
             self._qp.init(self._H, g, A, b, C, lower, upper)
             self._initialised = True
@@ -403,6 +416,16 @@ class DifferentialIK:
         if accelerate:
             self.q_dot = x[:n].copy()
         return x[:n].copy(), x[n:].copy()
+
+    def _wrist_up_row(self, T_world_ee: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, float]:
+        """The constraint ``row @ q_dot >= bound`` that keeps the wrist IKConfig.wrist_clearance above the floor: the
+        wrist's height h over it may fall at most at (h - clearance) / hand_ahead_time, and not at all below it
+        (its velocity v_hand + omega x r, r the wrist from the hand: the rows J_v - [r]x J_omega)."""
+        c = self.config
+        r = -c.wrist_back * T_world_ee[:3, 2]
+        height = float(T_world_ee[2, 3] + r[2] - self.kin.T_world_root[2, 3])
+        row = J[2] - (np.cross(r, J[3:].T).T)[2]
+        return row, min(0.0, -(height - c.wrist_clearance) / c.hand_ahead_time)
 
     def _hand_ahead_row(self, q: np.ndarray, T_world_ee: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, float]:
         """The constraint ``row @ q_dot >= bound`` that keeps the hand IKConfig.hand_ahead in front of the base's
