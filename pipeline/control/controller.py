@@ -587,7 +587,7 @@ class OpeningController:
             arm = q_cmd[self.kin.base_dof :] if posture is None else posture
             stance = choose_stance(self.kin, q_cmd, self.T_world_grasp, twist, expected, points, c.stance, arm)
             self._record("stance", t=guard.now, q_base=stance.q_base, reach=stance.reach, clear=stance.clear,
-                         candidates=stance.candidates)  # fmt: skip
+                         candidates=stance.candidates, posture=stance.posture)  # fmt: skip
             log.info("%s", stance.describe())
             posture = stance.posture
             q_cmd = park(self.robot, self.kin, q_cmd, stance.q_base, posture, on_step=guard.tick)

@@ -447,10 +447,13 @@ class DifferentialIK:
         max_steps: int = 2000,
         position_tol: float = 1e-4,
         rotation_tol: float = 1e-3,
+        accept: float = 10.0,
     ) -> np.ndarray:
         """Iterate :meth:`step` from q0 until the pose error is within tolerance ([m], [rad]); returns q.
 
-        Raises :class:`UnreachableTargetError` when the iterations stop making progress short of the tolerance."""
+        Raises :class:`UnreachableTargetError` when the iterations stop making progress short of ``accept`` times the
+        tolerance (a QP whose rows -- a joint's margin, the wrist's height -- slow the last tenth of a millimetre
+        converged all the same: a re-grasp failed with "0.1 mm and 0.01 deg remain")."""
         q = self.kin._check_q(q0).copy()
         self.start_motion(q)
         best = np.inf
@@ -466,6 +469,8 @@ class DifferentialIK:
                 break
             best = min(best, total)
         e = pose_error(self.kin.T_world_ee(q), T_world_target)
+        if np.linalg.norm(e[:3]) < accept * position_tol and np.linalg.norm(e[3:]) < accept * rotation_tol:
+            return q
         limited = [
             int(i)
             for i in np.flatnonzero(
