@@ -488,8 +488,8 @@ class OpeningController:
         self._record: Sink = recorder if recorder is not None else (lambda event, **fields: None)
         mobile = kinematics.base_dof > 0
         self.ik = DifferentialIK(kinematics, IKConfig(limit_approach=MOBILE_LIMIT_APPROACH if mobile else None))
-        self._slow_zone = MOBILE_LIMIT_SLOW_ZONE if mobile else None
         """The motion's IK: on a mobile robot, base and arm together (whole-body)."""
+        self._slow_zone = MOBILE_LIMIT_SLOW_ZONE if mobile else None
         self._reach_ik = DifferentialIK(kinematics, IKConfig(move_base=False, limit_approach=MOBILE_LIMIT_APPROACH)) \
             if mobile else self.ik  # fmt: skip
         """Point-to-point moves of the hand (approach, re-grasps, retreat): the arm alone, the base where it is."""

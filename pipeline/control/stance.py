@@ -77,7 +77,7 @@ class Stance:
     """The footprint stays clear of the part's estimated sweep."""
     candidates: int
     """Candidates looked at before this one was chosen."""
-    posture: np.ndarray | None = None
+    posture: np.ndarray
     """(7,) [rad] the arm's posture to reach from here: the working posture with its last joint turned to the grasp's
     roll (:func:`rolled_posture`)."""
 
@@ -98,13 +98,10 @@ def rolled_posture(kinematics: ArmKinematics, q: np.ndarray, T_world_grasp: np.n
     R_ee = kinematics.T_world_ee(q)[:3, :3]
     z_now, z_goal, x_goal = R_ee[:, 2], T_world_grasp[:3, 2], T_world_grasp[:3, 0]
     axis = np.cross(z_now, z_goal)
-    if np.linalg.norm(axis) < 1e-9:  # aligned, or opposite: any axis across the approach swings it
-        axis = np.cross(z_now, R_ee[:, 0]) if z_now @ z_goal < 0 else np.zeros(3)
-    swing = np.eye(4)
-    if np.linalg.norm(axis):
-        angle = float(np.arctan2(np.linalg.norm(np.cross(z_now, z_goal)), z_now @ z_goal))
-        swing = screw.exp(np.r_[0.0, 0.0, 0.0, axis / np.linalg.norm(axis)], angle)
-    x_swung = swing[:3, :3] @ R_ee[:, 0]
+    angle = float(np.arctan2(np.linalg.norm(axis), z_now @ z_goal))
+    # aligned (angle 0) or opposite (pi): any axis across the approach swings it
+    axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-9 else R_ee[:, 1]
+    x_swung = screw.exp(np.r_[0.0, 0.0, 0.0, axis], angle)[:3, :3] @ R_ee[:, 0]
     roll = float(np.arctan2(np.cross(x_swung, x_goal) @ z_goal, x_swung @ x_goal))
     arm = np.array(q[kinematics.base_dof :])
     lo, hi = kinematics.lower[-1] + margin, kinematics.upper[-1] - margin
@@ -189,6 +186,8 @@ def choose_stance(
         swept = swept_points(np.asarray(part_points_world, float), twist_world, comfort, c.sweep_steps)
         low_points = swept[swept[:, 2] < floor_z + base.deck_height + c.clearance, :2]  # what the body can touch
     arm_start = np.asarray(WORKING_POSTURE if posture is None else posture, dtype=np.float64)
+    # the hand's orientation does not depend on where the base stands (x, y, lift), only on its heading
+    arm = rolled_posture(kinematics, np.r_[0.0, 0.0, yaw, lift, arm_start], T_world_grasp)
     ik = DifferentialIK(kinematics, IKConfig(dt=1 / 30, move_base=False))
     best, looked = None, 0
     for lateral in c.lateral:
@@ -197,7 +196,6 @@ def choose_stance(
             mount = grasp[:2] - distance * heading + side * lateral * across
             centre = mount - base.mount_offset * heading
             q_base = np.array([*(centre - kinematics.T_world_root[:2, 3]), yaw, lift])  # x, y: in the root's frame
-            arm = rolled_posture(kinematics, np.r_[q_base, arm_start], T_world_grasp)
             corners = base.footprint_corners(centre[0], centre[1], yaw)
             front = float(np.min((grasp[:2] - corners) @ heading))
             clear = front >= c.clearance and (low_points is None or not len(low_points)
