@@ -206,9 +206,13 @@ class ControllerConfig:
     max_regrasps: int = 2
     """Times a revolute part may be taken hold of again when the arm can follow it no further, per direction
     (opening, closing); 0 disables re-grasping."""
-    regrasp_rotations: tuple[float, ...] = tuple(math.radians(a) for a in (-60.0, -30.0, 0.0, 30.0, 60.0))
-    """[rad] grasp rotations about the joint axis, from the first grasp, a re-grasp chooses from (a hand on a bar
-    can turn about 60 degrees either way before its fingers meet the panel)."""
+    regrasp_rotations: tuple[float, ...] = tuple(math.radians(a) for a in (-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0))
+    """[rad] grasp rotations about the joint axis, from the first grasp, a re-grasp chooses from: a hand on a bar
+    turns about it up to a quarter turn either way, its approach then along the front (past that it would come from
+    behind the panel). A door hinged at the floor needs the quarter turn: held from under at -60 deg the wrist met
+    the floor at 88-89 % (scene-synthesizer dishwashers), where -90 deg holds the hand level under the opened door
+    (95.8 %). The simulated grasp is a drive and the fingers do not collide, so a finger between the bar and the
+    panel is assumed to fit, as it already was at 60 deg."""
     regrasp_min_gain: float = math.radians(5)
     """[rad] a re-grasp must let the arm follow the estimate at least this much further."""
     regrasp_back_off: tuple[float, ...] = (0.0, math.radians(6), math.radians(12))
