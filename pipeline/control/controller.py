@@ -206,13 +206,15 @@ class ControllerConfig:
     max_regrasps: int = 2
     """Times a revolute part may be taken hold of again when the arm can follow it no further, per direction
     (opening, closing); 0 disables re-grasping."""
-    regrasp_rotations: tuple[float, ...] = tuple(math.radians(a) for a in (-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0))
-    """[rad] grasp rotations about the joint axis, from the first grasp, a re-grasp chooses from: a hand on a bar
-    turns about it up to a quarter turn either way, its approach then along the front (past that it would come from
-    behind the panel). A door hinged at the floor needs the quarter turn: held from under at -60 deg the wrist met
-    the floor at 88-89 % (scene-synthesizer dishwashers), where -90 deg holds the hand level under the opened door
-    (95.8 %). The simulated grasp is a drive and the fingers do not collide, so a finger between the bar and the
-    panel is assumed to fit, as it already was at 60 deg."""
+    regrasp_rotations: tuple[float, ...] = tuple(math.radians(a) for a in (-75.0, -60.0, -30.0, 0.0, 30.0, 60.0, 75.0))
+    """[rad] grasp rotations about the joint axis, from the first grasp, a re-grasp chooses from. A hand on a bar
+    turns about it until its palm (9 cm across, sim.world.gripper_visual) meets the front: at 75 deg its edge comes
+    2.9 cm toward the front, inside the 3.5-3.8 cm a dishwasher's handle stands proud (the click measures it); at
+    90 deg, 4.5 cm. A door hinged near the floor needs the turn: held from under at -60 deg the wrist met the floor
+    at 88-89 % (scene-synthesizer dishwashers); at -75 deg the hand is nearly level under the opened door (92 %).
+    At -90 deg an oven door closing again brought the arm's three roll joints into line, hand pointing down, and the
+    admittance chattered at 12 Hz (46 N). The simulated grasp is a drive and the fingers do not collide: a finger
+    between the bar and the front is assumed to fit, as it already was at 60 deg."""
     regrasp_min_gain: float = math.radians(5)
     """[rad] a re-grasp must let the arm follow the estimate at least this much further."""
     regrasp_back_off: tuple[float, ...] = (0.0, math.radians(6), math.radians(12))
