@@ -256,3 +256,31 @@ def test_the_headless_app_takes_base_mobile(tmp_path, capsys):
 
     assert run_headless(Args(headless=True, handle=2, base="mobile", prior="heuristic", runs_dir=tmp_path)) == 0
     assert "success" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_a_dishwasher_hinged_near_the_floor_opens_with_the_grip_turned_75_degrees(tmp_path):
+    """scene-synthesizer's first dishwasher (its hinge 10 cm up), as bench.open_external generates it: held from
+    under, the door coming down brings the hand toward the floor. The re-grasp turns the grip 75 deg about the bar,
+    the hand nearly level under the door, and it opens >= 90 %; with the turn limited to 60 deg, as before, the
+    wrist meets its floor row and the pull ends short at the workspace edge (88.8 % in the bench)."""
+    from dataclasses import replace
+
+    from sim.articulated import load_model
+    from sim.external_objects import DEFAULT_DENSITY, _synth_object, _synth_plan, mount_height
+    from sim.placement import mobile_layout
+    from sim.trial import TrialConfig, run_trial
+
+    pytest.importorskip("scene_synthesizer")
+    kind, index, seed = next(job for job in _synth_plan(False, 0) if job[:2] == ("dishwasher", 0))
+    made = _synth_object(kind, index, seed, tmp_path, DEFAULT_DENSITY)
+    door = made.parts[0]
+    model = load_model(made.path, closed={door.joint: float(door.closed)})
+    i = model.part_index(door.joint)
+    stance = mobile_layout(model, i, elevation=mount_height(made.name))
+    config = TrialConfig(base="mobile", prior="heuristic", runs_dir=None)
+    turned = run_trial(model, i, 0, config=config, stance=stance)
+    assert turned.success and turned.result.regrasps >= 1, turned.describe()
+    sixty = replace(config.controller, regrasp_rotations=tuple(np.radians([-60.0, -30.0, 0.0, 30.0, 60.0])))
+    limited = run_trial(model, i, 0, config=replace(config, controller=sixty), stance=stance)
+    assert limited.opened_fraction < 0.9, limited.describe()
