@@ -70,9 +70,10 @@ class Open:
     scored on the part the click selects."""
     weights: Path | None = None
     """The flow network's weights for --prior network (default: the committed pipeline/perception/weights/flow.pt)."""
-    base: Literal["fixed", "mobile"] = "fixed"
-    """The robot: "fixed" (the iiwa on a pedestal, stood where it reaches the part) or "mobile" (on an
-    omnidirectional base with a lift: it parks in front of the clicked handle and moves with the arm)."""
+    base: Literal["fixed", "mobile"] = "mobile"
+    """The robot: "mobile" (the default: on an omnidirectional base with a lift, it parks in front of the clicked
+    handle and moves with the arm) or "fixed" (the paper's setting: the iiwa on a pedestal, stood where it reaches
+    the part)."""
 
 
 @dataclass

@@ -128,9 +128,10 @@ class Args:
     """Keep at most this many episodes in runs_dir (the oldest are deleted after each trial); default: all."""
     weights: Path | None = None
     """The flow network's weights for --prior network (default: the committed pipeline/perception/weights/flow.pt)."""
-    base: Literal["fixed", "mobile"] = "fixed"
-    """The robot: "fixed" (the iiwa on a pedestal, stood where it reaches the part) or "mobile" (on an
-    omnidirectional base with a lift: it parks in front of the clicked handle and moves with the arm)."""
+    base: Literal["fixed", "mobile"] = "mobile"
+    """The robot: "mobile" (the default: on an omnidirectional base with a lift, it parks in front of the clicked
+    handle and moves with the arm) or "fixed" (the paper's setting: the iiwa on a pedestal, stood where it reaches
+    the part)."""
     urdf: Path | None = None
     """Start on this URDF model (its movable joints are its parts; the robot stands in front of --joint)."""
     mjcf: Path | None = None

@@ -50,6 +50,12 @@ TOKEN = "adversarial-bench-token"
 STOP_LATENCY_TARGET_MS = 100.0
 
 
+BENCH_BASE = "fixed"
+"""The robot the attacks run against (sim.cell.CellConfig.base): the app's default is "mobile"; the committed figures
+were measured on the fixed robot, kept so that they stay comparable run to run (the server's defences do not depend
+on the robot)."""
+
+
 @dataclass
 class Args:
     quick: bool = False
@@ -199,7 +205,9 @@ class Harness:
         self.guard = OriginGuard("127.0.0.1")
         self.server = self.guard.serve(free_port(), verbose=False)
         self.port = self.server.get_port()
-        config = CellConfig(scene=SceneChoice("cabinet", 0, door), runs_dir=runs_dir, real_time=real_time)
+        config = CellConfig(
+            scene=SceneChoice("cabinet", 0, door), runs_dir=runs_dir, real_time=real_time, base=BENCH_BASE
+        )
         self.app = OperatorApp(self.server, config, token=TOKEN, hold_grace=hold_grace)
         self.cell = self.app.cell
         self.panels = self.app.panels
@@ -723,7 +731,7 @@ def soak(trials: int, prefill: int, work: Path, template: Path) -> Case:
     runs = work / "soak-runs"
     copies = prefill_runs(runs, prefill, template)
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
-    app = OperatorApp(server, CellConfig(runs_dir=runs, real_time=False), token=TOKEN)
+    app = OperatorApp(server, CellConfig(runs_dir=runs, real_time=False, base=BENCH_BASE), token=TOKEN)
     try:
         app.cell.wait_idle(120)
         app.cell.subscribe(Ends())

@@ -32,6 +32,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import tyro
@@ -45,6 +46,9 @@ RESULTS = Path(__file__).parent / "results"
 class Args:
     door: int = 3
     """The cabinet door each trial opens (3: the sliding door, the one vision alone gets wrong)."""
+    base: Literal["fixed", "mobile"] = "fixed"
+    """The robot (sim.cell.CellConfig.base). The app's default is "mobile"; the committed figures were measured on
+    the fixed robot, which this bench keeps so that they stay comparable run to run."""
     trials: int = 3
     """Trials per client count (the latency is the median over all of them)."""
     quick: bool = False
@@ -166,7 +170,7 @@ def main(args: Args) -> dict:
 
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
     stream = {k: v for k, v in (("stream_fps", args.stream_fps), ("stream_scale", args.stream_scale)) if v is not None}
-    app = OperatorApp(server, CellConfig(scene=SceneChoice("cabinet", 0, args.door), **stream))
+    app = OperatorApp(server, CellConfig(scene=SceneChoice("cabinet", 0, args.door), base=args.base, **stream))
     app.cell.wait_idle(60)
     trials = 1 if args.quick else args.trials
     try:

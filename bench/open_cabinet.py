@@ -54,7 +54,7 @@ class Args:
     """3 trials per door and 6 held-out objects."""
     prior: Literal["heuristic", "network", "adversarial"] | None = None
     """The vision prior (sim.trial.TrialConfig.prior); None: TrialConfig's default."""
-    base: Literal["fixed", "mobile"] = "fixed"
+    base: Literal["fixed", "mobile"] = "mobile"
     """The robot (sim.trial.TrialConfig.base): "fixed", stood by sim.placement where it reaches the whole motion (a
     held-out object it cannot reach from any stance is skipped); "mobile", on its base, waiting 1 m in front of the
     part (sim.placement.mobile_layout) and parking from the vision's estimate: no object is skipped."""
@@ -314,7 +314,7 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
         "# Closed-loop opening (`python -m bench.open_cabinet --prior "
         + summary["prior"]
         + (" --quick" if args.quick else "")
-        + ("" if args.base == "fixed" else f" --base {args.base}")
+        + f" --base {args.base}"
         + "`)",
         "",
         PRIOR_TEXT[summary["prior"]] + "; " + SUCCESS_RULE + ". Paper: 15 of 20 real trials (75 %).",

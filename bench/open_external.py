@@ -49,7 +49,7 @@ class Args:
     """Where the outside models are generated (a cache, not committed)."""
     max_parts_per_object: int = 3
     """At most this many parts of one object (a kitchen island's ten drawers would outweigh every other model)."""
-    base: Literal["fixed", "mobile"] = "fixed"
+    base: Literal["fixed", "mobile"] = "mobile"
     """The robot (sim.trial.TrialConfig.base): "fixed", stood by sim.placement where it reaches the whole motion (a
     part it cannot reach from any stance is skipped); "mobile", on its base, waiting 1 m in front of the part
     (sim.placement.mobile_layout) and parking from the vision's estimate: no part is skipped."""
@@ -298,7 +298,7 @@ def _write_markdown(path, rows, summary, skipped, crashes, args, name) -> None:
 
     lines = [
         f"# Opening objects no one here wrote (`python -m bench.open_external{' --quick' if args.quick else ''}"
-        f"{'' if args.base == 'fixed' else ' --base ' + args.base}`)",
+        f" --base {args.base}`)",
         "",
         "Outside URDF and MJCF models (sim.external_objects), loaded by sim.articulated; "
         + SUCCESS_RULE

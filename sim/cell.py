@@ -146,7 +146,7 @@ class CellConfig:
     """[N] std of each wrist force component."""
     click: ClickConfig = ClickConfig()
     controller: ControllerConfig = ControllerConfig()
-    base: BaseKind = "fixed"
+    base: BaseKind = "mobile"
     """The robot (sim.trial.TrialConfig.base): "fixed", the iiwa on a pedestal stood where it reaches the part, or
     "mobile", the iiwa on its mobile base, parking from the vision's estimate and moving with the arm."""
     runs_dir: Path | None = Path("runs")

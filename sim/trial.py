@@ -85,7 +85,9 @@ class TrialConfig:
     base: BaseKind = "fixed"
     """The robot: "fixed" (the iiwa on a pedestal, stood where it reaches the whole motion: sim.placement, with the
     true joint) or "mobile" (on an omnidirectional base with a lift, waiting MOBILE_DISTANCE from the handle; it
-    parks from the vision's estimate and moves with the arm: pipeline.control.stance)."""
+    parks from the vision's estimate and moves with the arm: pipeline.control.stance). The app, ``app.cli open`` and
+    the opening benches default to "mobile" and say so; a trial built here without one stays the paper's setting,
+    as the tests written for it expect."""
 
     def __post_init__(self) -> None:
         check_base_kind(self.base, "TrialConfig.base")

@@ -166,7 +166,6 @@ def _held(world, seconds: float = 0.5, settle: float = 0.5) -> float:
 @pytest.mark.slow
 def test_stop_during_segmentation_and_park_holds_the_arm_and_cancels_what_is_queued(cell):
     from sim.cell import StoppedError
-    from sim.world import Q_READY
 
     cell.reset(SceneChoice("cabinet", 0, 2)).result(timeout=60)
     assert cell.wait_idle(60)
@@ -188,7 +187,7 @@ def test_stop_during_segmentation_and_park_holds_the_arm_and_cancels_what_is_que
     assert cell.stop()
     assert cell.wait_idle(30) and cell.state == "stopped"
     world = cell.world
-    assert np.abs(world.read_joints() - Q_READY).max() > 0.05, "stopped before the arm was parked"
+    assert np.abs(world.read_joints() - world.q_ready).max() > 0.05, "stopped before the arm was parked"
     assert _held(world) < 2e-3
     # the next command moves the cell again
     cell.reset().result(timeout=60)
