@@ -34,6 +34,7 @@ import math
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -60,6 +61,7 @@ from sim import objects
 from sim.cell import (
     CABINET,
     DOOR_NAMES,
+    RUNS_KEEP,
     BusyError,
     Cell,
     CellConfig,
@@ -75,6 +77,9 @@ from sim.cell import (
 from sim.trial import ClickAccepted, TrialOutcome
 
 log = logging.getLogger("ajar.server")
+HISTORY = 1000
+"""Clicks whose timings the app keeps (OperatorApp.click_times, click_stages_ms: bench.app reads them); older ones
+are dropped, so a long demo's memory does not grow with its clicks."""
 PANEL_WIDTH = 380
 """[px] the side panel, docked right of the view (the camera image takes the rest)."""
 FREE_VIEW_FOV = math.radians(55)
@@ -124,8 +129,8 @@ class Args:
     geometric one's edges where it finds the same part), "network" or "geometric" (planes and edges)."""
     runs_dir: Path = Path("runs")
     """Every trial is recorded here as an episode file (pipeline.recording.episode); the panel lists them."""
-    runs_keep: int | None = None
-    """Keep at most this many episodes in runs_dir (the oldest are deleted after each trial); default: all."""
+    runs_keep: int | None = RUNS_KEEP
+    """Keep at most this many episodes in runs_dir (the oldest are deleted after each trial); None: all."""
     weights: Path | None = None
     """The flow network's weights for --prior network (default: the committed pipeline/perception/weights/flow.pt)."""
     base: Literal["fixed", "mobile"] = "mobile"
@@ -262,10 +267,11 @@ class OperatorApp:
         """[s] a part held open is closed once no operator has been connected for this long."""
         self.frames_pushed = 0
         """Camera frames sent to the browsers (the stream rate is their count over time)."""
-        self.click_times: list[tuple[float, float | None]] = []
-        """Per click: (wall time of the browser's click event, wall time of the first estimate shown, or None)."""
-        self.click_stages_ms: list[dict[str, float]] = []
-        """Per accepted click: the wall time [ms] of its stages (ClickedPart.timings_ms: segment, prior)."""
+        self.click_times: deque[tuple[float, float | None]] = deque(maxlen=HISTORY)
+        """Per click, the last HISTORY: (wall time of the browser's click event, of the first estimate shown, or
+        None)."""
+        self.click_stages_ms: deque[dict[str, float]] = deque(maxlen=HISTORY)
+        """Per accepted click, the last HISTORY: the wall time [ms] of its stages (ClickedPart.timings_ms)."""
         self._running = True
         self._last_plots = 0.0
         self.snapshot: Snapshot | None = None
@@ -326,12 +332,15 @@ class OperatorApp:
 
     # ------------------------------------------------------------------------------------------------ pusher
     def _push_loop(self) -> None:
+        """The pusher thread: whatever one pass raises is logged and the next pass goes on (an exception here once
+        ended the stream, and the hold watch with it, for good)."""
         while self._running:
             self._wake.wait(timeout=0.2)
             self._wake.clear()
-            if self.cell.state == "hold" and self.operators.gone_for(self.hold_grace) and self.cell.close():
-                log.warning("the operator left %.0f s ago: closing the part held open", self.hold_grace)
-                self.panels.set_status(message=f"no operator for {self.hold_grace:.0f} s: closing the part")
+            try:
+                _end_abandoned_hold(self)
+            except Exception:  # noqa: BLE001 -- the stream goes on; the next pass checks again
+                log.exception("checking the part held open failed")
             with self._lock:
                 inbox, self._inbox = self._inbox, _Inbox()
             try:
@@ -620,6 +629,13 @@ class OperatorApp:
                     pass
 
         future.add_done_callback(done)
+
+
+def _end_abandoned_hold(app: OperatorApp) -> None:
+    """Close a part held open once no operator has been connected to ``app`` for its hold_grace [s]."""
+    if app.cell.state == "hold" and app.operators.gone_for(app.hold_grace) and app.cell.close():
+        log.warning("the operator left %.0f s ago: closing the part held open", app.hold_grace)
+        app.panels.set_status(message=f"no operator for {app.hold_grace:.0f} s: closing the part")
 
 
 def kiosk_door(demo_on: bool, scene: SceneChoice) -> str | None:

@@ -138,13 +138,13 @@ def _browser_trial(app, page, client, door: int, screenshot: Path | None = None)
     uv = click_pixel(app.depth_frame, emulated_click(app.cell.world, door, np.random.default_rng(0)))
     uv = (uv[0] / snapshot.scale, uv[1] / snapshot.scale)
     before = app.cell._trials
-    clicks_before = len(app.click_stages_ms)
+    app.click_stages_ms.clear()  # this click's stages are then the first (the history is bounded: server.HISTORY)
     meter = _Meter(app)
     clicked = time.monotonic()
     page.mouse.click(*screen_point(app.view, client.camera, uv))
     page.wait_for_function("document.querySelector('#ajar-joint')?.textContent !== '-'", timeout=30_000)
     latency = time.monotonic() - clicked
-    stages = app.click_stages_ms[clicks_before] if len(app.click_stages_ms) > clicks_before else {}
+    stages = app.click_stages_ms[0] if app.click_stages_ms else {}
     received, shown = app.click_times[-1] if app.click_times else (float("nan"), None)
     server_s = (shown - received) if shown is not None else float("nan")  # the click's arrival to the push
     layout = {}

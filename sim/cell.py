@@ -122,6 +122,11 @@ def model_choices(path: Path) -> list[SceneChoice]:
     return [SceneChoice(MODEL, 0, i, Path(path), part.name) for i, part in enumerate(model.parts)]
 
 
+RUNS_KEEP = 500
+"""Episodes the app keeps by default (the oldest are deleted after each trial): at 0.3-1 MB each, at most 0.5 GB
+where an unbounded folder filled the disk over a long demo."""
+
+
 @dataclass(frozen=True)
 class CellConfig:
     """The cell and how trials run in it."""
@@ -151,8 +156,9 @@ class CellConfig:
     "mobile", the iiwa on its mobile base, parking from the vision's estimate and moving with the arm."""
     runs_dir: Path | None = Path("runs")
     """Every trial is recorded here as an episode (pipeline.recording.episode); None: not recorded."""
-    runs_keep: int | None = None
-    """Keep at most this many episodes under ``runs_dir`` (the oldest are deleted after each trial); None: all."""
+    runs_keep: int | None = RUNS_KEEP
+    """Keep at most this many episodes under ``runs_dir`` (the oldest are deleted after each trial; an episode is
+    0.3-1 MB); None: all."""
     watchdog: float = 10.0
     """[s] the cell's thread silent this long (no physics step, no command finished) is reported; when paced
     to the wall clock (``real_time``) a running trial is also told to stop (it does at its next step). Unpaced

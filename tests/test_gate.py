@@ -220,3 +220,37 @@ def test_a_click_in_the_3d_view_passes_only_with_a_finite_ray(served):
     _send(server.get_port(), [*bad, pointer((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))])
     assert _wait(lambda: gate.rejected == len(bad) and clicks), (gate.rejected, gate.last_rejection, clicks)
     assert clicks == [(0.0, 0.0, 1.0)]  # the well-formed click reached the app
+
+
+@pytest.mark.slow
+def test_the_pusher_survives_an_exception_and_keeps_streaming(tmp_path, caplog, monkeypatch):
+    """An exception in the pusher's hold watch (it once ended the thread, and the stream and the hold watch with
+    it, for good) is logged, and the camera frames keep going out."""
+    import time
+
+    from app import server as server_module
+    from app.server import OperatorApp
+    from sim.cell import CellConfig
+
+    server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
+    app = OperatorApp(server, CellConfig(runs_dir=tmp_path, real_time=False), token="s3cret-token")
+    try:
+        assert app.cell.wait_idle(120)
+        failures = []
+
+        def broken(_app) -> None:
+            failures.append(1)
+            raise RuntimeError("a broken hold watch")
+
+        monkeypatch.setattr(server_module, "_end_abandoned_hold", broken)
+        deadline = time.monotonic() + 10
+        while len(failures) < 3 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        frames = app.frames_pushed
+        time.sleep(2.0)
+        assert len(failures) >= 3 and app._pusher.is_alive()
+        assert app.frames_pushed > frames  # still streaming
+        assert "checking the part held open failed" in caplog.text
+    finally:
+        app.shutdown()
+        server.stop()
