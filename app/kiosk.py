@@ -29,18 +29,22 @@ class AutoDemo:
         self.results: deque[tuple[int, object]] = deque(maxlen=MAX_RESULTS)
         """(door, sim.trial.TrialOutcome) of the last MAX_RESULTS finished demo trials."""
         self._enabled = threading.Event()
+        self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
+        """The loop's thread while it runs (it clears this, under the lock, as it leaves)."""
 
     @property
     def enabled(self) -> bool:
         return self._enabled.is_set()
 
     def start(self) -> None:
-        if self.enabled:
-            return
-        self._enabled.set()
-        self._thread = threading.Thread(target=self._loop, name="ajar-kiosk", daemon=True)
-        self._thread.start()
+        """Run the demo; a loop still finishing its trial after stop() carries on instead of a second one starting
+        beside it (two loops once drove the cell in turn)."""
+        with self._lock:
+            self._enabled.set()
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._loop, name="ajar-kiosk", daemon=True)
+                self._thread.start()
 
     def stop(self) -> None:
         """Leave the demo after the running trial (it is not interrupted)."""
@@ -48,7 +52,11 @@ class AutoDemo:
 
     def _loop(self) -> None:
         door_index = 0
-        while self.enabled:
+        while True:
+            with self._lock:  # leave only where start() can see it: it then starts a new loop
+                if not self.enabled:
+                    self._thread = None
+                    return
             door = self.doors[door_index % len(self.doors)]
             try:
                 self.cell.wait_idle()
