@@ -24,6 +24,7 @@ import math
 import queue
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
@@ -264,6 +265,35 @@ class _Command:
     queued_at: float = field(default_factory=time.monotonic)
 
 
+PLACEMENTS_KEPT = 64
+"""Scenes whose searched stance a cell keeps (the least recently used go first): each scene picked again parks the
+robot where it did, and a client picking seed after seed does not grow the cell without bound."""
+
+
+class _Recent:
+    """A mapping that keeps its ``size`` most recently used entries."""
+
+    def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"_Recent needs a size >= 1, got {size}")
+        self.size, self._items = size, OrderedDict()
+
+    def get(self, key, default=None):
+        if key not in self._items:
+            return default
+        self._items.move_to_end(key)
+        return self._items[key]
+
+    def put(self, key, value) -> None:
+        self._items[key] = value
+        self._items.move_to_end(key)
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
 class _Commands:
     """The cell's command queue: at most one reset and one click wait at a time (a newer reset replaces the waiting
     one's scene); Stop cancels whatever waits."""
@@ -333,7 +363,7 @@ class Cell:
         self._commands = _Commands()
         self._controller: OpeningController | None = None
         self._state = CellState.IDLE
-        self._placements: dict[tuple[str, int], object] = {}
+        self._placements = _Recent(PLACEMENTS_KEPT)
         self._running = True
         self.scene = self.config.scene
         self.world: World | None = None
@@ -545,7 +575,7 @@ class Cell:
                                          stance=self._placements.get(key), base=c.base)  # fmt: skip
         self.kinematics = self.world.kinematics
         if key is not None:
-            self._placements[key] = stance
+            self._placements.put(key, stance)
         self.stance = stance
         world_config = self.world.config
         self._stream = _Stream(self.world, self.config, self._publish, lambda: self.state, self._heartbeat.beat)

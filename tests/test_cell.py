@@ -69,3 +69,19 @@ def test_the_cell_emits_typed_events_in_the_order_they_happen():
     assert all(s.rgb.ndim == 3 and s.rgb.size > 0 for s in snapshots)
     assert any(s.state is TrialState.PULL for s in snapshots)
     assert all(b.time >= a.time for a, b in zip(snapshots, snapshots[1:], strict=False))
+
+
+def test_the_cells_stance_cache_keeps_the_recently_used_scenes_only():
+    """A client picking seed after seed does not grow the cell's stance cache without bound; a scene used again
+    stays, the least recently used goes."""
+    from sim.cell import _Recent
+
+    recent = _Recent(3)
+    for seed in range(3):
+        recent.put(("oven", seed), f"stance {seed}")
+    assert recent.get(("oven", 0)) == "stance 0"  # used again: now the newest
+    for seed in range(3, 1000):
+        recent.put(("oven", seed), f"stance {seed}")
+        if seed == 3:
+            assert recent.get(("oven", 0)) == "stance 0" and recent.get(("oven", 1)) is None
+    assert len(recent) == 3 and recent.get(("oven", 999)) == "stance 999" and recent.get(("oven", 0)) is None
