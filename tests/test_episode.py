@@ -61,8 +61,17 @@ def test_damaged_and_foreign_files_say_which_file(tmp_path):
     not_object.write_text("[1, 2]\n")  # JSON, but not an object
     (tmp_path / "d.episode.jsonl").symlink_to(tmp_path / "gone")  # a dangling link
     (tmp_path / "e.episode.jsonl").write_bytes(b"\xff\xfe\x00")  # not text
-    listed = {i.path.name: i.outcome for i in list_episodes(tmp_path)}
-    assert listed == {f"{name}.episode.jsonl": "unreadable" for name in "abcde"}
+    os.mkfifo(tmp_path / "f.episode.jsonl")  # reading it would block the listing for good
+    (tmp_path / "g.episode.jsonl").symlink_to("/dev/zero")  # reading it would fill memory
+    with EpisodeWriter(tmp_path / "real.jsonl") as episode:
+        episode.write("end", success=True)
+    (tmp_path / "h.episode.jsonl").symlink_to(tmp_path / "real.jsonl")  # a link, even to an episode
+    listed = {i.path.name: (i.outcome, i.reason) for i in list_episodes(tmp_path)}
+    assert {name: outcome for name, (outcome, _) in listed.items()} == {
+        f"{name}.episode.jsonl": "unreadable" for name in "abcdefgh"
+    }
+    assert "not a regular file" in listed["f.episode.jsonl"][1]
+    assert "symbolic link" in listed["g.episode.jsonl"][1]
 
 
 def test_the_episode_index_reads_a_file_once_and_prune_keeps_the_newest(tmp_path, monkeypatch):

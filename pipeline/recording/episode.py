@@ -39,6 +39,7 @@ import logging
 import math
 import os
 import re
+import stat
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -190,10 +191,32 @@ class EpisodeInfo:
     events: int
 
 
-def episode_info(path: Path) -> EpisodeInfo:
-    """One episode's listing line; any file that is not a readable episode (damaged, not an episode, a dangling
-    link, unreadable) is an "unreadable" line saying why -- never an error."""
+LIST_MAX_BYTES = 64 * 1024 * 1024
+"""[bytes] a listing reads an episode file up to this size (a trial's is 0.3-1 MB); a larger one is listed as
+unreadable, not read into memory."""
+
+
+def _listable(path: Path) -> None:
+    """Raise ValueError unless ``path`` is a regular file (not a link, a FIFO, a device) of at most LIST_MAX_BYTES:
+    a FIFO named like an episode froze the listing, a link to /dev/zero filled memory."""
     try:
+        info = path.lstat()
+    except OSError as err:
+        raise ValueError(f"cannot read episode {path}: {err}") from err
+    if not stat.S_ISREG(info.st_mode):
+        kind = "a symbolic link" if stat.S_ISLNK(info.st_mode) else "not a regular file"
+        raise ValueError(f"{path} is {kind}: only regular files are listed as episodes")
+    if info.st_size > LIST_MAX_BYTES:
+        raise ValueError(f"{path} is {info.st_size / 1e6:.0f} MB, over the {LIST_MAX_BYTES / 1e6:.0f} MB an episode "
+                         "listing reads")  # fmt: skip
+
+
+def episode_info(path: Path) -> EpisodeInfo:
+    """One episode's listing line; any file that is not a readable episode (damaged, not an episode, a link, a
+    FIFO or another file that is not regular, over LIST_MAX_BYTES, unreadable) is an "unreadable" line saying why
+    -- never an error, and never a read that blocks."""
+    try:
+        _listable(path)
         ep = read_episode(path)
         end = ep.end
         outcome = "interrupted" if end is None else ("succeeded" if end.get("success") else "failed")
