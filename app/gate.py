@@ -30,7 +30,11 @@ from dataclasses import dataclass
 
 from viser import _messages
 
+from app.refusals import RefusalLog, clip
+
 log = logging.getLogger("ajar.gate")
+refusals = RefusalLog(log)
+"""The gate's refusal lines, rate-limited and clipped (app.refusals)."""
 
 MAX_TEXT = 200
 """[characters] the longest string any control accepts (a dropdown's labels are shorter)."""
@@ -133,7 +137,7 @@ class GuiGate:
     async def _handle_update(self, client_id, message: _messages.GuiUpdateMessage) -> None:
         reason = self.accepts(message.uuid, message.updates, client_id)
         if reason is not None:
-            self._reject(client_id, f"GUI update to {message.uuid}: {reason}")
+            self._reject(client_id, f"GUI update to {clip(message.uuid, 64)}: {reason}")
             return
         await self._gui._handle_gui_updates(client_id, message)
 
@@ -153,7 +157,7 @@ class GuiGate:
         with self._lock:
             self.rejected += 1
             self.last_rejection = f"client {client_id}: {text}"
-        log.warning("refused from client %s: %s", client_id, text)
+        refusals.warning(f"refused from client {client_id}: {text}")
 
 
 def _finite_vector(value, n: int) -> bool:
