@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import warnings
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
 
@@ -77,12 +78,24 @@ class Rule:
         raise ValueError(f"unknown rule kind {self.kind!r}")
 
 
+VISER_ANNOTATION_WARNING = r"\[viser\] .* does not match annotation"
+"""The text of viser's warning for a message field that does not match its type (a tuple of the wrong length)."""
+
+
+def quiet_viser_annotations() -> None:
+    """Ignore viser's annotation warnings. Their text carries the client's value, and Python keeps every distinct
+    warning text it has shown for good (the warning module's ``__warningregistry__``): a client sending wrong values,
+    each different, grew the server's memory with every message. An ignored warning is not kept."""
+    warnings.filterwarnings("ignore", message=VISER_ANNOTATION_WARNING, category=UserWarning)
+
+
 class GuiGate:
     """Installed on a viser server before any client connects; the app then registers each control it reads."""
 
     def __init__(self, server, is_operator: Callable[[int], bool] | None = None) -> None:
         """``is_operator(client_id)``: whether that browser may use the controls not marked ``anyone`` (default:
         every browser may)."""
+        quiet_viser_annotations()
         self._gui = server.gui
         self.is_operator = is_operator if is_operator is not None else (lambda client_id: True)
         self._rules: dict[str, Rule] = {}

@@ -27,3 +27,20 @@ def test_a_flood_of_refusals_writes_a_few_clipped_lines_and_counts_the_rest(capl
 def test_clip_keeps_short_text_and_says_how_long_a_cut_one_was():
     assert clip("short") == "short"
     assert clip("y" * 100, 10) == "yyyyyyyyyy... (100 characters)"
+
+
+def test_visers_annotation_warnings_leave_nothing_behind():
+    """viser warns with the client's value in the text; once the gate has quieted them, 1000 distinct wrong values
+    leave no warning texts kept in memory."""
+    from typing import Tuple  # noqa: UP035 -- the annotation viser checks against
+
+    from viser.infra import _messages
+
+    from app.gate import quiet_viser_annotations
+
+    quiet_viser_annotations()
+    registry = vars(_messages).setdefault("__warningregistry__", {})
+    before = len(registry)
+    for k in range(1000):
+        _messages._prepare_for_deserialization([float(k), 0.0, 0.0, 0.0], Tuple[float, float, float])  # noqa: UP006
+    assert len(registry) - before < 5
