@@ -34,8 +34,6 @@ from viser import _messages
 from app.refusals import RefusalLog, clip
 
 log = logging.getLogger("ajar.gate")
-refusals = RefusalLog(log)
-"""The gate's refusal lines, rate-limited and clipped (app.refusals)."""
 
 MAX_TEXT = 200
 """[characters] the longest string any control accepts (a dropdown's labels are shorter)."""
@@ -103,6 +101,8 @@ class GuiGate:
         self.rejected = 0
         """GUI updates and client messages dropped so far."""
         self.last_rejection = ""
+        self._refusals = RefusalLog(log)
+        """This gate's refusal lines, rate-limited and clipped (app.refusals)."""
         interface = self._gui._websock_interface
         interface.unregister_handler(_messages.GuiUpdateMessage, self._gui._handle_gui_updates)
         interface.register_handler(_messages.GuiUpdateMessage, self._handle_update)
@@ -170,7 +170,7 @@ class GuiGate:
         with self._lock:
             self.rejected += 1
             self.last_rejection = f"client {client_id}: {text}"
-        refusals.warning(f"refused from client {client_id}: {text}")
+        self._refusals.warning(f"refused from client {client_id}: {text}")
 
 
 def _finite_vector(value, n: int) -> bool:

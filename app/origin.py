@@ -32,9 +32,6 @@ import websockets.asyncio.server as ws_server
 from app.refusals import RefusalLog
 
 log = logging.getLogger("ajar.origin")
-refusals = RefusalLog(log)
-"""The guard's refusal lines, rate-limited and clipped (app.refusals): a refused handshake's Host and Origin are
-the client's text."""
 
 LOCAL_NAMES = ("localhost", "127.0.0.1", "[::1]", "::1")
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
@@ -63,6 +60,9 @@ class OriginGuard:
         self.refused = 0
         """Handshakes refused so far."""
         self.last_refusal = ""
+        self._refusals = RefusalLog(log)
+        """This guard's refusal lines, rate-limited and clipped (a refused handshake's Host and Origin are the
+        client's text)."""
         self.site = None
         """What answers the server's plain HTTP requests before viser (set by serve: app.web.StaticSite)."""
         self._lock = threading.Lock()
@@ -119,7 +119,7 @@ class OriginGuard:
                     with self._lock:
                         self.refused += 1
                         self.last_refusal = reason
-                    refusals.warning(f"websocket handshake refused: {reason}")
+                    self._refusals.warning(f"websocket handshake refused: {reason}")
                     return connection.respond(http.HTTPStatus.FORBIDDEN, f"refused: {reason}\n")
                 return None if process_request is None else process_request(connection, request)
             site = self.site
