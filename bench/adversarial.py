@@ -64,6 +64,12 @@ class Args:
     prefill: int = 5000
     hold_grace: float = 2.0
     """[s] the app's wait for an operator who left during a hold (30 s by default; shorter here)."""
+    cases: bool = True
+    """Run the interactive cases (--no-cases: the soak alone, its template episode from one trial; it writes
+    ``adversarial_soak_<trials>trials_<episodes>episodes.json`` and never the full run's file)."""
+    soak: bool = True
+    """Run the soak (--no-soak: the cases alone; it writes ``adversarial_cases.json`` and never the full run's
+    file)."""
 
 
 @dataclass
@@ -797,46 +803,77 @@ def interactive_cases(h: Harness) -> list[Case]:
     return cases
 
 
+def record_template(runs_dir: Path) -> Path:
+    """One unpaced trial (the cabinet's sliding door) recorded under ``runs_dir``: the episode the soak's pre-filled
+    copies are made of when no interactive case ran."""
+    from sim.cell import Cell, CellConfig, SceneChoice
+
+    with Cell(CellConfig(scene=SceneChoice("cabinet", 0, 3), runs_dir=runs_dir, real_time=False,
+                         base=BENCH_BASE)) as cell:  # fmt: skip
+        cell.run_click(handle=3)
+    return next(p for p in sorted(runs_dir.glob(f"*{EPISODE_SUFFIX}")) if p.stat().st_size > 0)
+
+
 def main(args: Args) -> dict:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    if not (args.cases or args.soak):
+        raise SystemExit("--no-cases --no-soak leaves nothing to run")
     trials, prefill = (10, 500) if args.quick else (args.soak_trials, args.prefill)
     work = Path(tempfile.mkdtemp(prefix="ajar-adversarial-"))
     started = time.monotonic()
+    cases: list[Case] = []
+    soaked = None
     try:
-        h = Harness(work / "runs", hold_grace=args.hold_grace)
-        try:
-            cases = interactive_cases(h)
-        finally:
-            h.close()
-        template = next((p for p in sorted((work / "runs").glob(f"*{EPISODE_SUFFIX}")) if p.stat().st_size > 0), None)
-        if template is None:
-            raise RuntimeError("no episode was recorded by the interactive cases: nothing to pre-fill runs/ with")
-        soaked = soak(trials, prefill, work, template)
-        print(f"[{'held' if soaked.held else 'FAILED'}] {soaked.name}: {soaked.seen}", file=sys.stderr, flush=True)
-        cases.append(soaked)
+        if args.cases:
+            h = Harness(work / "runs", hold_grace=args.hold_grace)
+            try:
+                cases = interactive_cases(h)
+            finally:
+                h.close()
+        if args.soak:
+            template = next((p for p in sorted((work / "runs").glob(f"*{EPISODE_SUFFIX}")) if p.stat().st_size > 0),
+                            None) if args.cases else record_template(work / "runs")  # fmt: skip
+            if template is None:
+                raise RuntimeError("no episode was recorded by the interactive cases: nothing to pre-fill runs/ with")
+            soaked = soak(trials, prefill, work, template)
+            print(f"[{'held' if soaked.held else 'FAILED'}] {soaked.name}: {soaked.seen}", file=sys.stderr, flush=True)
+            cases.append(soaked)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    latencies = [c.figures.get("stop_latency_ms") for c in cases if "stop_latency_ms" in c.figures]
-    summary = {
-        "cases_tried": len(cases),
-        "cases_held_fraction": sum(c.held for c in cases) / len(cases),
-        "stop_latency_ms_max": None if not latencies or None in latencies else max(latencies),
-        "soak_memory_growth_pct": soaked.figures["soak_memory_growth_pct"],
-        "soak_threads_growth": soaked.figures["soak_threads_growth"],
-        "episodes_lost": soaked.figures["episodes_lost"],
+    summary = summarize(cases, soaked)
+    summary.update({
         "quick": args.quick,
         "wall_s": round(time.monotonic() - started),
         "command": "python -m bench.adversarial"
-        + (" --quick" if args.quick else f" --soak-trials {trials} --prefill {prefill}"),
+        + (" --quick" if args.quick else f" --soak-trials {trials} --prefill {prefill}" if args.soak else "")
+        + ("" if args.cases else " --no-cases") + ("" if args.soak else " --no-soak"),
         "cases": [asdict(c) for c in cases],
-    }
+    })  # fmt: skip
     RESULTS.mkdir(exist_ok=True)
     name = results_name("adversarial", args.quick)
-    if not args.quick and (trials, prefill) != (Args.soak_trials, Args.prefill):  # a partial run: its own name
+    if not args.quick and not args.cases:
+        name = f"adversarial_soak_{trials}trials_{prefill}episodes"
+    elif not args.quick and not args.soak:
+        name = "adversarial_cases"
+    elif not args.quick and (trials, prefill) != (Args.soak_trials, Args.prefill):  # a partial run: its own name
         name = f"adversarial_partial_{trials}trials_{prefill}episodes"
     (RESULTS / f"{name}.json").write_text(json.dumps(summary, indent=1, default=str))
     print(json.dumps({k: v for k, v in summary.items() if k != "cases"}, default=str))
     return summary
+
+
+def summarize(cases: list[Case], soaked: Case | None) -> dict:
+    """The JSON's figures over ``cases`` (the soak's, ``soaked``, among them or None)."""
+    latencies = [c.figures.get("stop_latency_ms") for c in cases if "stop_latency_ms" in c.figures]
+    soak_figures = soaked.figures if soaked is not None else {}
+    return {
+        "cases_tried": len(cases),
+        "cases_held_fraction": sum(c.held for c in cases) / len(cases),
+        "stop_latency_ms_max": None if not latencies or None in latencies else max(latencies),
+        "soak_memory_growth_pct": soak_figures.get("soak_memory_growth_pct"),
+        "soak_threads_growth": soak_figures.get("soak_threads_growth"),
+        "episodes_lost": soak_figures.get("episodes_lost"),
+    }
 
 
 if __name__ == "__main__":
