@@ -30,12 +30,31 @@ from urllib.parse import urlsplit
 import websockets.asyncio.server as ws_server
 
 from app.refusals import RefusalLog
+from app.wire import Wire, WireConfig, attach
 
 log = logging.getLogger("ajar.origin")
 
 LOCAL_NAMES = ("localhost", "127.0.0.1", "[::1]", "::1")
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 _PATCH_LOCK = threading.Lock()  # one viser server starts at a time while serve() is patched
+
+
+SECURITY_HEADERS = {
+    "X-Frame-Options": "DENY",
+    "Content-Security-Policy": "frame-ancestors 'none'",
+    "Referrer-Policy": "no-referrer",
+    "X-Content-Type-Options": "nosniff",
+}
+"""On every HTTP response: no page may frame the app (a click-jacking page could steer the operator's clicks), the
+operator URL's token never leaves in a Referer, and no file is read as another type than it is served."""
+
+
+def _with_security_headers(connection, request, response):
+    """``process_response``: add SECURITY_HEADERS to every response but the websocket's upgrade."""
+    if response.status_code != 101:
+        for name, value in SECURITY_HEADERS.items():
+            response.headers[name] = value
+    return response
 
 
 def _host_name(host_header: str) -> str:
@@ -48,9 +67,9 @@ def _host_name(host_header: str) -> str:
 
 class OriginGuard:
     """Checks websocket handshakes for the server bound to ``bind_host``; ``allow`` adds origins (exact strings,
-    say ``https://robot.example.org``) that may connect too."""
+    say ``https://robot.example.org``) that may connect too; ``wire``: the bounds on each websocket (app.wire)."""
 
-    def __init__(self, bind_host: str, allow: Sequence[str] = ()) -> None:
+    def __init__(self, bind_host: str, allow: Sequence[str] = (), wire: WireConfig | None = None) -> None:
         for origin in allow:
             parts = urlsplit(origin)
             if parts.scheme not in ("http", "https") or not parts.netloc or parts.path not in ("", "/"):
@@ -63,6 +82,8 @@ class OriginGuard:
         self._refusals = RefusalLog(log)
         """This guard's refusal lines, rate-limited and clipped (a refused handshake's Host and Origin are the
         client's text)."""
+        self.wire = Wire(wire)
+        """What each websocket may send (app.wire): installed on the server serve() starts."""
         self.site = None
         """What answers the server's plain HTTP requests before viser (set by serve: app.web.StaticSite)."""
         self._lock = threading.Lock()
@@ -97,11 +118,12 @@ class OriginGuard:
         from app.web import StaticSite
 
         original = ws_server.serve
-        guard = self
+        guard, wire = self, self.wire
         self.site = site if site is not None else StaticSite()
 
         def serve(handler, *args, process_request=None, **kwargs):
-            return original(handler, *args, process_request=guard._wrap(process_request), **kwargs)
+            return original(wire.handler(handler), *args, process_request=guard._wrap(process_request),
+                            process_response=_with_security_headers, **wire.serve_kwargs(kwargs))  # fmt: skip
 
         with _PATCH_LOCK:
             ws_server.serve = serve
@@ -109,6 +131,7 @@ class OriginGuard:
                 server = viser.ViserServer(host=self.bind_host, port=port, **viser_kwargs)
             finally:
                 ws_server.serve = original
+        attach(server, wire)
         return server
 
     def _wrap(self, process_request):
@@ -121,6 +144,9 @@ class OriginGuard:
                         self.last_refusal = reason
                     self._refusals.warning(f"websocket handshake refused: {reason}")
                     return connection.respond(http.HTTPStatus.FORBIDDEN, f"refused: {reason}\n")
+                refused = self.wire.admit(connection, request)  # the connection cap (app.wire)
+                if refused is not None:
+                    return refused
                 return None if process_request is None else process_request(connection, request)
             site = self.site
             answer = None if site is None else site.respond(request.path, request.headers.get("Accept-Encoding", ""))
