@@ -379,6 +379,9 @@ class Cell:
         self._stopped_at = -math.inf  # wall time of the last Stop: commands queued before it are cancelled
         self._halted = False  # a Stop holds the arm until the next command queued after it
         self._heartbeat = _Heartbeat()  # the cell's thread's: each physics step and command
+        controller = self.config.controller
+        self._grip = GripWatch(controller.force_trip * controller.max_force, controller.max_dropped_time)
+        """The idle loop's watch on a hand left holding a part (after a Stop or a watchdog stop)."""
         self.stalls = 0
         """Times the watchdog found the cell's thread silent for CellConfig.watchdog seconds."""
         self._thread = threading.Thread(target=self._main, name="ajar-cell", daemon=True)
@@ -524,10 +527,12 @@ class Cell:
             if self.world is None:
                 time.sleep(0.01)
                 continue
-            # idle: hold the arm, keep the stream going
+            # idle: hold the arm, keep the stream going, and watch a hand a Stop left on a handle
             try:
                 for _ in range(max(1, int(round(1 / (self.config.stream_fps * self.world.dt))))):
                     self.robot.step()
+                    if self._grip.watch(self.world):
+                        self._publish(Message(self._grip.last, True))
             except Exception:  # noqa: BLE001 -- keep serving; a broken world is replaced by the next Reset
                 log.exception("the idle simulation step failed")
                 time.sleep(1.0)
@@ -604,7 +609,7 @@ class Cell:
         started = time.monotonic()
         if world.grasping or np.abs(world.read_joints() - world.q_ready).max() > 0.05:
             self._set_state(CellState.PARKING)  # a stopped trial left the arm where it was: free the view first
-            park_arm(self.robot, self.config.park_time, lambda: self._halted, world.q_ready, world.kinematics)
+            self._park(world)
             if self._halted:
                 raise StoppedError("Stop pressed during the park: the click was dropped")
         self._set_state(CellState.SEGMENTING)
@@ -649,7 +654,16 @@ class Cell:
         result = outcome.result
         if result.failure is not Failure.STOPPED and not self._halted:
             self._set_state(CellState.PARKING)
-            park_arm(self.robot, self.config.park_time, lambda: self._halted, self.world.q_ready, self.world.kinematics)
+            self._park(self.world)
+
+    def _park(self, world: World) -> None:
+        """Park the robot (park_arm); a park that met the trip force says so."""
+        controller = self.config.controller
+        ended = park_arm(self.robot, self.config.park_time, lambda: self._halted, world.q_ready, world.kinematics,
+                         trip_force=controller.force_trip * controller.max_force)  # fmt: skip
+        if ended is not None and not self._halted:
+            log.warning("the park ended early: %s", ended)
+            self._publish(Message(f"the park ended early: {ended}", True))
 
     def _publish(self, event: CellEvent) -> None:
         for sink in list(self.sinks):
@@ -766,22 +780,70 @@ class _Heartbeat:
 
 
 def park_arm(robot: RobotInterface, duration: float, halted: Callable[[], bool], q_park: np.ndarray,
-             kinematics: ArmKinematics | None = None) -> None:  # fmt: skip
+             kinematics: ArmKinematics | None = None, trip_force: float = math.inf,
+             timeout: float | None = None) -> str | None:  # fmt: skip
     """Let go and bring the robot back to its parked posture ``q_park`` (dof,) (the arm's Q_READY; a mobile base at
     home) over ``duration`` [s] -- longer if a mobile base (``kinematics``) needs longer within its limits -- in joint
-    space (the sim ignores arm-object contact), then let it settle. ``halted()`` (a Stop) ends it where the robot is,
-    holding there."""
+    space (the sim ignores arm-object contact), then let it settle. It ends where the robot is, holding there, on a
+    Stop (``halted()``), when the wrist force reaches ``trip_force`` [N] (the arm met something), or after
+    ``timeout`` [s] of robot time (default: twice the motion's duration and the settling). Returns None when the
+    robot parked, else why it did not."""
     robot.open_gripper()
     q_start = robot.read_joints()
     if kinematics is not None and kinematics.base_dof:  # a cosine profile's peak speed and acceleration are within
         duration = max(duration, 0.93 * base_move_duration(kinematics, q_start, q_park))  # a minimum-jerk's 0.93 T
-    n = max(1, int(round(duration / robot.dt)))
-    for i in range(1, n + 1):
+    n, settle = max(1, int(round(duration / robot.dt))), int(round(0.3 / robot.dt))
+    limit = int(round((timeout if timeout is not None else 2 * (duration + 0.3)) / robot.dt))
+    for i in range(1, n + settle + 1):
         if halted():
-            robot.command_joints(robot.read_joints())
-            return
-        a = 0.5 - 0.5 * math.cos(math.pi * i / n)
-        robot.command_joints(q_start + a * (q_park - q_start))
-        robot.step()
-    for _ in range(int(round(0.3 / robot.dt))):
-        robot.step()
+            ended = "Stop pressed"
+        elif i > limit:
+            ended = f"it took longer than {limit * robot.dt:.1f} s"
+        elif not float(np.linalg.norm(robot.read_wrench()[:3])) < trip_force:
+            ended = f"the wrist force reached {trip_force:.0f} N"
+        else:
+            if i <= n:
+                a = 0.5 - 0.5 * math.cos(math.pi * i / n)
+                robot.command_joints(q_start + a * (q_park - q_start))
+            robot.step()
+            continue
+        robot.command_joints(robot.read_joints())
+        return ended
+    return None
+
+
+class GripWatch:
+    """A hand left holding a part while no trial runs -- after a Stop, or the watchdog's stop, the arm halts with its
+    grasp -- is watched from the idle loop: above ``trip_force`` [N] (a spring-loaded door pulling against it), or
+    with the wrist force unread for ``max_dropped`` [s], the fingers open."""
+
+    def __init__(self, trip_force: float, max_dropped: float) -> None:
+        self.trip_force, self.max_dropped = trip_force, max_dropped
+        self.released = 0
+        """Times the watch let go."""
+        self.last = ""
+        """Why it last let go."""
+        self._unread = 0.0
+
+    def watch(self, world: World) -> bool:
+        """After an idle physics step of ``world``: True when it let go just now."""
+        if not world.grasping:
+            self._unread = 0.0
+            return False
+        force = float(np.linalg.norm(world.read_wrench()[:3]))
+        if math.isfinite(force):
+            self._unread = 0.0
+            if force < self.trip_force:
+                return False
+            why = f"the hand held the part at {force:.0f} N (the limit is {self.trip_force:.0f} N): it let go"
+        else:
+            self._unread += world.dt
+            if self._unread <= self.max_dropped:
+                return False
+            why = f"the wrist force went unread for {self._unread:.2f} s while the hand held the part: it let go"
+        world.open_gripper()
+        world.command_joints(world.read_joints())
+        self.released += 1
+        self.last = why
+        log.warning(why)
+        return True

@@ -698,10 +698,12 @@ class OpeningController:
         T_now = self.guard.read_pose()
         try:
             move_to_pose(self.robot, self._reach_ik, ctx.q_cmd, pre_grasp_pose(T_now, self.config.approach_distance),
-                         0.5,
-                         0.2)  # fmt: skip
+                         0.5, 0.2, on_step=self.guard.tick)  # fmt: skip
         except MotionError as err:
             return Transition(TrialState.SUCCEEDED, detail=f"; no retreat ({err})")
+        except TrialEndedError as err:  # Stop, the force limit or the timeout: the arm halts where it is
+            self.guard.halt()
+            return Transition(TrialState.SUCCEEDED, detail=f"; the retreat ended early ({err})")
         return Transition(TrialState.SUCCEEDED)
 
     # ------------------------------------------------------------------------------------------------ the motion
