@@ -16,15 +16,19 @@ installs it; viser offers no hook of its own):
   ``websockets`` buffers at most ``queue_frames`` frames per connection;
 - **the first camera report** must come within ``first_camera_s``: viser's page sends it at once, a socket that
   does not is closed;
+- **the rate**: each connection is read no faster than its token bucket allows (``watcher_rate`` messages a second
+  without the operator token, ``operator_rate`` with it, after a burst). Past it the wire stops reading that socket:
+  the flood waits in the kernel and then in its sender, and costs the server nothing. Reading a flood and dropping it
+  kept the event loop busy, and through the GIL every other thread: the controller took half a second to see a Stop;
 - **each message**, read on the event loop before viser sees it: one that is not a msgpack map with a type is
   dropped (viser's reader raised on it and closed the connection); Stop -- the button or its command palette entry,
   registered with :meth:`Wire.urgent` -- runs at once on the wire's own thread and goes no further; a camera report
   is held while the connection's last one is under ``1 / camera_hz`` s old and replaced by a newer one (the latest
-  is always delivered); every other message spends a token of its connection's bucket (``watcher_rate`` per second
-  without the operator token, ``operator_rate`` with it) and is dropped, counted and logged when there is none.
+  is always delivered).
 
-Dropped messages and refused handshakes are counted (:attr:`Wire.dropped`, :attr:`Wire.refused`) and logged through a
-rate-limited log (app.refusals). tests/test_wire.py speaks to a real server.
+Dropped messages, throttled connections and refused handshakes are counted (:attr:`Wire.dropped`,
+:attr:`Wire.throttles`, :attr:`Wire.refused`) and logged through a rate-limited log (app.refusals).
+tests/test_wire.py speaks to a real server.
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ from dataclasses import dataclass
 import msgspec
 
 from app.operators import MAX_CLIENTS
-from app.refusals import RefusalLog, clip
+from app.refusals import RefusalLog
 
 log = logging.getLogger("ajar.wire")
 
@@ -69,13 +73,13 @@ class WireConfig:
     """[s] a connection that has not reported its camera by then is closed."""
     camera_hz: float = 30.0
     """[Hz] camera reports taken per connection (the latest wins)."""
-    watcher_rate: float = 20.0
-    """[messages/s] other messages taken from a connection without the operator token ..."""
-    watcher_burst: int = 40
+    watcher_rate: float = 60.0
+    """[messages/s] read from a connection without the operator token (a page dragging its view sends 60) ..."""
+    watcher_burst: int = 120
     """... beyond a burst of this many."""
-    operator_rate: float = 200.0
+    operator_rate: float = 300.0
     """[messages/s] and from one with it ..."""
-    operator_burst: int = 400
+    operator_burst: int = 600
     """... beyond a burst of this many."""
 
     def __post_init__(self) -> None:
@@ -100,6 +104,14 @@ class _Bucket:
             return False
         self.tokens -= 1.0
         return True
+
+    async def wait(self) -> bool:
+        """Take a token, first sleeping until there is one; True when it had to wait."""
+        waited = False
+        while not self.take():
+            waited = True
+            await asyncio.sleep(max(1e-3, (1.0 - self.tokens) / self.rate))
+        return waited
 
 
 class _Connection:
@@ -128,11 +140,11 @@ class _Connection:
                     raw, self._camera, self._camera_due = self._camera, None, time.monotonic() + interval
                     return raw
                 try:
-                    raw = await asyncio.wait_for(self._inner.recv(), wait)  # cancelling recv loses no data
+                    raw = await asyncio.wait_for(self._read(), wait)  # cancelling recv loses no data
                 except TimeoutError:
                     continue
             else:
-                raw = await self._inner.recv()
+                raw = await self._read()
             kind = self._wire.screen(self, raw)
             if kind is None:
                 continue
@@ -144,8 +156,13 @@ class _Connection:
                 self._camera_due = time.monotonic() + interval
             return raw
 
-    def take(self) -> bool:
-        return self._bucket.take()
+    async def _read(self):
+        """The next frame, read no faster than the connection's rate: past it, the wire stops reading, so the
+        sender's backlog waits in the kernel (and then in the sender) and costs the server nothing -- reading and
+        dropping a flood kept the event loop, and with it every thread, busy."""
+        if await self._bucket.wait():
+            self._wire.throttled(self)
+        return await self._inner.recv()
 
 
 class Wire:
@@ -157,7 +174,9 @@ class Wire:
         self.refused = 0
         """Handshakes refused for the connection cap."""
         self.dropped = 0
-        """Messages dropped: malformed, or over a connection's rate."""
+        """Messages dropped as malformed."""
+        self.throttles = 0
+        """Times a connection's reading waited for its rate."""
         self.closed_silent = 0
         """Connections closed for not reporting their camera in time."""
         self.urgent_runs = 0
@@ -273,10 +292,13 @@ class Wire:
             if action is not None and pressed:
                 self._jobs.put((action, connection))
                 return None
-        if not connection.take():
-            self._drop(connection, f"{clip(kind, 40)} over the connection's rate")
-            return None
         return kind
+
+    def throttled(self, connection: _Connection) -> None:
+        """``connection`` sent faster than its rate: its reading waited."""
+        with self._lock:
+            self.throttles += 1
+        self._refusals.warning(f"client {self._client_id(connection)} sends faster than its rate: reading it slower")
 
     def _drop(self, connection: _Connection, why: str) -> None:
         with self._lock:

@@ -137,7 +137,7 @@ def test_a_socket_that_never_reports_its_camera_is_closed(served):
 
 
 def test_camera_reports_are_coalesced_and_the_latest_arrives(served):
-    server, wire = served(camera_hz=20.0)
+    server, wire = served(camera_hz=20.0, watcher_rate=1e4, watcher_burst=10_000)
     port = server.get_port()
     reports = []
     server.on_client_connect(lambda client: client.camera.on_update(lambda cam: reports.append(cam.position[0])))
@@ -159,35 +159,47 @@ def test_camera_reports_are_coalesced_and_the_latest_arrives(served):
     assert len(reports) <= 20.0 * elapsed + 3, (len(reports), elapsed)
 
 
-def test_a_watchers_flood_is_rate_limited_and_malformed_messages_dropped(served):
-    server, wire = served(watcher_rate=10.0, watcher_burst=20)
+def test_a_watchers_flood_is_read_at_its_rate_and_malformed_messages_dropped(served):
+    server, wire = served(watcher_rate=20.0, watcher_burst=20)
     port = server.get_port()
     seen = []
-    server.gui._websock_interface.register_handler(viser._messages.GuiUpdateMessage, lambda c, m: seen.append(m))
-    update = msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": "nothing", "updates": {"value": 1}})
+    interface = server.gui._websock_interface
+    interface.register_handler(
+        viser._messages.GuiUpdateMessage, lambda c, m: seen.append((time.monotonic(), m.updates))
+    )
+
+    def update(who: str, k: int) -> bytes:
+        return msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": "x", "updates": {who: k}})
 
     async def run():
         watcher, operator = await _open(port), await _open(port, TOKEN)
         tasks = [_drain_task(watcher), _drain_task(operator)]
         for payload in (b"\xc1 not msgpack", msgspec.msgpack.encode([1, 2]), "a text frame"):
             await watcher.send(payload)
-        for _ in range(500):
-            await watcher.send(update)
-        for _ in range(100):
-            await operator.send(update)
-        await asyncio.sleep(0.5)
+        started = time.monotonic()
+        for k in range(100):
+            await watcher.send(update("watcher", k))
+        for k in range(100):
+            await operator.send(update("operator", k))
+        await asyncio.sleep(1.0)
         states = watcher.state, operator.state
         for task in tasks:
             task.cancel()
         await watcher.close()
         await operator.close()
-        return states
+        return started, states
 
-    assert asyncio.run(run()) == (websockets.protocol.State.OPEN,) * 2  # a bad message closes nothing
-    assert _wait(lambda: len(seen) >= 100 + 20)
-    time.sleep(0.3)
-    assert 120 <= len(seen) <= 100 + 20 + 15, len(seen)  # the operator's 100, the watcher's burst and ~1 s of rate
-    assert wire.dropped >= 3 + 500 - 35
+    started, states = asyncio.run(run())
+    assert states == (websockets.protocol.State.OPEN,) * 2  # a bad message closes nothing
+    now = list(seen)  # the server may still be reading the watcher's backlog
+    watcher = [t - started for t, u in now if "watcher" in u]
+    operator = [t - started for t, u in now if "operator" in u]
+    assert len(operator) == 100 and max(operator) < 0.5  # the operator's page is read at once
+    # the watcher's: its burst (less the three bad frames), then 20 a second; the rest waited
+    in_a_second = sum(t < 1.0 for t in watcher)
+    assert 20 + 20 * 0.7 <= in_a_second <= 20 + 20 * 1.2, (in_a_second, watcher[-3:])
+    assert [u["watcher"] for _, u in now if "watcher" in u] == list(range(len(watcher)))  # in order, none skipped
+    assert wire.dropped == 3 and wire.throttles >= 1
 
 
 def test_stop_runs_at_once_while_the_thread_pool_is_backed_up(served):
