@@ -8,8 +8,9 @@ page watches the camera and, had it the token, drives the arm. And a page on a d
 :class:`OriginGuard` refuses a websocket handshake (HTTP 403, logged and counted) unless
 
 - its ``Host`` header names the server by a name it answers to: for a server bound to one address, that address,
-  ``localhost``, ``127.0.0.1`` or ``[::1]`` (with any port); bound to every address (``0.0.0.0``, ``::``), any
-  name -- such a server is meant to be reached from elsewhere;
+  ``localhost``, ``127.0.0.1`` or ``[::1]`` (with any port); bound to every address (``0.0.0.0``, ``::``), those
+  and the names it was given (``allow_hosts``: ``--allow-host``, or this machine's own, app.network) -- any other
+  name is a DNS-rebinding page's;
 - and its ``Origin`` is absent (a program, not a browser page: viser's Python clients, the benches) or is the
   server's own (``http(s)://`` + that ``Host``), or is one named in ``allow`` (a reverse proxy's origin, say).
 
@@ -22,6 +23,7 @@ server, so an upgrade that bypasses the wrap fails there.
 from __future__ import annotations
 
 import http
+import ipaddress
 import logging
 import threading
 from collections.abc import Sequence
@@ -57,6 +59,17 @@ def _with_security_headers(connection, request, response):
     return response
 
 
+def url_host(host: str) -> str:
+    """``host`` as a URL's (and a Host header's) host: an IPv6 literal in brackets (``::1`` -> ``[::1]``), a name or
+    an IPv4 address as it is."""
+    bare = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        address = ipaddress.ip_address(bare)
+    except ValueError:
+        return host
+    return f"[{bare}]" if address.version == 6 else bare
+
+
 def _host_name(host_header: str) -> str:
     """'127.0.0.1:8080' -> '127.0.0.1'; '[::1]:8080' -> '[::1]' (lower case)."""
     host = host_header.strip().lower()
@@ -69,13 +82,16 @@ class OriginGuard:
     """Checks websocket handshakes for the server bound to ``bind_host``; ``allow`` adds origins (exact strings,
     say ``https://robot.example.org``) that may connect too; ``wire``: the bounds on each websocket (app.wire)."""
 
-    def __init__(self, bind_host: str, allow: Sequence[str] = (), wire: WireConfig | None = None) -> None:
+    def __init__(self, bind_host: str, allow: Sequence[str] = (), wire: WireConfig | None = None,
+                 allow_hosts: Sequence[str] = ()) -> None:  # fmt: skip
         for origin in allow:
             parts = urlsplit(origin)
             if parts.scheme not in ("http", "https") or not parts.netloc or parts.path not in ("", "/"):
                 raise ValueError(f"--allow-origin {origin!r} is not an origin: write scheme://host[:port], no path")
         self.bind_host = bind_host
         self.allow = tuple(o.rstrip("/").lower() for o in allow)
+        self.allow_hosts = tuple(url_host(h.strip().lower()) for h in allow_hosts)
+        """The names a server bound to every address answers to, besides the local ones (app.network)."""
         self.refused = 0
         """Handshakes refused so far."""
         self.last_refusal = ""
@@ -88,18 +104,18 @@ class OriginGuard:
         """What answers the server's plain HTTP requests before viser (set by serve: app.web.StaticSite)."""
         self._lock = threading.Lock()
 
-    def names(self) -> tuple[str, ...] | None:
-        """The host names a Host header may carry; None: any (a server bound to every address)."""
+    def names(self) -> tuple[str, ...]:
+        """The host names a Host header may carry: the local ones, and the bound address (an IPv6 one in brackets,
+        as a Host header has it) or, bound to every address, ``allow_hosts``."""
         if self.bind_host in WILDCARD_HOSTS:
-            return None
-        return (*LOCAL_NAMES, self.bind_host.lower())
+            return (*LOCAL_NAMES, *self.allow_hosts)
+        return (*LOCAL_NAMES, url_host(self.bind_host.lower()))
 
     def check(self, host_header: str | None, origin: str | None) -> str | None:
         """Why the handshake with these headers is refused; None: it may connect."""
         if not host_header:
             return "no Host header"
-        names = self.names()
-        if names is not None and _host_name(host_header) not in names:
+        if _host_name(host_header) not in self.names():
             return f"Host {host_header!r} is not a name this server answers to"
         if origin is None:
             return None  # not a browser page

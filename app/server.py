@@ -35,14 +35,16 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import tyro
 import viser.transforms as vtf
 
+from app import network
 from app.gate import GuiGate
 from app.kiosk import AutoDemo
 from app.operators import Operators
@@ -50,6 +52,7 @@ from app.origin import OriginGuard
 from app.overlay import ImageOverlay
 from app.panels import VIEW_MODES, Panels, Series, describe_phase
 from app.scene_view import SceneView, ViewConfig, image_click_to_pixel, nearest_point_on_ray
+from app.wire import wire_of
 from pipeline.control.controller import StepRecord
 from pipeline.control.mobile_base import T_world_root, mobile_iiwa_urdf
 from pipeline.perception.click import ClickConfig
@@ -101,11 +104,20 @@ class Args:
     seed: int = 0
     """Draws the procedural object and the sensor noise."""
     host: str = "127.0.0.1"
-    """The address to listen on: 127.0.0.1 (this machine only) by default; 0.0.0.0 opens the port to the network
-    (anyone who reaches it watches; the operator token still decides who operates)."""
+    """The address to listen on: 127.0.0.1 (this machine only) by default, ::1 its IPv6 loopback; 0.0.0.0 (IPv4) or
+    :: (IPv6) opens the port to the network (anyone who reaches it watches; the operator token still decides who
+    operates), under the names --allow-host gives."""
+    allow_host: tuple[str, ...] = ()
+    """With a wildcard --host: the host names (or addresses) a browser may reach the server by, besides localhost;
+    a page under any other name is refused (DNS rebinding). Default: this machine's host name and interface
+    addresses (logged at start). The printed URLs use them, the first in the operator URL."""
     port: int = 8080
+    """The port to listen on (0: any free one). Taken by another program, the app exits (2) saying so."""
     token: str | None = None
-    """The operator token (default: a random one per start, printed in the operator URL)."""
+    """The operator token (default: --token-file's, else $AJAR_TOKEN, else a random one per start; printed in the
+    operator URL). A token given here shows in ``ps``: prefer --token-file or $AJAR_TOKEN."""
+    token_file: Path | None = None
+    """A file holding the operator token (whitespace around it stripped); used when --token is not given."""
     allow_origin: tuple[str, ...] = ()
     """Web origins (scheme://host[:port]) besides the app's own whose pages may open its websocket: a reverse
     proxy's, say. Any other page's handshake is refused (app.origin)."""
@@ -214,6 +226,52 @@ def cell_config(args: Args, model: SceneChoice | None = None, **overrides) -> Ce
     )
 
 
+class EpisodeList:
+    """The panel's episode list, refreshed on its own thread (``ajar-episodes``): the pusher that asks for it when a
+    trial ends goes on streaming while a slow disk lists. ``index``: the runs directory's (None: no runs directory,
+    an empty list); ``show(infos)``: draws the list (Panels.show_episodes). One listing at a time: a request while
+    one runs makes one more after it, however many came."""
+
+    def __init__(self, index: EpisodeIndex | None, show: Callable[[list], None]) -> None:
+        self.index, self._show = index, show
+        self.listings = 0
+        """Listings made so far."""
+        self._lock = threading.Lock()  # one listing at a time (EpisodeIndex is not thread-safe)
+        self._wanted = threading.Event()
+        self._open = True
+        self._thread = threading.Thread(target=self._loop, name="ajar-episodes", daemon=True)
+        self._thread.start()
+
+    def request(self) -> None:
+        """Refresh the list on its own thread; returns at once."""
+        self._wanted.set()
+
+    def refresh(self) -> None:
+        """Refresh the list now, on the caller's thread (after a listing the list's thread is making). Only the
+        files that changed are read again (EpisodeIndex): app start-up and each trial's end stay cheap with
+        thousands of episodes, and a bad file is a line saying so."""
+        with self._lock:
+            self._show(self.index.list() if self.index is not None else [])
+            self.listings += 1
+
+    def close(self, timeout: float = 1.0) -> None:
+        """End the list's thread (one stuck on a slow disk is left behind: a daemon thread)."""
+        self._open = False
+        self._wanted.set()
+        self._thread.join(timeout)
+
+    def _loop(self) -> None:
+        while True:
+            self._wanted.wait()
+            if not self._open:
+                return
+            self._wanted.clear()
+            try:
+                self.refresh()
+            except Exception:  # noqa: BLE001 -- the next request lists again
+                log.exception("listing the episodes failed")
+
+
 @dataclass
 class _Inbox:
     """What the cell sent since the pusher last drew: the latest of each kind, every estimate."""
@@ -283,6 +341,17 @@ class OperatorApp:
         server.on_client_disconnect(self._on_disconnect)
         server.scene.on_click()(self._on_scene_click)
         self._wire_controls()
+        wire = wire_of(server)
+        if wire is not None:  # Stop out of the line: run as its message is read, never behind queued work
+            wire.set_token(self.operators.token)
+
+            def stop(client_id: int | None) -> None:  # on the wire's own thread, the press's browser named
+                self._stop(None if client_id is None else self.server.get_clients().get(client_id))
+
+            wire.urgent(self.panels.stop._impl.uuid, stop)
+            wire.urgent(self.panels.stop_key._impl.uuid, stop)
+        else:
+            log.warning("the server was not started by app.origin.OriginGuard.serve: Stop waits behind queued work")
         for label, choice in self.panels.options.items():  # the picker starts at the scene the app starts with
             scene = cell_config.scene
             same_model = (choice.path, choice.door) == (scene.path, scene.door)
@@ -291,10 +360,12 @@ class OperatorApp:
                 self.panels.seed.value = scene.seed
                 break
         runs_dir = cell_config.runs_dir
-        self._episodes = EpisodeIndex(runs_dir) if runs_dir is not None else None
+        self._episodes = EpisodeIndex(runs_dir) if runs_dir is not None else None  # the listing's (EpisodeList)
         self.cell = Cell(cell_config, [self._on_event])
         self.demo = AutoDemo(self.cell)
-        self.refresh_episodes()
+        self.episode_list = EpisodeList(self._episodes, self.panels.show_episodes)
+        """The panel's episode list, refreshed on its own thread (at start-up, and when a trial ends)."""
+        self.episode_list.request()
         self._pusher = threading.Thread(target=self._push_loop, name="ajar-pusher", daemon=True)
         self._pusher.start()
 
@@ -302,6 +373,7 @@ class OperatorApp:
         self.demo.stop()
         self._running = False
         self.cell.shutdown()
+        self.episode_list.close()
         self._pusher.join(timeout=5)
 
     # ------------------------------------------------------------------------------------------------ the cell's events
@@ -417,7 +489,7 @@ class OperatorApp:
                 f"max force {r.max_force:.1f} N"
             )
         if inbox.episodes:
-            self.refresh_episodes()
+            self.episode_list.request()  # on the list's own thread: a slow disk never stalls the stream
         if inbox.message is not None:
             text, error = inbox.message.text, inbox.message.error
             panels.set_status(message=("error: " if error else "") + text)
@@ -561,9 +633,9 @@ class OperatorApp:
             client.add_notification("Stop", "Nothing was moving; the arm holds.", auto_close_seconds=3.0)
 
     def refresh_episodes(self) -> None:
-        """The panel's episode list (only the files that changed are read again: app start-up and each trial's end
-        stay cheap with thousands of episodes, and a bad file is a line saying so)."""
-        self.panels.show_episodes(self._episodes.list() if self._episodes is not None else [])
+        """The panel's episode list, now, on the caller's thread (:meth:`EpisodeList.refresh`); the app itself asks
+        its list's own thread (:meth:`EpisodeList.request`)."""
+        self.episode_list.refresh()
 
     def replay_episode(self, path: Path) -> str:
         """Re-run the estimator on a recorded episode; returns the verdict (also shown in the panel)."""
@@ -670,30 +742,68 @@ def run_headless(args: Args) -> int:
                          weights=args.weights, base=args.base))  # fmt: skip
 
 
-def main(args: Args) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    if args.headless:
-        return run_headless(args)
+PORT_TAKEN = "port {port} is taken (by another program or another Ajar); choose another with --port"
+
+
+class Started(NamedTuple):
+    """A started operator app (:func:`start`)."""
+
+    server: object
+    """The viser server."""
+    app: OperatorApp
+    hosts: tuple[str, ...]
+    """The hosts of the printed URLs, as URL hosts (app.network.url_hosts: IPv6 literals in brackets)."""
+
+
+def start(args: Args) -> Started | int:
+    """Start the operator app the arguments ask for: the server listening on --host:--port, the app drawing into it.
+    Returns 2 (said on stderr) when an argument is refused or the port is taken (viser would take the next free
+    one, and the printed URL would be another's)."""
     try:
         model, extra = model_scene(args)
         config = cell_config(args, model)
-        guard = OriginGuard(args.host, allow=args.allow_origin)
+        token = network.operator_token(args.token, args.token_file)
+        allowed = network.allowed_hosts(args.host, args.allow_host)
+        guard = OriginGuard(args.host, allow=args.allow_origin, allow_hosts=allowed)
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
+    if args.host == "::":
+        log.info("--host :: listens on IPv6 addresses only; --host 0.0.0.0 listens on IPv4's")
     server = guard.serve(args.port, verbose=False)
+    if args.port != 0 and server.get_port() != args.port:
+        server.stop()
+        print(PORT_TAKEN.format(port=args.port), file=sys.stderr)
+        return 2
     try:
-        app = OperatorApp(server, config, extra_scenes=extra, token=args.token, kiosk=args.kiosk)
+        app = OperatorApp(server, config, extra_scenes=extra, token=token, kiosk=args.kiosk)
     except ValueError as err:
         server.stop()
         print(err, file=sys.stderr)
         return 2
+    return Started(server, app, network.url_hosts(args.host, allowed))
+
+
+def url_lines(operators: Operators, hosts: Sequence[str]) -> str:
+    """What the app prints at start: the operator URL under the first of ``hosts`` (URL hosts: app.network.url_host),
+    and a watch URL under each."""
+    port = operators.server.get_port()
+    watch = "\n           ".join(f"http://{host}:{port}" for host in hosts)
+    return f"Ajar operator app (Ctrl+C to quit)\n  operate: {operators.url(hosts[0])}\n  watch:   {watch}"
+
+
+def main(args: Args) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if args.headless:
+        return run_headless(args)
+    started = start(args)
+    if isinstance(started, int):
+        return started
+    server, app, hosts = started
     if args.kiosk:
         app.panels.auto.value = True
         app.demo.start()
-    shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
-    print(f"Ajar operator app (Ctrl+C to quit)\n  operate: {app.operators.url(shown)}\n"
-          f"  watch:   http://{shown}:{server.get_port()}", flush=True)  # fmt: skip
+    print(url_lines(app.operators, hosts), flush=True)
     try:
         while True:
             time.sleep(1.0)

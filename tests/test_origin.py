@@ -26,9 +26,11 @@ def test_the_rules():
     assert "Origin" in local.check("127.0.0.1:8080", "null")  # a sandboxed frame or a file:// page
     assert "Host" in local.check("evil.example:8080", "http://evil.example:8080")  # DNS rebinding
     assert local.check(None, None) == "no Host header"
-    everywhere = OriginGuard("0.0.0.0")
+    everywhere = OriginGuard("0.0.0.0", allow_hosts=("robot-7.lab",))
     assert everywhere.check("robot-7.lab:8080", "http://robot-7.lab:8080") is None  # reached by its own name
     assert "Origin" in everywhere.check("robot-7.lab:8080", "http://evil.example")
+    assert "Host" in everywhere.check("evil.example:8080", "http://evil.example:8080")  # rebinding, bound everywhere
+    assert OriginGuard("fd00::2").check("[fd00::2]:8080", "http://[fd00::2]:8080") is None  # an IPv6 bind
     proxied = OriginGuard("127.0.0.1", allow=("https://ajar.example.org",))
     assert proxied.check("127.0.0.1:8080", "https://ajar.example.org") is None
     for bad in ("ajar.example.org", "https://ajar.example.org/app", "ftp://x"):
