@@ -154,6 +154,7 @@ def open_one(command: Open) -> int:
     """``open``: the one headless trial (``app.server --headless`` comes here too). Exit 0 on success, 1 when the
     trial failed (a controller failure is a failure whatever the part's final opening), 2 on bad input."""
     from pipeline.control.states import Failure
+    from pipeline.recording.episode import DiskSpaceError
     from sim.trial import TrialConfig, log_lines, run_trial
 
     try:
@@ -168,7 +169,11 @@ def open_one(command: Open) -> int:
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
-    outcome = run_trial(model, index, command.seed, config=config, click_uv=click_uv)
+    try:
+        outcome = run_trial(model, index, command.seed, config=config, click_uv=click_uv)
+    except DiskSpaceError as err:  # refused before anything moved: the runs directory's disk is nearly full
+        print(err, file=sys.stderr)
+        return 2
     result = outcome.result
     lines = log_lines(result.log)
     print(lines[0])

@@ -24,9 +24,9 @@ from the object's middle.
 
 Geometry: box, cylinder, sphere, mesh and ``<capsule radius length>`` (a cylinder of that radius and length along
 z capped by half spheres, as SAPIEN, Drake and PyBullet read it). yourdfpy knows no capsule: a file with capsules
-is read from a copy (:func:`_readable_copy`, cached under the temporary folder's ``ajar-urdf``) whose capsules are
-OBJ meshes and whose other mesh paths are absolute; :attr:`ArticulatedModel.urdf_path` stays the file given, whose
-capsules SAPIEN 3.0.3's URDF loader builds itself (a PhysX capsule, no mesh).
+is read from a copy (:func:`_readable_copy`, cached in this user's ``urdf`` cache: :func:`user_cache_dir`) whose
+capsules are OBJ meshes and whose other mesh paths are absolute; :attr:`ArticulatedModel.urdf_path` stays the file
+given, whose capsules SAPIEN 3.0.3's URDF loader builds itself (a PhysX capsule, no mesh).
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ import logging
 import os
 import re
 import shutil
+import stat
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -260,11 +261,11 @@ def load_mjcf(
     """An MJCF file, compiled by MuJoCo and written as URDF (sim.mjcf), then loaded as any URDF."""
     from sim.mjcf import mjcf_to_urdf
 
-    cache_dir = cache_dir if cache_dir is not None else Path(tempfile.gettempdir()) / "ajar-mjcf"
+    cache_dir = user_cache_dir("mjcf") if cache_dir is None else private_dir(Path(cache_dir))
     try:
         urdf_path = mjcf_to_urdf(Path(path), cache_dir)
-    except FileNotFoundError as err:
-        raise ModelError(f"{path}: cannot read the file ({err})") from err
+    except OSError as err:  # the cache's writes: MuJoCo reports a file it cannot read as a ValueError (MjcfError)
+        raise _cache_write_error(path, cache_dir, err) from err
     model = load_urdf(urdf_path, scale, closed=closed)
     return _with_source(model, str(path), Path(path).stem)
 
@@ -513,8 +514,8 @@ def _load_mesh(filename: str, urdf_path: Path, what: str):
     return loaded
 
 
-URDF_COPIES = "ajar-urdf"
-"""Folder under tempfile.gettempdir() holding the readable copies of URDFs with capsules (:func:`_readable_copy`)."""
+URDF_COPIES = "urdf"
+"""This user's cache (:func:`user_cache_dir`) of the readable copies of URDFs with capsules (:func:`_readable_copy`)."""
 COPY_VERSION = "1"
 """Part of a copy's cache key: bump it when what is written for the same file changes."""
 
@@ -532,7 +533,7 @@ def _readable_copy(path: Path) -> Path:
     capsules = list(root.iter("capsule"))
     if not capsules:
         return path
-    folder = Path(tempfile.gettempdir()) / URDF_COPIES
+    folder = user_cache_dir(URDF_COPIES)
     folder = folder / f"{path.stem}-{file_digest(COPY_VERSION + str(path.resolve()) + chr(0) + text)}"
     target = folder / path.name
     if target.is_file():
@@ -554,19 +555,82 @@ def _readable_copy(path: Path) -> Path:
         element.tag = "mesh"
         element.attrib.clear()
         element.set("filename", str(folder / name))
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}-", dir=folder.parent))
+    try:
+        staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}-", dir=folder.parent))
+    except OSError as err:
+        raise _cache_write_error(path, folder.parent, err) from err
     try:  # written beside, then renamed: a reader in another process never sees half a copy
         for name, obj in meshes.items():
             (staging / name).write_text(obj)
         (staging / path.name).write_text(ET.tostring(root, encoding="unicode"))
         os.rename(staging, folder)
-    except OSError:
+    except OSError as err:
         if not target.is_file():  # not just another process that finished first
-            raise
+            raise _cache_write_error(path, folder.parent, err) from err
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return target
+
+
+def _cache_write_error(path: Path, cache: Path, err: OSError) -> ModelError:
+    return ModelError(f"{path}: cannot write its converted model into the model cache {cache} ({err}); free space "
+                      "there or make it writable, or set XDG_CACHE_HOME to a folder of your own")  # fmt: skip
+
+
+CACHE_NAME = "ajar"
+"""This user's cache folder's name under $XDG_CACHE_HOME (or ~/.cache): :func:`user_cache_dir`."""
+
+
+def user_cache_dir(kind: str) -> Path:
+    """This user's private cache folder for ``kind`` ("mjcf": converted MJCF models; "urdf": readable copies of
+    URDFs): ``$XDG_CACHE_HOME/ajar/<kind>``, else ``~/.cache/ajar/<kind>``, else (that cannot be made: a read-only
+    home, no home) ``ajar-<kind>-<uid>`` in the temporary folder. Made with mode 0o700 and checked
+    (:func:`private_dir`): a cache hit is trusted, so no one else may write there. ModelError saying which folder
+    and what to do when it is someone else's or writable by others, or none can be made."""
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    try:
+        base = Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache"
+        candidates = [base / CACHE_NAME / kind]
+    except (RuntimeError, KeyError):  # no home directory to be found
+        candidates = []
+    candidates.append(Path(tempfile.gettempdir()) / f"{CACHE_NAME}-{kind}-{os.getuid()}")
+    failures = []
+    for k, folder in enumerate(candidates):
+        try:
+            return private_dir(folder)
+        except _CacheUnmadeError as err:
+            failures.append(str(err))
+            if k + 1 < len(candidates):
+                log.warning("%s: using %s instead", err, candidates[k + 1])
+    raise ModelError(f"no model cache folder can be made ({'; '.join(failures)}): set XDG_CACHE_HOME to a writable "
+                     "folder of your own")  # fmt: skip
+
+
+class _CacheUnmadeError(ModelError):
+    """A cache folder that could not be made (an OSError): the next candidate is tried."""
+
+
+def private_dir(folder: Path) -> Path:
+    """``folder``, made (with its parent) with mode 0o700 if missing, once it is checked to be a folder this user
+    owns that no one else may write to: a model read from a cache another user can write to could be anyone's.
+    ModelError naming the folder and what to do otherwise (_CacheUnmadeError when it cannot be made)."""
+    try:
+        folder.parent.mkdir(mode=0o700, parents=True, exist_ok=True)  # parents above it: the default mode
+        folder.mkdir(mode=0o700, exist_ok=True)
+        info = os.stat(folder)
+    except OSError as err:
+        raise _CacheUnmadeError(f"cannot make the model cache {folder} ({err})") from err
+    if not stat.S_ISDIR(info.st_mode):
+        raise ModelError(f"the model cache {folder} is not a folder: remove it, or set XDG_CACHE_HOME elsewhere")
+    if info.st_uid != os.getuid():
+        raise ModelError(f"the model cache {folder} belongs to another user (uid {info.st_uid}, you are "
+                         f"{os.getuid()}): its models could be anyone's. Remove it (or have its owner), or set "
+                         "XDG_CACHE_HOME to a folder of your own")  # fmt: skip
+    if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise ModelError(f"the model cache {folder} is writable by other users (mode {info.st_mode & 0o777:o}): its "
+                         f"models could be anyone's. chmod 700 {folder} (or remove it), or set XDG_CACHE_HOME to a "
+                         "folder of your own")  # fmt: skip
+    return folder
 
 
 # ------------------------------------------------------------------------------------------------ parts

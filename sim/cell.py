@@ -37,7 +37,7 @@ from pipeline.control.motion import ArmKinematics
 from pipeline.control.stance import base_move_duration
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.segment import SegmentationError
-from pipeline.recording.episode import prune_episodes
+from pipeline.recording.episode import DiskSpaceError, prune_episodes
 from pipeline.robot_interface import RGBDFrame, RobotDecorator, RobotInterface
 from sim import articulated, objects
 from sim.articulated import ArticulatedModel
@@ -557,7 +557,7 @@ class Cell:
             self._last_error = err
             if not command.future.done():
                 command.future.set_exception(err)
-            if not isinstance(err, (SegmentationError, BusyError, StoppedError)):
+            if not isinstance(err, (SegmentationError, BusyError, StoppedError, DiskSpaceError)):
                 log.exception("command %s failed", command.kind)
             self._publish(Message(f"{command.kind}: {err}", True))
         finally:
@@ -609,7 +609,7 @@ class Cell:
         started = time.monotonic()
         if world.grasping or np.abs(world.read_joints() - world.q_ready).max() > 0.05:
             self._set_state(CellState.PARKING)  # a stopped trial left the arm where it was: free the view first
-            self._park(world)
+            _park(self, world)
             if self._halted:
                 raise StoppedError("Stop pressed during the park: the click was dropped")
         self._set_state(CellState.SEGMENTING)
@@ -654,16 +654,7 @@ class Cell:
         result = outcome.result
         if result.failure is not Failure.STOPPED and not self._halted:
             self._set_state(CellState.PARKING)
-            self._park(self.world)
-
-    def _park(self, world: World) -> None:
-        """Park the robot (park_arm); a park that met the trip force says so."""
-        controller = self.config.controller
-        ended = park_arm(self.robot, self.config.park_time, lambda: self._halted, world.q_ready, world.kinematics,
-                         trip_force=controller.force_trip * controller.max_force)  # fmt: skip
-        if ended is not None and not self._halted:
-            log.warning("the park ended early: %s", ended)
-            self._publish(Message(f"the park ended early: {ended}", True))
+            _park(self, self.world)
 
     def _publish(self, event: CellEvent) -> None:
         for sink in list(self.sinks):
@@ -671,6 +662,16 @@ class Cell:
                 sink(event)
             except Exception:  # noqa: BLE001 -- a broken view must not stop the robot
                 log.exception("sink %r failed on %s", sink, type(event).__name__)
+
+
+def _park(cell: Cell, world: World) -> None:
+    """Park ``cell``'s robot (park_arm) in ``world``; a park that ended early, not by a Stop, says why."""
+    controller = cell.config.controller
+    ended = park_arm(cell.robot, cell.config.park_time, lambda: cell._halted, world.q_ready, world.kinematics,
+                     trip_force=controller.force_trip * controller.max_force)  # fmt: skip
+    if ended is not None and not cell._halted:
+        log.warning("the park ended early: %s", ended)
+        cell._publish(Message(f"the park ended early: {ended}", True))
 
 
 def _watch(cell: Cell) -> None:

@@ -34,7 +34,7 @@ from pipeline.control.motion import ArmKinematics, grasp_frame
 from pipeline.perception.click import ClickConfig, ClickedPart
 from pipeline.perception.prior import DEFAULT_PRIOR, AffordancePrior, check_prior_name
 from pipeline.perception.segment import DEFAULT_SEGMENTER, SegmentationError, check_segmenter_name
-from pipeline.recording.episode import EpisodeWriter, RecordingRobot, new_episode_path
+from pipeline.recording.episode import EpisodeWriter, RecordingRobot, check_free_space, new_episode_path
 from pipeline.robot_interface import RobotDecorator, RobotInterface, pixel_point
 from sim import articulated, objects
 from sim.faults import FaultConfig
@@ -485,7 +485,11 @@ class TrialRunner:
         """Run the controller from ``accepted`` and score it on part ``part_index`` (None: a part the world does not
         know, :meth:`TrialOutcome.unscored`). ``start`` is what was asked (the episode's header);
         ``on_start(controller)`` is called once the controller exists, before it moves (the app keeps it to stop
-        it). An exception that ends the trial closes its episode with the crash and is raised on."""
+        it). An exception that ends the trial closes its episode with the crash and is raised on. With a runs
+        directory whose disk has less than MIN_FREE_MB free, the trial is refused before anything moves or is
+        recorded (DiskSpaceError, a ValueError: the app's "Click refused")."""
+        if self.runs_dir is not None:
+            check_free_space(self.runs_dir)
         world, scoring = self.world, ScoringRobot(self.world, self.robot)
 
         def make(robot: RobotInterface, recorder) -> OpeningController:

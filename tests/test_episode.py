@@ -67,8 +67,10 @@ def test_damaged_and_foreign_files_say_which_file(tmp_path):
         episode.write("end", success=True)
     (tmp_path / "h.episode.jsonl").symlink_to(tmp_path / "real.jsonl")  # a link, even to an episode
     listed = {i.path.name: (i.outcome, i.reason) for i in list_episodes(tmp_path)}
+    # the listing reads the first and the last line only: a's damaged middle line is the replay's to find
     assert {name: outcome for name, (outcome, _) in listed.items()} == {
-        f"{name}.episode.jsonl": "unreadable" for name in "abcdefgh"
+        "a.episode.jsonl": "failed",
+        **{f"{name}.episode.jsonl": "unreadable" for name in "bcdefgh"},
     }
     assert "not a regular file" in listed["f.episode.jsonl"][1]
     assert "symbolic link" in listed["g.episode.jsonl"][1]
@@ -87,8 +89,8 @@ def test_the_episode_index_reads_a_file_once_and_prune_keeps_the_newest(tmp_path
     index = EpisodeIndex(tmp_path)
     assert [i.outcome for i in index.list()] == ["succeeded", "failed", "succeeded", "failed", "succeeded"][::-1]
     reads = []
-    real = episode_module.read_episode
-    monkeypatch.setattr(episode_module, "read_episode", lambda path: reads.append(path) or real(path))
+    real = episode_module.episode_info
+    monkeypatch.setattr(episode_module, "episode_info", lambda path: reads.append(path) or real(path))
     assert len(index.list()) == 5 and reads == []  # nothing changed: nothing read
     with open(tmp_path / "3.episode.jsonl", "a") as f:
         f.write('{"event": "note"}\n')
@@ -99,6 +101,49 @@ def test_the_episode_index_reads_a_file_once_and_prune_keeps_the_newest(tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["3.episode.jsonl", "4.episode.jsonl"]
     with pytest.raises(ValueError, match="keep"):
         prune_episodes(tmp_path, keep=-1)
+
+
+def _bytes_read() -> int:
+    """Bytes this process has read through read(2) and its kin so far (Linux's /proc/self/io rchar)."""
+    for line in Path("/proc/self/io").read_text().splitlines():
+        if line.startswith("rchar:"):
+            return int(line.split()[1])
+    raise AssertionError("/proc/self/io has no rchar line")
+
+
+def test_a_listing_reads_an_episode_s_first_and_last_lines_only(tmp_path):
+    """A 20 MB episode is listed (outcome, label, events) from a few kB of it; an interrupted one, whose end the
+    listing cannot read, counts its events; a torn last line is skipped as read_episode skips it."""
+    from pipeline.recording.episode import episode_info
+
+    path = tmp_path / "long.episode.jsonl"
+    with EpisodeWriter(path, label="a long trial") as writer:
+        for k in range(20_000):
+            writer.write("sample", t=k * 0.01, q=np.full(7, 0.123456789), wrench=np.full(6, 1.5), pad="x" * 800)
+        writer.write("end", success=True, reason="opened")
+    assert path.stat().st_size > 20e6
+    before = _bytes_read()
+    info = episode_info(path)
+    read = _bytes_read() - before
+    assert (info.outcome, info.label, info.reason, info.events) == ("succeeded", "a long trial", "opened", 20_002)
+    assert read < 200_000, f"the listing read {read} bytes of a {path.stat().st_size} byte episode"
+    assert info.events == len(read_episode(path).events)
+
+    cut = tmp_path / "cut.episode.jsonl"
+    with EpisodeWriter(cut, label="cut") as writer:
+        for k in range(3):
+            writer.write("sample", t=k * 0.01)
+    with open(cut, "a") as f:
+        f.write('{"event": "sample", "q": [0.1, 0.')  # the process died mid-write
+    info = episode_info(cut)
+    assert (info.outcome, info.events) == ("interrupted", len(read_episode(cut).events)) == ("interrupted", 4)
+    with open(cut, "a") as f:
+        f.write('2]}\n{"event": "end", "success": false, "reason": "r"}')  # whole, no newline after the end
+    info = episode_info(cut)
+    assert (info.outcome, info.reason, info.events) == ("failed", "r", len(read_episode(cut).events)) == (
+        "failed", "r", 6)  # fmt: skip
+    cut.write_bytes(cut.read_bytes() + b"\n{{{\n")  # a damaged last line (newline-terminated: not a torn one)
+    assert episode_info(cut).outcome == "unreadable" and "last line" in episode_info(cut).reason
 
 
 def test_a_rollback_is_the_estimator_as_it_was_before_the_dropped_measurements():

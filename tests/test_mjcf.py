@@ -530,3 +530,65 @@ def test_conversion_is_cached_and_deterministic(gadget, tmp_path, monkeypatch):
     with pytest.warns(UserWarning):
         changed = mjcf_to_urdf(gadget, gadget.parent / "out")
     assert changed.parent != first.parent
+
+
+# ------------------------------------------------------------------------------------------------ the cache
+def test_the_model_cache_is_this_user_s_alone(cabinet, tmp_path, monkeypatch):
+    """The converted models go to this user's cache ($XDG_CACHE_HOME/ajar/mjcf, made 0o700), not a temporary folder
+    every user shares; a cache others may write to, or another user's, is refused saying which folder and what to
+    do (a cache hit is trusted); one that cannot be made falls back to a private folder in the temporary one."""
+    import tempfile
+
+    from sim.articulated import ModelError, load_mjcf
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    cache = tmp_path / "xdg" / "ajar" / "mjcf"
+    model = load_mjcf(cabinet)
+    assert cache.is_dir() and cache.stat().st_mode & 0o777 == 0o700
+    assert Path(model.urdf_path).is_relative_to(cache)
+    assert not list((tmp_path / "tmp").iterdir())  # nothing in the shared temporary folder
+
+    cache.chmod(0o777)  # anyone could plant a model here
+    with pytest.raises(ModelError, match="writable by other users") as refused:
+        load_mjcf(cabinet)
+    assert str(cache) in str(refused.value) and "chmod 700" in str(refused.value)
+    cache.chmod(0o700)
+    me = os.getuid()
+    monkeypatch.setattr(os, "getuid", lambda: me + 1)  # as if another user had made it
+    with pytest.raises(ModelError, match="belongs to another user") as refused:
+        load_mjcf(cabinet)
+    assert str(cache) in str(refused.value) and "XDG_CACHE_HOME" in str(refused.value)
+    monkeypatch.setattr(os, "getuid", lambda: me)
+
+    (tmp_path / "plain-file").write_text("")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "plain-file"))  # no folder can be made under a file
+    model = load_mjcf(cabinet)
+    fallback = tmp_path / "tmp" / f"ajar-mjcf-{me}"
+    assert Path(model.urdf_path).is_relative_to(fallback) and fallback.stat().st_mode & 0o777 == 0o700
+
+
+def test_a_cache_that_cannot_be_written_is_a_clear_error(cabinet, tmp_path, monkeypatch, capsys):
+    """A full disk or a read-only cache is a ModelError naming the model, the cache and what to do -- also through
+    the app's start-up, which says it and exits 2 with no traceback."""
+    import errno
+
+    from app.server import Args, start
+    from sim.articulated import ModelError, load_mjcf
+
+    cache = tmp_path / "cache"
+
+    def full(target, *args):
+        raise OSError(errno.ENOSPC, "No space left on device", str(target))
+
+    monkeypatch.setattr(sim.mjcf, "_write_atomically", full)
+    with pytest.raises(ModelError, match="No space left on device") as refused:
+        load_mjcf(cabinet, cache_dir=cache)
+    assert str(cabinet) in str(refused.value) and f"model cache {cache}" in str(refused.value)
+    assert "free space there" in str(refused.value)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(cache))
+    capsys.readouterr()
+    assert start(Args(mjcf=cabinet, prior="heuristic", segmenter="geometric")) == 2
+    said = capsys.readouterr().err
+    assert f"model cache {cache / 'ajar' / 'mjcf'}" in said and "No space left" in said and "Traceback" not in said

@@ -24,7 +24,9 @@ is the wall-clock time [s since the epoch], ``"t"`` the robot time [s] since the
     state        the controller's state changed
     slip         the controller detected a slip (why, and where it re-grasps)
     result       the controller's result: outcome, reason, failure, forces, times
-    end          the trial is over: the outcome as scored by whoever ran it
+    end          the trial is over: the outcome as scored by whoever ran it, and ``events``: how many events the
+                 file holds, this one included (the writer adds it, so a listing reads the first and the last line
+                 only; episodes before 2026-12-25 lack it)
 
 :func:`replay` feeds an episode's estimator events into fresh estimators and compares every solve with the
 recorded one: the estimator is deterministic, so an episode reproduces its estimates to the last bit.
@@ -39,6 +41,7 @@ import logging
 import math
 import os
 import re
+import shutil
 import stat
 import time
 from dataclasses import dataclass
@@ -53,6 +56,9 @@ from pipeline.robot_interface import RobotDecorator, RobotInterface
 log = logging.getLogger("ajar.episode")
 EPISODE_SUFFIX = ".episode.jsonl"
 FORMAT = "ajar-episode/1"
+MIN_FREE_MB = 200
+"""[MB] a trial is refused (:func:`check_free_space`) when the runs directory's disk has less free: an episode is
+0.3-1 MB, and a full disk fails every program on it."""
 # A Sink (pipeline.estimation.journal) is ``sink(event: str, **fields)``: where recorded events go, e.g. an
 # EpisodeWriter.write.
 
@@ -79,17 +85,23 @@ class EpisodeWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "x", encoding="utf-8")  # noqa: SIM115 -- kept open for the trial's events
+        self.events = 0
+        """Events written so far."""
         self.write("start", format=FORMAT, **start_fields)
         log.info("recording episode %s", self.path)
 
     def write(self, event: str, **fields) -> None:
-        """One event. NaN and infinite numbers are written as null (JSON has none)."""
+        """One event. NaN and infinite numbers are written as null (JSON has none). The ``end`` event gets
+        ``events``, the file's count of events with it (what a listing shows, read from the last line)."""
         if self._file.closed:
             raise ValueError(f"episode {self.path} is closed; start a new one")
         record = {"event": event, "wall": time.time(), **fields}
+        if event == "end":
+            record["events"] = self.events + 1
         line = json.dumps(_finite(record), default=_jsonable, allow_nan=False)
         self._file.write(line + "\n")
         self._file.flush()
+        self.events += 1
 
     def close(self) -> None:
         if not self._file.closed:
@@ -192,38 +204,119 @@ class EpisodeInfo:
 
 
 LIST_MAX_BYTES = 64 * 1024 * 1024
-"""[bytes] a listing reads an episode file up to this size (a trial's is 0.3-1 MB); a larger one is listed as
-unreadable, not read into memory."""
+"""[bytes] a listing takes an episode file up to this size (a trial's is 0.3-1 MB); a larger one is listed as
+unreadable."""
+HEAD_MAX_BYTES = 1024 * 1024
+"""[bytes] the longest first line (the start event) a listing reads."""
+TAIL_BYTES = 64 * 1024
+"""[bytes] what a listing reads first from a file's end for its last line (more when that line is longer)."""
 
 
-def _listable(path: Path) -> None:
-    """Raise ValueError unless ``path`` is a regular file (not a link, a FIFO, a device) of at most LIST_MAX_BYTES:
-    a FIFO named like an episode froze the listing, a link to /dev/zero filled memory."""
+def _open_listable(path: Path):
+    """``path`` opened for reading (binary), and its size [bytes]; ValueError unless it is a regular file (not a
+    link, a FIFO, a device) of at most LIST_MAX_BYTES: a FIFO named like an episode froze the listing, a link to
+    /dev/zero filled memory. Checked on the file opened (without following a link, without waiting on a FIFO), so
+    a file swapped after a look is caught too."""
     try:
-        info = path.lstat()
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW | getattr(os, "O_NOCTTY", 0))
     except OSError as err:
+        try:
+            linked = stat.S_ISLNK(path.lstat().st_mode)
+        except OSError:
+            linked = False
+        if linked:
+            raise ValueError(f"{path} is a symbolic link: only regular files are listed as episodes") from err
         raise ValueError(f"cannot read episode {path}: {err}") from err
+    f = os.fdopen(fd, "rb")
+    try:
+        info = os.fstat(fd)
+        _check_listable(path, info)
+    except BaseException:
+        f.close()
+        raise
+    return f, info.st_size
+
+
+def _check_listable(path: Path, info: os.stat_result) -> None:
+    """ValueError unless ``info`` (the opened file's) is a regular file's of at most LIST_MAX_BYTES."""
     if not stat.S_ISREG(info.st_mode):
-        kind = "a symbolic link" if stat.S_ISLNK(info.st_mode) else "not a regular file"
-        raise ValueError(f"{path} is {kind}: only regular files are listed as episodes")
+        raise ValueError(f"{path} is not a regular file: only regular files are listed as episodes")
     if info.st_size > LIST_MAX_BYTES:
         raise ValueError(f"{path} is {info.st_size / 1e6:.0f} MB, over the {LIST_MAX_BYTES / 1e6:.0f} MB an episode "
                          "listing reads")  # fmt: skip
 
 
-def episode_info(path: Path) -> EpisodeInfo:
-    """One episode's listing line; any file that is not a readable episode (damaged, not an episode, a link, a
-    FIFO or another file that is not regular, over LIST_MAX_BYTES, unreadable) is an "unreadable" line saying why
-    -- never an error, and never a read that blocks."""
+def _event_of(line: bytes, path: Path, which: str) -> dict:
+    """One line's event; ValueError naming the file and the line (``which``) when it is not one."""
     try:
-        _listable(path)
-        ep = read_episode(path)
-        end = ep.end
+        event = json.loads(line)
+    except ValueError as err:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"{path}: its {which} line is not an episode event ({err})") from err
+    if not isinstance(event, dict):
+        raise ValueError(f"{path}: its {which} line is not an episode event (a JSON object)")
+    return event
+
+
+def _last_event(f, path: Path, begin: int, size: int) -> tuple[dict | None, bool]:
+    """(the last whole event in ``f`` between byte ``begin`` (the second line's start) and ``size`` or None, whether
+    it ends the file without a newline): read from the end, TAIL_BYTES first. A torn last line is skipped, as
+    :func:`read_episode` skips it."""
+    block = TAIL_BYTES
+    while True:
+        at = max(begin, size - block)
+        f.seek(at)
+        *lines, fragment = f.read(size - at).split(b"\n")
+        if fragment.strip():  # no newline after it: a whole event written without one, or torn mid-write
+            try:
+                return _event_of(fragment, path, "last"), True
+            except ValueError:
+                pass  # torn: the line before it is the last event
+        whole = lines[1:] if at > begin else lines  # the first may be the tail of a longer line
+        for line in reversed(whole):
+            if line.strip():
+                return _event_of(line, path, "last"), False
+        if at == begin:
+            return None, False
+        block *= 8
+
+
+def _count_events(f) -> int:
+    """The lines in ``f`` that end with a newline (every event but an unterminated last one), counted in blocks."""
+    f.seek(0)
+    count = 0
+    while block := f.read(1024 * 1024):
+        count += block.count(b"\n")
+    return count
+
+
+def episode_info(path: Path) -> EpisodeInfo:
+    """One episode's listing line, from its first line (the start) and its last (the end, if it ended): the lines
+    between are not read. Any file that is not a readable episode (not one, its first or last line damaged, a link,
+    a FIFO or another file that is not regular, over LIST_MAX_BYTES, unreadable) is an "unreadable" line saying why
+    -- never an error, and never a read that blocks. A damaged line in the middle is :func:`read_episode`'s to find
+    (a replay)."""
+    try:
+        f, size = _open_listable(path)
+        with f:
+            head = f.readline(HEAD_MAX_BYTES + 1)
+            if len(head) > HEAD_MAX_BYTES:
+                raise ValueError(f"{path} is not an Ajar episode (its first line is over {HEAD_MAX_BYTES} bytes)")
+            try:
+                start = _event_of(head, path, "first")
+            except ValueError as err:
+                raise ValueError(f"{path} is not an Ajar episode (its first line is not a JSON event)") from err
+            if start.get("event") != "start" or start.get("format") != FORMAT:
+                raise ValueError(f"{path} is not an Ajar episode (its first line must be a {FORMAT} start event)")
+            last, unterminated = _last_event(f, path, len(head), size)
+            end = last if last is not None and last.get("event") == "end" else None
+            events = end.get("events") if end is not None else None
+            if not (isinstance(events, int) and not isinstance(events, bool) and 0 < events <= size):
+                events = _count_events(f) + unterminated  # an episode that did not end, or one from before the count
         outcome = "interrupted" if end is None else ("succeeded" if end.get("success") else "failed")
         reason = "" if end is None else str(end.get("reason", ""))
-        return EpisodeInfo(path, float(ep.start["wall"]), str(ep.start.get("label", path.name)), outcome, reason,
-                           len(ep.events))  # fmt: skip
-    except (ValueError, KeyError, TypeError, AttributeError) as err:
+        return EpisodeInfo(path, float(start["wall"]), str(start.get("label", path.name)), outcome, reason,
+                           events)  # fmt: skip
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
         try:
             started = path.stat().st_mtime
         except OSError:
@@ -233,9 +326,32 @@ def episode_info(path: Path) -> EpisodeInfo:
 
 def list_episodes(runs_dir: Path) -> list[EpisodeInfo]:
     """The episodes under ``runs_dir``, newest first. A file that cannot be read is listed as "unreadable" with the
-    reason, not skipped (:func:`episode_info`); reads every file (:class:`EpisodeIndex` reads each once)."""
+    reason, not skipped (:func:`episode_info`); reads every file's first and last lines (:class:`EpisodeIndex`
+    reads each once)."""
     return sorted((episode_info(path) for path in Path(runs_dir).glob(f"*{EPISODE_SUFFIX}")),
                   key=lambda i: i.started, reverse=True)  # fmt: skip
+
+
+class DiskSpaceError(ValueError):
+    """The runs directory's disk is too full to record a trial; the message says how full and what to do. A
+    ValueError: the app reports it as a refused click."""
+
+
+def check_free_space(runs_dir: Path, floor_mb: float = MIN_FREE_MB) -> None:
+    """DiskSpaceError when the disk holding ``runs_dir`` (or, before it is made, its nearest existing parent) has
+    less than ``floor_mb`` [MB] free. A disk whose free space cannot be read is let through (logged): the episode's
+    own writes say what is wrong with it."""
+    where = Path(runs_dir)
+    while not where.exists() and where.parent != where:
+        where = where.parent
+    try:
+        free_mb = shutil.disk_usage(where).free / 1e6
+    except OSError as err:
+        log.warning("cannot read the free space on %s (%s): recording anyway", runs_dir, err)
+        return
+    if free_mb < floor_mb:
+        raise DiskSpaceError(f"only {free_mb:.0f} MB free on {runs_dir} (the floor is {floor_mb:.0f} MB): free "
+                             "space or point --runs-dir elsewhere")  # fmt: skip
 
 
 class EpisodeIndex:
