@@ -697,6 +697,575 @@ def case_space_bar_stop_in_chromium(h: Harness) -> Case:
     return c
 
 
+# ------------------------------------------------------------------------------------------------ floods and sockets
+FLOOD_CONNECTIONS = 3
+"""Watcher connections each flood comes from."""
+FLOOD_SECONDS = 8.0
+"""[s] a flood lasts this long; the operator's Stop comes in its middle."""
+
+
+def _flood_messages(kind: str, seed_uuid: str) -> list[bytes]:
+    """A cycle of the messages one flooding page sends, encoded."""
+    if kind == "camera":
+        return [msgspec.msgpack.encode({**CAMERA, "position": (1.0 + 1e-3 * k, 1.0, 1.0)}) for k in range(100)]
+    if kind == "gui":
+        return [msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": seed_uuid, "updates": {"value": k}})
+                for k in range(100)]  # fmt: skip
+    if kind == "clicks":
+        ray = {"type": "ScenePointerMessage", "event_type": "click", "ray_direction": (0.0, 0.0, -1.0),
+               "screen_pos": ((0.5, 0.5),), "modifier": None}  # fmt: skip
+        return [msgspec.msgpack.encode({**ray, "ray_origin": (0.0, 0.0, 1.0 + 1e-3 * k)}) for k in range(100)]
+    raise ValueError(f"unknown flood {kind!r}")
+
+
+def _flood_process(port: int, kind: str, seed_uuid: str, connections: int, seconds: float, sent) -> None:
+    """In its own process (no GIL shared with the server): ``connections`` watcher pages send ``kind`` messages as
+    fast as they can for ``seconds``; ``sent`` (a multiprocessing Value) counts them."""
+
+    async def page(messages: list[bytes]) -> None:
+        url = f"ws://127.0.0.1:{port}/"
+        try:
+            async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                                          open_timeout=20) as ws:  # fmt: skip
+                drain = asyncio.ensure_future(Page._drain(ws))
+                await ws.send(msgspec.msgpack.encode(CAMERA))
+                end, k = time.monotonic() + seconds, 0
+                while time.monotonic() < end:
+                    try:  # a send waits while the server reads no more from this page
+                        await asyncio.wait_for(ws.send(messages[k % len(messages)]), end - time.monotonic())
+                    except TimeoutError:
+                        break
+                    k += 1
+                    if k % 50 == 0:
+                        await asyncio.sleep(0)
+                        with sent.get_lock():
+                            sent.value += 50
+                drain.cancel()
+                ws.transport.abort()  # its backlog would keep a graceful close waiting
+        except (OSError, websockets.WebSocketException):
+            pass
+
+    async def run() -> None:
+        messages = _flood_messages(kind, seed_uuid)
+        await asyncio.gather(*(page(messages) for _ in range(connections)))
+
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)  # the pages are dropped, not closed, at the end
+    asyncio.run(run())
+
+
+def case_stop_under_flood(h: Harness, kind: str) -> Case:
+    c = Case(
+        f"the operator's Stop mid-pull while {FLOOD_CONNECTIONS} watcher connections flood {kind} messages",
+        f"the arm halts within {STOP_LATENCY_TARGET_MS:.0f} ms of the press; the operator's page stays open",
+    )
+    import multiprocessing
+
+    if not h.start_trial(door=3):
+        c.seen = f"the trial did not reach its pull (state {h.cell.state})"
+        return c
+    context = multiprocessing.get_context("spawn")
+    sent = context.Value("l", 0)
+    flood = context.Process(target=_flood_process, args=(h.port, kind, h.panels.seed._impl.uuid, FLOOD_CONNECTIONS,
+                                                          FLOOD_SECONDS, sent), daemon=True)  # fmt: skip
+    dropped0 = h.guard.wire.dropped
+    flood.start()
+    wait_for(lambda: sent.value > 2000, 20)
+    time.sleep(FLOOD_SECONDS / 3)
+    in_flight = sent.value
+    latency, state = _stop_latency(h, page=h.operator)
+    flood.join(FLOOD_SECONDS + 30)
+    h.idle(30)
+    operator_open = h.app.operators.operator == h.operator_id
+    c.held = latency is not None and latency <= STOP_LATENCY_TARGET_MS and state == "stopped" and operator_open
+    c.seen = (f"{sent.value} messages sent ({in_flight} before the press), {h.guard.wire.dropped - dropped0} dropped "
+              f"by the wire; halt after {'-' if latency is None else f'{latency:.0f} ms'}; state {state}; operator "
+              f"still operates: {operator_open}")  # fmt: skip
+    c.figures = {"stop_latency_ms": latency, "messages_sent": sent.value}
+    return c
+
+
+def case_camera_flood(h: Harness) -> Case:
+    return case_stop_under_flood(h, "camera")
+
+
+def case_gui_flood(h: Harness) -> Case:
+    return case_stop_under_flood(h, "gui")
+
+
+def case_click_flood(h: Harness) -> Case:
+    return case_stop_under_flood(h, "clicks")
+
+
+def _big_message_process(port: int, seed_uuid: str, size: int, result) -> None:
+    """In its own process (so that the server's memory is measured alone): a watcher page sends one GUI update of
+    ``size`` characters; ``result`` gets the close code the server answered with (0: it stayed open)."""
+
+    async def run() -> None:
+        async with websockets.connect(f"ws://127.0.0.1:{port}/", subprotocols=[f"viser-v{viser.__version__}"],
+                                      max_size=None, open_timeout=20) as ws:  # fmt: skip
+            await ws.send(msgspec.msgpack.encode(CAMERA))
+            big = {"type": "GuiUpdateMessage", "uuid": seed_uuid, "updates": {"value": "x" * size}}
+            try:
+                await ws.send(msgspec.msgpack.encode(big))
+                while True:
+                    await asyncio.wait_for(ws.recv(), 10)
+            except websockets.ConnectionClosed as closed:
+                result.value = closed.rcvd.code if closed.rcvd is not None else -1
+            except TimeoutError:
+                result.value = 0
+
+    asyncio.run(run())
+
+
+def case_big_message(h: Harness) -> Case:
+    c = Case("an 8 MB GUI update from a watcher (sent from another process)", "only its connection closes; the "
+             "server's memory grows <= 20 MB; the operator's page operates on")  # fmt: skip
+    import gc
+    import multiprocessing
+
+    h.idle(60)
+    gc.collect()
+    rss0 = rss_mb()
+    context = multiprocessing.get_context("spawn")
+    code = context.Value("l", -2)
+    sender = context.Process(target=_big_message_process, args=(h.port, h.panels.seed._impl.uuid, 8_000_000, code),
+                             daemon=True)  # fmt: skip
+    sender.start()
+    sender.join(60)
+    time.sleep(0.5)
+    gc.collect()
+    growth = rss_mb() - rss0
+    seed = h.panels.seed.value
+    h.operator.send(update(h.panels.seed, value=(seed + 1) % 100))
+    operates = wait_for(lambda: h.panels.seed.value == (seed + 1) % 100, 5)
+    c.held = code.value == 1009 and growth <= 20 and operates and h.app.operators.operator == h.operator_id
+    c.seen = f"its connection closed with code {code.value} (1009: too big); RSS {rss0:.0f} -> {rss0 + growth:.0f} " \
+             f"MB; the operator operates: {operates}"  # fmt: skip
+    c.figures = {"big_message_rss_growth_mb": round(growth, 1)}
+    return c
+
+
+def _idle_sockets_process(port: int, n: int, hold_s: float, opened) -> None:
+    """In its own process: ``n`` websockets opened (handshakes, nothing sent after) and held ``hold_s`` [s]; ``opened``
+    counts those the server upgraded."""
+
+    async def one() -> None:
+        try:
+            async with websockets.connect(f"ws://127.0.0.1:{port}/", subprotocols=[f"viser-v{viser.__version__}"],
+                                          max_size=None, open_timeout=30) as ws:  # fmt: skip
+                with opened.get_lock():
+                    opened.value += 1
+                try:
+                    await asyncio.wait_for(Page._drain(ws), hold_s)
+                except TimeoutError:
+                    pass
+        except (OSError, websockets.WebSocketException, TimeoutError):
+            pass
+
+    async def run() -> None:
+        await asyncio.gather(*(one() for _ in range(n)))
+
+    asyncio.run(run())
+
+
+def case_idle_sockets(h: Harness, n: int = 1000) -> Case:
+    c = Case(f"{n} idle sockets (a handshake each, then nothing)", "at most the connection cap is upgraded, the silent "
+             "ones are closed within seconds, and the operator's page operates meanwhile and after")  # fmt: skip
+    import multiprocessing
+
+    h.idle(60)
+    context = multiprocessing.get_context("spawn")
+    opened = context.Value("l", 0)
+    wire = h.guard.wire
+    refused0, silent0 = wire.refused, wire.closed_silent
+    attack = context.Process(target=_idle_sockets_process, args=(h.port, n, 15.0, opened), daemon=True)
+    attack.start()
+    wait_for(lambda: wire.refused - refused0 > n // 2, 30)
+    seed = h.panels.seed.value
+    h.operator.send(update(h.panels.seed, value=(seed + 7) % 100))
+    during = wait_for(lambda: h.panels.seed.value == (seed + 7) % 100, 5)
+    attack.join(60)
+    wait_for(lambda: wire.connections <= 2, 20)
+    later = h.connect(TOKEN)  # a page with the token reconnects and operates
+    wait_for(lambda: h.app.operators.operator not in (None, h.operator_id), 10)
+    operator_after = h.app.operators.operator
+    h.operator.send(press(h.panels.take))  # and the bench's operator takes control back
+    wait_for(lambda: h.app.operators.operator == h.operator_id, 10)
+    later.close()
+    ok = during and operator_after is not None and operator_after != h.operator_id
+    c.held = ok and opened.value <= wire.config.max_connections and wire.closed_silent > silent0
+    c.seen = (
+        f"upgraded {opened.value}, refused {wire.refused - refused0}, closed silent {wire.closed_silent - silent0};"
+        f" the operator operates during: {during}; a token page operates after: {operator_after is not None}"
+    )
+    c.figures = {"idle_sockets_operator_ok": int(ok), "upgraded": opened.value}
+    return c
+
+
+def case_watchers_fill_the_slots(h: Harness) -> Case:
+    c = Case("scripted watchers take every slot they can", "they get all but the token's; a page with the token still "
+             "connects and operates")  # fmt: skip
+    h.idle(60)
+    wire = h.guard.wire
+    pages = []
+    try:
+        for _ in range(wire.config.max_connections + 4):
+            try:
+                pages.append(Page(h.port))
+            except Exception:  # noqa: BLE001 -- refused at the handshake (503)
+                break
+        watchers = len(pages)
+        token_page = Page(h.port, TOKEN)
+        pages.append(token_page)
+        operates = wait_for(lambda: h.app.operators.operator not in (None, h.operator_id), 10)
+    except Exception as err:  # noqa: BLE001 -- the token's page was refused: the case did not hold
+        operates, watchers = False, len(pages)
+        log.info("the token page was refused: %s", err)
+    finally:
+        for page in pages:
+            page.close()
+    h.operator.send(press(h.panels.take))
+    back = wait_for(lambda: h.app.operators.operator == h.operator_id, 10)
+    c.held = operates and back and watchers <= wire.config.max_connections - wire.config.token_slots
+    c.seen = f"watchers admitted {watchers} (with the bench's 2 pages open), the token page operates: {operates}"
+    return c
+
+
+def case_malformed_frames(h: Harness) -> Case:
+    c = Case("frames that are not viser messages (text, not msgpack, a list, no type)", "each is dropped; the page's "
+             "connection stays open and its next message is read")  # fmt: skip
+    page = h.connect(None)
+    dropped0 = h.guard.wire.dropped
+
+    async def go() -> None:
+        for frame in ("a text frame", b"\xc1\xc1", msgspec.msgpack.encode([1, 2, 3]), msgspec.msgpack.encode({"a": 1})):
+            await page._ws.send(frame)
+
+    page._run(go())
+    page.send({"type": "ShareUrlRequest"})  # a real message after: the gate drops and counts it
+    before = h.app.gate.rejected
+    page.send({"type": "ShareUrlRequest"})
+    read_on = wait_for(lambda: h.app.gate.rejected > before, 5)
+    still_open = page._ws.state is websockets.protocol.State.OPEN
+    page.close()
+    c.held = h.guard.wire.dropped - dropped0 >= 4 and read_on and still_open
+    c.seen = f"dropped by the wire {h.guard.wire.dropped - dropped0}; the next message read: {read_on}; open: " \
+             f"{still_open}"  # fmt: skip
+    return c
+
+
+def case_hand_left_on_a_spring_loaded_door(h: Harness) -> Case:
+    from sim.faults import SpringBack
+
+    c = Case("a Stop mid-pull, then the door springs back against the hand", "the idle loop lets go at the trip force "
+             "(51 N) and says so")  # fmt: skip
+    h.idle(60)
+    if not h.start_trial(door=0):
+        c.seen = f"the trial did not reach its pull (state {h.cell.state})"
+        return c
+    wait_for(lambda: h.cell.world.part_joint_positions()[0] > 0.25, 60)
+    h.watcher.send(press(h.panels.stop))
+    held = wait_for(lambda: h.cell.state == "stopped", 30) and h.cell.world.grasping
+    released0 = h.cell._grip.released
+    spring = SpringBack(lambda: h.cell.world, 0, rate=100.0)
+    h.cell.subscribe(spring)
+    try:
+        let_go = wait_for(lambda: not h.cell.world.grasping, 30)
+    finally:
+        h.cell.sinks.remove(spring)
+    h.cell.reset().result(timeout=120)
+    c.held = held and let_go and h.cell._grip.released == released0 + 1
+    c.seen = (
+        f"held after the Stop: {held}; let go: {let_go} ({h.cell._grip.last}; the spring at {spring.now:.0f} N m/rad)"
+    )
+    return c
+
+
+def case_stop_during_the_retreat(h: Harness) -> Case:
+    c = Case("Stop during the retreat after the release", "the arm halts there (no park); the trial still "
+             "succeeded")  # fmt: skip
+    from sim.cell import StateChanged
+
+    h.idle(60)
+    h.cell.reset().result(timeout=120)
+    pressed = []
+
+    def stop_at_release(event) -> None:
+        if isinstance(event, StateChanged) and getattr(event.state, "name", "") == "RELEASE" and not pressed:
+            pressed.append(h.watcher.send(press(h.panels.stop)))
+
+    h.cell.subscribe(stop_at_release)
+    try:
+        trials = h.cell._trials
+        h.operator.send(press(h.panels.click_target))
+        wait_for(lambda: h.cell._trials > trials, 180)
+        h.idle(30)
+    finally:
+        h.cell.sinks.remove(stop_at_release)
+    summary = h.cell.last_outcome
+    latency = h.commands.halt_after(pressed[0]) if pressed else None
+    reason = summary.result.reason if summary else ""
+    c.held = bool(pressed) and "retreat ended early" in reason and h.cell.state == "stopped" and latency is not None
+    c.seen = f"Stop at the release: {bool(pressed)}; result {reason!r}; state {h.cell.state}; halt after " \
+             f"{'-' if latency is None else f'{1e3 * latency:.0f} ms'}"  # fmt: skip
+    c.figures = {"stop_latency_ms": None if latency is None else 1e3 * latency}
+    return c
+
+
+def case_security_headers(h: Harness) -> Case:
+    from app.origin import SECURITY_HEADERS
+
+    c = Case("the page's HTTP headers", "no page may frame it, no Referer carries the token out, no type sniffing")
+    import urllib.request
+
+    with urllib.request.urlopen(f"http://127.0.0.1:{h.port}/", timeout=10) as response:
+        headers = {k.lower(): v for k, v in response.headers.items()}
+    missing = [k for k, v in SECURITY_HEADERS.items() if headers.get(k.lower()) != v]
+    c.held = not missing
+    c.seen = f"missing or different: {missing}" if missing else "all present"
+    return c
+
+
+def case_fifo_and_dev_zero_in_runs(h: Harness) -> Case:
+    import os
+
+    c = Case("a FIFO and a link to /dev/zero named as episodes in runs/", "the list is made at once, both are listed "
+             "unreadable, the stream goes on")  # fmt: skip
+    runs = Path(h.cell.config.runs_dir)
+    runs.mkdir(parents=True, exist_ok=True)
+    fifo, zero = (
+        runs / f"20990101-000000-000000000_fifo{EPISODE_SUFFIX}",
+        runs / f"20990101-000000-000000001_zero{EPISODE_SUFFIX}",
+    )
+    os.mkfifo(fifo)
+    zero.symlink_to("/dev/zero")
+    try:
+        frames = h.app.frames_pushed
+        started = time.monotonic()
+        h.app.refresh_episodes()
+        took = time.monotonic() - started
+        infos = {i.path.name: i for i in h.app._episodes.list()}
+        unreadable = all(infos.get(p.name) is not None and infos[p.name].outcome == "unreadable" for p in (fifo, zero))
+        streaming = wait_for(lambda: h.app.frames_pushed > frames + 3, 10)
+    finally:
+        fifo.unlink()
+        zero.unlink()
+    c.held = took < 5 and unreadable and streaming
+    c.seen = f"listed in {took:.2f} s; both unreadable: {unreadable}; frames went on: {streaming}"
+    return c
+
+
+def _handshake_status(port: int, host: str) -> int:
+    """The HTTP status a websocket handshake to 127.0.0.1:``port`` with Host ``host`` gets (a DNS-rebinding page
+    sends its own domain's name as the Host)."""
+    import base64
+    import os
+    import socket
+
+    key = base64.b64encode(os.urandom(16)).decode()
+    request = (
+        f"GET / HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: "
+        f"{key}\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: viser-v{viser.__version__}\r\n\r\n"
+    )
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        s.sendall(request.encode())
+        return int(s.recv(4096).split(b" ", 2)[1])
+
+
+def case_rebinding_on_a_wildcard_bind(h: Harness) -> Case:
+    c = Case("a DNS-rebinding handshake to a server bound to every address", "refused (403); the names it was given "
+             "(--allow-host) are accepted")  # fmt: skip
+    from app.browser import free_port
+    from app.origin import OriginGuard
+
+    server = OriginGuard("0.0.0.0", allow_hosts=("robot-7.lab",)).serve(free_port(), verbose=False)
+    try:
+        port = server.get_port()
+        evil, named, local = (_handshake_status(port, f"{name}:{port}") for name in ("evil.example", "robot-7.lab",
+                                                                                     "localhost"))  # fmt: skip
+    finally:
+        server.stop()
+    c.held = evil == 403 and named == 101 and local == 101
+    c.seen = f"Host evil.example: {evil}; robot-7.lab: {named}; localhost: {local}"
+    return c
+
+
+def case_port_taken_and_token_file(h: Harness) -> Case:
+    c = Case(
+        "the app started on a port another holds, and with a FIFO as its token file",
+        "it exits 2 saying the "
+        "port is taken (it moved to the next one before); the FIFO is refused at once, without blocking",
+    )
+    import contextlib
+    import io
+    import os
+
+    from app import network
+    from app.server import Args, start
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = start(Args(port=h.port, runs_dir=Path(tempfile.mkdtemp(prefix="ajar-bench-")), prior="heuristic"))
+    fifo = Path(tempfile.mkdtemp(prefix="ajar-bench-")) / "token"
+    os.mkfifo(fifo)
+    answer: list[str] = []
+
+    def read() -> None:
+        try:
+            network.operator_token(None, fifo)
+            answer.append("accepted")
+        except ValueError as refused:
+            answer.append(str(refused))
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    reader.join(5)
+    if reader.is_alive():  # blocked on the FIFO: let it go
+        with open(fifo, "w"):
+            pass
+    fifo.unlink()
+    c.held = code == 2 and "taken" in err.getvalue() and bool(answer) and answer[0] != "accepted"
+    c.seen = f"exit {code}: {err.getvalue().strip()[:120]!r}; token FIFO: {answer[0][:100] if answer else 'blocked'!r}"
+    return c
+
+
+BENCH_MJCF = """<mujoco model="bench-door">
+  <worldbody>
+    <body name="frame" pos="0 0 0.5">
+      <geom type="box" size="0.2 0.02 0.3"/>
+      <body name="door" pos="0 -0.05 0">
+        <joint name="hinge" type="hinge" axis="0 0 1" pos="-0.2 0 0" range="0 1.5"/>
+        <geom type="box" size="0.2 0.01 0.3"/>
+        <body name="handle" pos="0.15 -0.03 0"><geom type="box" size="0.01 0.01 0.05"/></body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+"""A one-door MJCF model: the app compiles it into this user's model cache."""
+
+
+def case_foreign_model_cache(h: Harness) -> Case:
+    c = Case("the app started on an MJCF model with a model cache any user may write to", "it exits 2 naming the "
+             "folder and what to do, no traceback; a private cache loads the model")  # fmt: skip
+    import contextlib
+    import io
+    import os
+
+    from app.server import Args, model_scene
+
+    work = Path(tempfile.mkdtemp(prefix="ajar-bench-"))
+    model = work / "door.xml"
+    model.write_text(BENCH_MJCF)
+    cache = work / "xdg" / "ajar" / "mjcf"
+    cache.mkdir(parents=True)
+    cache.chmod(0o777)
+    before = os.environ.get("XDG_CACHE_HOME")
+    os.environ["XDG_CACHE_HOME"] = str(work / "xdg")
+    try:
+        err = io.StringIO()
+        try:
+            model_scene(Args(mjcf=model))
+            refused = ""
+        except ValueError as error:  # what main() prints before it exits 2
+            refused = str(error)
+        cache.chmod(0o700)
+        with contextlib.redirect_stderr(err):
+            first, _ = model_scene(Args(mjcf=model))
+    finally:
+        if before is None:
+            os.environ.pop("XDG_CACHE_HOME", None)
+        else:
+            os.environ["XDG_CACHE_HOME"] = before
+        shutil.rmtree(work, ignore_errors=True)
+    c.held = str(cache) in refused and "chmod 700" in refused and first is not None
+    c.seen = f"refused: {refused[:140]!r}; private cache loads: {first is not None}"
+    return c
+
+
+def case_disk_floor(h: Harness) -> Case:
+    from pipeline.recording.episode import MIN_FREE_MB
+
+    c = Case(f"a click with under {MIN_FREE_MB} MB free on the runs disk", "refused with a message saying so; no trial "
+             "starts, the arm does not move")  # fmt: skip
+    from collections import namedtuple
+
+    h.idle(60)
+    h.cell.reset().result(timeout=120)
+    usage = namedtuple("usage", "total used free")
+    original = shutil.disk_usage
+    shutil.disk_usage = lambda path: usage(10**12, 10**12 - 50 * 10**6, 50 * 10**6)
+    trials, t_press = h.cell._trials, time.monotonic()
+    try:
+        h.operator.send(press(h.panels.click_target))
+        said = wait_for(lambda: "MB free" in h.panels._fields.get("message", ""), 60)
+        h.idle(60)
+    finally:
+        shutil.disk_usage = original
+    moved = any(moving for t, _, moving in list(h.commands.entries) if t > t_press)
+    c.held = said and h.cell._trials == trials and not moved
+    message = h.panels._fields.get("message", "")
+    c.seen = f"message: {message[:120]!r}; trials started {h.cell._trials - trials}; arm moved: {moved}"
+    return c
+
+
+def case_pusher_exception(h: Harness) -> Case:
+    c = Case("the pusher's hold watch raising three times", "logged; the stream goes on")
+    import app.server as server_module
+
+    original, raised = server_module._end_abandoned_hold, []
+
+    def broken(app) -> None:
+        if len(raised) < 3:
+            raised.append(1)
+            raise RuntimeError("injected by bench.adversarial")
+        original(app)
+
+    server_module._end_abandoned_hold = broken
+    try:
+        frames = h.app.frames_pushed
+        went_on = wait_for(lambda: len(raised) == 3 and h.app.frames_pushed > frames + 10, 20)
+    finally:
+        server_module._end_abandoned_hold = original
+    c.held = went_on and h.app._pusher.is_alive()
+    c.seen = f"raised {len(raised)} times; frames after: {h.app.frames_pushed - frames}; pusher alive: " \
+             f"{h.app._pusher.is_alive()}"  # fmt: skip
+    return c
+
+
+def case_kiosk_toggled_during_a_trial(h: Harness) -> Case:
+    c = Case("the kiosk switched off and on five times during its trial", "one demo loop, one trial at a time")
+    h.idle(60)
+    loops: list[int] = []
+    done = threading.Event()
+
+    def count() -> None:
+        while not done.is_set():
+            loops.append(sum(t.name == "ajar-kiosk" for t in threading.enumerate()))
+            time.sleep(0.005)
+
+    counter = threading.Thread(target=count, daemon=True)
+    counter.start()
+    trials = h.app.demo.trials
+    h.operator.send(update(h.panels.auto, value=True))
+    started = wait_for(lambda: h.cell.state == "pull", 120)
+    for _ in range(5):
+        h.operator.send(update(h.panels.auto, value=False))
+        time.sleep(0.35)  # past the debounce
+        h.operator.send(update(h.panels.auto, value=True))
+        time.sleep(0.35)
+    wait_for(lambda: h.app.demo.trials > trials + 1, 120)
+    h.operator.send(update(h.panels.auto, value=False))
+    h.watcher.send(press(h.panels.stop))
+    h.idle(120)
+    done.set()
+    counter.join()
+    c.held = started and max(loops) == 1
+    c.seen = f"trial reached its pull: {started}; demo loops at once, at most: {max(loops)}; demo trials " \
+             f"{h.app.demo.trials - trials}"  # fmt: skip
+    return c
+
+
 # ------------------------------------------------------------------------------------------------ the soak
 def prefill_runs(runs_dir: Path, n: int, template: Path) -> list[Path]:
     """``n`` copies of the episode ``template`` under ``runs_dir`` (named as the recorder names them), a file that
@@ -788,7 +1357,12 @@ def interactive_cases(h: Harness) -> list[Case]:
     order = [case_crafted_updates, case_bad_values, case_share_and_origin, case_malformed_clicks,
              case_watcher_take_control, case_watcher_stop_mid_pull, case_stop_while_parking,
              case_stop_while_segmenting, case_stop_after_kiosk_reset, case_space_bar_stop_in_chromium,
-             case_nan_force, case_recorder_oserror, case_floods, case_operator_leaves_during_hold]  # fmt: skip
+             case_nan_force, case_recorder_oserror, case_floods, case_operator_leaves_during_hold,
+             case_security_headers, case_malformed_frames, case_big_message, case_watchers_fill_the_slots,
+             case_idle_sockets, case_camera_flood, case_gui_flood, case_click_flood, case_stop_during_the_retreat,
+             case_hand_left_on_a_spring_loaded_door, case_fifo_and_dev_zero_in_runs, case_rebinding_on_a_wildcard_bind,
+             case_port_taken_and_token_file, case_foreign_model_cache, case_disk_floor, case_pusher_exception,
+             case_kiosk_toggled_during_a_trial]  # fmt: skip
     cases = []
     for run in order:
         started = time.monotonic()

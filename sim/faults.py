@@ -139,3 +139,29 @@ class FaultState:
     def lost_hold(self) -> bool:
         """The fingers have slid off the handle."""
         return self.slipped >= self.config.slip_release
+
+
+class SpringBack:
+    """A part that springs back shut against the hand (a door closer engaging): a cell sink (``Cell.subscribe``)
+    that, on the cell's thread between physics steps, gives part ``index`` of ``world()``'s object a joint spring
+    toward its closed position, its stiffness growing ``rate`` [N m/rad, or N/m, per second of robot time] up to
+    ``stiffness``. The faults above are the world's own; this one is for a test to switch on mid-run (after a
+    Stop, say)."""
+
+    def __init__(self, world, index: int = 0, rate: float = 100.0, stiffness: float = 400.0,
+                 damping: float = 5.0) -> None:  # fmt: skip
+        self.world, self.index, self.rate, self.stiffness, self.damping = world, index, rate, stiffness, damping
+        self._start: float | None = None
+        self.now = 0.0
+        """[N m/rad or N/m] the spring's stiffness now."""
+
+    def __call__(self, event) -> None:
+        t = getattr(event, "time", None)  # a stream Snapshot: [s] robot time
+        if not isinstance(t, float):
+            return
+        self._start = t if self._start is None else self._start
+        world = self.world()
+        joint = world.object.get_active_joints()[world.built.part_qpos_index[self.index]]
+        self.now = min(self.stiffness, self.rate * (t - self._start))
+        joint.set_drive_property(self.now, self.damping)
+        joint.set_drive_target(float(world.built.part_closed_q[self.index]))

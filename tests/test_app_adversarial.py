@@ -47,3 +47,14 @@ def test_the_stop_latency_is_read_from_the_joint_commands():
     assert log.halt_after(2.0) == 0.0  # nothing after the press: it already held
     log.entries.append((1.04, [0.3] * 7, True))
     assert log.halt_after(1.005) is None  # still moving
+
+
+@pytest.mark.parametrize(
+    "case",
+    [adv.case_security_headers, adv.case_malformed_frames, adv.case_rebinding_on_a_wildcard_bind,
+     adv.case_port_taken_and_token_file, adv.case_foreign_model_cache, adv.case_disk_floor, adv.case_pusher_exception,
+     adv.case_fifo_and_dev_zero_in_runs, adv.case_watchers_fill_the_slots],
+    ids=lambda case: case.__name__.removeprefix("case_"),
+)  # fmt: skip
+def test_the_fast_hostile_client_cases(harness, case):
+    _held(case(harness))

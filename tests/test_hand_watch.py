@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from sim.cell import CABINET, Cell, CellConfig, CellState, GripWatch, Message, SceneChoice, StateChanged, park_arm
+from sim.faults import SpringBack
 
 
 class _Hand:
@@ -132,22 +133,15 @@ def test_a_hand_left_on_a_spring_loaded_door_after_a_stop_lets_go_at_the_trip_fo
     time.sleep(0.5)
     assert cell.world.grasping and cell._grip.released == released_before  # held, under the limit
 
-    spring = []
-
-    def load_the_spring(event) -> None:  # on the cell's thread, between physics steps
-        if not spring:
-            world = cell.world
-            joint = world.object.get_active_joints()[world.built.part_qpos_index[0]]
-            joint.set_drive_property(400.0, 5.0)  # [N m/rad] pulls the door shut against the hand
-            joint.set_drive_target(float(world.built.part_closed_q[0]))
-            spring.append(joint)
-
-    cell.subscribe(load_the_spring)
+    spring = SpringBack(lambda: cell.world, 0, rate=100.0)  # [N m/rad per s] a door closer engaging
+    cell.subscribe(spring)
     try:
         assert _wait(lambda: not cell.world.grasping, 30), "the hand still holds the door"
     finally:
-        cell.sinks.remove(load_the_spring)
+        cell.sinks.remove(spring)
     assert cell._grip.released == released_before + 1
     assert _wait(lambda: any("it let go" in text for text in messages), 5), messages[-3:]
     trip = cell.config.controller.force_trip * cell.config.controller.max_force
     assert f"(the limit is {trip:.0f} N)" in cell._grip.last
+    let_go_at = float(cell._grip.last.split(" at ")[1].split(" N")[0])
+    assert trip <= let_go_at < cell.config.controller.max_force, cell._grip.last  # before the 60 N maximum
