@@ -446,6 +446,9 @@ class Cell:
         Returns whether anything was running or queued."""
         self._stopped_at = time.monotonic()
         self._halted = True
+        robot = self.robot
+        if robot is not None:  # the hold at once, between two physics steps; the controller ends the trial after
+            robot.halt_now()
         controller = self._controller  # read once: the cell's thread may clear it meanwhile
         if controller is not None:
             controller.request_stop()
@@ -545,6 +548,8 @@ class Cell:
                 command.future.set_exception(StoppedError(f"{command.kind} cancelled by Stop"))
             return
         self._halted = False  # a command after the Stop: the cell moves again
+        if self.robot is not None:
+            self.robot.release()
         try:
             if command.kind == "reset":
                 command.future.set_result(self._load(*command.args))
@@ -755,15 +760,39 @@ class _Stream:
 
 
 class _StreamingRobot(RobotDecorator):
-    """The world, calling ``after_step`` (the cell's stream and pacing) after every physics step."""
+    """The world, calling ``after_step`` (the cell's stream and pacing) after every physics step; and the Stop's
+    latch: :meth:`halt_now`, from any thread, holds the robot where it is between two physics steps, and until
+    :meth:`release` every joint command is dropped -- the hold stands whatever the controller, busy in a solve when
+    the Stop came, sends before it reads the Stop. A Stop no longer waits for the cell's thread to come round to it
+    (under a flood of messages that took up to a second)."""
 
     def __init__(self, world: World, after_step) -> None:
         super().__init__(world)
         self._after_step = after_step
+        self._lock = threading.Lock()  # one physics step or one command at a time
+        self.latched = False
+        """A Stop holds the robot: commands are dropped."""
+
+    def command_joints(self, q_target: np.ndarray, qd_target: np.ndarray | None = None) -> None:
+        with self._lock:
+            if not self.latched:
+                super().command_joints(q_target, qd_target)
 
     def step(self) -> None:
-        super().step()
+        with self._lock:
+            super().step()
         self._after_step()
+
+    def halt_now(self) -> None:
+        """Hold the robot where it is now, and drop every command until :meth:`release` (any thread)."""
+        with self._lock:
+            self.latched = True
+            self.robot.hold()
+
+    def release(self) -> None:
+        """Take commands again (a command queued after the Stop runs)."""
+        with self._lock:
+            self.latched = False
 
 
 class _Heartbeat:

@@ -145,3 +145,41 @@ def test_a_hand_left_on_a_spring_loaded_door_after_a_stop_lets_go_at_the_trip_fo
     assert f"(the limit is {trip:.0f} N)" in cell._grip.last
     let_go_at = float(cell._grip.last.split(" at ")[1].split(" N")[0])
     assert trip <= let_go_at < cell.config.controller.max_force, cell._grip.last  # before the 60 N maximum
+
+
+@pytest.mark.slow
+def test_a_stop_holds_the_arm_at_once_while_the_controller_is_busy(cell, monkeypatch):
+    """The cell's thread stalls for a second mid-pull (a slow solve); a Stop pressed meanwhile holds the arm within
+    milliseconds, and nothing the controller sends afterwards moves it."""
+    from sim.cell import EstimateUpdated
+    from sim.world import World
+
+    commands = []
+    original = World.command_joints
+
+    def logged(world, q, qd=None):
+        commands.append((time.monotonic(), np.array(q), qd is not None and bool(np.any(np.abs(qd) > 1e-12))))
+        original(world, q, qd)
+
+    monkeypatch.setattr(World, "command_joints", logged)
+    stalled = []
+
+    def stall(event) -> None:  # on the cell's thread
+        if isinstance(event, EstimateUpdated) and cell.state.name == "PULL" and not stalled:
+            stalled.append(time.monotonic())
+            time.sleep(1.0)
+
+    cell.subscribe(stall)
+    try:
+        cell.click_handle(0).result(timeout=120)
+        assert _wait(lambda: bool(stalled), 120)
+        time.sleep(0.2)  # the cell's thread is asleep in the sink
+        pressed = time.monotonic()
+        cell.stop()
+        held_after = time.monotonic() - pressed
+        assert _wait(lambda: cell.state is CellState.STOPPED, 30)
+    finally:
+        cell.sinks.remove(stall)
+    after = [(t, q, moving) for t, q, moving in commands if t >= pressed]
+    assert after and after[0][0] - pressed < 0.05 and held_after < 0.05  # the hold, at once
+    assert len(after) == 1 and not after[0][2]  # and nothing after it: the controller's commands were dropped
