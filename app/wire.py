@@ -22,7 +22,8 @@ installs it; viser offers no hook of its own):
   kept the event loop busy, and through the GIL every other thread: the controller took half a second to see a Stop;
 - **each message**, read on the event loop before viser sees it: one that is not a msgpack map with a type is
   dropped (viser's reader raised on it and closed the connection); Stop -- the button or its command palette entry,
-  registered with :meth:`Wire.urgent` -- runs at once on the wire's own thread and goes no further; a camera report
+  registered with :meth:`Wire.urgent` -- runs at once on the wire's own thread and goes no further (the app's Stop,
+  ``sim.cell.Cell.stop``, then holds the robot itself, not waiting for the controller); a camera report
   is held while the connection's last one is under ``1 / camera_hz`` s old and replaced by a newer one (the latest
   is always delivered).
 
@@ -166,8 +167,9 @@ class _Connection:
 
 
 class Wire:
-    """The bounds of ``config`` on one viser server's websockets; ``has_token(path)`` tells a handshake's request
-    path (with its query) that carries the operator token (:meth:`set_token`)."""
+    """The bounds of ``config`` on one viser server's websockets. The app gives it the operator token
+    (:meth:`set_token`: a handshake whose query carries it may take the kept slots, and is read at the operator's
+    rate) and its Stop controls (:meth:`urgent`)."""
 
     def __init__(self, config: WireConfig | None = None) -> None:
         self.config = config if config is not None else WireConfig()

@@ -4,15 +4,19 @@ matters (the space bar's Stop, a foreign page's handshake), and a long kiosk soa
 
 Run from the repo root:  .venv/bin/python -m bench.adversarial [--quick]
 Progress on stderr; stdout ends with one JSON line (``cases_tried``, ``cases_held_fraction``,
-``stop_latency_ms_max``, ``soak_memory_growth_pct``, ``soak_threads_growth``, ``episodes_lost``, and each case with
-what must happen and what did). Writes bench/results/adversarial.json (``quick/adversarial.json`` for --quick, whose
+``stop_latency_ms_max``, ``stop_latency_ms_under_floods``, ``big_message_rss_growth_mb``, ``idle_sockets_operator_ok``,
+``soak_memory_growth_pct``, ``soak_threads_growth``, ``episodes_lost``, and each case with what must happen and what
+did). Writes bench/results/adversarial.json (``quick/adversarial.json`` for --quick, whose
 soak is 10 trials over 500 pre-filled episodes instead of 200 over 5000; a run with other soak sizes writes
-``adversarial_partial_<trials>trials_<episodes>episodes.json``). The full soak takes about 95 min on this 2-core CPU.
+``adversarial_partial_<trials>trials_<episodes>episodes.json``; ``--no-soak`` the cases alone,
+``adversarial_cases.json``; ``--no-cases`` the soak alone, ``adversarial_soak_<trials>trials_<episodes>episodes.json``).
+The cases take about 4 min, the full soak about 60-95 min on this 2-core CPU.
 
 Each case states what must happen and checks it (:class:`Case`). The cases that run in seconds are also tests
-(tests/test_adversarial.py calls them on the same harness). Stop latency is measured from the moment a page sends
-its Stop to the last joint command the arm receives (the halt: after it the commanded target no longer changes and
-its velocity is zero), from a log of every ``World.command_joints`` call.
+(tests/test_app_adversarial.py calls them on the same harness). A flood, a big message and the idle sockets come from
+another process, so the server's own memory and threads are what is measured. Stop latency is measured from the
+moment a page sends its Stop to the last joint command the arm receives (the halt: after it the commanded target no
+longer changes and its velocity is zero), from a log of every ``World.command_joints`` call.
 """
 
 from __future__ import annotations
@@ -780,7 +784,7 @@ def case_stop_under_flood(h: Harness, kind: str) -> Case:
     c.seen = (f"{sent.value} messages sent ({in_flight} before the press), {h.guard.wire.dropped - dropped0} dropped "
               f"by the wire; halt after {'-' if latency is None else f'{latency:.0f} ms'}; state {state}; operator "
               f"still operates: {operator_open}")  # fmt: skip
-    c.figures = {"stop_latency_ms": latency, "messages_sent": sent.value}
+    c.figures = {"stop_latency_ms": latency, "messages_sent": sent.value, "flood": kind}
     return c
 
 
@@ -1440,10 +1444,15 @@ def summarize(cases: list[Case], soaked: Case | None) -> dict:
     """The JSON's figures over ``cases`` (the soak's, ``soaked``, among them or None)."""
     latencies = [c.figures.get("stop_latency_ms") for c in cases if "stop_latency_ms" in c.figures]
     soak_figures = soaked.figures if soaked is not None else {}
+    figures = {k: v for c in cases for k, v in c.figures.items()}
+    floods = {c.figures["flood"]: c.figures["stop_latency_ms"] for c in cases if "flood" in c.figures}
     return {
         "cases_tried": len(cases),
         "cases_held_fraction": sum(c.held for c in cases) / len(cases),
         "stop_latency_ms_max": None if not latencies or None in latencies else max(latencies),
+        "stop_latency_ms_under_floods": floods,
+        "big_message_rss_growth_mb": figures.get("big_message_rss_growth_mb"),
+        "idle_sockets_operator_ok": figures.get("idle_sockets_operator_ok"),
         "soak_memory_growth_pct": soak_figures.get("soak_memory_growth_pct"),
         "soak_threads_growth": soak_figures.get("soak_threads_growth"),
         "episodes_lost": soak_figures.get("episodes_lost"),
