@@ -785,9 +785,10 @@ class _StreamingRobot(RobotDecorator):
 
     def halt_now(self) -> None:
         """Hold the robot where it is now, and drop every command until :meth:`release` (any thread)."""
+        world = self.robot
         with self._lock:
-            self.latched = True
-            self.robot.hold()
+            self.latched = True  # every joint stays where it truly is, still (the encoders' noise and dropouts aside)
+            world.command_joints(np.asarray(world.robot.get_qpos(), dtype=np.float64))
 
     def release(self) -> None:
         """Take commands again (a command queued after the Stop runs)."""

@@ -282,11 +282,6 @@ class World(RobotInterface):
             joint.set_drive_target(float(q))
             joint.set_drive_velocity_target(float(qd))
 
-    def hold(self) -> None:
-        """Command every joint to stay where it truly is, still (a Stop's hold: the encoders' noise and dropouts
-        aside)."""
-        self.command_joints(np.asarray(self.robot.get_qpos(), dtype=np.float64))
-
     def step(self) -> None:
         # set_qf persists across steps: refresh the gravity (and Coriolis) compensation every step
         self.robot.set_qf(self.robot.compute_passive_force(gravity=True, coriolis_and_centrifugal=True))
