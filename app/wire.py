@@ -181,8 +181,6 @@ class Wire:
         """Times a connection's reading waited for its rate."""
         self.closed_silent = 0
         """Connections closed for not reporting their camera in time."""
-        self.urgent_runs = 0
-        """Urgent actions (Stop) run."""
         self._token: str | None = None
         self._urgent: dict[str, Callable[[int | None], None]] = {}
         self._live: set[_Connection] = set()
@@ -320,8 +318,6 @@ class Wire:
                 action(self._client_id(connection))
             except Exception:  # noqa: BLE001 -- the next Stop must run too
                 log.exception("an urgent action failed")
-            with self._lock:
-                self.urgent_runs += 1
 
 
 _WIRES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

@@ -771,7 +771,7 @@ def case_stop_under_flood(h: Harness, kind: str) -> Case:
     sent = context.Value("l", 0)
     flood = context.Process(target=_flood_process, args=(h.port, kind, h.panels.seed._impl.uuid, FLOOD_CONNECTIONS,
                                                           FLOOD_SECONDS, sent), daemon=True)  # fmt: skip
-    dropped0 = h.guard.wire.dropped
+    throttles0 = h.guard.wire.throttles
     flood.start()
     wait_for(lambda: sent.value > 2000, 20)
     time.sleep(FLOOD_SECONDS / 3)
@@ -781,9 +781,10 @@ def case_stop_under_flood(h: Harness, kind: str) -> Case:
     h.idle(30)
     operator_open = h.app.operators.operator == h.operator_id
     c.held = latency is not None and latency <= STOP_LATENCY_TARGET_MS and state == "stopped" and operator_open
-    c.seen = (f"{sent.value} messages sent ({in_flight} before the press), {h.guard.wire.dropped - dropped0} dropped "
-              f"by the wire; halt after {'-' if latency is None else f'{latency:.0f} ms'}; state {state}; operator "
-              f"still operates: {operator_open}")  # fmt: skip
+    halt = "- (still moving)" if latency is None else f"{latency:.0f} ms"
+    c.seen = (f"{sent.value} messages sent ({in_flight} before the press), the wire held back the flood's reading "
+              f"{h.guard.wire.throttles - throttles0} times; halt after {halt}; state {state}; operator still "
+              f"operates: {operator_open}")  # fmt: skip
     c.figures = {"stop_latency_ms": latency, "messages_sent": sent.value, "flood": kind}
     return c
 
@@ -946,9 +947,8 @@ def case_malformed_frames(h: Harness) -> Case:
             await page._ws.send(frame)
 
     page._run(go())
-    page.send({"type": "ShareUrlRequest"})  # a real message after: the gate drops and counts it
     before = h.app.gate.rejected
-    page.send({"type": "ShareUrlRequest"})
+    page.send({"type": "ShareUrlRequest"})  # a real message after: the gate drops and counts it
     read_on = wait_for(lambda: h.app.gate.rejected > before, 5)
     still_open = page._ws.state is websockets.protocol.State.OPEN
     page.close()
