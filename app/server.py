@@ -60,7 +60,7 @@ from pipeline.perception.prior import DEFAULT_PRIOR
 from pipeline.perception.segment import DEFAULT_SEGMENTER, LEARNED_SEGMENTERS, SegmentationError
 from pipeline.recording.episode import EpisodeIndex, read_episode, replay
 from pipeline.robot_interface import RGBDFrame, project
-from sim import objects
+from sim import native_memory, objects
 from sim.cell import (
     CABINET,
     DOOR_NAMES,
@@ -794,6 +794,7 @@ def url_lines(operators: Operators, hosts: Sequence[str]) -> str:
 
 def main(args: Args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    native_memory.limit_arenas()  # before viser's and the cell's threads: a kiosk runs for hours (sim.native_memory)
     if args.headless:
         return run_headless(args)
     started = start(args)

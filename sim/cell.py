@@ -39,7 +39,7 @@ from pipeline.perception.click import ClickConfig
 from pipeline.perception.segment import SegmentationError
 from pipeline.recording.episode import DiskSpaceError, prune_episodes
 from pipeline.robot_interface import RGBDFrame, RobotDecorator, RobotInterface
-from sim import articulated, objects
+from sim import articulated, native_memory, objects
 from sim.articulated import ArticulatedModel
 from sim.perception import Perception
 from sim.segmentation import click_pixel
@@ -357,6 +357,7 @@ class Cell:
 
     def __init__(self, config: CellConfig | None = None, sinks: list[Sink] = ()) -> None:
         self.config = config if config is not None else CellConfig()
+        native_memory.limit_arenas()  # before the cell's threads start: a world a trial, for hours (sim.native_memory)
         self.sinks: list[Sink] = list(sinks)
         self.kinematics = ArmKinematics(tool_offset=TOOL_OFFSET)
         """The robot's kinematics (the loaded world's: a mobile robot's root sits on the scene's floor)."""
@@ -591,8 +592,10 @@ class Cell:
         self._stream = _Stream(self.world, self.config, self._publish, lambda: self.state, self._heartbeat.beat)
         self.robot = _StreamingRobot(self.world, self._stream.after_step)
         # the old world's SAPIEN scene and render buffers sit in reference cycles: free them now (else they wait
-        # for a full collection; a kiosk soak grew 960 -> 1550 MB in 12 trials, flat at 1065 MB with this)
+        # for a full collection; a kiosk soak grew 960 -> 1550 MB in 12 trials, flat at 1065 MB with this), and
+        # hand the freed pages back to the system (sim.native_memory: glibc keeps them, fragmented, otherwise)
         gc.collect()
+        native_memory.give_back()
         self.scene = scene
         self._rng = np.random.default_rng(scene.seed)
         self._publish(SceneLoaded(scene, model, world_config))
