@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import screw
+from sim.loads import PartLoad
 
 log = logging.getLogger("ajar.articulated")
 
@@ -147,6 +148,9 @@ class Part:
     """The handle was found by its shape (:func:`_protruding_handle`), not by its name."""
     surface_points_O: np.ndarray
     """(K, 3) [m] points spread over the part's surfaces, closed, in O (reach and clearance checks)."""
+    load: PartLoad | None = None
+    """Dry friction, a return spring or a catch beyond the file's damping (sim.loads; the procedural objects' own:
+    a URDF cannot say them), or None."""
 
     @property
     def handle_center_O(self) -> np.ndarray:

@@ -14,6 +14,7 @@ orientation, colour, joint friction, damping and limits. Adding a family is one 
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from dataclasses import dataclass, field, replace
@@ -24,6 +25,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from sim.articulated import ArticulatedModel, file_digest, load_urdf
+from sim.loads import PartLoad
 
 CABINET_NAME = "ambiguous cabinet"
 """The ambiguous cabinet's name: the one object that keeps the world's default layout (no stance search)."""
@@ -49,6 +51,10 @@ class PartSpec:
     """[1] PhysX joint friction coefficient (stiction that scales with the joint's constraint force)."""
     damping: float = 1.0
     """[N m s/rad or N s/m] joint damping."""
+    mass: float | None = None
+    """[kg] the moving part's mass (panel and handle); None: from their volume at PART_DENSITY."""
+    load: PartLoad | None = None
+    """Dry friction, a return spring or a catch (sim.loads); None: the joint's damping and friction only."""
 
 
 @dataclass(frozen=True)
@@ -287,7 +293,7 @@ def to_urdf(spec: ObjectSpec) -> str:
         colour = spec.part_colors[i] if i < len(spec.part_colors) else spec.color
         boxes = [(np.asarray(part.panel[0]) - origin, part.panel[1], colour, "panel"),
                  (np.asarray(part.handle[0]) - origin, part.handle[1], spec.handle_color, "handle")]  # fmt: skip
-        lines += _urdf_link(f"part{i}", boxes, origin)
+        lines += _urdf_link(f"part{i}", boxes, origin, part.mass)
         lines += [
             f'  <joint name="{escape(part.name)}" type="{part.joint_type}">',
             f'    <parent link="base"/><child link="part{i}"/>',
@@ -308,9 +314,9 @@ def _xyz(v) -> str:
     return " ".join(_num(x) for x in v)
 
 
-def _urdf_link(name: str, boxes: list, origin: np.ndarray) -> list[str]:
+def _urdf_link(name: str, boxes: list, origin: np.ndarray, mass: float | None = None) -> list[str]:
     """A link of boxes (centre in the link frame, half size, colour, visual name), with its inertia at
-    PART_DENSITY (the base too: it is fixed, its mass does not matter)."""
+    PART_DENSITY (the base too: it is fixed, its mass does not matter), or scaled to weigh ``mass`` [kg]."""
     lines = [f'  <link name="{name}">']
     masses, centres, inertias = [], [], []
     for centre, half, colour, label in boxes:
@@ -326,6 +332,11 @@ def _urdf_link(name: str, boxes: list, origin: np.ndarray) -> list[str]:
         centres.append(centre)
         inertias.append(m / 12 * np.diag([size[1] ** 2 + size[2] ** 2, size[0] ** 2 + size[2] ** 2,
                                           size[0] ** 2 + size[1] ** 2]))  # fmt: skip
+    if mass is not None:  # the same shape, denser or lighter
+        if not (np.isfinite(mass) and mass > 0):
+            raise ValueError(f"link {name!r}: a part's mass must be a finite number > 0 [kg], got {mass}")
+        scale = mass / sum(masses)
+        masses, inertias = [m * scale for m in masses], [i * scale for i in inertias]
     mass = sum(masses)
     com = sum(m * c for m, c in zip(masses, centres, strict=True)) / mass
     inertia = sum(box + m * ((c - com) @ (c - com) * np.eye(3) - np.outer(c - com, c - com))
@@ -352,4 +363,74 @@ def model(spec: ObjectSpec, cache_dir: Path | None = None) -> ArticulatedModel:
         tmp.replace(path)  # atomic: parallel benchmark workers may write the same file
     loaded = load_urdf(path, name=spec.name)
     colours = [spec.part_colors[i] if i < len(spec.part_colors) else spec.color for i in range(len(spec.parts))]
-    return replace(loaded, source="procedural", part_colors=colours)
+    by_joint = {part.name: part.load for part in spec.parts}  # what a URDF cannot say (sim.loads)
+    parts = [replace(part, load=by_joint.get(part.name)) for part in loaded.parts]
+    return replace(loaded, source="procedural", part_colors=colours, parts=parts)
+
+
+RANGE_SIZES = (0.1, 0.2, 0.4, 0.7, 1.0)
+"""[m] the front sizes (width) ``bench.open_range`` sweeps: a jewellery box's door to a wardrobe's."""
+RANGE_LOADS = ("light", "heavy", "spring", "catch")
+"""How the part resists (:func:`resisting_object`): barely; heavy, damped and stiff; a return spring; a catch."""
+
+
+def resisting_object(size: float, load: str, motion: str, seed: int) -> ObjectSpec:
+    """A cabinet with one front of ``size`` [m] wide (a drawer's is half as tall, a door's as tall) that resists
+    as ``load`` says (:data:`RANGE_LOADS`), hinged ``motion`` "left" or "right", or a "drawer". The seed jitters
+    the size and the loads by +-15 %. Forces are set at the handle, so one load means one feel at every size:
+
+    - "light": 5 kg/m^2 of front (0.2 kg at 0.2 m), 0.3 N of friction, 2 N s/m of damping;
+    - "heavy": 30 kg/m^2 (30 kg at 1 m), dry friction of 2 % of its weight plus 1 N, 40 N s/m;
+    - "spring": 15 kg/m^2, a return spring from 2 N closed to 4 + 8 N/m x size when fully open;
+    - "catch": 10 kg/m^2, a magnetic catch of 4 + 16 N/m x size (20 N at 1 m) over its first 5 mm.
+
+    The cabinet stands on a plinth so that the handle is near 0.8 m up. Friction and damping are sim.loads' (the
+    file's PhysX friction is 0): the force each part needs is known, ``sim.loads.PartLoad.needed``."""
+    if load not in RANGE_LOADS:
+        raise ValueError(f"unknown load {load!r}; known: {RANGE_LOADS}")
+    if motion not in ("left", "right", "drawer"):
+        raise ValueError(f"resisting_object moves 'left', 'right' or 'drawer', not {motion!r}")
+    if not 0.05 <= size <= 1.5:
+        raise ValueError(f"a front of {size} m is outside 0.05-1.5 m")
+    rng = np.random.default_rng(seed)
+    jitter = lambda: float(rng.uniform(0.85, 1.15))  # noqa: E731
+    width = size * jitter()
+    height = width if motion != "drawer" else 0.5 * width
+    depth = max(0.2, 0.6 * width)
+    elevation = max(0.0, 0.8 - height / 2)
+    t, gap = 0.018, min(0.004, 0.02 * width)
+    zc = elevation + height / 2
+    bar = min(0.06, 0.3 * height if motion != "drawer" else 0.3 * width)  # [m] the bar's half length
+    inset = min(0.06, 0.2 * width)  # [m] a door's handle from its free edge
+    if motion == "drawer":
+        half, y = (0.015, bar, 0.012), 0.0
+    else:
+        half, y = (0.015, 0.012, bar), (width / 2 - inset) * (1.0 if motion == "left" else -1.0)
+    panel = ((t / 2, 0.0, zc), (t / 2, width / 2 - gap, height / 2 - gap))
+    handle = ((t + half[0], y, zc), half)
+    area = width * height
+    mass = {"light": 5.0, "heavy": 30.0, "spring": 15.0, "catch": 10.0}[load] * area * jitter()
+    r = abs(y - (-width / 2 if motion == "left" else width / 2)) if motion != "drawer" else 1.0  # [m] lever
+    coulomb = {"light": 0.3, "heavy": 0.02 * mass * 9.81 + 1.0}.get(load, 0.3) * jitter()  # [N] at the handle
+    damping = {"light": 2.0, "heavy": 40.0}.get(load, 5.0) * jitter()  # [N s/m] at the handle
+    limit = math.radians(95.0) if motion != "drawer" else 0.8 * depth
+    spring = preload = catch = 0.0
+    if load == "spring":
+        preload, full = 2.0 * jitter(), (4.0 + 8.0 * width) * jitter()  # [N] closed, fully open
+        spring = (full - preload) / limit  # [N per rad or m] at the handle
+    if load == "catch":
+        catch = (4.0 + 16.0 * width) * jitter()
+    travel = 0.005 / r if motion != "drawer" else 0.005
+    # handle forces to joint efforts: x r for torques, x r^2 for a damper in rad/s
+    part_load = PartLoad(coulomb=coulomb * r, spring=spring * r, preload=preload * r, catch=catch * r,
+                         catch_travel=travel)  # fmt: skip
+    if motion == "drawer":
+        axis, point, joint = (1.0, 0.0, 0.0), (0.0, 0.0, 0.0), "prismatic"
+    else:
+        axis = (0.0, 0.0, -1.0) if motion == "left" else (0.0, 0.0, 1.0)
+        point, joint = (t / 2, -width / 2 if motion == "left" else width / 2, zc), "revolute"
+    name = f"{load} {motion} {100 * size:.0f} cm"
+    part = PartSpec(f"{name} ({motion})", joint, axis, point, (0.0, limit), panel, handle, friction=0.0,
+                    damping=damping * r * r, mass=mass, load=part_load)  # fmt: skip
+    color = tuple(float(c) for c in rng.uniform(0.25, 0.9, 3))
+    return ObjectSpec(name, _carcass(width, height, depth, elevation), [part], color=color)

@@ -25,7 +25,7 @@ from pipeline import screw
 from pipeline.control.mobile_base import MobileBaseConfig, T_world_root, home_base, mobile_iiwa_urdf
 from pipeline.control.motion import ArmKinematics, default_iiwa_urdf
 from pipeline.robot_interface import RGBDFrame, RobotInterface
-from sim import articulated, objects
+from sim import articulated, loads, objects
 from sim.camera import CameraConfig, SimCamera
 from sim.faults import FaultConfig, FaultState
 
@@ -127,6 +127,9 @@ class BuiltObject:
     """(n_parts,) +1 or -1: the file's joint value grows (+1) or falls as the part opens."""
     base_links: list
     """The links no part moves."""
+    loaded_parts: list = field(default_factory=list)
+    """(qpos index, closed q, direction, viscous damping applied as a joint force, load) for each part with a load
+    (sim.loads.apply, every step)."""
 
     @classmethod
     def load(cls, scene, model: articulated.ArticulatedModel, T_world_O: np.ndarray, faults: FaultState):
@@ -153,7 +156,7 @@ class BuiltObject:
         for i, part in enumerate(model.parts):
             joint = joints[part.name]
             joint.set_friction(part.friction)
-            joint.set_drive_property(0.0, part.damping)  # no spring: a damper against the joint's velocity
+            loads.install(joint, part.damping, part.load)  # a damper against the joint's velocity, or dry friction
             stop = faults.joint_limit(i, part.limits[1])  # a locked part, or one that opens part way
             if part.file_joint_type != "continuous":  # PhysX cannot give a free joint a limit once built
                 joint.set_limit(np.array([sorted((part.closed_q, part.file_q(max(stop, 1e-6))))]))
@@ -172,6 +175,11 @@ class BuiltObject:
             part_closed_q=np.array([p.closed_q for p in model.parts]),
             part_direction=np.array([p.direction for p in model.parts], dtype=np.float64),
             base_links=[link for name, link in links.items() if name not in moved],
+            loaded_parts=[
+                (active.index(p.name), p.closed_q, p.direction, p.damping if p.load.has_friction else 0.0, p.load)
+                for p in model.parts
+                if p.load is not None
+            ],  # fmt: skip
         )
 
     @property
@@ -285,6 +293,8 @@ class World(RobotInterface):
     def step(self) -> None:
         # set_qf persists across steps: refresh the gravity (and Coriolis) compensation every step
         self.robot.set_qf(self.robot.compute_passive_force(gravity=True, coriolis_and_centrifugal=True))
+        if self.built.loaded_parts:  # springs, catches, and the damping a friction drive does not carry (sim.loads)
+            loads.apply(self.object, self.built.loaded_parts)
         self.scene.step()
         self.time += self.config.dt
         self.faults.step(self.config.dt)
