@@ -71,7 +71,7 @@ class Series:
 
     def clear(self) -> None:
         with self._lock:
-            self.t, self.twist, self.std, self.theta = (deque(maxlen=MAX_ESTIMATES) for _ in range(4))
+            self.t, self.twist, self.std, self.theta, self.threshold = (deque(maxlen=MAX_ESTIMATES) for _ in range(5))
             self.force_t, self.force = deque(maxlen=MAX_FORCE_SAMPLES), deque(maxlen=MAX_FORCE_SAMPLES)
             self.t0: float | None = None
             self.changed = True
@@ -82,6 +82,7 @@ class Series:
             self.twist.append(record.twist)
             self.std.append(record.band_std)
             self.theta.append(record.theta)
+            self.threshold.append(record.force_threshold)  # the pull's threshold as adapted (pipeline.control.effort)
             self.changed = True
 
     def add_force(self, time: float, force: float) -> None:
@@ -110,7 +111,7 @@ class Series:
             twist = np.asarray(list(self.twist), dtype=np.float64).reshape(-1, 6)
             std = np.asarray(list(self.std), dtype=np.float64).reshape(-1, 6)
             return (t, twist, std, np.asarray(list(self.theta)), np.asarray(list(self.force_t)),
-                    np.asarray(list(self.force)))  # fmt: skip
+                    np.asarray(list(self.force)), np.asarray(list(self.threshold), dtype=np.float64))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -208,8 +209,10 @@ class Panels:
             self.force_plot = gui.add_uplot(
                 (x, x, x),
                 (uplot.Series(label="t [s]"), uplot.Series(label="|F| [N]", stroke="#f0a000", width=2),
-                 uplot.Series(label="limit", stroke="#d03030", dash=(6, 4), width=1)),
-                scales={"x": uplot.Scale(time=False)}, title="wrist force [N] and its limit", height=PLOT_HEIGHT,
+                 uplot.Series(label="limit", stroke="#d03030", dash=(6, 4), width=1),
+                 uplot.Series(label="pull threshold", stroke="#3070d0", width=1)),
+                scales={"x": uplot.Scale(time=False)}, title="wrist force [N], pull threshold (blue), limit",
+                height=PLOT_HEIGHT,
                 legend=uplot.Legend(show=False),
             )  # fmt: skip
             self.theta_plot = gui.add_uplot(
@@ -342,7 +345,7 @@ class Panels:
     # ------------------------------------------------------------------------------------------------ plots
     def show_series(self, series: Series) -> None:
         """Every plot on one time axis: [0, the trial's latest time] [s since the click]."""
-        t, twist, std, theta, force_t, force = series.arrays()
+        t, twist, std, theta, force_t, force, threshold = series.arrays()
         t_end = max(t[-1] if len(t) else 0.0, force_t[-1] if len(force_t) else 0.0, 1.0)
         x_scale = {"x": uplot.Scale(time=False, auto=False, range=(0.0, float(t_end)))}
         if len(t) >= 2:
@@ -355,5 +358,15 @@ class Panels:
             self.theta_plot.data = (t, theta)
             self.theta_plot.scales = x_scale
         if len(force_t) >= 2:
-            self.force_plot.data = (force_t, force, np.full(len(force_t), self.max_force))
+            self.force_plot.data = (force_t, force, np.full(len(force_t), self.max_force),
+                                    _held(t, threshold, force_t))  # fmt: skip
             self.force_plot.scales = x_scale
+
+
+def _held(t: np.ndarray, values: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """(len(at),) the last of ``values`` (at times ``t``, sorted) at or before each time of ``at``: a value held
+    until the next (nan before the first)."""
+    if len(t) == 0:
+        return np.full(len(at), np.nan)
+    index = np.searchsorted(t, at, side="right") - 1
+    return np.where(index >= 0, values[np.clip(index, 0, None)], np.nan)

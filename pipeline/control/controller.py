@@ -67,6 +67,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -74,6 +75,7 @@ import numpy as np
 
 from pipeline import screw
 from pipeline.control.admittance import admittance_command
+from pipeline.control.effort import EffortConfig, EffortSchedule, direction_spread
 from pipeline.control.events import (
     BlockedDetector,
     Event,
@@ -145,10 +147,16 @@ class ControllerConfig:
     prismatic_range: float = 0.7
     """[m] the same for a prismatic joint (outside drawers slide out 0.55-0.7 m: nearly their depth)."""
     pull_force: float = 10.0
-    """[N] resistance along the estimated motion below which the pull goes at full speed."""
+    """[N] resistance along the estimated motion below which the pull goes at full speed (with ``effort`` None;
+    the schedule sets its own)."""
     force_threshold: float = 20.0
     """[N] resistance at which the pull stops advancing (and backs off above it): held here without motion
-    means blocked (before the part moved) or the joint limit (after)."""
+    means blocked (before the part moved) or the joint limit (after). With ``effort`` the threshold is adapted
+    while opening (pipeline.control.effort) and this is only the joint-pinned edge's force."""
+    effort: EffortConfig | None = None
+    """How the threshold adapts to the part (pipeline.control.effort): gentle first, ramping to break a catch,
+    then following the resistance measured; None (the default until it is measured no worse on the cabinet and
+    the outside objects): the fixed pull_force and force_threshold (the paper's)."""
     max_force: float = 60.0
     """[N] the wrist force must never exceed this: at force_trip of it the arm relaxes where it is and the trial
     fails."""
@@ -336,6 +344,11 @@ class StepRecord:
     """(6, 6) the calibrated band about the twist (ArticulationEstimate.band_covariance); None: the marginal."""
     band_std: np.ndarray | None = None
     """(6,) one-sigma std of the calibrated band: 3 of it is the bound the app draws; None: from band_covariance."""
+    force_threshold: float = float("nan")
+    """[N] the pull's threshold as then adapted (pipeline.control.effort), or the fixed one."""
+    compliance_scale: float = float("nan")
+    """The factor then on the across-motion admittance (pipeline.control.effort; 0.5: twice as stiff as the
+    configured ControllerConfig.compliance, 2: half as stiff)."""
 
     def __post_init__(self) -> None:
         if self.band_covariance is None:
@@ -434,6 +447,9 @@ class TrialContext:
     """(3,) world: the pulls the part did not follow."""
     # the pull's limits, lowered by slips
     force_threshold: float = 0.0
+    """[N] the fixed threshold, or with an effort schedule its cap (the ceiling, lowered by slips)."""
+    need: float | None = None
+    """[N] the resistance the part was last measured to need while moving (pipeline.control.effort)."""
     pull_force: float = 0.0
     slip_speed: float = 1.0
     slips: int = 0
@@ -504,7 +520,10 @@ class OpeningController:
                                   timeout=c.timeout)  # fmt: skip
         self.estimator: EstimatorJournal | None = None
         self.log: list[StepRecord] = []
-        self.context = TrialContext(force_threshold=c.force_threshold, pull_force=c.pull_force)
+        cap = c.force_threshold if c.effort is None else c.effort.ceiling * c.force_trip * c.max_force
+        self.context = TrialContext(force_threshold=cap, pull_force=c.pull_force)
+        self.effort_now: tuple[float, float] = (cap, 1.0)
+        """The pull's threshold [N] and the factor on the across-motion admittance, as last set."""
         self._close_requested = False
         self._state = None
         self.state = TrialState.APPROACH
@@ -717,8 +736,20 @@ class OpeningController:
         p_base = ctx.T_world_base[:3, 3]
         T_cmd = self.kin.T_world_ee(ctx.q_cmd)
         T_last_measured = guard.read_pose() @ ctx.T_ee_first
-        watch = _Watchers(c, ctx, self.kin, self.ik, guard.now, T_last_measured[:3, 3])
         q_cmd, moving, speed_scale, dropped_for = ctx.q_cmd, closing or ctx.moved, 1.0, 0.0
+        effort, compliance, rot_compliance = None, c.compliance, c.rot_compliance
+        threshold, pull_force = ctx.force_threshold, ctx.pull_force
+        if c.effort is not None:  # the threshold adapts to the part; the stiffness across to the band
+            spread = direction_spread(estimate.twist, estimate.band_covariance, estimate.T_world_base,
+                                      T_last_measured[:3, 3])  # fmt: skip
+            effort = EffortSchedule(c.effort, cap=ctx.force_threshold, spread=spread, need=ctx.need, moving=moving)
+            scale = c.effort.compliance_for(spread)  # the hand yields more to the part when the band is wide
+            compliance, rot_compliance = scale * c.compliance, scale * c.rot_compliance
+            self._record("effort", t=guard.now, spread_deg=math.degrees(spread), tight=effort.tight,
+                         ramp_to=effort.ramp_to, threshold=effort.threshold, compliance=compliance)  # fmt: skip
+        blocked_at = ctx.force_threshold if effort is None else effort.ramp_to
+        recent: deque[tuple[float, np.ndarray, float]] = deque()  # (t, hand, resistance) over the last stop_time
+        watch = _Watchers(c, ctx, self.kin, self.ik, guard.now, T_last_measured[:3, 3], blocked_at)
         held_probes, strongest, direction = 0, np.zeros(3), np.zeros(3)  # the largest force, the last pull direction
         self.ik.start_motion(ctx.q_grasp)
         while True:
@@ -759,10 +790,23 @@ class OpeningController:
             if closing and np.linalg.norm(T_first[:3, 3] - p_base) < c.closed_distance:
                 return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
             direction = sign * v_hand / v_norm
+            if effort is not None:
+                resistance = -float(force @ direction)
+                recent.append((guard.now, p_now, resistance))
+                while recent[-1][0] - recent[0][0] > c.effort.stop_time:
+                    recent.popleft()
+                span = recent[-1][0] - recent[0][0]
+                progress = float((recent[-1][1] - recent[0][1]) @ direction) / (span * speed) if span > 0 else 1.0
+                pressed = sum(r for *_, r in recent) / len(recent)  # the mean over the window: a stop chatters
+                if (moving and not closing and span >= 0.9 * c.effort.stop_time and effort.at_stop(pressed, progress)
+                        and theta_along(estimate, T_first) >= c.early_stop_for(estimate.joint_type)):
+                    return _MotionEnd(Outcome.LIMIT, q_cmd, estimate, force=force)  # held back near the threshold
+                threshold, pull_force = effort.update(dt, resistance, moving, progress)
+                ctx.need = effort.need if moving else ctx.need
+                self.effort_now = (threshold, compliance / c.compliance)
             command = admittance_command(
                 direction, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed,
-                threshold=ctx.force_threshold, pull_force=ctx.pull_force, compliance=c.compliance,
-                rot_compliance=c.rot_compliance,
+                threshold=threshold, pull_force=pull_force, compliance=compliance, rot_compliance=rot_compliance,
             )  # fmt: skip
             sample = Sample(guard.now, dt, force, p_now, moving, resistance=command.resistance)
             if (event := watch.blocked.update(sample)) is not None:
@@ -937,6 +981,7 @@ class OpeningController:
             force_factors=ctx.force_factors, kinematic_measurements=estimator.num_kinematic,
             solve_ms=1e3 * (time.perf_counter() - start), T_world_base=estimate.T_world_base.copy(),
             twist_covariance=estimate.twist_covariance.copy(), band_covariance=estimate.band_covariance.copy(),
+            force_threshold=self.effort_now[0], compliance_scale=self.effort_now[1],
         )  # fmt: skip
         self.log.append(record)
         if self.observer is not None:
@@ -948,18 +993,22 @@ class _Watchers:
     """The event detectors (:mod:`pipeline.control.events`) one admittance motion watches."""
 
     def __init__(self, c: ControllerConfig, ctx: TrialContext, kin: ArmKinematics, ik: DifferentialIK, now: float,
-                 p_start: np.ndarray) -> None:  # fmt: skip
+                 p_start: np.ndarray, blocked_at: float) -> None:  # fmt: skip
+        """``blocked_at`` [N]: the threshold a pull held without motion is blocked at (the effort schedule's ramp
+        end, or the fixed threshold)."""
         self.slip = SlipDetector(now, window=c.slip_window, min_force=c.slip_min_force, drop=c.slip_drop,
                                  holdoff=c.probe_holdoff)  # fmt: skip
-        self.blocked = BlockedDetector(threshold=ctx.force_threshold, fraction=c.blocked_fraction,
+        self.blocked = BlockedDetector(threshold=blocked_at, fraction=c.blocked_fraction,
                                        time=c.blocked_time, hold=c.blocked_hold, spike=c.blocked_spike)  # fmt: skip
+        resisted = ctx.pull_force if c.effort is None else min(ctx.pull_force, 0.6 * c.effort.floor)
         self.stall = StallDetector(now, p_start, time=c.stall_time, distance=c.stall_distance,
-                                   pull_force=ctx.pull_force)  # fmt: skip
+                                   pull_force=resisted)  # fmt: skip
         arm = np.arange(kin.dof) >= kin.base_dof  # a base joint at its limit is no workspace edge: the arm may go on
         self.edge = WorkspaceEdgeDetector(
             np.where(arm, kin.lower, -np.inf), np.where(arm, kin.upper, np.inf), margin=ik.config.limit_margin + 0.005,
             min_speed_scale=c.min_speed_scale,
-            pinned_time=c.pinned_time, threshold=ctx.force_threshold, max_tracking_error=c.max_tracking_error,
+            pinned_time=c.pinned_time, threshold=min(c.force_threshold, ctx.force_threshold),
+            max_tracking_error=c.max_tracking_error,
         )  # fmt: skip
 
 
