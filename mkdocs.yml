@@ -52,6 +52,7 @@ nav:
   - The operator app: app.md
   - Opening in closed loop: opening.md
   - The mobile base: mobile-base.md
+  - Force across scales: force.md
   - The estimator: estimator.md
   - The articulation-flow network: flow-network.md
   - Segmenting the click: segmentation.md

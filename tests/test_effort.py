@@ -58,3 +58,29 @@ def test_the_direction_spread_grows_with_the_band():
     assert narrow < math.radians(1.0) < wide
     with pytest.raises(ValueError, match=r"\(6,\) twist"):
         direction_spread(np.zeros(5), np.eye(6), np.eye(4), at)
+
+
+def test_each_pull_refused_before_lets_the_next_ramp_go_further_up_to_the_cap():
+    c = EffortConfig()
+    ends = [EffortSchedule(c, cap=40.8, spread=math.radians(60), need=None, moving=False, refused=k).ramp_to
+            for k in range(6)]  # fmt: skip
+    assert ends[0] == c.explore and ends[1] == c.explore + c.escalate and ends[-1] == pytest.approx(40.8)
+
+
+@pytest.mark.slow
+def test_the_adapted_pull_opens_a_light_drawer_at_half_the_fixed_pulls_peak_force():
+    """A 0.2 m drawer of 0.05 kg that needs 0.4 N: the fixed threshold presses it against its stop at ~20 N, the
+    adapted one follows what it needs (measured: 21.9 N fixed, 9.9 N adapted)."""
+    from dataclasses import replace
+
+    from pipeline.control.controller import ControllerConfig
+    from sim import objects
+    from sim.trial import TrialConfig, run_trial
+
+    model = objects.model(objects.resisting_object(0.2, "light", "drawer", 0))
+    fixed = run_trial(model, 0, 0, config=TrialConfig(base="mobile"))
+    adapted = run_trial(model, 0, 0, config=replace(TrialConfig(base="mobile"),
+                                                    controller=ControllerConfig(effort=EffortConfig())))  # fmt: skip
+    assert fixed.success and adapted.success
+    assert adapted.result.max_force < 12.0 < 0.6 * fixed.result.max_force, (adapted.result.max_force,
+                                                                             fixed.result.max_force)  # fmt: skip

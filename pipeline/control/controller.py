@@ -742,12 +742,15 @@ class OpeningController:
         if c.effort is not None:  # the threshold adapts to the part; the stiffness across to the band
             spread = direction_spread(estimate.twist, estimate.band_covariance, estimate.T_world_base,
                                       T_last_measured[:3, 3])  # fmt: skip
-            effort = EffortSchedule(c.effort, cap=ctx.force_threshold, spread=spread, need=ctx.need, moving=moving)
-            scale = c.effort.compliance_for(spread)  # the hand yields more to the part when the band is wide
-            compliance, rot_compliance = scale * c.compliance, scale * c.rot_compliance
+            effort = EffortSchedule(c.effort, cap=ctx.force_threshold, spread=spread, need=ctx.need, moving=moving,
+                                    refused=ctx.force_factors)  # fmt: skip
+            # the hand yields more to the part when the band is wide
+            compliance = c.effort.compliance_for(spread) * c.compliance
+            rot_compliance = c.effort.compliance_for(spread, rotation=True) * c.rot_compliance
             self._record("effort", t=guard.now, spread_deg=math.degrees(spread), tight=effort.tight,
                          ramp_to=effort.ramp_to, threshold=effort.threshold, compliance=compliance)  # fmt: skip
-        blocked_at = ctx.force_threshold if effort is None else effort.ramp_to
+        # blocked once the ramp has reached its end (the mean force at 95 % of it), not on its way there
+        blocked_at = ctx.force_threshold if effort is None else 0.95 * effort.ramp_to / c.blocked_fraction
         recent: deque[tuple[float, np.ndarray, float]] = deque()  # (t, hand, resistance) over the last stop_time
         watch = _Watchers(c, ctx, self.kin, self.ik, guard.now, T_last_measured[:3, 3], blocked_at)
         held_probes, strongest, direction = 0, np.zeros(3), np.zeros(3)  # the largest force, the last pull direction
@@ -798,8 +801,13 @@ class OpeningController:
                 span = recent[-1][0] - recent[0][0]
                 progress = float((recent[-1][1] - recent[0][1]) @ direction) / (span * speed) if span > 0 else 1.0
                 pressed = sum(r for *_, r in recent) / len(recent)  # the mean over the window: a stop chatters
-                if (moving and not closing and span >= 0.9 * c.effort.stop_time and effort.at_stop(pressed, progress)
-                        and theta_along(estimate, T_first) >= c.early_stop_for(estimate.joint_type)):
+                if (
+                    moving
+                    and not closing
+                    and span >= 0.9 * c.effort.stop_time
+                    and effort.at_stop(pressed, progress)
+                    and theta_along(estimate, T_first) >= c.early_stop_for(estimate.joint_type)
+                ):
                     return _MotionEnd(Outcome.LIMIT, q_cmd, estimate, force=force)  # held back near the threshold
                 threshold, pull_force = effort.update(dt, resistance, moving, progress)
                 ctx.need = effort.need if moving else ctx.need

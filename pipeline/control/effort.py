@@ -40,7 +40,10 @@ class EffortConfig:
     """[N/s] before it moves: how fast the threshold rises while the pull presses near it (above ramp_near of it)."""
     ramp_near: float = 0.7
     explore: float = 20.0
-    """[N] the ramp stops here when the estimate's band at the hand is wide: held here, the pull is blocked."""
+    """[N] the ramp stops here when the estimate's band at the hand is wide: held here, the pull is blocked ..."""
+    escalate: float = 5.0
+    """[N] ... and each pull refused so far in the trial (its force factors) raises it by this much (a catch held
+    against the first pull is broken by a later one)."""
     tight_band: float = math.radians(12.0)
     """[rad] the band's 3-sigma spread of the motion's direction at the hand below which the ramp goes on to the
     ceiling (the direction is known: what holds the part must be broken)."""
@@ -96,9 +99,14 @@ class EffortConfig:
         if not 0 < lo <= hi:
             raise ValueError(f"EffortConfig.compliance_range must be 0 < low <= high, got {self.compliance_range}")
 
-    def compliance_for(self, spread: float) -> float:
-        """The factor on the across-motion admittance for a band spread ``spread`` [rad] at the hand."""
-        lo, hi = self.compliance_range
+    rot_compliance_range: tuple[float, float] = (0.5, 2.0)
+    """The same for the admittance in rotation: a hand that must turn with a small door it pulls as a drawer (a
+    10 cm door turns 0.75 rad/s at the set speed) jams it unless it yields."""
+
+    def compliance_for(self, spread: float, rotation: bool = False) -> float:
+        """The factor on the across-motion admittance (``rotation``: the rotational one) for a band spread
+        ``spread`` [rad] at the hand."""
+        lo, hi = self.rot_compliance_range if rotation else self.compliance_range
         return float(np.clip(spread / self.tight_band, lo, hi))
 
 
@@ -134,11 +142,13 @@ class EffortSchedule:
     [N]: the resistance measured in an earlier motion of this trial (None: none yet); ``moving``: the part has
     already moved."""
 
-    def __init__(self, config: EffortConfig, *, cap: float, spread: float, need: float | None, moving: bool):
+    def __init__(self, config: EffortConfig, *, cap: float, spread: float, need: float | None, moving: bool,
+                 refused: int = 0) -> None:  # fmt: skip
+        """``refused``: the pulls refused so far in the trial (each raises the ramp's end by escalate)."""
         self.config, self.cap = config, cap
         self.tight = spread <= config.tight_band
         """The band is tight: before the part moves, the ramp may go on to the cap."""
-        self.ramp_to = min(cap, max(config.explore, cap if self.tight else config.explore))
+        self.ramp_to = min(cap, cap if self.tight else config.explore + config.escalate * refused)
         """[N] where the ramp stops before the part moves: held there without motion, the pull is blocked."""
         self.need = 0.0 if need is None else need
         """[N] the low-passed resistance (what the part needed to move, once it moves)."""
