@@ -53,7 +53,7 @@ from sim.trial import (
     check_base_kind,
     visible_click,
 )
-from sim.world import TOOL_OFFSET, World, WorldConfig
+from sim.world import TOOL_OFFSET, World, WorldConfig, restore
 
 log = logging.getLogger("ajar.cell")
 
@@ -580,10 +580,12 @@ class Cell:
                 raise ValueError(f"{scene.path} has parts 0..{len(model.parts) - 1}, not {part}")
         else:
             model, part, key = objects.model(objects.random_object(scene.seed, scene.object)), 0, scene
-        # the stance an operator would park a mobile base at (sim.placement), searched for once per scene
-        self.world, stance = build_world(model, part, scene.seed, encoder_noise=c.encoder_noise,
-                                         wrench_noise=c.wrench_noise, place=key is not None,
-                                         stance=self._placements.get(key), base=c.base)  # fmt: skip
+        if self._reusable(scene):  # the same world again: put it back as built (sim.world.restore)
+            self.world, stance = restore(self.world), self.stance
+        else:  # the stance an operator would park a mobile base at (sim.placement), searched for once per scene
+            self.world, stance = build_world(model, part, scene.seed, encoder_noise=c.encoder_noise,
+                                             wrench_noise=c.wrench_noise, place=key is not None,
+                                             stance=self._placements.get(key), base=c.base)  # fmt: skip
         self.kinematics = self.world.kinematics
         if key is not None:
             self._placements.put(key, stance)
@@ -602,6 +604,13 @@ class Cell:
         self._publish(Message(f"loaded {scene.label()}"))
         self._stream.publish_now()
         return scene
+
+    def _reusable(self, scene: SceneChoice) -> bool:
+        """The loaded world is the one ``scene`` would build: the ambiguous cabinet (its layout is the world's
+        default, whichever door) with the same seed. A procedural or outside object stands where its part's stance
+        puts it, so it is built afresh."""
+        loaded = self.scene if self.world is not None else None
+        return loaded is not None and loaded.object == CABINET == scene.object and loaded.seed == scene.seed
 
     def _run_click(self, command: _Command) -> None:
         world = self.world

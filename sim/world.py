@@ -454,6 +454,21 @@ class World(RobotInterface):
         return float(np.linalg.norm(anchor[:3, 3] - self.T_world_ee_true()[:3, 3]))
 
 
+def restore(world: World) -> World:
+    """Put ``world`` back as it was built: the gripper open, the parts closed and at rest, the robot at rest where it
+    waits, the clock at 0, the sensor noise and the faults restarted from the seed. For a scene loaded again as it
+    was (a kiosk resets the same cabinet every trial): building it afresh each time churned SAPIEN's render memory --
+    the Vulkan memory blocks it sub-allocates from grew fragmented, and a second 256 MB block came into use after ~50
+    trials, +130 MB of the process's memory in one step. Returns ``world``."""
+    world.open_gripper()
+    world.set_part_positions(np.zeros(len(world.model.parts)))
+    world.set_robot_posture(world.q_ready)
+    world.rng = np.random.default_rng(world.config.seed)
+    world.faults = FaultState(world.config.faults, world.rng)
+    world.time = 0.0
+    return world
+
+
 def gripper_visual(scene):
     """A simple two-finger gripper, visual only (the grasp itself is a drive): its own entity in ``scene``, moved
     onto link 7 before each render (sim.camera's ``before_render``), since SAPIEN cannot add shapes to a link it has

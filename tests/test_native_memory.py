@@ -1,9 +1,11 @@
-"""glibc's heaps (sim.native_memory): capped, and trimmed after every world a cell drops."""
+"""Memory a long-running cell keeps from hoarding: glibc's heaps capped and trimmed (sim.native_memory), the same
+scene restored instead of rebuilt (sim.world.restore)."""
 
 from __future__ import annotations
 
 import gc
 
+import numpy as np
 import pytest
 
 from sim import native_memory
@@ -42,3 +44,31 @@ def test_the_cell_trims_the_heaps_each_time_it_loads_a_world(monkeypatch):
         cell.reset().result(120)
         assert cell.wait_idle(120)
     assert len(trims) == 2  # the first world, and the reset's
+
+
+def test_a_restored_world_is_the_world_as_built():
+    """After a trial's worth of changes -- a door open, the arm moved, the clock and the noise run on -- the restored
+    world matches a fresh one: parts closed, the robot where it waits, clock 0, the noise stream from its start."""
+    from sim.world import restore
+
+    fresh, used = World(), World()
+    used.set_part_positions(np.full(len(used.model.parts), 0.3))
+    used.command_joints(used.q_ready + 0.2)
+    for _ in range(50):
+        used.step()
+    used.read_joints()
+    restore(used)
+    np.testing.assert_allclose(used.part_joint_positions(), 0.0, atol=1e-9)
+    np.testing.assert_allclose(used.robot.get_qpos(), fresh.robot.get_qpos(), atol=1e-6)
+    assert used.time == 0.0 and not used.grasping
+    assert used.rng.bit_generator.state == fresh.rng.bit_generator.state
+
+
+def test_the_cell_loads_the_cabinet_again_into_the_same_world():
+    with Cell(CellConfig(scene=SceneChoice("cabinet", 0, 2), real_time=False, runs_dir=None)) as cell:
+        assert cell.wait_idle(120)
+        first = cell.world
+        cell.reset(SceneChoice("cabinet", 0, 3)).result(120)
+        assert cell.world is first  # another door of the same cabinet: restored, not rebuilt
+        cell.reset(SceneChoice("cabinet", 1, 3)).result(120)
+        assert cell.world is not first  # another seed: built afresh
