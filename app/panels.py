@@ -207,7 +207,7 @@ class Panels:
         with tabs.add_tab("Trial"):
             self.twist_plots = [self._twist_plot(gui, part, names, x) for part, names in TWIST_PLOTS]
             self.force_plot = gui.add_uplot(
-                (x, x, x),
+                (x, x, x, x),
                 (uplot.Series(label="t [s]"), uplot.Series(label="|F| [N]", stroke="#f0a000", width=2),
                  uplot.Series(label="limit", stroke="#d03030", dash=(6, 4), width=1),
                  uplot.Series(label="pull threshold", stroke="#3070d0", width=1)),
@@ -359,14 +359,16 @@ class Panels:
             self.theta_plot.scales = x_scale
         if len(force_t) >= 2:
             self.force_plot.data = (force_t, force, np.full(len(force_t), self.max_force),
-                                    _held(t, threshold, force_t))  # fmt: skip
+                                    _held(t, threshold, force_t, self.max_force))  # fmt: skip
             self.force_plot.scales = x_scale
 
 
-def _held(t: np.ndarray, values: np.ndarray, at: np.ndarray) -> np.ndarray:
-    """(len(at),) the last of ``values`` (at times ``t``, sorted) at or before each time of ``at``: a value held
-    until the next (nan before the first)."""
+def _held(t: np.ndarray, values: np.ndarray, at: np.ndarray, default: float) -> np.ndarray:
+    """(len(at),) the last finite one of ``values`` (at times ``t``, sorted) at or before each time of ``at``: a value
+    held until the next; before the first, the first; ``default`` with none (the plot takes no NaN)."""
+    keep = np.isfinite(values)
+    t, values = t[keep], values[keep]
     if len(t) == 0:
-        return np.full(len(at), np.nan)
+        return np.full(len(at), float(default))
     index = np.searchsorted(t, at, side="right") - 1
-    return np.where(index >= 0, values[np.clip(index, 0, None)], np.nan)
+    return values[np.clip(index, 0, None)]

@@ -164,3 +164,11 @@ def test_the_app_serves_its_assets_and_links_them_into_viser_page():
                 assert err.code == 404
     finally:
         server.stop()
+
+
+def test_the_force_plots_threshold_is_held_from_each_estimate_to_the_next():
+    from app.panels import _held
+
+    t, values = np.array([1.0, 2.0, 3.0]), np.array([8.0, np.nan, 12.0])
+    np.testing.assert_array_equal(_held(t, values, np.array([0.5, 1.0, 2.5, 3.5]), 60.0), [8.0, 8.0, 8.0, 12.0])
+    np.testing.assert_array_equal(_held(t[:0], values[:0], np.array([0.0, 1.0]), 60.0), [60.0, 60.0])
