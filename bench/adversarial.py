@@ -504,10 +504,12 @@ def case_floods(h: Harness, resets: int = 1000, replays: int = 200, seconds: flo
 
     class Loads:
         count = 0
+        times: list[float] = []
 
         def __call__(self, event) -> None:
             if isinstance(event, SceneLoaded):
                 Loads.count += 1
+                Loads.times.append(time.monotonic())
 
     loads = Loads()
     h.cell.subscribe(loads)
@@ -533,10 +535,16 @@ def case_floods(h: Harness, resets: int = 1000, replays: int = 200, seconds: flo
     done.set()
     watcher.join()
     h.cell.sinks.remove(loads)
-    max_loads = int(seconds / 0.3) + 2
+    # one load per debounce window (app.operators.DEBOUNCE) over the time the presses took to arrive: the wire reads
+    # them at its rate, so a 10 s flood may be served for longer (a load that takes longer than the window, as a fresh
+    # world did before the cell restored it, coalesces them further)
+    from app.operators import DEBOUNCE
+
+    span = max(seconds, loads.times[-1] - loads.times[0]) if loads.times else seconds
+    max_loads = int(span / DEBOUNCE) + 2
     c.held = served and loads.count <= max_loads and worst["queue"] <= 2 and worst["replays"] <= 1
-    c.seen = (f"{loads.count} loads (at most {max_loads}), deepest queue {worst['queue']}, replays at once "
-              f"{worst['replays']}, idle after: {served}")  # fmt: skip
+    c.seen = (f"{loads.count} loads over {span:.1f} s (at most {max_loads}), deepest queue {worst['queue']}, "
+              f"replays at once {worst['replays']}, idle after: {served}")  # fmt: skip
     c.figures = {"loads": loads.count, "deepest_queue": worst["queue"]}
     return c
 
