@@ -580,7 +580,7 @@ class Cell:
                 raise ValueError(f"{scene.path} has parts 0..{len(model.parts) - 1}, not {part}")
         else:
             model, part, key = objects.model(objects.random_object(scene.seed, scene.object)), 0, scene
-        if self._reusable(scene):  # the same world again: put it back as built (sim.world.restore)
+        if _reusable(self, scene):  # the same world again: put it back as built (sim.world.restore)
             self.world, stance = restore(self.world), self.stance
         else:  # the stance an operator would park a mobile base at (sim.placement), searched for once per scene
             self.world, stance = build_world(model, part, scene.seed, encoder_noise=c.encoder_noise,
@@ -604,13 +604,6 @@ class Cell:
         self._publish(Message(f"loaded {scene.label()}"))
         self._stream.publish_now()
         return scene
-
-    def _reusable(self, scene: SceneChoice) -> bool:
-        """The loaded world is the one ``scene`` would build: the ambiguous cabinet (its layout is the world's
-        default, whichever door) with the same seed. A procedural or outside object stands where its part's stance
-        puts it, so it is built afresh."""
-        loaded = self.scene if self.world is not None else None
-        return loaded is not None and loaded.object == CABINET == scene.object and loaded.seed == scene.seed
 
     def _run_click(self, command: _Command) -> None:
         world = self.world
@@ -679,6 +672,14 @@ class Cell:
                 sink(event)
             except Exception:  # noqa: BLE001 -- a broken view must not stop the robot
                 log.exception("sink %r failed on %s", sink, type(event).__name__)
+
+
+def _reusable(cell: Cell, scene: SceneChoice) -> bool:
+    """``cell``'s loaded world is the one ``scene`` would build: the ambiguous cabinet (its layout is the world's
+    default, whichever door) with the same seed. A procedural or outside object stands where its part's stance puts
+    it, so it is built afresh."""
+    loaded = cell.scene if cell.world is not None else None
+    return loaded is not None and loaded.object == CABINET == scene.object and loaded.seed == scene.seed
 
 
 def _park(cell: Cell, world: World) -> None:

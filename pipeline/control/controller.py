@@ -67,7 +67,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -75,7 +74,7 @@ import numpy as np
 
 from pipeline import screw
 from pipeline.control.admittance import admittance_command
-from pipeline.control.effort import EffortConfig, EffortSchedule, direction_spread
+from pipeline.control.effort import EffortConfig, PullEffort
 from pipeline.control.events import (
     BlockedDetector,
     Event,
@@ -737,21 +736,9 @@ class OpeningController:
         T_cmd = self.kin.T_world_ee(ctx.q_cmd)
         T_last_measured = guard.read_pose() @ ctx.T_ee_first
         q_cmd, moving, speed_scale, dropped_for = ctx.q_cmd, closing or ctx.moved, 1.0, 0.0
-        effort, compliance, rot_compliance = None, c.compliance, c.rot_compliance
+        effort, compliance, rot_compliance, blocked_at = _pull_effort(c, ctx, estimate, T_last_measured[:3, 3], moving,
+                                                                      guard.now, self._record)  # fmt: skip
         threshold, pull_force = ctx.force_threshold, ctx.pull_force
-        if c.effort is not None:  # the threshold adapts to the part; the stiffness across to the band
-            spread = direction_spread(estimate.twist, estimate.band_covariance, estimate.T_world_base,
-                                      T_last_measured[:3, 3])  # fmt: skip
-            effort = EffortSchedule(c.effort, cap=ctx.force_threshold, spread=spread, need=ctx.need, moving=moving,
-                                    refused=ctx.force_factors)  # fmt: skip
-            # the hand yields more to the part when the band is wide
-            compliance = c.effort.compliance_for(spread) * c.compliance
-            rot_compliance = c.effort.compliance_for(spread, rotation=True) * c.rot_compliance
-            self._record("effort", t=guard.now, spread_deg=math.degrees(spread), tight=effort.tight,
-                         ramp_to=effort.ramp_to, threshold=effort.threshold, compliance=compliance)  # fmt: skip
-        # blocked once the ramp has reached its end (the mean force at 95 % of it), not on its way there
-        blocked_at = ctx.force_threshold if effort is None else 0.95 * effort.ramp_to / c.blocked_fraction
-        recent: deque[tuple[float, np.ndarray, float]] = deque()  # (t, hand, resistance) over the last stop_time
         watch = _Watchers(c, ctx, self.kin, self.ik, guard.now, T_last_measured[:3, 3], blocked_at)
         held_probes, strongest, direction = 0, np.zeros(3), np.zeros(3)  # the largest force, the last pull direction
         self.ik.start_motion(ctx.q_grasp)
@@ -793,25 +780,12 @@ class OpeningController:
             if closing and np.linalg.norm(T_first[:3, 3] - p_base) < c.closed_distance:
                 return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
             direction = sign * v_hand / v_norm
-            if effort is not None:
-                resistance = -float(force @ direction)
-                recent.append((guard.now, p_now, resistance))
-                while recent[-1][0] - recent[0][0] > c.effort.stop_time:
-                    recent.popleft()
-                span = recent[-1][0] - recent[0][0]
-                progress = float((recent[-1][1] - recent[0][1]) @ direction) / (span * speed) if span > 0 else 1.0
-                pressed = sum(r for *_, r in recent) / len(recent)  # the mean over the window: a stop chatters
-                if (
-                    moving
-                    and not closing
-                    and span >= 0.9 * c.effort.stop_time
-                    and effort.at_stop(pressed, progress)
-                    and theta_along(estimate, T_first) >= c.early_stop_for(estimate.joint_type)
-                ):
-                    return _MotionEnd(Outcome.LIMIT, q_cmd, estimate, force=force)  # held back near the threshold
-                threshold, pull_force = effort.update(dt, resistance, moving, progress)
-                ctx.need = effort.need if moving else ctx.need
-                self.effort_now = (threshold, compliance / c.compliance)
+            if effort is not None:  # the threshold adapted; a stop once the part opened past an early stop ends it
+                threshold, pull_force, stopped = effort.step(guard.now, dt, p_now, force, direction, speed, moving)
+                ctx.need = effort.schedule.need if moving else ctx.need
+                self.effort_now = (threshold, effort.compliance_scale)
+                if stopped and not closing and theta_along(estimate, T_first) >= c.early_stop_for(estimate.joint_type):
+                    return _MotionEnd(Outcome.LIMIT, q_cmd, estimate, force=force)
             command = admittance_command(
                 direction, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed,
                 threshold=threshold, pull_force=pull_force, compliance=compliance, rot_compliance=rot_compliance,
@@ -995,6 +969,22 @@ class OpeningController:
         if self.observer is not None:
             self.observer(record)
         return estimate
+
+
+def _pull_effort(c: ControllerConfig, ctx: TrialContext, estimate: ArticulationEstimate, p_hand: np.ndarray,
+                 moving: bool, now: float, record: Sink) -> tuple[PullEffort | None, float, float, float]:  # fmt: skip
+    """One motion's adapted effort (pipeline.control.effort), recorded, and what it sets: (the effort or None without
+    ControllerConfig.effort, the admittance across the motion [m/s per N] and in rotation [rad/s per N m], the
+    threshold [N] a blocked-pull detector is given)."""
+    if c.effort is None:
+        return None, c.compliance, c.rot_compliance, ctx.force_threshold
+    effort = PullEffort(c.effort, estimate, p_hand, cap=ctx.force_threshold, need=ctx.need, moving=moving,
+                        refused=ctx.force_factors, compliance=c.compliance,
+                        rot_compliance=c.rot_compliance)  # fmt: skip
+    schedule = effort.schedule
+    record("effort", t=now, spread_deg=math.degrees(effort.spread), tight=schedule.tight, ramp_to=schedule.ramp_to,
+           threshold=schedule.threshold, compliance=effort.compliance)  # fmt: skip
+    return effort, effort.compliance, effort.rot_compliance, effort.blocked_at(c.blocked_fraction)
 
 
 class _Watchers:

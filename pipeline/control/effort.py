@@ -23,6 +23,7 @@ stays an absolute ceiling (the guard trips at it whatever this says), and Stop s
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -182,3 +183,45 @@ class EffortSchedule:
         mean ``resistance`` [N] near the threshold."""
         c = self.config
         return progress < c.stop_progress and resistance > c.stop_near * self.threshold
+
+
+class PullEffort:
+    """One admittance motion's effort, for the controller: its :class:`EffortSchedule`, the admittances the band
+    gives, and the watch on a stop (:meth:`step`). ``compliance`` [m/s per N] and ``rot_compliance`` [rad/s per N m]
+    are the configured admittances; ``p_hand`` (3,) [m] where the grasp point is as the motion starts; the rest as
+    :class:`EffortSchedule`'s."""
+
+    def __init__(self, config: EffortConfig, estimate, p_hand: np.ndarray, *, cap: float, need: float | None,
+                 moving: bool, refused: int, compliance: float, rot_compliance: float) -> None:  # fmt: skip
+        self.config = config
+        self.spread = direction_spread(estimate.twist, estimate.band_covariance, estimate.T_world_base, p_hand)
+        """[rad] the band's direction spread at the hand as the motion started."""
+        self.schedule = EffortSchedule(config, cap=cap, spread=self.spread, need=need, moving=moving, refused=refused)
+        self.compliance_scale = config.compliance_for(self.spread)
+        """The factor on the across-motion admittance (the hand yields more to the part when the band is wide)."""
+        self.compliance = self.compliance_scale * compliance
+        self.rot_compliance = config.compliance_for(self.spread, rotation=True) * rot_compliance
+        self._recent: deque[tuple[float, np.ndarray, float]] = deque()  # (t, hand, resistance) over stop_time
+
+    def blocked_at(self, fraction: float) -> float:
+        """[N] the threshold to give a blocked-pull detector that fires above ``fraction`` of it: the ramp's end
+        (the mean force at 95 % of it), not on its way there."""
+        return 0.95 * self.schedule.ramp_to / fraction
+
+    def step(self, t: float, dt: float, p_hand: np.ndarray, force: np.ndarray, direction: np.ndarray, speed: float,
+             moving: bool) -> tuple[float, float, bool]:  # fmt: skip
+        """One control step at robot time ``t`` [s]: the hand at ``p_hand`` (3,) [m], the wrist ``force`` (3,) [N],
+        the motion's unit ``direction`` (3,), the set ``speed`` [m/s]. Returns (threshold [N], pull force [N],
+        whether the last stop_time looks like the part's stop: the hand held back by a mean resistance near the
+        threshold, once moving)."""
+        c, recent = self.config, self._recent
+        resistance = -float(force @ direction)
+        recent.append((t, np.array(p_hand, dtype=float), resistance))
+        while recent[-1][0] - recent[0][0] > c.stop_time:
+            recent.popleft()
+        span = recent[-1][0] - recent[0][0]
+        progress = float((recent[-1][1] - recent[0][1]) @ direction) / (span * speed) if span > 0 else 1.0
+        pressed = sum(r for *_, r in recent) / len(recent)  # the mean over the window: against a stop, it chatters
+        stopped = moving and span >= 0.9 * c.stop_time and self.schedule.at_stop(pressed, progress)
+        threshold, pull_force = self.schedule.update(dt, resistance, moving, progress)
+        return threshold, pull_force, stopped
