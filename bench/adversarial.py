@@ -192,12 +192,16 @@ def wait_for(condition: Callable[[], bool], timeout: float, poll: float = 0.005)
     return True
 
 
-def rss_mb() -> float:
-    """[MB] this process's resident memory."""
+def rss_mb(field: str = "VmRSS") -> float:
+    """[MB] this process's resident memory (``field``: or its part RssAnon, RssFile -- mapped files, libraries --, or
+    RssShmem -- shared memory, where the Vulkan renderer's memory blocks live)."""
     for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(f"{field}:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+RSS_PARTS = ("RssAnon", "RssFile", "RssShmem")
 
 
 # ------------------------------------------------------------------------------------------------ the harness
@@ -1328,7 +1332,7 @@ def soak(trials: int, prefill: int, work: Path, template: Path) -> Case:
         app.demo.pause = 0.2
         app.demo.start()
         warm = max(2, trials // 10) if trials >= 50 else max(1, trials // 2)  # the caches fill in the first trials
-        rss0 = threads0 = None
+        rss0 = threads0 = parts0 = None
         bar = tqdm(total=trials, desc="kiosk soak", file=sys.stderr)
         deadline = time.monotonic() + 120 * trials
         while bar.n < trials and time.monotonic() < deadline:
@@ -1337,12 +1341,14 @@ def soak(trials: int, prefill: int, work: Path, template: Path) -> Case:
                 bar.update(min(trials, Ends.count) - bar.n)
             if rss0 is None and bar.n >= warm:
                 rss0, threads0 = rss_mb(), threading.active_count()
+                parts0 = {k: round(rss_mb(k)) for k in RSS_PARTS}
         done = bar.n
         bar.close()
         app.demo.stop()
         app.cell.wait_idle(300)
         time.sleep(1.0)
         rss1, threads1 = rss_mb(), threading.active_count()
+        parts1 = {k: round(rss_mb(k)) for k in RSS_PARTS}
         app.refresh_episodes()
         infos = app._episodes.list()
         unreadable = [i for i in infos if i.outcome == "unreadable"]
@@ -1357,7 +1363,8 @@ def soak(trials: int, prefill: int, work: Path, template: Path) -> Case:
     growth = 100 * (rss1 - rss0) / rss0 if rss0 else float("nan")
     c.figures = {"trials": done, "opened": opened, "rss_warm_mb": rss0, "rss_end_mb": rss1,
                  "soak_memory_growth_pct": growth, "soak_threads_growth": (threads1 - threads0) if threads0 else None,
-                 "episodes_lost": lost, "unreadable_listed": len(unreadable), "rss_mb_per_trial": Ends.rss}  # fmt: skip
+                 "episodes_lost": lost, "unreadable_listed": len(unreadable), "rss_mb_per_trial": Ends.rss,
+                 "rss_parts_warm_mb": parts0 if rss0 else None, "rss_parts_end_mb": parts1}  # fmt: skip
     c.held = (done == trials and growth <= 10.0 and threads0 is not None and threads1 <= threads0 and lost == 0
               and len(unreadable) >= 2 and listed_all)  # fmt: skip
     c.seen = (f"{done}/{trials} trials ({opened} opened), RSS {rss0:.0f} -> {rss1:.0f} MB ({growth:+.1f} %), threads "
