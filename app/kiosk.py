@@ -8,6 +8,7 @@ import logging
 import threading
 import time
 from collections import deque
+from dataclasses import replace
 
 from sim.cell import CABINET, BusyError, Cell, SceneChoice, StoppedError
 
@@ -27,7 +28,8 @@ class AutoDemo:
         self.trials = 0
         """Trials the demo has started."""
         self.results: deque[tuple[int, object]] = deque(maxlen=MAX_RESULTS)
-        """(door, sim.trial.TrialOutcome) of the last MAX_RESULTS finished demo trials."""
+        """(door, sim.trial.TrialOutcome) of the last MAX_RESULTS finished demo trials, each without its per-step
+        log (:func:`slim`)."""
         self._enabled = threading.Event()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -65,7 +67,7 @@ class AutoDemo:
                     break
                 self.trials += 1
                 summary = self.cell.run_click(handle=door)
-                self.results.append((door, summary))
+                self.results.append((door, slim(summary)))
                 log.info("auto-demo door %d: %.0f %% opened", door, 100 * summary.opened_fraction)
             except BusyError:
                 pass  # an operator's trial was running: try again after it
@@ -75,3 +77,10 @@ class AutoDemo:
                 log.exception("auto-demo trial on door %d failed", door)
             door_index += 1
             time.sleep(self.pause)
+
+
+def slim(outcome):
+    """``outcome`` (sim.trial.TrialOutcome) without its controller's per-step log (the result's StepRecords, with
+    their covariances: 0.36 MB a sliding-door trial, pickled). A kiosk keeps MAX_RESULTS of them: with the logs, a
+    200-trial soak's memory grew by about that much a trial until the deque was full."""
+    return replace(outcome, result=replace(outcome.result, log=[]))

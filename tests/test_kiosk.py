@@ -63,3 +63,17 @@ def test_stop_then_start_during_a_trial_keeps_one_demo_loop():
     time.sleep(0.8)
     assert cell.trials > trials and cell.most_at_once == 1
     demo.stop()
+
+
+def test_the_kiosk_keeps_each_outcome_without_its_per_step_log():
+    """200 kept outcomes with their StepRecords were most of a kiosk soak's memory growth (0.36 MB a trial)."""
+    from dataclasses import replace
+
+    from app.kiosk import slim
+    from sim.trial import TrialOutcome, refused
+
+    result = replace(refused("a test"), log=[object()] * 300)
+    outcome = TrialOutcome.unscored("cabinet", 7, result)
+    kept = slim(outcome)
+    assert kept.result.log == [] and len(outcome.result.log) == 300  # the original is left as it was
+    assert (kept.seed, kept.result.reason, kept.result.state) == (7, result.reason, result.state)
