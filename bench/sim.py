@@ -2,7 +2,8 @@
 and the oracle on the ambiguous cabinet (told the true twist, open each door and close it again).
 
 Run from the repo root:  .venv/bin/python -m bench.sim [--quick]
-Progress on stderr; stdout ends with one JSON line. Writes bench/results/sim.md and sim_camera.png.
+Progress on stderr; stdout ends with one JSON line. Writes bench/results/sim.md and sim_camera.png (--quick: under
+bench/results/quick/).
 """
 
 from __future__ import annotations
@@ -102,7 +103,7 @@ def main(args: Args) -> None:
     picture_world = World()
     part = 0
     picture_world.read_camera()
-    _picture_mid_opening(picture_world, part)
+    _picture_mid_opening(picture_world, part, RESULTS / f"{results_name('sim', args.quick)}_camera.png")
     summary = {
         "rtf_physics": rtf_physics,
         "rtf_with_camera": rtf_camera,
@@ -136,8 +137,9 @@ def main(args: Args) -> None:
     print(json.dumps(summary))
 
 
-def _picture_mid_opening(world: World, index: int) -> None:
-    """Save the camera's view with the robot holding door ``index`` half open."""
+def _picture_mid_opening(world: World, index: int, path: Path) -> None:
+    """Save the camera's view with the robot holding door ``index`` half open, as ``path`` (a quick run's under
+    bench/results/quick/, never over the committed picture)."""
     import cv2
 
     frames = []
@@ -151,7 +153,7 @@ def _picture_mid_opening(world: World, index: int) -> None:
     world.step = step_and_grab
     open_with_true_twist(world, index)
     frame = frames[0] if frames else world.read_camera()
-    cv2.imwrite(str(RESULTS / "sim_camera.png"), frame.rgb[..., ::-1])
+    cv2.imwrite(str(path), frame.rgb[..., ::-1])
 
 
 if __name__ == "__main__":
