@@ -461,6 +461,9 @@ def restore(world: World) -> World:
     the Vulkan memory blocks it sub-allocates from grew fragmented, and a second 256 MB block came into use after ~50
     trials, +130 MB of the process's memory in one step. Returns ``world``."""
     world.open_gripper()
+    joints = world.object.get_active_joints()
+    for part, index in zip(world.model.parts, world.built.part_qpos_index, strict=True):  # a closer a test put on
+        loads.install(joints[index], part.damping, part.load)  # (sim.faults.SpringBack) comes off
     world.set_part_positions(np.zeros(len(world.model.parts)))
     world.set_robot_posture(world.q_ready)
     world.rng = np.random.default_rng(world.config.seed)

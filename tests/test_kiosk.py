@@ -6,9 +6,10 @@ from __future__ import annotations
 import threading
 import time
 from concurrent.futures import Future
-from types import SimpleNamespace
+from dataclasses import replace
 
 from app.kiosk import AutoDemo
+from sim.trial import TrialOutcome, refused
 
 
 class _SlowCell:
@@ -34,7 +35,7 @@ class _SlowCell:
         with self._lock:
             self.running -= 1
             self.trials += 1
-        return SimpleNamespace(opened_fraction=1.0)
+        return replace(TrialOutcome.unscored("fake", 0, refused("a fake trial")), opened_fraction=1.0)
 
 
 def test_stop_then_start_during_a_trial_keeps_one_demo_loop():

@@ -72,3 +72,19 @@ def test_the_cell_loads_the_cabinet_again_into_the_same_world():
         assert cell.world is first  # another door of the same cabinet: restored, not rebuilt
         cell.reset(SceneChoice("cabinet", 1, 3)).result(120)
         assert cell.world is not first  # another seed: built afresh
+
+
+def test_a_door_closer_put_on_during_a_trial_comes_off_with_the_restore():
+    from sim.world import restore
+
+    world = World()
+    index = world.built.part_qpos_index[0]
+    joint = world.object.get_active_joints()[index]
+    joint.set_drive_property(400.0, 5.0)  # what sim.faults.SpringBack does: a spring toward closed
+    restore(world)
+    opening = np.zeros(len(world.model.parts))
+    opening[0] = 0.5
+    world.set_part_positions(opening)
+    for _ in range(240):  # 1 s
+        world.step()
+    assert world.part_joint_positions()[0] > 0.45  # no spring pulls it shut
