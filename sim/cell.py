@@ -572,17 +572,19 @@ class Cell:
     def _load(self, scene: SceneChoice) -> SceneChoice:
         self._set_state(CellState.LOADING)
         c = self.config
-        if scene.object == CABINET:  # the world's default layout: the camera sees every door
-            model, part, key = objects.model(objects.ambiguous_cabinet()), scene.door, None
-        elif scene.object == MODEL:
-            model, part, key = articulated.load_model(scene.path), scene.door, (str(scene.path), scene.door)
-            if not 0 <= part < len(model.parts):
-                raise ValueError(f"{scene.path} has parts 0..{len(model.parts) - 1}, not {part}")
-        else:
-            model, part, key = objects.model(objects.random_object(scene.seed, scene.object)), 0, scene
         if _reusable(self, scene):  # the same world again: put it back as built (sim.world.restore)
+            model, key = self.world.model, None
             self.world, stance = restore(self.world), self.stance
-        else:  # the stance an operator would park a mobile base at (sim.placement), searched for once per scene
+        else:
+            if scene.object == CABINET:  # the world's default layout: the camera sees every door
+                model, part, key = objects.model(objects.ambiguous_cabinet()), scene.door, None
+            elif scene.object == MODEL:
+                model, part, key = articulated.load_model(scene.path), scene.door, (str(scene.path), scene.door)
+                if not 0 <= part < len(model.parts):
+                    raise ValueError(f"{scene.path} has parts 0..{len(model.parts) - 1}, not {part}")
+            else:
+                model, part, key = objects.model(objects.random_object(scene.seed, scene.object)), 0, scene
+            # the stance an operator would park a mobile base at (sim.placement), searched for once per scene
             self.world, stance = build_world(model, part, scene.seed, encoder_noise=c.encoder_noise,
                                              wrench_noise=c.wrench_noise, place=key is not None,
                                              stance=self._placements.get(key), base=c.base)  # fmt: skip

@@ -60,9 +60,6 @@ class EffortConfig:
     """[s] the low-pass over the measured resistance."""
     follow_rate: float = 12.0
     """[N/s] once moving, the threshold rises no faster than this (it falls at once to a lower need)."""
-    band_gap: float = 8.0
-    """[N] the speed falls to zero over at least this much force below the threshold (the law's gain, speed per
-    band_gap: a gentle threshold must not make the pull a stiff spring)."""
     learn_progress: float = 0.5
     """Once moving, the need is learnt only while the hand goes at least this share of the set speed."""
     stop_progress: float = 0.2
@@ -76,6 +73,9 @@ class EffortConfig:
     """The admittances (across the motion, and in rotation) are the configured ones scaled by the band's spread
     over tight_band, within this range: stiffer when the band is tight. Not above 1: the configured admittance is
     the most the contact keeps stable (at twice it a 0.2 kg door's grasp shook at +-13 N within 0.25 s)."""
+    rot_compliance_range: tuple[float, float] = (0.5, 2.0)
+    """The same for the admittance in rotation: a hand that must turn with a small door it pulls as a drawer (a
+    10 cm door turns 0.75 rad/s at the set speed) jams it unless it yields."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -87,7 +87,6 @@ class EffortConfig:
             "floor",
             "tau",
             "follow_rate",
-            "band_gap",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -96,13 +95,10 @@ class EffortConfig:
             raise ValueError("EffortConfig.ramp_near must be in (0, 1) and ceiling in (0, 1]")
         if not self.start <= self.explore:
             raise ValueError(f"EffortConfig.start ({self.start} N) must not exceed explore ({self.explore} N)")
-        lo, hi = self.compliance_range
-        if not 0 < lo <= hi:
-            raise ValueError(f"EffortConfig.compliance_range must be 0 < low <= high, got {self.compliance_range}")
-
-    rot_compliance_range: tuple[float, float] = (0.5, 2.0)
-    """The same for the admittance in rotation: a hand that must turn with a small door it pulls as a drawer (a
-    10 cm door turns 0.75 rad/s at the set speed) jams it unless it yields."""
+        for name in ("compliance_range", "rot_compliance_range"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"EffortConfig.{name} must be 0 < low <= high, got {(lo, hi)}")
 
     def compliance_for(self, spread: float, rotation: bool = False) -> float:
         """The factor on the across-motion admittance (``rotation``: the rotational one) for a band spread
@@ -149,7 +145,7 @@ class EffortSchedule:
         self.config, self.cap = config, cap
         self.tight = spread <= config.tight_band
         """The band is tight: before the part moves, the ramp may go on to the cap."""
-        self.ramp_to = min(cap, cap if self.tight else config.explore + config.escalate * refused)
+        self.ramp_to = cap if self.tight else min(cap, config.explore + config.escalate * refused)
         """[N] where the ramp stops before the part moves: held there without motion, the pull is blocked."""
         self.need = 0.0 if need is None else need
         """[N] the low-passed resistance (what the part needed to move, once it moves)."""
