@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.control.effort import EffortConfig, EffortSchedule, direction_spread
+from pipeline.control.effort import EffortConfig, EffortSchedule, PullEffort, direction_spread
 
 DT = 1 / 240
 
@@ -65,6 +65,63 @@ def test_each_pull_refused_before_lets_the_next_ramp_go_further_up_to_the_cap():
     ends = [EffortSchedule(c, cap=40.8, spread=math.radians(60), need=None, moving=False, refused=k).ramp_to
             for k in range(6)]  # fmt: skip
     assert ends[0] == c.explore and ends[1] == c.explore + c.escalate and ends[-1] == pytest.approx(40.8)
+
+
+class _Estimate:
+    """A drawer along +x at the grasp, known to within a few degrees (what PullEffort reads of an estimate)."""
+
+    twist = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    band_covariance = np.diag([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6])
+    T_world_base = np.eye(4)
+
+
+def _pull(size=None, closing=False) -> PullEffort:
+    return PullEffort(EffortConfig(), _Estimate(), np.zeros(3), cap=40.8, need=None, closing=closing, refused=0,
+                      compliance=0.01, rot_compliance=0.1, size=size)  # fmt: skip
+
+
+def test_the_pull_speeds_up_from_rest_at_the_set_acceleration_not_in_one_step():
+    """Set off at the full speed from rest, the hand jolts the grasp (12 N within 4 ms on a light door)."""
+    effort, speed, x = _pull(), 0.06, 0.0
+    given = []
+    for k in range(120):  # half a second, the part giving freely (no resistance)
+        _, _, allowed, _ = effort.step(k * DT, DT, np.array([x, 0.0, 0.0]), np.zeros(3), np.array([1.0, 0, 0]),
+                                       speed, moving=True)  # fmt: skip
+        given.append(allowed)
+        x += allowed * DT
+    rises = np.diff(given)
+    assert given[0] <= EffortConfig().accel * DT + 1e-12
+    assert rises.max() <= EffortConfig().accel * DT + 1e-9
+    assert given[-1] == pytest.approx(speed)  # 0.4 s to the full speed at 0.15 m/s^2
+
+
+def test_a_hand_displaced_less_than_free_travel_keeps_ramping_to_break_a_catch():
+    """The grasp's give moves the hand a centimetre while a catch still holds: that is no part moving, and the
+    threshold must not fall to what the part 'needed' to move (it would never break the catch)."""
+    effort, held = _pull(), np.array([0.01, 0.0, 0.0])  # 1 cm in, then nothing gives
+    for k in range(480):  # 2 s pressed at the threshold
+        threshold, *_ = effort.step(k * DT, DT, held, np.array([-effort.schedule.threshold, 0, 0]),
+                                    np.array([1.0, 0, 0]), 0.06, moving=True)  # fmt: skip
+    assert not effort.free
+    assert threshold == pytest.approx(40.8)  # tight band: up to the ceiling
+
+
+def test_the_ramps_end_and_the_speed_scale_with_the_parts_size():
+    c = EffortConfig()
+    assert c.explore_for(None) == c.explore == c.explore_for(c.reference_size)
+    assert c.explore_for(0.1) < c.explore < c.explore_for(1.0) <= 1.5 * c.explore
+    assert c.explore_for(1.0) >= 25.0  # a 1 m drawer's 23 N catch, behind a wide band
+    assert c.speed_for(None) == c.speed_for(0.5) == 1.0
+    assert c.speed_for(0.15) == pytest.approx(0.5) and c.speed_for(0.01) == c.small_speed
+
+
+def test_part_size_is_the_points_widest_extent():
+    from pipeline.control.controller import part_size
+
+    rng = np.random.default_rng(0)
+    front = np.column_stack([np.full(800, 1.0), rng.uniform(-0.2, 0.2, 800), rng.uniform(0.7, 0.9, 800)])
+    assert part_size(front) == pytest.approx(0.4 * 0.96, rel=0.05)  # the 2nd-98th percentile range
+    assert part_size(front[:10]) is None
 
 
 @pytest.mark.slow

@@ -447,6 +447,8 @@ class TrialContext:
     # the pull's limits, lowered by slips
     force_threshold: float = 0.0
     """[N] the fixed threshold, or with an effort schedule its cap (the ceiling, lowered by slips)."""
+    part_size: float | None = None
+    """[m] the clicked part's front as the camera saw it (part_size; None without a prior's points)."""
     need: float | None = None
     """[N] the resistance the part was last measured to need while moving (pipeline.control.effort)."""
     pull_force: float = 0.0
@@ -635,6 +637,7 @@ class OpeningController:
         if self.prior is not None:
             self.estimator.add_affordance(self.prior.points_world, self.prior.flow_world, self.prior.std_world,
                                           self.prior.rival_flows_world)  # fmt: skip
+            ctx.part_size = part_size(self.prior.points_world)
         return Transition(TrialState.PULL)
 
     def _move(self, ctx: TrialContext) -> Transition:
@@ -736,9 +739,9 @@ class OpeningController:
         T_cmd = self.kin.T_world_ee(ctx.q_cmd)
         T_last_measured = guard.read_pose() @ ctx.T_ee_first
         q_cmd, moving, speed_scale, dropped_for = ctx.q_cmd, closing or ctx.moved, 1.0, 0.0
-        effort, compliance, rot_compliance, blocked_at = _pull_effort(c, ctx, estimate, T_last_measured[:3, 3], moving,
+        effort, compliance, rot_compliance, blocked_at = _pull_effort(c, ctx, estimate, T_last_measured[:3, 3], closing,
                                                                       guard.now, self._record)  # fmt: skip
-        threshold, pull_force = ctx.force_threshold, ctx.pull_force
+        threshold, pull_force, speed_now = ctx.force_threshold, ctx.pull_force, speed
         watch = _Watchers(c, ctx, self.kin, self.ik, guard.now, T_last_measured[:3, 3], blocked_at)
         held_probes, strongest, direction = 0, np.zeros(3), np.zeros(3)  # the largest force, the last pull direction
         self.ik.start_motion(ctx.q_grasp)
@@ -781,13 +784,13 @@ class OpeningController:
                 return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
             direction = sign * v_hand / v_norm
             if effort is not None:  # the threshold adapted; a stop once the part opened past an early stop ends it
-                threshold, pull_force, stopped = effort.step(guard.now, dt, p_now, force, direction, speed, moving)
-                ctx.need = effort.schedule.need if moving else ctx.need
-                self.effort_now = (threshold, effort.compliance_scale)
+                threshold, pull_force, speed_now, stopped = effort.step(guard.now, dt, p_now, force, direction, speed,
+                                                                        moving)  # fmt: skip
+                ctx.need, self.effort_now = effort.need(ctx.need), (threshold, effort.compliance_scale)
                 if stopped and not closing and theta_along(estimate, T_first) >= c.early_stop_for(estimate.joint_type):
                     return _MotionEnd(Outcome.LIMIT, q_cmd, estimate, force=force)
             command = admittance_command(
-                direction, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed,
+                direction, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed_now,
                 threshold=threshold, pull_force=pull_force, compliance=compliance, rot_compliance=rot_compliance,
             )  # fmt: skip
             sample = Sample(guard.now, dt, force, p_now, moving, resistance=command.resistance)
@@ -972,19 +975,32 @@ class OpeningController:
 
 
 def _pull_effort(c: ControllerConfig, ctx: TrialContext, estimate: ArticulationEstimate, p_hand: np.ndarray,
-                 moving: bool, now: float, record: Sink) -> tuple[PullEffort | None, float, float, float]:  # fmt: skip
+                 closing: bool, now: float, record: Sink) -> tuple[PullEffort | None, float, float, float]:  # fmt: skip
     """One motion's adapted effort (pipeline.control.effort), recorded, and what it sets: (the effort or None without
     ControllerConfig.effort, the admittance across the motion [m/s per N] and in rotation [rad/s per N m], the
     threshold [N] a blocked-pull detector is given)."""
     if c.effort is None:
         return None, c.compliance, c.rot_compliance, ctx.force_threshold
-    effort = PullEffort(c.effort, estimate, p_hand, cap=ctx.force_threshold, need=ctx.need, moving=moving,
-                        refused=ctx.force_factors, compliance=c.compliance,
-                        rot_compliance=c.rot_compliance)  # fmt: skip
+    effort = PullEffort(c.effort, estimate, p_hand, cap=ctx.force_threshold, need=ctx.need, closing=closing,
+                        refused=ctx.force_factors, compliance=c.compliance, rot_compliance=c.rot_compliance,
+                        size=ctx.part_size)  # fmt: skip
     schedule = effort.schedule
     record("effort", t=now, spread_deg=math.degrees(effort.spread), tight=schedule.tight, ramp_to=schedule.ramp_to,
-           threshold=schedule.threshold, compliance=effort.compliance)  # fmt: skip
+           threshold=schedule.threshold, compliance=effort.compliance, part_size=ctx.part_size,
+           speed_share=effort.speed_share)  # fmt: skip
     return effort, effort.compliance, effort.rot_compliance, effort.blocked_at(c.blocked_fraction)
+
+
+def part_size(points_world: np.ndarray) -> float | None:
+    """[m] a part's size as the camera saw it: its points' (N, 3) extent along their first principal axis (the
+    2nd-98th percentile range: a few stray points do not count); None for fewer than 20 usable points."""
+    points = np.asarray(points_world, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 20 or not np.all(np.isfinite(points)):
+        return None
+    centred = points - points.mean(axis=0)
+    _, _, axes = np.linalg.svd(centred, full_matrices=False)
+    along = centred @ axes[0]
+    return float(np.percentile(along, 98) - np.percentile(along, 2))
 
 
 class _Watchers:

@@ -41,7 +41,15 @@ class EffortConfig:
     """[N/s] before it moves: how fast the threshold rises while the pull presses near it (above ramp_near of it)."""
     ramp_near: float = 0.7
     explore: float = 20.0
-    """[N] the ramp stops here when the estimate's band at the hand is wide: held here, the pull is blocked ..."""
+    """[N] the ramp stops here, for a part of reference_size, when the estimate's band at the hand is wide: held
+    here, the pull is blocked ..."""
+    explore_per_m: float = 16.0
+    """[N/m] ... more for a larger part, less for a smaller one (by its front's size as the camera saw it): what
+    holds a wardrobe door (a 20 N catch) would crush a jewellery box pressed the wrong way, and a pull refused at
+    the cabinets' 20 N leaves a 1 m drawer's catch unbroken ..."""
+    reference_size: float = 0.35
+    """[m] the front's size at which the ramp stops at explore (the ambiguous cabinet's doors as the camera sees
+    them, on which 20 N was tuned)."""
     escalate: float = 5.0
     """[N] ... and each pull refused so far in the trial (its force factors) raises it by this much (a catch held
     against the first pull is broken by a later one)."""
@@ -73,6 +81,18 @@ class EffortConfig:
     """The admittances (across the motion, and in rotation) are the configured ones scaled by the band's spread
     over tight_band, within this range: stiffer when the band is tight. Not above 1: the configured admittance is
     the most the contact keeps stable (at twice it a 0.2 kg door's grasp shook at +-13 N within 0.25 s)."""
+    free_travel: float = 0.015
+    """[m] an opening motion counts as moving (the threshold then follows the need) once the hand went this far
+    along it in this motion: a hand displaced by the grasp's give while a catch still holds, or stopped soon after
+    the start (an early stop), is not a part that moves, and the ramp must go on to break what holds it."""
+    small_part: float = 0.3
+    """[m] a part smaller than this (its front's size) is pulled slower, at the set speed times its size over this
+    (a hand that must turn with a 10 cm door at the cabinets' speed jams it), ..."""
+    small_speed: float = 0.35
+    """... but not slower than this share of the set speed."""
+    accel: float = 0.15
+    """[m/s^2] the pull's speed along the motion rises no faster than this (it falls at once): a hand set off at the
+    full speed from rest jolts the grasp (the closing's 0.1 m/s step gave a light door 12 N within 4 ms)."""
     rot_compliance_range: tuple[float, float] = (0.5, 2.0)
     """The same for the admittance in rotation: a hand that must turn with a small door it pulls as a drawer (a
     10 cm door turns 0.75 rad/s at the set speed) jams it unless it yields."""
@@ -87,6 +107,11 @@ class EffortConfig:
             "floor",
             "tau",
             "follow_rate",
+            "accel",
+            "free_travel",
+            "reference_size",
+            "small_part",
+            "small_speed",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -99,6 +124,20 @@ class EffortConfig:
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"EffortConfig.{name} must be 0 < low <= high, got {(lo, hi)}")
+
+    def explore_for(self, size: float | None) -> float:
+        """[N] where the ramp stops behind a wide band for a part whose front is ``size`` [m] (None: unknown, the
+        reference): explore + explore_per_m x (size - reference_size), within [start, 1.5 x explore]."""
+        if size is None or not math.isfinite(size):
+            return self.explore
+        value = self.explore + self.explore_per_m * (size - self.reference_size)
+        return float(np.clip(value, self.start, 1.5 * self.explore))
+
+    def speed_for(self, size: float | None) -> float:
+        """The share of the set speed a part whose front is ``size`` [m] is pulled at (None: 1)."""
+        if size is None or not math.isfinite(size):
+            return 1.0
+        return float(np.clip(size / self.small_part, self.small_speed, 1.0))
 
     def compliance_for(self, spread: float, rotation: bool = False) -> float:
         """The factor on the across-motion admittance (``rotation``: the rotational one) for a band spread
@@ -140,12 +179,14 @@ class EffortSchedule:
     already moved."""
 
     def __init__(self, config: EffortConfig, *, cap: float, spread: float, need: float | None, moving: bool,
-                 refused: int = 0) -> None:  # fmt: skip
-        """``refused``: the pulls refused so far in the trial (each raises the ramp's end by escalate)."""
+                 refused: int = 0, size: float | None = None) -> None:  # fmt: skip
+        """``refused``: the pulls refused so far in the trial (each raises the ramp's end by escalate); ``size``
+        [m]: the part's front as seen (EffortConfig.explore_for; None: unknown)."""
         self.config, self.cap = config, cap
         self.tight = spread <= config.tight_band
         """The band is tight: before the part moves, the ramp may go on to the cap."""
-        self.ramp_to = cap if self.tight else min(cap, config.explore + config.escalate * refused)
+        explore = config.explore_for(size)
+        self.ramp_to = cap if self.tight else min(cap, explore + config.escalate * refused)
         """[N] where the ramp stops before the part moves: held there without motion, the pull is blocked."""
         self.need = 0.0 if need is None else need
         """[N] the low-passed resistance (what the part needed to move, once it moves)."""
@@ -188,16 +229,34 @@ class PullEffort:
     :class:`EffortSchedule`'s."""
 
     def __init__(self, config: EffortConfig, estimate, p_hand: np.ndarray, *, cap: float, need: float | None,
-                 moving: bool, refused: int, compliance: float, rot_compliance: float) -> None:  # fmt: skip
-        self.config = config
+                 closing: bool, refused: int, compliance: float, rot_compliance: float,
+                 size: float | None = None) -> None:  # fmt: skip
+        """``closing``: the motion closes the part (it moves from the start); ``size`` [m]: the part's front as the
+        camera saw it (sets the ramp's end and the speed; None: unknown)."""
+        self.config, self.closing = config, closing
+        self._start = np.array(p_hand, dtype=float)
+        self.free = closing
+        """The part moves in this motion: closing, or the hand went free_travel along the opening."""
+        self.speed_share = config.speed_for(size)
+        """The share of the set speed this part is pulled at (EffortConfig.speed_for)."""
         self.spread = direction_spread(estimate.twist, estimate.band_covariance, estimate.T_world_base, p_hand)
         """[rad] the band's direction spread at the hand as the motion started."""
-        self.schedule = EffortSchedule(config, cap=cap, spread=self.spread, need=need, moving=moving, refused=refused)
+        self.schedule = EffortSchedule(config, cap=cap, spread=self.spread, need=need, moving=closing, refused=refused,
+                                       size=size)  # fmt: skip
         self.compliance_scale = config.compliance_for(self.spread)
         """The factor on the across-motion admittance (the hand yields more to the part when the band is wide)."""
         self.compliance = self.compliance_scale * compliance
         self.rot_compliance = config.compliance_for(self.spread, rotation=True) * rot_compliance
-        self._recent: deque[tuple[float, np.ndarray, float]] = deque()  # (t, hand, resistance) over stop_time
+        self._recent: deque[tuple[float, np.ndarray, float, float]] = deque()  # (t, hand, resistance, allowed speed)
+        self._speed = 0.0
+        """[m/s] the along-motion speed the law gave last step (the motion starts from rest)."""
+        self._progress = 1.0
+        """The hand's progress over the last stop_time (its speed along the motion over the allowed one)."""
+
+    def need(self, before: float | None) -> float | None:
+        """[N] what the part needs, to carry to the trial's next motion: the schedule's, once it moves in this
+        one; else ``before`` (what an earlier motion learnt)."""
+        return self.schedule.need if self.free else before
 
     def blocked_at(self, fraction: float) -> float:
         """[N] the threshold to give a blocked-pull detector that fires above ``fraction`` of it: the ramp's end
@@ -205,19 +264,30 @@ class PullEffort:
         return 0.95 * self.schedule.ramp_to / fraction
 
     def step(self, t: float, dt: float, p_hand: np.ndarray, force: np.ndarray, direction: np.ndarray, speed: float,
-             moving: bool) -> tuple[float, float, bool]:  # fmt: skip
+             moving: bool) -> tuple[float, float, float, bool]:  # fmt: skip
         """One control step at robot time ``t`` [s]: the hand at ``p_hand`` (3,) [m], the wrist ``force`` (3,) [N],
-        the motion's unit ``direction`` (3,), the set ``speed`` [m/s]. Returns (threshold [N], pull force [N],
-        whether the last stop_time looks like the part's stop: the hand held back by a mean resistance near the
-        threshold, once moving)."""
+        the motion's unit ``direction`` (3,), the set ``speed`` [m/s], ``moving``: the controller's view (the hand
+        moved from the grasp; the schedule waits for free_travel too). Returns (threshold [N], pull force [N], the
+        speed [m/s] to give the admittance law -- the set one times speed_share, lowered where the law's speed
+        would rise faster than ``accel`` --, whether the last stop_time looks like the part's stop: the hand held
+        back by a mean resistance near the threshold, once moving)."""
         c, recent = self.config, self._recent
         resistance = -float(force @ direction)
-        recent.append((t, np.array(p_hand, dtype=float), resistance))
+        self.free = self.free or (moving and float((p_hand - self._start) @ direction) >= c.free_travel)
+        threshold, pull_force = self.schedule.update(dt, resistance, self.free, self._progress)
+        # the law's speed (admittance_command's) held to accel above the last one; given as the speed it scales
+        share = float(np.clip((threshold - resistance) / (threshold - pull_force), -1.0, 1.0))
+        set_speed = self.speed_share * speed
+        law = min(share * set_speed, self._speed + c.accel * dt)
+        allowed = law / share if share > 1e-6 and law < share * set_speed else set_speed
+        self._speed = max(law, 0.0)
+        recent.append((t, np.array(p_hand, dtype=float), resistance, allowed))
         while recent[-1][0] - recent[0][0] > c.stop_time:
             recent.popleft()
         span = recent[-1][0] - recent[0][0]
-        progress = float((recent[-1][1] - recent[0][1]) @ direction) / (span * speed) if span > 0 else 1.0
-        pressed = sum(r for *_, r in recent) / len(recent)  # the mean over the window: against a stop, it chatters
-        stopped = moving and span >= 0.9 * c.stop_time and self.schedule.at_stop(pressed, progress)
-        threshold, pull_force = self.schedule.update(dt, resistance, moving, progress)
-        return threshold, pull_force, stopped
+        allowed_mean = max(sum(a for *_, a in recent) / len(recent), 0.05 * speed)  # progress: of the allowed speed
+        progress = float((recent[-1][1] - recent[0][1]) @ direction) / (span * allowed_mean) if span > 0 else 1.0
+        pressed = sum(r for _, _, r, _ in recent) / len(recent)  # the mean over the window: against a stop it chatters
+        stopped = self.free and span >= 0.9 * c.stop_time and self.schedule.at_stop(pressed, progress)
+        self._progress = progress
+        return threshold, pull_force, allowed, stopped
