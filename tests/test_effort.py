@@ -85,8 +85,8 @@ def test_the_pull_speeds_up_from_rest_at_the_set_acceleration_not_in_one_step():
     effort, speed, x = _pull(), 0.06, 0.0
     given = []
     for k in range(120):  # half a second, the part giving freely (no resistance)
-        _, _, allowed, _ = effort.step(k * DT, DT, np.array([x, 0.0, 0.0]), np.zeros(3), np.array([1.0, 0, 0]),
-                                       speed, moving=True)  # fmt: skip
+        allowed = effort.step(k * DT, DT, np.array([x, 0.0, 0.0]), np.zeros(3), np.array([1.0, 0, 0]), speed,
+                              moving=True).speed  # fmt: skip
         given.append(allowed)
         x += allowed * DT
     rises = np.diff(given)
@@ -100,8 +100,8 @@ def test_a_hand_displaced_less_than_free_travel_keeps_ramping_to_break_a_catch()
     threshold must not fall to what the part 'needed' to move (it would never break the catch)."""
     effort, held = _pull(), np.array([0.01, 0.0, 0.0])  # 1 cm in, then nothing gives
     for k in range(480):  # 2 s pressed at the threshold
-        threshold, *_ = effort.step(k * DT, DT, held, np.array([-effort.schedule.threshold, 0, 0]),
-                                    np.array([1.0, 0, 0]), 0.06, moving=True)  # fmt: skip
+        threshold = effort.step(k * DT, DT, held, np.array([-effort.schedule.threshold, 0, 0]),
+                                np.array([1.0, 0, 0]), 0.06, moving=True).threshold  # fmt: skip
     assert not effort.free
     assert threshold == pytest.approx(40.8)  # tight band: up to the ceiling
 
@@ -113,6 +113,19 @@ def test_the_ramps_end_and_the_speed_scale_with_the_parts_size():
     assert c.explore_for(1.0) >= 25.0  # a 1 m drawer's 23 N catch, behind a wide band
     assert c.speed_for(None) == c.speed_for(0.5) == 1.0
     assert c.speed_for(0.15) == pytest.approx(0.5) and c.speed_for(0.01) == c.small_speed
+
+
+def test_the_hand_turns_with_the_estimate_only_as_far_as_its_band_is_trusted():
+    c = EffortConfig()
+    lo, hi = c.trusted_turn
+    assert c.turn_for(0.5 * lo) == 1.0 and c.turn_for(2 * hi) == 0.0 and 0.0 < c.turn_for(0.5 * (lo + hi)) < 1.0
+    wide = _Estimate()
+    wide.band_covariance = np.eye(6)  # any direction: the prior before anything moved
+    effort = PullEffort(c, wide, np.zeros(3), cap=40.8, need=None, closing=False, refused=0, compliance=0.01,
+                        rot_compliance=0.1)  # fmt: skip
+    assert effort.turn == 0.0
+    sure = _Estimate()  # a re-solve with a tight band: the turn is commanded again
+    assert effort.step(0.0, DT, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0]), 0.06, True, sure).turn == 1.0
 
 
 def test_part_size_is_the_points_widest_extent():

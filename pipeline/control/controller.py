@@ -741,7 +741,7 @@ class OpeningController:
         q_cmd, moving, speed_scale, dropped_for = ctx.q_cmd, closing or ctx.moved, 1.0, 0.0
         effort, compliance, rot_compliance, blocked_at = _pull_effort(c, ctx, estimate, T_last_measured[:3, 3], closing,
                                                                       guard.now, self._record)  # fmt: skip
-        threshold, pull_force, speed_now = ctx.force_threshold, ctx.pull_force, speed
+        threshold, pull_force, speed_now, turn = ctx.force_threshold, ctx.pull_force, speed, 1.0
         watch = _Watchers(c, ctx, self.kin, self.ik, guard.now, T_last_measured[:3, 3], blocked_at)
         held_probes, strongest, direction = 0, np.zeros(3), np.zeros(3)  # the largest force, the last pull direction
         self.ik.start_motion(ctx.q_grasp)
@@ -784,13 +784,13 @@ class OpeningController:
                 return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
             direction = sign * v_hand / v_norm
             if effort is not None:  # the threshold adapted; a stop once the part opened past an early stop ends it
-                threshold, pull_force, speed_now, stopped = effort.step(guard.now, dt, p_now, force, direction, speed,
-                                                                        moving)  # fmt: skip
+                now = effort.step(guard.now, dt, p_now, force, direction, speed, moving, estimate)  # fmt: skip
+                threshold, pull_force, speed_now, turn = now.threshold, now.pull_force, now.speed, now.turn
                 ctx.need, self.effort_now = effort.need(ctx.need), (threshold, effort.compliance_scale)
-                if stopped and not closing and theta_along(estimate, T_first) >= c.early_stop_for(estimate.joint_type):
+                if now.stopped and theta_along(estimate, T_first) >= c.early_stop_for(estimate.joint_type):  # opening
                     return _MotionEnd(Outcome.LIMIT, q_cmd, estimate, force=force)
             command = admittance_command(
-                direction, v_norm, sign * xi_world[3:], wrench, speed=speed_scale * speed_now,
+                direction, v_norm, sign * turn * xi_world[3:], wrench, speed=speed_scale * speed_now,
                 threshold=threshold, pull_force=pull_force, compliance=compliance, rot_compliance=rot_compliance,
             )  # fmt: skip
             sample = Sample(guard.now, dt, force, p_now, moving, resistance=command.resistance)

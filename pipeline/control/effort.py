@@ -77,6 +77,11 @@ class EffortConfig:
     stop_time: float = 0.15
     """[s] ... this long, is the joint's stop: the motion ends there, rather than pressing on against it for the
     stall detector's half second (the mean over the window: against a stop the force chatters)."""
+    trusted_turn: tuple[float, float] = (math.radians(12.0), math.radians(45.0))
+    """[rad] the hand turns as the estimate says in full when the band's direction spread at the hand is below the
+    first, not at all above the second (linear between; re-read at each re-solve): a prior that puts a door's hinge
+    on the wrong side turned the hand against the door at 5 N m before the first measurement, and a 13 N jolt when
+    it let go. Untrusted, the turn is the rotational admittance's: the door turns the hand."""
     compliance_range: tuple[float, float] = (0.5, 1.0)
     """The admittances (across the motion, and in rotation) are the configured ones scaled by the band's spread
     over tight_band, within this range: stiffer when the band is tight. Not above 1: the configured admittance is
@@ -88,7 +93,7 @@ class EffortConfig:
     small_part: float = 0.3
     """[m] a part smaller than this (its front's size) is pulled slower, at the set speed times its size over this
     (a hand that must turn with a 10 cm door at the cabinets' speed jams it), ..."""
-    small_speed: float = 0.35
+    small_speed: float = 0.25
     """... but not slower than this share of the set speed."""
     accel: float = 0.15
     """[m/s^2] the pull's speed along the motion rises no faster than this (it falls at once): a hand set off at the
@@ -96,6 +101,13 @@ class EffortConfig:
     rot_compliance_range: tuple[float, float] = (0.5, 2.0)
     """The same for the admittance in rotation: a hand that must turn with a small door it pulls as a drawer (a
     10 cm door turns 0.75 rad/s at the set speed) jams it unless it yields."""
+    rot_max: float = 0.3
+    """[rad/s per N m] a part smaller than reference_size gets the rotational admittance times (reference_size /
+    size)^2, up to this: a door's torque at the grasp is the force times its lever, and the turn it needs is the
+    speed over the lever, so holding a small door's turn to a few newtons takes an admittance growing as 1 / lever^2
+    (an 8 cm lever held the hand's turn to 0.0016 rad at 15 N, jammed by the grasp's 500 N m/rad). Not above this:
+    against that stiffness, at 240 Hz, an admittance over 2 / (500 x 1/240) = 0.96 oscillates, and over half of it
+    rings."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -112,6 +124,7 @@ class EffortConfig:
             "reference_size",
             "small_part",
             "small_speed",
+            "rot_max",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -120,7 +133,7 @@ class EffortConfig:
             raise ValueError("EffortConfig.ramp_near must be in (0, 1) and ceiling in (0, 1]")
         if not self.start <= self.explore:
             raise ValueError(f"EffortConfig.start ({self.start} N) must not exceed explore ({self.explore} N)")
-        for name in ("compliance_range", "rot_compliance_range"):
+        for name in ("compliance_range", "rot_compliance_range", "trusted_turn"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"EffortConfig.{name} must be 0 < low <= high, got {(lo, hi)}")
@@ -138,6 +151,11 @@ class EffortConfig:
         if size is None or not math.isfinite(size):
             return 1.0
         return float(np.clip(size / self.small_part, self.small_speed, 1.0))
+
+    def turn_for(self, spread: float) -> float:
+        """The share of the estimate's turn the hand is commanded for a band spread ``spread`` [rad] at the hand."""
+        lo, hi = self.trusted_turn
+        return float(np.clip((hi - spread) / (hi - lo), 0.0, 1.0)) if hi > lo else float(spread <= lo)
 
     def compliance_for(self, spread: float, rotation: bool = False) -> float:
         """The factor on the across-motion admittance (``rotation``: the rotational one) for a band spread
@@ -222,6 +240,22 @@ class EffortSchedule:
         return progress < c.stop_progress and resistance > c.stop_near * self.threshold
 
 
+@dataclass(frozen=True)
+class EffortStep:
+    """What :meth:`PullEffort.step` sets for one control step."""
+
+    threshold: float
+    """[N] the admittance law's threshold."""
+    pull_force: float
+    """[N] below it the law goes at the speed given."""
+    speed: float
+    """[m/s] the speed to give the law (the set one times speed_share, held to accel)."""
+    turn: float
+    """The share of the estimate's turn to command (EffortConfig.turn_for)."""
+    stopped: bool
+    """Opening, the last stop_time looks like the part's stop (never closing: closed is the closing's end)."""
+
+
 class PullEffort:
     """One admittance motion's effort, for the controller: its :class:`EffortSchedule`, the admittances the band
     gives, and the watch on a stop (:meth:`step`). ``compliance`` [m/s per N] and ``rot_compliance`` [rad/s per N m]
@@ -241,12 +275,18 @@ class PullEffort:
         """The share of the set speed this part is pulled at (EffortConfig.speed_for)."""
         self.spread = direction_spread(estimate.twist, estimate.band_covariance, estimate.T_world_base, p_hand)
         """[rad] the band's direction spread at the hand as the motion started."""
+        self._estimate = estimate
+        self.turn = config.turn_for(self.spread)
+        """The share of the estimate's turn commanded (EffortConfig.turn_for), re-read at each re-solve."""
         self.schedule = EffortSchedule(config, cap=cap, spread=self.spread, need=need, moving=closing, refused=refused,
                                        size=size)  # fmt: skip
         self.compliance_scale = config.compliance_for(self.spread)
         """The factor on the across-motion admittance (the hand yields more to the part when the band is wide)."""
         self.compliance = self.compliance_scale * compliance
-        self.rot_compliance = config.compliance_for(self.spread, rotation=True) * rot_compliance
+        small = 1.0 if size is None or not math.isfinite(size) else max(1.0, (config.reference_size / size) ** 2)
+        turn = config.compliance_for(self.spread, rotation=True) * rot_compliance
+        self.rot_compliance = min(max(turn, config.rot_max), turn * small) if small > 1.0 else turn
+        """[rad/s per N m] the band's and the part's size's (EffortConfig.rot_max)."""
         self._recent: deque[tuple[float, np.ndarray, float, float]] = deque()  # (t, hand, resistance, allowed speed)
         self._speed = 0.0
         """[m/s] the along-motion speed the law gave last step (the motion starts from rest)."""
@@ -264,14 +304,18 @@ class PullEffort:
         return 0.95 * self.schedule.ramp_to / fraction
 
     def step(self, t: float, dt: float, p_hand: np.ndarray, force: np.ndarray, direction: np.ndarray, speed: float,
-             moving: bool) -> tuple[float, float, float, bool]:  # fmt: skip
+             moving: bool, estimate=None) -> EffortStep:  # fmt: skip
         """One control step at robot time ``t`` [s]: the hand at ``p_hand`` (3,) [m], the wrist ``force`` (3,) [N],
         the motion's unit ``direction`` (3,), the set ``speed`` [m/s], ``moving``: the controller's view (the hand
-        moved from the grasp; the schedule waits for free_travel too). Returns (threshold [N], pull force [N], the
-        speed [m/s] to give the admittance law -- the set one times speed_share, lowered where the law's speed
-        would rise faster than ``accel`` --, whether the last stop_time looks like the part's stop: the hand held
-        back by a mean resistance near the threshold, once moving)."""
+        moved from the grasp; the schedule waits for free_travel too), ``estimate``: the one followed now (a new one
+        re-reads ``turn``). The speed it gives is the set one times speed_share, lowered where the law's speed would
+        rise faster than ``accel``; a stop is the hand held back by a mean resistance near the threshold over the
+        last stop_time, once moving."""
         c, recent = self.config, self._recent
+        if estimate is not None and estimate is not self._estimate:
+            self._estimate = estimate
+            self.turn = c.turn_for(direction_spread(estimate.twist, estimate.band_covariance, estimate.T_world_base,
+                                                    p_hand))  # fmt: skip
         resistance = -float(force @ direction)
         self.free = self.free or (moving and float((p_hand - self._start) @ direction) >= c.free_travel)
         threshold, pull_force = self.schedule.update(dt, resistance, self.free, self._progress)
@@ -288,6 +332,8 @@ class PullEffort:
         allowed_mean = max(sum(a for *_, a in recent) / len(recent), 0.05 * speed)  # progress: of the allowed speed
         progress = float((recent[-1][1] - recent[0][1]) @ direction) / (span * allowed_mean) if span > 0 else 1.0
         pressed = sum(r for _, _, r, _ in recent) / len(recent)  # the mean over the window: against a stop it chatters
-        stopped = self.free and span >= 0.9 * c.stop_time and self.schedule.at_stop(pressed, progress)
+        stopped = (
+            self.free and not self.closing and span >= 0.9 * c.stop_time and self.schedule.at_stop(pressed, progress)
+        )
         self._progress = progress
-        return threshold, pull_force, allowed, stopped
+        return EffortStep(threshold, pull_force, allowed, self.turn, stopped)
