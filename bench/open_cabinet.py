@@ -58,9 +58,9 @@ class Args:
     """The robot (sim.trial.TrialConfig.base): "fixed", stood by sim.placement where it reaches the whole motion (a
     held-out object it cannot reach from any stance is skipped); "mobile", on its base, waiting 1 m in front of the
     part (sim.placement.mobile_layout) and parking from the vision's estimate: no object is skipped."""
-    adapt: bool = False
-    """Adapt force and stiffness while opening (pipeline.control.effort.EffortConfig's defaults) instead of the
-    controller's default fixed threshold; written under its own name (``..._adapt``)."""
+    fixed: bool = False
+    """The paper's fixed threshold (ControllerConfig(effort=None), the default before issue 36) instead of the
+    adapted effort (pipeline.control.effort, the default); written under its own name (``..._fixed``)."""
     runs_dir: Path | None = None
     """Record every trial as an episode here (pipeline.recording.episode; its end event holds the true twist), to
     study the estimator offline; None: not recorded."""
@@ -70,12 +70,11 @@ class Args:
 
     def trial_config(self):
         from pipeline.control.controller import ControllerConfig
-        from pipeline.control.effort import EffortConfig
         from sim.trial import TrialConfig
 
         config = TrialConfig(base=self.base) if self.prior is None else TrialConfig(prior=self.prior, base=self.base)
-        if self.adapt:
-            config = replace(config, controller=ControllerConfig(effort=EffortConfig()))
+        if self.fixed:
+            config = replace(config, controller=ControllerConfig(effort=None))
         return config if self.runs_dir is None else replace(config, runs_dir=self.runs_dir)
 
 
@@ -247,7 +246,7 @@ def main(args: Args) -> dict:
     config = args.trial_config()
     partial = args.quick or (per_door, heldout) != (Args.trials_per_door, Args.heldout)
     suffix = f"_partial_{per_door}x4_{heldout}" if partial and not args.quick else ""
-    base = ("" if args.base == "fixed" else f"_{args.base}") + ("_adapt" if args.adapt else "")
+    base = ("" if args.base == "fixed" else f"_{args.base}") + ("_fixed" if args.fixed else "")
     name = results_name(
         f"open_cabinet_{config.prior}{base}{suffix}", args.quick
     )  # a quick or partial run keeps the full
@@ -322,7 +321,7 @@ def _write_markdown(path: Path, rows: list[dict], summary: dict, plot: dict, arg
         + summary["prior"]
         + (" --quick" if args.quick else "")
         + f" --base {args.base}"
-        + (" --adapt" if args.adapt else "")
+        + (" --fixed" if args.fixed else "")
         + "`)",
         "",
         PRIOR_TEXT[summary["prior"]] + "; " + SUCCESS_RULE + ". Paper: 15 of 20 real trials (75 %).",

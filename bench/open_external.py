@@ -53,9 +53,9 @@ class Args:
     """The robot (sim.trial.TrialConfig.base): "fixed", stood by sim.placement where it reaches the whole motion (a
     part it cannot reach from any stance is skipped); "mobile", on its base, waiting 1 m in front of the part
     (sim.placement.mobile_layout) and parking from the vision's estimate: no part is skipped."""
-    adapt: bool = False
-    """Adapt force and stiffness while opening (pipeline.control.effort.EffortConfig's defaults) instead of the
-    controller's default fixed threshold; written under its own name (``..._adapt``)."""
+    fixed: bool = False
+    """The paper's fixed threshold (ControllerConfig(effort=None), the default before issue 36) instead of the
+    adapted effort (pipeline.control.effort, the default); written under its own name (``..._fixed``)."""
     only: tuple[str, ...] = ()
     """Only these objects (by name; a partial run, written under its own name)."""
     ray: str | None = None
@@ -104,10 +104,9 @@ def find_stance(job: tuple, base: str = "fixed") -> tuple:
         return (*job, None, f"crash: {err!r}\n{traceback.format_exc(limit=4)}")
 
 
-def run_one(job: tuple, adapt: bool = False) -> dict:
-    """One trial -> a result row (``adapt``: with the effort schedule, pipeline.control.effort)."""
+def run_one(job: tuple, fixed: bool = False) -> dict:
+    """One trial -> a result row (``fixed``: with the paper's fixed threshold, not the adapted effort)."""
     from pipeline.control.controller import ControllerConfig
-    from pipeline.control.effort import EffortConfig
     from sim.articulated import load_model
     from sim.trial import TrialConfig, run_trial
 
@@ -121,8 +120,8 @@ def run_one(job: tuple, adapt: bool = False) -> dict:
         index = model.part_index(joint)
         row.update(_where(model, index, name))
         config = replace(TrialConfig(), prior=prior, base=base)
-        if adapt:
-            config = replace(config, controller=ControllerConfig(effort=EffortConfig()))
+        if fixed:
+            config = replace(config, controller=ControllerConfig(effort=None))
         outcome = run_trial(model, index, seed, config=config, stance=stance)
     except Exception as err:  # noqa: BLE001 -- a crash is a failed trial with its reason, not a lost benchmark
         row.update(crash=True, reason=f"crash: {err!r}", traceback=traceback.format_exc(limit=6))
@@ -202,7 +201,7 @@ def main(args: Args) -> dict:
         Args.seeds, Args.priors, Args.max_parts_per_object, ())  # fmt: skip
     suffix = f"_partial_{'+'.join(args.priors)}_{args.seeds}seeds" if partial and not args.quick else ""
     suffix += f"_{len(args.only)}objects" if args.only and not args.quick else ""
-    base = ("" if args.base == "fixed" else f"_{args.base}") + ("_adapt" if args.adapt else "")
+    base = ("" if args.base == "fixed" else f"_{args.base}") + ("_fixed" if args.fixed else "")
     name = results_name("open_external" + base + suffix, args.quick)  # a quick or partial run keeps the full one
     start = time.perf_counter()
     parts = part_jobs(args)
@@ -223,7 +222,7 @@ def main(args: Args) -> dict:
                     picture = s[0] not in pictured and prior == priors[0] and seed == 0
                     pictured |= {s[0]} if picture else set()
                     jobs.append((*s[:6], prior, seed, picture))
-        rows = list(tqdm(pool.imap(partial_(run_one, adapt=args.adapt), jobs), total=len(jobs), desc="trials",
+        rows = list(tqdm(pool.imap(partial_(run_one, fixed=args.fixed), jobs), total=len(jobs), desc="trials",
                          file=sys.stderr))  # fmt: skip
     wall = time.perf_counter() - start
     pictures = {r["source"]: r.pop("picture") for r in rows if "picture" in r}
@@ -307,7 +306,7 @@ def _write_markdown(path, rows, summary, skipped, crashes, args, name) -> None:
 
     lines = [
         f"# Opening objects no one here wrote (`python -m bench.open_external{' --quick' if args.quick else ''}"
-        f" --base {args.base}{' --adapt' if args.adapt else ''}`)",
+        f" --base {args.base}{' --fixed' if args.fixed else ''}`)",
         "",
         "Outside URDF and MJCF models (sim.external_objects), loaded by sim.articulated; "
         + SUCCESS_RULE

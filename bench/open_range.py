@@ -56,9 +56,9 @@ class Args:
     """The robot (sim.trial.TrialConfig.base)."""
     prior: str = "network"
     """The visual prior (sim.trial.TrialConfig.prior)."""
-    adapt: bool = False
-    """Adapt force and stiffness while opening (pipeline.control.effort.EffortConfig's defaults) instead of the
-    controller's default fixed threshold; written under its own name (open_range_adapt)."""
+    fixed: bool = False
+    """The paper's fixed threshold (ControllerConfig(effort=None), the default before issue 36) instead of the
+    adapted effort (pipeline.control.effort, the default); written under its own name (``..._fixed``)."""
     sizes: tuple[float, ...] = ()
     """Only these sizes [m] (a partial run, written under its own name); () every size."""
     loads: tuple[str, ...] = ()
@@ -95,12 +95,11 @@ def needed_at_hand(part, opened: float, opening_speed: float, closing_speed: flo
     return effort / lever, lever
 
 
-def run_one(job: tuple, base: str = "mobile", prior: str = "network", adapt: bool = False) -> dict:
-    """One trial -> a result row (``adapt``: with the effort schedule, pipeline.control.effort)."""
+def run_one(job: tuple, base: str = "mobile", prior: str = "network", fixed: bool = False) -> dict:
+    """One trial -> a result row (``fixed``: with the paper's fixed threshold, not the adapted effort)."""
     from dataclasses import replace
 
     from pipeline.control.controller import ControllerConfig
-    from pipeline.control.effort import EffortConfig
     from sim import objects
     from sim.trial import TrialConfig, run_trial
 
@@ -114,8 +113,8 @@ def run_one(job: tuple, base: str = "mobile", prior: str = "network", adapt: boo
         part = model.parts[0]
         row.update(mass_kg=spec.parts[0].mass, joint_type=part.joint_type)
         config = TrialConfig(prior=prior, base=base)
-        if adapt:
-            config = replace(config, controller=ControllerConfig(effort=EffortConfig()))
+        if fixed:
+            config = replace(config, controller=ControllerConfig(effort=None))
         outcome = run_trial(model, 0, seed, config=config)
     except Exception as err:  # noqa: BLE001 -- a crash is a failed trial with its reason, not a lost benchmark
         row.update(crash=True, reason=f"crash: {err!r}", traceback=traceback.format_exc(limit=6))
@@ -203,14 +202,14 @@ def main(args: Args) -> dict:
 
     todo = jobs(args)
     partial_run = bool(args.sizes or args.loads) or args.seeds != Args.seeds
-    stem = "open_range" + ("_adapt" if args.adapt else "") + ("" if args.base == "mobile" else f"_{args.base}")
+    stem = "open_range" + ("_fixed" if args.fixed else "") + ("" if args.base == "mobile" else f"_{args.base}")
     stem += "_partial" if partial_run else ""
     name = results_name(stem, args.quick)
     start = time.perf_counter()
     with worker_pool(args.workers, None) as pool:
-        rows = list(tqdm(pool.imap(partial(run_one, base=args.base, prior=args.prior, adapt=args.adapt), todo),
+        rows = list(tqdm(pool.imap(partial(run_one, base=args.base, prior=args.prior, fixed=args.fixed), todo),
                          total=len(todo), desc="trials", file=sys.stderr))  # fmt: skip
-    summary = {"base": args.base, "prior": args.prior, "adapt": args.adapt, **figures(rows),
+    summary = {"base": args.base, "prior": args.prior, "fixed": args.fixed, **figures(rows),
                "wall_s": time.perf_counter() - start}  # fmt: skip
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / f"{name}_rows.json").write_text(json.dumps({"rows": rows}, indent=1, default=str))
@@ -221,7 +220,7 @@ def main(args: Args) -> dict:
 
 def _write_markdown(path: Path, rows: list[dict], summary: dict, args: Args, name: str) -> None:
     flags = " --quick" if args.quick else ""
-    flags += f" --base {args.base}" + (" --adapt" if args.adapt else "")
+    flags += f" --base {args.base}" + (" --fixed" if args.fixed else "")
     lines = [
         "# bench.open_range", "",
         f"Reproduce: `.venv/bin/python -m bench.open_range{flags}`", "",

@@ -148,9 +148,10 @@ def test_the_adapted_pull_opens_a_light_drawer_with_far_less_than_the_fixed_pull
     from sim.trial import TrialConfig, run_trial
 
     model = objects.model(objects.resisting_object(0.2, "light", "drawer", 0))
-    fixed = run_trial(model, 0, 0, config=TrialConfig(base="mobile"))
-    adapted = run_trial(model, 0, 0, config=replace(TrialConfig(base="mobile"),
-                                                    controller=ControllerConfig(effort=EffortConfig())))  # fmt: skip
+    fixed = run_trial(model, 0, 0, config=replace(TrialConfig(base="mobile"),
+                                                  controller=ControllerConfig(effort=None)))  # fmt: skip
+    adapted = run_trial(model, 0, 0, config=TrialConfig(base="mobile"))  # the default adapts
+    assert TrialConfig().controller.effort == EffortConfig()
     assert fixed.success and adapted.success
     assert adapted.result.max_force < 0.65 * fixed.result.max_force, (adapted.result.max_force,
                                                                        fixed.result.max_force)  # fmt: skip

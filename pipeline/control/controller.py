@@ -152,10 +152,10 @@ class ControllerConfig:
     """[N] resistance at which the pull stops advancing (and backs off above it): held here without motion
     means blocked (before the part moved) or the joint limit (after). With ``effort`` the threshold is adapted
     while opening (pipeline.control.effort) and this is only the joint-pinned edge's force."""
-    effort: EffortConfig | None = None
-    """How the threshold adapts to the part (pipeline.control.effort): gentle first, ramping to break a catch,
-    then following the resistance measured; None (the default until it is measured no worse on the cabinet and
-    the outside objects): the fixed pull_force and force_threshold (the paper's)."""
+    effort: EffortConfig | None = field(default_factory=EffortConfig)
+    """How the threshold, the speed and the admittances adapt to the part (pipeline.control.effort, docs/force.md):
+    gentle first, ramping to break a catch, then following the resistance measured; None: the paper's fixed
+    pull_force and force_threshold (the default before issue 36; ``--fixed`` in the opening benches)."""
     max_force: float = 60.0
     """[N] the wrist force must never exceed this: at force_trip of it the arm relaxes where it is and the trial
     fails."""
@@ -741,7 +741,7 @@ class OpeningController:
         q_cmd, moving, speed_scale, dropped_for = ctx.q_cmd, closing or ctx.moved, 1.0, 0.0
         effort, compliance, rot_compliance, blocked_at = _pull_effort(c, ctx, estimate, T_last_measured[:3, 3], closing,
                                                                       guard.now, self._record)  # fmt: skip
-        threshold, pull_force, speed_now, turn = ctx.force_threshold, ctx.pull_force, speed, 1.0
+        threshold, pull_force, turn = ctx.force_threshold, ctx.pull_force, 1.0
         watch = _Watchers(c, ctx, self.kin, self.ik, guard.now, T_last_measured[:3, 3], blocked_at)
         held_probes, strongest, direction = 0, np.zeros(3), np.zeros(3)  # the largest force, the last pull direction
         self.ik.start_motion(ctx.q_grasp)
@@ -772,8 +772,7 @@ class OpeningController:
                     T_last_measured, estimate = T_first, measured
             elif np.linalg.norm(T_first[:3, 3] - p_base) > c.moved_distance:
                 moving = ctx.moved = True
-            # the estimated motion at the hand, per unit of theta, oriented to open (or close)
-            xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist
+            xi_world = screw.adjoint(estimate.T_world_base) @ estimate.twist  # the motion at the hand, per unit theta
             v_hand = screw.velocity_at(xi_world, p_now)
             v_norm = float(np.linalg.norm(v_hand))
             if v_norm < 1e-6:  # the hand sits on the estimated axis: nothing to follow
@@ -782,15 +781,15 @@ class OpeningController:
                 return _MotionEnd(Outcome.RANGE, q_cmd, estimate)
             if closing and np.linalg.norm(T_first[:3, 3] - p_base) < c.closed_distance:
                 return _MotionEnd(Outcome.CLOSED, q_cmd, estimate)
-            direction = sign * v_hand / v_norm
+            direction, speed_now = sign * v_hand / v_norm, speed_scale * speed  # toward opening (or closing)
             if effort is not None:  # the threshold adapted; a stop once the part opened past an early stop ends it
-                now = effort.step(guard.now, dt, p_now, force, direction, speed, moving, estimate)  # fmt: skip
+                now = effort.step(guard.now, dt, p_now, force, direction, speed_now, moving, estimate)  # fmt: skip
                 threshold, pull_force, speed_now, turn = now.threshold, now.pull_force, now.speed, now.turn
                 ctx.need, self.effort_now = effort.need(ctx.need), (threshold, effort.compliance_scale)
                 if now.stopped and theta_along(estimate, T_first) >= c.early_stop_for(estimate.joint_type):  # opening
                     return _MotionEnd(Outcome.LIMIT, q_cmd, estimate, force=force)
             command = admittance_command(
-                direction, v_norm, sign * turn * xi_world[3:], wrench, speed=speed_scale * speed_now,
+                direction, v_norm, sign * turn * xi_world[3:], wrench, speed=speed_now,
                 threshold=threshold, pull_force=pull_force, compliance=compliance, rot_compliance=rot_compliance,
             )  # fmt: skip
             sample = Sample(guard.now, dt, force, p_now, moving, resistance=command.resistance)

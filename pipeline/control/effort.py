@@ -306,7 +306,8 @@ class PullEffort:
     def step(self, t: float, dt: float, p_hand: np.ndarray, force: np.ndarray, direction: np.ndarray, speed: float,
              moving: bool, estimate=None) -> EffortStep:  # fmt: skip
         """One control step at robot time ``t`` [s]: the hand at ``p_hand`` (3,) [m], the wrist ``force`` (3,) [N],
-        the motion's unit ``direction`` (3,), the set ``speed`` [m/s], ``moving``: the controller's view (the hand
+        the motion's unit ``direction`` (3,), the set ``speed`` [m/s] (already slowed for the joints' speed: a
+        hand the arm holds back is no stop), ``moving``: the controller's view (the hand
         moved from the grasp; the schedule waits for free_travel too), ``estimate``: the one followed now (a new one
         re-reads ``turn``). The speed it gives is the set one times speed_share, lowered where the law's speed would
         rise faster than ``accel``; a stop is the hand held back by a mean resistance near the threshold over the
