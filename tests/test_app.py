@@ -380,9 +380,10 @@ def test_the_watchdog_reports_a_silent_cell_thread():
         time.sleep(1.5)
         assert s.stalls == before + 1
         assert any(error and "not responding" in text for text, error in hang.messages)
-        t = s.world.time
-        time.sleep(0.5)
-        assert s.world.time > t  # it carries on
+        t, deadline = s.world.time, time.monotonic() + 10.0  # the sink sleeps 3 s, about as long as the test so far
+        while s.world.time <= t and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert s.world.time > t  # it carries on once the sink returns
     with pytest.raises(ValueError, match="watchdog"):
         CellConfig(watchdog=0.0)
 

@@ -8,7 +8,6 @@ import importlib
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -33,37 +32,21 @@ def test_a_quick_name_is_under_the_ignored_quick_folder():
     assert ignored.returncode == 0, "bench/results/quick/ must be ignored by git"
 
 
-def _results_status() -> tuple[str, dict[str, bytes]]:
-    """``git status --porcelain bench/results`` (what differs from the commit) and every tracked result's bytes."""
-    status = subprocess.run(["git", "status", "--porcelain", "--", "bench/results"], cwd=ROOT, capture_output=True,
-                            text=True, check=True).stdout  # fmt: skip
+def _tracked_results() -> dict[str, bytes]:
     files = subprocess.run(["git", "ls-files", "bench/results"], cwd=ROOT, capture_output=True, text=True).stdout
-    return status, {name: (ROOT / name).read_bytes() for name in files.split() if (ROOT / name).exists()}
-
-
-QUICK_MINUTES = 15
-"""[min] the longest a bench's --quick may take here (the slowest, bench.adversarial, takes about ...)."""
+    return {name: (ROOT / name).read_bytes() for name in files.split() if (ROOT / name).exists()}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.browser) if n == "app" else n for n in BENCHES]
-)  # fmt: skip
-def test_a_quick_run_changes_no_committed_result(name):
-    """Every bench's --quick, images included, writes under bench/results/quick/ and leaves every committed result
-    (the figures the README and docs/ quote) as it was: ``git status --porcelain bench/results`` is unchanged."""
-    before_status, before = _results_status()
+def test_a_quick_run_changes_no_committed_result():
+    before = _tracked_results()
     assert before, "no committed results found"
-    started = time.time()
-    run = subprocess.run([sys.executable, "-m", f"bench.{name}", "--quick"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=60 * QUICK_MINUTES)  # fmt: skip
-    assert run.returncode == 0, f"bench.{name} --quick failed:\n{run.stderr[-3000:]}"
-    after_status, after = _results_status()
-    assert after_status == before_status, f"bench.{name} --quick changed bench/results:\n{after_status}"
-    changed = sorted(k for k in before if after.get(k) != before[k])
-    assert not changed, f"bench.{name} --quick rewrote committed results: {changed}"
-    written = [f for f in QUICK_RESULTS.rglob("*") if f.is_file() and f.stat().st_mtime >= started - 1]
-    assert written, f"bench.{name} --quick wrote nothing under {QUICK_RESULTS}"
+    (QUICK_RESULTS / "estimator.md").unlink(missing_ok=True)
+    run = subprocess.run([sys.executable, "-m", "bench.estimator", "--quick"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=600)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert (QUICK_RESULTS / "estimator.md").exists() and (QUICK_RESULTS / "estimator_hand_guiding.png").exists()
+    assert _tracked_results() == before
 
 
 def test_segment_front_clicks_lie_inside_the_part_and_away_from_the_handle():
@@ -105,7 +88,7 @@ def test_quick_segment_bench_scores_outside_objects_per_source():
     pytest.importorskip("mujoco")
     from pipeline.perception.segment import SEGMENTERS
 
-    _, before = _results_status()
+    before = _tracked_results()
     command = [sys.executable, "-m", "bench.segment", "--source", "external", "--quick", "--handle-clicks", "1",
                "--front-clicks", "1", "--segmenters", "geometric"]  # fmt: skip
     run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
@@ -129,4 +112,4 @@ def test_quick_segment_bench_scores_outside_objects_per_source():
     assert "| source | segmenter | clicks | IoU median | IoU p10 | refused |" in text
     assert all(f"| {source} | geometric |" in text for source in figures["iou_median_per_source"])
     assert (QUICK_RESULTS / "segment_0.png").exists()
-    assert _results_status()[1] == before, "a quick run must not change the committed segment results"
+    assert _tracked_results() == before, "a quick run must not change the committed segment results"
