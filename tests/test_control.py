@@ -266,11 +266,14 @@ def test_the_blocked_detector_on_a_recorded_blocked_pull(tmp_path):
     the episode's recorded wrist and hand samples (every 8th control step) up to the force factor the controller
     added, from the grasp on, the detector fires on its own where the controller's did, with the force the
     controller recorded."""
+    from pipeline.control.controller import ControllerConfig
     from pipeline.recording.episode import read_episode
     from sim import objects
     from sim.trial import TrialConfig, run_trial
 
-    run_trial(objects.ambiguous_cabinet(), 3, seed=0, config=TrialConfig(prior="heuristic", runs_dir=tmp_path))
+    fixed = ControllerConfig(effort=None)  # the fixed law, whose blocked detector this one mirrors (20 N, 0.8, 0.3 s)
+    run_trial(objects.ambiguous_cabinet(), 3, seed=0, config=TrialConfig(prior="heuristic", runs_dir=tmp_path,
+                                                                          controller=fixed))  # fmt: skip
     (path,) = tmp_path.glob("*.jsonl")
     events = read_episode(path).events
     grasped = next(i for i, e in enumerate(events) if e["event"] == "state" and e["state"] == "grasp")

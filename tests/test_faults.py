@@ -10,11 +10,13 @@ from pipeline.control.controller import ControllerConfig, Failure, TrialState
 from sim.faults import FaultConfig
 
 
-def _cabinet_trial(door: int, seed: int, faults: FaultConfig, runs_dir=None):
+def _cabinet_trial(door: int, seed: int, faults: FaultConfig, runs_dir=None, controller=None):
     from sim import objects
     from sim.trial import TrialConfig, run_trial
 
-    return run_trial(objects.ambiguous_cabinet(), door, seed, config=TrialConfig(faults=faults, runs_dir=runs_dir))
+    config = TrialConfig(faults=faults, runs_dir=runs_dir)
+    config = config if controller is None else TrialConfig(faults=faults, runs_dir=runs_dir, controller=controller)
+    return run_trial(objects.ambiguous_cabinet(), door, seed, config=config)
 
 
 def test_fault_and_controller_settings_refuse_nonsense():
@@ -44,7 +46,8 @@ def test_a_slipping_grip_is_regrasped_and_the_part_still_opens(door, tmp_path):
     estimate (the episode records the rollback), the hand takes hold again and the part opens, the axis right."""
     from pipeline.recording.episode import list_episodes, read_episode, replay
 
-    outcome = _cabinet_trial(door, 0, FaultConfig(grasp_hold_force=12.0), tmp_path)
+    # the fixed law: the adapted effort (the default) pulls the hinged door with less than 12 N, and nothing slips
+    outcome = _cabinet_trial(door, 0, FaultConfig(grasp_hold_force=12.0), tmp_path, ControllerConfig(effort=None))
     r = outcome.result
     assert outcome.success and r.slips >= 1, (r.reason, r.slips)
     assert r.state is TrialState.SUCCEEDED, r.reason

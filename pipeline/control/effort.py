@@ -82,6 +82,11 @@ class EffortConfig:
     first, not at all above the second (linear between; re-read at each re-solve): a prior that puts a door's hinge
     on the wrong side turned the hand against the door at 5 N m before the first measurement, and a 13 N jolt when
     it let go. Untrusted, the turn is the rotational admittance's: the door turns the hand."""
+    stop_noise: float = 3.0
+    """[N] no stop is taken while the resistance's step-to-step noise over the window is above this (its successive
+    differences' std over sqrt 2): a burst of sensor noise (20 x, 0.3 s) made the hand back off and looked like a
+    stop, and a drawer's opening ended at 0.1 m; against a real stop the force chatters at 10-15 Hz, smooth from one
+    4 ms step to the next. The stall detector's half second still ends a stop met during a burst."""
     compliance_range: tuple[float, float] = (0.5, 1.0)
     """The admittances (across the motion, and in rotation) are the configured ones scaled by the band's spread
     over tight_band, within this range: stiffer when the band is tight. Not above 1: the configured admittance is
@@ -120,6 +125,7 @@ class EffortConfig:
             "tau",
             "follow_rate",
             "accel",
+            "stop_noise",
             "free_travel",
             "reference_size",
             "small_part",
@@ -333,8 +339,11 @@ class PullEffort:
         allowed_mean = max(sum(a for *_, a in recent) / len(recent), 0.05 * speed)  # progress: of the allowed speed
         progress = float((recent[-1][1] - recent[0][1]) @ direction) / (span * allowed_mean) if span > 0 else 1.0
         pressed = sum(r for _, _, r, _ in recent) / len(recent)  # the mean over the window: against a stop it chatters
+        resistances = np.array([r for _, _, r, _ in recent])
+        jitter = float(np.std(np.diff(resistances)) / math.sqrt(2)) if len(recent) > 2 else 0.0
         stopped = (
-            self.free and not self.closing and span >= 0.9 * c.stop_time and self.schedule.at_stop(pressed, progress)
-        )
+            self.free and not self.closing and span >= 0.9 * c.stop_time and jitter < c.stop_noise
+            and self.schedule.at_stop(pressed, progress)
+        )  # fmt: skip
         self._progress = progress
         return EffortStep(threshold, pull_force, allowed, self.turn, stopped)
