@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.control.effort import EffortConfig, EffortSchedule, PullEffort, direction_spread
+from pipeline.control.effort import EffortConfig, EffortSchedule, PullEffort, direction_spread, part_size
 
 DT = 1 / 240
 
@@ -113,6 +113,8 @@ def test_the_ramps_end_and_the_speed_scale_with_the_parts_size():
     assert c.explore_for(1.0) >= 25.0  # a 1 m drawer's 23 N catch, behind a wide band
     assert c.speed_for(None) == c.speed_for(0.5) == 1.0
     assert c.speed_for(0.15) == pytest.approx(0.5) and c.speed_for(0.01) == c.small_speed
+    assert c.rot_scale_for(None) == c.rot_scale_for(0.7) == 1.0  # a large part keeps the band's admittance
+    assert c.rot_scale_for(c.reference_size / 2) == pytest.approx(4.0)  # 1 / size^2 below the reference
 
 
 def test_the_hand_turns_with_the_estimate_only_as_far_as_its_band_is_trusted():
@@ -129,8 +131,6 @@ def test_the_hand_turns_with_the_estimate_only_as_far_as_its_band_is_trusted():
 
 
 def test_part_size_is_the_points_widest_extent():
-    from pipeline.control.controller import part_size
-
     rng = np.random.default_rng(0)
     front = np.column_stack([np.full(800, 1.0), rng.uniform(-0.2, 0.2, 800), rng.uniform(0.7, 0.9, 800)])
     assert part_size(front) == pytest.approx(0.4 * 0.96, rel=0.05)  # the 2nd-98th percentile range

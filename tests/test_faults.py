@@ -14,9 +14,9 @@ def _cabinet_trial(door: int, seed: int, faults: FaultConfig, runs_dir=None, con
     from sim import objects
     from sim.trial import TrialConfig, run_trial
 
-    config = TrialConfig(faults=faults, runs_dir=runs_dir)
-    config = config if controller is None else TrialConfig(faults=faults, runs_dir=runs_dir, controller=controller)
-    return run_trial(objects.ambiguous_cabinet(), door, seed, config=config)
+    mine = {} if controller is None else {"controller": controller}  # None: TrialConfig's default controller
+    return run_trial(objects.ambiguous_cabinet(), door, seed, config=TrialConfig(faults=faults, runs_dir=runs_dir,
+                                                                                 **mine))  # fmt: skip
 
 
 def test_fault_and_controller_settings_refuse_nonsense():

@@ -74,7 +74,7 @@ import numpy as np
 
 from pipeline import screw
 from pipeline.control.admittance import admittance_command
-from pipeline.control.effort import EffortConfig, PullEffort
+from pipeline.control.effort import EffortConfig, PullEffort, part_size
 from pipeline.control.events import (
     BlockedDetector,
     Event,
@@ -448,7 +448,8 @@ class TrialContext:
     force_threshold: float = 0.0
     """[N] the fixed threshold, or with an effort schedule its cap (the ceiling, lowered by slips)."""
     part_size: float | None = None
-    """[m] the clicked part's front as the camera saw it (part_size; None without a prior's points)."""
+    """[m] the clicked part's front as the camera saw it (pipeline.control.effort.part_size; None without a
+    prior's points)."""
     need: float | None = None
     """[N] the resistance the part was last measured to need while moving (pipeline.control.effort)."""
     pull_force: float = 0.0
@@ -988,18 +989,6 @@ def _pull_effort(c: ControllerConfig, ctx: TrialContext, estimate: ArticulationE
            threshold=schedule.threshold, compliance=effort.compliance, part_size=ctx.part_size,
            speed_share=effort.speed_share)  # fmt: skip
     return effort, effort.compliance, effort.rot_compliance, effort.blocked_at(c.blocked_fraction)
-
-
-def part_size(points_world: np.ndarray) -> float | None:
-    """[m] a part's size as the camera saw it: its points' (N, 3) extent along their first principal axis (the
-    2nd-98th percentile range: a few stray points do not count); None for fewer than 20 usable points."""
-    points = np.asarray(points_world, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 20 or not np.all(np.isfinite(points)):
-        return None
-    centred = points - points.mean(axis=0)
-    _, _, axes = np.linalg.svd(centred, full_matrices=False)
-    along = centred @ axes[0]
-    return float(np.percentile(along, 98) - np.percentile(along, 2))
 
 
 class _Watchers:

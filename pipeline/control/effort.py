@@ -158,6 +158,13 @@ class EffortConfig:
             return 1.0
         return float(np.clip(size / self.small_part, self.small_speed, 1.0))
 
+    def rot_scale_for(self, size: float | None) -> float:
+        """The factor on the rotational admittance for a part whose front is ``size`` [m]: (reference_size /
+        size)^2 for a smaller one, else (and for None) 1 (capped at rot_max by the caller)."""
+        if size is None or not math.isfinite(size) or size <= 0:
+            return 1.0
+        return max(1.0, (self.reference_size / size) ** 2)
+
     def turn_for(self, spread: float) -> float:
         """The share of the estimate's turn the hand is commanded for a band spread ``spread`` [rad] at the hand."""
         lo, hi = self.trusted_turn
@@ -289,10 +296,9 @@ class PullEffort:
         self.compliance_scale = config.compliance_for(self.spread)
         """The factor on the across-motion admittance (the hand yields more to the part when the band is wide)."""
         self.compliance = self.compliance_scale * compliance
-        small = 1.0 if size is None or not math.isfinite(size) else max(1.0, (config.reference_size / size) ** 2)
         turn = config.compliance_for(self.spread, rotation=True) * rot_compliance
-        self.rot_compliance = min(max(turn, config.rot_max), turn * small) if small > 1.0 else turn
-        """[rad/s per N m] the band's and the part's size's (EffortConfig.rot_max)."""
+        self.rot_compliance = min(max(turn, config.rot_max), turn * config.rot_scale_for(size))
+        """[rad/s per N m] the band's, raised for a small part up to EffortConfig.rot_max (never lowered)."""
         self._recent: deque[tuple[float, np.ndarray, float, float]] = deque()  # (t, hand, resistance, allowed speed)
         self._speed = 0.0
         """[m/s] the along-motion speed the law gave last step (the motion starts from rest)."""
@@ -338,8 +344,8 @@ class PullEffort:
         span = recent[-1][0] - recent[0][0]
         allowed_mean = max(sum(a for *_, a in recent) / len(recent), 0.05 * speed)  # progress: of the allowed speed
         progress = float((recent[-1][1] - recent[0][1]) @ direction) / (span * allowed_mean) if span > 0 else 1.0
-        pressed = sum(r for _, _, r, _ in recent) / len(recent)  # the mean over the window: against a stop it chatters
         resistances = np.array([r for _, _, r, _ in recent])
+        pressed = float(resistances.mean())  # the mean over the window: against a stop it chatters
         jitter = float(np.std(np.diff(resistances)) / math.sqrt(2)) if len(recent) > 2 else 0.0
         stopped = (
             self.free and not self.closing and span >= 0.9 * c.stop_time and jitter < c.stop_noise
@@ -347,3 +353,16 @@ class PullEffort:
         )  # fmt: skip
         self._progress = progress
         return EffortStep(threshold, pull_force, allowed, self.turn, stopped)
+
+
+def part_size(points_world: np.ndarray) -> float | None:
+    """[m] a part's size as the camera saw it (the ``size`` the effort scales with): its points' (N, 3) extent
+    along their first principal axis (the 2nd-98th percentile range: a few stray points do not count); None for
+    fewer than 20 usable points."""
+    points = np.asarray(points_world, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 20 or not np.all(np.isfinite(points)):
+        return None
+    centred = points - points.mean(axis=0)
+    _, _, axes = np.linalg.svd(centred, full_matrices=False)
+    along = centred @ axes[0]
+    return float(np.percentile(along, 98) - np.percentile(along, 2))
