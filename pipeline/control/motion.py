@@ -22,10 +22,10 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-import proxsuite
 
 from pipeline import screw
 from pipeline.control.mobile_base import BASE_JOINT_PREFIX, MobileBaseConfig, T_world_root, mobile_iiwa_urdf
+from pipeline.control.qp import proxsuite
 
 # KUKA LBR iiwa 14 R820 joint speed limits [rad/s] (datasheet: 85, 85, 100, 75, 130, 135, 135 deg/s); the URDF's
 # own velocity="10" is not a real limit.
