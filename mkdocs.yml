@@ -58,6 +58,8 @@ nav:
   - Segmenting the click: segmentation.md
   - Objects from outside: objects.md
   - Episodes, faults and bad input: episodes.md
+  - Seen live in Rerun and Foxglove: viewers.md
+  - Determinism: determinism.md
   - Development: development.md
   - API reference:
       - Screw theory: api/screw.md

@@ -94,21 +94,39 @@ class Replay:
 @dataclass
 class Export:
     """Write a recorded episode as MCAP with ROS 2 messages (joint states, wrist wrench, tf, the estimate and its
-    covariance, the vision's point cloud), for Foxglove or Rerun."""
+    covariance, the vision's point cloud, the camera's JPEG frames and depth cloud) on the robot's clock, for
+    Foxglove or Rerun; and with --rrd as a Rerun file."""
 
     episode: tyro.conf.Positional[Path]
     """An episode file (runs/*.episode.jsonl)."""
     mcap: Path | None = None
-    """The MCAP file to write (default: beside the episode, named <episode>.mcap)."""
+    """The MCAP file to write (default: beside the episode, named <episode>.mcap, unless --rrd is given)."""
+    rrd: Path | None = None
+    """Write a Rerun file here too (or alone, without --mcap): the camera, the clouds, the estimate and its band, the
+    robot, the wrench (app.rerun_view)."""
 
 
-def main(command: Open | Episodes | Replay | Export) -> int:
+@dataclass
+class Diff:
+    """Compare two episodes of the same trial, wall-clock times aside: the first event and field they differ in
+    (exit status 1), or that they are the same to the last bit (0). Two runs of one trial (the same object, seed,
+    prior and configuration), in two processes on one machine, must be the same (docs/determinism.md)."""
+
+    first: tyro.conf.Positional[Path]
+    """An episode file (runs/*.episode.jsonl)."""
+    second: tyro.conf.Positional[Path]
+    """The episode to compare it with."""
+
+
+def main(command: Open | Episodes | Replay | Export | Diff) -> int:
     if isinstance(command, Episodes):
         return list_runs(command)
     if isinstance(command, Replay):
         return replay_one(command)
     if isinstance(command, Export):
         return export_one(command)
+    if isinstance(command, Diff):
+        return diff_two(command)
     return open_one(command)
 
 
@@ -242,22 +260,47 @@ def export_one(command: Export) -> int:
     from pipeline.recording.mcap_export import export_mcap
 
     name = command.episode.name.removesuffix(EPISODE_SUFFIX).removesuffix(".jsonl")
-    out = command.mcap if command.mcap is not None else command.episode.with_name(name + ".mcap")
+    mcap = command.mcap if command.mcap is not None or command.rrd is not None else command.episode.with_name(
+        name + ".mcap")  # fmt: skip
     try:
-        summary = export_mcap(command.episode, out)
+        if mcap is not None:
+            summary = export_mcap(command.episode, mcap)
+            counts = ", ".join(f"{topic} {n}" for topic, n in sorted(summary.messages.items()))
+            print(f"{mcap}: {sum(summary.messages.values())} messages over {summary.duration_s:.1f} s of "
+                  f"{summary.clock} time ({counts})")  # fmt: skip
+        if command.rrd is not None:
+            from app.rerun_view import export_rrd
+
+            rrd = export_rrd(command.episode, command.rrd)
+            print(f"{rrd.path}: {rrd.events} events, {rrd.frames} camera frames over {rrd.duration_s:.1f} s of "
+                  "robot time")  # fmt: skip
     except (ValueError, OSError) as err:
         print(err, file=sys.stderr)
         return 2
-    counts = ", ".join(f"{topic} {n}" for topic, n in sorted(summary.messages.items()))
-    print(f"{out}: {sum(summary.messages.values())} messages over {summary.duration_s:.1f} s ({counts})")
     return 0
 
 
-COMMANDS = {"open": Open, "episodes": Episodes, "replay": Replay, "export": Export}
+def diff_two(command: Diff) -> int:
+    from pipeline.recording.episode import episode_difference, read_episode
+
+    try:
+        first, second = read_episode(command.first), read_episode(command.second)
+    except (ValueError, OSError) as err:
+        print(err, file=sys.stderr)
+        return 2
+    difference = episode_difference(first, second)
+    if difference is None:
+        print(f"the same, wall-clock times aside: {len(first.events)} events")
+        return 0
+    print(f"they differ at {difference}")
+    return 1
+
+
+COMMANDS = {"open": Open, "episodes": Episodes, "replay": Replay, "export": Export, "diff": Diff}
 
 
 def entry() -> None:
-    """The ``ajar`` console script: ``ajar open|episodes|replay ...`` is ``python -m app.cli ...``."""
+    """The ``ajar`` console script: ``ajar open|episodes|replay|export|diff ...`` is ``python -m app.cli ...``."""
     sys.exit(main(tyro.extras.subcommand_cli_from_dict(COMMANDS, prog="ajar")))
 
 

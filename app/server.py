@@ -123,6 +123,12 @@ class Args:
     proxy's, say. Any other page's handshake is refused (app.origin)."""
     kiosk: bool = False
     """Start in auto-demo mode."""
+    rerun: str | None = None
+    """Show the cell live in Rerun too (app.live_view): "spawn" (start the native viewer), "serve" (a gRPC server
+    and Rerun's web viewer at http://localhost:9090), a viewer's rerun+http:// address, or a file ending in .rrd."""
+    foxglove: int | None = None
+    """Serve the cell live to Foxglove on this port (app.live_view: foxglove-sdk's WebSocket server on --host, the
+    MCAP export's topics with Foxglove's schemas; 8765 is Foxglove's default); None: not served."""
     headless: bool = False
     """No browser: run one scripted click (--click or --handle) and exit with its outcome."""
     click: str | None = None
@@ -801,6 +807,13 @@ def main(args: Args) -> int:
     if isinstance(started, int):
         return started
     server, app, hosts = started
+    try:
+        live = live_view(args, app.cell)
+    except (ValueError, OSError, RuntimeError) as err:
+        app.shutdown()
+        server.stop()
+        print(err, file=sys.stderr)
+        return 2
     if args.kiosk:
         app.panels.auto.value = True
         app.demo.start()
@@ -813,7 +826,27 @@ def main(args: Args) -> int:
     finally:
         app.shutdown()
         server.stop()
+        if live is not None:
+            live.close()
     return 0
+
+
+def live_view(args: Args, cell):
+    """The live view --rerun / --foxglove ask for, subscribed to ``cell`` (app.live_view.LiveView), or None."""
+    if args.rerun is None and args.foxglove is None:
+        return None
+    from app.live_view import FoxgloveLog, LiveView, RerunOutput
+
+    outputs = []
+    if args.rerun is not None:
+        outputs.append(RerunOutput(args.rerun))
+    if args.foxglove is not None:
+        fox = FoxgloveLog(host=args.host, port=args.foxglove)
+        outputs.append(fox)
+        print(f"Foxglove: open ws://{args.host}:{fox.port} in Foxglove (Open connection, Foxglove WebSocket)")
+    view = LiveView(cell, outputs)
+    cell.subscribe(view)
+    return view
 
 
 def entry() -> None:

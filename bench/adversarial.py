@@ -1322,7 +1322,7 @@ def soak(trials: int, prefill: int, work: Path, template: Path) -> Case:
     runs = work / "soak-runs"
     copies = prefill_runs(runs, prefill, template)
     server = OriginGuard("127.0.0.1").serve(free_port(), verbose=False)
-    # every episode kept (the app's default keeps the newest 500, sim.cell.RUNS_KEEP): the list must cope with the
+    # every episode kept (the app's default keeps the newest 200, sim.cell.RUNS_KEEP): the list must cope with the
     # 5000 pre-filled ones and the trials', and a missing one is lost, not pruned
     config = CellConfig(runs_dir=runs, real_time=False, base=BENCH_BASE, runs_keep=None)
     app = OperatorApp(server, config, token=TOKEN)

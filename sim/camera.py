@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import sapien
 
-from pipeline.robot_interface import RGBDFrame
+from pipeline.recording.camera import CameraRecordConfig, camera_fields, depth_fields
+from pipeline.robot_interface import RGBDFrame, RobotDecorator, RobotInterface
 
 OPENCV_IN_ENTITY = np.array([[0, 0, 1.0, 0], [-1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, 0, 1.0]])
 """The OpenCV optical frame (x right, y down, z forward) in SAPIEN's camera entity frame (x forward, y left, z up)."""
@@ -139,3 +140,57 @@ class SimCamera:
         camera.set_entity_pose(_sapien_pose(look_at(np.array(c.position), np.array(c.look_at))))
         self._cameras[scale] = camera
         return camera
+
+
+class CameraRecorder:
+    """The camera into an episode while a trial runs (pipeline.recording.camera): after each physics step, at the
+    config's rate of robot time, a picture is staged -- rendered on SAPIEN's threads while the physics steps on --
+    and written as a ``camera`` event (a ``depth`` event too, every ``depth_period``) when the next is staged, or at
+    :meth:`flush`. Each event's ``t`` is the robot time its picture shows (``clock()`` [s] when it was staged)."""
+
+    def __init__(self, camera: SimCamera, sink, clock: Callable[[], float], config: CameraRecordConfig) -> None:
+        self.camera, self._sink, self._clock, self.config = camera, sink, clock, config
+        self._staged: tuple[tuple[float, int], float, bool] | None = None  # (ticket, t, with depth)
+        self._next_frame = 0.0
+        self._next_depth = 0.0
+        self.frames = 0
+        """Colour frames written so far."""
+
+    def after_step(self) -> None:
+        t = self._clock()
+        if t < self._next_frame - 1e-9:
+            return
+        self._next_frame += 1.0 / self.config.fps
+        if self._next_frame <= t:  # fell behind (the clock jumped): the next frame a period from now
+            self._next_frame = t + 1.0 / self.config.fps
+        self.flush()
+        depth = t >= self._next_depth - 1e-9
+        if depth:
+            self._next_depth = t + self.config.depth_period
+        self._staged = (self.camera.stage(self.config.scale), t, depth)
+
+    def flush(self) -> None:
+        """Write the staged picture, if any (waiting for it to render)."""
+        if self._staged is None:
+            return
+        (ticket, t, depth), self._staged = self._staged, None
+        picture = self.camera.collect(ticket, depth)
+        if picture is None:  # another picture was taken since (a re-grasp's frame): this one is gone
+            return
+        rgb = picture.rgb if depth else picture
+        self._sink("camera", t=t, **camera_fields(rgb, self.config.jpeg_quality))
+        self.frames += 1
+        if depth:
+            self._sink("depth", t=t, **depth_fields(picture.depth, picture.intrinsics, picture.T_world_camera))
+
+
+class CameraRecordingRobot(RobotDecorator):
+    """``robot`` with the world's camera recorded (:class:`CameraRecorder`) after every step."""
+
+    def __init__(self, robot: RobotInterface, recorder: CameraRecorder) -> None:
+        super().__init__(robot)
+        self.recorder = recorder
+
+    def step(self) -> None:
+        self.robot.step()
+        self.recorder.after_step()

@@ -37,6 +37,7 @@ from pipeline.control.motion import ArmKinematics
 from pipeline.control.stance import base_move_duration
 from pipeline.perception.click import ClickConfig
 from pipeline.perception.segment import SegmentationError
+from pipeline.recording.camera import camera_fields, depth_fields
 from pipeline.recording.episode import DiskSpaceError, prune_episodes
 from pipeline.robot_interface import RGBDFrame, RobotDecorator, RobotInterface
 from sim import articulated, native_memory, objects
@@ -44,6 +45,7 @@ from sim.articulated import ArticulatedModel
 from sim.perception import Perception
 from sim.segmentation import click_pixel
 from sim.trial import (
+    CAMERA_RECORD,
     BaseKind,
     ClickAccepted,
     EpisodeStart,
@@ -123,9 +125,9 @@ def model_choices(path: Path) -> list[SceneChoice]:
     return [SceneChoice(MODEL, 0, i, Path(path), part.name) for i, part in enumerate(model.parts)]
 
 
-RUNS_KEEP = 500
-"""Episodes the app keeps by default (the oldest are deleted after each trial): at 0.3-1 MB each, at most 0.5 GB
-where an unbounded folder filled the disk over a long demo."""
+RUNS_KEEP = 200
+"""Episodes the app keeps by default (the oldest are deleted after each trial): with the camera, 3-10 MB each (16
+MB per minute of robot time), about 1-2 GB, where an unbounded folder filled the disk over a long demo."""
 
 
 @dataclass(frozen=True)
@@ -157,9 +159,12 @@ class CellConfig:
     "mobile", the iiwa on its mobile base, parking from the vision's estimate and moving with the arm."""
     runs_dir: Path | None = Path("runs")
     """Every trial is recorded here as an episode (pipeline.recording.episode); None: not recorded."""
+    episode_camera: bool = True
+    """A trial's episode keeps the stream's frames as it shows them (pipeline.recording.camera: JPEG at
+    ``stream_fps``, depth every ``depth_period``; about 16 MB per minute of robot time)."""
     runs_keep: int | None = RUNS_KEEP
     """Keep at most this many episodes under ``runs_dir`` (the oldest are deleted after each trial; an episode is
-    0.3-1 MB); None: all."""
+    3-10 MB with the camera); None: all."""
     watchdog: float = 10.0
     """[s] the cell's thread silent this long (no physics step, no command finished) is reported; when paced
     to the wall clock (``real_time``) a running trial is also told to stop (it does at its next step). Unpaced
@@ -363,6 +368,8 @@ class Cell:
         """The robot's kinematics (the loaded world's: a mobile robot's root sits on the scene's floor)."""
         self._commands = _Commands()
         self._controller: OpeningController | None = None
+        self._runner: TrialRunner | None = None
+        """The running trial's (its episode gets the stream's frames)."""
         self._state = CellState.IDLE
         self._placements = _Recent(PLACEMENTS_KEPT)
         self._running = True
@@ -593,7 +600,8 @@ class Cell:
             self._placements.put(key, stance)
         self.stance = stance
         world_config = self.world.config
-        self._stream = _Stream(self.world, self.config, self._publish, lambda: self.state, self._heartbeat.beat)
+        self._stream = _Stream(self.world, self.config, lambda snapshot: _stream_out(self, snapshot),
+                               lambda: self.state, self._heartbeat.beat)  # fmt: skip
         self.robot = _StreamingRobot(self.world, self._stream.after_step)
         # the old world's SAPIEN scene and render buffers sit in reference cycles: free them now (else they wait
         # for a full collection; a kiosk soak grew 960 -> 1550 MB in 12 trials, flat at 1065 MB with this), and
@@ -630,7 +638,8 @@ class Cell:
             u, v = click_pixel(frame, visible_click(world, frame, index, self._rng))
         runner = TrialRunner(world, robot=self.robot, runs_dir=self.config.runs_dir, perception=self.perception,
                              observer=lambda record: self._publish(EstimateUpdated(record)),
-                             on_state=lambda state: self._publish(StateChanged(state)))  # fmt: skip
+                             on_state=lambda state: self._publish(StateChanged(state)), camera=None)  # fmt: skip
+        self._runner = runner  # its episode, while it records, gets the stream's frames (_stream_out)
         accepted = runner.accept(frame, (u, v), self._rng, seed=self.scene.seed)
         self._heartbeat.beat()  # the segmentation and the prior took their time: the thread is alive
         if self._halted:
@@ -654,7 +663,7 @@ class Cell:
             outcome = runner.run(accepted, config, self.scene.seed, start, part_index=accepted.part_index,
                                  on_start=on_start)  # fmt: skip
         finally:
-            self._controller = None
+            self._controller = self._runner = None
             self._trial_ended_at = time.monotonic()
         outcome = replace(outcome, wall_s=time.monotonic() - started)
         self.last_outcome = outcome
@@ -674,6 +683,26 @@ class Cell:
                 sink(event)
             except Exception:  # noqa: BLE001 -- a broken view must not stop the robot
                 log.exception("sink %r failed on %s", sink, type(event).__name__)
+
+
+def _stream_out(cell: Cell, snapshot: Snapshot) -> None:
+    """A stream frame: into the cell's running trial's episode (CellConfig.episode_camera), then to its sinks. Its
+    ``t`` is the robot time it shows: the stream runs a frame behind the physics."""
+    runner = cell._runner
+    episode = runner.episode if runner is not None and cell.config.episode_camera else None
+    if episode is not None and episode.clock is not None:
+        t = episode.clock() - (cell.world.time - snapshot.time)
+        if t < 0:  # staged before the trial started
+            cell._publish(snapshot)
+            return
+        try:
+            episode.write("camera", t=t, **camera_fields(snapshot.rgb, CAMERA_RECORD.jpeg_quality))
+            if snapshot.frame is not None:
+                f = snapshot.frame
+                episode.write("depth", t=t, **depth_fields(f.depth, f.intrinsics, f.T_world_camera))
+        except (OSError, ValueError) as err:  # a full disk: the trial goes on, its record without the camera
+            log.warning("the camera frame at t = %.2f s was not recorded: %s", t, err)
+    cell._publish(snapshot)
 
 
 def _reusable(cell: Cell, scene: SceneChoice) -> bool:

@@ -34,9 +34,11 @@ from pipeline.control.motion import ArmKinematics, grasp_frame
 from pipeline.perception.click import ClickConfig, ClickedPart
 from pipeline.perception.prior import DEFAULT_PRIOR, AffordancePrior, check_prior_name
 from pipeline.perception.segment import DEFAULT_SEGMENTER, SegmentationError, check_segmenter_name
+from pipeline.recording.camera import CameraRecordConfig
 from pipeline.recording.episode import EpisodeWriter, RecordingRobot, check_free_space, new_episode_path
 from pipeline.robot_interface import RobotDecorator, RobotInterface, pixel_point
 from sim import articulated, objects
+from sim.camera import CameraRecorder, CameraRecordingRobot
 from sim.faults import FaultConfig
 from sim.perception import GroundTruth, Perception
 from sim.placement import Placement, mobile_layout, reachable_placement
@@ -78,6 +80,10 @@ class TrialConfig:
     controller: ControllerConfig = ControllerConfig()
     runs_dir: Path | None = None
     """Record the trial as an episode file here (pipeline.recording.episode); None: not recorded."""
+    camera: CameraRecordConfig | None = CameraRecordConfig()
+    """What of the camera a recorded trial keeps (JPEG frames at the app's stream rate, depth once a second:
+    pipeline.recording.camera); None: no camera in the episode (rendering it costs about 0.5 s of CPU per second
+    of robot time on this 2-core machine)."""
     faults: FaultConfig = FaultConfig()
     """Faults the world injects (sim.faults)."""
     weights: Path | None = None
@@ -386,7 +392,8 @@ def run_trial(
     click_world = None
     click = ClickConfig(prior_points=config.prior_points, prior=config.prior, weights=config.weights)
     perception = Perception(click, config.segmenter)
-    runner = TrialRunner(world, runs_dir=config.runs_dir, observer=observer, perception=perception)
+    runner = TrialRunner(world, runs_dir=config.runs_dir, observer=observer, perception=perception,
+                         camera=config.camera)  # fmt: skip
     try:
         if click_uv is None:
             frame, click_world = click_in_view(world, index, rng, config.click_margin)
@@ -451,6 +458,10 @@ class ScoringRobot(RobotDecorator):
             self._base_xy = xy
 
 
+CAMERA_RECORD = CameraRecordConfig()
+"""What of the camera a recorded trial keeps by default."""
+
+
 class TrialRunner:
     """The one path from a click to a scored, recorded trial -- the app's cell and the headless trials alike:
     click -> mask and prior (``perception``, the services loaded once: sim.perception.Perception) -> grasp frame ->
@@ -463,10 +474,16 @@ class TrialRunner:
     def __init__(self, world: World, *, robot: RobotInterface | None = None, runs_dir: Path | None = None,
                  observer: Callable[[StepRecord], None] | None = None,
                  perception: Perception | None = None,
-                 on_state: Callable[[TrialState], None] | None = None) -> None:  # fmt: skip
+                 on_state: Callable[[TrialState], None] | None = None,
+                 camera: CameraRecordConfig | None = CAMERA_RECORD) -> None:  # fmt: skip
         self.world, self.robot = world, (robot if robot is not None else world)
         self.perception = perception if perception is not None else Perception()
         self.runs_dir, self.observer, self.on_state = runs_dir, observer, on_state
+        self.camera = camera
+        """What of the camera a recorded trial keeps (sim.camera.CameraRecorder); None: none (the app's cell
+        writes its own stream's frames into the episode instead, :attr:`episode`)."""
+        self.episode: EpisodeWriter | None = None
+        """The episode being written while a recorded trial runs, else None."""
 
     def accept(self, frame, click_uv: tuple[float, float], rng: np.random.Generator, *, part_index: int | None = None,
                seed: int = 0) -> ClickAccepted:  # fmt: skip
@@ -509,12 +526,24 @@ class TrialRunner:
             return scored(make(scoring, None).run())
         label = f"{world.model.name}-{'x' if part_index is None else part_index}-seed{seed}"
         with EpisodeWriter(new_episode_path(self.runs_dir, label), label=label, **start.as_fields()) as episode:
-            trial = make(RecordingRobot(scoring, episode.write), episode.write)
+            recording = RecordingRobot(scoring, episode.write)
+            episode.clock = recording.now
+            robot, recorder = recording, None
+            if self.camera is not None:
+                recorder = CameraRecorder(world.camera, episode.write, recording.now, self.camera)
+                robot = CameraRecordingRobot(recording, recorder)
+                recorder.after_step()  # the scene as the trial starts, at t = 0
+            trial = make(robot, episode.write)
+            self.episode = episode
             try:
                 outcome = scored(trial.run())
+                if recorder is not None:
+                    recorder.flush()
             except BaseException as err:
                 episode.write("end", success=False, reason=f"crash: {err!r}")
                 raise
+            finally:
+                self.episode = None
             episode.write("end", **episode_end(outcome))
         return outcome
 

@@ -112,32 +112,42 @@ def test_message_counts_per_topic_follow_the_events(exported):
     assert summary.messages == counts
 
 
-def test_times_are_the_wall_clock_in_integer_ns_increasing_per_topic(exported):
+def test_times_are_the_robot_clock_in_integer_ns_from_the_start(exported):
+    """The trial's start (its wall time) plus each event's robot time t: the file plays at the robot's speed."""
     episode, summary, topics = exported
+    origin = round(episode.start["wall"] * 1e9)
     for topic, messages in topics.items():
         times = [log for log, _, _ in messages]
         assert all(isinstance(t, int) for t in times)
-        assert all(a < b for a, b in zip(times, times[1:], strict=False)), topic
+        assert all(a <= b for a, b in zip(times, times[1:], strict=False)), topic
         assert all(publish == log for log, publish, _ in messages)
     for log, _, msg in topics["/joint_states"] + topics["/estimate"]:
         assert _stamp_ns(msg.header) == log
-    walls = [round(e["wall"] * 1e9) for e in episode.of("sample")]
-    assert [log for log, _, _ in topics["/joint_states"]] == pytest.approx(walls, abs=1000)
-    assert summary.start_ns == pytest.approx(round(episode.start["wall"] * 1e9), abs=1000)
-    assert summary.end_ns == pytest.approx(round(episode.events[-1]["wall"] * 1e9), abs=1000)
+    robot = [origin + round(e["t"] * 1e9) for e in episode.of("sample")]
+    assert [log for log, _, _ in topics["/joint_states"]] == pytest.approx(robot, abs=1000)
+    assert summary.clock == "robot" and summary.start_ns == pytest.approx(origin, abs=1000)
+    assert summary.duration_s == pytest.approx(episode.end["t"], abs=1e-6)  # 0.4 s, whatever the wall clock did
 
 
-def test_a_clock_step_back_still_gives_increasing_times(tmp_path):
+def test_an_event_without_robot_time_takes_the_time_before_it(exported):
+    episode, _, topics = exported
+    origin = round(episode.start["wall"] * 1e9)
+    # the trial's estimator event (no t) follows the preview's solve at t = 0; its kinematic events follow samples
+    grasps = [log for log, _, msg in topics["/tf"] if msg.transforms[0].child_frame_id == "grasp"]
+    assert grasps == pytest.approx([origin + 100_000_000, origin + 200_000_000], abs=1000)
+
+
+def test_an_episode_without_robot_times_is_exported_on_its_wall_clock(tmp_path):
     path = tmp_path / "c.episode.jsonl"
     with EpisodeWriter(path) as episode:
         for k in range(3):
-            episode.write("sample", t=0.1 * k, q=[0.1 * k] * 7, q_cmd=None, wrench=None, p=None)
+            episode.write("sample", q=[0.1 * k] * 7, q_cmd=None, wrench=None, p=None)
     lines = [json.loads(line) for line in path.read_text().splitlines()]
     lines[2]["wall"] = lines[3]["wall"] = lines[1]["wall"] - 1.0  # the wall clock stepped back a second, then held
     path.write_text("".join(json.dumps(line) + "\n" for line in lines))
-    export_mcap(path, tmp_path / "c.mcap")
+    summary = export_mcap(path, tmp_path / "c.mcap")
     times = [log for log, _, _ in _read_mcap(tmp_path / "c.mcap")["/joint_states"]]
-    assert np.diff(times).tolist() == [1, 1]
+    assert np.diff(times).tolist() == [1, 1] and summary.clock == "wall"
 
 
 def test_joint_states_and_wrench_hold_the_samples(exported):

@@ -3,7 +3,8 @@
 An episode is one JSON-Lines file under a runs directory: one event per line, written and flushed the moment it
 happens, so a process killed mid-trial (kill -9, a crash, a power cut after the OS wrote its cache) loses at most
 the event it was writing. A torn last line is skipped on reading. Events (``"event"`` names the kind, ``"wall"``
-is the wall-clock time [s since the epoch], ``"t"`` the robot time [s] since the trial started where known)::
+is the wall-clock time [s since the epoch], ``"t"`` the robot time [s] since the trial started: every event of a
+trial has it but the start event, which is at t = 0 (episodes before 2026-12-25 lack it on the estimator's events))::
 
     start        what was asked: the scene, the click, the configuration (written by whoever runs the trial)
     estimator    an estimator was made: its stream ("preview": vision alone at the planned grasp, "trial"),
@@ -30,6 +31,8 @@ is the wall-clock time [s since the epoch], ``"t"`` the robot time [s] since the
 
 :func:`replay` feeds an episode's estimator events into fresh estimators and compares every solve with the
 recorded one: the estimator is deterministic, so an episode reproduces its estimates to the last bit.
+:func:`episode_difference` compares two whole episodes (wall-clock times aside): the same trial run in two fresh
+processes records the same file (docs/determinism.md).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ import re
 import shutil
 import stat
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,7 +62,7 @@ EPISODE_SUFFIX = ".episode.jsonl"
 FORMAT = "ajar-episode/1"
 MIN_FREE_MB = 200
 """[MB] a trial is refused (:func:`check_free_space`) when the runs directory's disk has less free: an episode is
-0.3-1 MB, and a full disk fails every program on it."""
+3-10 MB with the camera (pipeline.recording.camera), and a full disk fails every program on it."""
 # A Sink (pipeline.estimation.journal) is ``sink(event: str, **fields)``: where recorded events go, e.g. an
 # EpisodeWriter.write.
 
@@ -87,6 +91,9 @@ class EpisodeWriter:
         self._file = open(self.path, "x", encoding="utf-8")  # noqa: SIM115 -- kept open for the trial's events
         self.events = 0
         """Events written so far."""
+        self.clock: Callable[[], float] | None = None
+        """The robot's clock [s] (say RecordingRobot.now): an event written without ``t`` is stamped with it, so
+        every event of a trial (the estimator's too) carries the robot time; None: events keep what they give."""
         self.write("start", format=FORMAT, **start_fields)
         log.info("recording episode %s", self.path)
 
@@ -96,6 +103,8 @@ class EpisodeWriter:
         if self._file.closed:
             raise ValueError(f"episode {self.path} is closed; start a new one")
         record = {"event": event, "wall": time.time(), **fields}
+        if "t" not in record and self.clock is not None:
+            record["t"] = self.clock()
         if event == "end":
             record["events"] = self.events + 1
         line = json.dumps(_finite(record), default=_jsonable, allow_nan=False)
@@ -204,8 +213,8 @@ class EpisodeInfo:
 
 
 LIST_MAX_BYTES = 64 * 1024 * 1024
-"""[bytes] a listing takes an episode file up to this size (a trial's is 0.3-1 MB); a larger one is listed as
-unreadable."""
+"""[bytes] a listing takes an episode file up to this size (a trial's is 3-10 MB, 25 MB at the 90 s timeout); a
+larger one is listed as unreadable."""
 HEAD_MAX_BYTES = 1024 * 1024
 """[bytes] the longest first line (the start event) a listing reads."""
 TAIL_BYTES = 64 * 1024
@@ -447,6 +456,44 @@ def replay(episode: Episode | Path) -> ReplayReport:
     return ReplayReport(solves, d_twist, d_cov, agree, replayed)
 
 
+def _without_wall(value):
+    """``value`` with every ``wall*`` key dropped (at any depth): what two runs of one trial must agree on."""
+    if isinstance(value, dict):
+        return {k: _without_wall(v) for k, v in value.items() if not k.startswith("wall")}
+    if isinstance(value, list):
+        return [_without_wall(v) for v in value]
+    return value
+
+
+def _first_difference(a, b, where: str) -> str | None:
+    """Where the JSON values ``a`` and ``b`` first differ, and how; None where they are equal (floats bit for bit)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if a.keys() != b.keys():
+            return f"{where}: fields {sorted(a.keys() ^ b.keys())} are in one only"
+        return next((d for k in a if (d := _first_difference(a[k], b[k], f"{where}.{k}")) is not None), None)
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return f"{where}: {len(a)} against {len(b)} items"
+        pairs = enumerate(zip(a, b, strict=True))
+        return next((d for k, (x, y) in pairs if (d := _first_difference(x, y, f"{where}[{k}]"))), None)
+    return None if a == b and type(a) is type(b) else f"{where}: {a!r} against {b!r}"
+
+
+def episode_difference(a: Episode | Path, b: Episode | Path) -> str | None:
+    """The first difference between two episodes, wall-clock times aside (``wall`` fields), as "event <k>
+    (<kind>, t = <robot time> s).<field>: <value> against <value>"; None where they are the same to the last bit:
+    the same trial (object, seed, prior, configuration) run in two processes must give None (docs/determinism.md)."""
+    ea, eb = (e if isinstance(e, Episode) else read_episode(e) for e in (a, b))
+    common = min(len(ea.events), len(eb.events))
+    for k, (x, y) in enumerate(zip(ea.events[:common], eb.events[:common], strict=True)):
+        found = _first_difference(_without_wall(x), _without_wall(y), "")
+        if found is not None:
+            return f"event {k} ({x.get('event')}, t = {x.get('t')} s){found}"
+    if len(ea.events) != len(eb.events):
+        return f"{len(ea.events)} events against {len(eb.events)}: the first {common} agree"
+    return None
+
+
 # ------------------------------------------------------------------------------------------------ the robot
 class RecordingRobot(RobotDecorator):
     """Passes every call to ``robot`` and records what the controller measured and commanded: a ``sample`` event
@@ -469,7 +516,7 @@ class RecordingRobot(RobotDecorator):
         self.robot.step()
         self._steps += 1
         if self._steps % self.sample_every == 0:
-            self._sink("sample", t=self._time(), q=self._q, q_cmd=self._q_cmd, wrench=self._wrench, p=self._p,
+            self._sink("sample", t=self.now(), q=self._q, q_cmd=self._q_cmd, wrench=self._wrench, p=self._p,
                        R_world_ee=self._R)  # fmt: skip
 
     def read_joints(self) -> np.ndarray:
@@ -487,13 +534,13 @@ class RecordingRobot(RobotDecorator):
 
     def close_gripper(self) -> bool:
         held = self.robot.close_gripper()
-        self._sink("gripper", t=self._time(), closed=True, held=bool(held))
+        self._sink("gripper", t=self.now(), closed=True, held=bool(held))
         return held
 
     def open_gripper(self) -> None:
         self.robot.open_gripper()
-        self._sink("gripper", t=self._time(), closed=False)
+        self._sink("gripper", t=self.now(), closed=False)
 
-    def _time(self) -> float:
-        """[s] robot time since the wrapper was made (the trial's start)."""
+    def now(self) -> float:
+        """[s] robot time since the wrapper was made (the trial's start): the episode's ``t``."""
         return self._steps * self.robot.dt

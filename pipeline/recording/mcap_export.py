@@ -3,11 +3,14 @@
 :func:`export_mcap` writes one MCAP file (profile "ros2"): ``ros2msg`` schemas (the standard ROS 2 message
 definitions, written out below with their dependencies concatenated as rosbag2 does) and CDR-encoded messages.
 
-Clock: every message's log time, publish time and header stamp is the event's ``"wall"`` time [s since the epoch]
-in integer nanoseconds -- the one clock every event carries (``"t"``, the robot time, is missing from the estimator's
-events, and the simulator runs faster than real time, so the two clocks do not line up). Events are exported in file
-order; an event whose wall time is not after the previous event's gets the previous time + 1 ns, so each topic's
-times strictly increase.
+Clock: the robot's. Every message's log time, publish time and header stamp is the start event's wall time [s
+since the epoch] plus the event's ``"t"``, the robot time [s] since the trial started, in integer nanoseconds: a
+file plays at the speed the robot moved (the simulator runs faster or slower than real time). An event without
+``"t"`` (the start event; the estimator's in episodes before 2026-12-25) takes the last time before it. An episode
+with no ``"t"`` at all is exported on its wall clock, made strictly increasing (the metadata's ``clock`` says
+which). Messages are written in the episode's order; times within a topic may repeat (several events at one control
+step), and a camera frame's time is up to a frame before the samples written around it (its picture is staged a
+frame ahead).
 
 What maps to what (``{S}`` is the estimator's stream prefix: "" for the "trial" stream, "preview/" for the
 "preview" stream and so on -- /estimate and /preview/estimate; frames are named alike)::
@@ -36,11 +39,17 @@ What maps to what (``{S}`` is the estimator's stream prefix: "" for the "trial" 
                                      grasp), from screw.joint_from_twist
     affordance  /{S}affordance       sensor_msgs/msg/PointCloud2, frame "world": float32 fields x, y, z (the
                                      points (N, 3) [m]), flow_x, flow_y, flow_z, std_x, std_y, std_z
+    camera      /camera/image/compressed  sensor_msgs/msg/CompressedImage, frame "camera", format "jpeg": the
+                                     recorded JPEG as it is (pipeline.recording.camera)
+    depth       /camera/points       sensor_msgs/msg/PointCloud2, frame "world": float32 x, y, z of every
+                                     ``CLOUD_STRIDE``-th pixel of every ``CLOUD_STRIDE``-th row with depth
+                /tf                  world -> camera: T_world_camera (4, 4), the optical frame (x right, y down, z
+                                     forward)
     any other   /events              std_msgs/msg/String: the event's JSON line as recorded (start, state,
                                      gripper, force, rollback, slip, result, end, ...)
 
 A sample field that was never read (null) gives no message on its topic; a number recorded as null (NaN or
-infinite when recorded) is exported as NaN. Episodes record no camera image, so there is no Image topic.
+infinite when recorded) is exported as NaN.
 """
 
 from __future__ import annotations
@@ -61,14 +70,18 @@ from scipy.spatial.transform import Rotation
 
 from pipeline import screw
 from pipeline.control.mobile_base import BASE_JOINTS, MobileBaseConfig, T_world_root
+from pipeline.recording.camera import camera_jpeg, decode_depth
 from pipeline.recording.episode import Episode, read_episode
+from pipeline.robot_interface import RGBDFrame, backproject
 
 IIWA_JOINT_NAMES = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
 MOBILE_JOINT_NAMES = (*BASE_JOINTS, *IIWA_JOINT_NAMES)
 """The iiwa on its mobile base (pipeline.control.mobile_base): the base's joints first."""
 MOBILE_BASE_FRAME = "base"
 """The joint names of pybullet's kuka_iiwa/model.urdf, the arm the simulator loads."""
-WORLD_FRAME, HAND_FRAME = "world", "hand"
+WORLD_FRAME, HAND_FRAME, CAMERA_FRAME = "world", "hand", "camera"
+CLOUD_STRIDE = 2
+"""The depth cloud keeps every this many pixels across and down: 43k points (0.5 MB) of a 480 x 360 image."""
 GRASP_FRAME, BASE_FRAME, AXIS_FRAME = "grasp", "grasp_base", "axis"
 TRIAL_STREAM = "trial"
 
@@ -78,6 +91,7 @@ _DEFINITIONS = {
     "builtin_interfaces/Time": "int32 sec\nuint32 nanosec",
     "std_msgs/Header": "builtin_interfaces/Time stamp\nstring frame_id",
     "std_msgs/String": "string data",
+    "sensor_msgs/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data",
     "geometry_msgs/Vector3": "float64 x\nfloat64 y\nfloat64 z",
     "geometry_msgs/Quaternion": "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
     "geometry_msgs/Transform": "Vector3 translation\nQuaternion rotation",
@@ -103,6 +117,7 @@ _DEFINITIONS = {
 _TIME_HEADER = ("std_msgs/Header", "builtin_interfaces/Time")
 _DEPENDENCIES = {
     "std_msgs/String": (),
+    "sensor_msgs/CompressedImage": _TIME_HEADER,
     "sensor_msgs/JointState": _TIME_HEADER,
     "sensor_msgs/PointCloud2": (*_TIME_HEADER, "sensor_msgs/PointField"),
     "geometry_msgs/WrenchStamped": (*_TIME_HEADER, "geometry_msgs/Wrench", "geometry_msgs/Vector3"),
@@ -144,9 +159,11 @@ class ExportSummary:
     messages: dict[str, int]
     """Messages per topic."""
     start_ns: int
-    """[ns since the epoch] the first message's log time (the episode's wall clock)."""
+    """[ns since the epoch] the earliest message's log time (the trial's start, on the robot's clock)."""
     end_ns: int
-    """[ns since the epoch] the last message's log time."""
+    """[ns since the epoch] the latest message's log time."""
+    clock: str = "robot"
+    """"robot" (the events' ``t``) or "wall" (an episode that records no ``t``)."""
 
     @property
     def duration_s(self) -> float:
@@ -166,7 +183,7 @@ def export_mcap(episode_path: Path, out_path: Path) -> ExportSummary:
     fd, tmp_name = tempfile.mkstemp(dir=out_path.parent, prefix=f".{out_path.name}.", suffix=".part")
     try:
         with os.fdopen(fd, "wb") as file:
-            counts, times = _write_episode(episode, file)
+            counts, times, clock = _write_episode(episode, file)
             file.flush()
             os.fsync(file.fileno())
         os.chmod(tmp_name, 0o644)
@@ -174,14 +191,15 @@ def export_mcap(episode_path: Path, out_path: Path) -> ExportSummary:
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise
-    return ExportSummary(out_path, dict(counts), times[0], times[-1])
+    return ExportSummary(out_path, dict(counts), min(times), max(times), clock)
 
 
-def _write_episode(episode: Episode, file) -> tuple[Counter, list[int]]:
-    """Every event's messages into ``file``; returns the messages per topic and the events' times [ns]."""
-    times = _event_times(episode)
+def _write_episode(episode: Episode, file) -> tuple[Counter, list[int], str]:
+    """Every event's messages into ``file``; returns the messages per topic, the events' times [ns] and the clock
+    they are on."""
+    times, clock = _event_times(episode)
     writer = Writer(file)
-    writer.add_metadata("ajar_episode", _metadata(episode))
+    writer.add_metadata("ajar_episode", _metadata(episode, clock))
     schemas, counts = {}, Counter()
     root = _robot_root(episode.start)
     for number, (event, ns) in enumerate(zip(episode.events, times, strict=True), 1):
@@ -196,25 +214,44 @@ def _write_episode(episode: Episode, file) -> tuple[Counter, list[int]]:
             writer.write_message(topic, schemas[type_name], message, log_time=ns, publish_time=ns)
             counts[topic] += 1
     writer.finish()
-    return counts, times
+    return counts, times, clock
 
 
-def _metadata(episode: Episode) -> dict[str, str]:
+def _metadata(episode: Episode, clock: str) -> dict[str, str]:
     start = episode.start
     return {"source": str(episode.path), "format": str(start.get("format")), "label": str(start.get("label", "")),
-            "clock": "wall", "torn": str(episode.torn).lower()}  # fmt: skip
+            "clock": clock, "torn": str(episode.torn).lower()}  # fmt: skip
 
 
-def _event_times(episode: Episode) -> list[int]:
-    """[ns since the epoch] each event's wall time, made strictly increasing (a tie or a step back: + 1 ns)."""
-    times, last = [], -1
+def _event_times(episode: Episode) -> tuple[list[int], str]:
+    """[ns since the epoch] each event's time and the clock it is on: the start's wall time + the event's robot
+    time ``t`` (an event without one: the time before it); where no event has a ``t``, the wall clock, made
+    strictly increasing."""
+    walls = []
     for number, event in enumerate(episode.events, 1):
         wall = event.get("wall")
-        if isinstance(wall, bool) or not isinstance(wall, int | float) or not math.isfinite(wall) or wall < 0:
+        if not _is_time(wall):
             raise ValueError(f"{episode.path}: event {number} has no valid wall time (got {wall!r})")
-        last = max(_to_ns(wall), last + 1)
-        times.append(last)
-    return times
+        walls.append(wall)
+    if not any("t" in event for event in episode.events):
+        times, last = [], -1
+        for wall in walls:
+            last = max(_to_ns(wall), last + 1)
+            times.append(last)
+        return times, "wall"
+    origin, times, last = _to_ns(walls[0]), [], 0
+    for number, event in enumerate(episode.events, 1):
+        if "t" in event:
+            if not _is_time(event["t"]):
+                raise ValueError(f"{episode.path}: event {number} has no valid robot time t (got {event['t']!r})")
+            last = _to_ns(event["t"])
+        times.append(origin + last)
+    return times, "robot"
+
+
+def _is_time(value) -> bool:
+    """A finite, non-negative number of seconds."""
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value) and value >= 0
 
 
 def _to_ns(seconds: float) -> int:
@@ -254,6 +291,12 @@ def _messages(event: dict, ns: int, root: np.ndarray | None = None) -> Iterator[
         yield from _solve_messages(event, ns, prefix)
     elif kind == "affordance":
         yield f"/{prefix}affordance", "sensor_msgs/PointCloud2", _point_cloud(event, ns)
+    elif kind == "camera":
+        message = {"header": _header(ns, CAMERA_FRAME), "format": "jpeg", "data": camera_jpeg(event)}
+        yield "/camera/image/compressed", "sensor_msgs/CompressedImage", message
+    elif kind == "depth":
+        yield _tf(ns, WORLD_FRAME, CAMERA_FRAME, _array(event, "T_world_camera", (4, 4)))
+        yield "/camera/points", "sensor_msgs/PointCloud2", _depth_cloud(event, ns)
     else:
         yield "/events", "std_msgs/String", {"data": json.dumps(event)}
 
@@ -346,6 +389,20 @@ def _point_cloud(event: dict, ns: int) -> dict:
                    for i, name in enumerate(_CLOUD_FIELDS)],
         "is_bigendian": False, "point_step": step, "row_step": step * len(table), "data": table.tobytes(),
         "is_dense": bool(np.isfinite(points_world).all()),
+    }  # fmt: skip
+
+
+def _depth_cloud(event: dict, ns: int) -> dict:
+    """A depth event's world points (every CLOUD_STRIDE-th pixel and row) as an x, y, z float32 PointCloud2."""
+    depth = decode_depth(event)[::CLOUD_STRIDE, ::CLOUD_STRIDE]
+    K = np.diag([1.0 / CLOUD_STRIDE, 1.0 / CLOUD_STRIDE, 1.0]) @ _array(event, "intrinsics", (3, 3))
+    frame = RGBDFrame(np.zeros((*depth.shape, 3), np.uint8), depth, K, _array(event, "T_world_camera", (4, 4)))
+    table = np.ascontiguousarray(backproject(frame), dtype="<f4")
+    return {
+        "header": _header(ns, WORLD_FRAME), "height": 1, "width": len(table),
+        "fields": [{"name": name, "offset": 4 * i, "datatype": _FLOAT32, "count": 1} for i, name in enumerate("xyz")],
+        "is_bigendian": False, "point_step": 12, "row_step": 12 * len(table), "data": table.tobytes(),
+        "is_dense": True,
     }  # fmt: skip
 
 
