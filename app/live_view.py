@@ -23,14 +23,12 @@ import logging
 import queue
 import threading
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from app.scene_view import axis_lines
-from pipeline.recording.camera import CameraRecordConfig, camera_fields, camera_jpeg, decode_depth, depth_fields
-from pipeline.robot_interface import RGBDFrame, backproject
+from app.rerun_view import CLOUD_STRIDE, estimate_lines
+from pipeline.recording.camera import CameraRecordConfig, camera_fields, camera_jpeg, depth_fields, depth_points
 from sim.cell import ClickAccepted, EstimateUpdated, Message, SceneLoaded, Snapshot, StateChanged, TrialEnded
 
 log = logging.getLogger("ajar.live")
@@ -152,7 +150,7 @@ def rerun_stream(target: str):
         rec.spawn()
     elif target == "serve":
         url = rec.serve_grpc()
-        rr.serve_web_viewer(connect_to=url)
+        rr.serve_web_viewer(connect_to=url, open_browser=False)
         log.info("Rerun: the web viewer at http://localhost:9090 (gRPC %s)", url)
     elif target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
         rec.connect_grpc(target)
@@ -265,10 +263,8 @@ class FoxgloveLog:
             self.image.log(fm.CompressedImage(timestamp=stamp, frame_id="camera", data=camera_jpeg(event),
                                               format="jpeg"), log_time=ns)  # fmt: skip
         elif kind == "depth":
-            K, T = np.asarray(event["intrinsics"], float), np.asarray(event["T_world_camera"], float)
-            depth = decode_depth(event)[::2, ::2]
-            points = backproject(RGBDFrame(np.zeros((*depth.shape, 3), np.uint8), depth,
-                                           np.diag([0.5, 0.5, 1.0]) @ K, T))  # fmt: skip
+            T = np.asarray(event["T_world_camera"], float)
+            points = depth_points(event, CLOUD_STRIDE)
             self.points.log(self._cloud(stamp, points, ("x", "y", "z")), log_time=ns)
             self.tf.log(fm.FrameTransforms(transforms=[self._transform(stamp, "world", "camera", T)]), log_time=ns)
         elif kind == "sample":
@@ -318,15 +314,10 @@ class FoxgloveLog:
         self.estimate.log({"twist": rows(event["twist"]), "covariance": rows(event["covariance"]),
                            "band_covariance": rows(event.get("band_covariance")), "joint_type": event["joint_type"],
                            "theta": event.get("theta"), "t": event.get("t")}, log_time=ns)  # fmt: skip
-        band = event.get("band_covariance")
-        band = event["covariance"] if band is None else band
-        if self._T_world_base is None:
+        lines = None if self._T_world_base is None else estimate_lines(self._T_world_base, event)
+        if lines is None:
             return
-        record = SimpleNamespace(T_world_base=self._T_world_base, twist=np.asarray(event["twist"], float),
-                                 band_covariance=np.asarray(band, float), joint_type=event["joint_type"])  # fmt: skip
-        if not (np.isfinite(record.twist).all() and np.isfinite(record.band_covariance).all()):
-            return
-        mean, spread = axis_lines(record, 0.6)
+        mean, spread = lines
 
         def lines(segments: np.ndarray, thickness: float, alpha: float):
             points = [fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in segments.reshape(-1, 3)]

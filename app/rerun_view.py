@@ -36,9 +36,8 @@ import rerun as rr
 from app.scene_view import axis_lines, uncertainty_colours
 from pipeline.control.mobile_base import MobileBaseConfig
 from pipeline.control.motion import ArmKinematics
-from pipeline.recording.camera import camera_jpeg, decode_camera, decode_depth
+from pipeline.recording.camera import camera_jpeg, decode_camera, decode_depth, depth_points
 from pipeline.recording.episode import read_episode
-from pipeline.robot_interface import RGBDFrame, backproject
 from sim.world import TOOL_OFFSET
 
 TIMELINE = "robot"
@@ -106,15 +105,11 @@ class RerunLog:
         self.rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
         self.rec.log("world/camera/image", rr.Pinhole(image_from_camera=K, resolution=[event["width"], event["height"]],
                                                       camera_xyz=rr.ViewCoordinates.RDF))  # fmt: skip
-        depth = decode_depth(event)
-        colours = None
-        if self._last_camera is not None and self._last_camera.get("t") == event.get("t"):
-            rgb = decode_camera(self._last_camera)
+        points, colours = depth_points(event, CLOUD_STRIDE), None
+        if self._last_camera is not None and self._last_camera.get("t") == event.get("t"):  # its colour frame
+            rgb, depth = decode_camera(self._last_camera), decode_depth(event)
             if rgb.shape[:2] == depth.shape:
                 colours = rgb[::CLOUD_STRIDE, ::CLOUD_STRIDE][depth[::CLOUD_STRIDE, ::CLOUD_STRIDE] > 0]
-        depth = depth[::CLOUD_STRIDE, ::CLOUD_STRIDE]
-        K_strided = np.diag([1.0 / CLOUD_STRIDE, 1.0 / CLOUD_STRIDE, 1.0]) @ K
-        points = backproject(RGBDFrame(np.zeros((*depth.shape, 3), np.uint8), depth, K_strided, T))
         self.rec.log("world/cloud", rr.Points3D(points, colors=colours, radii=0.003))
 
     def _affordance(self, event: dict) -> None:
@@ -135,13 +130,10 @@ class RerunLog:
     def _solve(self, event: dict) -> None:
         if (event.get("stream") or TRIAL_STREAM) != TRIAL_STREAM or self._T_world_base is None:
             return
-        band = event.get("band_covariance")
-        band = event["covariance"] if band is None else band
-        record = SimpleNamespace(T_world_base=self._T_world_base, twist=np.asarray(event["twist"], float),
-                                 band_covariance=np.asarray(band, float), joint_type=event["joint_type"])  # fmt: skip
-        if not (np.isfinite(record.twist).all() and np.isfinite(record.band_covariance).all()):
+        lines = estimate_lines(self._T_world_base, event)
+        if lines is None:
             return
-        mean, spread = axis_lines(record, AXIS_LENGTH)
+        mean, spread = lines
         self.rec.log("world/estimate/axis", rr.LineStrips3D(mean, colors=[[40, 120, 255]], radii=0.004))
         self.rec.log("world/estimate/band", rr.LineStrips3D(spread, colors=[[40, 120, 255, 90]], radii=0.0015))
         if event.get("theta") is not None:
@@ -174,6 +166,18 @@ class RerunLog:
 
 HANDLED = frozenset({"start", "camera", "depth", "affordance", "estimator", "solve", "sample", "state"})
 """Event kinds with their own entities; every other goes to the ``events`` text log."""
+
+
+def estimate_lines(T_world_base: np.ndarray, solve: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """A solve event's estimated axis (1, 2, 3) and its 3-sigma band's lines (M, 2, 3) [m], world frame
+    (app.scene_view.axis_lines, from the band's covariance, else the marginal); None for a non-finite estimate."""
+    band = solve.get("band_covariance")
+    band = solve["covariance"] if band is None else band
+    record = SimpleNamespace(T_world_base=T_world_base, twist=np.asarray(solve["twist"], float),
+                             band_covariance=np.asarray(band, float), joint_type=solve["joint_type"])  # fmt: skip
+    if not (np.isfinite(record.twist).all() and np.isfinite(record.band_covariance).all()):
+        return None
+    return axis_lines(record, AXIS_LENGTH)
 
 
 @dataclass(frozen=True)

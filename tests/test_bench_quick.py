@@ -8,6 +8,7 @@ import importlib
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -37,16 +38,34 @@ def _tracked_results() -> dict[str, bytes]:
     return {name: (ROOT / name).read_bytes() for name in files.split() if (ROOT / name).exists()}
 
 
+def _porcelain() -> str:
+    """``git status --porcelain bench/results``: what differs from the commit under bench/results, untracked files
+    included (the quick folder is ignored)."""
+    return subprocess.run(["git", "status", "--porcelain", "bench/results"], cwd=ROOT, capture_output=True,
+                          text=True, check=True).stdout  # fmt: skip
+
+
 @pytest.mark.slow
-def test_a_quick_run_changes_no_committed_result():
-    before = _tracked_results()
+def test_every_benchs_quick_run_changes_no_committed_result():
+    """Each bench's --quick, one after another: each ends 0, writes under bench/results/quick/, and leaves
+    bench/results as committed (``git status --porcelain`` and every tracked file's bytes). Measured on this 2-core
+    machine: about 10 minutes for the lot (docs/development.md)."""
+    before, status = _tracked_results(), _porcelain()
     assert before, "no committed results found"
-    (QUICK_RESULTS / "estimator.md").unlink(missing_ok=True)
-    run = subprocess.run([sys.executable, "-m", "bench.estimator", "--quick"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=600)  # fmt: skip
-    assert run.returncode == 0, run.stderr[-2000:]
-    assert (QUICK_RESULTS / "estimator.md").exists() and (QUICK_RESULTS / "estimator_hand_guiding.png").exists()
-    assert _tracked_results() == before
+    problems = []
+    for name in BENCHES:
+        started = time.time()
+        run = subprocess.run([sys.executable, "-m", f"bench.{name}", "--quick"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=1800)  # fmt: skip
+        wrote = [p for p in QUICK_RESULTS.rglob("*") if p.is_file() and p.stat().st_mtime >= started - 1]
+        if run.returncode != 0:
+            problems.append(f"bench.{name} --quick exited {run.returncode}: {run.stderr[-800:]}")
+        elif not wrote:
+            problems.append(f"bench.{name} --quick wrote nothing under {QUICK_RESULTS}")
+        if _porcelain() != status or _tracked_results() != before:
+            problems.append(f"bench.{name} --quick changed bench/results: {_porcelain()}")
+            before, status = _tracked_results(), _porcelain()
+    assert not problems, "\n".join(problems)
 
 
 def test_segment_front_clicks_lie_inside_the_part_and_away_from_the_handle():

@@ -137,3 +137,37 @@ def test_a_trial_in_the_cell_is_seen_live_in_rerun_and_foxglove(tmp_path):
     assert {"camera", "grasp_base"} <= frames_tf
     times = [ns for topic, ns, _ in client.messages if topic == "/camera/image/compressed"]
     assert times == sorted(times) and (times[-1] - times[0]) / 1e9 > duration  # robot time, the scene's load on
+
+
+class _Cell:
+    """What a LiveView reads of a cell: its world (None: no scene yet), its stance, and its sinks."""
+
+    world = None
+    stance = None
+
+    def __init__(self) -> None:
+        self.sinks = []
+
+    def subscribe(self, sink) -> None:
+        self.sinks.append(sink)
+
+
+def test_the_apps_flags_start_the_live_views_and_a_bad_target_is_refused(tmp_path):
+    import rerun.chunk as rc
+
+    from app.server import Args, live_view
+    from pipeline.control.states import TrialState
+    from sim.cell import StateChanged
+
+    assert live_view(Args(), _Cell()) is None  # neither flag: no live view
+    cell = _Cell()
+    view = live_view(Args(rerun=str(tmp_path / "live.rrd"), foxglove=0), cell)
+    assert cell.sinks == [view] and len(view.outputs) == 2
+    view(StateChanged(TrialState.PULL))
+    view.close()
+    chunks = list(rc.RrdReader(tmp_path / "live.rrd").stream().to_chunks())
+    logs = [c.to_record_batch() for c in chunks if c.entity_path == "/events"]
+    texts = [t for b in logs if "TextLog:text" in b.schema.names for t in b.column("TextLog:text").to_pylist()]
+    assert any("pull" in str(t) for t in texts), texts
+    with pytest.raises(ValueError, match="give spawn, serve"):
+        live_view(Args(rerun="somewhere"), _Cell())

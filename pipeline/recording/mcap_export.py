@@ -70,9 +70,8 @@ from scipy.spatial.transform import Rotation
 
 from pipeline import screw
 from pipeline.control.mobile_base import BASE_JOINTS, MobileBaseConfig, T_world_root
-from pipeline.recording.camera import camera_jpeg, decode_depth
+from pipeline.recording.camera import camera_jpeg, depth_points
 from pipeline.recording.episode import Episode, read_episode
-from pipeline.robot_interface import RGBDFrame, backproject
 
 IIWA_JOINT_NAMES = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
 MOBILE_JOINT_NAMES = (*BASE_JOINTS, *IIWA_JOINT_NAMES)
@@ -394,10 +393,9 @@ def _point_cloud(event: dict, ns: int) -> dict:
 
 def _depth_cloud(event: dict, ns: int) -> dict:
     """A depth event's world points (every CLOUD_STRIDE-th pixel and row) as an x, y, z float32 PointCloud2."""
-    depth = decode_depth(event)[::CLOUD_STRIDE, ::CLOUD_STRIDE]
-    K = np.diag([1.0 / CLOUD_STRIDE, 1.0 / CLOUD_STRIDE, 1.0]) @ _array(event, "intrinsics", (3, 3))
-    frame = RGBDFrame(np.zeros((*depth.shape, 3), np.uint8), depth, K, _array(event, "T_world_camera", (4, 4)))
-    table = np.ascontiguousarray(backproject(frame), dtype="<f4")
+    for key, shape in (("intrinsics", (3, 3)), ("T_world_camera", (4, 4))):
+        _array(event, key, shape)  # a wrong shape is a ValueError naming the field
+    table = np.ascontiguousarray(depth_points(event, CLOUD_STRIDE), dtype="<f4")
     return {
         "header": _header(ns, WORLD_FRAME), "height": 1, "width": len(table),
         "fields": [{"name": name, "offset": 4 * i, "datatype": _FLOAT32, "count": 1} for i, name in enumerate("xyz")],
