@@ -42,7 +42,8 @@ class Args:
     weights: tuple[Path, ...] = (WEIGHTS,)
     """Weights files to compare (default: the committed ones)."""
     quick: bool = False
-    """At most 6 views per family."""
+    """At most 6 views per family; without ``data``'s files, a tiny set rendered here first (QUICK_DATA, about a
+    minute, into data/flow-quick: one view of each of 10 objects a family, no outside objects)."""
     batch: int = 16
 
 
@@ -69,8 +70,26 @@ def family_figures(model: FlowNet, points, mask, flow, batch: int) -> dict[str, 
             "std_mm": 1e3 * std_sum / count}  # fmt: skip
 
 
+QUICK_DATA = Path("data/flow-quick")
+"""Where a quick run without the rendered dataset renders its own tiny one (git-ignored, as data/ is)."""
+
+
+def quick_data() -> Path:
+    """A tiny dataset (sim.flow_data) for a quick run where the real one was not rendered: it checks the bench's
+    path, not the network (its figures are from one view of a family's few held-out objects)."""
+    from sim.flow_data import FlowDataConfig, generate
+
+    config = FlowDataConfig(objects_per_family=10, views_per_object=1, lookalike_objects=10, lookalike_views_per_door=1,
+                            outside_train_seeds=(), outside_views_per_part=0, fixed_views_per_part=1)  # fmt: skip
+    print(f"bench.flow_splits --quick: no rendered dataset, rendering a tiny one into {QUICK_DATA}", file=sys.stderr)
+    generate(config, QUICK_DATA)
+    return QUICK_DATA
+
+
 def main(args: Args) -> dict:
     torch.set_num_threads(2)
+    if args.quick and not all((args.data / f"{split}.npz").exists() for split in SPLITS):
+        args = Args(**{**args.__dict__, "data": quick_data()})
     models = {}
     for path in args.weights:
         w = load_weights(path)
@@ -107,7 +126,12 @@ def main(args: Args) -> dict:
         lines.append(f"| {row['split']} | {row['family']} | {row['views']} | " + " | ".join(cells) + " |")
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    summary = {w: {s: float(np.mean([r[w]["nll"] for r in rows if r["split"] == s])) for s in SPLITS} for w in models}
+
+    def mean_nll(w: str, split: str) -> float | None:  # None: the split holds no views (PartNet-Mobility absent)
+        nll = [r[w]["nll"] for r in rows if r["split"] == split]
+        return float(np.mean(nll)) if nll else None
+
+    summary = {w: {s: mean_nll(w, s) for s in SPLITS} for w in models}
     print(json.dumps({"mean_family_nll": summary}))
     return summary
 

@@ -83,7 +83,11 @@ def main(args: Args) -> dict:
 
     shots = clicks(1 if args.quick else args.scenes)
     rounds = 3 if args.quick else args.rounds
-    names = sorted(n for n in SEGMENTERS if n != "sam")  # SAM needs a checkpoint of the user's
+    from sim.perception import GROUND_TRUTH
+
+    # SAM needs a checkpoint of the user's; the simulator's own mask (registered when sim.perception is imported,
+    # as bench.segment does) needs the simulator's truth and is no segmenter to time
+    names = sorted(n for n in SEGMENTERS if n not in ("sam", GROUND_TRUTH))
     stages = ["network: logits", "network: edge regions"]
     stages += ["network: logits baseline"] if args.baseline_weights else []
     times: dict[str, list[float]] = {n: [] for n in [*names, *stages]}
