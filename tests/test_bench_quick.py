@@ -46,10 +46,11 @@ def _porcelain() -> str:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # every bench's quick run: over the suite's 900 s a test
 def test_every_benchs_quick_run_changes_no_committed_result():
     """Each bench's --quick, one after another: each ends 0, writes under bench/results/quick/, and leaves
     bench/results as committed (``git status --porcelain`` and every tracked file's bytes). Measured on this 2-core
-    machine: about 10 minutes for the lot (docs/development.md)."""
+    machine: about 27 minutes for the 13 (2026-12-25; bench.adversarial's 7.5 min the longest)."""
     before, status = _tracked_results(), _porcelain()
     assert before, "no committed results found"
     problems = []
