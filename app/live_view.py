@@ -84,6 +84,9 @@ class LiveView:
             event, t, stance = item
             try:
                 records = [{**event, "t": t}] if isinstance(event, dict) else list(episode_events(event, t, stance))
+            except Exception:  # noqa: BLE001 -- one event that cannot be shown must not end the view
+                self._log_once(None, type(event).__name__)
+                records = []
             finally:
                 if isinstance(event, Snapshot):
                     self._frames.release()
@@ -92,11 +95,16 @@ class LiveView:
                     try:
                         output.event(record)
                     except Exception:  # noqa: BLE001 -- a broken viewer must not stop the others
-                        key = (id(output), record["event"])
-                        if key not in self._failed:
-                            self._failed.add(key)
-                            log.exception("the live view's %s failed on a %s event", type(output).__name__,
-                                          record["event"])  # fmt: skip
+                        self._log_once(output, record["event"])
+
+    def _log_once(self, output, kind: str) -> None:
+        """Log the exception being handled, once per output (None: the conversion) and event kind."""
+        key = (id(output), kind)
+        if key not in self._failed:
+            self._failed.add(key)
+            where = "conversion" if output is None else type(output).__name__
+            log.exception("the live view's %s failed on a %s event (further failures of the kind not logged)", where,
+                          kind)  # fmt: skip
 
 
 def episode_events(event, t: float, stance=None):

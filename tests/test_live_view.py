@@ -171,3 +171,67 @@ def test_the_apps_flags_start_the_live_views_and_a_bad_target_is_refused(tmp_pat
     assert any("pull" in str(t) for t in texts), texts
     with pytest.raises(ValueError, match="give spawn, serve"):
         live_view(Args(rerun="somewhere"), _Cell())
+
+
+def snapshot(t: float, rgb: np.ndarray):
+    from sim.cell import CellState, Snapshot
+
+    return Snapshot(time=t, rgb=rgb, frame=None, scale=0.75, q=np.zeros(7), part_q=np.zeros(1),
+                    T_world_object=np.eye(4), wrench=np.zeros(6), state=CellState.IDLE)  # fmt: skip
+
+
+class _Collect:
+    def __init__(self) -> None:
+        self.events = []
+
+    def event(self, event: dict) -> None:
+        self.events.append(event)
+
+
+class _Broken:
+    def event(self, event: dict) -> None:
+        raise RuntimeError("this viewer is broken")
+
+
+def test_a_failing_viewer_or_event_does_not_end_the_live_view(caplog):
+    """A viewer that raises on every event, and a camera frame that cannot be encoded: both are logged once, and the
+    other viewer gets every event that can be shown."""
+    from app.live_view import LiveView
+    from pipeline.control.states import TrialState
+    from sim.cell import StateChanged
+
+    good = _Collect()
+    view = LiveView(_Cell(), [_Broken(), good])
+    view(snapshot(0.1, np.zeros((4, 4), np.uint8)))  # not an (H, W, 3) image: the conversion fails
+    view(snapshot(0.2, np.zeros((6, 8, 3), np.uint8)))
+    view(StateChanged(TrialState.PULL))
+    view.close()
+    kinds = [e["event"] for e in good.events]
+    assert kinds == ["start", "camera", "sample", "state"], kinds
+    assert good.events[1]["t"] == pytest.approx(0.2) and good.events[1]["width"] == 8
+    failures = [r for r in caplog.records if "live view" in r.getMessage()]
+    assert len({r.getMessage() for r in failures}) == len(failures) >= 2  # each kind once
+
+
+def test_frames_are_dropped_while_a_viewer_is_behind_and_a_state_change_never_is():
+    from app.live_view import QUEUE_FRAMES, LiveView
+    from pipeline.control.states import TrialState
+    from sim.cell import StateChanged
+
+    gate, good = threading.Event(), _Collect()
+
+    class Slow(_Collect):
+        def event(self, event: dict) -> None:
+            gate.wait(10)  # a viewer that has stalled
+            super().event(event)
+
+    slow = Slow()
+    view = LiveView(_Cell(), [slow, good])
+    for k in range(3 * QUEUE_FRAMES):
+        view(snapshot(0.01 * k, np.zeros((6, 8, 3), np.uint8)))  # the cell's thread never waits
+    view(StateChanged(TrialState.PULL))
+    assert view.dropped >= QUEUE_FRAMES
+    gate.set()
+    view.close()
+    assert [e for e in good.events if e["event"] == "state"], "the state change was dropped"
+    assert len([e for e in good.events if e["event"] == "camera"]) <= QUEUE_FRAMES + 1
