@@ -23,7 +23,6 @@ Only the trial's stream is drawn (the "preview" estimate is the same vision befo
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import tempfile
 from dataclasses import dataclass
@@ -34,7 +33,7 @@ import numpy as np
 import rerun as rr
 
 from app.scene_view import axis_lines, uncertainty_colours
-from pipeline.control.mobile_base import MobileBaseConfig
+from pipeline.control.mobile_base import config_from_record
 from pipeline.control.motion import ArmKinematics
 from pipeline.recording.camera import camera_jpeg, decode_camera, decode_depth, depth_points
 from pipeline.recording.episode import read_episode
@@ -57,9 +56,7 @@ def _kinematics(start: dict) -> ArmKinematics:
     base = stance.get("base")
     if not base:
         return ArmKinematics(tool_offset=TOOL_OFFSET)
-    names = {f.name for f in dataclasses.fields(MobileBaseConfig)}
-    config = MobileBaseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in base.items() if k in names})
-    return ArmKinematics.mobile(-float(stance["pedestal"]), config, tool_offset=TOOL_OFFSET)
+    return ArmKinematics.mobile(-float(stance["pedestal"]), config_from_record(base), tool_offset=TOOL_OFFSET)
 
 
 class RerunLog:

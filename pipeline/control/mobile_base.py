@@ -21,7 +21,7 @@ from __future__ import annotations
 import hashlib
 import os
 import xml.etree.ElementTree as ET
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +87,13 @@ class MobileBaseConfig:
         c, s = np.cos(yaw), np.sin(yaw)
         half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [self.length / 2, self.width / 2]
         return half @ np.array([[c, s], [-s, c]]) + [x, y]
+
+
+def config_from_record(record: dict) -> MobileBaseConfig:
+    """The MobileBaseConfig an episode recorded (its fields as JSON: tuples as lists); fields it does not know (from
+    another version) are left out, missing ones take their defaults."""
+    names = {f.name for f in fields(MobileBaseConfig)}
+    return MobileBaseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.items() if k in names})
 
 
 def _cache_dir() -> Path:

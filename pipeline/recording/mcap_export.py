@@ -54,7 +54,6 @@ infinite when recorded) is exported as NaN.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -69,7 +68,7 @@ from mcap_ros2.writer import Writer
 from scipy.spatial.transform import Rotation
 
 from pipeline import screw
-from pipeline.control.mobile_base import BASE_JOINTS, MobileBaseConfig, T_world_root
+from pipeline.control.mobile_base import BASE_JOINTS, T_world_root, config_from_record
 from pipeline.recording.camera import camera_jpeg, depth_points
 from pipeline.recording.episode import Episode, read_episode
 
@@ -271,9 +270,7 @@ def _robot_root(start: dict) -> np.ndarray | None:
     base = stance.get("base")
     if not base:
         return None
-    fields = {f.name for f in dataclasses.fields(MobileBaseConfig)}
-    config = MobileBaseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in base.items() if k in fields})
-    return T_world_root(-float(stance["pedestal"]), config)
+    return T_world_root(-float(stance["pedestal"]), config_from_record(base))
 
 
 def _messages(event: dict, ns: int, root: np.ndarray | None = None) -> Iterator[Message]:
