@@ -22,13 +22,19 @@ import json
 import logging
 import queue
 import threading
+import time
 from pathlib import Path
 
+import foxglove
+import foxglove.channels as fc
+import foxglove.messages as fm
 import numpy as np
+import rerun as rr
 from scipy.spatial.transform import Rotation
 
-from app.rerun_view import CLOUD_STRIDE, estimate_lines
+from app.rerun_view import CLOUD_STRIDE, RerunLog, estimate_lines
 from pipeline.recording.camera import CameraRecordConfig, camera_fields, camera_jpeg, depth_fields, depth_points
+from pipeline.recording.mcap_export import IIWA_JOINT_NAMES, MOBILE_JOINT_NAMES
 from sim.cell import ClickAccepted, EstimateUpdated, Message, SceneLoaded, Snapshot, StateChanged, TrialEnded
 
 log = logging.getLogger("ajar.live")
@@ -151,8 +157,6 @@ def rerun_stream(target: str):
     """A Rerun recording stream for ``--rerun TARGET``: "spawn" (start the native viewer), "serve" (a gRPC server
     and the web viewer, at Rerun's default ports: 9876 for gRPC, 9090 for the page), a "rerun+http://" address (a
     running viewer), or a path ending in .rrd (written as the app goes)."""
-    import rerun as rr
-
     rec = rr.RecordingStream("ajar")
     if target == "spawn":
         rec.spawn()
@@ -174,8 +178,6 @@ class RerunOutput:
     """:class:`app.rerun_view.RerunLog` on :func:`rerun_stream` ``(target)``, flushed and disconnected at close."""
 
     def __init__(self, target: str) -> None:
-        from app.rerun_view import RerunLog
-
         self.rec = rerun_stream(target)
         self.log = RerunLog(self.rec)
 
@@ -203,8 +205,6 @@ FOXGLOVE_TOPICS = {
 
 
 def _quaternion(R: np.ndarray):
-    import foxglove.messages as fm
-
     x, y, z, w = (float(c) for c in Rotation.from_matrix(R).as_quat())
     return fm.Quaternion(x=x, y=y, z=z, w=w)
 
@@ -214,11 +214,6 @@ class FoxgloveLog:
     from ``origin_ns`` [ns since the epoch] (default: when the log was made)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8765, origin_ns: int | None = None) -> None:
-        import time
-
-        import foxglove
-        import foxglove.channels as fc
-
         self.server = foxglove.start_server(name="ajar", host=host, port=port)
         self.port = self.server.port
         self.origin_ns = time.time_ns() if origin_ns is None else origin_ns
@@ -238,21 +233,15 @@ class FoxgloveLog:
         self.server.stop()
 
     def _stamp(self, t: float):
-        import foxglove.messages as fm
-
         ns = self.origin_ns + round(t * 1e9)
         return ns, fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
 
     def _transform(self, stamp, parent: str, child: str, T: np.ndarray):
-        import foxglove.messages as fm
-
         return fm.FrameTransform(timestamp=stamp, parent_frame_id=parent, child_frame_id=child,
                                  translation=fm.Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
                                  rotation=_quaternion(T[:3, :3]))  # fmt: skip
 
     def _cloud(self, stamp, columns: np.ndarray, names: tuple[str, ...]):
-        import foxglove.messages as fm
-
         table = np.ascontiguousarray(columns, dtype="<f4")
         fields = [fm.PackedElementField(name=n, offset=4 * i, type=fm.PackedElementFieldNumericType.Float32)
                   for i, n in enumerate(names)]  # fmt: skip
@@ -261,8 +250,6 @@ class FoxgloveLog:
                              data=table.tobytes())  # fmt: skip
 
     def event(self, event: dict) -> None:
-        import foxglove.messages as fm
-
         kind, t = event["event"], float(event.get("t") or 0.0)
         ns, stamp = self._stamp(t)
         if kind == "start":
@@ -293,8 +280,6 @@ class FoxgloveLog:
                                    message=json.dumps(text, default=str)), log_time=ns)  # fmt: skip
 
     def _sample(self, event: dict, stamp, ns: int) -> None:
-        import foxglove.messages as fm
-
         if event.get("q") is not None:
             q = np.asarray(event["q"], float)
             names = self._joint_names if self._joint_names and len(self._joint_names) == len(q) else [
@@ -314,8 +299,6 @@ class FoxgloveLog:
             self.tf.log(fm.FrameTransforms(transforms=[self._transform(stamp, "world", "hand", T)]), log_time=ns)
 
     def _solve(self, event: dict, stamp, ns: int) -> None:
-        import foxglove.messages as fm
-
         def rows(value):
             return None if value is None else np.asarray(value, float).reshape(-1).tolist()
 
@@ -339,7 +322,5 @@ class FoxgloveLog:
 
 
 def _joint_names(start: dict) -> list[str]:
-    from pipeline.recording.mcap_export import IIWA_JOINT_NAMES, MOBILE_JOINT_NAMES
-
     stance = start.get("stance") or {}
     return list(MOBILE_JOINT_NAMES if stance.get("base") else IIWA_JOINT_NAMES)

@@ -23,8 +23,6 @@ Only the trial's stream is drawn (the "preview" estimate is the same vision befo
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -36,7 +34,7 @@ from app.scene_view import axis_lines, uncertainty_colours
 from pipeline.control.mobile_base import config_from_record
 from pipeline.control.motion import ArmKinematics
 from pipeline.recording.camera import camera_jpeg, decode_camera, decode_depth, depth_points
-from pipeline.recording.episode import read_episode
+from pipeline.recording.episode import export_path, read_episode
 from sim.world import TOOL_OFFSET
 
 TIMELINE = "robot"
@@ -102,9 +100,10 @@ class RerunLog:
         self.rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
         self.rec.log("world/camera/image", rr.Pinhole(image_from_camera=K, resolution=[event["width"], event["height"]],
                                                       camera_xyz=rr.ViewCoordinates.RDF))  # fmt: skip
-        points, colours = depth_points(event, CLOUD_STRIDE), None
+        depth = decode_depth(event)
+        points, colours = depth_points(event, CLOUD_STRIDE, depth), None
         if self._last_camera is not None and self._last_camera.get("t") == event.get("t"):  # its colour frame
-            rgb, depth = decode_camera(self._last_camera), decode_depth(event)
+            rgb = decode_camera(self._last_camera)
             if rgb.shape[:2] == depth.shape:
                 colours = rgb[::CLOUD_STRIDE, ::CLOUD_STRIDE][depth[::CLOUD_STRIDE, ::CLOUD_STRIDE] > 0]
         self.rec.log("world/cloud", rr.Points3D(points, colors=colours, radii=0.003))
@@ -191,16 +190,10 @@ def export_rrd(episode_path: Path, out_path: Path) -> RrdSummary:
     """Write the episode at ``episode_path`` as a Rerun file at ``out_path`` (replaced if it exists). ValueError
     naming the file if it is not a readable episode; then nothing is left at ``out_path`` (written beside it and
     renamed when complete)."""
-    episode_path, out_path = Path(episode_path), Path(out_path)
     episode = read_episode(episode_path)
-    if out_path.resolve() == episode_path.resolve():
-        raise ValueError(f"{out_path}: the Rerun file would overwrite the episode it is made from")
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=out_path.parent, prefix=f".{out_path.name}.", suffix=".part")
-    os.close(fd)
-    try:
-        rec = rr.RecordingStream("ajar", recording_id=episode_path.name)
-        rec.save(tmp_name)
+    with export_path(episode_path, out_path, "Rerun") as tmp:
+        rec = rr.RecordingStream("ajar", recording_id=Path(episode_path).name)
+        rec.save(str(tmp))
         log = RerunLog(rec)
         for number, event in enumerate(episode.events, 1):
             try:
@@ -210,9 +203,4 @@ def export_rrd(episode_path: Path, out_path: Path) -> RrdSummary:
                                  f"{err}") from err  # fmt: skip
         rec.flush()
         rec.disconnect()
-        os.chmod(tmp_name, 0o644)
-        os.replace(tmp_name, out_path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    return RrdSummary(out_path, len(episode.events), log.frames, log.t)
+    return RrdSummary(Path(out_path), len(episode.events), log.frames, log.t)

@@ -105,10 +105,11 @@ def decode_depth(event: dict) -> np.ndarray:
     return mm.astype(np.float64) * MM
 
 
-def depth_points(event: dict, stride: int = 1) -> np.ndarray:
+def depth_points(event: dict, stride: int = 1, depth: np.ndarray | None = None) -> np.ndarray:
     """(N, 3) [m] the world points a ``depth`` event saw (its pixels with depth, row by row; every ``stride``-th
-    pixel of every ``stride``-th row), back-projected as the perception does (pipeline.robot_interface.backproject)."""
-    depth = decode_depth(event)[::stride, ::stride]
+    pixel of every ``stride``-th row), back-projected as the perception does (pipeline.robot_interface.backproject).
+    ``depth``: the event's image already decoded (decode_depth), not decoded again."""
+    depth = (decode_depth(event) if depth is None else depth)[::stride, ::stride]
     K = np.diag([1.0 / stride, 1.0 / stride, 1.0]) @ np.asarray(event["intrinsics"], float)
     frame = RGBDFrame(rgb=np.zeros((*depth.shape, 3), np.uint8), depth=depth, intrinsics=K,
                       T_world_camera=np.asarray(event["T_world_camera"], float))  # fmt: skip

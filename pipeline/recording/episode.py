@@ -46,8 +46,10 @@ import os
 import re
 import shutil
 import stat
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -454,6 +456,26 @@ def replay(episode: Episode | Path) -> ReplayReport:
                 if stream == "trial":
                     replayed.append(estimate)
     return ReplayReport(solves, d_twist, d_cov, agree, replayed)
+
+
+@contextmanager
+def export_path(episode_path: Path, out_path: Path, what: str) -> Iterator[Path]:
+    """A temporary file beside ``out_path`` for an export of the episode at ``episode_path`` to write (``what``
+    names the kind, for the error): renamed over ``out_path`` when the block ends, deleted if it raises, so nothing
+    half-written is ever left at ``out_path``. ValueError when ``out_path`` is the episode itself."""
+    episode_path, out_path = Path(episode_path), Path(out_path)
+    if out_path.resolve() == episode_path.resolve():
+        raise ValueError(f"{out_path}: the {what} file would overwrite the episode it is made from")
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(dir=out_path.parent, prefix=f".{out_path.name}.", suffix=".part")
+    os.close(fd)
+    try:
+        yield Path(tmp_name)
+        os.chmod(tmp_name, 0o644)
+        os.replace(tmp_name, out_path)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
 
 
 def _without_wall(value):

@@ -57,7 +57,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -70,7 +69,7 @@ from scipy.spatial.transform import Rotation
 from pipeline import screw
 from pipeline.control.mobile_base import BASE_JOINTS, T_world_root, config_from_record
 from pipeline.recording.camera import camera_jpeg, depth_points
-from pipeline.recording.episode import Episode, read_episode
+from pipeline.recording.episode import Episode, export_path, read_episode
 
 IIWA_JOINT_NAMES = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
 MOBILE_JOINT_NAMES = (*BASE_JOINTS, *IIWA_JOINT_NAMES)
@@ -173,23 +172,12 @@ def export_mcap(episode_path: Path, out_path: Path) -> ExportSummary:
     """Write the episode at ``episode_path`` as an MCAP file at ``out_path`` (replaced if it exists; see the module
     docstring for the topics). Raises ValueError naming the file if it is not a readable episode or an event cannot
     be exported; then nothing is left at ``out_path`` (the file is written beside it and renamed when complete)."""
-    episode_path, out_path = Path(episode_path), Path(out_path)
     episode = read_episode(episode_path)
-    if out_path.resolve() == episode_path.resolve():
-        raise ValueError(f"{out_path}: the MCAP file would overwrite the episode it is made from")
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=out_path.parent, prefix=f".{out_path.name}.", suffix=".part")
-    try:
-        with os.fdopen(fd, "wb") as file:
-            counts, times, clock = _write_episode(episode, file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.chmod(tmp_name, 0o644)
-        os.replace(tmp_name, out_path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    return ExportSummary(out_path, dict(counts), min(times), max(times), clock)
+    with export_path(episode_path, out_path, "MCAP") as tmp, open(tmp, "wb") as file:
+        counts, times, clock = _write_episode(episode, file)
+        file.flush()
+        os.fsync(file.fileno())
+    return ExportSummary(Path(out_path), dict(counts), min(times), max(times), clock)
 
 
 def _write_episode(episode: Episode, file) -> tuple[Counter, list[int], str]:
